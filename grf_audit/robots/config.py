@@ -1,0 +1,192 @@
+"""The robot configuration: what maps a log onto a robot model.
+
+Stored as JSON (schema: ``schemas/robot_config.schema.json``). It names the URDF, the floating base, the IMU
+and its mount, the feet (sole frames and contact points in the sole frame), each F/T sensor and each pressure
+array with their topics, and the friction coefficient. A simulated log carries its configuration and URDF in an
+MCAP metadata record (``grf_audit.robot``) so that its audit needs no flags.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+
+import grf_audit_schemas
+
+from ..errors import ConfigError
+from ..types import F64
+
+METADATA_NAME = "grf_audit.robot"  # MCAP metadata record holding {"config": json, "urdf": xml}
+
+
+@dataclass(frozen=True)
+class ImuConfig:
+    topic: str
+    link: str  # URDF link the IMU is bolted to
+    xyz_link: tuple[float, float, float]  # IMU origin in the link frame, m
+    rpy_link: tuple[float, float, float]  # IMU orientation in the link frame (URDF convention), rad
+    use_orientation: bool  # trust the log's orientation estimate (else: estimate it)
+
+
+@dataclass(frozen=True)
+class FootConfig:
+    name: str  # "left" | "right"
+    sole_frame: str  # URDF frame: origin on the sole, x forward, z up (out of the ground)
+    contact_points_sole: F64  # (k, 3) m, in the sole frame
+    point_names: tuple[str, ...]
+
+    @property
+    def sole_polygon_bounds(self) -> tuple[float, float, float, float]:
+        """x_min, x_max, y_min, y_max of the contact points (the CoP's box in the sole frame)."""
+        p = self.contact_points_sole
+        return float(p[:, 0].min()), float(p[:, 0].max()), float(p[:, 1].min()), float(p[:, 1].max())
+
+
+@dataclass(frozen=True)
+class FtSensorConfig:
+    name: str
+    topic: str
+    foot: str
+    frame: str  # URDF frame the reading is expressed in (about its origin)
+    # +1: the reading is the wrench the foot exerts on the leg (ground load seen through the foot; +Fz
+    # when standing). -1: the reading is the wrench of the leg on the foot (MuJoCo's convention).
+    sign: float
+
+
+@dataclass(frozen=True)
+class PressureConfig:
+    name: str
+    topic: str
+    foot: str
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    name: str
+    urdf_xml: str
+    base_link: str
+    imu: ImuConfig
+    joint_topic: str
+    joint_map: dict[str, str]  # log joint name -> URDF joint name (identity where absent)
+    feet: dict[str, FootConfig]
+    ft_sensors: tuple[FtSensorConfig, ...]
+    pressure_sensors: tuple[PressureConfig, ...]
+    friction_coefficient: float
+    source: str  # where the configuration came from (a path or "log metadata"), for error messages
+
+    def to_json_dict(self) -> dict[str, Any]:
+        """The configuration as the JSON document it was read from (URDF not included)."""
+        return {
+            "name": self.name,
+            "base_link": self.base_link,
+            "imu": {
+                "topic": self.imu.topic,
+                "link": self.imu.link,
+                "xyz": list(self.imu.xyz_link),
+                "rpy": list(self.imu.rpy_link),
+                "use_orientation": self.imu.use_orientation,
+            },
+            "joint_states": {"topic": self.joint_topic, "joint_map": dict(self.joint_map)},
+            "feet": {
+                n: {
+                    "sole_frame": f.sole_frame,
+                    "contact_points": [
+                        {"name": pn, "xyz": [float(v) for v in p]}
+                        for pn, p in zip(f.point_names, f.contact_points_sole, strict=True)
+                    ],
+                }
+                for n, f in self.feet.items()
+            },
+            "ft_sensors": [
+                {"name": s.name, "topic": s.topic, "foot": s.foot, "frame": s.frame, "sign": s.sign}
+                for s in self.ft_sensors
+            ],
+            "pressure_sensors": [{"name": s.name, "topic": s.topic, "foot": s.foot} for s in self.pressure_sensors],
+            "friction_coefficient": self.friction_coefficient,
+        }
+
+
+def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | None = None) -> RobotConfig:
+    """Validate a configuration document against its schema and build a RobotConfig.
+
+    ``urdf_xml`` is used when given (log metadata); otherwise the document's ``urdf`` path is read, relative to
+    ``base_dir``.
+    """
+    try:
+        jsonschema.validate(doc, grf_audit_schemas.load("robot_config"))
+    except jsonschema.ValidationError as err:
+        where = "/".join(str(p) for p in err.absolute_path) or "(top level)"
+        raise ConfigError(source, f"invalid robot configuration at {where}: {err.message}") from err
+    if urdf_xml is None:
+        if "urdf" not in doc:
+            raise ConfigError(source, "robot configuration has no 'urdf' and the log carries no URDF")
+        urdf_path = Path(doc["urdf"])
+        if not urdf_path.is_absolute() and base_dir is not None:
+            urdf_path = base_dir / urdf_path
+        try:
+            urdf_xml = urdf_path.read_text(encoding="utf-8")
+        except OSError as err:
+            raise ConfigError(urdf_path, f"cannot read the URDF named by {source}: {err.strerror}") from err
+    imu = doc["imu"]
+    feet = {}
+    for name, f in doc["feet"].items():
+        pts = np.array([p["xyz"] for p in f["contact_points"]], dtype=np.float64)
+        names = tuple(p.get("name", f"p{i + 1}") for i, p in enumerate(f["contact_points"]))
+        feet[name] = FootConfig(name, f["sole_frame"], pts, names)
+    for s in doc.get("ft_sensors", []) + doc.get("pressure_sensors", []):
+        if s["foot"] not in feet:
+            raise ConfigError(source, f"sensor {s['name']!r} names foot {s['foot']!r}; feet are {sorted(feet)}")
+    js = doc.get("joint_states", {})
+    return RobotConfig(
+        name=doc["name"],
+        urdf_xml=urdf_xml,
+        base_link=doc["base_link"],
+        imu=ImuConfig(
+            topic=imu.get("topic", "/imu"),
+            link=imu["link"],
+            xyz_link=tuple(imu.get("xyz", [0.0, 0.0, 0.0])),  # type: ignore[arg-type]
+            rpy_link=tuple(imu.get("rpy", [0.0, 0.0, 0.0])),  # type: ignore[arg-type]
+            use_orientation=bool(imu.get("use_orientation", True)),
+        ),
+        joint_topic=js.get("topic", "/joint_states"),
+        joint_map=dict(js.get("joint_map", {})),
+        feet=feet,
+        ft_sensors=tuple(
+            FtSensorConfig(s["name"], s["topic"], s["foot"], s["frame"], float(s.get("sign", 1.0)))
+            for s in doc.get("ft_sensors", [])
+        ),
+        pressure_sensors=tuple(PressureConfig(s["name"], s["topic"], s["foot"]) for s in doc.get("pressure_sensors", [])),
+        friction_coefficient=float(doc.get("friction_coefficient", 0.8)),
+        source=source,
+    )
+
+
+def load_config_file(path: str | Path) -> RobotConfig:
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise ConfigError(path, f"cannot read robot configuration: {err.strerror}") from err
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise ConfigError(path, f"robot configuration is not JSON: {err.msg} at line {err.lineno}") from err
+    return parse_config(doc, None, str(path), path.parent)
+
+
+def config_from_metadata(metadata: dict[str, dict[str, str]], log_path: str) -> RobotConfig | None:
+    """The configuration a simulated log carries, or None when the log has none."""
+    rec = metadata.get(METADATA_NAME)
+    if rec is None:
+        return None
+    try:
+        doc = json.loads(rec["config"])
+        urdf = rec["urdf"]
+    except (KeyError, json.JSONDecodeError) as err:
+        raise ConfigError(log_path, f"metadata record {METADATA_NAME!r} is malformed") from err
+    return parse_config(doc, urdf, f"{log_path} (metadata {METADATA_NAME})")
