@@ -1,0 +1,110 @@
+"""``grf-audit``: the command-line front end. Thin: it parses, calls the library, prints, and maps errors to
+exit codes (0 no faulty sensor, 1 at least one faulty sensor, 2 any error). No estimation logic lives here."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from grf_audit import __version__
+from grf_audit.errors import GrfAuditError
+
+EXIT_OK, EXIT_FAULTY, EXIT_ERROR = 0, 1, 2
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="grf-audit", description="Audit the foot force sensors of a walking robot log.")
+    p.add_argument("--version", action="version", version=f"grf-audit {__version__}")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    a = sub.add_parser("audit", help="audit a recorded walking trial (MCAP, ROS 2 bag directory or ROS 1 .bag)")
+    a.add_argument("log", type=Path)
+    a.add_argument("--robot", type=Path, help="robot configuration (JSON); default: the one the log carries")
+    a.add_argument("--out", type=Path, default=None, help="output folder (default: ./audit-<log stem>)")
+    a.add_argument("--model", choices=("paper", "centroidal"), default="paper", help="whole-body force model")
+    a.add_argument("--format", choices=("text", "json"), default="text", help="what to print")
+    rr = a.add_mutually_exclusive_group()
+    rr.add_argument("--spawn", action="store_true", help="stream the recording to a new Rerun viewer")
+    rr.add_argument("--connect", metavar="URL", help="stream the recording to a running Rerun viewer")
+
+    s = sub.add_parser("simulate", help="simulate a walking trial in MuJoCo and write it as MCAP (+ truth)")
+    s.add_argument("out", type=Path, help="output .mcap; OUT.truth.parquet and OUT.faults.json go beside it")
+    s.add_argument("--duration", type=float, default=10.6, help="trial length, s (default 10.6)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a sensor fault, e.g. ft_right.fz:bias:+80@3.0-8.0 (repeatable; see README)")
+
+    i = sub.add_parser("inspect", help="list a log's topics, types, counts, rates and the signals an audit uses")
+    i.add_argument("log", type=Path)
+    i.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    return p
+
+
+def _audit(args: argparse.Namespace) -> int:
+    from grf_audit.pipeline import run_audit
+    from grf_audit.viz import RerunTarget
+
+    out = args.out if args.out is not None else Path(f"audit-{args.log.name.split('.')[0]}")
+    target = None
+    if args.spawn:
+        target = RerunTarget(spawn=True)
+    elif args.connect:
+        target = RerunTarget(connect_url=args.connect)
+    result = run_audit(args.log, out, robot_config=args.robot, model=args.model, rerun=target)
+    if args.format == "json":
+        print(json.dumps(result.report, indent=2))
+    else:
+        print(result.summary)
+        print("wrote " + ", ".join(str(f) for f in result.files))
+    return EXIT_FAULTY if result.exit_code else EXIT_OK
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from grf_audit.sim.faults import parse_fault
+    from grf_audit.sim.simulate import simulate_trial
+
+    try:
+        faults = [parse_fault(spec) for spec in args.fault]
+    except ValueError as err:
+        raise GrfAuditError(f"--fault: {err}") from err
+    if args.duration <= 0 or args.duration > 3600 * 4:
+        raise GrfAuditError(f"--duration must be in (0, 14400] s, got {args.duration}")
+    res = simulate_trial(args.out, duration_s=args.duration, seed=args.seed, faults=faults)
+    print(f"wrote {', '.join(str(p) for p in res.files)}")
+    return EXIT_OK
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from grf_audit.io.inspect import format_inspect, inspect_log
+
+    info = inspect_log(args.log)
+    print(json.dumps(info, indent=2) if args.json else format_inspect(info))
+    return EXIT_OK
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")  # Rerun collects usage data unless told not to
+    args = _parser().parse_args(argv)
+    try:
+        return {"audit": _audit, "simulate": _simulate, "inspect": _inspect}[args.command](args)
+    except GrfAuditError as err:
+        print(f"grf-audit: error: {err}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("grf-audit: interrupted", file=sys.stderr)
+        return EXIT_ERROR
+    except Exception as err:  # a bug of ours: still one line and exit 2, full traceback on request
+        if os.environ.get("GRF_AUDIT_DEBUG"):
+            raise
+        where = getattr(args, "log", None) or getattr(args, "out", None)
+        print(f"grf-audit: internal error on {where}: {type(err).__name__}: {err} "
+              "(set GRF_AUDIT_DEBUG=1 for a traceback)", file=sys.stderr)
+        return EXIT_ERROR
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,246 @@
+"""Stage 2 of the pipeline: put every stream of a trial on one timeline, the joint-state stamps.
+
+The estimator works frame by frame on synchronous samples: joint positions and velocities (URDF order), the
+IMU (interpolated: linear for vectors, normalised lerp for the orientation quaternion), and the sensors being
+audited (F/T wrenches and foot pressures, resampled linearly). A sensor sample is NaN where its stream has a gap
+longer than a few of its periods or where the timeline runs outside its span: an audit must not invent data
+a sensor never sent.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import ConfigError, InputError
+from .robots.config import RobotConfig
+from .types import F64, I64, TrialLog
+
+# A stream counts as interrupted where two consecutive samples are more than this many median periods apart.
+MAX_GAP_PERIODS = 3.0
+
+
+@dataclass(frozen=True)
+class AlignedTrial:
+    """All streams of one trial sampled at the joint-state stamps ``t_ns`` (n frames)."""
+
+    t_ns: I64  # (n,) the timeline: joint_states stamps, strictly increasing
+    joint_names: tuple[str, ...]  # URDF names of the moving joints, columns of q_joints / dq_joints
+    q_joints: F64  # (n, j) rad (m for prismatic joints)
+    dq_joints: F64  # (n, j) rad/s
+    joint_velocity_source: str  # "log" | "finite_difference" | "mixed" (per joint: log where finite)
+    imu_angular_velocity_imu: F64  # (n, 3) rad/s, IMU frame; NaN outside the IMU stream
+    imu_specific_force_imu: F64  # (n, 3) m/s², IMU frame (a - g)
+    imu_orientation_xyzw: F64 | None  # (n, 4) IMU frame in the world, None when the log has none
+    ft: dict[str, F64]  # sensor name -> (n, 6) fx fy fz tx ty tz, raw reading in its sensor frame
+    pressure: dict[str, F64]  # sensor name -> (n, k) N per contact point
+    pressure_point_names: dict[str, tuple[str, ...]]  # sensor name -> columns of ``pressure``
+    missing_topics: tuple[str, ...] = ()  # configured sensor topics the log lacks (all-NaN above)
+    missing_joints: tuple[str, ...] = ()  # URDF joints the log lacks, held at 0 (allow_missing_joints=True)
+    source: str = ""  # the log's path, for error messages
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    @property
+    def n(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    @property
+    def t_s(self) -> F64:
+        """Seconds from the first frame (float64 keeps ns precision over days)."""
+        return (self.t_ns - self.t_ns[0]).astype(np.float64) * 1e-9
+
+
+def urdf_moving_joints(urdf_xml: str, source: str = "URDF") -> tuple[str, ...]:
+    """Names of the URDF's non-fixed joints, in file order."""
+    try:
+        root = ET.fromstring(urdf_xml)
+    except ET.ParseError as err:
+        raise ConfigError(source, f"URDF is not valid XML: {err}") from err
+    return tuple(
+        str(j.get("name")) for j in root.findall("joint") if j.get("type") not in ("fixed", "floating", "planar")
+    )
+
+
+def align(log: TrialLog, config: RobotConfig, *, allow_missing_joints: bool = False) -> AlignedTrial:
+    """Resample a trial onto its joint-state stamps and map joint names to the URDF.
+
+    URDF joints absent from the log raise ConfigError (naming them and the log's names), unless
+    ``allow_missing_joints``: then they are held at 0 rad and listed in ``missing_joints`` (e.g. the wrists of
+    a humanoid whose log only carries legs, arms and torso: they barely move the CoM).
+    """
+    if log.joints is None:
+        raise InputError(log.path, f"no joint states (topic {config.joint_topic!r}): cannot compute kinematics")
+    if log.imu is None:
+        raise InputError(log.path, f"no IMU stream (topic {config.imu.topic!r}): cannot estimate contact forces")
+    js = log.joints
+    t_ns, order = _timeline(js.t_ns, log.path, js.topic)
+    if t_ns.shape[0] < 3:
+        raise InputError(log.path, f"{js.topic}: {t_ns.shape[0]} joint-state samples, at least 3 are needed")
+    t = _seconds(t_ns, t_ns[0])
+
+    names, q, dq, vel_source, missing = _map_joints(log, config, order, t, allow_missing_joints)
+
+    imu = log.imu
+    it_ns, iorder = _timeline(imu.t_ns, log.path, imu.topic)
+    ti = _seconds(it_ns, t_ns[0])
+    gyro = _resample(ti, imu.angular_velocity_imu[iorder], t)
+    acc = _resample(ti, imu.specific_force_imu[iorder], t)
+    quat = None
+    if imu.orientation_xyzw is not None:
+        quat = _resample_quaternion(ti, imu.orientation_xyzw[iorder], t)
+
+    missing_topics: list[str] = []
+    ft: dict[str, F64] = {}
+    for s in config.ft_sensors:
+        w = log.wrenches.get(s.topic)
+        if w is None:
+            missing_topics.append(s.topic)
+            ft[s.name] = np.full((t.shape[0], 6), np.nan)
+            continue
+        wt_ns, worder = _timeline(w.t_ns, log.path, w.topic)
+        vals = np.hstack([w.force_sensor, w.torque_sensor])[worder]
+        ft[s.name] = _resample(_seconds(wt_ns, t_ns[0]), vals, t)
+    pressure: dict[str, F64] = {}
+    pnames: dict[str, tuple[str, ...]] = {}
+    for p in config.pressure_sensors:
+        ps = log.pressures.get(p.topic)
+        foot_points = config.feet[p.foot].point_names
+        if ps is None:
+            missing_topics.append(p.topic)
+            pressure[p.name] = np.full((t.shape[0], len(foot_points)), np.nan)
+            pnames[p.name] = foot_points
+            continue
+        pt_ns, porder = _timeline(ps.t_ns, log.path, ps.topic)
+        vals = ps.normal_force[porder]
+        cols = ps.point_names
+        if set(cols) == set(foot_points) and len(cols) == len(foot_points):
+            # Same cells as the foot's contact points: put them in the configuration's order.
+            idx = [cols.index(n) for n in foot_points]
+            vals, cols = vals[:, idx], foot_points
+        pressure[p.name] = _resample(_seconds(pt_ns, t_ns[0]), vals, t)
+        pnames[p.name] = tuple(cols)
+
+    return AlignedTrial(
+        t_ns=t_ns,
+        joint_names=names,
+        q_joints=q,
+        dq_joints=dq,
+        joint_velocity_source=vel_source,
+        imu_angular_velocity_imu=gyro,
+        imu_specific_force_imu=acc,
+        imu_orientation_xyzw=quat,
+        ft=ft,
+        pressure=pressure,
+        pressure_point_names=pnames,
+        missing_topics=tuple(missing_topics),
+        missing_joints=missing,
+        source=log.path,
+    )
+
+
+def _map_joints(
+    log: TrialLog, config: RobotConfig, order: I64, t: F64, allow_missing: bool
+) -> tuple[tuple[str, ...], F64, F64, str, tuple[str, ...]]:
+    js = log.joints
+    assert js is not None
+    urdf_names = urdf_moving_joints(config.urdf_xml, config.source)
+    mapped = [config.joint_map.get(n, n) for n in js.names]
+    col = {}
+    for i, n in enumerate(mapped):
+        col.setdefault(n, i)  # a duplicated name: the first column wins
+    missing = tuple(n for n in urdf_names if n not in col)
+    if missing and not allow_missing:
+        raise ConfigError(
+            config.source,
+            f"joints {list(missing)} of the URDF are not in {js.topic} of {log.path}; the log names "
+            f"(after joint_map) are {mapped}; URDF joints are {list(urdf_names)}",
+        )
+    n = t.shape[0]
+    q = np.zeros((n, len(urdf_names)))
+    dq = np.zeros((n, len(urdf_names)))
+    pos = js.position[order]
+    vel = None if js.velocity is None else js.velocity[order]
+    used_log = used_fd = False
+    for j, name in enumerate(urdf_names):
+        if name not in col:
+            continue
+        c = col[name]
+        q[:, j] = pos[:, c]
+        if vel is not None and np.all(np.isfinite(vel[:, c])):
+            dq[:, j] = vel[:, c]
+            used_log = True
+        else:
+            # Central differences on the (possibly uneven) stamps: second order inside, first at the ends.
+            dq[:, j] = np.gradient(q[:, j], t)
+            used_fd = True
+    if not np.all(np.isfinite(q)):
+        bad = [urdf_names[j] for j in range(q.shape[1]) if not np.all(np.isfinite(q[:, j]))]
+        raise InputError(log.path, f"{js.topic}: non-finite joint positions for {bad}")
+    source = "mixed" if used_log and used_fd else ("log" if used_log else "finite_difference")
+    return urdf_names, q, dq, source, missing
+
+
+def _timeline(t_ns: I64, path: str, topic: str) -> tuple[I64, I64]:
+    """Sorted, duplicate-free stamps of a stream and the row order that produces them (last duplicate wins)."""
+    t_ns = np.asarray(t_ns, dtype=np.int64)
+    if t_ns.ndim != 1 or t_ns.shape[0] == 0:
+        raise InputError(path, f"{topic}: no samples")
+    order = np.argsort(t_ns, kind="stable")
+    ts = t_ns[order]
+    keep = np.ones(ts.shape[0], dtype=bool)
+    keep[:-1] = ts[1:] != ts[:-1]
+    return ts[keep], order[keep]
+
+
+def _seconds(t_ns: I64, t0_ns: np.int64) -> F64:
+    return (t_ns - t0_ns).astype(np.float64) * 1e-9
+
+
+def _gap_mask(ts: F64, t: F64) -> np.ndarray:
+    """True where ``t`` lies inside the stream's span and not inside one of its gaps."""
+    inside = (t >= ts[0]) & (t <= ts[-1])
+    if ts.shape[0] < 2:
+        return inside & (t == ts[0])
+    dt = np.diff(ts)
+    period = float(np.median(dt))
+    gaps = np.flatnonzero(dt > MAX_GAP_PERIODS * period)
+    if gaps.size:
+        k = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.shape[0] - 2)
+        in_gap = np.isin(k, gaps) & (t > ts[k]) & (t < ts[k + 1])
+        inside &= ~in_gap
+    return inside
+
+
+def _resample(ts: F64, values: F64, t: F64) -> F64:
+    """Linear interpolation of each column of ``values`` (m, c) from ``ts`` onto ``t``; NaN where unsupported."""
+    values = np.asarray(values, dtype=np.float64)
+    out = np.full((t.shape[0], values.shape[1]), np.nan)
+    ok = _gap_mask(ts, t)
+    if ts.shape[0] == 1:
+        out[ok] = values[0]
+        return out
+    for c in range(values.shape[1]):
+        out[ok, c] = np.interp(t[ok], ts, values[:, c])
+    return out
+
+
+def _resample_quaternion(ts: F64, quat_xyzw: F64, t: F64) -> F64:
+    """Normalised lerp between neighbouring samples after making the sequence sign-continuous.
+
+    q and -q are the same rotation; flipping each sample into the hemisphere of its predecessor makes linear
+    interpolation follow the short arc. Between samples 1 ms apart nlerp and slerp differ by far less than the
+    IMU's own noise.
+    """
+    q = np.asarray(quat_xyzw, dtype=np.float64).copy()
+    norms = np.linalg.norm(q, axis=1)
+    if np.any(~np.isfinite(norms)) or np.any(norms < 1e-6):
+        q[~(norms >= 1e-6)] = np.nan
+    q /= norms[:, None]
+    flips = np.ones(q.shape[0])
+    dots = np.einsum("ij,ij->i", q[1:], q[:-1])
+    flips[1:] = np.cumprod(np.where(dots < 0, -1.0, 1.0))
+    q *= flips[:, None]
+    out = _resample(ts, q, t)
+    return out / np.linalg.norm(out, axis=1, keepdims=True)

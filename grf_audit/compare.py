@@ -1,0 +1,163 @@
+"""Residuals between what the sensors measured and what the estimator says they should have measured.
+
+Only observable quantities are compared (NOTES.md, "What is and is not observable"):
+- an F/T sensor is compared in swing (the ground wrench on the foot is exactly zero; the reading is the foot's
+  own weight and inertia, which the measured side already compensates) and in single-support stance (the stance
+  foot's wrench is fully determined by Newton-Euler). Double support only fixes the sum of both feet, which does
+  not say which sensor is wrong, so it is not used per sensor.
+- a pressure array is compared in swing (every point must read zero) and in single-support stance through the
+  three observable combinations (sum, x- and y-moment); the four-corner "twist" null space is projected out.
+
+Residuals are expressed in each sensor's own channels (F/T: fx fy fz tx ty tz in the sensor frame; pressure:
+p1..pk), so that a finding names the channel that is actually wrong rather than the sole-frame quantity it
+leaks into through the lever arm.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+from numpy.typing import NDArray
+
+from .errors import ConfigError
+from .robots.config import FtSensorConfig, RobotConfig
+from .types import F64, I64
+
+FT_CHANNELS = ("fx", "fy", "fz", "tx", "ty", "tz")
+# Frames this close to a contact change are not compared: the estimate's switch is binary and real
+# touchdowns have impulses the paper model cannot see (Figs. 6-7).
+TRANSITION_GUARD_S = 0.06
+
+
+@dataclass(frozen=True)
+class ChannelResidual:
+    """One sensor channel: measured, expected, and where the comparison is valid."""
+
+    sensor: str
+    channel: str
+    unit: str
+    t_ns: I64
+    measured: F64  # (n,) in the sensor's channel, NaN where the sensor gave nothing
+    expected: F64  # (n,) what a healthy sensor would read, from the estimate
+    residual: F64  # (n,) measured - expected (the fault's own sign and unit)
+    swing: NDArray[np.bool_]  # (n,) foot in the air, far from a transition: expected is exact
+    stance: NDArray[np.bool_]  # (n,) single-support stance foot, far from a transition
+    load_scale: float  # typical magnitude of the channel under load (for relative thresholds), unit as above
+
+
+def _sensor_in_sole(model: pin.Model, sole_frame: str, sensor_frame: str, source: str) -> pin.SE3:
+    """Constant placement of the sensor frame in the sole frame (both must ride on the same rigid foot)."""
+    names = [f.name for f in model.frames]
+    for name in (sole_frame, sensor_frame):
+        if not model.existFrame(name):
+            raise ConfigError(source, f"frame {name!r} is not in the URDF; frames are {sorted(names)[:40]}")
+    fs, ft = model.frames[model.getFrameId(sole_frame)], model.frames[model.getFrameId(sensor_frame)]
+    if fs.parentJoint != ft.parentJoint:
+        raise ConfigError(source, f"F/T frame {sensor_frame!r} and sole frame {sole_frame!r} are not on one rigid body")
+    return fs.placement.inverse() * ft.placement
+
+
+def _guarded(mask: NDArray[np.bool_], contact: NDArray[np.bool_], t_ns: I64) -> NDArray[np.bool_]:
+    """``mask`` minus every frame within TRANSITION_GUARD_S of a change of ``contact``."""
+    change = np.flatnonzero(np.diff(contact.astype(np.int8)) != 0)
+    if change.size == 0:
+        return mask
+    t_change = t_ns[change + 1]
+    idx = np.searchsorted(t_change, t_ns)
+    guard = int(TRANSITION_GUARD_S * 1e9)
+    near = np.zeros(t_ns.shape, dtype=bool)
+    for k in (idx - 1, idx):
+        ok = (k >= 0) & (k < t_change.size)
+        near[ok] |= np.abs(t_ns[ok] - t_change[k[ok]]) <= guard
+    return mask & ~near
+
+
+def _masks(est, foot: str) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    contact = np.asarray(est.feet[foot].contact, dtype=bool)
+    other = [f for f in est.feet if f != foot]
+    others_down = np.zeros_like(contact)
+    for f in other:
+        others_down |= np.asarray(est.feet[f].contact, dtype=bool)
+    swing = _guarded(~contact & others_down, contact, est.t_ns)
+    stance = contact & ~others_down
+    for f in other:
+        stance = _guarded(stance, np.asarray(est.feet[f].contact, dtype=bool), est.t_ns)
+    stance = _guarded(stance, contact, est.t_ns)
+    return swing, stance
+
+
+def ft_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[ChannelResidual]:
+    """Residuals of every F/T sensor, per channel of the sensor's own frame."""
+    model = pin.buildModelFromXML(config.urdf_xml, pin.JointModelFreeFlyer())
+    out: list[ChannelResidual] = []
+    weight = total_mass_kg * 9.81
+    for s in config.ft_sensors:
+        if s.name not in est.measured_ft_wrench_sole:
+            continue
+        foot = config.feet[s.foot]
+        x_sole_sensor = _sensor_in_sole(model, foot.sole_frame, s.frame, config.source)
+        meas_sole = np.asarray(est.measured_ft_wrench_sole[s.name], dtype=np.float64)
+        est_sole = np.asarray(est.feet[s.foot].wrench_sole, dtype=np.float64)
+        meas_ch = _sole_to_sensor_channels(meas_sole, x_sole_sensor, s)
+        exp_ch = _sole_to_sensor_channels(est_sole, x_sole_sensor, s)
+        swing, stance = _masks(est, s.foot)
+        foot_len = float(np.ptp(foot.contact_points_sole[:, 0]))
+        for j, ch in enumerate(FT_CHANNELS):
+            scale = weight if j < 3 else weight * foot_len / 2
+            out.append(
+                ChannelResidual(
+                    sensor=s.name, channel=ch, unit="N" if j < 3 else "N*m", t_ns=est.t_ns,
+                    measured=meas_ch[:, j], expected=exp_ch[:, j], residual=meas_ch[:, j] - exp_ch[:, j],
+                    swing=swing, stance=stance, load_scale=scale,
+                )
+            )
+    return out
+
+
+def _sole_to_sensor_channels(w_sole: F64, x_sole_sensor: pin.SE3, s: FtSensorConfig) -> F64:
+    """Ground-on-foot wrench at the sole (n,6) -> the part of the sensor reading it explains, sensor channels.
+
+    Both sides of a comparison go through this same linear map, so the foot-inertia compensation cancels out of
+    the residual and a fault on one raw channel stays on that channel.
+    """
+    r = x_sole_sensor.rotation  # sensor axes in sole coordinates
+    p = x_sole_sensor.translation  # sensor origin in sole coordinates
+    f_sole, m_sole = w_sole[:, :3], w_sole[:, 3:]
+    f_s = f_sole @ r  # R^T f, row-wise
+    m_s = (m_sole - np.cross(p, f_sole)) @ r
+    return s.sign * np.hstack([f_s, m_s])
+
+
+def pressure_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[ChannelResidual]:
+    """Residuals of every pressure array: per point, the single-point fault that best explains the observable
+    part of the mismatch (in stance) or the reading itself (in swing, where every point must read zero)."""
+    out: list[ChannelResidual] = []
+    weight = total_mass_kg * 9.81
+    for s in config.pressure_sensors:
+        if s.name not in est.measured_pressure:
+            continue
+        foot = config.feet[s.foot]
+        meas = np.asarray(est.measured_pressure[s.name], dtype=np.float64)
+        exp = np.asarray(est.feet[s.foot].point_normal_force, dtype=np.float64)
+        k = foot.contact_points_sole.shape[0]
+        if meas.shape[1] != k:
+            raise ConfigError(config.source, f"{s.topic} carries {meas.shape[1]} points, foot {s.foot} has {k}")
+        a = np.vstack([np.ones(k), foot.contact_points_sole[:, 0], foot.contact_points_sole[:, 1]])
+        proj = np.linalg.pinv(a) @ a  # projector onto the observable combinations (QP 20's rows)
+        diag = np.clip(np.diag(proj), 1e-9, None)
+        diff = meas - exp
+        obs = (diff @ proj.T) / diag  # least-squares single-point fault size, per point
+        swing, stance = _masks(est, s.foot)
+        for j, name in enumerate(foot.point_names):
+            # Swing: compare directly; stance: the observable projection.
+            r = np.where(swing, diff[:, j], obs[:, j])
+            e = np.where(swing, 0.0, meas[:, j] - obs[:, j])
+            out.append(
+                ChannelResidual(
+                    sensor=s.name, channel=name, unit="N", t_ns=est.t_ns, measured=meas[:, j], expected=e,
+                    residual=r, swing=swing, stance=stance, load_scale=weight / k,
+                )
+            )
+    return out

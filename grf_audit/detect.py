@@ -1,0 +1,366 @@
+"""Sensor fault detection on the residuals of ``compare``.
+
+Each detector looks at one sensor channel and returns findings (type, interval, magnitude, confidence). They
+share one small interface and a registry (``DETECTORS``), so that a new fault type is a new class.
+
+Thresholds come from the trial itself and from the estimate's claimed accuracy, never from one file:
+- the residual's spread across windows (robust: median absolute deviation) measures how well the estimate
+  follows a healthy channel on this trial;
+- a floor, as a fraction of the channel's load scale (body weight for forces), says how far the estimate can be
+  trusted at all in that condition: swing is exact up to the foot's inertia; single-support stance carries the
+  model's error (the paper's model: 4-9 % of body weight RMS, feasibility notes).
+A window is abnormal when its median residual exceeds both; runs of abnormal windows become findings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .compare import ChannelResidual
+
+WINDOW_S = 0.5
+K_SIGMA = 6.0  # window medians beyond this many robust deviations of the trial's own spread
+# Trust floors (fraction of the channel's load scale); see module docstring.
+FLOOR_SWING = 0.015
+FLOOR_STANCE = {"paper": 0.10, "centroidal": 0.04}
+MIN_FINDING_S = 1.0  # an offset must persist this long to be a finding (two windows)
+MIN_DROPOUT_S = 0.05
+
+
+@dataclass(frozen=True)
+class Finding:
+    sensor: str
+    channel: str
+    type: str  # bias | drift | gain | stuck | dropout | noise | spikes | saturation
+    start_s: float  # seconds from the first message of the log
+    end_s: float | None  # None: lasts to the end of the log
+    magnitude: float
+    unit: str
+    confidence: float  # 0..1
+    text: str
+
+
+@dataclass(frozen=True)
+class DetectionContext:
+    start_ns: int  # the log's first message: origin of start_s / end_s
+    end_ns: int
+    model: str  # the estimator's model, which sets the stance trust floor
+
+
+class Detector(Protocol):
+    name: str
+
+    def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]: ...
+
+
+def _windows(t_ns: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Window index of every frame (fixed WINDOW_S windows from the first frame)."""
+    return ((t_ns - t_ns[0]) // int(WINDOW_S * 1e9)).astype(np.int64)
+
+
+def _runs(flags: NDArray[np.bool_]) -> list[tuple[int, int]]:
+    """[start, end) index pairs of the True runs of ``flags``."""
+    d = np.diff(np.concatenate([[0], flags.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
+
+
+def _to_s(t_ns: int, ctx: DetectionContext) -> float:
+    return round((t_ns - ctx.start_ns) * 1e-9, 3)
+
+
+def _end_s(t_ns: int, ctx: DetectionContext, last_t_ns: int) -> float | None:
+    """None when the interval reaches the end of the trial (the fault has not ended)."""
+    return None if t_ns >= last_t_ns else _to_s(t_ns, ctx)
+
+
+class OffsetDetector:
+    """Persistent mismatch between measured and expected: bias, drift or gain (scale) error.
+
+    Per window and per condition (swing, stance), the median residual is compared with the trial's own
+    window-to-window spread and the trust floor. The spread is taken from successive differences of the window
+    medians, so that a step (the onset of a bias) does not inflate it. Flagged windows are merged; the
+    interval's residual is then explained by the best of three models: a constant (bias), a constant plus a
+    linear trend (drift), or a multiple of the expected value (gain). A non-constant model must halve the
+    squared error to be chosen.
+    """
+
+    name = "offset"
+
+    def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
+        win = _windows(ch.t_ns)
+        n_win = int(win[-1]) + 1
+        ratio = np.zeros(n_win)
+        for cond, floor_frac in ((ch.swing, FLOOR_SWING), (ch.stance, FLOOR_STANCE.get(ctx.model, 0.1))):
+            valid = cond & np.isfinite(ch.residual)
+            med = _window_medians(ch.residual, win, valid, n_win)
+            have = np.isfinite(med)
+            if have.sum() < 3:
+                continue
+            spread = 1.4826 * np.median(np.abs(np.diff(med[have]))) / np.sqrt(2.0)
+            thr = max(K_SIGMA * spread, floor_frac * ch.load_scale)
+            ratio = np.maximum(ratio, np.abs(np.nan_to_num(med)) / thr)
+        flagged = ratio > 1.0
+        # Bridge single-window holes (a window without a usable condition inside a fault).
+        hole = ~flagged[1:-1] & flagged[:-2] & flagged[2:]
+        flagged[1:-1] |= hole
+        out = []
+        last_t = int(ch.t_ns[-1])
+        for w0, w1 in _runs(flagged):
+            if (w1 - w0) * WINDOW_S < MIN_FINDING_S:
+                continue
+            sel = (win >= w0) & (win < w1) & (ch.swing | ch.stance) & np.isfinite(ch.residual)
+            if sel.sum() < 10:
+                continue
+            i0 = int(np.flatnonzero(win >= w0)[0])
+            i1 = int(np.flatnonzero(win < w1)[-1])
+            conf = float(np.clip(np.median(ratio[w0:w1][flagged[w0:w1] & (ratio[w0:w1] > 0)]) / 2.0, 0.0, 1.0))
+            out.append(self._classify(ch, sel, int(ch.t_ns[i0]), int(ch.t_ns[i1]), last_t, conf, ctx))
+        return out
+
+    def _classify(self, ch: ChannelResidual, sel, t0: int, t1: int, last_t: int, conf: float, ctx) -> Finding:
+        r = ch.residual[sel]
+        e = ch.expected[sel]
+        t = (ch.t_ns[sel] - t0) * 1e-9
+        a = float(np.median(r))
+        ss_bias = float(np.sum((r - np.mean(r)) ** 2)) + 1e-12
+        x_drift = np.column_stack([np.ones_like(t), t])
+        c_drift, *_ = np.linalg.lstsq(x_drift, r, rcond=None)
+        ss_drift = float(np.sum((r - x_drift @ c_drift) ** 2))
+        b_gain = float(e @ r / (e @ e)) if e @ e > 0 else 0.0
+        ss_gain = float(np.sum((r - b_gain * e) ** 2))
+        start_ns = t0
+        if ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift:
+            ftype, mag, unit = "gain", 1.0 + b_gain, "1"
+            text = f"{ch.sensor}.{ch.channel} reads {mag:.3f} x the estimate"
+        elif ss_drift < 0.5 * ss_bias:
+            ftype, mag, unit = "drift", float(c_drift[1]), f"{ch.unit}/s"
+            # The drift began where its line crosses zero (it was too small to flag before).
+            back = -float(c_drift[0]) / float(c_drift[1]) if c_drift[1] != 0 else 0.0
+            start_ns = max(int(ch.t_ns[0]), t0 + int(min(back, 0.0) * 1e9))
+            text = f"{ch.sensor}.{ch.channel} drifts {mag:+.3g} {unit}"
+        else:
+            ftype, mag, unit = "bias", a, ch.unit
+            text = f"{ch.sensor}.{ch.channel} offset {a:+.3g} {ch.unit}"
+        return Finding(ch.sensor, ch.channel, ftype, _to_s(start_ns, ctx), _end_s(t1, ctx, last_t), float(mag),
+                       unit, round(conf, 3), text)
+
+
+def _window_medians(x, win, valid, n_win) -> NDArray[np.float64]:
+    med = np.full(n_win, np.nan)
+    idx = np.flatnonzero(valid)
+    if idx.size == 0:
+        return med
+    w = win[idx]
+    bounds = np.flatnonzero(np.diff(w)) + 1
+    for seg in np.split(idx, bounds):
+        if seg.size >= 10:
+            med[win[seg[0]]] = np.median(x[seg])
+    return med
+
+
+class DropoutDetector:
+    """Runs of missing or non-finite readings (the aligner leaves NaN where a stream has a gap)."""
+
+    name = "dropout"
+
+    def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
+        bad = ~np.isfinite(ch.measured)
+        out = []
+        last_t = int(ch.t_ns[-1])
+        for i0, i1 in _runs(bad):
+            dur = (ch.t_ns[i1 - 1] - ch.t_ns[i0]) * 1e-9
+            if dur < MIN_DROPOUT_S:
+                continue
+            out.append(Finding(ch.sensor, ch.channel, "dropout", _to_s(int(ch.t_ns[i0]), ctx),
+                               _end_s(int(ch.t_ns[i1 - 1]), ctx, last_t), round(float(dur), 3), "s", 1.0,
+                               f"{ch.sensor}.{ch.channel} gave no valid reading for {dur:.2f} s"))
+        return out
+
+
+class StuckDetector:
+    """A reading that stops changing while the estimate says it should change."""
+
+    name = "stuck"
+
+    def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
+        win = _windows(ch.t_ns)
+        n_win = int(win[-1]) + 1
+        stuck = np.zeros(n_win, dtype=bool)
+        for w in range(n_win):
+            sel = (win == w) & np.isfinite(ch.measured)
+            if sel.sum() < 10:
+                continue
+            m = ch.measured[sel]
+            e = ch.expected[sel]
+            stuck[w] = np.ptp(m) == 0.0 and np.ptp(e) > 0.02 * ch.load_scale
+        out = []
+        last_t = int(ch.t_ns[-1])
+        for w0, w1 in _runs(stuck):
+            if (w1 - w0) * WINDOW_S < MIN_FINDING_S:
+                continue
+            i0 = int(np.flatnonzero(win >= w0)[0])
+            i1 = int(np.flatnonzero(win < w1)[-1])
+            value = float(ch.measured[i0])
+            out.append(Finding(ch.sensor, ch.channel, "stuck", _to_s(int(ch.t_ns[i0]), ctx),
+                               _end_s(int(ch.t_ns[i1]), ctx, last_t), value, ch.unit, 1.0,
+                               f"{ch.sensor}.{ch.channel} stuck at {value:.4g} {ch.unit}"))
+        return out
+
+
+class NoiseDetector:
+    """Noise increase and spikes: the residual's fast part, windowed, against the trial's own typical level."""
+
+    name = "noise"
+
+    def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
+        r = ch.residual
+        ok = np.isfinite(r)
+        if ok.sum() < 50:
+            return []
+        # Fast part: difference from a 9-sample running median removes the slow model error.
+        rr = np.where(ok, r, 0.0)
+        pad = np.pad(rr, 4, mode="edge")
+        stack = np.lib.stride_tricks.sliding_window_view(pad, 9)
+        fast = np.where(ok, rr - np.median(stack, axis=1), np.nan)
+        win = _windows(ch.t_ns)
+        n_win = int(win[-1]) + 1
+        level = np.full(n_win, np.nan)
+        for w in range(n_win):
+            v = fast[win == w]
+            v = v[np.isfinite(v)]
+            if v.size >= 10:
+                level[w] = 1.4826 * np.median(np.abs(v))
+        have = np.isfinite(level)
+        if have.sum() < 3:
+            return []
+        # The quiet fifth of the trial sets the typical level, so a noise increase over most of it still shows.
+        typical = float(np.percentile(level[have], 20))
+        floor = 0.005 * ch.load_scale
+        out: list[Finding] = []
+        last_t = int(ch.t_ns[-1])
+        noisy = have & (np.nan_to_num(level) > max(4.0 * typical, floor))
+        for w0, w1 in _runs(noisy):
+            if (w1 - w0) * WINDOW_S < MIN_FINDING_S:
+                continue
+            i0 = int(np.flatnonzero(win >= w0)[0])
+            i1 = int(np.flatnonzero(win < w1)[-1])
+            seg = fast[i0 : i1 + 1]
+            std = float(np.nanstd(seg))
+            out.append(Finding(ch.sensor, ch.channel, "noise", _to_s(int(ch.t_ns[i0]), ctx),
+                               _end_s(int(ch.t_ns[i1]), ctx, last_t), round(std, 4), ch.unit, 0.8,
+                               f"{ch.sensor}.{ch.channel} noise {std:.3g} {ch.unit} (typical {typical:.3g})"))
+        # Spikes: isolated samples far beyond the typical fast level, outside noisy windows.
+        thr = max(12.0 * typical, 5 * floor)
+        quiet = ~noisy[win]
+        spikes = np.flatnonzero(quiet & (np.abs(np.nan_to_num(fast)) > thr))
+        if spikes.size >= 3:
+            amp = float(np.median(np.abs(fast[spikes])))
+            t0, t1 = int(ch.t_ns[spikes[0]]), int(ch.t_ns[spikes[-1]])
+            out.append(Finding(ch.sensor, ch.channel, "spikes", _to_s(t0, ctx), _end_s(t1, ctx, last_t),
+                               round(amp, 3), ch.unit, 0.7,
+                               f"{ch.sensor}.{ch.channel}: {spikes.size} spikes of about {amp:.3g} {ch.unit}"))
+        return out
+
+
+class SaturationDetector:
+    """Clipping: many readings sit exactly at the channel's extreme while the estimate goes beyond it."""
+
+    name = "saturation"
+
+    def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
+        m = ch.measured
+        ok = np.isfinite(m)
+        if ok.sum() < 50:
+            return []
+        out = []
+        for sign in (1.0, -1.0):
+            extreme = float(np.max(sign * m[ok]))
+            if extreme <= 0.01 * ch.load_scale:
+                continue
+            at = ok & (sign * m >= extreme)
+            beyond = at & (sign * ch.expected > extreme + 0.02 * ch.load_scale)
+            if at.sum() >= max(20, 0.01 * ok.sum()) and beyond.sum() >= 0.3 * at.sum():
+                idx = np.flatnonzero(at)
+                out.append(Finding(ch.sensor, ch.channel, "saturation", _to_s(int(ch.t_ns[idx[0]]), ctx),
+                                   _end_s(int(ch.t_ns[idx[-1]]), ctx, int(ch.t_ns[-1])), sign * extreme, ch.unit,
+                                   0.9, f"{ch.sensor}.{ch.channel} clips at {sign * extreme:.4g} {ch.unit}"))
+        return out
+
+
+DETECTORS: dict[str, Detector] = {
+    d.name: d for d in (OffsetDetector(), DropoutDetector(), StuckDetector(), NoiseDetector(), SaturationDetector())
+}
+
+
+def detect_all(channels: list[ChannelResidual], ctx: DetectionContext) -> list[Finding]:
+    """Every detector on every channel, then the verdict-level clean-ups (see ``_consolidate``)."""
+    findings: list[Finding] = []
+    for ch in channels:
+        found = [f for d in DETECTORS.values() for f in d.detect(ch, ctx)]
+        # A stuck or saturated channel also disagrees with the estimate: report the cause, not the symptom.
+        causes = [f for f in found if f.type in ("stuck", "saturation", "dropout")]
+        if causes:
+            found = [f for f in found if f.type not in ("bias", "drift", "gain") or not _overlaps_any(f, causes)]
+        findings.extend(found)
+    return _consolidate(findings)
+
+
+def _overlaps_any(f: Finding, others: list[Finding]) -> bool:
+    inf = float("inf")
+    return any(f.start_s <= (o.end_s if o.end_s is not None else inf) and o.start_s <= (f.end_s or inf)
+               for o in others)
+
+
+def _consolidate(findings: list[Finding]) -> list[Finding]:
+    """Merge what is one fault seen on several channels.
+
+    - A dropout seen on every channel of a sensor at once is one finding on channel ``all``.
+    - Pressure arrays: a single-point fault leaks a third of its size into the other points' observable
+      estimates (four corners); keep, per overlapping group of one type, the channel with the largest magnitude
+      when the others are at most half of it.
+    """
+    out: list[Finding] = []
+    by_sensor: dict[str, list[Finding]] = {}
+    for f in findings:
+        by_sensor.setdefault(f.sensor, []).append(f)
+    for sensor, fs in by_sensor.items():
+        drop = [f for f in fs if f.type == "dropout"]
+        channels = {f.channel for f in fs} | {f.channel for f in drop}
+        keys = {(f.start_s, f.end_s) for f in drop}
+        merged_drop = []
+        for key in keys:
+            same = [f for f in drop if (f.start_s, f.end_s) == key]
+            if len(same) > 1 and len({f.channel for f in same}) >= max(2, len(channels) - 0):
+                merged_drop.append(replace(same[0], channel="all", text=f"{sensor}: no valid reading for "
+                                           f"{same[0].magnitude:.2f} s"))
+            else:
+                merged_drop.extend(same)
+        rest = [f for f in fs if f.type != "dropout"]
+        if sensor.startswith("pressure"):
+            rest = _keep_dominant(rest)
+        out.extend(merged_drop + rest)
+    out.sort(key=lambda f: (f.sensor, f.start_s, f.channel, f.type))
+    return out
+
+
+def _keep_dominant(fs: list[Finding]) -> list[Finding]:
+    keep = []
+    for f in fs:
+        rivals = [g for g in fs if g is not f and g.type == f.type and _overlaps_any(g, [f])]
+        if any(abs(g.magnitude) > 2.0 * abs(f.magnitude) for g in rivals):
+            continue
+        keep.append(f)
+    return keep
+
+
+def sensor_status(findings: list[Finding]) -> str:
+    """ok | suspect | faulty for one sensor's findings."""
+    if not findings:
+        return "ok"
+    if any(f.confidence >= 0.7 for f in findings):
+        return "faulty"
+    return "suspect"

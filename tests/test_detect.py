@@ -1,0 +1,81 @@
+"""Detectors on synthetic residual channels: each fault type is found on its channel; a healthy channel is not."""
+
+import numpy as np
+import pytest
+
+from grf_audit.compare import ChannelResidual
+from grf_audit.detect import DetectionContext, detect_all, sensor_status
+
+RATE = 1000
+DUR = 12.0
+WEIGHT = 114 * 9.81
+
+
+def _gait(seed: int):
+    """A stance/swing pattern (0.8 s cycle per foot: 0.5 s stance, 0.3 s swing) and a healthy expected Fz."""
+    rng = np.random.default_rng(seed)
+    t_ns = np.arange(int(DUR * RATE), dtype=np.int64) * 1_000_000 + 5_000_000_000
+    t = (t_ns - t_ns[0]) * 1e-9
+    phase = (t % 0.8) / 0.8
+    stance = phase < 0.55
+    swing = (phase > 0.7) & (phase < 0.95)
+    expected = np.where(phase < 0.625, WEIGHT * (1 + 0.15 * np.sin(2 * np.pi * phase / 0.625)), 0.0)
+    # Healthy measured: expected + gait-tied model error (5 % BW in stance) + sensor noise.
+    model_err = np.where(phase < 0.625, 0.05 * WEIGHT * np.sin(4 * np.pi * phase / 0.625), 0.0)
+    measured = expected + model_err + rng.normal(0, 0.5, t.size)
+    return t_ns, t, stance, swing, expected, measured
+
+
+def _channel(t_ns, stance, swing, expected, measured):
+    return ChannelResidual("ft_right", "fz", "N", t_ns, measured, expected, measured - expected, swing, stance, WEIGHT)
+
+
+def _ctx(t_ns):
+    return DetectionContext(int(t_ns[0]), int(t_ns[-1]), "paper")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_healthy_channel_has_no_findings(seed):
+    t_ns, t, stance, swing, expected, measured = _gait(seed)
+    assert detect_all([_channel(t_ns, stance, swing, expected, measured)], _ctx(t_ns)) == []
+
+
+def _with_fault(kind: str):
+    t_ns, t, stance, swing, expected, measured = _gait(7)
+    on = t >= 4.0
+    m = measured.copy()
+    if kind == "bias":
+        m[on] += 60.0
+    elif kind == "gain":
+        m[on] = expected[on] * 1.4 + (m[on] - expected[on])
+    elif kind == "drift":
+        m[on] += 25.0 * (t[on] - 4.0)
+    elif kind == "stuck":
+        m[on] = m[np.flatnonzero(on)[0]]
+    elif kind == "dropout":
+        m[(t >= 4.0) & (t < 6.0)] = np.nan
+    elif kind == "noise":
+        m[on] += np.random.default_rng(3).normal(0, 40.0, on.sum())
+    elif kind == "saturation":
+        m = np.minimum(m, 900.0)
+    return t_ns, _channel(t_ns, stance, swing, expected, m)
+
+
+@pytest.mark.parametrize("kind", ["bias", "gain", "drift", "stuck", "dropout", "noise", "saturation"])
+def test_fault_is_found_with_its_type_and_onset(kind):
+    t_ns, ch = _with_fault(kind)
+    found = detect_all([ch], _ctx(t_ns))
+    assert found, kind
+    assert any(f.type == kind for f in found), [(f.type, f.start_s) for f in found]
+    f = next(f for f in found if f.type == kind)
+    assert f.sensor == "ft_right"
+    if kind not in ("saturation",):
+        assert 3.0 <= f.start_s <= 5.1, f
+    assert sensor_status(found) == "faulty"
+
+
+def test_bias_magnitude_is_measured():
+    t_ns, ch = _with_fault("bias")
+    f = next(f for f in detect_all([ch], _ctx(t_ns)) if f.type == "bias")
+    assert f.magnitude == pytest.approx(60.0, rel=0.15)
+    assert f.end_s is None  # lasts to the end of the log
