@@ -1,0 +1,661 @@
+"""The Rerun recording of an audit: every Rerun call of grf_audit lives in this module.
+
+One call, :func:`write_recording`, sends a whole trial to a ``.rrd`` file (written atomically), a newly
+spawned viewer or a running one. Time series go out as whole columns (``send_columns``, one Arrow chunk
+per block of rows, never one ``log`` per sample) on the timeline ``log_time``, whose values are the log's
+own clock (``t_ns``): a timestamp timeline when that clock is Unix time, a duration timeline when it counts
+from zero as a simulation's does. Rerun's own wall-clock ``log_time`` and ``log_tick`` are switched off so
+they never mix with it.
+
+Entity tree::
+
+    forces/left/fz/{estimated,measured,truth,residual}   one Scalars entity per Series (path + label)
+    gait/phase                                           StateChange band: double / left / right / no support
+    findings/log                                         TextLog, one entry per finding at its start
+    findings/<sensor>/<channel>                          StateChange band: the finding's type while it lasts
+    summary                                              TextDocument (markdown)
+    world/...                                            3-D scene, when a RobotScene is given
+
+Styling (colours, names) is static; the viewer layout is a blueprint declared in :func:`build_blueprint`
+and sent with the data. Rerun's Python API changes between releases: this module is written for
+rerun-sdk 0.41.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+import re
+import uuid
+from collections import Counter
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+# No usage data leaves the machine unless the user asked for it; read by rerun when it is imported.
+os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")
+os.environ.setdefault("TELEMETRY_ENABLED", "false")  # rerun 0.41's OpenTelemetry switch (SDK and viewer)
+
+import numpy as np  # noqa: E402
+import pyarrow as pa  # noqa: E402
+import rerun as rr  # noqa: E402
+import rerun.blueprint as rrb  # noqa: E402
+from numpy.typing import NDArray  # noqa: E402
+from rerun import components as rrc  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
+
+from .errors import GrfAuditError, InputError  # noqa: E402
+from .types import F64, I64  # noqa: E402
+
+APPLICATION_ID = "grf_audit"
+TIMELINE = "log_time"
+DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
+
+# Gait phase codes of the pipeline (int8 per frame) and how the band shows them.
+PHASE_NAMES = {0: "double support", 1: "left single support", 2: "right single support", 3: "no support"}
+_PHASE_COLORS = {0: (148, 103, 189), 1: (31, 119, 180), 2: (255, 127, 14), 3: (127, 127, 127)}
+
+_LABEL_COLORS = {"estimated": (31, 119, 180), "measured": (255, 127, 14), "truth": (44, 160, 44)}
+# Residuals of one group share a plot, so each channel gets its own colour there.
+_PALETTE = (
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+    (127, 127, 127),
+    (188, 189, 34),
+    (23, 190, 207),
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+)
+
+# Rows per Arrow chunk. A 10-minute 1 kHz series is ~10 chunks: large enough that per-call overhead vanishes,
+# small enough for the viewer to page and for the writer not to hold the whole column twice.
+_BLOCK_ROWS = 65_536
+# A log clock that starts after 2000-01-01 is Unix time; before that it counts from zero (simulation).
+_UNIX_TIME_FROM_NS = 946_684_800 * 10**9
+_PATH_PART = re.compile(r"^[A-Za-z0-9_.\-]+$")
+_FINDING_KEYS = ("sensor", "channel", "type", "start_s", "end_s", "magnitude", "text")
+_FLUSH_TIMEOUT_S = 120.0
+_RRD_FOOTER_MAGIC = b"RRF2FOOT"  # an RRD file (format 2, rerun 0.2x-0.4x) ends with this and a u32 version
+
+
+@dataclass(frozen=True)
+class Series:
+    """One time series on the recording's clock: ``values[i]`` belongs to ``t_ns[i]``; NaN marks a gap.
+
+    It is logged at ``<entity>/<label>``, e.g. ``forces/left/fz/estimated``: the series of one channel share
+    ``entity`` and are overlaid in one plot.
+    """
+
+    entity: str  # e.g. "forces/left/fz"
+    label: str  # "estimated", "measured", "truth", "residual" or any other single path part
+    values: F64  # (n,)
+    unit: str  # e.g. "N", "N·m", "m"; "" for none
+
+    def __post_init__(self) -> None:
+        parts = self.entity.strip("/").split("/")
+        if not self.entity.strip("/") or not all(_PATH_PART.match(p) for p in parts):
+            raise ValueError(f"Series entity {self.entity!r}: parts must be [A-Za-z0-9_.-]+ separated by '/'")
+        if not _PATH_PART.match(self.label):
+            raise ValueError(f"Series label {self.label!r} must be one path part of [A-Za-z0-9_.-]+")
+        if np.ndim(self.values) != 1:
+            raise ValueError(f"Series {self.path}: values must be 1-D, got shape {np.shape(self.values)}")
+
+    @property
+    def channel_path(self) -> str:
+        return self.entity.strip("/")
+
+    @property
+    def path(self) -> str:
+        return f"{self.channel_path}/{self.label}"
+
+
+@dataclass(frozen=True)
+class RerunTarget:
+    """Where a recording goes: exactly one of a ``.rrd`` file, a new viewer, or a running viewer by URL."""
+
+    save_path: Path | None = None
+    spawn: bool = False
+    connect_url: str | None = None  # e.g. DEFAULT_CONNECT_URL
+
+    def __post_init__(self) -> None:
+        chosen = (self.save_path is not None) + bool(self.spawn) + (self.connect_url is not None)
+        if chosen != 1:
+            raise ValueError("RerunTarget needs exactly one of save_path, spawn=True or connect_url")
+
+    def describe(self) -> str:
+        if self.save_path is not None:
+            return str(self.save_path)
+        if self.spawn:
+            return "a new Rerun viewer"
+        return f"the Rerun viewer at {self.connect_url}"
+
+
+@dataclass(frozen=True)
+class RobotScene:
+    """The 3-D scene on the recording's clock (row ``i`` belongs to ``t_ns[i]``); dicts are keyed by foot.
+
+    Frames: world (z up, as the robot configuration's gravity), and each foot's sole frame. Forces are the
+    normal forces at the sole's contact points (Table I order), positive when the ground pushes the foot.
+    """
+
+    sole_position_world: Mapping[str, F64]  # foot -> (n, 3) m, sole origin in the world
+    sole_rotation_world: Mapping[str, F64]  # foot -> (n, 3, 3) sole axes in the world (columns)
+    contact_points_sole: Mapping[str, F64]  # foot -> (k, 3) m, contact points in the sole frame
+    com_world: F64  # (n, 3) m, whole-body centre of mass
+    point_force_estimated: Mapping[str, F64]  # foot -> (n, k) N
+    point_force_measured: Mapping[str, F64] = field(
+        default_factory=dict
+    )  # foot -> (n, k) N, pressure sensors
+    # foot -> (n, 2) or (n, 3) m in the sole frame, NaN without contact
+    cop_estimated_sole: Mapping[str, F64] = field(default_factory=dict)
+    cop_measured_sole: Mapping[str, F64] = field(default_factory=dict)
+    rate_hz: float = 50.0  # frames per second of the 3-D scene: the log's rate is decimated to this
+    force_scale_m_per_n: float = 1e-3  # arrow length per newton
+
+    @property
+    def feet(self) -> tuple[str, ...]:
+        return tuple(self.sole_position_world)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Entry point
+
+
+def write_recording(
+    target: RerunTarget,
+    *,
+    recording_name: str,
+    t_ns: NDArray[np.int64],
+    series: Sequence[Series],
+    phases: NDArray[np.int8] | None,
+    findings: Sequence[Mapping[str, Any]],
+    summary_markdown: str,
+    start_ns: int,
+    robot: RobotScene | None = None,
+) -> None:
+    """Send one audited trial to ``target``.
+
+    ``t_ns`` (int64, non-decreasing) is the log clock of every per-frame array: ``series`` values, ``phases``
+    (int8: 0 double support, 1 left single, 2 right single, 3 none) and the ``robot`` scene. ``findings`` are
+    dicts with keys sensor, channel, type, start_s, end_s, magnitude, text, times in seconds from
+    ``start_ns``. A ``.rrd`` file appears complete or not at all: it is written under a temporary name in the
+    same directory and renamed when finished.
+    """
+    t = _check_clock(t_ns)
+    _check_inputs(t, series, phases, robot)
+    checked_findings = [_check_finding(i, f) for i, f in enumerate(findings)]
+    blueprint = build_blueprint(series, robot=robot)
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
+    # Our "log_time" is the log's clock: Rerun's wall-clock "log_time" and "log_tick" must not mix with it.
+    rec.set_log_time_enabled(False)
+    rec.set_log_tick_enabled(False)
+    clock = _Clock(is_unix_time=t.size > 0 and int(t[0]) >= _UNIX_TIME_FROM_NS)
+    with _sink(target, rec, blueprint):
+        rec.send_recording_name(recording_name)
+        if start_ns > 0:
+            rec.send_recording_start_time_nanos(int(start_ns))
+        rec.log("summary", rr.TextDocument(summary_markdown, media_type="text/markdown"), static=True)
+        _log_series(rec, clock, t, series, flush=functools.partial(_flush, rec, target))
+        if phases is not None:
+            _log_phases(rec, clock, t, np.asarray(phases))
+        _log_findings(rec, clock, checked_findings, int(start_ns))
+        if robot is not None:
+            _log_robot(rec, clock, t, robot)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Sinks
+
+
+@contextmanager
+def _sink(target: RerunTarget, rec: rr.RecordingStream, blueprint: rrb.Blueprint) -> Iterator[None]:
+    if target.save_path is not None:
+        with _atomic_rrd(target, rec, blueprint):
+            yield
+        return
+    if target.spawn:
+        rec.spawn(connect=True, default_blueprint=blueprint)
+    else:
+        url = str(target.connect_url)
+        if not url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
+            raise InputError(None, f"Rerun URL {url!r} must look like {DEFAULT_CONNECT_URL}")
+        rec.connect_grpc(url, default_blueprint=blueprint)
+    # A live viewer may hold a layout from an earlier run of the app: show this one.
+    rec.send_blueprint(blueprint, make_active=True, make_default=True)
+    try:
+        yield
+        _flush(rec, target)
+    finally:
+        rec.disconnect()
+
+
+def _flush(rec: rr.RecordingStream, target: RerunTarget) -> None:
+    """Wait until everything sent so far is written or delivered (rerun raises RuntimeError if it cannot)."""
+    try:
+        rec.flush(timeout_sec=_FLUSH_TIMEOUT_S)
+    except RuntimeError as err:
+        raise GrfAuditError(f"could not send the recording to {target.describe()}: {err}") from err
+
+
+@contextmanager
+def _atomic_rrd(target: RerunTarget, rec: rr.RecordingStream, blueprint: rrb.Blueprint) -> Iterator[None]:
+    path = Path(str(target.save_path))
+    directory = path.parent if str(path.parent) else Path(".")
+    if not directory.is_dir():
+        raise InputError(path, f"cannot write the recording: directory {directory} does not exist")
+    if path.is_dir():
+        raise InputError(path, "cannot write the recording: this is a directory")
+    # Same directory, so the final rename is atomic; hidden and unique, so nothing mistakes it for a result.
+    tmp = directory / f".{path.name}.{uuid.uuid4().hex[:12]}.part"
+    try:
+        rec.save(tmp, default_blueprint=blueprint)
+        yield
+        _flush(rec, target)
+        rec.disconnect()  # closes the file and writes its footer (the chunk manifest)
+        if not _has_rrd_footer(tmp):
+            raise GrfAuditError(f"{path}: the recording was not written completely (no RRD footer)")
+        os.replace(tmp, path)
+    except OSError as err:
+        raise InputError(path, f"cannot write the recording: {err.strerror or err}") from err
+    finally:
+        rec.disconnect()
+        tmp.unlink(missing_ok=True)
+
+
+def _has_rrd_footer(path: Path) -> bool:
+    """Whether the file ends in an RRD footer, i.e. the writer finished it (the file sink reports I/O errors
+    only in its log). Reads the last bytes only: ``rerun_bindings.check_for_rrd_footer`` reads the whole file
+    (1.6 s for 0.5 GB)."""
+    with open(path, "rb") as fh:
+        fh.seek(0, os.SEEK_END)
+        if fh.tell() < len(_RRD_FOOTER_MAGIC) + 4:
+            return False
+        fh.seek(-(len(_RRD_FOOTER_MAGIC) + 4), os.SEEK_END)
+        return fh.read(len(_RRD_FOOTER_MAGIC)) == _RRD_FOOTER_MAGIC
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Checks
+
+
+def _check_clock(t_ns: NDArray[np.int64]) -> I64:
+    t = np.asarray(t_ns)
+    if t.ndim != 1 or not np.issubdtype(t.dtype, np.integer):
+        raise ValueError(f"t_ns must be a 1-D integer array of nanoseconds, got {t.dtype} {t.shape}")
+    t = t.astype(np.int64, copy=False)
+    if t.size > 1 and np.any(np.diff(t) < 0):
+        raise ValueError("t_ns must be non-decreasing")
+    return t
+
+
+def _check_inputs(
+    t: I64, series: Sequence[Series], phases: NDArray[np.int8] | None, robot: RobotScene | None
+) -> None:
+    n = t.size
+    seen: set[str] = set()
+    for s in series:
+        if np.shape(s.values) != (n,):
+            raise ValueError(f"Series {s.path}: {np.shape(s.values)[0]} values for {n} timestamps")
+        if s.path in seen:
+            raise ValueError(f"Series {s.path} given twice")
+        seen.add(s.path)
+    if phases is not None:
+        p = np.asarray(phases)
+        if p.shape != (n,):
+            raise ValueError(f"phases: shape {p.shape}, expected ({n},)")
+        if p.size and (p.min() < 0 or p.max() > 3):
+            raise ValueError("phases must hold codes 0..3")
+    if robot is not None:
+        _check_robot(n, robot)
+
+
+def _check_robot(n: int, robot: RobotScene) -> None:
+    def expect(name: str, a: Any, shape: tuple[int, ...]) -> None:
+        if np.shape(a) != shape:
+            raise ValueError(f"RobotScene.{name}: shape {np.shape(a)}, expected {shape}")
+
+    expect("com_world", robot.com_world, (n, 3))
+    if robot.rate_hz <= 0:
+        raise ValueError("RobotScene.rate_hz must be positive")
+    for foot in robot.feet:
+        if foot not in robot.sole_rotation_world or foot not in robot.contact_points_sole:
+            raise ValueError(f"RobotScene: foot {foot!r} lacks a rotation or contact points")
+        if not _PATH_PART.match(foot):
+            raise ValueError(f"RobotScene: foot name {foot!r} must be one path part of [A-Za-z0-9_.-]+")
+        k = np.shape(robot.contact_points_sole[foot])[0]
+        expect(f"sole_position_world[{foot!r}]", robot.sole_position_world[foot], (n, 3))
+        expect(f"sole_rotation_world[{foot!r}]", robot.sole_rotation_world[foot], (n, 3, 3))
+        expect(f"contact_points_sole[{foot!r}]", robot.contact_points_sole[foot], (k, 3))
+        for name in ("point_force_estimated", "point_force_measured"):
+            forces = getattr(robot, name)
+            if foot in forces:
+                expect(f"{name}[{foot!r}]", forces[foot], (n, k))
+        for name in ("cop_estimated_sole", "cop_measured_sole"):
+            cops = getattr(robot, name)
+            if foot in cops and np.shape(cops[foot]) not in ((n, 2), (n, 3)):
+                raise ValueError(
+                    f"RobotScene.{name}[{foot!r}]: shape {np.shape(cops[foot])}, expected ({n}, 2|3)"
+                )
+
+
+@dataclass(frozen=True)
+class _Finding:
+    sensor: str
+    channel: str
+    type: str
+    start_s: float
+    end_s: float | None
+    magnitude: float | None
+    text: str
+
+
+def _check_finding(i: int, f: Mapping[str, Any]) -> _Finding:
+    missing = [k for k in _FINDING_KEYS if k not in f]
+    if missing:
+        raise ValueError(f"finding {i}: missing keys {missing}")
+    end = f["end_s"]
+    magnitude = f["magnitude"]
+    return _Finding(
+        sensor=str(f["sensor"]),
+        channel=str(f["channel"]),
+        type=str(f["type"]),
+        start_s=float(f["start_s"]),
+        end_s=None if end is None or not math.isfinite(float(end)) else float(end),
+        magnitude=None if magnitude is None else float(magnitude),
+        text=str(f["text"]),
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Time
+
+
+@dataclass(frozen=True)
+class _Clock:
+    """Turns log-clock nanoseconds into the ``log_time`` index column (one kind per recording)."""
+
+    is_unix_time: bool
+
+    def column(self, t_ns: I64) -> rr.TimeColumn:
+        t = np.ascontiguousarray(t_ns, dtype=np.int64)
+        if self.is_unix_time:
+            return rr.TimeColumn(TIMELINE, timestamp=t.view("datetime64[ns]"))
+        return rr.TimeColumn(TIMELINE, duration=t.view("timedelta64[ns]"))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Time series
+
+
+def _rgb(c: tuple[int, int, int]) -> list[int]:
+    return [c[0], c[1], c[2]]
+
+
+def _series_style(s: Series, channel_index: int) -> rr.SeriesLines:
+    unit = f" [{s.unit}]" if s.unit else ""
+    if s.label == "residual":
+        # Shown with the group's other residuals, so the name carries the channel.
+        color = _PALETTE[channel_index % len(_PALETTE)]
+        name = f"{s.channel_path.rsplit('/', 1)[-1]} residual{unit}"
+    else:
+        color = _LABEL_COLORS.get(s.label, _PALETTE[(channel_index + 3) % len(_PALETTE)])
+        name = f"{s.label}{unit}"
+    return rr.SeriesLines(colors=[_rgb(color)], names=[name], widths=[1.5])
+
+
+def _scalar_column(values: F64) -> rr.ComponentColumn:
+    """One row per sample; a NaN sample is an empty row, which the time-series view draws as a gap."""
+    finite = np.isfinite(values)
+    offsets = np.zeros(values.size + 1, dtype=np.int32)
+    np.cumsum(finite, out=offsets[1:])
+    # Handing over an Arrow array skips the SDK's per-value conversion (zero-copy from NumPy).
+    batch = rrc.ScalarBatch(pa.array(np.ascontiguousarray(values[finite], dtype=np.float64)))
+    return rr.ComponentColumn(rr.Scalars.descriptor_scalars(), batch, offsets=offsets)
+
+
+def _log_series(
+    rec: rr.RecordingStream, clock: _Clock, t: I64, series: Sequence[Series], *, flush: Callable[[], None]
+) -> None:
+    channel_index = {ch: i for i, ch in enumerate(dict.fromkeys(s.channel_path for s in series))}
+    blocks = [(lo, min(lo + _BLOCK_ROWS, t.size)) for lo in range(0, t.size, _BLOCK_ROWS)]
+    indexes = [clock.column(t[lo:hi]) for lo, hi in blocks]  # shared by every series
+    for s in series:
+        rec.log(s.path, _series_style(s, channel_index[s.channel_path]), static=True)
+        values = np.asarray(s.values, dtype=np.float64)
+        for (lo, hi), index in zip(blocks, indexes, strict=True):
+            rec.send_columns(s.path, indexes=[index], columns=[_scalar_column(values[lo:hi])])
+        if t.size > _BLOCK_ROWS:
+            # The encoder is slower than send_columns: waiting for it after each long series bounds the queue
+            # to one series (an hour of 40 series at 1 kHz: peak RSS 3.5 -> 1.5 GB, and 25 -> 16 s).
+            flush()
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Gait phases and findings
+
+
+def _log_phases(rec: rr.RecordingStream, clock: _Clock, t: I64, phases: NDArray[np.integer]) -> None:
+    codes = sorted(PHASE_NAMES)
+    rec.log(
+        "gait/phase",
+        rr.StateConfiguration(
+            values=[PHASE_NAMES[c] for c in codes], colors=[_rgb(_PHASE_COLORS[c]) for c in codes]
+        ),
+        static=True,
+    )
+    if phases.size == 0:
+        return
+    # The band needs only the transitions.
+    starts = np.concatenate(([0], np.flatnonzero(np.diff(phases)) + 1))
+    states = [PHASE_NAMES[int(c)] for c in phases[starts]]
+    rec.send_columns(
+        "gait/phase", indexes=[clock.column(t[starts])], columns=rr.StateChange.columns(state=states)
+    )
+
+
+def _fmt(x: float | None, spec: str) -> str:
+    return "?" if x is None or not math.isfinite(x) else format(x, spec)
+
+
+def finding_text(f: Mapping[str, Any]) -> str:
+    """The one-line text a finding gets in the recording's log."""
+    return _finding_line(_check_finding(0, f))
+
+
+def _finding_line(c: _Finding) -> str:
+    return (
+        f"{c.sensor} {c.channel}: {c.type} from {_fmt(c.start_s, '.3f')} s to {_fmt(c.end_s, '.3f')} s, "
+        f"magnitude {_fmt(c.magnitude, '.4g')}: {c.text}"
+    )
+
+
+def finding_lane(sensor: str, channel: str) -> str:
+    """Entity path of the band that marks the findings of one sensor channel."""
+    # A topic name such as "/pressure/left" becomes the path findings/pressure/left/<channel>.
+    parts = [p for p in sensor.split("/") if p] or ["unnamed"]
+    return "/".join(
+        ["findings", *map(rr.escape_entity_path_part, parts), rr.escape_entity_path_part(channel)]
+    )
+
+
+def _log_findings(
+    rec: rr.RecordingStream, clock: _Clock, findings: Sequence[_Finding], start_ns: int
+) -> None:
+    if not findings:
+        return
+
+    def ns(s: float) -> int:
+        return start_ns + round(s * 1e9)
+
+    order = sorted(range(len(findings)), key=lambda i: findings[i].start_s)
+    texts = [_finding_line(findings[i]) for i in order]
+    rec.send_columns(
+        "findings/log",
+        indexes=[clock.column(np.array([ns(findings[i].start_s) for i in order], dtype=np.int64))],
+        columns=rr.TextLog.columns(text=texts, level=["WARN"] * len(texts)),
+    )
+    # One band per sensor channel; overlapping findings on a channel show as "type1 + type2".
+    events: dict[str, list[tuple[int, int, str]]] = {}
+    for f in findings:
+        lane = events.setdefault(finding_lane(f.sensor, f.channel), [])
+        lane.append((ns(f.start_s), +1, f.type))
+        if f.end_s is not None:
+            lane.append((ns(max(f.end_s, f.start_s)), -1, f.type))
+    for lane_path, lane_events in events.items():
+        times, states = _sweep(lane_events)
+        rec.send_columns(
+            lane_path, indexes=[clock.column(times)], columns=rr.StateChange.columns(state=states)
+        )
+
+
+def _sweep(events: list[tuple[int, int, str]]) -> tuple[I64, list[str]]:
+    """The band's state at each event time: the active finding types joined, "" (a reset) when none."""
+    active: Counter[str] = Counter()
+    times: list[int] = []
+    states: list[str] = []
+    events = sorted(events, key=lambda e: (e[0], -e[1]))
+    i = 0
+    while i < len(events):
+        t = events[i][0]
+        while i < len(events) and events[i][0] == t:
+            active[events[i][2]] += events[i][1]
+            i += 1
+        state = " + ".join(sorted(k for k, v in active.items() if v > 0))
+        if not states or state != states[-1]:
+            times.append(t)
+            states.append(state)
+    return np.array(times, dtype=np.int64), states
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 3-D scene
+
+
+def _decimate(t: I64, rate_hz: float) -> NDArray[np.intp]:
+    """Indices of the frames closest after each tick of a ``rate_hz`` grid (robust to an irregular clock)."""
+    if t.size == 0:
+        return np.zeros(0, dtype=np.intp)
+    step = max(1, round(1e9 / rate_hz))
+    ticks = np.arange(int(t[0]), int(t[-1]) + 1, step, dtype=np.int64)
+    return np.unique(np.searchsorted(t, ticks, side="left").clip(0, t.size - 1))
+
+
+def _polygon(points_sole: F64) -> F64:
+    """The contact points as a closed outline (sorted by angle about their centroid in the sole plane)."""
+    p = np.asarray(points_sole, dtype=np.float64)
+    c = p.mean(axis=0)
+    order = np.argsort(np.arctan2(p[:, 1] - c[1], p[:, 0] - c[0]))
+    return np.vstack((p[order], p[order[:1]]))
+
+
+def _log_robot(rec: rr.RecordingStream, clock: _Clock, t: I64, robot: RobotScene) -> None:
+    idx = _decimate(t, robot.rate_hz)
+    times = [clock.column(t[idx])]
+    m = idx.size
+    rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    rec.send_columns(
+        "world/com",
+        indexes=times,
+        columns=rr.Points3D.columns(positions=np.asarray(robot.com_world, dtype=np.float64)[idx]),
+    )
+    rec.log("world/com", rr.Points3D.from_fields(colors=[[0, 0, 0]], radii=[0.02]), static=True)
+    for foot in robot.feet:
+        sole = f"world/{foot}/sole"
+        rot = np.asarray(robot.sole_rotation_world[foot], dtype=np.float64)[idx]
+        quat_xyzw = Rotation.from_matrix(rot).as_quat() if m else np.zeros((0, 4))
+        rec.send_columns(
+            sole,
+            indexes=times,
+            columns=rr.Transform3D.columns(
+                translation=np.asarray(robot.sole_position_world[foot], dtype=np.float64)[idx],
+                quaternion=quat_xyzw,
+            ),
+        )
+        points = np.asarray(robot.contact_points_sole[foot], dtype=np.float64)
+        k = points.shape[0]
+        rec.log(f"{sole}/outline", rr.LineStrips3D([_polygon(points)], colors=[[90, 90, 90]]), static=True)
+        rec.log(
+            f"{sole}/contact_points", rr.Points3D(points, radii=0.006, colors=[[60, 60, 60]]), static=True
+        )
+        force_sets = (("estimated", robot.point_force_estimated), ("measured", robot.point_force_measured))
+        for label, forces in force_sets:
+            if foot not in forces:
+                continue
+            fz = np.nan_to_num(np.asarray(forces[foot], dtype=np.float64)[idx], nan=0.0)
+            vectors = np.zeros((m * k, 3))
+            vectors[:, 2] = fz.reshape(-1) * robot.force_scale_m_per_n
+            path = f"{sole}/force/{label}"
+            # The origins never change: static; the vectors are k per frame.
+            rec.log(
+                path,
+                rr.Arrows3D.from_fields(
+                    origins=points,
+                    colors=[_rgb(_LABEL_COLORS[label])],
+                    radii=[0.008 if label == "estimated" else 0.004],
+                ),
+                static=True,
+            )
+            rec.send_columns(
+                path, indexes=times, columns=rr.Arrows3D.columns(vectors=vectors).partition(np.full(m, k))
+            )
+        for label, cops in (("estimated", robot.cop_estimated_sole), ("measured", robot.cop_measured_sole)):
+            if foot not in cops:
+                continue
+            cop = np.asarray(cops[foot], dtype=np.float64)[idx]
+            xyz = np.zeros((m, 3))
+            xyz[:, : cop.shape[1]] = cop
+            present = np.all(np.isfinite(xyz), axis=1)  # no CoP without contact: an empty frame
+            path = f"{sole}/cop/{label}"
+            rec.log(
+                path, rr.Points3D.from_fields(colors=[_rgb(_LABEL_COLORS[label])], radii=[0.012]), static=True
+            )
+            rec.send_columns(
+                path,
+                indexes=times,
+                columns=rr.Points3D.columns(positions=xyz[present]).partition(present.astype(np.int32)),
+            )
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Layout
+
+
+def build_blueprint(series: Sequence[Series], *, robot: RobotScene | None = None) -> rrb.Blueprint:
+    """The viewer layout: a tab per series group (e.g. ``forces/left``) with a plot per channel (estimated,
+    measured and truth overlaid) and one of the group's residuals; gait phases and findings as bands below;
+    the 3-D scene, findings log and summary on the right."""
+    groups: dict[str, dict[str, list[str]]] = {}
+    for s in series:
+        parent, _, _channel = s.channel_path.rpartition("/")
+        groups.setdefault(parent or s.channel_path, {}).setdefault(s.channel_path, []).append(s.label)
+    linked = rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal)
+    tabs: list[rrb.Container] = []
+    for group, channels in groups.items():
+        views: list[rrb.View] = []
+        for channel, labels in channels.items():
+            shown = [f"+ $origin/{lab}" for lab in labels if lab != "residual"]
+            if shown:
+                views.append(rrb.TimeSeriesView(origin=channel, contents=shown, name=channel, axis_x=linked))
+        residuals = [f"+ /{ch}/residual" for ch, labels in channels.items() if "residual" in labels]
+        if residuals:
+            views.append(rrb.TimeSeriesView(contents=residuals, name=f"{group} residuals", axis_x=linked))
+        tabs.append(rrb.Grid(*views, name=group))
+    bands = rrb.StateTimelineView(contents=["+ /gait/**", "+ /findings/**"], name="gait phases and findings")
+    left = rrb.Vertical(rrb.Tabs(*tabs) if tabs else rrb.Tabs(), bands, row_shares=[4, 1])
+    right_views: list[rrb.View] = []
+    if robot is not None:
+        right_views.append(rrb.Spatial3DView(origin="world", name="robot"))
+    right_views.append(rrb.TextLogView(origin="findings/log", name="findings"))
+    right_views.append(rrb.TextDocumentView(origin="summary", name="summary"))
+    return rrb.Blueprint(
+        rrb.Horizontal(left, rrb.Vertical(*right_views), column_shares=[3, 2]),
+        rrb.TimePanel(timeline=TIMELINE),
+        auto_views=False,
+        collapse_panels=False,
+    )

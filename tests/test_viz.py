@@ -1,0 +1,320 @@
+"""The Rerun stage: write a synthetic trial, read the .rrd back with rerun 0.41's chunk reader, compare."""
+
+from __future__ import annotations
+
+import os
+
+os.environ["RERUN_TELEMETRY_ENABLED"] = "no"  # before rerun is imported anywhere
+
+import socket
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+from rerun.chunk import RrdReader
+from scipy.spatial.transform import Rotation
+
+from grf_audit import viz
+from grf_audit.errors import GrfAuditError, InputError
+from grf_audit.robots.suralp import CONTACT_POINTS_SOLE
+from grf_audit.viz import RerunTarget, RobotScene, Series, write_recording
+
+N = 3000  # 3 s at 1 kHz
+DT_NS = 1_000_000
+UNIX_START_NS = 1_760_000_000_000_000_000  # 2025-10-09
+
+
+def _trial(t0_ns: int = 0) -> dict:
+    rng = np.random.default_rng(3)
+    t_ns = t0_ns + np.arange(N, dtype=np.int64) * DT_NS
+    s = np.arange(N) * 1e-3
+    truth = 400.0 + 250.0 * np.sin(2 * np.pi * 1.25 * s)
+    measured = truth + rng.normal(0.0, 5.0, N)
+    measured[1200:1350] = np.nan  # a dropout of the sensor
+    estimated = truth + 12.0
+    series = [
+        Series("forces/left/fz", "estimated", estimated, "N"),
+        Series("forces/left/fz", "measured", measured, "N"),
+        Series("forces/left/fz", "truth", truth, "N"),
+        Series("forces/left/fz", "residual", estimated - measured, "N"),
+        Series("forces/right/fz", "estimated", 800.0 - estimated, "N"),
+        Series("forces/right/fz", "measured", 800.0 - truth, "N"),
+        Series("cop/left/x", "estimated", 0.01 * np.cos(s), "m"),
+    ]
+    phases = np.full(N, 0, dtype=np.int8)
+    phases[400:1000] = 1
+    phases[1200:1800] = 2
+    phases[2900:] = 3
+    findings = [
+        {
+            "sensor": "ft_right",
+            "channel": "fz",
+            "type": "bias",
+            "start_s": 0.5,
+            "end_s": 1.5,
+            "magnitude": 120.0,
+            "text": "offset of +120 N",
+        },  # fmt: skip
+        {
+            "sensor": "ft_right",
+            "channel": "fz",
+            "type": "drift",
+            "start_s": 1.0,
+            "end_s": 2.0,
+            "magnitude": 3.5,
+            "text": "slow drift",
+        },  # fmt: skip
+        {
+            "sensor": "/pressure/left",
+            "channel": "p1",
+            "type": "dead",
+            "start_s": 0.2,
+            "end_s": None,
+            "magnitude": None,
+            "text": "reads zero",
+        },  # fmt: skip
+    ]
+    return {
+        "recording_name": "synthetic walk",
+        "t_ns": t_ns,
+        "series": series,
+        "phases": phases,
+        "findings": findings,
+        "summary_markdown": "# Audit\n\n* `ft_right` **fz**: bias +120 N\n",
+        "start_ns": int(t0_ns),
+    }
+
+
+def _robot() -> RobotScene:
+    s = np.arange(N) * 1e-3
+    yaw = 0.3 * np.sin(s)
+    rot = Rotation.from_euler("z", yaw[:, None]).as_matrix()
+    left = np.column_stack((0.1 * s, np.full(N, 0.1), np.zeros(N)))
+    right = left - [0.0, 0.2, 0.0]
+    f_left = np.column_stack([np.linspace(0, 300, N) + 10 * i for i in range(4)])
+    cop = np.column_stack((0.02 * np.cos(s), 0.01 * np.sin(s)))
+    cop[:500] = np.nan  # no contact
+    return RobotScene(
+        sole_position_world={"left": left, "right": right},
+        sole_rotation_world={"left": rot, "right": rot},
+        contact_points_sole={"left": CONTACT_POINTS_SOLE, "right": CONTACT_POINTS_SOLE},
+        com_world=np.column_stack((0.1 * s, np.zeros(N), np.full(N, 0.67))),
+        point_force_estimated={"left": f_left, "right": 400.0 - f_left},
+        point_force_measured={"left": f_left + 5.0},
+        cop_estimated_sole={"left": cop},
+        rate_hz=25.0,
+        force_scale_m_per_n=2e-3,
+    )
+
+
+def _read(path: Path) -> tuple[dict[str, pa.Table], dict[str, dict[str, list]]]:
+    """Temporal rows per entity (sorted by log_time) and static components per entity."""
+    temporal: dict[str, list[pa.RecordBatch]] = {}
+    static: dict[str, dict[str, list]] = {}
+    for chunk in RrdReader(path).stream():
+        rb = chunk.to_record_batch()
+        data = {f.name: rb.column(f.name) for f in rb.schema if not f.name.startswith("rerun.controls")}
+        if chunk.is_static:
+            static.setdefault(chunk.entity_path, {}).update({k: v.to_pylist() for k, v in data.items()})
+        else:
+            temporal.setdefault(chunk.entity_path, []).append(pa.RecordBatch.from_pydict(data))
+    tables = {}
+    for entity, batches in temporal.items():
+        table = pa.Table.from_batches(batches)
+        tables[entity] = table.sort_by("log_time")
+    return tables, static
+
+
+def _times_ns(table: pa.Table) -> np.ndarray:
+    return table.column("log_time").combine_chunks().cast(pa.int64()).to_numpy()
+
+
+def test_time_series_round_trip(tmp_path: Path) -> None:
+    trial = _trial()
+    out = tmp_path / "trial.rrd"
+    write_recording(RerunTarget(save_path=out), **trial)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["trial.rrd"]  # no temporary file left behind
+
+    reader = RrdReader(out)
+    assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1  # the layout travels in the file
+    tables, static = _read(out)
+    for s in trial["series"]:
+        table = tables[f"/{s.path}"]
+        assert table.num_rows == N  # one row per frame, gaps included
+        assert pa.types.is_duration(table.schema.field("log_time").type)  # a clock from zero: durations
+        np.testing.assert_array_equal(_times_ns(table), trial["t_ns"])
+        rows = table.column("Scalars:scalars").to_pylist()
+        finite = np.isfinite(s.values)
+        assert [len(r) for r in rows] == finite.astype(int).tolist()  # NaN -> an empty row (a gap)
+        np.testing.assert_array_equal(np.concatenate([r for r in rows if r]), s.values[finite])
+        style = static[f"/{s.path}"]
+        name = style["SeriesLines:names"][0][0]
+        assert name == (f"fz residual [{s.unit}]" if s.label == "residual" else f"{s.label} [{s.unit}]")
+    colors = {
+        lab: static[f"/forces/left/fz/{lab}"]["SeriesLines:colors"][0][0] for lab in ("estimated", "truth")
+    }
+    assert colors["estimated"] != colors["truth"]
+    assert static["/summary"]["TextDocument:text"] == [[trial["summary_markdown"]]]
+    assert static["/summary"]["TextDocument:media_type"] == [["text/markdown"]]
+    assert static["/__properties"]["RecordingInfo:name"] == [["synthetic walk"]]
+    # Only our log_time: Rerun's wall-clock log_time / log_tick were switched off.
+    for table in tables.values():
+        assert [n for n in table.column_names if n in ("log_tick",)] == []
+
+
+def test_phases_and_findings(tmp_path: Path) -> None:
+    trial = _trial(UNIX_START_NS)
+    out = tmp_path / "trial.rrd"
+    write_recording(RerunTarget(save_path=out), **trial)
+    tables, static = _read(out)
+    t0 = UNIX_START_NS
+
+    phase = tables["/gait/phase"]
+    assert pa.types.is_timestamp(phase.schema.field("log_time").type)  # a Unix clock: timestamps
+    np.testing.assert_array_equal(_times_ns(phase) - t0, np.array([0, 400, 1000, 1200, 1800, 2900]) * DT_NS)
+    states = [r[0] for r in phase.column("StateChange:state").to_pylist()]
+    assert states == ["double support", "left single support", "double support", "right single support",
+                      "double support", "no support"]  # fmt: skip
+    assert len(static["/gait/phase"]["StateConfiguration:values"][0]) == 4
+
+    log = tables["/findings/log"]
+    np.testing.assert_array_equal(_times_ns(log) - t0, [200_000_000, 500_000_000, 1_000_000_000])
+    texts = [r[0] for r in log.column("TextLog:text").to_pylist()]
+    assert texts[0].startswith("/pressure/left p1: dead from 0.200 s to ? s")
+    assert "bias" in texts[1] and "+120 N" in texts[1] and "magnitude 120" in texts[1]
+    assert {r[0] for r in log.column("TextLog:level").to_pylist()} == {"WARN"}
+
+    lane = tables["/findings/ft_right/fz"]  # overlapping findings on one channel
+    np.testing.assert_array_equal(_times_ns(lane) - t0, np.array([0.5, 1.0, 1.5, 2.0]) * 1e9)
+    assert [r[0] for r in lane.column("StateChange:state").to_pylist()] == [
+        "bias",
+        "bias + drift",
+        "drift",
+        "",
+    ]
+    open_ended = tables["/findings/pressure/left/p1"]  # the topic's parts become path parts
+    assert [r[0] for r in open_ended.column("StateChange:state").to_pylist()] == ["dead"]
+
+
+def test_robot_scene(tmp_path: Path) -> None:
+    trial = _trial()
+    robot = _robot()
+    out = tmp_path / "trial.rrd"
+    write_recording(RerunTarget(save_path=out), robot=robot, **trial)
+    tables, static = _read(out)
+
+    sole = tables["/world/left/sole"]
+    t_frames = _times_ns(sole)
+    assert sole.num_rows == 75  # 3 s at 25 Hz: the 1 kHz log decimated
+    assert np.all(np.diff(t_frames) == 40 * DT_NS)
+    idx = (t_frames // DT_NS).astype(int)
+    np.testing.assert_allclose(
+        np.array(sole.column("Transform3D:translation").to_pylist())[:, 0],
+        robot.sole_position_world["left"][idx],
+    )
+    quat = np.array([r[0] for r in sole.column("Transform3D:quaternion").to_pylist()])
+    rot_back = Rotation.from_quat(quat).as_matrix()
+    np.testing.assert_allclose(rot_back, robot.sole_rotation_world["left"][idx], atol=1e-6)
+
+    arrows = tables["/world/left/sole/force/estimated"]
+    vectors = np.array(arrows.column("Arrows3D:vectors").to_pylist())  # (frames, 4 points, 3)
+    assert vectors.shape == (75, 4, 3)
+    np.testing.assert_allclose(vectors[:, :, 2], robot.point_force_estimated["left"][idx] * 2e-3, rtol=1e-6)
+    np.testing.assert_array_equal(vectors[:, :, :2], 0.0)  # normal forces: along the sole's z
+    origins = np.array(static["/world/left/sole/force/estimated"]["Arrows3D:origins"][0])
+    np.testing.assert_allclose(origins, CONTACT_POINTS_SOLE)
+    assert "/world/right/sole/force/measured" not in tables  # no pressure sensors on that foot
+
+    cop_rows = tables["/world/left/sole/cop/estimated"].column("Points3D:positions").to_pylist()
+    assert [len(r) for r in cop_rows] == [0 if i < 500 else 1 for i in idx]  # no contact, no CoP
+    outline = np.array(static["/world/left/sole/outline"]["LineStrips3D:strips"][0][0])
+    assert outline.shape == (5, 3) and np.allclose(outline[0], outline[-1])  # a closed quadrilateral
+    np.testing.assert_allclose(np.sort(outline[:4], axis=0), np.sort(CONTACT_POINTS_SOLE, axis=0), atol=1e-6)
+    x, y = outline[:, 0], outline[:, 1]
+    area = 0.5 * abs(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1]))  # shoelace: not a bow-tie
+    assert area == pytest.approx(0.232 * 0.135, rel=1e-5)
+    assert tables["/world/com"].num_rows == 75
+
+
+def test_long_series_are_sent_as_columns(tmp_path: Path) -> None:
+    """Whole columns, a few Arrow chunks per series, never a row per sample."""
+    n = 200_000
+    t_ns = np.arange(n, dtype=np.int64) * DT_NS
+    values = np.sin(np.arange(n) * 1e-3)
+    out = tmp_path / "long.rrd"
+    write_recording(
+        RerunTarget(save_path=out), recording_name="long", t_ns=t_ns,
+        series=[Series("forces/left/fz", "estimated", values, "N")], phases=None, findings=[],
+        summary_markdown="", start_ns=0,
+    )  # fmt: skip
+    chunks = [
+        c for c in RrdReader(out).stream() if c.entity_path == "/forces/left/fz/estimated" and not c.is_static
+    ]
+    rows = sorted((c.num_rows for c in chunks), reverse=True)
+    assert rows == [viz._BLOCK_ROWS] * 3 + [n - 3 * viz._BLOCK_ROWS]
+
+
+def test_failure_leaves_no_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "trial.rrd"
+    out.write_bytes(b"an earlier recording")
+
+    def fail(*args: object, **kwargs: object) -> None:
+        raise RuntimeError("disk on fire")
+
+    monkeypatch.setattr(viz, "_log_findings", fail)  # after the series were written, before the end
+    with pytest.raises(RuntimeError, match="disk on fire"):
+        write_recording(RerunTarget(save_path=out), **_trial())
+    assert out.read_bytes() == b"an earlier recording"  # untouched, not half-overwritten
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["trial.rrd"]
+
+    fresh = tmp_path / "fresh.rrd"
+    with pytest.raises(RuntimeError):
+        write_recording(RerunTarget(save_path=fresh), **_trial())
+    assert not fresh.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["trial.rrd"]
+
+
+def test_targets_and_inputs_are_checked(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="exactly one"):
+        RerunTarget()
+    with pytest.raises(ValueError, match="exactly one"):
+        RerunTarget(save_path=tmp_path / "a.rrd", spawn=True)
+    with pytest.raises(InputError, match="does not exist"):
+        write_recording(RerunTarget(save_path=tmp_path / "missing" / "a.rrd"), **_trial())
+    with pytest.raises(InputError, match="must look like"):
+        write_recording(RerunTarget(connect_url="http://localhost:9876"), **_trial())
+
+    trial = _trial()
+    short = [Series("forces/left/fz", "estimated", np.zeros(N - 1), "N")]
+    with pytest.raises(ValueError, match="2999 values for 3000 timestamps"):
+        write_recording(RerunTarget(save_path=tmp_path / "a.rrd"), **{**trial, "series": short})
+    with pytest.raises(ValueError, match="given twice"):
+        write_recording(
+            RerunTarget(save_path=tmp_path / "a.rrd"), **{**trial, "series": trial["series"][:1] * 2}
+        )
+    with pytest.raises(ValueError, match="codes 0..3"):
+        write_recording(
+            RerunTarget(save_path=tmp_path / "a.rrd"), **{**trial, "phases": np.full(N, 4, dtype=np.int8)}
+        )
+    with pytest.raises(ValueError, match="parts must be"):
+        Series("forces/left fz", "estimated", np.zeros(3), "N")
+    assert not any(tmp_path.iterdir())
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_connect_to_a_running_server_and_fail_cleanly() -> None:
+    import rerun as rr
+
+    server = rr.RecordingStream("grf_audit_test_server")
+    url = server.serve_grpc(grpc_port=_free_port())
+    write_recording(RerunTarget(connect_url=url), **_trial())  # delivered and flushed without error
+    server.disconnect()
+    # Nobody listening: an error naming the target, not a hang (rerun retries for ~6 s, then gives up).
+    with pytest.raises(GrfAuditError, match="could not send the recording to the Rerun viewer at"):
+        write_recording(RerunTarget(connect_url=f"rerun+http://127.0.0.1:{_free_port()}/proxy"), **_trial())
