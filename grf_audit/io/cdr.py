@@ -103,7 +103,9 @@ def decode_rows(layout: Layout, rows: NDArray[np.uint8]) -> dict[str, NDArray]:
     view = rows.view(layout.dtype()).reshape(rows.shape[0])
     out: dict[str, NDArray] = {}
     for f in layout.fields:
-        out[f.name] = np.ascontiguousarray(view[f.name]).astype(np.dtype(f.dtype).newbyteorder("="), copy=False)
+        out[f.name] = np.ascontiguousarray(view[f.name]).astype(
+            np.dtype(f.dtype).newbyteorder("="), copy=False
+        )
     return out
 
 
@@ -124,7 +126,9 @@ def layout_of(store: Typestore, type_name: str, data: bytes | memoryview) -> Lay
         raise CdrError(f"message of {len(data)} bytes is shorter than the CDR encapsulation header")
     if data[0] != 0 or data[1] not in (0, 1):
         kind = int.from_bytes(data[:2], "big")
-        raise CdrError(f"unsupported CDR encapsulation 0x{kind:04x} (only plain CDR 0x0000/0x0001; XCDR2 is not)")
+        raise CdrError(
+            f"unsupported CDR encapsulation 0x{kind:04x} (only plain CDR 0x0000/0x0001; XCDR2 is not)"
+        )
     walker = _Walker(store, data, little=data[1] == 1)
     walker.struct(type_name, "")
     end = walker.pos + ENCAPSULATION_HEADER
@@ -227,7 +231,9 @@ class _Walker:
                 length = self._u32(name)
                 # A count the message cannot hold is corruption, not a huge allocation.
                 if length > len(self.body):
-                    raise CdrError(f"sequence {name!r} claims {length} elements in a {len(self.body)}-byte message")
+                    raise CdrError(
+                        f"sequence {name!r} claims {length} elements in a {len(self.body)}-byte message"
+                    )
             if sub[0] == Nodetype.BASE and sub[1][0] == "string":
                 self.strings[name] = tuple(self._string(f"{name}[{i}]") for i in range(length))
             elif sub[0] == Nodetype.BASE:

@@ -8,10 +8,9 @@ from __future__ import annotations
 
 from functools import cache
 
+import grf_audit_schemas
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
-
-import grf_audit_schemas
 
 IMU = "sensor_msgs/msg/Imu"
 JOINT_STATE = "sensor_msgs/msg/JointState"

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..robots import suralp
-from ..types import F64, ImuStream, JointStream, PressureStream, WrenchStream
+from ..types import F64, I64, ImuStream, JointStream, PressureStream, WrenchStream
 from .recording import SimRecording
 
 EPOCH_BASE_S = 1_750_000_000
@@ -73,16 +73,23 @@ class SensorStreams:
     joints: JointStream
     ft: dict[str, WrenchStream]  # "ft_left" / "ft_right"
     pressure: dict[str, PressureStream]  # "pressure_left" / "pressure_right"
+    epoch_ns: int = 0  # log clock minus simulation clock
 
     @property
     def start_ns(self) -> int:
         """Log time of the first message (the origin of fault times)."""
-        stamps = [self.imu.t_ns, self.joints.t_ns] + [s.t_ns for s in (*self.ft.values(), *self.pressure.values())]
-        return int(min(int(t[0]) for t in stamps if t.size))
+        return int(min(int(t[0]) for t in self._stamps() if t.size))
 
     def message_count(self) -> int:
-        streams = [self.imu, self.joints, *self.ft.values(), *self.pressure.values()]
-        return int(sum(s.t_ns.shape[0] for s in streams))
+        return int(sum(t.shape[0] for t in self._stamps()))
+
+    def _stamps(self) -> list[I64]:
+        return [
+            self.imu.t_ns,
+            self.joints.t_ns,
+            *(s.t_ns for s in self.ft.values()),
+            *(s.t_ns for s in self.pressure.values()),
+        ]
 
 
 def apply_sensor_models(
@@ -105,7 +112,7 @@ def apply_sensor_models(
     accel = rec.imu_specific_force_imu + g_imu.normal(0.0, p.accel_bias_std, 3)
     accel = _quantise(accel + g_imu.normal(0.0, p.accel_noise_std, (n, 3)), p.accel_lsb)
     err_rms = np.deg2rad(p.orientation_error_rms_deg)
-    err = _slow_error(g_imu, rec.t_ns * 1e-9, err_rms / np.sqrt(3.0))
+    err = _slow_error(g_imu, rec.t_ns.astype(np.float64) * 1e-9, float(err_rms / np.sqrt(3.0)))
     orientation = _quat_mul(rec.imu_orientation_xyzw, _quat_from_rotvec(err))
     imu = ImuStream(
         topic=doc["imu"]["topic"],
@@ -160,7 +167,9 @@ def apply_sensor_models(
     for s, g in zip(doc["pressure_sensors"], g_pressure.spawn(len(doc["pressure_sensors"])), strict=True):
         side = s["foot"]
         foot = doc["feet"][side]
-        force = rec.point_normal_force[side] + g.normal(0.0, p.pressure_noise_std, rec.point_normal_force[side].shape)
+        force = rec.point_normal_force[side] + g.normal(
+            0.0, p.pressure_noise_std, rec.point_normal_force[side].shape
+        )
         pressure[s["name"]] = PressureStream(
             topic=s["topic"],
             frame_id=foot["sole_frame"],
@@ -168,7 +177,9 @@ def apply_sensor_models(
             t_ns=t_ns,
             normal_force=np.clip(_quantise(force, p_lsb), 0.0, p.pressure_range - p_lsb),
         )
-    return SensorStreams(imu=imu, imu_covariance=cov, joints=joints, ft=ft, pressure=pressure)
+    return SensorStreams(
+        imu=imu, imu_covariance=cov, joints=joints, ft=ft, pressure=pressure, epoch_ns=epoch_ns
+    )
 
 
 def _quantise(x: F64, lsb: float) -> F64:

@@ -1,0 +1,142 @@
+"""One simulated trial: physics -> sensor models -> faults -> OUT.mcap, OUT.truth.parquet, OUT.faults.json.
+
+``OUT`` is the output path without its ``.mcap`` suffix. The truth table has one row per control step, on the
+log clock (``t_ns`` as in the MCAP), and per foot (``left.`` / ``right.``): ``contact``, the ground-on-foot
+wrench in the sole frame about its origin ``fx fy fz mx my mz`` (N, N·m), the CoP ``cop_x cop_y`` in the sole
+frame (m, NaN without contact), the contact point normal forces ``p1.fz .. p4.fz`` (N); then the whole-body
+centre of mass ``com.x com.y com.z`` (world, m). Column contract: ``schemas/truth.schema.json``.
+Every file is written under a temporary name and renamed, so a failure leaves no partial output.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ..errors import MissingExtraError
+from ..io.mcap_writer import WriteStats, write_sensor_streams
+from ..robots import suralp
+from .faults import FaultSpec, faults_to_json, inject_faults
+from .recording import SIDES, SimRecording
+from .sensors import SensorStreams, apply_sensor_models
+
+WRENCH_COLUMNS = ("fx", "fy", "fz", "mx", "my", "mz")
+
+
+@dataclass(frozen=True)
+class SimulateResult:
+    mcap_path: Path
+    truth_path: Path
+    faults_path: Path
+    duration_s: float
+    seed: int
+    messages: int
+    faults: tuple[FaultSpec, ...]
+    physics_s: float  # wall time of the physics simulation
+    write_stats: WriteStats
+
+    @property
+    def files(self) -> tuple[Path, Path, Path]:
+        return (self.mcap_path, self.truth_path, self.faults_path)
+
+
+def output_paths(out_path: str | Path) -> tuple[Path, Path, Path]:
+    """OUT.mcap, OUT.truth.parquet, OUT.faults.json for ``out_path`` given with or without ``.mcap``."""
+    out = Path(out_path)
+    base = out.with_suffix("") if out.suffix == ".mcap" else out
+    return (
+        base.with_name(base.name + ".mcap"),
+        base.with_name(base.name + ".truth.parquet"),
+        base.with_name(base.name + ".faults.json"),
+    )
+
+
+def simulate_trial(
+    out_path: str | Path,
+    duration_s: float = 10.6,
+    seed: int = 0,
+    faults: tuple[FaultSpec, ...] | list[FaultSpec] = (),
+) -> SimulateResult:
+    """Simulate a walking trial with MuJoCo and write its log, ground truth and injected faults."""
+    try:
+        import mujoco  # noqa: F401 - the optional simulator; physics needs it
+    except ImportError as err:
+        raise MissingExtraError("mujoco", "sim") from err
+    from . import physics
+
+    t0 = time.perf_counter()
+    rec = physics.simulate_walk(duration_s, seed)
+    physics_s = time.perf_counter() - t0
+    return write_trial(out_path, rec, seed, faults, physics_s=physics_s)
+
+
+def write_trial(
+    out_path: str | Path,
+    rec: SimRecording,
+    seed: int = 0,
+    faults: tuple[FaultSpec, ...] | list[FaultSpec] = (),
+    physics_s: float = 0.0,
+) -> SimulateResult:
+    """Sensor models, faults and the three output files for a recording (the part after the physics)."""
+    mcap_path, truth_path, faults_path = output_paths(out_path)
+    mcap_path.parent.mkdir(parents=True, exist_ok=True)
+    # Separate generators for sensor noise and fault randomness: adding a fault never changes the noise.
+    g_sensors, g_faults = np.random.default_rng(seed).spawn(2)
+    streams = apply_sensor_models(rec, g_sensors)
+    streams = inject_faults(streams, tuple(faults), g_faults)
+    stats = write_sensor_streams(mcap_path, streams)
+    try:
+        _atomic(truth_path, lambda p: truth_table(rec, streams).to_parquet(p, index=False))
+        _atomic(
+            faults_path, lambda p: p.write_text(json.dumps(faults_to_json(tuple(faults)), indent=2) + "\n")
+        )
+    except BaseException:
+        # The three files are one result: none of them survives a failure.
+        for p in (mcap_path, truth_path):
+            p.unlink(missing_ok=True)
+        raise
+    return SimulateResult(
+        mcap_path=mcap_path,
+        truth_path=truth_path,
+        faults_path=faults_path,
+        duration_s=rec.n * 1e-3,
+        seed=seed,
+        messages=stats.messages,
+        faults=tuple(faults),
+        physics_s=physics_s,
+        write_stats=stats,
+    )
+
+
+def truth_table(rec: SimRecording, streams: SensorStreams) -> pd.DataFrame:
+    """The ground truth on the log clock (columns: module docstring)."""
+    cols: dict[str, Any] = {"t_ns": rec.t_ns.astype(np.int64) + np.int64(streams.epoch_ns)}
+    names = suralp.CONTACT_POINT_NAMES
+    for side in SIDES:
+        cols[f"{side}.contact"] = rec.contact[side].astype(bool)
+        for i, c in enumerate(WRENCH_COLUMNS):
+            cols[f"{side}.{c}"] = rec.wrench_sole[side][:, i]
+        cols[f"{side}.cop_x"] = rec.cop_sole[side][:, 0]
+        cols[f"{side}.cop_y"] = rec.cop_sole[side][:, 1]
+        for i, pn in enumerate(names):
+            cols[f"{side}.{pn}.fz"] = rec.point_normal_force[side][:, i]
+    for i, a in enumerate("xyz"):
+        cols[f"com.{a}"] = rec.com_world[:, i]
+    return pd.DataFrame(cols)
+
+
+def _atomic(path: Path, write: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
