@@ -25,7 +25,8 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("log", type=Path)
     a.add_argument("--robot", type=Path, help="robot configuration (JSON); default: the one the log carries")
     a.add_argument("--out", type=Path, default=None, help="output folder (default: ./audit-<log stem>)")
-    a.add_argument("--model", choices=("paper", "centroidal"), default="paper", help="whole-body force model")
+    a.add_argument("--model", choices=("paper", "centroidal"), default="centroidal",
+                   help="whole-body force model: centroidal (default; Note 1 done) or paper (eq. 1 as printed)")
     a.add_argument("--format", choices=("text", "json"), default="text", help="what to print")
     rr = a.add_mutually_exclusive_group()
     rr.add_argument("--spawn", action="store_true", help="stream the recording to a new Rerun viewer")

@@ -2,9 +2,9 @@
 
 The estimator works frame by frame on synchronous samples: joint positions and velocities (URDF order), the
 IMU (interpolated: linear for vectors, normalised lerp for the orientation quaternion), and the sensors being
-audited (F/T wrenches and foot pressures, resampled linearly). A sensor sample is NaN where its stream has a gap
-longer than a few of its periods or where the timeline runs outside its span: an audit must not invent data
-a sensor never sent.
+audited (F/T wrenches and foot pressures, resampled linearly). A sensor sample is NaN where its stream has a
+gap longer than a few of its periods or where the timeline runs outside its span: an audit must not invent
+data a sensor never sent.
 """
 
 from __future__ import annotations
@@ -59,7 +59,9 @@ def urdf_moving_joints(urdf_xml: str, source: str = "URDF") -> tuple[str, ...]:
     except ET.ParseError as err:
         raise ConfigError(source, f"URDF is not valid XML: {err}") from err
     return tuple(
-        str(j.get("name")) for j in root.findall("joint") if j.get("type") not in ("fixed", "floating", "planar")
+        str(j.get("name"))
+        for j in root.findall("joint")
+        if j.get("type") not in ("fixed", "floating", "planar")
     )
 
 
@@ -71,9 +73,13 @@ def align(log: TrialLog, config: RobotConfig, *, allow_missing_joints: bool = Fa
     a humanoid whose log only carries legs, arms and torso: they barely move the CoM).
     """
     if log.joints is None:
-        raise InputError(log.path, f"no joint states (topic {config.joint_topic!r}): cannot compute kinematics")
+        raise InputError(
+            log.path, f"no joint states (topic {config.joint_topic!r}): cannot compute kinematics"
+        )
     if log.imu is None:
-        raise InputError(log.path, f"no IMU stream (topic {config.imu.topic!r}): cannot estimate contact forces")
+        raise InputError(
+            log.path, f"no IMU stream (topic {config.imu.topic!r}): cannot estimate contact forces"
+        )
     js = log.joints
     t_ns, order = _timeline(js.t_ns, log.path, js.topic)
     if t_ns.shape[0] < 3:
@@ -147,7 +153,7 @@ def _map_joints(
     assert js is not None
     urdf_names = urdf_moving_joints(config.urdf_xml, config.source)
     mapped = [config.joint_map.get(n, n) for n in js.names]
-    col = {}
+    col: dict[str, int] = {}
     for i, n in enumerate(mapped):
         col.setdefault(n, i)  # a duplicated name: the first column wins
     missing = tuple(n for n in urdf_names if n not in col)
@@ -183,7 +189,7 @@ def _map_joints(
 
 
 def _timeline(t_ns: I64, path: str, topic: str) -> tuple[I64, I64]:
-    """Sorted, duplicate-free stamps of a stream and the row order that produces them (last duplicate wins)."""
+    """Sorted, duplicate-free stamps of a stream and the row order giving them (last duplicate wins)."""
     t_ns = np.asarray(t_ns, dtype=np.int64)
     if t_ns.ndim != 1 or t_ns.shape[0] == 0:
         raise InputError(path, f"{topic}: no samples")
@@ -214,7 +220,7 @@ def _gap_mask(ts: F64, t: F64) -> np.ndarray:
 
 
 def _resample(ts: F64, values: F64, t: F64) -> F64:
-    """Linear interpolation of each column of ``values`` (m, c) from ``ts`` onto ``t``; NaN where unsupported."""
+    """Linear interpolation of the columns of ``values`` (m, c) from ``ts`` onto ``t``; NaN if unsupported."""
     values = np.asarray(values, dtype=np.float64)
     out = np.full((t.shape[0], values.shape[1]), np.nan)
     ok = _gap_mask(ts, t)

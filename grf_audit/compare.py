@@ -100,8 +100,10 @@ def ft_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[Channel
         x_sole_sensor = _sensor_in_sole(model, foot.sole_frame, s.frame, config.source)
         meas_sole = np.asarray(est.measured_ft_wrench_sole[s.name], dtype=np.float64)
         est_sole = np.asarray(est.feet[s.foot].wrench_sole, dtype=np.float64)
-        meas_ch = _sole_to_sensor_channels(meas_sole, x_sole_sensor, s)
-        exp_ch = _sole_to_sensor_channels(est_sole, x_sole_sensor, s)
+        # residual = T (measured - estimated) at the sole, T the linear map into sensor channels, so the
+        # foot-inertia compensation cancels; expected = raw reading - residual is what a healthy sensor reads.
+        raw = np.asarray(est.measured_ft_raw[s.name], dtype=np.float64)
+        resid = _sole_to_sensor_channels(meas_sole - est_sole, x_sole_sensor, s)
         swing, stance = _masks(est, s.foot)
         foot_len = float(np.ptp(foot.contact_points_sole[:, 0]))
         for j, ch in enumerate(FT_CHANNELS):
@@ -109,7 +111,7 @@ def ft_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[Channel
             out.append(
                 ChannelResidual(
                     sensor=s.name, channel=ch, unit="N" if j < 3 else "N*m", t_ns=est.t_ns,
-                    measured=meas_ch[:, j], expected=exp_ch[:, j], residual=meas_ch[:, j] - exp_ch[:, j],
+                    measured=raw[:, j], expected=raw[:, j] - resid[:, j], residual=resid[:, j],
                     swing=swing, stance=stance, load_scale=scale,
                 )
             )
@@ -157,7 +159,8 @@ def pressure_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[C
             out.append(
                 ChannelResidual(
                     sensor=s.name, channel=name, unit="N", t_ns=est.t_ns, measured=meas[:, j], expected=e,
-                    residual=r, swing=swing, stance=stance, load_scale=weight / k,
+                    # A point carries up to about half the weight (heel or toe line in single support).
+                    residual=r, swing=swing, stance=stance, load_scale=weight / 2,
                 )
             )
     return out

@@ -14,6 +14,7 @@ A window is abnormal when its median residual exceeds both; runs of abnormal win
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, replace
 from typing import Protocol
 
@@ -196,7 +197,9 @@ class StuckDetector:
                 continue
             m = ch.measured[sel]
             e = ch.expected[sel]
-            stuck[w] = np.ptp(m) == 0.0 and np.ptp(e) > 0.02 * ch.load_scale
+            # A live sensor's noise never repeats one value for a whole window; a constant reading is stuck
+            # unless the expected value is itself constant (a pressure point reading 0 in swing).
+            stuck[w] = np.ptp(m) == 0.0 and np.ptp(e[np.isfinite(e)]) > 0.005 * ch.load_scale
         out = []
         last_t = int(ch.t_ns[-1])
         for w0, w1 in _runs(stuck):
@@ -212,58 +215,80 @@ class StuckDetector:
 
 
 class NoiseDetector:
-    """Noise increase and spikes: the residual's fast part, windowed, against the trial's own typical level."""
+    """Noise increase and spikes: the residual's fast part, windowed, against the trial's own typical level.
+
+    Swing and stance are judged apart: in swing the residual's fast part is the sensor's own noise, in stance it
+    also carries the estimate's (differentiated encoders), so each has its own typical level. The quiet fifth
+    of the windows sets that level, so that a noise increase over most of the trial still shows.
+    """
 
     name = "noise"
+    MAX_SPIKE_SAMPLES = 3  # a spike is a short excursion; anything longer is an event, not a spike
 
     def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
-        r = ch.residual
-        ok = np.isfinite(r)
-        if ok.sum() < 50:
-            return []
-        # Fast part: difference from a 9-sample running median removes the slow model error.
-        rr = np.where(ok, r, 0.0)
-        pad = np.pad(rr, 4, mode="edge")
-        stack = np.lib.stride_tricks.sliding_window_view(pad, 9)
-        fast = np.where(ok, rr - np.median(stack, axis=1), np.nan)
         win = _windows(ch.t_ns)
         n_win = int(win[-1]) + 1
-        level = np.full(n_win, np.nan)
-        for w in range(n_win):
-            v = fast[win == w]
-            v = v[np.isfinite(v)]
-            if v.size >= 10:
-                level[w] = 1.4826 * np.median(np.abs(v))
-        have = np.isfinite(level)
-        if have.sum() < 3:
-            return []
-        # The quiet fifth of the trial sets the typical level, so a noise increase over most of it still shows.
-        typical = float(np.percentile(level[have], 20))
         floor = 0.005 * ch.load_scale
+        noisy = np.zeros(n_win, dtype=bool)
+        spike_flags = np.zeros(ch.t_ns.shape, dtype=bool)
+        fast_all = np.full(ch.t_ns.shape, np.nan)
+        typicals = []
+        for cond in (ch.swing, ch.stance):
+            fast = _fast_part(np.where(cond, ch.residual, np.nan))
+            level = np.full(n_win, np.nan)
+            for w0, w1 in _segments(win):
+                v = fast[w0:w1]
+                v = v[np.isfinite(v)]
+                if v.size >= 10:
+                    level[win[w0]] = 1.4826 * np.median(np.abs(v))
+            have = np.isfinite(level)
+            if have.sum() < 3:
+                continue
+            typical = float(np.percentile(level[have], 20))
+            typicals.append(typical)
+            noisy |= have & (np.nan_to_num(level) > max(4.0 * typical, floor))
+            big = np.abs(np.nan_to_num(fast)) > max(12.0 * typical, 5 * floor)
+            for i0, i1 in _runs(big):
+                if i1 - i0 <= self.MAX_SPIKE_SAMPLES:
+                    spike_flags[i0:i1] = True
+            fast_all = np.where(np.isfinite(fast), fast, fast_all)
         out: list[Finding] = []
         last_t = int(ch.t_ns[-1])
-        noisy = have & (np.nan_to_num(level) > max(4.0 * typical, floor))
         for w0, w1 in _runs(noisy):
             if (w1 - w0) * WINDOW_S < MIN_FINDING_S:
                 continue
             i0 = int(np.flatnonzero(win >= w0)[0])
             i1 = int(np.flatnonzero(win < w1)[-1])
-            seg = fast[i0 : i1 + 1]
-            std = float(np.nanstd(seg))
+            std = float(np.nanstd(fast_all[i0 : i1 + 1]))
             out.append(Finding(ch.sensor, ch.channel, "noise", _to_s(int(ch.t_ns[i0]), ctx),
                                _end_s(int(ch.t_ns[i1]), ctx, last_t), round(std, 4), ch.unit, 0.8,
-                               f"{ch.sensor}.{ch.channel} noise {std:.3g} {ch.unit} (typical {typical:.3g})"))
-        # Spikes: isolated samples far beyond the typical fast level, outside noisy windows.
-        thr = max(12.0 * typical, 5 * floor)
-        quiet = ~noisy[win]
-        spikes = np.flatnonzero(quiet & (np.abs(np.nan_to_num(fast)) > thr))
+                               f"{ch.sensor}.{ch.channel} noise {std:.3g} {ch.unit} "
+                               f"(typical {min(typicals):.3g})"))
+        spikes = np.flatnonzero(spike_flags & ~noisy[win])
         if spikes.size >= 3:
-            amp = float(np.median(np.abs(fast[spikes])))
+            amp = float(np.median(np.abs(fast_all[spikes])))
             t0, t1 = int(ch.t_ns[spikes[0]]), int(ch.t_ns[spikes[-1]])
             out.append(Finding(ch.sensor, ch.channel, "spikes", _to_s(t0, ctx), _end_s(t1, ctx, last_t),
                                round(amp, 3), ch.unit, 0.7,
                                f"{ch.sensor}.{ch.channel}: {spikes.size} spikes of about {amp:.3g} {ch.unit}"))
         return out
+
+
+def _fast_part(r: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``r`` minus its 9-sample running median (NaN-aware): removes the slow model error, keeps noise/spikes."""
+    pad = np.pad(r, 4, mode="constant", constant_values=np.nan)
+    stack = np.lib.stride_tricks.sliding_window_view(pad, 9)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows outside the condition
+        return r - np.nanmedian(stack, axis=1)
+
+
+def _segments(win: NDArray[np.int64]) -> list[tuple[int, int]]:
+    """[start, end) index ranges of each window (frames are in time order)."""
+    bounds = np.flatnonzero(np.diff(win)) + 1
+    starts = np.concatenate([[0], bounds])
+    ends = np.concatenate([bounds, [win.size]])
+    return list(zip(starts.tolist(), ends.tolist(), strict=True))
 
 
 class SaturationDetector:

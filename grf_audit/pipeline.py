@@ -63,7 +63,7 @@ def run_audit(
     log_path: str | Path,
     out_dir: str | Path,
     robot_config: str | Path | None = None,
-    model: str = "paper",
+    model: str = "centroidal",
     rerun: Any | None = None,
 ) -> AuditResult:
     """Audit one log. ``rerun`` is a ``grf_audit.viz.RerunTarget``; None writes ``out_dir/<log stem>.rrd``."""

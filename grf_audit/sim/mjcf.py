@@ -1,13 +1,13 @@
 """The MuJoCo model of the SURALP-like biped, built from the same ``Body`` list as the estimator's URDF.
 
-``grf_audit.robots.suralp.bodies()`` is the one source of truth: masses, centres of mass, inertias, joint axes,
-origins and ranges go into the MJCF unchanged, so the simulated robot and the estimator's model can only
+``grf_audit.robots.suralp.bodies()`` is the one source of truth: masses, centres of mass, inertias, joint
+axes, origins and ranges go into the MJCF unchanged, so the simulated robot and the estimator's model can only
 differ where a caller asks for it explicitly (``ModelErrors``).
 
 Contact is modelled so that the engine's contact forces *are* the ground truth the audit needs: each foot
 carries four small spheres whose lowest points lie exactly on the sole plane at the four Table I corners
-(NOTES.md erratum 5), and only those spheres can touch the floor. One sphere-plane contact per corner means the
-engine's per-contact normal force is the per-point normal force of the paper's contact model (eqs. 2-4).
+(NOTES.md erratum 5), and only those spheres can touch the floor. One sphere-plane contact per corner means
+the engine's per-contact normal force is the per-point normal force of the paper's contact model (eqs. 2-4).
 """
 
 from __future__ import annotations
@@ -26,7 +26,9 @@ if TYPE_CHECKING:  # pragma: no cover
 TIMESTEP_S = 0.001
 GRAVITY_M_S2 = 9.81
 CONTACT_SPHERE_RADIUS_M = 0.005  # small, so a tilted foot's contact point stays within ~1 mm of its corner
-ACTUATOR_KP = 20000.0  # N·m/rad: stiff position servos (a softer kp = 8000 without feedback fell in the study)
+ACTUATOR_KP = (
+    20000.0  # N·m/rad: stiff position servos (a softer kp = 8000 without feedback fell in the study)
+)
 ACTUATOR_KV = 300.0  # N·m·s/rad
 JOINT_ARMATURE = 0.1  # kg·m², reflected rotor inertia; also keeps the stiff servos stable at 1 ms
 JOINT_DAMPING = 1.0  # N·m·s/rad, passive joint friction
@@ -62,7 +64,9 @@ class ModelErrors:
         """Independent Gaussian relative mass errors (and optionally CoM shifts) on every body."""
         names = [b.name for b in suralp.bodies()]
         scale = {n: float(1.0 + mass_rel_sd * rng.standard_normal()) for n in names}
-        offs = {n: tuple(float(v) for v in com_sd_m * rng.standard_normal(3)) for n in names} if com_sd_m else {}
+        offs = (
+            {n: tuple(float(v) for v in com_sd_m * rng.standard_normal(3)) for n in names} if com_sd_m else {}
+        )
         return ModelErrors(mass_scale=scale, com_offset_m=offs)  # type: ignore[arg-type]
 
     def is_exact(self) -> bool:
@@ -78,7 +82,7 @@ def contact_geom_name(side: str, point: str) -> str:
 
 
 def mjcf_xml(errors: ModelErrors | None = None) -> str:
-    """MJCF text of the biped: free-floating trunk, 12 position-servoed leg joints, sensors, contact spheres."""
+    """MJCF text of the biped: free trunk, 12 position-servoed leg joints, sensors, contact spheres."""
     errors = errors or ModelErrors()
     bodies = suralp.bodies()
     children: dict[str | None, list[suralp.Body]] = {}
@@ -97,19 +101,23 @@ def mjcf_xml(errors: ModelErrors | None = None) -> str:
         inertia = np.multiply(b.inertia_diag(), scale)
         pos = (0.0, 0.0, 0.0) if b.parent is None else b.origin_parent
         out.append(f'{pad}<body name="{b.name}" pos="{vec(pos)}">')
-        out.append(f'{pad}  <inertial pos="{vec(com)}" mass="{b.mass_kg * scale:.9g}" diaginertia="{vec(inertia)}"/>')
+        out.append(
+            f'{pad}  <inertial pos="{vec(com)}" mass="{b.mass_kg * scale:.9g}" diaginertia="{vec(inertia)}"/>'
+        )
         if b.joint is None:
             out.append(f'{pad}  <freejoint name="root"/>')
         else:
             lo, hi = b.joint_range
             out.append(
-                f'{pad}  <joint name="{b.joint}" type="hinge" axis="{vec(b.joint_axis)}" range="{lo:.9g} {hi:.9g}" '
+                f'{pad}  <joint name="{b.joint}" type="hinge" axis="{vec(b.joint_axis)}" '
+                f'range="{lo:.9g} {hi:.9g}" '
                 f'limited="true" armature="{JOINT_ARMATURE}" damping="{JOINT_DAMPING}"/>'
             )
         # The visual box has no mass (inertiafromgeom="false") and no collisions.
         out.append(
             f'{pad}  <geom name="{b.name}_visual" type="box" pos="{vec(b.com_link)}" '
-            f'size="{vec(np.asarray(b.box_link) / 2.0)}" contype="0" conaffinity="0" group="1" rgba="0.6 0.6 0.7 1"/>'
+            f'size="{vec(np.asarray(b.box_link) / 2.0)}" contype="0" conaffinity="0" group="1" '
+            'rgba="0.6 0.6 0.7 1"/>'
         )
         for fname, xyz in b.frames.items():
             out.append(f'{pad}  <site name="{fname}" pos="{vec(xyz)}" size="0.01"/>')

@@ -1,0 +1,133 @@
+"""Contact phase of each foot from kinematics and the IMU alone, never from the force sensors being audited.
+
+A foot is on the ground when its lowest contact point is close to the ground and it is not moving vertically
+relative to it. With IMU and encoders only, the ground's height is not measured: on flat ground the lower foot
+is on it, so heights are taken above the lower foot's lowest point. Both feet are off the ground only in free
+fall, which the accelerometer sees (|specific force| far below g).
+
+Hysteresis (a lower threshold to touch down than to lift off) and a minimum duration (short blips removed)
+keep the phase from chattering; the paper's on/off contact (Section IV) is this binary signal.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..kinematics import GRAVITY_M_S2, KinematicsResult, smooth_derivative
+from ..robots.config import RobotConfig
+from ..types import F64, I64
+
+PHASE_DOUBLE = 0  # both feet on the ground (or standing)
+PHASE_LEFT = 1  # left single support: only the left foot on the ground
+PHASE_RIGHT = 2  # right single support
+PHASE_NONE = 3  # no foot on the ground
+
+
+@dataclass(frozen=True)
+class ContactParams:
+    # Chosen on simulated SURALP trials of four seeds (noisy sensors, 0.2 deg orientation error): 97.8-98.7 %
+    # of frames agree with the engine's contacts; the rest is lift-off latency (the foot unloads before it
+    # rises). A real robot's compliant links and uneven floor may need a few millimetres more.
+    touchdown_height_m: float = 0.004  # the lowest point must come within this of the ground to touch down
+    liftoff_height_m: float = 0.0015  # ... and rise above this, moving up, to lift off
+    touchdown_speed_m_s: float = 0.05  # touch down only when slower than this vertically (relative to ground)
+    liftoff_speed_m_s: float = 0.02  # upward speed that, above liftoff_height_m, means the foot has left
+    max_stance_height_m: float = 0.01  # above this a foot is in the air whatever its speed
+    min_duration_s: float = 0.02  # contact or flight intervals shorter than this are removed
+    free_fall_fraction: float = 0.3  # |specific force| < this * g: nothing holds the robot (no contact)
+    speed_window_s: float = 0.011  # Savitzky-Golay window of the vertical speed
+
+
+@dataclass(frozen=True)
+class ContactResult:
+    t_ns: I64
+    contact: dict[str, np.ndarray]  # foot name -> (n,) bool
+    phase: np.ndarray  # (n,) int8: PHASE_DOUBLE, PHASE_LEFT, PHASE_RIGHT, PHASE_NONE
+    height_m: dict[str, F64]  # foot -> (n,) lowest contact point above the ground estimate
+    vertical_speed_m_s: dict[str, F64]  # foot -> (n,) d/dt height
+
+
+def detect_contact(
+    kin: KinematicsResult, config: RobotConfig, params: ContactParams | None = None
+) -> ContactResult:
+    """Per-foot contact and the support phase (from the feet "left" and "right")."""
+    p = params or ContactParams()
+    t = (kin.t_ns - kin.t_ns[0]).astype(np.float64) * 1e-9
+    feet = list(config.feet)
+    lowest = {}
+    for f in feet:
+        pts = config.feet[f].contact_points_sole  # (k, 3)
+        sole = kin.sole[f]
+        z = sole.position_world[:, None, 2] + np.einsum("nj,kj->nk", sole.rotation_world[:, 2, :], pts)
+        lowest[f] = z.min(axis=1)
+    ground = np.min(np.stack([lowest[f] for f in feet]), axis=0)
+    heights = {f: lowest[f] - ground for f in feet}
+    speeds = {f: smooth_derivative(heights[f], t, 1, p.speed_window_s) for f in feet}
+
+    spec = np.linalg.norm(kin.specific_force_world, axis=1)
+    dt = float(np.median(np.diff(t))) if t.shape[0] > 1 else 1e-3
+    min_len = max(1, int(round(p.min_duration_s / dt)))
+    free_fall = _remove_short(spec < p.free_fall_fraction * GRAVITY_M_S2, min_len)
+
+    contact = {}
+    for f in feet:
+        raw = _hysteresis(
+            heights[f], speeds[f], p.touchdown_height_m, p.liftoff_height_m, p.touchdown_speed_m_s,
+            p.liftoff_speed_m_s, p.max_stance_height_m,
+        )
+        raw &= ~free_fall
+        raw[~kin.valid] = False
+        contact[f] = _remove_short(raw, min_len)
+    phase = support_phase(contact.get("left"), contact.get("right"))
+    return ContactResult(kin.t_ns, contact, phase, heights, speeds)
+
+
+def support_phase(left: np.ndarray | None, right: np.ndarray | None) -> np.ndarray:
+    """Phase code from the two feet's contact booleans."""
+    if left is None or right is None:
+        raise ValueError("the support phase needs feet named 'left' and 'right'")
+    phase = np.full(left.shape[0], PHASE_NONE, dtype=np.int8)
+    phase[left & right] = PHASE_DOUBLE
+    phase[left & ~right] = PHASE_LEFT
+    phase[~left & right] = PHASE_RIGHT
+    return phase
+
+
+def _hysteresis(h: F64, v: F64, h_on: float, h_off: float, v_on: float, v_off: float, h_max: float) -> np.ndarray:
+    """Touch down when low and slow; lift off when above ``h_off`` and rising, or above ``h_max``.
+
+    A landed foot may rest a millimetre or two above the lower foot's estimate (orientation error times the
+    stride, uneven sinkage): that must not read as swing, so lift-off asks for upward motion, not height alone.
+    """
+    out = np.zeros(h.shape[0], dtype=bool)
+    on = bool(np.isfinite(h[0]) and h[0] < h_on)
+    for k in range(h.shape[0]):
+        if not np.isfinite(h[k]):
+            on = False
+        elif on:
+            on = not ((h[k] > h_off and v[k] > v_off) or h[k] > h_max)
+        else:
+            on = h[k] < h_on and abs(v[k]) < v_on
+        out[k] = on
+    return out
+
+
+def _remove_short(x: np.ndarray, min_len: int) -> np.ndarray:
+    """Fill False runs shorter than ``min_len`` inside True (bounces), then drop True runs shorter than it."""
+    y = _flip_short_runs(x, min_len, value=False)
+    return _flip_short_runs(y, min_len, value=True)
+
+
+def _flip_short_runs(x: np.ndarray, min_len: int, value: bool) -> np.ndarray:
+    y = x.copy()
+    n = y.shape[0]
+    edges = np.flatnonzero(np.diff(y.astype(np.int8))) + 1
+    starts = np.concatenate([[0], edges])
+    ends = np.concatenate([edges, [n]])
+    for s, e in zip(starts, ends, strict=True):
+        # Runs touching the ends of the trial are not bounces: keep them.
+        if y[s] == value and e - s < min_len and s > 0 and e < n:
+            y[s:e] = not value
+    return y

@@ -1,0 +1,336 @@
+"""The estimation pipeline: align -> kinematics -> contact phase -> QP (13) -> QP (20), and the sensors' side.
+
+``estimate`` re-estimates every foot's contact wrench, CoP and contact-point normal forces from the IMU and
+the joint encoders alone, and puts the sensors being audited on the same timeline and in the same terms (the
+ground's wrench on the foot, sole frame, about the sole origin), with masks of what is observable.
+
+Newton-Euler right-hand side ``d`` of eq. (4), two models:
+- "paper": ``m (c_dd - g) = m R_world_imu f_imu`` (accelerometer taken for the CoM, H_dot = 0), as printed;
+- "centroidal": the CoM's own acceleration (IMU + lever arm + joint motion, kinematics module) and H_dot from
+  the centroidal angular momentum: the paper's Note 1 carried out.
+Against the simulator's truth (SURALP walking, ideal signals) the total F_z errs by 1.3 % of the body weight
+RMS with "paper" and 0.3 % with "centroidal" (single-support stance foot: 1.7 % and 0.02 %), so "centroidal"
+is the default.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from ..align import AlignedTrial, align
+from ..errors import ConfigError
+from ..kinematics import (
+    DEFAULT_DERIVATIVE_WINDOW_S,
+    GRAVITY_WORLD,
+    KinematicsResult,
+    anchor_to_feet,
+    compute_kinematics,
+)
+from ..robots.config import FtSensorConfig, RobotConfig
+from ..types import F64, I64, TrialLog
+from .contact import PHASE_LEFT, PHASE_NONE, PHASE_RIGHT, ContactParams, detect_contact
+from .point_qp import DEFAULT_POINT_REGULARIZATION, build_point_qp, solve_point_qp
+from .wrench_qp import (
+    DEFAULT_REGULARIZATION,
+    STATUS_FAILED,
+    STATUS_NO_DATA,
+    build_wrench_qp,
+    solve_wrench_qp,
+)
+
+MODELS = ("paper", "centroidal")
+WRENCH_COLUMNS = ("fx", "fy", "fz", "mx", "my", "mz")
+DEFAULT_MODEL = "centroidal"
+# Below this normal force (fraction of the body weight) a CoP is not defined.
+_COP_MIN_FZ_FRACTION = 1e-6
+
+
+@dataclass(frozen=True)
+class FootEstimate:
+    """One foot's estimate at every frame."""
+
+    name: str
+    contact: np.ndarray  # (n,) bool, from kinematics + IMU only
+    wrench_sole: F64  # (n, 6) fx fy fz mx my mz: ground on foot, sole frame, about the sole origin
+    cop_sole: F64  # (n, 2) x y in the sole frame, NaN without contact
+    point_names: tuple[str, ...]
+    point_normal_force: F64  # (n, k) N (QP 20)
+    point_null_space: F64  # (k, k-3) unobservable point-force patterns (QP 20)
+    point_qp_status: np.ndarray  # (n,) int8 wrench_qp.STATUS_*
+    observable: np.ndarray  # (n,) bool: this foot's wrench is determined by the data (single support/none)
+
+
+@dataclass(frozen=True)
+class Estimates:
+    """Estimated contact quantities, and the audited sensors on the same timeline and in the same terms."""
+
+    t_ns: I64  # (n,)
+    model: str  # "paper" | "centroidal"
+    total_mass_kg: float
+    phase: np.ndarray  # (n,) int8: 0 double, 1 left single, 2 right single, 3 none (contact module)
+    feet: dict[str, FootEstimate]  # "left" / "right"
+    com_world: F64  # (n, 3) leg odometry, first-frame sole midpoint at the origin
+    total_force_world: F64  # (n, 3) the force part of d in QP (13): what the feet must push in all
+    total_moment_com_world: F64  # (n, 3) the moment part of d (H_dot; zero in the "paper" model)
+    wrench_qp_status: np.ndarray  # (n,) int8 wrench_qp.STATUS_*
+    wrench_qp_residual: F64  # (n,) ||C N - d||
+    observable: dict[str, np.ndarray]  # "left"/"right" (each foot) and "sum" -> (n,) bool
+    measured_ft_wrench_sole: dict[
+        str, F64
+    ]  # F/T sensor -> (n, 6) ground on its foot, sole frame, sole origin
+    measured_ft_foot: dict[str, str]  # F/T sensor -> foot
+    measured_ft_raw: dict[str, F64]  # F/T sensor -> (n, 6) the reading as logged (sensor frame), on this timeline
+    measured_pressure: dict[str, F64]  # pressure sensor -> (n, k) N
+    measured_pressure_foot: dict[str, str]
+    measured_pressure_point_names: dict[str, tuple[str, ...]]
+    kinematics: KinematicsResult
+    frames_per_s: dict[str, float]  # stage -> speed
+
+    @property
+    def n(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    @property
+    def contact(self) -> dict[str, np.ndarray]:
+        return {f: fe.contact for f, fe in self.feet.items()}
+
+    @property
+    def wrench_sole(self) -> dict[str, F64]:
+        return {f: fe.wrench_sole for f, fe in self.feet.items()}
+
+    @property
+    def cop_sole(self) -> dict[str, F64]:
+        return {f: fe.cop_sole for f, fe in self.feet.items()}
+
+    @property
+    def point_normal_force(self) -> dict[str, F64]:
+        return {f: fe.point_normal_force for f, fe in self.feet.items()}
+
+    @property
+    def qp_failed(self) -> np.ndarray:
+        """(n,) bool: a QP could not be solved at this frame (its outputs are NaN)."""
+        bad = self.wrench_qp_status == STATUS_FAILED
+        for fe in self.feet.values():
+            bad = bad | (fe.point_qp_status == STATUS_FAILED)
+        return bad
+
+
+def estimate(
+    log: TrialLog,
+    config: RobotConfig,
+    model: str = DEFAULT_MODEL,
+    *,
+    regularization: float = DEFAULT_REGULARIZATION,
+    point_regularization: float = DEFAULT_POINT_REGULARIZATION,
+    regularize: str = "null_space",
+    method: str = "auto",
+    contact_params: ContactParams | None = None,
+    derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
+    allow_missing_joints: bool = False,
+) -> Estimates:
+    """Estimate every frame of a trial (see ``estimate_aligned`` for the parameters)."""
+    started = time.perf_counter()
+    aligned = align(log, config, allow_missing_joints=allow_missing_joints)
+    align_s = time.perf_counter() - started
+    est = estimate_aligned(
+        aligned,
+        config,
+        model,
+        regularization=regularization,
+        point_regularization=point_regularization,
+        regularize=regularize,
+        method=method,
+        contact_params=contact_params,
+        derivative_window_s=derivative_window_s,
+    )
+    est.frames_per_s["align"] = aligned.n / align_s if align_s > 0 else float("inf")
+    return est
+
+
+def estimate_aligned(
+    aligned: AlignedTrial,
+    config: RobotConfig,
+    model: str = DEFAULT_MODEL,
+    *,
+    regularization: float = DEFAULT_REGULARIZATION,
+    point_regularization: float = DEFAULT_POINT_REGULARIZATION,
+    regularize: str = "null_space",
+    method: str = "auto",
+    contact_params: ContactParams | None = None,
+    derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
+) -> Estimates:
+    """The pipeline after alignment.
+
+    model: "paper" | "centroidal" (module docstring); regularization, point_regularization: w of W in QP (13)
+    and QP (20); regularize: "null_space" (W acts on the unobservable directions only) | "identity" (W = w I,
+    the print; wrench_qp and point_qp docstrings); method: "auto" (closed form where no constraint binds, an
+    exact vectorised active-set solve where one does, Clarabel for what that leaves) | "cvxpy" (CVXPY +
+    Clarabel on every frame: the reference).
+    """
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {MODELS}, not {model!r}")
+    if set(config.feet) != {"left", "right"}:
+        raise ConfigError(
+            config.source,
+            f"the estimator handles bipeds with feet 'left' and 'right', not {sorted(config.feet)}",
+        )
+    fps: dict[str, float] = {}
+    n = aligned.n
+
+    def timed(stage: str, t0: float) -> None:
+        dt = time.perf_counter() - t0
+        fps[stage] = n / dt if dt > 0 else float("inf")
+
+    t0 = time.perf_counter()
+    kin_rel = compute_kinematics(aligned, config, derivative_window_s=derivative_window_s)
+    timed("kinematics", t0)
+    t0 = time.perf_counter()
+    contact = detect_contact(kin_rel, config, contact_params)
+    kin = anchor_to_feet(kin_rel, contact.contact, derivative_window_s=derivative_window_s)
+    timed("contact", t0)
+
+    d = newton_euler_rhs(kin, model)
+    t0 = time.perf_counter()
+    qp = build_wrench_qp(config, regularization, regularize)
+    res = solve_wrench_qp(
+        qp,
+        kin.com_world,
+        {f: kin.sole[f].position_world for f in config.feet},
+        {f: kin.sole[f].rotation_world for f in config.feet},
+        d,
+        contact.contact,
+        method=method,
+    )
+    timed("wrench_qp", t0)
+
+    t0 = time.perf_counter()
+    points: dict[str, F64] = {}
+    point_status: dict[str, np.ndarray] = {}
+    null: dict[str, F64] = {}
+    for f, fc in config.feet.items():
+        pqp = build_point_qp(fc, point_regularization, regularize)
+        pr = solve_point_qp(pqp, res.wrench_sole[f], contact.contact[f], method=method)
+        points[f], point_status[f], null[f] = pr.normal_force, pr.status, pqp.null_space
+    timed("point_qp", t0)
+
+    min_fz = _COP_MIN_FZ_FRACTION * kin.total_mass_kg * abs(GRAVITY_WORLD[2])
+    cop = {f: cop_from_wrench(res.wrench_sole[f], contact.contact[f], min_fz) for f in config.feet}
+
+    ft = {s.name: ft_to_ground_wrench_sole(aligned, kin, s) for s in config.ft_sensors}
+    valid = res.status != STATUS_NO_DATA
+    phase = contact.phase
+    left_obs = valid & ((phase == PHASE_LEFT) | (phase == PHASE_RIGHT) | (phase == PHASE_NONE))
+    # Single support: the stance foot's wrench is determined and the swing foot's is known zero; in double
+    # support (PHASE_DOUBLE) only the sum is observable, the split being set by W (NOTES.md).
+    observable = {"left": left_obs, "right": left_obs.copy(), "sum": valid.copy()}
+
+    feet = {
+        f: FootEstimate(
+            name=f,
+            contact=contact.contact[f],
+            wrench_sole=res.wrench_sole[f],
+            cop_sole=cop[f],
+            point_names=fc.point_names,
+            point_normal_force=points[f],
+            point_null_space=null[f],
+            point_qp_status=point_status[f],
+            observable=observable[f],
+        )
+        for f, fc in config.feet.items()
+    }
+    return Estimates(
+        t_ns=aligned.t_ns,
+        model=model,
+        total_mass_kg=kin.total_mass_kg,
+        phase=phase,
+        feet=feet,
+        com_world=kin.com_world,
+        total_force_world=d[:, :3],
+        total_moment_com_world=d[:, 3:],
+        wrench_qp_status=res.status,
+        wrench_qp_residual=res.residual,
+        observable=observable,
+        measured_ft_wrench_sole=ft,
+        measured_ft_foot={s.name: s.foot for s in config.ft_sensors},
+        measured_ft_raw={s.name: aligned.ft[s.name] for s in config.ft_sensors if s.name in ft},
+        measured_pressure=dict(aligned.pressure),
+        measured_pressure_foot={p.name: p.foot for p in config.pressure_sensors},
+        measured_pressure_point_names=dict(aligned.pressure_point_names),
+        kinematics=kin,
+        frames_per_s=fps,
+    )
+
+
+def newton_euler_rhs(kin: KinematicsResult, model: str) -> F64:
+    """d (n, 6) of eq. (4): [m (c_dd - g); H_dot], world axes, moments about the CoM."""
+    m = kin.total_mass_kg
+    if model == "paper":
+        # As printed: c_dd - g is the accelerometer's specific force in the world, H_dot = 0 (eq. (4)).
+        return np.hstack([m * kin.specific_force_world, np.zeros((kin.n, 3))])
+    if model == "centroidal":
+        force = m * (kin.com_acceleration_world - GRAVITY_WORLD)
+        return np.hstack([force, kin.angular_momentum_rate_world])
+    raise ValueError(f"model must be one of {MODELS}, not {model!r}")
+
+
+def cop_from_wrench(wrench_sole: F64, contact: np.ndarray, min_fz: float) -> F64:
+    """CoP (n, 2) in the sole frame from a wrench about the sole origin: x = -M_y/F_z, y = M_x/F_z (eq. (14)
+    in the sole's x-forward, z-up axes; the print's signs are those of its own foot frame). NaN without
+    contact."""
+    fz = wrench_sole[:, 2]
+    ok = np.asarray(contact, dtype=bool) & (fz > min_fz)
+    out = np.full((wrench_sole.shape[0], 2), np.nan)
+    out[ok, 0] = -wrench_sole[ok, 4] / fz[ok]
+    out[ok, 1] = wrench_sole[ok, 3] / fz[ok]
+    return out
+
+
+def ft_to_ground_wrench_sole(aligned: AlignedTrial, kin: KinematicsResult, sensor: FtSensorConfig) -> F64:
+    """The ground's wrench on the foot (n, 6), sole frame about the sole origin, from an ankle F/T reading.
+
+    The sensor measures the wrench between leg and foot; the ground's differs from it by the foot's weight and
+    inertia (the rigid body below the sensor, kinematics.BodyBelowSensor). Newton-Euler of that body (world):
+        F_ground = m (a_c - g) - F_leg,   M_ground(c) = L_dot(c) - M_leg(c),
+    with the leg's wrench on the foot ``-sign * reading`` (sign +1: the reading is the foot's wrench on the
+    leg), moved from the sensor origin to the foot's CoM; the result is moved to the sole origin and rotated
+    into the sole frame. Ignoring the foot (m = 0) would read as a bias of m g (~20 N for a 2 kg foot) on a
+    healthy sensor.
+    """
+    raw = aligned.ft[sensor.name]
+    frame = kin.ft_frame[sensor.name]
+    body = kin.below_ft[sensor.name]
+    sole = kin.sole[sensor.foot]
+    leg_on_foot = -sensor.sign * raw
+    f_leg = np.einsum("nij,nj->ni", frame.rotation_world, leg_on_foot[:, :3])
+    m_leg_s = np.einsum("nij,nj->ni", frame.rotation_world, leg_on_foot[:, 3:])
+    c = body.com_position_world
+    m_leg_c = m_leg_s + np.cross(frame.position_world - c, f_leg)
+    f_ground = body.mass_kg * (body.com_acceleration_world - GRAVITY_WORLD) - f_leg
+    m_ground_c = body.angular_momentum_rate_world - m_leg_c
+    m_ground_sole = m_ground_c + np.cross(c - sole.position_world, f_ground)
+    rt = np.transpose(sole.rotation_world, (0, 2, 1))
+    return np.hstack([np.einsum("nij,nj->ni", rt, f_ground), np.einsum("nij,nj->ni", rt, m_ground_sole)])
+
+
+def to_dataframe(est: Estimates, config: RobotConfig | None = None) -> pd.DataFrame:
+    """The estimates as a table with exactly the simulator's truth parquet columns: t_ns; per foot (left,
+    right) contact, fx fy fz mx my mz, cop_x cop_y, <point>.fz; then com.x com.y com.z. Point names are the
+    configuration's (``config``, when given, must be the one the estimates were made with)."""
+    cols: dict[str, np.ndarray] = {"t_ns": est.t_ns.astype(np.int64)}
+    for foot in ("left", "right"):
+        fe = est.feet[foot]
+        names = fe.point_names if config is None else config.feet[foot].point_names
+        cols[f"{foot}.contact"] = fe.contact.astype(bool)
+        for i, name in enumerate(WRENCH_COLUMNS):
+            cols[f"{foot}.{name}"] = fe.wrench_sole[:, i]
+        cols[f"{foot}.cop_x"] = fe.cop_sole[:, 0]
+        cols[f"{foot}.cop_y"] = fe.cop_sole[:, 1]
+        for i, p in enumerate(names):
+            cols[f"{foot}.{p}.fz"] = fe.point_normal_force[:, i]
+    for i, axis in enumerate("xyz"):
+        cols[f"com.{axis}"] = est.com_world[:, i]
+    return pd.DataFrame(cols)

@@ -1,0 +1,198 @@
+"""QP (15)-(21): distribute a foot's normal force over its contact points.
+
+Per foot in contact, with F_z and the CoP from QP (13): find normal forces f_k >= 0 (17) at the contact points
+(x_k, y_k) of the sole frame that sum to F_z (16, 20-21) and reproduce the CoP moments in least squares,
+
+    min ||C f - d||^2 + f^T W f,   C = [x_1 .. x_k; y_1 .. y_k],   d = [F_z x_CoP; F_z y_CoP] = [-M_y; M_x]
+
+(objective as in erratum 1; the paper stacks both feet, erratum 6, but they decouple, so each foot is its own
+problem). Moments are about the sole origin: a point force f_k at (x_k, y_k) gives M_x = y_k f_k and
+M_y = -x_k f_k.
+
+Observability (NOTES.md): the three equations (sum, M_x, M_y) leave ``k - 3`` directions free, with four
+corners the twist pattern + - - + (Table I order); W alone sets them. ``PointQp.null_space`` returns their
+basis so that an audit compares only the observable combinations.
+
+W: by default ``W = w B B^T`` with B that basis, so W acts on the twist only and the optimum is the exact,
+zero-twist (= minimum-norm) distribution wherever it is non-negative. The print's ``W = 0.01 I``
+(``regularize="identity"``) is large against C^T C (lever arms ~0.1 m, C^T C ~0.02 m^2): it pulls the forces
+towards uniform and they no longer reproduce the CoP (35 % short for a CoP 5 cm to the side). w is small
+(1e-6 against C^T C ~ 0.02) so that where f >= 0 binds (CoP near a corner) the CoP is kept (to 1e-4) and the
+twist gives way; an active f_k = 0 pins the twist, so a small w leaves nothing ill-determined.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import clarabel
+import cvxpy as cp
+import numpy as np
+from scipy.linalg import null_space
+
+from ..robots.config import FootConfig
+from ..types import F64
+from .wrench_qp import (
+    CLARABEL_TOLERANCES,
+    REGULARIZE_MODES,
+    STATUS_EXACT,
+    STATUS_FAILED,
+    STATUS_INACCURATE,
+    STATUS_NO_CONTACT,
+    STATUS_NO_DATA,
+    STATUS_SOLVED,
+    DirectQp,
+    active_set_qp,
+)
+
+DEFAULT_POINT_REGULARIZATION = 1e-6  # w of W = w B B^T (module docstring)
+_FEASIBILITY_RTOL = 1e-9
+
+
+@dataclass(frozen=True)
+class PointQp:
+    foot: str
+    point_names: tuple[str, ...]
+    points_sole: F64  # (k, 3)
+    regularization: float
+    regularize: str
+    hessian: F64  # (k, k) C^T C + W
+    closed_form: F64  # (k, 3): f = closed_form @ [-My, Mx, Fz] solves the equality-constrained problem
+    null_space: F64  # (k, k - rank) orthonormal basis of the unobservable point-force patterns
+    problem: cp.Problem
+    f: cp.Variable
+    d: cp.Parameter
+    fz: cp.Parameter
+    direct: DirectQp
+
+
+@dataclass(frozen=True)
+class PointQpResult:
+    foot: str
+    normal_force: F64  # (n, k) N, NaN where the wrench is NaN, 0 without contact
+    status: np.ndarray  # (n,) int8 (wrench_qp.STATUS_*)
+    residual: F64  # (n,) ||C f - d||, N m: how far the CoP is from the points' reach
+    frames_per_s: float
+
+
+def observation_matrix(points_sole: F64) -> F64:
+    """(3, k): rows [1..1; y_k; -x_k] map point normal forces to [F_z, M_x, M_y] about the sole origin."""
+    p = np.asarray(points_sole, dtype=np.float64)
+    return np.vstack([np.ones(p.shape[0]), p[:, 1], -p[:, 0]])
+
+
+def build_point_qp(
+    foot: FootConfig, regularization: float = DEFAULT_POINT_REGULARIZATION, regularize: str = "null_space"
+) -> PointQp:
+    if regularize not in REGULARIZE_MODES:
+        raise ValueError(f"regularize must be one of {REGULARIZE_MODES}, not {regularize!r}")
+    pts = np.asarray(foot.contact_points_sole, dtype=np.float64)
+    k = pts.shape[0]
+    c = np.vstack([pts[:, 0], pts[:, 1]])  # (2, k), eq. (18) for one foot
+    ns = null_space(observation_matrix(pts))
+    for j in range(ns.shape[1]):  # a sign convention: first non-zero entry positive
+        nz = np.flatnonzero(np.abs(ns[:, j]) > 1e-9)
+        if nz.size and ns[nz[0], j] < 0:
+            ns[:, j] = -ns[:, j]
+    w = regularization * (ns @ ns.T if regularize == "null_space" else np.eye(k))
+    h = c.T @ c + w
+    # KKT of min f^T H f - 2 d^T C f s.t. 1^T f = Fz: [[2H, 1], [1^T, 0]] [f; lam] = [2 C^T d; Fz].
+    kkt = np.zeros((k + 1, k + 1))
+    kkt[:k, :k] = 2.0 * h
+    kkt[:k, k] = 1.0
+    kkt[k, :k] = 1.0
+    rhs = np.zeros((k + 1, 3))
+    rhs[:k, :2] = 2.0 * c.T
+    rhs[k, 2] = 1.0
+    closed = np.linalg.solve(kkt, rhs)[:k]
+    f = cp.Variable(k)
+    d = cp.Parameter(2)
+    fz = cp.Parameter()
+    lam, vec = np.linalg.eigh(w)
+    w_sqrt = (vec * np.sqrt(np.clip(lam, 0.0, None))) @ vec.T
+    prob = cp.Problem(
+        cp.Minimize(cp.sum_squares(c @ f - d) + cp.sum_squares(w_sqrt @ f)), [f >= 0, cp.sum(f) == fz]
+    )
+    a = np.vstack([np.ones((1, k)), -np.eye(k)])  # [1^T f = Fz (zero cone); -f <= 0]
+    direct = DirectQp(k, a, [clarabel.ZeroConeT(1), clarabel.NonnegativeConeT(k)])
+    return PointQp(
+        foot.name, foot.point_names, pts, regularization, regularize, h, closed, ns, prob, f, d, fz, direct
+    )
+
+
+def solve_point_qp(
+    pqp: PointQp, wrench_sole: F64, contact: np.ndarray, method: str = "auto"
+) -> PointQpResult:
+    """Point normal forces at every frame from the foot's sole wrench (n, 6) and its contact flags (n,).
+
+    method "auto": the closed form (vectorised) where it is non-negative, else the vectorised active-set
+    iteration, Clarabel for what it leaves; "cvxpy": CVXPY on every frame in contact (the reference)."""
+    if method not in ("auto", "cvxpy"):
+        raise ValueError(f"method must be 'auto' or 'cvxpy', not {method!r}")
+    started = time.perf_counter()
+    n = wrench_sole.shape[0]
+    k = pqp.points_sole.shape[0]
+    c = np.vstack([pqp.points_sole[:, 0], pqp.points_sole[:, 1]])
+    out = np.zeros((n, k))
+    status = np.full(n, STATUS_NO_CONTACT, dtype=np.int8)
+    finite = np.all(np.isfinite(wrench_sole), axis=1)
+    on = np.asarray(contact, dtype=bool) & finite
+    fz = np.maximum(wrench_sole[:, 2], 0.0)
+    rhs = np.stack([-wrench_sole[:, 4], wrench_sole[:, 3], fz], axis=1)  # [F_z x_CoP, F_z y_CoP, F_z]
+    idx = np.flatnonzero(on)
+    if idx.size:
+        st = np.full(idx.size, STATUS_SOLVED, dtype=np.int8)
+        if method == "auto":
+            x = rhs[idx] @ pqp.closed_form.T
+            tol = _FEASIBILITY_RTOL * np.maximum(1.0, fz[idx])
+            bad = np.any(x < -tol[:, None], axis=1)
+            st[~bad] = STATUS_EXACT
+            jb = np.flatnonzero(bad)
+            # Exact vectorised active-set solve (wrench_qp.active_set_qp), Clarabel for what it leaves.
+            xa, conv = active_set_qp(
+                np.broadcast_to(pqp.hessian, (jb.size, k, k)),
+                -(rhs[idx[jb], :2] @ c),
+                -np.eye(k),
+                np.zeros((jb.size, k)),
+                tol[jb],
+                a_eq=np.ones((1, k)),
+                b_eq=fz[idx[jb], None],
+            )
+            x[jb[conv]] = xa[conv]
+            p2 = 2.0 * pqp.hessian
+            for j in jb[~conv]:
+                r = rhs[idx[j]]
+                scale = max(1.0, float(r[2]))
+                b = np.zeros(k + 1)
+                b[0] = r[2] / scale
+                xj, st[j] = pqp.direct.solve(p2, -2.0 * c.T @ (r[:2] / scale), b)
+                x[j] = xj * scale
+        else:
+            x = np.full((idx.size, k), np.nan)
+            for jj in range(idx.size):
+                x[jj], st[jj] = _solve_cvxpy(pqp, rhs[idx[jj]])
+        out[idx] = x
+        status[idx] = st
+    out[~finite] = np.nan
+    status[~finite] = STATUS_NO_DATA
+    residual = np.linalg.norm(out @ c.T - rhs[:, :2], axis=1)
+    residual[~on] = 0.0
+    residual[~finite] = np.nan
+    elapsed = time.perf_counter() - started
+    return PointQpResult(pqp.foot, out, status, residual, float(n / elapsed) if elapsed > 0 else float("inf"))
+
+
+def _solve_cvxpy(pqp: PointQp, rhs: F64) -> tuple[F64, int]:
+    scale = max(1.0, float(rhs[2]))
+    pqp.d.value = rhs[:2] / scale
+    pqp.fz.value = rhs[2] / scale
+    try:
+        pqp.problem.solve(solver=cp.CLARABEL, **CLARABEL_TOLERANCES)
+    except cp.error.SolverError:
+        return np.full(pqp.points_sole.shape[0], np.nan), STATUS_FAILED
+    if pqp.problem.status == cp.OPTIMAL:
+        return np.asarray(pqp.f.value, dtype=np.float64) * scale, STATUS_SOLVED
+    if pqp.problem.status == cp.OPTIMAL_INACCURATE and pqp.f.value is not None:
+        return np.asarray(pqp.f.value, dtype=np.float64) * scale, STATUS_INACCURATE
+    return np.full(pqp.points_sole.shape[0], np.nan), STATUS_FAILED

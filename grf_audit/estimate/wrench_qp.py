@@ -1,0 +1,413 @@
+"""QP (13): the feet's contact wrenches that best explain the whole-body Newton-Euler equation (1)-(4).
+
+Departures from the print (NOTES.md errata):
+- objective ``||C N - d||^2 + N^T W N`` (erratum 1) with ``w = 0.01`` as in Section IV, but by default W acts
+  only where the data say nothing: ``W = w P``, P the projector onto the null space of C (the double-support
+  split). The print's ``W = w I`` (``regularize="identity"``) also shrinks the directions the data determine:
+  with SI units it is not negligible against C^T C, and a single-support F_z comes out 1.0 % of the body
+  weight low (11 N on SURALP against the simulator; 0.02 % with the projector). Where no constraint binds, the
+  projector makes the optimum the minimum-norm exact fit, the limit of the paper's W = w I as w -> 0;
+- a foot not in contact has its whole wrench zeroed (erratum 2): its variables are simply absent;
+- the friction pyramid (10) and the CoP bounds (9) are written directly per foot in that foot's SOLE frame
+  with moments about the sole origin, the CoP box being the contact polygon's bounds, not +-delta/2
+  (errata 3, 4).
+
+Layout: per foot (not the paper's [F_R, F_L, M_R, M_L]): N = [w_1, w_2, ...] over the feet in contact, in
+configuration order, each ``w = [F; M]`` the ground's wrench on the foot **in its sole frame** about the sole
+origin. The rotations then sit in C instead of in the constraints, which become constant:
+
+    C_i = [[R_i, 0], [[f_i]x R_i, R_i]],   f_i = sole origin - CoM (world),   d = [m (c_dd - g); H_dot].
+
+``||N||`` is rotation-invariant, so W = w I is the paper's. All constraints are homogeneous (G w <= 0), so
+N = 0 is always feasible: the QP always has a solution.
+
+Solving: the problem is built once per set of feet in contact (``build_wrench_qp``), as a CVXPY problem with
+Parameters C, d and W's square root, and as the matrices it stands for (P = 2 (C^T C + W), q = -2 C^T d,
+G x <= 0) in a Clarabel solver whose data are updated per frame; ``solve_wrench_qp`` then solves every frame:
+- method "auto" (default): the unconstrained minimiser ``(C^T C + W)^{-1} C^T d`` of every frame at once
+  (vectorised); where it satisfies all constraints it *is* the QP's optimum (a convex problem); the other
+  frames go to a vectorised active-set iteration (``active_set_qp``, exact: it stops on the KKT conditions),
+  and what it leaves (singular or cycling active sets) to Clarabel directly (about 0.2 ms a frame);
+- method "cvxpy": CVXPY + Clarabel on every frame with a foot in contact: the reference (about 2 ms a frame).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from itertools import combinations
+
+import clarabel
+import cvxpy as cp
+import numpy as np
+import scipy.sparse as sp
+
+from ..robots.config import RobotConfig
+from ..types import F64
+
+DEFAULT_REGULARIZATION = 0.01  # w of W (Section IV: W = 0.01 I)
+REGULARIZE_MODES = ("null_space", "identity")  # W = w P (default) | W = w I (the print)
+
+STATUS_EXACT = 0  # the unconstrained optimum satisfies every constraint, so it is the QP's optimum
+STATUS_SOLVED = 1  # a constraint is active: solved by Clarabel
+STATUS_INACCURATE = 2  # Clarabel returned "almost solved" (solution kept)
+STATUS_NO_CONTACT = 3  # no foot on the ground: every wrench is zero by erratum 2, nothing to solve
+STATUS_NO_DATA = 4  # C or d not finite (no IMU / kinematics at this frame): NaN wrenches
+STATUS_FAILED = 5  # the solver failed (NaN wrenches)
+STATUS_NAMES = ("exact", "solved", "inaccurate", "no_contact", "no_data", "failed")
+
+# Least-squares optima are near zero, so Clarabel's default absolute gap (1e-8, on data scaled to order 1)
+# would leave residuals of ~1e-4 relative: ask for 1e-11.
+CLARABEL_TOLERANCES = {"tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-10, "tol_ktratio": 1e-9}
+
+# Feasibility tolerance of the closed form, relative to |d|: far below any physical resolution.
+_FEASIBILITY_RTOL = 1e-9
+
+
+def sole_constraint_matrix(mu: float, bounds: tuple[float, float, float, float]) -> F64:
+    """G (9 x 6) with G w <= 0 for w = [Fx Fy Fz Mx My Mz] in the sole frame about its origin:
+    Fz >= 0; |Fx|, |Fy| <= mu Fz (pyramid, eq. (10)); x_min <= -My/Fz <= x_max, y_min <= Mx/Fz <= y_max
+    (eq. (9), multiplied by Fz >= 0 to be linear)."""
+    x_min, x_max, y_min, y_max = bounds
+    return np.array(
+        [
+            [0, 0, -1, 0, 0, 0],
+            [1, 0, -mu, 0, 0, 0],
+            [-1, 0, -mu, 0, 0, 0],
+            [0, 1, -mu, 0, 0, 0],
+            [0, -1, -mu, 0, 0, 0],
+            [0, 0, x_min, 0, 1, 0],  # x_min Fz <= -My
+            [0, 0, -x_max, 0, -1, 0],  # -My <= x_max Fz
+            [0, 0, y_min, -1, 0, 0],  # y_min Fz <= Mx
+            [0, 0, -y_max, 1, 0, 0],  # Mx <= y_max Fz
+        ],
+        dtype=np.float64,
+    )
+
+
+class DirectQp:
+    """Clarabel on ``min 1/2 x^T P x + q^T x`` with ``A x + s = b, s in cones``, P's values updated per frame.
+
+    The QPs here are tiny (up to 12 variables); building CVXPY's canonical form per frame would cost ten times
+    the solve. P keeps a dense upper-triangular pattern so that ``update`` is allowed (presolve off).
+    """
+
+    def __init__(self, k: int, a: F64, cones: list) -> None:
+        self.k = k
+        pattern = sp.triu(sp.csc_matrix(np.ones((k, k)))).tocsc()
+        self._indptr = pattern.indptr
+        self._rows = pattern.indices
+        self._cols = np.repeat(np.arange(k), np.diff(pattern.indptr))
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        settings.presolve_enable = False
+        for name, value in CLARABEL_TOLERANCES.items():
+            setattr(settings, name, value)
+        eye = np.eye(k)
+        p0 = sp.csc_matrix((eye[self._rows, self._cols], self._rows, self._indptr), shape=(k, k))
+        self._solver = clarabel.DefaultSolver(
+            p0, np.zeros(k), sp.csc_matrix(a), np.zeros(a.shape[0]), cones, settings
+        )
+
+    def solve(self, p: F64, q: F64, b: F64 | None = None) -> tuple[F64, int]:
+        if b is None:
+            self._solver.update(P=p[self._rows, self._cols], q=q)
+        else:
+            self._solver.update(P=p[self._rows, self._cols], q=q, b=b)
+        sol = self._solver.solve()
+        status = str(sol.status)
+        if status == "Solved":
+            return np.asarray(sol.x), STATUS_SOLVED
+        if status == "AlmostSolved":
+            return np.asarray(sol.x), STATUS_INACCURATE
+        return np.full(self.k, np.nan), STATUS_FAILED
+
+
+@dataclass(frozen=True)
+class _Problem:
+    feet: tuple[str, ...]
+    problem: cp.Problem
+    x: cp.Variable
+    c: cp.Parameter  # (6, 6k)
+    d: cp.Parameter  # (6,)
+    w_sqrt: cp.Parameter  # (6k, 6k): W = w_sqrt^T w_sqrt
+    g: F64  # block-diagonal constraint matrix of these feet
+    direct: DirectQp
+
+
+@dataclass(frozen=True)
+class WrenchQp:
+    """QP (13) as data: one parametrised problem per non-empty set of feet in contact."""
+
+    feet: tuple[str, ...]
+    friction_coefficient: float
+    regularization: float
+    regularize: str
+    constraint_sole: dict[str, F64]  # foot -> G (9, 6)
+    problems: dict[tuple[str, ...], _Problem]
+
+
+@dataclass(frozen=True)
+class WrenchQpResult:
+    feet: tuple[str, ...]
+    wrench_sole: dict[str, F64]  # foot -> (n, 6) ground on foot, sole frame, about the sole origin
+    status: np.ndarray  # (n,) int8, STATUS_*
+    residual: F64  # (n,) ||C N - d|| (N and N m mixed, as in the objective)
+    solver_frames: int  # frames that needed Clarabel
+    frames_per_s: float
+
+    def status_counts(self) -> dict[str, int]:
+        return {name: int(np.sum(self.status == i)) for i, name in enumerate(STATUS_NAMES)}
+
+
+def build_wrench_qp(
+    config: RobotConfig, regularization: float = DEFAULT_REGULARIZATION, regularize: str = "null_space"
+) -> WrenchQp:
+    if regularize not in REGULARIZE_MODES:
+        raise ValueError(f"regularize must be one of {REGULARIZE_MODES}, not {regularize!r}")
+    feet = tuple(config.feet)
+    mu = config.friction_coefficient
+    g_sole = {f: sole_constraint_matrix(mu, config.feet[f].sole_polygon_bounds) for f in feet}
+    problems = {}
+    for k in range(1, len(feet) + 1):
+        for subset in combinations(feet, k):
+            nv = 6 * len(subset)
+            x = cp.Variable(nv)
+            c = cp.Parameter((6, nv))
+            d = cp.Parameter(6)
+            w_sqrt = cp.Parameter((nv, nv))
+            g = _block_diag([g_sole[f] for f in subset])
+            prob = cp.Problem(
+                cp.Minimize(cp.sum_squares(c @ x - d) + cp.sum_squares(w_sqrt @ x)), [g @ x <= 0]
+            )
+            direct = DirectQp(nv, g, [clarabel.NonnegativeConeT(g.shape[0])])
+            problems[subset] = _Problem(subset, prob, x, c, d, w_sqrt, g, direct)
+    return WrenchQp(feet, mu, regularization, regularize, g_sole, problems)
+
+
+def newton_euler_matrix(com_world: F64, sole_position_world: F64, sole_rotation_world: F64) -> F64:
+    """C_i (n, 6, 6) of one foot for sole-frame wrench variables (module docstring; eq. (3))."""
+    r = sole_rotation_world
+    f = sole_position_world - com_world
+    n = r.shape[0]
+    out = np.zeros((n, 6, 6))
+    out[:, :3, :3] = r
+    out[:, 3:, 3:] = r
+    out[:, 3:, :3] = np.einsum("nij,njk->nik", skew(f), r)
+    return out
+
+
+def regularization_matrix(c: F64, w: float, regularize: str) -> F64:
+    """W (m, k, k) for a batch of C (m, 6, k): w I, or w times the projector onto null(C)."""
+    k = c.shape[2]
+    if regularize == "identity":
+        return np.broadcast_to(w * np.eye(k), (c.shape[0], k, k)).copy()
+    # I - C^+ C: zero in single support (C square and invertible: no freedom), rank 6 in double support where
+    # C has full row rank and C^+ = C^T (C C^T)^-1 (pinv's SVD is 4x slower and only needed if C is singular).
+    m = c.shape[0]
+    if c.shape[1] == c.shape[2]:
+        return np.zeros((m, k, k))
+    try:
+        cp_c = np.einsum("mri,mrj->mij", c, np.linalg.solve(np.einsum("mik,mjk->mij", c, c), c))
+    except np.linalg.LinAlgError:
+        cp_c = np.einsum("mij,mjk->mik", np.linalg.pinv(c, rcond=1e-10), c)
+    proj = np.eye(k) - cp_c
+    return w * 0.5 * (proj + np.transpose(proj, (0, 2, 1)))
+
+
+def active_set_qp(
+    p: F64,
+    q: F64,
+    g: F64,
+    h: F64,
+    tol: F64,
+    a_eq: F64 | None = None,
+    b_eq: F64 | None = None,
+    max_iter: int = 30,
+) -> tuple[F64, np.ndarray]:
+    """Exact solution of a batch of small convex QPs ``min 1/2 x^T P x + q^T x``, ``G x <= h``, ``A x = b``.
+
+    P (m, n, n) positive definite and q (m, n) per frame; G (r, n) and A (e, n) shared, h (m, r), b (m, e).
+    A dual active-set iteration, vectorised over frames: start from the unconstrained optimum's violated rows,
+    solve the KKT system of the active rows (one fixed-size system per frame: inactive rows are identity rows
+    with zero multiplier), then drop the most negative multiplier or add the most violated row, until the KKT
+    conditions hold (primal feasible, multipliers >= 0 within ``tol`` (m,)): for a convex QP that certifies
+    the optimum. Returns x (m, n) and the frames that converged; the others are for a general solver.
+    """
+    m, n = q.shape
+    r = g.shape[0]
+    e = 0 if a_eq is None else a_eq.shape[0]
+    size = n + e + r
+    kkt = np.zeros((m, size, size))
+    kkt[:, :n, :n] = p
+    if a_eq is not None:
+        kkt[:, :n, n : n + e] = a_eq.T
+        kkt[:, n : n + e, :n] = a_eq
+    rhs = np.zeros((m, size))
+    rhs[:, :n] = -q
+    if b_eq is not None:
+        rhs[:, n : n + e] = b_eq
+    x = np.zeros((m, n))
+    done = np.zeros(m, dtype=bool)
+    active = np.zeros((m, r), dtype=bool)
+    diag = np.arange(n + e, size)
+    todo = np.arange(m)
+    for it in range(max_iter + 1):
+        k = kkt[todo].copy()
+        act = active[todo]
+        k[:, :n, n + e :] = np.where(act[:, None, :], g.T[None], 0.0)
+        k[:, n + e :, :n] = np.where(act[:, :, None], g[None], 0.0)
+        k[:, diag, diag] = np.where(act, 0.0, 1.0)
+        b = rhs[todo].copy()
+        b[:, n + e :] = np.where(act, h[todo], 0.0)
+        try:
+            sol = np.linalg.solve(k, b[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            sol = np.full_like(b, np.nan)
+            for j in range(todo.size):  # a singular active set (dependent rows): leave that frame to Clarabel
+                try:
+                    sol[j] = np.linalg.solve(k[j], b[j])
+                except np.linalg.LinAlgError:
+                    pass
+        xs = sol[:, :n]
+        lam = np.where(act, sol[:, n + e :], 0.0)
+        viol = np.where(act, -np.inf, xs @ g.T - h[todo])
+        t = tol[todo][:, None]
+        finite = np.all(np.isfinite(sol), axis=1)
+        dual_bad = np.any(lam < -t, axis=1)
+        primal_bad = np.any(viol > t, axis=1)
+        ok = finite & ~dual_bad & ~primal_bad
+        x[todo[ok]] = xs[ok]
+        done[todo[ok]] = True
+        if it == max_iter:
+            break
+        rows = np.arange(todo.size)
+        drop = finite & dual_bad
+        active[todo[drop], np.argmin(lam[drop], axis=1)] = False
+        add = finite & ~dual_bad & primal_bad
+        active[todo[add], np.argmax(viol[add], axis=1)] = True
+        todo = todo[(drop | add)[rows]]
+        if todo.size == 0:
+            break
+    return x, done
+
+
+def solve_wrench_qp(
+    qp: WrenchQp,
+    com_world: F64,
+    sole_position_world: dict[str, F64],
+    sole_rotation_world: dict[str, F64],
+    d: F64,
+    contact: dict[str, np.ndarray],
+    method: str = "auto",
+) -> WrenchQpResult:
+    """Solve QP (13) at every frame. ``d`` (n, 6) = [m (c_dd - g); H_dot] in the world, about the CoM."""
+    if method not in ("auto", "cvxpy"):
+        raise ValueError(f"method must be 'auto' or 'cvxpy', not {method!r}")
+    started = time.perf_counter()
+    n = d.shape[0]
+    feet = qp.feet
+    c_foot = {f: newton_euler_matrix(com_world, sole_position_world[f], sole_rotation_world[f]) for f in feet}
+    on = np.stack([np.asarray(contact[f], dtype=bool) for f in feet], axis=1)  # (n, feet)
+    finite = np.all(np.isfinite(d), axis=1)
+    for f in feet:
+        finite &= np.all(np.isfinite(c_foot[f]), axis=(1, 2))
+    wrench = {f: np.zeros((n, 6)) for f in feet}
+    status = np.full(n, STATUS_NO_CONTACT, dtype=np.int8)
+    residual = np.linalg.norm(np.where(finite[:, None], d, np.nan), axis=1)
+    solver_frames = 0
+    for subset, prob in qp.problems.items():
+        mask = finite & np.all(on == np.array([f in subset for f in feet]), axis=1)
+        idx = np.flatnonzero(mask)
+        if idx.size == 0:
+            continue
+        cmat = np.concatenate([c_foot[f][idx] for f in subset], axis=2)  # (m, 6, 6k)
+        dd = d[idx]
+        wmat = regularization_matrix(cmat, qp.regularization, qp.regularize)
+        hess = np.einsum("mri,mrj->mij", cmat, cmat) + wmat
+        st = np.full(idx.size, STATUS_SOLVED, dtype=np.int8)
+        if method == "auto":
+            x = np.linalg.solve(hess, np.einsum("mri,mr->mi", cmat, dd)[..., None])[..., 0]
+            tol = _FEASIBILITY_RTOL * np.maximum(1.0, np.linalg.norm(dd, axis=1))
+            ok = np.all(np.einsum("ij,mj->mi", prob.g, x) <= tol[:, None], axis=1)
+            st[ok] = STATUS_EXACT
+            bad = np.flatnonzero(~ok)
+            # Exact active-set solve of the frames where a constraint binds; Clarabel for what it leaves.
+            xa, conv = active_set_qp(
+                hess[bad],
+                -np.einsum("mri,mr->mi", cmat[bad], dd[bad]),
+                prob.g,
+                np.zeros((bad.size, prob.g.shape[0])),
+                tol[bad],
+            )
+            x[bad[conv]] = xa[conv]
+            todo = bad[~conv]
+            for j in todo:
+                # d scaled to order 1 for Clarabel's tolerances (homogeneous constraints: x scales with d).
+                scale = max(1.0, float(np.linalg.norm(dd[j])))
+                xj, st[j] = prob.direct.solve(2.0 * hess[j], -2.0 * cmat[j].T @ (dd[j] / scale))
+                x[j] = xj * scale
+        else:
+            x = np.full((idx.size, cmat.shape[2]), np.nan)
+            todo = np.arange(idx.size)
+            for j in todo:
+                x[j], st[j] = _solve_cvxpy(prob, cmat[j], dd[j], wmat[j])
+        solver_frames += int(todo.size)
+        for i, f in enumerate(subset):
+            wrench[f][idx] = x[:, 6 * i : 6 * i + 6]
+        status[idx] = st
+        residual[idx] = np.linalg.norm(np.einsum("mij,mj->mi", cmat, x) - dd, axis=1)
+    for f in feet:
+        wrench[f][~finite] = np.nan
+    status[~finite] = STATUS_NO_DATA
+    elapsed = time.perf_counter() - started
+    return WrenchQpResult(
+        feet=feet,
+        wrench_sole=wrench,
+        status=status,
+        residual=residual,
+        solver_frames=solver_frames,
+        frames_per_s=float(n / elapsed) if elapsed > 0 else float("inf"),
+    )
+
+
+def _solve_cvxpy(prob: _Problem, c: F64, d: F64, w: F64) -> tuple[F64, int]:
+    # W is PSD (w I or w times a projector): its symmetric square root through an eigendecomposition.
+    lam, vec = np.linalg.eigh(w)
+    prob.w_sqrt.value = (vec * np.sqrt(np.clip(lam, 0.0, None))) @ vec.T
+    scale = max(1.0, float(np.linalg.norm(d)))
+    prob.c.value = c
+    prob.d.value = d / scale
+    try:
+        prob.problem.solve(solver=cp.CLARABEL, **CLARABEL_TOLERANCES)
+    except cp.error.SolverError:
+        return np.full(c.shape[1], np.nan), STATUS_FAILED
+    if prob.problem.status == cp.OPTIMAL:
+        return np.asarray(prob.x.value, dtype=np.float64) * scale, STATUS_SOLVED
+    if prob.problem.status == cp.OPTIMAL_INACCURATE and prob.x.value is not None:
+        return np.asarray(prob.x.value, dtype=np.float64) * scale, STATUS_INACCURATE
+    return np.full(c.shape[1], np.nan), STATUS_FAILED
+
+
+def skew(v: F64) -> F64:
+    """[v]x for a batch of vectors (..., 3) -> (..., 3, 3)."""
+    out = np.zeros((*v.shape[:-1], 3, 3))
+    out[..., 0, 1] = -v[..., 2]
+    out[..., 0, 2] = v[..., 1]
+    out[..., 1, 0] = v[..., 2]
+    out[..., 1, 2] = -v[..., 0]
+    out[..., 2, 0] = -v[..., 1]
+    out[..., 2, 1] = v[..., 0]
+    return out
+
+
+def _block_diag(blocks: list[F64]) -> F64:
+    rows = sum(b.shape[0] for b in blocks)
+    cols = sum(b.shape[1] for b in blocks)
+    out = np.zeros((rows, cols))
+    r = c = 0
+    for b in blocks:
+        out[r : r + b.shape[0], c : c + b.shape[1]] = b
+        r += b.shape[0]
+        c += b.shape[1]
+    return out

@@ -1,0 +1,528 @@
+"""Stage 3: whole-body kinematics of every frame from the joint encoders and the IMU (Pinocchio).
+
+World frame: gravity-aligned, z up, yaw as the IMU's orientation estimate has it (or as integrated from the
+gyro when the log has no orientation). The base's *orientation* comes from the IMU and its mount; its
+*position* is unobservable from IMU and encoders alone. ``compute_kinematics`` puts the base at the origin
+(every quantity the QPs need is relative: sole positions about the CoM, accelerations), and
+``anchor_to_feet`` adds the base position by leg odometry (a foot in contact does not move; the mean of the
+feet in double support), anchored so that at the first frame the midpoint between the soles is the world
+origin, which is how the simulator starts.
+
+Absolute accelerations come from the accelerometer plus the second derivative of a relative vector: for any
+point P, ``a_P = a_imu + d²/dt² (p_P - p_imu)``, where ``p_P - p_imu`` does not depend on the unknown base
+position. This gives the CoM acceleration of the paper's Note 1 (its eq. (1) takes the IMU's acceleration for
+the CoM's: NOTES.md erratum 7) and the acceleration of each foot below its F/T sensor.
+"""
+
+from __future__ import annotations
+
+import time
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pinocchio as pin
+from scipy.signal import savgol_filter
+from scipy.spatial.transform import Rotation
+
+from .align import AlignedTrial
+from .errors import ConfigError
+from .robots.config import RobotConfig
+from .types import F64, I64
+
+GRAVITY_M_S2 = 9.81  # MuJoCo's default and the simulator's
+GRAVITY_WORLD = np.array([0.0, 0.0, -GRAVITY_M_S2])
+DEFAULT_DERIVATIVE_WINDOW_S = 0.031  # Savitzky-Golay window of the numerical derivatives (cubic fit):
+# measured on the simulator with its sensor noise, 11 ms lets encoder and gyro noise through H_dot and the CoM
+# acceleration (7 N m RMS stance moment error), 31 ms brings it to 2.3 N m and costs ~0.5 N m without noise.
+DEFAULT_TILT_TIME_CONSTANT_S = 1.0  # complementary filter: how slowly the accelerometer corrects the gyro
+
+
+@dataclass(frozen=True)
+class FramePoses:
+    """A URDF frame's pose at every frame of the trial."""
+
+    name: str
+    position_world: F64  # (n, 3) m
+    rotation_world: F64  # (n, 3, 3) frame axes in the world (columns)
+
+
+@dataclass(frozen=True)
+class BodyBelowSensor:
+    """The rigid body distal to an F/T sensor (the foot it weighs), for the sensor's compensation."""
+
+    sensor: str
+    links: tuple[str, ...]  # URDF links of the body
+    mass_kg: float
+    com_sensor: F64  # (3,) its centre of mass in the sensor frame, m
+    inertia_com_sensor: F64  # (3, 3) rotational inertia about its CoM, sensor axes, kg m²
+    com_position_world: F64  # (n, 3)
+    com_acceleration_world: F64  # (n, 3) absolute, m/s²
+    angular_momentum_rate_world: F64  # (n, 3) about its CoM, N m
+
+
+@dataclass(frozen=True)
+class KinematicsResult:
+    t_ns: I64
+    total_mass_kg: float
+    base_position_world: F64  # (n, 3) zeros until anchor_to_feet
+    base_rotation_world: F64  # (n, 3, 3)
+    com_world: F64  # (n, 3) whole-body CoM
+    com_velocity_world: F64 | None  # (n, 3) after anchor_to_feet (derivative of the odometry), else None
+    com_acceleration_world: F64  # (n, 3) absolute: IMU acceleration + relative motion (paper's Note 1)
+    angular_momentum_world: F64  # (n, 3) centroidal angular momentum about the CoM, N m s
+    angular_momentum_rate_world: F64  # (n, 3) its time derivative, the H_dot of eq. (1)
+    imu_position_world: F64  # (n, 3)
+    imu_rotation_world: F64  # (n, 3, 3)
+    specific_force_world: F64  # (n, 3) accelerometer rotated to the world: c_dd - g of eq. (4) as printed
+    sole: dict[str, FramePoses]  # foot name -> sole frame
+    ft_frame: dict[str, FramePoses]  # F/T sensor name -> its frame
+    below_ft: dict[str, BodyBelowSensor]  # F/T sensor name -> the foot body it carries
+    valid: np.ndarray  # (n,) bool: IMU and orientation available (else every output row is NaN)
+    anchored: bool
+    orientation_source: str  # "log" | "complementary_filter"
+    loop_frames_per_s: float  # speed of the per-frame Pinocchio loop (diagnostic)
+
+    @property
+    def n(self) -> int:
+        return int(self.t_ns.shape[0])
+
+
+def build_model(config: RobotConfig) -> pin.Model:
+    try:
+        return pin.buildModelFromXML(config.urdf_xml, pin.JointModelFreeFlyer())
+    except (RuntimeError, ValueError) as err:
+        raise ConfigError(config.source, f"Pinocchio cannot load the URDF: {err}") from err
+
+
+def frame_id(model: pin.Model, name: str, what: str, source: str) -> int:
+    """Id of a URDF frame, or ConfigError naming the valid ones (cf. pink's FrameNotFound)."""
+    if not model.existFrame(name):
+        valid = sorted(
+            {f.name for f in model.frames if f.type in (pin.FrameType.BODY, pin.FrameType.FIXED_JOINT)}
+        )
+        raise ConfigError(source, f"{what} names frame {name!r}, not in the URDF; frames are {valid}")
+    fid = model.getFrameId(name)
+    # Prefer the BODY frame of a link over a same-named joint frame.
+    for i, f in enumerate(model.frames):
+        if f.name == name and f.type == pin.FrameType.BODY:
+            return i
+    return int(fid)
+
+
+def compute_kinematics(
+    aligned: AlignedTrial,
+    config: RobotConfig,
+    *,
+    derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
+    tilt_time_constant_s: float = DEFAULT_TILT_TIME_CONSTANT_S,
+) -> KinematicsResult:
+    """Forward kinematics, CoM and centroidal momentum of every frame, with the base at the world origin."""
+    model = build_model(config)
+    data = model.createData()
+    src = config.source
+    urdf_joint_names = [model.names[j] for j in range(2, model.njoints)]
+    if set(urdf_joint_names) != set(aligned.joint_names):
+        raise ConfigError(
+            src, f"aligned joints {list(aligned.joint_names)} differ from the model's {urdf_joint_names}"
+        )
+    if any(model.joints[j].nq != 1 for j in range(2, model.njoints)):
+        raise ConfigError(
+            src, "only 1-DOF (revolute or prismatic) joints are supported below the floating base"
+        )
+    frame_id(model, config.base_link, "base_link", src)
+    cols = [aligned.joint_names.index(n) for n in urdf_joint_names]  # aligned columns in model joint order
+    qj = aligned.q_joints[:, cols]
+    dqj = aligned.dq_joints[:, cols]
+    n = aligned.n
+    t = aligned.t_s
+
+    imu_fid = frame_id(model, config.imu.link, "imu.link", src)
+    sole_fid = {
+        f: frame_id(model, fc.sole_frame, f"foot {f!r} sole_frame", src) for f, fc in config.feet.items()
+    }
+    ft_fid = {s.name: frame_id(model, s.frame, f"ft_sensor {s.name!r} frame", src) for s in config.ft_sensors}
+    bodies = {s.name: _body_below(model, config, s.frame, s.name) for s in config.ft_sensors}
+
+    # The IMU sensor frame in its link (URDF rpy = extrinsic x-y-z).
+    r_link_imu = Rotation.from_euler("xyz", config.imu.rpy_link).as_matrix()
+    p_link_imu = np.asarray(config.imu.xyz_link, dtype=np.float64)
+
+    gyro = aligned.imu_angular_velocity_imu
+    acc = aligned.imu_specific_force_imu
+    if config.imu.use_orientation and aligned.imu_orientation_xyzw is not None:
+        quat = aligned.imu_orientation_xyzw
+        valid = (
+            np.all(np.isfinite(quat), axis=1)
+            & np.all(np.isfinite(gyro), axis=1)
+            & np.all(np.isfinite(acc), axis=1)
+        )
+        r_world_imu = np.full((n, 3, 3), np.nan)
+        if valid.any():
+            r_world_imu[valid] = Rotation.from_quat(quat[valid]).as_matrix()
+        orientation_source = "log"
+    else:
+        valid = np.all(np.isfinite(gyro), axis=1) & np.all(np.isfinite(acc), axis=1)
+        r_world_imu = complementary_filter(t, gyro, acc, valid, tilt_time_constant_s)
+        orientation_source = "complementary_filter"
+
+    # Base orientation and angular velocity (root joint, LOCAL axes) of every frame. With the IMU rigid on the
+    # base this is a constant transform (vectorised); on a moving link the joints' share is removed per frame.
+    r_world_link = np.einsum("nij,kj->nik", r_world_imu, r_link_imu)
+    w_link = np.einsum("ij,nj->ni", r_link_imu, gyro)
+    imu_on_base = model.frames[imu_fid].parentJoint == 1
+    if imu_on_base:
+        r_root_link = model.frames[imu_fid].placement.rotation
+        base_rot = np.einsum("nij,kj->nik", r_world_link, r_root_link)
+        w_base = np.einsum("ij,nj->ni", r_root_link, w_link)
+    else:
+        base_rot, w_base = _base_from_moving_imu(model, data, imu_fid, qj, dqj, r_world_link, w_link, valid)
+    base_quat = np.full((n, 4), np.nan)
+    if valid.any():
+        base_quat[valid] = Rotation.from_matrix(base_rot[valid]).as_quat()
+
+    total_mass = float(pin.computeTotalMass(model))
+    com = np.full((n, 3), np.nan)
+    h_ang = np.full((n, 3), np.nan)
+    imu_pos = np.full((n, 3), np.nan)
+    imu_rot = np.full((n, 3, 3), np.nan)
+    sole_pos = {f: np.full((n, 3), np.nan) for f in sole_fid}
+    sole_rot = {f: np.full((n, 3, 3), np.nan) for f in sole_fid}
+    ft_pos = {s: np.full((n, 3), np.nan) for s in ft_fid}
+    ft_rot = {s: np.full((n, 3, 3), np.nan) for s in ft_fid}
+    ft_omega = {s: np.full((n, 3), np.nan) for s in ft_fid}
+    m_link_imu = pin.SE3(r_link_imu, p_link_imu)
+
+    q = pin.neutral(model)
+    v = np.zeros(model.nv)
+    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    oMf = data.oMf
+    started = time.perf_counter()
+    for k in np.flatnonzero(valid):
+        q[3:7] = base_quat[k]
+        q[7:] = qj[k]
+        v[3:6] = w_base[k]
+        v[6:] = dqj[k]
+        # One pass: joint placements and velocities, CoM and centroidal momentum (about the CoM, world axes;
+        # its angular part does not depend on the base's unknown linear velocity, set to 0 here).
+        pin.computeCentroidalMomentum(model, data, q, v)
+        pin.updateFramePlacements(model, data)
+        com[k] = data.com[0]
+        h_ang[k] = data.hg.angular
+        m_imu = oMf[imu_fid] * m_link_imu
+        imu_rot[k] = m_imu.rotation
+        imu_pos[k] = m_imu.translation
+        for f, fid in sole_fid.items():
+            sole_pos[f][k] = oMf[fid].translation
+            sole_rot[f][k] = oMf[fid].rotation
+        for s, fid in ft_fid.items():
+            ft_pos[s][k] = oMf[fid].translation
+            ft_rot[s][k] = oMf[fid].rotation
+            ft_omega[s][k] = pin.getFrameVelocity(model, data, fid, lwa).angular
+    elapsed = time.perf_counter() - started
+    fps = float(valid.sum() / elapsed) if elapsed > 0 else float("inf")
+
+    # Accelerations: accelerometer + relative motion (module docstring).
+    spec_world = np.einsum("nij,nj->ni", imu_rot, acc)
+    a_imu = spec_world + GRAVITY_WORLD
+    com_acc = a_imu + smooth_derivative(com - imu_pos, t, 2, derivative_window_s)
+    h_rate = smooth_derivative(h_ang, t, 1, derivative_window_s)
+
+    below: dict[str, BodyBelowSensor] = {}
+    for s, b in bodies.items():
+        name, links, mass, c_s, i_s = b
+        c_world = ft_pos[s] + np.einsum("nij,j->ni", ft_rot[s], c_s)
+        a_c = a_imu + smooth_derivative(c_world - imu_pos, t, 2, derivative_window_s)
+        # Angular momentum of the rigid foot about its CoM: R I R^T w (world), then its rate.
+        i_world = np.einsum("nij,jk,nlk->nil", ft_rot[s], i_s, ft_rot[s])
+        l_world = np.einsum("nij,nj->ni", i_world, ft_omega[s])
+        below[s] = BodyBelowSensor(
+            sensor=name,
+            links=links,
+            mass_kg=mass,
+            com_sensor=c_s,
+            inertia_com_sensor=i_s,
+            com_position_world=c_world,
+            com_acceleration_world=a_c,
+            angular_momentum_rate_world=smooth_derivative(l_world, t, 1, derivative_window_s),
+        )
+
+    return KinematicsResult(
+        t_ns=aligned.t_ns,
+        total_mass_kg=total_mass,
+        base_position_world=np.where(valid[:, None], 0.0, np.nan),
+        base_rotation_world=base_rot,
+        com_world=com,
+        com_velocity_world=None,
+        com_acceleration_world=com_acc,
+        angular_momentum_world=h_ang,
+        angular_momentum_rate_world=h_rate,
+        imu_position_world=imu_pos,
+        imu_rotation_world=imu_rot,
+        specific_force_world=spec_world,
+        sole={f: FramePoses(config.feet[f].sole_frame, sole_pos[f], sole_rot[f]) for f in sole_fid},
+        ft_frame={s.name: FramePoses(s.frame, ft_pos[s.name], ft_rot[s.name]) for s in config.ft_sensors},
+        below_ft=below,
+        valid=valid,
+        anchored=False,
+        orientation_source=orientation_source,
+        loop_frames_per_s=fps,
+    )
+
+
+def anchor_to_feet(
+    kin: KinematicsResult,
+    contact: dict[str, np.ndarray],
+    *,
+    derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
+) -> KinematicsResult:
+    """Add the base position by leg odometry and translate every position into the anchored world.
+
+    Between two frames the base moves opposite to the mean displacement (relative to the base) of the soles
+    in contact at both frames: a foot on the ground does not move. Without any foot in contact the base keeps
+    its last velocity. At the first frame (with data) the midpoint between the soles is the origin.
+    """
+    n = kin.n
+    feet = list(kin.sole)
+    rel = np.stack([kin.sole[f].position_world for f in feet])  # (feet, n, 3), base at origin
+    on = np.stack([np.asarray(contact[f], dtype=bool) for f in feet])  # (feet, n)
+    d_rel = np.diff(rel, axis=1)  # (feet, n-1, 3)
+    both = on[:, 1:] & on[:, :-1] & np.all(np.isfinite(d_rel), axis=2)
+    count = both.sum(axis=0)
+    step = -np.where(both[..., None], d_rel, 0.0).sum(axis=0) / np.maximum(count, 1)[:, None]
+    base = np.zeros((n, 3))
+    last = np.zeros(3)
+    for k in range(n - 1):
+        if count[k] > 0:
+            last = step[k]
+        base[k + 1] = base[k] + last
+    # Anchor at the first frame with kinematics: the soles' midpoint there is the world origin.
+    first = np.flatnonzero(kin.valid & np.all(np.isfinite(rel), axis=(0, 2)))
+    if first.size:
+        base -= base[first[0]] + rel[:, first[0], :].mean(axis=0)
+    base[~kin.valid] = np.nan
+    t = (kin.t_ns - kin.t_ns[0]).astype(np.float64) * 1e-9
+    com = kin.com_world + base
+    return replace(
+        kin,
+        base_position_world=base,
+        com_world=com,
+        com_velocity_world=smooth_derivative(com, t, 1, derivative_window_s),
+        imu_position_world=kin.imu_position_world + base,
+        sole={f: replace(p, position_world=p.position_world + base) for f, p in kin.sole.items()},
+        ft_frame={s: replace(p, position_world=p.position_world + base) for s, p in kin.ft_frame.items()},
+        below_ft={
+            s: replace(b, com_position_world=b.com_position_world + base) for s, b in kin.below_ft.items()
+        },
+        anchored=True,
+    )
+
+
+def _base_from_moving_imu(
+    model: pin.Model,
+    data: pin.Data,
+    imu_fid: int,
+    qj: F64,
+    dqj: F64,
+    r_world_link: F64,
+    w_link: F64,
+    valid: np.ndarray,
+) -> tuple[F64, F64]:
+    """Base orientation and angular velocity (root axes) when the IMU link moves relative to the base."""
+    n = qj.shape[0]
+    base_rot = np.full((n, 3, 3), np.nan)
+    w_base = np.full((n, 3), np.nan)
+    q = pin.neutral(model)
+    v = np.zeros(model.nv)
+    for k in np.flatnonzero(valid):
+        q[7:] = qj[k]
+        v[6:] = dqj[k]
+        pin.forwardKinematics(model, data, q, v)
+        pin.updateFramePlacement(model, data, imu_fid)
+        r_bl = data.oMf[imu_fid].rotation  # IMU link in the base (base at identity)
+        w_rel = pin.getFrameVelocity(model, data, imu_fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).angular
+        base_rot[k] = r_world_link[k] @ r_bl.T
+        w_base[k] = r_bl @ w_link[k] - w_rel  # base axes (= world axes here, base at identity)
+    return base_rot, w_base
+
+
+def smooth_derivative(x: F64, t: F64, order: int, window_s: float) -> F64:
+    """d^order x / dt^order along axis 0: a cubic Savitzky-Golay fit over ``window_s`` (zero lag), at least 5
+    samples wide (at 100 Hz central differences of encoder data make H_dot useless: 120 % of the weight RMS on
+    the iCub log); ``window_s <= 0``: central differences. Assumes near-uniform stamps (median step). Each run
+    of finite rows is differentiated on its own; non-finite rows stay NaN."""
+    out = np.full_like(x, np.nan, dtype=np.float64)
+    if x.shape[0] < 3:
+        return out
+    dt = float(np.median(np.diff(t)))
+    finite = np.all(np.isfinite(x.reshape(x.shape[0], -1)), axis=1)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
+    for a, b in zip(edges[::2], edges[1::2], strict=True):
+        out[a:b] = _derivative_run(x[a:b], t[a:b], order, window_s, dt)
+    return out
+
+
+def _derivative_run(x: F64, t: F64, order: int, window_s: float, dt: float) -> F64:
+    if x.shape[0] < 3:
+        return np.full_like(x, np.nan)
+    if window_s > 0:
+        win = max(5, int(round(window_s / dt)) | 1)
+        if x.shape[0] >= win:
+            return savgol_filter(x, win, 3, deriv=order, delta=dt, axis=0, mode="interp")
+    out = x
+    for _ in range(order):
+        out = np.gradient(out, t, axis=0)
+    return out
+
+
+def complementary_filter(
+    t: F64, gyro_imu: F64, acc_imu: F64, valid: np.ndarray, time_constant_s: float
+) -> F64:
+    """IMU orientation in a gravity-aligned world when the log has no estimate: gyro integration corrected
+    towards the accelerometer's "up" with time constant ``time_constant_s`` (only while |f| is within 20 %
+    of g, i.e. not during impacts). Initialised from the data (the mean accelerometer direction of the first
+    0.2 s), so there is no start-up transient (NOTES.md erratum 8). Yaw starts at 0 and follows the gyro; it
+    does not matter
+    for the estimate (every constraint is in a sole frame, and Newton-Euler is rotation-invariant).
+    """
+    n = t.shape[0]
+    out = np.full((n, 3, 3), np.nan)
+    idx = np.flatnonzero(valid)
+    if idx.size == 0:
+        return out
+    first = idx[t[idx] <= t[idx[0]] + 0.2]
+    up = acc_imu[first].mean(axis=0)
+    r = _rotation_taking(up / np.linalg.norm(up), np.array([0.0, 0.0, 1.0]))  # world <- imu
+    out[idx[0]] = r
+    prev = idx[0]
+    for k in idx[1:]:
+        dt = t[k] - t[prev]
+        w = 0.5 * (gyro_imu[k] + gyro_imu[prev])
+        r = r @ Rotation.from_rotvec(w * dt).as_matrix()
+        f = acc_imu[k]
+        nf = float(np.linalg.norm(f))
+        if abs(nf - GRAVITY_M_S2) < 0.2 * GRAVITY_M_S2:
+            u_meas = f / nf
+            u_pred = r[2, :]  # world z in the IMU frame: R^T e_z
+            theta = min(dt / time_constant_s, 1.0) * np.cross(u_meas, u_pred)
+            r = r @ Rotation.from_rotvec(theta).as_matrix()
+        u, _, vt = np.linalg.svd(r)  # keep it a rotation
+        r = u @ vt
+        out[k] = r
+        prev = k
+    return out
+
+
+def _rotation_taking(a: F64, b: F64) -> F64:
+    """The smallest rotation R with R a = b (unit vectors)."""
+    v = np.cross(a, b)
+    s = float(np.linalg.norm(v))
+    c = float(np.dot(a, b))
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else Rotation.from_rotvec(np.pi * _any_perpendicular(a)).as_matrix()
+    return Rotation.from_rotvec(v / s * np.arctan2(s, c)).as_matrix()
+
+
+def _any_perpendicular(a: F64) -> F64:
+    p = np.cross(a, [1.0, 0.0, 0.0])
+    if np.linalg.norm(p) < 1e-6:
+        p = np.cross(a, [0.0, 1.0, 0.0])
+    return p / np.linalg.norm(p)
+
+
+def _body_below(
+    model: pin.Model, config: RobotConfig, frame: str, sensor: str
+) -> tuple[str, tuple[str, ...], float, F64, F64]:
+    """Mass, CoM and inertia (in the sensor frame) of the rigid body distal to an F/T sensor frame.
+
+    The distal root is the frame's link (or, for a fixed joint, its child link). A massless leaf marker link
+    (e.g. ``l_ft_sensor`` bolted to ``l_foot``) has nothing below it: the cut is then above the link that
+    carries it, so we climb fixed joints until the subtree has mass. The body is every link hanging from that
+    root by fixed joints; a moving joint below the sensor (toes) is not supported.
+    """
+    src = config.source
+    root = ET.fromstring(config.urdf_xml)
+    links = {str(e.get("name")): e for e in root.findall("link")}
+    joints = root.findall("joint")
+    parent_of: dict[str, tuple[str, str, str]] = {}  # child -> (parent link, joint name, type)
+    children: dict[str, list[tuple[str, str]]] = {}  # parent -> [(child, type)]
+    joint_child: dict[str, str] = {}
+    for j in joints:
+        p = j.find("parent")
+        c = j.find("child")
+        if p is None or c is None:
+            continue
+        pl, cl, jt = str(p.get("link")), str(c.get("link")), str(j.get("type"))
+        parent_of[cl] = (pl, str(j.get("name")), jt)
+        children.setdefault(pl, []).append((cl, jt))
+        joint_child[str(j.get("name"))] = cl
+    if frame in links:
+        link = frame
+    elif frame in joint_child:
+        link = joint_child[frame]
+    else:
+        raise ConfigError(src, f"ft_sensor {sensor!r} frame {frame!r} is neither a URDF link nor a joint")
+
+    def subtree(top: str) -> list[str]:
+        out, stack = [], [top]
+        while stack:
+            cur = stack.pop()
+            out.append(cur)
+            for ch, jt in children.get(cur, []):
+                if jt != "fixed":
+                    raise ConfigError(
+                        src,
+                        f"ft_sensor {sensor!r}: the body below {frame!r} has a moving joint to {ch!r}; "
+                        "only a rigid foot below the sensor is supported",
+                    )
+                stack.append(ch)
+        return out
+
+    def mass_of(names: list[str]) -> float:
+        return sum(_link_mass(links[nm]) for nm in names)
+
+    body = subtree(link)
+    while mass_of(body) <= 0.0 and link in parent_of and parent_of[link][2] == "fixed":
+        link = parent_of[link][0]
+        body = subtree(link)
+    if mass_of(body) <= 0.0:
+        raise ConfigError(src, f"ft_sensor {sensor!r}: no massive body below frame {frame!r}")
+
+    # Sum the links' inertias in their common Pinocchio joint frame, then express them in the sensor frame.
+    total = pin.Inertia.Zero()
+    for nm in body:
+        inert = links[nm].find("inertial")
+        if inert is None:
+            continue
+        m_joint_link = model.frames[frame_id(model, nm, "link", src)].placement
+        total += (m_joint_link * _inertial_origin(inert)).act(_inertia_at_origin(inert))
+    m_joint_sensor = model.frames[frame_id(model, frame, f"ft_sensor {sensor!r} frame", src)].placement
+    local = m_joint_sensor.actInv(total)
+    return sensor, tuple(body), float(local.mass), np.array(local.lever), np.array(local.inertia)
+
+
+def _link_mass(link: ET.Element) -> float:
+    m = link.find("inertial/mass")
+    return float(m.get("value", 0.0)) if m is not None else 0.0
+
+
+def _inertial_origin(inertial: ET.Element) -> pin.SE3:
+    o = inertial.find("origin")
+    xyz = [0.0, 0.0, 0.0] if o is None else [float(v) for v in o.get("xyz", "0 0 0").split()]
+    rpy = [0.0, 0.0, 0.0] if o is None else [float(v) for v in o.get("rpy", "0 0 0").split()]
+    return pin.SE3(Rotation.from_euler("xyz", rpy).as_matrix(), np.array(xyz))
+
+
+def _inertia_at_origin(inertial: ET.Element) -> pin.Inertia:
+    mass = _link_mass_el(inertial)
+    i = inertial.find("inertia")
+    g = (lambda k: float(i.get(k, 0.0))) if i is not None else (lambda k: 0.0)
+    tensor = np.array(
+        [[g("ixx"), g("ixy"), g("ixz")], [g("ixy"), g("iyy"), g("iyz")], [g("ixz"), g("iyz"), g("izz")]]
+    )
+    return pin.Inertia(mass, np.zeros(3), tensor)
+
+
+def _link_mass_el(inertial: ET.Element) -> float:
+    m = inertial.find("mass")
+    return float(m.get("value", 0.0)) if m is not None else 0.0

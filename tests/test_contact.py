@@ -1,0 +1,148 @@
+"""Contact phase from kinematics and IMU only: heights above the lower foot, hysteresis, minimum duration."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from grf_audit.estimate.contact import (
+    PHASE_DOUBLE,
+    PHASE_LEFT,
+    PHASE_NONE,
+    PHASE_RIGHT,
+    ContactParams,
+    detect_contact,
+    support_phase,
+)
+from grf_audit.kinematics import FramePoses, KinematicsResult
+from grf_audit.robots import suralp
+from grf_audit.robots.config import parse_config
+
+DT = 1e-3
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return parse_config(suralp.config_document(), suralp.urdf(), "suralp test config")
+
+
+def _kin(
+    z: dict[str, np.ndarray], pitch: dict[str, np.ndarray] | None = None, spec: np.ndarray | None = None
+):
+    """A KinematicsResult with only what contact detection reads: sole poses, specific force, validity."""
+    n = next(iter(z.values())).shape[0]
+    t_ns = np.arange(n, dtype=np.int64) * 1_000_000
+    nan3 = np.full((n, 3), np.nan)
+    sole = {}
+    for foot, y in (("left", 0.09), ("right", -0.09)):
+        p = np.column_stack([np.zeros(n), np.full(n, y), z[foot]])
+        ang = np.zeros(n) if pitch is None or foot not in pitch else pitch[foot]
+        sole[foot] = FramePoses(
+            f"{foot[0]}_sole", p, Rotation.from_rotvec(np.outer(ang, [0, 1, 0])).as_matrix()
+        )
+    spec_world = np.tile([0.0, 0.0, 9.81], (n, 1)) if spec is None else spec
+    return KinematicsResult(
+        t_ns=t_ns,
+        total_mass_kg=114.0,
+        base_position_world=np.zeros((n, 3)),
+        base_rotation_world=np.tile(np.eye(3), (n, 1, 1)),
+        com_world=nan3,
+        com_velocity_world=None,
+        com_acceleration_world=nan3,
+        angular_momentum_world=nan3,
+        angular_momentum_rate_world=nan3,
+        imu_position_world=nan3,
+        imu_rotation_world=np.tile(np.eye(3), (n, 1, 1)),
+        specific_force_world=spec_world,
+        sole=sole,
+        ft_frame={},
+        below_ft={},
+        valid=np.ones(n, bool),
+        anchored=False,
+        orientation_source="log",
+        loop_frames_per_s=0.0,
+    )
+
+
+def _step(n: int, start: int, length: int, height: float = 0.05) -> np.ndarray:
+    """A cycloid-like swing: 0 -> height -> 0 over ``length`` frames from ``start``."""
+    z = np.zeros(n)
+    s = np.arange(length) / (length - 1)
+    z[start : start + length] = height * 0.5 * (1 - np.cos(2 * np.pi * s))
+    return z
+
+
+def test_walking_phases_and_edges(cfg) -> None:
+    n = 2000
+    right = _step(n, 300, 500)  # right foot swings: left single support
+    left = _step(n, 1100, 500)  # then the left foot
+    z = {"left": left, "right": right}
+    cr = detect_contact(_kin(z), cfg)
+    assert cr.phase[100] == PHASE_DOUBLE and cr.phase[550] == PHASE_LEFT and cr.phase[1350] == PHASE_RIGHT
+    assert cr.phase[1000] == PHASE_DOUBLE and cr.phase[1900] == PHASE_DOUBLE
+    # Lift-off and touchdown within a few frames of the height crossing the thresholds.
+    p = ContactParams()
+    off = np.flatnonzero(np.diff(cr.contact["right"].astype(int)) == -1)
+    on = np.flatnonzero(np.diff(cr.contact["right"].astype(int)) == 1)
+    assert off.size == 1 and on.size == 1
+    assert right[off[0]] <= p.liftoff_height_m < right[off[0] + 1]
+    # Touchdown: the first frame both low and slow (the frame before fails one of the two).
+    v = cr.vertical_speed_m_s["right"]
+    k = on[0] + 1
+    assert right[k] < p.touchdown_height_m and abs(v[k]) < p.touchdown_speed_m_s
+    assert not (right[k - 1] < p.touchdown_height_m and abs(v[k - 1]) < p.touchdown_speed_m_s)
+    # The stance foot is the lower one: always on the ground.
+    assert cr.contact["left"][300:800].all()
+    assert np.all(cr.height_m["left"][300:800] == 0.0)
+
+
+def test_hysteresis_and_minimum_duration(cfg) -> None:
+    n = 1500
+    rng = np.random.default_rng(3)
+    p = ContactParams()
+    t = np.arange(n) * 1e-3
+    # A landed foot resting a few millimetres above the lower one (orientation error times the stride), with
+    # slow sub-millimetre wander: it stays on the ground, because lifting off needs upward motion.
+    rest = 0.5 * (p.liftoff_height_m + p.touchdown_height_m)
+    hover = rest + 0.0003 * np.sin(2 * np.pi * 1.5 * t) + rng.normal(0, 2e-5, n)
+    cr = detect_contact(_kin({"left": np.zeros(n), "right": hover}), cfg)
+    assert cr.contact["right"].all()
+    # The same foot rising at 5 cm/s leaves the ground once above the lift-off height.
+    rise = hover.copy()
+    rise[800:] = rest + 0.05 * (t[800:] - t[800])
+    cr = detect_contact(_kin({"left": np.zeros(n), "right": rise}), cfg)
+    assert cr.contact["right"][:790].all() and not cr.contact["right"][850:].any()
+    # A 5 ms touch inside a swing is a blip (shorter than min_duration_s): removed.
+    z = np.full(n, 0.03)
+    z[:100] = 0.0
+    z[700:705] = 0.0
+    cr = detect_contact(_kin({"left": np.zeros(n), "right": z}), cfg)
+    assert not cr.contact["right"][150:].any()
+
+
+def test_tilted_foot_touches_with_its_heel(cfg) -> None:
+    n = 600
+    # Right sole origin 1 cm up, toe raised by 10 deg: the heel corner (x = -0.11) is 1 cm - 1.9 cm < 0.
+    pitch = np.full(n, -np.radians(10.0))
+    z = np.full(n, 0.0191)
+    cr = detect_contact(_kin({"left": np.zeros(n), "right": z}, pitch={"right": pitch}), cfg)
+    assert cr.contact["right"].all()
+    cr = detect_contact(_kin({"left": np.zeros(n), "right": z}), cfg)  # flat foot 19 mm up: no contact
+    assert not cr.contact["right"].any()
+
+
+def test_free_fall_means_no_contact(cfg) -> None:
+    n = 800
+    spec = np.tile([0.0, 0.0, 9.81], (n, 1))
+    spec[300:500] = 0.0  # the accelerometer reads nothing: nothing holds the robot
+    cr = detect_contact(_kin({"left": np.zeros(n), "right": np.zeros(n)}, spec=spec), cfg)
+    assert cr.phase[400] == PHASE_NONE and cr.phase[200] == PHASE_DOUBLE and cr.phase[600] == PHASE_DOUBLE
+
+
+def test_support_phase_codes() -> None:
+    left = np.array([True, True, False, False])
+    right = np.array([True, False, True, False])
+    np.testing.assert_array_equal(
+        support_phase(left, right), [PHASE_DOUBLE, PHASE_LEFT, PHASE_RIGHT, PHASE_NONE]
+    )

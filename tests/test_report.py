@@ -1,0 +1,53 @@
+"""report.json against its schema, and the verdict logic."""
+
+import copy
+
+import jsonschema
+import numpy as np
+import pytest
+
+import grf_audit_schemas
+from grf_audit.detect import Finding
+from grf_audit.report import build_report, summary_text, validate_report
+from grf_audit.robots import suralp
+from grf_audit.robots.config import parse_config
+from grf_audit.types import TrialLog
+
+
+def _report(findings):
+    cfg = parse_config(suralp.config_document(), suralp.urdf(), "test")
+    log = TrialLog("trial.mcap", 10, 10 + 5_000_000_000, (), None, None)
+    phase = np.array([0, 1, 1, 2, 0], dtype=np.int8)
+    present = {"ft_left", "ft_right", "pressure_left", "pressure_right"}
+    return build_report(log, cfg, 114.0, "paper", phase, 0, findings, present)
+
+
+def test_healthy_report_validates_and_says_ok():
+    r = _report([])
+    validate_report(r)
+    assert r["verdict"] == {"faulty": [], "suspect": []}
+    assert {s["status"] for s in r["sensors"]} == {"ok"}
+    assert r["estimator"]["gait"]["left_single_support"] == pytest.approx(0.4)
+    assert "no faulty sensor" in summary_text(r)
+
+
+def test_faulty_report_names_sensor_and_channel():
+    f = Finding("ft_right", "fz", "bias", 4.0, None, 90.0, "N", 1.0, "offset")
+    r = _report([f])
+    assert r["verdict"]["faulty"] == ["ft_right"]
+    ft = next(s for s in r["sensors"] if s["sensor"] == "ft_right")
+    assert ft["findings"][0] == {"channel": "fz", "type": "bias", "start_s": 4.0, "end_s": None,
+                                 "magnitude": 90.0, "unit": "N", "confidence": 1.0, "text": "offset"}
+    assert "FAULTY: ft_right" in summary_text(r)
+
+
+def test_schema_rejects_a_bad_report():
+    r = _report([])
+    bad = copy.deepcopy(r)
+    bad["sensors"][0]["status"] = "broken"
+    with pytest.raises(jsonschema.ValidationError):
+        validate_report(bad)
+    bad = copy.deepcopy(r)
+    del bad["verdict"]
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(bad, grf_audit_schemas.load("report"))
