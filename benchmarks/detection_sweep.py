@@ -47,14 +47,21 @@ def main() -> None:
         log = tmp / f"{seed}.mcap"
         simulate_trial(log, duration_s=args.duration, seed=seed, faults=[parse_fault(spec)] if spec else [])
         res = run_audit(log, tmp / f"out{seed}", model=args.model)
-        found = [(s["sensor"], f["channel"], f["type"], f["start_s"]) for s in res.report["sensors"]
-                 for f in s["findings"]]
+        found = [
+            (s["sensor"], f["channel"], f["type"], f["start_s"])
+            for s in res.report["sensors"]
+            for f in s["findings"]
+        ]
         if spec is None:
             ok = not found
             rows.append((name, "ok" if ok else "FALSE ALARM", found))
         else:
             f = parse_fault(spec)
-            hit = [x for x in found if x[0] == f.sensor and (f.channel in ("*", None) or x[1] in (f.channel, "all"))]
+            hit = [
+                x
+                for x in found
+                if x[0] == f.sensor and (f.channel in ("*", None) or x[1] in (f.channel, "all"))
+            ]
             typed = [x for x in hit if x[2] == f.type]
             other = [x for x in found if x not in hit]
             verdict = "found+type" if typed else ("found" if hit else "MISSED")

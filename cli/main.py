@@ -17,16 +17,24 @@ EXIT_OK, EXIT_FAULTY, EXIT_ERROR = 0, 1, 2
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="grf-audit", description="Audit the foot force sensors of a walking robot log.")
+    p = argparse.ArgumentParser(
+        prog="grf-audit", description="Audit the foot force sensors of a walking robot log."
+    )
     p.add_argument("--version", action="version", version=f"grf-audit {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
-    a = sub.add_parser("audit", help="audit a recorded walking trial (MCAP, ROS 2 bag directory or ROS 1 .bag)")
+    a = sub.add_parser(
+        "audit", help="audit a recorded walking trial (MCAP, ROS 2 bag directory or ROS 1 .bag)"
+    )
     a.add_argument("log", type=Path)
     a.add_argument("--robot", type=Path, help="robot configuration (JSON); default: the one the log carries")
     a.add_argument("--out", type=Path, default=None, help="output folder (default: ./audit-<log stem>)")
-    a.add_argument("--model", choices=("paper", "centroidal"), default="centroidal",
-                   help="whole-body force model: centroidal (default; Note 1 done) or paper (eq. 1 as printed)")
+    a.add_argument(
+        "--model",
+        choices=("paper", "centroidal"),
+        default="centroidal",
+        help="whole-body force model: centroidal (default; Note 1 done) or paper (eq. 1 as printed)",
+    )
     a.add_argument("--format", choices=("text", "json"), default="text", help="what to print")
     rr = a.add_mutually_exclusive_group()
     rr.add_argument("--spawn", action="store_true", help="stream the recording to a new Rerun viewer")
@@ -36,10 +44,17 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("out", type=Path, help="output .mcap; OUT.truth.parquet and OUT.faults.json go beside it")
     s.add_argument("--duration", type=float, default=10.6, help="trial length, s (default 10.6)")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                   help="inject a sensor fault, e.g. ft_right.fz:bias:+80@3.0-8.0 (repeatable; see README)")
+    s.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="inject a sensor fault, e.g. ft_right.fz:bias:+80@3.0-8.0 (repeatable; see README)",
+    )
 
-    i = sub.add_parser("inspect", help="list a log's topics, types, counts, rates and the signals an audit uses")
+    i = sub.add_parser(
+        "inspect", help="list a log's topics, types, counts, rates and the signals an audit uses"
+    )
     i.add_argument("log", type=Path)
     i.add_argument("--json", action="store_true", help="print JSON instead of a table")
     return p
@@ -102,8 +117,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if os.environ.get("GRF_AUDIT_DEBUG"):
             raise
         where = getattr(args, "log", None) or getattr(args, "out", None)
-        print(f"grf-audit: internal error on {where}: {type(err).__name__}: {err} "
-              "(set GRF_AUDIT_DEBUG=1 for a traceback)", file=sys.stderr)
+        print(
+            f"grf-audit: internal error on {where}: {type(err).__name__}: {err} "
+            "(set GRF_AUDIT_DEBUG=1 for a traceback)",
+            file=sys.stderr,
+        )
         return EXIT_ERROR
 
 

@@ -55,7 +55,9 @@ def _sensor_in_sole(model: pin.Model, sole_frame: str, sensor_frame: str, source
             raise ConfigError(source, f"frame {name!r} is not in the URDF; frames are {sorted(names)[:40]}")
     fs, ft = model.frames[model.getFrameId(sole_frame)], model.frames[model.getFrameId(sensor_frame)]
     if fs.parentJoint != ft.parentJoint:
-        raise ConfigError(source, f"F/T frame {sensor_frame!r} and sole frame {sole_frame!r} are not on one rigid body")
+        raise ConfigError(
+            source, f"F/T frame {sensor_frame!r} and sole frame {sole_frame!r} are not on one rigid body"
+        )
     return fs.placement.inverse() * ft.placement
 
 
@@ -110,9 +112,16 @@ def ft_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[Channel
             scale = weight if j < 3 else weight * foot_len / 2
             out.append(
                 ChannelResidual(
-                    sensor=s.name, channel=ch, unit="N" if j < 3 else "N*m", t_ns=est.t_ns,
-                    measured=raw[:, j], expected=raw[:, j] - resid[:, j], residual=resid[:, j],
-                    swing=swing, stance=stance, load_scale=scale,
+                    sensor=s.name,
+                    channel=ch,
+                    unit="N" if j < 3 else "N*m",
+                    t_ns=est.t_ns,
+                    measured=raw[:, j],
+                    expected=raw[:, j] - resid[:, j],
+                    residual=resid[:, j],
+                    swing=swing,
+                    stance=stance,
+                    load_scale=scale,
                 )
             )
     return out
@@ -145,7 +154,9 @@ def pressure_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[C
         exp = np.asarray(est.feet[s.foot].point_normal_force, dtype=np.float64)
         k = foot.contact_points_sole.shape[0]
         if meas.shape[1] != k:
-            raise ConfigError(config.source, f"{s.topic} carries {meas.shape[1]} points, foot {s.foot} has {k}")
+            raise ConfigError(
+                config.source, f"{s.topic} carries {meas.shape[1]} points, foot {s.foot} has {k}"
+            )
         a = np.vstack([np.ones(k), foot.contact_points_sole[:, 0], foot.contact_points_sole[:, 1]])
         proj = np.linalg.pinv(a) @ a  # projector onto the observable combinations (QP 20's rows)
         diag = np.clip(np.diag(proj), 1e-9, None)
@@ -158,9 +169,18 @@ def pressure_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[C
             e = np.where(swing, 0.0, meas[:, j] - obs[:, j])
             out.append(
                 ChannelResidual(
-                    sensor=s.name, channel=name, unit="N", t_ns=est.t_ns, measured=meas[:, j], expected=e,
-                    # A point carries up to about half the weight (heel or toe line in single support).
-                    residual=r, swing=swing, stance=stance, load_scale=weight / 2,
+                    sensor=s.name,
+                    channel=name,
+                    unit="N",
+                    t_ns=est.t_ns,
+                    measured=meas[:, j],
+                    expected=e,
+                    # Judged against the foot's full load: a point's estimate in stance is only as good as
+                    # the foot's moments (3 N*m of error is 45 N at a corner 6.75 cm off the centre line).
+                    residual=r,
+                    swing=swing,
+                    stance=stance,
+                    load_scale=weight,
                 )
             )
     return out

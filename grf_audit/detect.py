@@ -28,6 +28,7 @@ K_SIGMA = 6.0  # window medians beyond this many robust deviations of the trial'
 # Trust floors (fraction of the channel's load scale); see module docstring.
 FLOOR_SWING = 0.015
 FLOOR_STANCE = {"paper": 0.10, "centroidal": 0.04}
+MIN_WINDOWS_FOR_SPREAD = 6
 MIN_FINDING_S = 1.0  # an offset must persist this long to be a finding (two windows)
 MIN_DROPOUT_S = 0.05
 
@@ -99,9 +100,12 @@ class OffsetDetector:
             valid = cond & np.isfinite(ch.residual)
             med = _window_medians(ch.residual, win, valid, n_win)
             have = np.isfinite(med)
-            if have.sum() < 3:
+            if not have.any():
                 continue
-            spread = 1.4826 * np.median(np.abs(np.diff(med[have]))) / np.sqrt(2.0)
+            # Too few windows say nothing about the spread (a short trial): the trust floor alone decides.
+            spread = 0.0
+            if have.sum() >= MIN_WINDOWS_FOR_SPREAD:
+                spread = 1.4826 * float(np.median(np.abs(np.diff(med[have])))) / np.sqrt(2.0)
             thr = max(K_SIGMA * spread, floor_frac * ch.load_scale)
             ratio = np.maximum(ratio, np.abs(np.nan_to_num(med)) / thr)
         flagged = ratio > 1.0
@@ -118,7 +122,9 @@ class OffsetDetector:
                 continue
             i0 = int(np.flatnonzero(win >= w0)[0])
             i1 = int(np.flatnonzero(win < w1)[-1])
-            conf = float(np.clip(np.median(ratio[w0:w1][flagged[w0:w1] & (ratio[w0:w1] > 0)]) / 2.0, 0.0, 1.0))
+            conf = float(
+                np.clip(np.median(ratio[w0:w1][flagged[w0:w1] & (ratio[w0:w1] > 0)]) / 2.0, 0.0, 1.0)
+            )
             out.append(self._classify(ch, sel, int(ch.t_ns[i0]), int(ch.t_ns[i1]), last_t, conf, ctx))
         return out
 
@@ -146,8 +152,17 @@ class OffsetDetector:
         else:
             ftype, mag, unit = "bias", a, ch.unit
             text = f"{ch.sensor}.{ch.channel} offset {a:+.3g} {ch.unit}"
-        return Finding(ch.sensor, ch.channel, ftype, _to_s(start_ns, ctx), _end_s(t1, ctx, last_t), float(mag),
-                       unit, round(conf, 3), text)
+        return Finding(
+            ch.sensor,
+            ch.channel,
+            ftype,
+            _to_s(start_ns, ctx),
+            _end_s(t1, ctx, last_t),
+            float(mag),
+            unit,
+            round(conf, 3),
+            text,
+        )
 
 
 def _window_medians(x, win, valid, n_win) -> NDArray[np.float64]:
@@ -176,9 +191,19 @@ class DropoutDetector:
             dur = (ch.t_ns[i1 - 1] - ch.t_ns[i0]) * 1e-9
             if dur < MIN_DROPOUT_S:
                 continue
-            out.append(Finding(ch.sensor, ch.channel, "dropout", _to_s(int(ch.t_ns[i0]), ctx),
-                               _end_s(int(ch.t_ns[i1 - 1]), ctx, last_t), round(float(dur), 3), "s", 1.0,
-                               f"{ch.sensor}.{ch.channel} gave no valid reading for {dur:.2f} s"))
+            out.append(
+                Finding(
+                    ch.sensor,
+                    ch.channel,
+                    "dropout",
+                    _to_s(int(ch.t_ns[i0]), ctx),
+                    _end_s(int(ch.t_ns[i1 - 1]), ctx, last_t),
+                    round(float(dur), 3),
+                    "s",
+                    1.0,
+                    f"{ch.sensor}.{ch.channel} gave no valid reading for {dur:.2f} s",
+                )
+            )
         return out
 
 
@@ -208,9 +233,19 @@ class StuckDetector:
             i0 = int(np.flatnonzero(win >= w0)[0])
             i1 = int(np.flatnonzero(win < w1)[-1])
             value = float(ch.measured[i0])
-            out.append(Finding(ch.sensor, ch.channel, "stuck", _to_s(int(ch.t_ns[i0]), ctx),
-                               _end_s(int(ch.t_ns[i1]), ctx, last_t), value, ch.unit, 1.0,
-                               f"{ch.sensor}.{ch.channel} stuck at {value:.4g} {ch.unit}"))
+            out.append(
+                Finding(
+                    ch.sensor,
+                    ch.channel,
+                    "stuck",
+                    _to_s(int(ch.t_ns[i0]), ctx),
+                    _end_s(int(ch.t_ns[i1]), ctx, last_t),
+                    value,
+                    ch.unit,
+                    1.0,
+                    f"{ch.sensor}.{ch.channel} stuck at {value:.4g} {ch.unit}",
+                )
+            )
         return out
 
 
@@ -260,17 +295,36 @@ class NoiseDetector:
             i0 = int(np.flatnonzero(win >= w0)[0])
             i1 = int(np.flatnonzero(win < w1)[-1])
             std = float(np.nanstd(fast_all[i0 : i1 + 1]))
-            out.append(Finding(ch.sensor, ch.channel, "noise", _to_s(int(ch.t_ns[i0]), ctx),
-                               _end_s(int(ch.t_ns[i1]), ctx, last_t), round(std, 4), ch.unit, 0.8,
-                               f"{ch.sensor}.{ch.channel} noise {std:.3g} {ch.unit} "
-                               f"(typical {min(typicals):.3g})"))
+            out.append(
+                Finding(
+                    ch.sensor,
+                    ch.channel,
+                    "noise",
+                    _to_s(int(ch.t_ns[i0]), ctx),
+                    _end_s(int(ch.t_ns[i1]), ctx, last_t),
+                    round(std, 4),
+                    ch.unit,
+                    0.8,
+                    f"{ch.sensor}.{ch.channel} noise {std:.3g} {ch.unit} (typical {min(typicals):.3g})",
+                )
+            )
         spikes = np.flatnonzero(spike_flags & ~noisy[win])
         if spikes.size >= 3:
             amp = float(np.median(np.abs(fast_all[spikes])))
             t0, t1 = int(ch.t_ns[spikes[0]]), int(ch.t_ns[spikes[-1]])
-            out.append(Finding(ch.sensor, ch.channel, "spikes", _to_s(t0, ctx), _end_s(t1, ctx, last_t),
-                               round(amp, 3), ch.unit, 0.7,
-                               f"{ch.sensor}.{ch.channel}: {spikes.size} spikes of about {amp:.3g} {ch.unit}"))
+            out.append(
+                Finding(
+                    ch.sensor,
+                    ch.channel,
+                    "spikes",
+                    _to_s(t0, ctx),
+                    _end_s(t1, ctx, last_t),
+                    round(amp, 3),
+                    ch.unit,
+                    0.7,
+                    f"{ch.sensor}.{ch.channel}: {spikes.size} spikes of about {amp:.3g} {ch.unit}",
+                )
+            )
         return out
 
 
@@ -292,7 +346,12 @@ def _segments(win: NDArray[np.int64]) -> list[tuple[int, int]]:
 
 
 class SaturationDetector:
-    """Clipping: many readings sit exactly at the channel's extreme while the estimate goes beyond it."""
+    """Clipping: readings pile up on one exact value while the estimate goes beyond it.
+
+    A clipped sensor outputs its extreme code over and over; a live one never repeats a value that often
+    while the load it should see keeps rising past it. The candidate level is, per sign, the most repeated
+    value among readings carrying load.
+    """
 
     name = "saturation"
 
@@ -302,22 +361,37 @@ class SaturationDetector:
         if ok.sum() < 50:
             return []
         out = []
+        margin = 0.02 * ch.load_scale
         for sign in (1.0, -1.0):
-            extreme = float(np.max(sign * m[ok]))
-            if extreme <= 0.01 * ch.load_scale:
+            v = sign * m
+            loaded = ok & (v > 0.01 * ch.load_scale)
+            if loaded.sum() < 20:
                 continue
-            at = ok & (sign * m >= extreme)
-            beyond = at & (sign * ch.expected > extreme + 0.02 * ch.load_scale)
+            vals, counts = np.unique(v[loaded], return_counts=True)
+            level = float(vals[np.argmax(counts)])
+            at = loaded & (v == level)
+            beyond = at & (sign * ch.expected > level + margin)
             if at.sum() >= max(20, 0.01 * ok.sum()) and beyond.sum() >= 0.3 * at.sum():
                 idx = np.flatnonzero(at)
-                out.append(Finding(ch.sensor, ch.channel, "saturation", _to_s(int(ch.t_ns[idx[0]]), ctx),
-                                   _end_s(int(ch.t_ns[idx[-1]]), ctx, int(ch.t_ns[-1])), sign * extreme, ch.unit,
-                                   0.9, f"{ch.sensor}.{ch.channel} clips at {sign * extreme:.4g} {ch.unit}"))
+                out.append(
+                    Finding(
+                        ch.sensor,
+                        ch.channel,
+                        "saturation",
+                        _to_s(int(ch.t_ns[idx[0]]), ctx),
+                        _end_s(int(ch.t_ns[idx[-1]]), ctx, int(ch.t_ns[-1])),
+                        sign * level,
+                        ch.unit,
+                        0.9,
+                        f"{ch.sensor}.{ch.channel} clips at {sign * level:.4g} {ch.unit}",
+                    )
+                )
         return out
 
 
 DETECTORS: dict[str, Detector] = {
-    d.name: d for d in (OffsetDetector(), DropoutDetector(), StuckDetector(), NoiseDetector(), SaturationDetector())
+    d.name: d
+    for d in (OffsetDetector(), DropoutDetector(), StuckDetector(), NoiseDetector(), SaturationDetector())
 }
 
 
@@ -329,15 +403,19 @@ def detect_all(channels: list[ChannelResidual], ctx: DetectionContext) -> list[F
         # A stuck or saturated channel also disagrees with the estimate: report the cause, not the symptom.
         causes = [f for f in found if f.type in ("stuck", "saturation", "dropout")]
         if causes:
-            found = [f for f in found if f.type not in ("bias", "drift", "gain") or not _overlaps_any(f, causes)]
+            found = [
+                f for f in found if f.type not in ("bias", "drift", "gain") or not _overlaps_any(f, causes)
+            ]
         findings.extend(found)
     return _consolidate(findings)
 
 
 def _overlaps_any(f: Finding, others: list[Finding]) -> bool:
     inf = float("inf")
-    return any(f.start_s <= (o.end_s if o.end_s is not None else inf) and o.start_s <= (f.end_s or inf)
-               for o in others)
+    return any(
+        f.start_s <= (o.end_s if o.end_s is not None else inf) and o.start_s <= (f.end_s or inf)
+        for o in others
+    )
 
 
 def _consolidate(findings: list[Finding]) -> list[Finding]:
@@ -360,8 +438,13 @@ def _consolidate(findings: list[Finding]) -> list[Finding]:
         for key in keys:
             same = [f for f in drop if (f.start_s, f.end_s) == key]
             if len(same) > 1 and len({f.channel for f in same}) >= max(2, len(channels) - 0):
-                merged_drop.append(replace(same[0], channel="all", text=f"{sensor}: no valid reading for "
-                                           f"{same[0].magnitude:.2f} s"))
+                merged_drop.append(
+                    replace(
+                        same[0],
+                        channel="all",
+                        text=f"{sensor}: no valid reading for {same[0].magnitude:.2f} s",
+                    )
+                )
             else:
                 merged_drop.extend(same)
         rest = [f for f in fs if f.type != "dropout"]

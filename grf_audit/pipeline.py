@@ -110,9 +110,17 @@ def _truth_beside(log_path: Path) -> pd.DataFrame | None:
     return None
 
 
-def _write_rerun(target, stem: str, log: TrialLog, config: RobotConfig, est: Estimates,
-                 channels: list[ChannelResidual],
-                 findings: list[Finding], summary: str, truth: pd.DataFrame | None) -> None:
+def _write_rerun(
+    target,
+    stem: str,
+    log: TrialLog,
+    config: RobotConfig,
+    est: Estimates,
+    channels: list[ChannelResidual],
+    findings: list[Finding],
+    summary: str,
+    truth: pd.DataFrame | None,
+) -> None:
     from .viz import Series, write_recording
 
     series: list[Series] = []
@@ -122,7 +130,7 @@ def _write_rerun(target, stem: str, log: TrialLog, config: RobotConfig, est: Est
         series.append(Series(f"{base}/estimated", "estimated", ch.expected, ch.unit))
         series.append(Series(f"{base}/residual", "residual", ch.residual, ch.unit))
     names = ("fx", "fy", "fz", "mx", "my", "mz")
-    truth_t = None if truth is None else truth["t_ns"].to_numpy()
+    truth_t = np.zeros(0) if truth is None else truth["t_ns"].to_numpy()
     for foot, fe in est.feet.items():
         for j, name in enumerate(names):
             unit = "N" if j < 3 else "N*m"
@@ -135,12 +143,24 @@ def _write_rerun(target, stem: str, log: TrialLog, config: RobotConfig, est: Est
                 vals = np.interp(est.t_ns, truth_t, truth[f"{foot}.{name}"].to_numpy())
                 series.append(Series(f"feet/{foot}/{name}/truth", "truth", vals, unit))
     findings_json = [
-        {"sensor": f.sensor, "channel": f.channel, "type": f.type, "start_s": f.start_s, "end_s": f.end_s,
-         "magnitude": f.magnitude, "text": f.text}
+        {
+            "sensor": f.sensor,
+            "channel": f.channel,
+            "type": f.type,
+            "start_s": f.start_s,
+            "end_s": f.end_s,
+            "magnitude": f.magnitude,
+            "text": f.text,
+        }
         for f in findings
     ]
     write_recording(
-        target, recording_name=stem, t_ns=est.t_ns, series=series, phases=est.phase, findings=findings_json,
-        summary_markdown="```\n" + summary + "\n```", start_ns=log.start_ns,
+        target,
+        recording_name=stem,
+        t_ns=est.t_ns,
+        series=series,
+        phases=est.phase,
+        findings=findings_json,
+        summary_markdown="```\n" + summary + "\n```",
+        start_ns=log.start_ns,
     )
-

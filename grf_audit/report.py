@@ -6,10 +6,9 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+import grf_audit_schemas
 import jsonschema
 import numpy as np
-
-import grf_audit_schemas
 
 from . import __version__
 from .detect import Finding, sensor_status
@@ -81,7 +80,9 @@ def build_report(
     return report
 
 
-def sensor_verdicts(config: RobotConfig, findings: list[Finding], sensors_present: set[str]) -> list[SensorVerdict]:
+def sensor_verdicts(
+    config: RobotConfig, findings: list[Finding], sensors_present: set[str]
+) -> list[SensorVerdict]:
     out = []
     sensors = [(s.name, "force_torque", s.topic) for s in config.ft_sensors]
     sensors += [(s.name, "pressure", s.topic) for s in config.pressure_sensors]
@@ -126,8 +127,10 @@ def summary_text(report: dict[str, Any]) -> str:
         lines.append(f"  {s['sensor']:<18} {s['status'].upper():<8} {s['topic']}")
         for f in s["findings"]:
             end = "end" if f["end_s"] is None else f"{f['end_s']:.2f} s"
-            lines.append(f"      {f['channel']:<4} {f['type']:<10} {f['magnitude']:+.4g} {f['unit']:<6} "
-                         f"from {f['start_s']:.2f} s to {end}")
+            lines.append(
+                f"      {f['channel']:<4} {f['type']:<10} {f['magnitude']:+.4g} {f['unit']:<6} "
+                f"from {f['start_s']:.2f} s to {end}"
+            )
     faulty = report["verdict"]["faulty"]
     lines.append("verdict: " + ("FAULTY: " + ", ".join(faulty) if faulty else "no faulty sensor"))
     return "\n".join(lines)

@@ -8,7 +8,6 @@ import sys
 
 import pytest
 from conftest import shared_path
-
 from grf_audit_cli.main import main
 
 
@@ -54,7 +53,9 @@ def test_bad_fault_spec_is_exit_2(capsys, tmp_path):
 def test_bad_robot_config_names_the_field(capsys, tmp_path, sim_trials):
     cfg = tmp_path / "robot.json"
     cfg.write_text(json.dumps({"name": "x", "base_link": "trunk", "imu": {"link": 3}, "feet": {}}))
-    code, _, err = _run(capsys, "audit", str(sim_trials["healthy"]), "--robot", str(cfg), "--out", str(tmp_path / "o"))
+    code, _, err = _run(
+        capsys, "audit", str(sim_trials["healthy"]), "--robot", str(cfg), "--out", str(tmp_path / "o")
+    )
     assert code == 2
     _one_line_error(err, "robot.json")
     assert "imu" in err or "feet" in err
@@ -83,7 +84,9 @@ def test_foreign_mcap_audit_reports_missing_signals(capsys, tmp_path):
     (tmp_path / "r.urdf").write_text(suralp.urdf())
     doc = dict(suralp.config_document(), urdf="r.urdf")
     (tmp_path / "robot.json").write_text(json.dumps(doc))
-    code, _, err = _run(capsys, "audit", str(f), "--robot", str(tmp_path / "robot.json"), "--out", str(tmp_path / "o"))
+    code, _, err = _run(
+        capsys, "audit", str(f), "--robot", str(tmp_path / "robot.json"), "--out", str(tmp_path / "o")
+    )
     assert code == 2
     _one_line_error(err, "missing signals")
 

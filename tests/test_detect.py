@@ -27,7 +27,9 @@ def _gait(seed: int):
 
 
 def _channel(t_ns, stance, swing, expected, measured):
-    return ChannelResidual("ft_right", "fz", "N", t_ns, measured, expected, measured - expected, swing, stance, WEIGHT)
+    return ChannelResidual(
+        "ft_right", "fz", "N", t_ns, measured, expected, measured - expected, swing, stance, WEIGHT
+    )
 
 
 def _ctx(t_ns):

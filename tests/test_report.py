@@ -2,11 +2,11 @@
 
 import copy
 
+import grf_audit_schemas
 import jsonschema
 import numpy as np
 import pytest
 
-import grf_audit_schemas
 from grf_audit.detect import Finding
 from grf_audit.report import build_report, summary_text, validate_report
 from grf_audit.robots import suralp
@@ -36,8 +36,16 @@ def test_faulty_report_names_sensor_and_channel():
     r = _report([f])
     assert r["verdict"]["faulty"] == ["ft_right"]
     ft = next(s for s in r["sensors"] if s["sensor"] == "ft_right")
-    assert ft["findings"][0] == {"channel": "fz", "type": "bias", "start_s": 4.0, "end_s": None,
-                                 "magnitude": 90.0, "unit": "N", "confidence": 1.0, "text": "offset"}
+    assert ft["findings"][0] == {
+        "channel": "fz",
+        "type": "bias",
+        "start_s": 4.0,
+        "end_s": None,
+        "magnitude": 90.0,
+        "unit": "N",
+        "confidence": 1.0,
+        "text": "offset",
+    }
     assert "FAULTY: ft_right" in summary_text(r)
 
 

@@ -27,12 +27,12 @@ PHASE_NONE = 3  # no foot on the ground
 
 @dataclass(frozen=True)
 class ContactParams:
-    # Chosen on simulated SURALP trials of four seeds (noisy sensors, 0.2 deg orientation error): 97.8-98.7 %
-    # of frames agree with the engine's contacts; the rest is lift-off latency (the foot unloads before it
-    # rises). A real robot's compliant links and uneven floor may need a few millimetres more.
+    # Chosen on simulated SURALP trials of four seeds (noisy sensors, 0.2 deg orientation error): 97.6-98.0 %
+    # of frames agree with the engine's contacts (ideal signals: 98.6 %); the rest is lift-off latency (the
+    # foot unloads before it rises). A real robot's compliant links and uneven floor may need a few mm more.
     touchdown_height_m: float = 0.004  # the lowest point must come within this of the ground to touch down
     liftoff_height_m: float = 0.0015  # ... and rise above this, moving up, to lift off
-    touchdown_speed_m_s: float = 0.05  # touch down only when slower than this vertically (relative to ground)
+    touchdown_speed_m_s: float = 0.1  # touch down only when slower than this vertically (relative to ground)
     liftoff_speed_m_s: float = 0.02  # upward speed that, above liftoff_height_m, means the foot has left
     max_stance_height_m: float = 0.01  # above this a foot is in the air whatever its speed
     min_duration_s: float = 0.02  # contact or flight intervals shorter than this are removed
@@ -74,8 +74,13 @@ def detect_contact(
     contact = {}
     for f in feet:
         raw = _hysteresis(
-            heights[f], speeds[f], p.touchdown_height_m, p.liftoff_height_m, p.touchdown_speed_m_s,
-            p.liftoff_speed_m_s, p.max_stance_height_m,
+            heights[f],
+            speeds[f],
+            p.touchdown_height_m,
+            p.liftoff_height_m,
+            p.touchdown_speed_m_s,
+            p.liftoff_speed_m_s,
+            p.max_stance_height_m,
         )
         raw &= ~free_fall
         raw[~kin.valid] = False
@@ -95,7 +100,9 @@ def support_phase(left: np.ndarray | None, right: np.ndarray | None) -> np.ndarr
     return phase
 
 
-def _hysteresis(h: F64, v: F64, h_on: float, h_off: float, v_on: float, v_off: float, h_max: float) -> np.ndarray:
+def _hysteresis(
+    h: F64, v: F64, h_on: float, h_off: float, v_on: float, v_off: float, h_max: float
+) -> np.ndarray:
     """Touch down when low and slow; lift off when above ``h_off`` and rising, or above ``h_max``.
 
     A landed foot may rest a millimetre or two above the lower foot's estimate (orientation error times the

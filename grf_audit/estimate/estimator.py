@@ -83,7 +83,9 @@ class Estimates:
         str, F64
     ]  # F/T sensor -> (n, 6) ground on its foot, sole frame, sole origin
     measured_ft_foot: dict[str, str]  # F/T sensor -> foot
-    measured_ft_raw: dict[str, F64]  # F/T sensor -> (n, 6) the reading as logged (sensor frame), on this timeline
+    measured_ft_raw: dict[
+        str, F64
+    ]  # F/T sensor -> (n, 6) the reading as logged (sensor frame), on this timeline
     measured_pressure: dict[str, F64]  # pressure sensor -> (n, k) N
     measured_pressure_foot: dict[str, str]
     measured_pressure_point_names: dict[str, tuple[str, ...]]

@@ -13,10 +13,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import grf_audit_schemas
 import jsonschema
 import numpy as np
-
-import grf_audit_schemas
 
 from ..errors import ConfigError
 from ..types import F64
@@ -106,7 +105,9 @@ class RobotConfig:
                 {"name": s.name, "topic": s.topic, "foot": s.foot, "frame": s.frame, "sign": s.sign}
                 for s in self.ft_sensors
             ],
-            "pressure_sensors": [{"name": s.name, "topic": s.topic, "foot": s.foot} for s in self.pressure_sensors],
+            "pressure_sensors": [
+                {"name": s.name, "topic": s.topic, "foot": s.foot} for s in self.pressure_sensors
+            ],
             "friction_coefficient": self.friction_coefficient,
         }
 
@@ -140,7 +141,9 @@ def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | N
         feet[name] = FootConfig(name, f["sole_frame"], pts, names)
     for s in doc.get("ft_sensors", []) + doc.get("pressure_sensors", []):
         if s["foot"] not in feet:
-            raise ConfigError(source, f"sensor {s['name']!r} names foot {s['foot']!r}; feet are {sorted(feet)}")
+            raise ConfigError(
+                source, f"sensor {s['name']!r} names foot {s['foot']!r}; feet are {sorted(feet)}"
+            )
     js = doc.get("joint_states", {})
     return RobotConfig(
         name=doc["name"],
@@ -160,7 +163,9 @@ def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | N
             FtSensorConfig(s["name"], s["topic"], s["foot"], s["frame"], float(s.get("sign", 1.0)))
             for s in doc.get("ft_sensors", [])
         ),
-        pressure_sensors=tuple(PressureConfig(s["name"], s["topic"], s["foot"]) for s in doc.get("pressure_sensors", [])),
+        pressure_sensors=tuple(
+            PressureConfig(s["name"], s["topic"], s["foot"]) for s in doc.get("pressure_sensors", [])
+        ),
         friction_coefficient=float(doc.get("friction_coefficient", 0.8)),
         source=source,
     )

@@ -62,28 +62,93 @@ def _leg(side: str) -> list[Body]:
     s = 1.0 if side == "left" else -1.0
     p = side[0]  # "l" | "r"
     return [
-        Body(f"{p}_hip_yaw_link", "trunk", f"{p}_hip_yaw", (0, 0, 1), (0.0, s * HIP_HALF_WIDTH_M, -HIP_DROP_M),
-             1.2, (0.0, 0.0, 0.03), (0.08, 0.08, 0.06), (-0.8, 0.8)),
-        Body(f"{p}_hip_roll_link", f"{p}_hip_yaw_link", f"{p}_hip_roll", (1, 0, 0), (0.0, 0.0, 0.0),
-             2.0, (0.0, 0.0, 0.0), (0.1, 0.08, 0.08), (-0.6, 0.6)),
-        Body(f"{p}_thigh", f"{p}_hip_roll_link", f"{p}_hip_pitch", (0, 1, 0), (0.0, 0.0, 0.0),
-             6.0, (0.0, 0.0, -0.11), (0.1, 0.1, UPPER_LEG_M), (-1.8, 1.0)),
-        Body(f"{p}_shank", f"{p}_thigh", f"{p}_knee", (0, 1, 0), (0.0, 0.0, -UPPER_LEG_M),
-             4.5, (0.0, 0.0, -0.10), (0.09, 0.09, LOWER_LEG_M), (0.0, 2.4)),
-        Body(f"{p}_ankle_link", f"{p}_shank", f"{p}_ankle_pitch", (0, 1, 0), (0.0, 0.0, -LOWER_LEG_M),
-             0.8, (0.0, 0.0, 0.0), (0.06, 0.06, 0.06), (-1.2, 1.2)),
-        Body(f"{p}_foot", f"{p}_ankle_link", f"{p}_ankle_roll", (1, 0, 0), (0.0, 0.0, 0.0),
-             2.2, (0.006, 0.0, -0.09), (FOOT_LENGTH_M, FOOT_WIDTH_M, 0.04), (-0.8, 0.8),
-             frames={f"{p}_sole": (0.0, 0.0, -SOLE_ANKLE_M),
-                     f"{p}_ft_sensor": (0.0, 0.0, -(SOLE_ANKLE_M - FT_ABOVE_SOLE_M))}),
+        Body(
+            f"{p}_hip_yaw_link",
+            "trunk",
+            f"{p}_hip_yaw",
+            (0, 0, 1),
+            (0.0, s * HIP_HALF_WIDTH_M, -HIP_DROP_M),
+            1.2,
+            (0.0, 0.0, 0.03),
+            (0.08, 0.08, 0.06),
+            (-0.8, 0.8),
+        ),
+        Body(
+            f"{p}_hip_roll_link",
+            f"{p}_hip_yaw_link",
+            f"{p}_hip_roll",
+            (1, 0, 0),
+            (0.0, 0.0, 0.0),
+            2.0,
+            (0.0, 0.0, 0.0),
+            (0.1, 0.08, 0.08),
+            (-0.6, 0.6),
+        ),
+        Body(
+            f"{p}_thigh",
+            f"{p}_hip_roll_link",
+            f"{p}_hip_pitch",
+            (0, 1, 0),
+            (0.0, 0.0, 0.0),
+            6.0,
+            (0.0, 0.0, -0.11),
+            (0.1, 0.1, UPPER_LEG_M),
+            (-1.8, 1.0),
+        ),
+        Body(
+            f"{p}_shank",
+            f"{p}_thigh",
+            f"{p}_knee",
+            (0, 1, 0),
+            (0.0, 0.0, -UPPER_LEG_M),
+            4.5,
+            (0.0, 0.0, -0.10),
+            (0.09, 0.09, LOWER_LEG_M),
+            (0.0, 2.4),
+        ),
+        Body(
+            f"{p}_ankle_link",
+            f"{p}_shank",
+            f"{p}_ankle_pitch",
+            (0, 1, 0),
+            (0.0, 0.0, -LOWER_LEG_M),
+            0.8,
+            (0.0, 0.0, 0.0),
+            (0.06, 0.06, 0.06),
+            (-1.2, 1.2),
+        ),
+        Body(
+            f"{p}_foot",
+            f"{p}_ankle_link",
+            f"{p}_ankle_roll",
+            (1, 0, 0),
+            (0.0, 0.0, 0.0),
+            2.2,
+            (0.006, 0.0, -0.09),
+            (FOOT_LENGTH_M, FOOT_WIDTH_M, 0.04),
+            (-0.8, 0.8),
+            frames={
+                f"{p}_sole": (0.0, 0.0, -SOLE_ANKLE_M),
+                f"{p}_ft_sensor": (0.0, 0.0, -(SOLE_ANKLE_M - FT_ABOVE_SOLE_M)),
+            },
+        ),
     ]
 
 
 def bodies() -> list[Body]:
     legs = _leg("left") + _leg("right")
     trunk_mass = TOTAL_MASS_KG - sum(b.mass_kg for b in legs)
-    trunk = Body("trunk", None, None, None, (0.0, 0.0, 0.0), trunk_mass, (0.0, 0.0, 0.16), (0.25, 0.34, 0.5),
-                 frames={"imu": IMU_XYZ_TRUNK})
+    trunk = Body(
+        "trunk",
+        None,
+        None,
+        None,
+        (0.0, 0.0, 0.0),
+        trunk_mass,
+        (0.0, 0.0, 0.16),
+        (0.25, 0.34, 0.5),
+        frames={"imu": IMU_XYZ_TRUNK},
+    )
     return [trunk, *legs]
 
 
@@ -95,30 +160,43 @@ def urdf() -> str:
     """URDF text of the robot (link frames on the joint axes, fixed frames for soles, F/T sensors, IMU)."""
     out = [f'<?xml version="1.0"?>\n<robot name="{NAME}">']
 
-    def link(name: str, mass: float, com: tuple[float, ...], inertia: tuple[float, ...],
-             box: tuple[float, ...] | None) -> None:
+    def link(
+        name: str,
+        mass: float,
+        com: tuple[float, ...],
+        inertia: tuple[float, ...],
+        box: tuple[float, ...] | None,
+    ) -> None:
         out.append(f'  <link name="{name}">')
-        out.append(f'    <inertial><origin xyz="{_v(com)}" rpy="0 0 0"/><mass value="{mass:.6g}"/>'
-                   f'<inertia ixx="{inertia[0]:.6g}" ixy="0" ixz="0" iyy="{inertia[1]:.6g}" iyz="0" '
-                   f'izz="{inertia[2]:.6g}"/></inertial>')
+        out.append(
+            f'    <inertial><origin xyz="{_v(com)}" rpy="0 0 0"/><mass value="{mass:.6g}"/>'
+            f'<inertia ixx="{inertia[0]:.6g}" ixy="0" ixz="0" iyy="{inertia[1]:.6g}" iyz="0" '
+            f'izz="{inertia[2]:.6g}"/></inertial>'
+        )
         if box is not None:
-            out.append(f'    <visual><origin xyz="{_v(com)}" rpy="0 0 0"/><geometry><box size="{_v(box)}"/>'
-                       f"</geometry></visual>")
+            out.append(
+                f'    <visual><origin xyz="{_v(com)}" rpy="0 0 0"/><geometry><box size="{_v(box)}"/>'
+                f"</geometry></visual>"
+            )
         out.append("  </link>")
 
     for b in bodies():
         link(b.name, b.mass_kg, b.com_link, b.inertia_diag(), b.box_link)
         if b.parent is not None:
             lo, hi = b.joint_range
-            out.append(f'  <joint name="{b.joint}" type="revolute"><parent link="{b.parent}"/>'
-                       f'<child link="{b.name}"/><origin xyz="{_v(b.origin_parent)}" rpy="0 0 0"/>'
-                       f'<axis xyz="{_v(b.joint_axis or (0, 0, 1))}"/>'
-                       f'<limit lower="{lo}" upper="{hi}" effort="400" velocity="20"/></joint>')
+            out.append(
+                f'  <joint name="{b.joint}" type="revolute"><parent link="{b.parent}"/>'
+                f'<child link="{b.name}"/><origin xyz="{_v(b.origin_parent)}" rpy="0 0 0"/>'
+                f'<axis xyz="{_v(b.joint_axis or (0, 0, 1))}"/>'
+                f'<limit lower="{lo}" upper="{hi}" effort="400" velocity="20"/></joint>'
+            )
         for fname, xyz in b.frames.items():
             # Massless fixed frames: Pinocchio keeps them as frames, they do not change the dynamics.
             out.append(f'  <link name="{fname}"/>')
-            out.append(f'  <joint name="{fname}_fixed" type="fixed"><parent link="{b.name}"/>'
-                       f'<child link="{fname}"/><origin xyz="{_v(xyz)}" rpy="0 0 0"/></joint>')
+            out.append(
+                f'  <joint name="{fname}_fixed" type="fixed"><parent link="{b.name}"/>'
+                f'<child link="{fname}"/><origin xyz="{_v(xyz)}" rpy="0 0 0"/></joint>'
+            )
     out.append("</robot>\n")
     return "\n".join(out)
 
@@ -138,12 +216,23 @@ def config_document() -> dict[str, Any]:
     return {
         "name": NAME,
         "base_link": "trunk",
-        "imu": {"topic": "/imu", "link": "trunk", "xyz": list(IMU_XYZ_TRUNK), "rpy": [0.0, 0.0, 0.0],
-                "use_orientation": True},
+        "imu": {
+            "topic": "/imu",
+            "link": "trunk",
+            "xyz": list(IMU_XYZ_TRUNK),
+            "rpy": [0.0, 0.0, 0.0],
+            "use_orientation": True,
+        },
         "joint_states": {"topic": "/joint_states"},
         "feet": feet,
         "ft_sensors": [
-            {"name": f"ft_{side}", "topic": f"/ft/{side}", "foot": side, "frame": f"{side[0]}_ft_sensor", "sign": 1}
+            {
+                "name": f"ft_{side}",
+                "topic": f"/ft/{side}",
+                "foot": side,
+                "frame": f"{side[0]}_ft_sensor",
+                "sign": 1,
+            }
             for side in ("left", "right")
         ],
         "pressure_sensors": [
