@@ -96,10 +96,12 @@ class OffsetDetector:
         win = _windows(ch.t_ns)
         n_win = int(win[-1]) + 1
         ratio = np.zeros(n_win)
+        judged = np.zeros(n_win, dtype=bool)  # windows with anything observable in them
         for cond, floor_frac in ((ch.swing, FLOOR_SWING), (ch.stance, FLOOR_STANCE.get(ctx.model, 0.1))):
             valid = cond & np.isfinite(ch.residual)
             med = _window_medians(ch.residual, win, valid, n_win)
             have = np.isfinite(med)
+            judged |= have
             if not have.any():
                 continue
             # Too few windows say nothing about the spread (a short trial): the trust floor alone decides.
@@ -125,7 +127,10 @@ class OffsetDetector:
             conf = float(
                 np.clip(np.median(ratio[w0:w1][flagged[w0:w1] & (ratio[w0:w1] > 0)]) / 2.0, 0.0, 1.0)
             )
-            out.append(self._classify(ch, sel, int(ch.t_ns[i0]), int(ch.t_ns[i1]), last_t, conf, ctx))
+            # Nothing observable after the interval (the robot stands at the end): the fault has not been
+            # seen to end, so it is reported as lasting to the end of the log.
+            end_t = int(ch.t_ns[i1]) if judged[w1:].any() else last_t
+            out.append(self._classify(ch, sel, int(ch.t_ns[i0]), end_t, last_t, conf, ctx))
         return out
 
     def _classify(self, ch: ChannelResidual, sel, t0: int, t1: int, last_t: int, conf: float, ctx) -> Finding:
