@@ -87,7 +87,7 @@ def format_inspect(d: dict[str, Any]) -> str:
             lines.append("  " + "  ".join("-" * w for w in widths))
     a = d["audit"]
     lines.append("")
-    lines.append(f"  robot configuration: {d['robot_config'] or 'none in the log (give --config)'}")
+    lines.append(f"  robot configuration: {d['robot_config'] or 'none in the log (give one with --robot CONFIG)'}")
     if d.get("robot_config_error"):
         lines.append(f"  robot configuration error: {d['robot_config_error']}")
     lines.append("  an audit would use:")
@@ -97,6 +97,8 @@ def format_inspect(d: dict[str, Any]) -> str:
     lines.append(f"    foot pressure  {', '.join(a['pressures']) or '-'}")
     if a["missing"]:
         lines.append(f"  missing signals: {'; '.join(a['missing'])}")
+    elif not d["robot_config"]:
+        lines.append("  signals present; an audit needs a robot configuration (--robot CONFIG)")
     else:
         lines.append("  ready for an audit")
     return "\n".join(lines)
