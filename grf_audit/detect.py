@@ -14,12 +14,12 @@ A window is abnormal when its median residual exceeds both; runs of abnormal win
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.ndimage import median_filter
 
 from .compare import ChannelResidual
 
@@ -334,12 +334,16 @@ class NoiseDetector:
 
 
 def _fast_part(r: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``r`` minus its 9-sample running median (NaN-aware): removes the slow model error, keeps noise/spikes."""
-    pad = np.pad(r, 4, mode="constant", constant_values=np.nan)
-    stack = np.lib.stride_tricks.sliding_window_view(pad, 9)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows outside the condition
-        return r - np.nanmedian(stack, axis=1)
+    """``r`` minus its 9-sample running median: removes the slow model error, keeps noise and spikes.
+
+    Filtered run by run of finite samples (a condition's frames come in runs of a few hundred), so that no
+    window mixes two stances and no NaN enters the median.
+    """
+    out = np.full(r.shape, np.nan)
+    for i0, i1 in _runs(np.isfinite(r)):
+        seg = r[i0:i1]
+        out[i0:i1] = seg - median_filter(seg, size=9, mode="nearest")
+    return out
 
 
 def _segments(win: NDArray[np.int64]) -> list[tuple[int, int]]:

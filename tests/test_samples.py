@@ -31,7 +31,12 @@ def test_healthy_sample_has_no_finding(audits):
     validate_report(res.report)
     assert res.exit_code == 0
     assert all(s["status"] == "ok" and not s["findings"] for s in res.report["sensors"])
-    assert {s["sensor"] for s in res.report["sensors"]} == {"ft_left", "ft_right", "pressure_left", "pressure_right"}
+    assert {s["sensor"] for s in res.report["sensors"]} == {
+        "ft_left",
+        "ft_right",
+        "pressure_left",
+        "pressure_right",
+    }
 
 
 def test_faulty_sample_names_the_injected_fault(audits):

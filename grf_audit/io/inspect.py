@@ -87,7 +87,9 @@ def format_inspect(d: dict[str, Any]) -> str:
             lines.append("  " + "  ".join("-" * w for w in widths))
     a = d["audit"]
     lines.append("")
-    lines.append(f"  robot configuration: {d['robot_config'] or 'none in the log (give one with --robot CONFIG)'}")
+    lines.append(
+        f"  robot configuration: {d['robot_config'] or 'none in the log (give one with --robot CONFIG)'}"
+    )
     if d.get("robot_config_error"):
         lines.append(f"  robot configuration error: {d['robot_config_error']}")
     lines.append("  an audit would use:")
