@@ -36,6 +36,7 @@ class ChannelResidual:
     """One sensor channel: measured, expected, and where the comparison is valid."""
 
     sensor: str
+    kind: str  # "force_torque" | "pressure"
     channel: str
     unit: str
     t_ns: I64
@@ -113,6 +114,7 @@ def ft_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[Channel
             out.append(
                 ChannelResidual(
                     sensor=s.name,
+                    kind="force_torque",
                     channel=ch,
                     unit="N" if j < 3 else "N*m",
                     t_ns=est.t_ns,
@@ -170,6 +172,7 @@ def pressure_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[C
             out.append(
                 ChannelResidual(
                     sensor=s.name,
+                    kind="pressure",
                     channel=name,
                     unit="N",
                     t_ns=est.t_ns,

@@ -14,6 +14,7 @@ A window is abnormal when its median residual exceeds both; runs of abnormal win
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, replace
 from typing import Protocol
 
@@ -29,7 +30,8 @@ K_SIGMA = 6.0  # window medians beyond this many robust deviations of the trial'
 FLOOR_SWING = 0.015
 FLOOR_STANCE = {"paper": 0.10, "centroidal": 0.04}
 MIN_WINDOWS_FOR_SPREAD = 6
-MIN_FINDING_S = 1.0  # an offset must persist this long to be a finding (two windows)
+MIN_FINDING_S = 1.0
+MERGE_GAP_S = 2.0  # two pieces of one offset this close, alike in size, are one finding  # an offset must persist this long to be a finding (two windows)
 MIN_DROPOUT_S = 0.05
 
 
@@ -416,7 +418,9 @@ def detect_all(channels: list[ChannelResidual], ctx: DetectionContext) -> list[F
                 f for f in found if f.type not in ("bias", "drift", "gain") or not _overlaps_any(f, causes)
             ]
         findings.extend(found)
-    return _consolidate(findings)
+    kinds = {ch.sensor: ch.kind for ch in channels}
+    n_channels = Counter(ch.sensor for ch in channels)
+    return _consolidate(findings, kinds, n_channels)
 
 
 def _overlaps_any(f: Finding, others: list[Finding]) -> bool:
@@ -427,10 +431,12 @@ def _overlaps_any(f: Finding, others: list[Finding]) -> bool:
     )
 
 
-def _consolidate(findings: list[Finding]) -> list[Finding]:
-    """Merge what is one fault seen on several channels.
+def _consolidate(findings: list[Finding], kinds: dict[str, str], n_channels: dict[str, int]) -> list[Finding]:
+    """Merge what is one fault seen several times.
 
-    - A dropout seen on every channel of a sensor at once is one finding on channel ``all``.
+    - A dropout on every channel of a sensor at once (its messages are missing) is one finding on ``all``.
+    - One fault split in two by a stretch without evidence (windows with nothing observable, or stance windows
+      under the looser stance floor) is one finding when the pieces agree in type, sign and size.
     - Pressure arrays: a single-point fault leaks a third of its size into the other points' observable
       estimates (four corners); keep, per overlapping group of one type, the channel with the largest magnitude
       when the others are at most half of it.
@@ -440,27 +446,47 @@ def _consolidate(findings: list[Finding]) -> list[Finding]:
     for f in findings:
         by_sensor.setdefault(f.sensor, []).append(f)
     for sensor, fs in by_sensor.items():
-        drop = [f for f in fs if f.type == "dropout"]
-        channels = {f.channel for f in fs} | {f.channel for f in drop}
-        keys = {(f.start_s, f.end_s) for f in drop}
-        merged_drop = []
-        for key in keys:
-            same = [f for f in drop if (f.start_s, f.end_s) == key]
-            if len(same) > 1 and len({f.channel for f in same}) >= max(2, len(channels) - 0):
-                merged_drop.append(
-                    replace(
-                        same[0],
-                        channel="all",
-                        text=f"{sensor}: no valid reading for {same[0].magnitude:.2f} s",
-                    )
-                )
+        drops: dict[tuple[float, float | None], list[Finding]] = {}
+        for f in fs:
+            if f.type == "dropout":
+                drops.setdefault((f.start_s, f.end_s), []).append(f)
+        merged = [f for f in fs if f.type != "dropout"]
+        for same in drops.values():
+            if len({f.channel for f in same}) == n_channels[sensor] > 1:
+                text = f"{sensor}: no valid reading for {same[0].magnitude:.2f} s"
+                merged.append(replace(same[0], channel="all", text=text))
             else:
-                merged_drop.extend(same)
-        rest = [f for f in fs if f.type != "dropout"]
-        if sensor.startswith("pressure"):
-            rest = _keep_dominant(rest)
-        out.extend(merged_drop + rest)
+                merged.extend(same)
+        merged = _merge_split(merged)
+        if kinds.get(sensor) == "pressure":
+            merged = _keep_dominant(merged)
+        out.extend(merged)
     out.sort(key=lambda f: (f.sensor, f.start_s, f.channel, f.type))
+    return out
+
+
+def _merge_split(fs: list[Finding]) -> list[Finding]:
+    fs = sorted(fs, key=lambda f: (f.channel, f.type, f.start_s))
+    out: list[Finding] = []
+    for f in fs:
+        prev = out[-1] if out else None
+        if (
+            prev is not None
+            and prev.type in ("bias", "gain", "drift")
+            and (prev.channel, prev.type) == (f.channel, f.type)
+            and prev.end_s is not None
+            and f.start_s - prev.end_s <= MERGE_GAP_S
+            and prev.magnitude * f.magnitude > 0
+            and max(abs(prev.magnitude), abs(f.magnitude)) <= 1.5 * min(abs(prev.magnitude), abs(f.magnitude))
+        ):
+            out[-1] = replace(
+                prev,
+                end_s=f.end_s,
+                magnitude=0.5 * (prev.magnitude + f.magnitude),
+                confidence=max(prev.confidence, f.confidence),
+            )
+        else:
+            out.append(f)
     return out
 
 

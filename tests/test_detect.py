@@ -28,7 +28,17 @@ def _gait(seed: int):
 
 def _channel(t_ns, stance, swing, expected, measured):
     return ChannelResidual(
-        "ft_right", "fz", "N", t_ns, measured, expected, measured - expected, swing, stance, WEIGHT
+        "ft_right",
+        "force_torque",
+        "fz",
+        "N",
+        t_ns,
+        measured,
+        expected,
+        measured - expected,
+        swing,
+        stance,
+        WEIGHT,
     )
 
 
@@ -81,3 +91,27 @@ def test_bias_magnitude_is_measured():
     f = next(f for f in detect_all([ch], _ctx(t_ns)) if f.type == "bias")
     assert f.magnitude == pytest.approx(60.0, rel=0.15)
     assert f.end_s is None  # lasts to the end of the log
+
+
+def test_one_offset_split_by_a_blind_stretch_is_one_finding():
+    t_ns, t, stance, swing, expected, measured = _gait(5)
+    blind = (t > 6.0) & (t < 7.2)  # nothing observable here (e.g. a long double support)
+    ch = _channel(t_ns, stance & ~blind, swing & ~blind, expected, measured + np.where(t >= 3.0, 50.0, 0.0))
+    found = [f for f in detect_all([ch], _ctx(t_ns)) if f.type == "bias"]
+    assert len(found) == 1, found
+    assert found[0].end_s is None and 2.5 <= found[0].start_s <= 4.0
+
+
+def test_dropout_of_a_whole_sensor_is_one_finding():
+    t_ns, t, stance, swing, expected, measured = _gait(6)
+    m = measured.copy()
+    m[(t >= 4.0) & (t < 5.0)] = np.nan
+    chans = [
+        ChannelResidual(
+            "ft_left", "force_torque", c, "N", t_ns, m, expected, m - expected, swing, stance, WEIGHT
+        )
+        for c in ("fx", "fy", "fz", "tx", "ty", "tz")
+    ]
+    found = detect_all(chans, _ctx(t_ns))
+    assert [(f.channel, f.type) for f in found] == [("all", "dropout")]
+    assert found[0].start_s == pytest.approx(4.0, abs=0.01) and found[0].end_s == pytest.approx(5.0, abs=0.01)

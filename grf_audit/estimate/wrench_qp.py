@@ -323,31 +323,11 @@ def solve_wrench_qp(
             continue
         cmat = np.concatenate([c_foot[f][idx] for f in subset], axis=2)  # (m, 6, 6k)
         dd = d[idx]
-        wmat = regularization_matrix(cmat, qp.regularization, qp.regularize)
-        hess = np.einsum("mri,mrj->mij", cmat, cmat) + wmat
         st = np.full(idx.size, STATUS_SOLVED, dtype=np.int8)
         if method == "auto":
-            x = np.linalg.solve(hess, np.einsum("mri,mr->mi", cmat, dd)[..., None])[..., 0]
-            tol = _FEASIBILITY_RTOL * np.maximum(1.0, np.linalg.norm(dd, axis=1))
-            ok = np.all(np.einsum("ij,mj->mi", prob.g, x) <= tol[:, None], axis=1)
-            st[ok] = STATUS_EXACT
-            bad = np.flatnonzero(~ok)
-            # Exact active-set solve of the frames where a constraint binds; Clarabel for what it leaves.
-            xa, conv = active_set_qp(
-                hess[bad],
-                -np.einsum("mri,mr->mi", cmat[bad], dd[bad]),
-                prob.g,
-                np.zeros((bad.size, prob.g.shape[0])),
-                tol[bad],
-            )
-            x[bad[conv]] = xa[conv]
-            todo = bad[~conv]
-            for j in todo:
-                # d scaled to order 1 for Clarabel's tolerances (homogeneous constraints: x scales with d).
-                scale = max(1.0, float(np.linalg.norm(dd[j])))
-                xj, st[j] = prob.direct.solve(2.0 * hess[j], -2.0 * cmat[j].T @ (dd[j] / scale))
-                x[j] = xj * scale
+            x, st, todo = _solve_auto(prob, cmat, dd, qp.regularization, qp.regularize)
         else:
+            wmat = regularization_matrix(cmat, qp.regularization, qp.regularize)
             x = np.full((idx.size, cmat.shape[2]), np.nan)
             todo = np.arange(idx.size)
             for j in todo:

@@ -9,6 +9,7 @@ MCAP metadata record (``grf_audit.robot``) so that its audit needs no flags.
 from __future__ import annotations
 
 import json
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +31,7 @@ class ImuConfig:
     xyz_link: tuple[float, float, float]  # IMU origin in the link frame, m
     rpy_link: tuple[float, float, float]  # IMU orientation in the link frame (URDF convention), rad
     use_orientation: bool  # trust the log's orientation estimate (else: estimate it)
+    sensor: str | None = None  # URDF <sensor> element the mount was read from, when the config named one
 
 
 @dataclass(frozen=True)
@@ -54,7 +56,11 @@ class FtSensorConfig:
     frame: str  # URDF frame the reading is expressed in (about its origin)
     # +1: the reading is the wrench the foot exerts on the leg (ground load seen through the foot; +Fz
     # when standing). -1: the reading is the wrench of the leg on the foot (MuJoCo's convention).
+    # For kind "sole_wrench", +1: the reading is the ground's wrench on the foot (+Fz when standing).
     sign: float
+    # "ankle": a load cell between leg and foot (the foot's weight and inertia must be compensated);
+    # "sole_wrench": the reading already is the ground's wrench on the foot (e.g. an estimate at the sole).
+    kind: str = "ankle"
 
 
 @dataclass(frozen=True)
@@ -77,10 +83,16 @@ class RobotConfig:
     pressure_sensors: tuple[PressureConfig, ...]
     friction_coefficient: float
     source: str  # where the configuration came from (a path or "log metadata"), for error messages
+    # Contact-detection parameters (names of estimate.contact.ContactParams fields), global, with per-foot
+    # overrides under "feet": {"touchdown_height_m": 0.006, "feet": {"left": {...}}}. None: the defaults.
+    contact: dict[str, Any] | None = None
+    # URDF joints the log does not carry, held at 0 rad: ``urdf_xml`` has them turned into fixed joints.
+    fixed_joints: tuple[str, ...] = ()
+    use_header_stamps: bool = True  # stamp samples with their header stamps (else: the log times)
 
     def to_json_dict(self) -> dict[str, Any]:
         """The configuration as the JSON document it was read from (URDF not included)."""
-        return {
+        doc: dict[str, Any] = {
             "name": self.name,
             "base_link": self.base_link,
             "imu": {
@@ -102,14 +114,27 @@ class RobotConfig:
                 for n, f in self.feet.items()
             },
             "ft_sensors": [
-                {"name": s.name, "topic": s.topic, "foot": s.foot, "frame": s.frame, "sign": s.sign}
+                {
+                    "name": s.name,
+                    "topic": s.topic,
+                    "foot": s.foot,
+                    "frame": s.frame,
+                    "sign": s.sign,
+                    "kind": s.kind,
+                }
                 for s in self.ft_sensors
             ],
             "pressure_sensors": [
                 {"name": s.name, "topic": s.topic, "foot": s.foot} for s in self.pressure_sensors
             ],
             "friction_coefficient": self.friction_coefficient,
+            "stamps": "header" if self.use_header_stamps else "log_time",
         }
+        if self.contact is not None:
+            doc["contact"] = self.contact
+        if self.fixed_joints:
+            doc["fixed_joints"] = list(self.fixed_joints)
+        return doc
 
 
 def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | None = None) -> RobotConfig:
@@ -133,7 +158,12 @@ def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | N
             urdf_xml = urdf_path.read_text(encoding="utf-8")
         except OSError as err:
             raise ConfigError(urdf_path, f"cannot read the URDF named by {source}: {err.strerror}") from err
+    root = _parse_urdf(urdf_xml, source)
+    fixed = tuple(doc.get("fixed_joints", []))
+    if fixed:
+        urdf_xml = _fix_joints(root, fixed, source)
     imu = doc["imu"]
+    imu_link, xyz, rpy = _imu_mount(root, imu, source)
     feet = {}
     for name, f in doc["feet"].items():
         pts = np.array([p["xyz"] for p in f["contact_points"]], dtype=np.float64)
@@ -144,6 +174,18 @@ def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | N
             raise ConfigError(
                 source, f"sensor {s['name']!r} names foot {s['foot']!r}; feet are {sorted(feet)}"
             )
+    for foot in doc.get("contact", {}).get("feet", {}):
+        if foot not in feet:
+            raise ConfigError(source, f"contact/feet names foot {foot!r}; feet are {sorted(feet)}")
+    frames = _urdf_frames(root)
+    where = [("base_link", doc["base_link"]), ("imu/link", imu_link)]
+    where += [(f"feet/{n}/sole_frame", f.sole_frame) for n, f in feet.items()]
+    where += [(f"ft_sensors/{k}/frame", s["frame"]) for k, s in enumerate(doc.get("ft_sensors", []))]
+    for field_name, frame in where:
+        if frame not in frames:
+            raise ConfigError(
+                source, f"invalid robot configuration at {field_name}: {frame!r} is not a link or joint of the URDF"
+            )
     js = doc.get("joint_states", {})
     return RobotConfig(
         name=doc["name"],
@@ -151,16 +193,19 @@ def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | N
         base_link=doc["base_link"],
         imu=ImuConfig(
             topic=imu.get("topic", "/imu"),
-            link=imu["link"],
-            xyz_link=tuple(imu.get("xyz", [0.0, 0.0, 0.0])),  # type: ignore[arg-type]
-            rpy_link=tuple(imu.get("rpy", [0.0, 0.0, 0.0])),  # type: ignore[arg-type]
+            link=imu_link,
+            xyz_link=xyz,
+            rpy_link=rpy,
             use_orientation=bool(imu.get("use_orientation", True)),
+            sensor=imu.get("sensor"),
         ),
         joint_topic=js.get("topic", "/joint_states"),
         joint_map=dict(js.get("joint_map", {})),
         feet=feet,
         ft_sensors=tuple(
-            FtSensorConfig(s["name"], s["topic"], s["foot"], s["frame"], float(s.get("sign", 1.0)))
+            FtSensorConfig(
+                s["name"], s["topic"], s["foot"], s["frame"], float(s.get("sign", 1.0)), s.get("kind", "ankle")
+            )
             for s in doc.get("ft_sensors", [])
         ),
         pressure_sensors=tuple(
@@ -168,10 +213,85 @@ def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | N
         ),
         friction_coefficient=float(doc.get("friction_coefficient", 0.8)),
         source=source,
+        contact=doc.get("contact"),
+        fixed_joints=fixed,
+        use_header_stamps=doc.get("stamps", "header") == "header",
     )
 
 
-def load_config_file(path: str | Path) -> RobotConfig:
+def _parse_urdf(urdf_xml: str, source: str) -> ET.Element:
+    try:
+        root = ET.fromstring(urdf_xml)
+    except ET.ParseError as err:
+        raise ConfigError(source, f"URDF is not valid XML: {err}") from err
+    if root.tag != "robot":
+        raise ConfigError(source, f"URDF root element is <{root.tag}>, expected <robot>")
+    return root
+
+
+def _urdf_frames(root: ET.Element) -> set[str]:
+    return {str(e.get("name")) for e in root.findall("link")} | {
+        str(e.get("name")) for e in root.findall("joint")
+    }
+
+
+def _fix_joints(root: ET.Element, names: tuple[str, ...], source: str) -> str:
+    """The URDF with the joints ``names`` made fixed at q = 0 (their origin transform is kept)."""
+    joints = {str(j.get("name")): j for j in root.findall("joint")}
+    for n in names:
+        j = joints.get(n)
+        if j is None or j.get("type") in ("fixed", "floating", "planar"):
+            movable = sorted(k for k, v in joints.items() if v.get("type") not in ("fixed", "floating", "planar"))
+            raise ConfigError(
+                source, f"invalid robot configuration at fixed_joints: {n!r} is not a moving joint of the URDF "
+                f"(moving joints: {movable})"
+            )
+        j.set("type", "fixed")
+        for tag in ("axis", "limit", "dynamics", "safety_controller", "calibration", "mimic"):
+            for e in j.findall(tag):
+                j.remove(e)
+    return ET.tostring(root, encoding="unicode")
+
+
+def _imu_mount(
+    root: ET.Element, imu: dict[str, Any], source: str
+) -> tuple[str, tuple[float, float, float], tuple[float, float, float]]:
+    """IMU link, xyz and rpy in it: from the document, or from the URDF ``<sensor>`` element it names."""
+    if "sensor" not in imu:
+        if "link" not in imu:
+            raise ConfigError(source, "invalid robot configuration at imu: give 'link' (with xyz/rpy) or 'sensor'")
+        xyz = tuple(float(v) for v in imu.get("xyz", [0.0, 0.0, 0.0]))
+        rpy = tuple(float(v) for v in imu.get("rpy", [0.0, 0.0, 0.0]))
+        return imu["link"], xyz, rpy  # type: ignore[return-value]
+    if any(k in imu for k in ("link", "xyz", "rpy")):
+        raise ConfigError(source, "invalid robot configuration at imu: 'sensor' excludes 'link', 'xyz' and 'rpy'")
+    name = imu["sensor"]
+    # Top-level <sensor> elements only (the URDF sensor extension); Gazebo's copies under <gazebo> use <pose>.
+    found = [e for e in root.findall("sensor") if e.get("name") == name]
+    if not found:
+        names = sorted({str(e.get("name")) for e in root.findall("sensor")})
+        raise ConfigError(
+            source, f"invalid robot configuration at imu/sensor: no <sensor name={name!r}> in the URDF "
+            f"(sensors: {names[:20]}{' ...' if len(names) > 20 else ''})"
+        )
+    parent = found[0].find("parent")
+    if parent is None or parent.get("link") is None:
+        raise ConfigError(source, f"URDF <sensor name={name!r}> has no <parent link=...>")
+    origin = found[0].find("origin")
+    try:
+        xyz_s = (origin.get("xyz") if origin is not None else None) or "0 0 0"
+        rpy_s = (origin.get("rpy") if origin is not None else None) or "0 0 0"
+        xyz = tuple(float(v) for v in xyz_s.split())
+        rpy = tuple(float(v) for v in rpy_s.split())
+    except ValueError as err:
+        raise ConfigError(source, f"URDF <sensor name={name!r}> has a malformed <origin>: {err}") from err
+    if len(xyz) != 3 or len(rpy) != 3:
+        raise ConfigError(source, f"URDF <sensor name={name!r}> origin needs 3 values in xyz and in rpy")
+    return str(parent.get("link")), xyz, rpy  # type: ignore[return-value]
+
+
+def load_config_file(path: str | Path, urdf: str | Path | None = None) -> RobotConfig:
+    """Read a configuration file; its ``urdf`` is relative to the file. ``urdf`` given here overrides it."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -181,6 +301,10 @@ def load_config_file(path: str | Path) -> RobotConfig:
         doc = json.loads(text)
     except json.JSONDecodeError as err:
         raise ConfigError(path, f"robot configuration is not JSON: {err.msg} at line {err.lineno}") from err
+    if urdf is not None:
+        if not isinstance(doc, dict):
+            raise ConfigError(path, "invalid robot configuration at (top level): not a JSON object")
+        doc = {**doc, "urdf": str(Path(urdf).absolute())}
     return parse_config(doc, None, str(path), path.parent)
 
 
