@@ -11,6 +11,7 @@ import jsonschema
 import numpy as np
 
 from . import __version__
+from .calibrate import ChannelCalibration, MassConsistency
 from .detect import Finding, sensor_status
 from .robots.config import RobotConfig
 from .types import TrialLog
@@ -36,6 +37,8 @@ def build_report(
     qp_failures: int,
     findings: list[Finding],
     sensors_present: set[str],
+    calibration: list[ChannelCalibration] | None = None,
+    mass_check: MassConsistency | None = None,
 ) -> dict[str, Any]:
     verdicts = sensor_verdicts(config, findings, sensors_present)
     counts = np.bincount(np.asarray(phase, dtype=np.int64), minlength=4) if len(phase) else np.zeros(4)
@@ -71,6 +74,8 @@ def build_report(
             }
             for v in verdicts
         ],
+        "calibration": [_calibration_json(c, model) for c in (calibration or [])],
+        "model": _model_json(mass_check, mass_kg),
         "verdict": {
             "faulty": [v.sensor for v in verdicts if v.status == "faulty"],
             "suspect": [v.sensor for v in verdicts if v.status == "suspect"],
@@ -107,6 +112,48 @@ def _finding_json(f: Finding) -> dict[str, Any]:
     }
 
 
+def _calibration_json(c: ChannelCalibration, model: str) -> dict[str, Any]:
+    return {
+        "sensor": c.sensor,
+        "channel": c.channel,
+        "unit": c.unit,
+        "offset": round(c.offset, 6),
+        "offset_ci95": _finite(c.offset_ci95),
+        "gain": None if c.gain is None else round(c.gain, 6),
+        "gain_ci95": None if c.gain_ci95 is None else _finite(c.gain_ci95),
+        "blocks": c.blocks,
+        "from_s": c.from_s,
+        "recalibrate": c.needs_recalibration(model),
+    }
+
+
+def _model_json(m: MassConsistency | None, mass_kg: float) -> dict[str, Any]:
+    if m is None:
+        return {
+            "mass_ratio": None,
+            "mass_ratio_ci95": None,
+            "mass_off": False,
+            "text": "not checked: needs an F/T sensor on every foot",
+        }
+    ci = f"± {m.ratio_ci95:.4f}" if np.isfinite(m.ratio_ci95) else "no interval: too few clean blocks"
+    text = (
+        f"the force sensors see {m.ratio * mass_kg:.2f} kg against the model's {mass_kg:.2f} kg "
+        f"(ratio {m.ratio:.4f} {ci})"
+    )
+    if m.model_mass_off:
+        text = "model mass is off: " + text
+    return {
+        "mass_ratio": round(m.ratio, 6),
+        "mass_ratio_ci95": _finite(m.ratio_ci95),
+        "mass_off": m.model_mass_off,
+        "text": text,
+    }
+
+
+def _finite(x: float) -> float | None:
+    return None if not np.isfinite(x) else round(float(x), 6)
+
+
 def validate_report(report: dict[str, Any]) -> None:
     """Raise jsonschema.ValidationError when the report breaks its own schema (a bug, not a user error)."""
     jsonschema.validate(report, grf_audit_schemas.load("report"))
@@ -131,6 +178,21 @@ def summary_text(report: dict[str, Any]) -> str:
                 f"      {f['channel']:<4} {f['type']:<10} {f['magnitude']:+.4g} {f['unit']:<6} "
                 f"from {f['start_s']:.2f} s to {end}"
             )
+    for c in report.get("calibration", []):
+        if c["recalibrate"]:
+            parts = [f"{c['channel']} offset {c['offset']:+.3g} {c['unit']}" + _pm(c["offset_ci95"])]
+            if c["gain"] is not None and abs(c["gain"] - 1) > 0.02:
+                parts.append(f"gain {c['gain']:.3f}" + _pm(c["gain_ci95"]))
+            lines.append(
+                f"  recalibrate {c['sensor']}: " + ", ".join(parts) + f" (since {c['from_s']:.2f} s)"
+            )
+    model = report.get("model")
+    if model and model["mass_ratio"] is not None:
+        lines.append(f"  model: {model['text']}")
     faulty = report["verdict"]["faulty"]
     lines.append("verdict: " + ("FAULTY: " + ", ".join(faulty) if faulty else "no faulty sensor"))
     return "\n".join(lines)
+
+
+def _pm(ci: float | None) -> str:
+    return "" if ci is None else f" ± {ci:.2g}"

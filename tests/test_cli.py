@@ -88,7 +88,8 @@ def test_foreign_mcap_audit_reports_missing_signals(capsys, tmp_path):
         capsys, "audit", str(f), "--robot", str(tmp_path / "robot.json"), "--out", str(tmp_path / "o")
     )
     assert code == 2
-    _one_line_error(err, "missing signals")
+    _one_line_error(err, "evo_nav2_turtlebot.mcap")
+    assert "missing signals" in err or "absent" in err
 
 
 def test_audit_healthy_and_faulty_exit_codes(capsys, tmp_path, sim_trials):

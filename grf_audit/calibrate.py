@@ -1,0 +1,154 @@
+"""In-situ calibration and model consistency, from the same observable comparisons the detectors use.
+
+Calibration: per F/T channel, the offset and gain that best explain the readings by the estimate,
+``measured = offset + gain * expected``, fitted on the observable frames (swing, where the expected load is
+only the foot's inertia, pins the offset; single-support stance pins the gain). The residuals are correlated
+in time (the model error follows the gait), so confidence intervals come from batch means: the fit is repeated
+on independent blocks of CALIBRATION_BLOCK_S and the spread of the block estimates gives the interval.
+
+Model consistency: a URDF whose mass is off (cables, batteries, covers) shows in every force sensor at once. The
+sum of all feet's measured vertical ground forces is observable in every phase (NOTES.md); its ratio to the
+estimated total is the mass ratio the sensors see. Only a ratio that all F/T sensors share points at the model
+rather than at one sensor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .compare import ChannelResidual
+from .detect import FLOOR_STANCE, FLOOR_SWING
+
+CALIBRATION_BLOCK_S = 2.0
+T_95 = 2.0  # two-sided 95 % for the block counts we see (a Student t with >= 5 blocks is within 15 % of it)
+MASS_RATIO_TOLERANCE = 0.005
+MIN_GAIN_RANGE = 0.1  # a gain is fitted only where the expected value spans this much of the load scale  # beyond this, with a 95 % interval that excludes 1, the model's mass is off
+
+
+@dataclass(frozen=True)
+class ChannelCalibration:
+    sensor: str
+    channel: str
+    unit: str
+    offset: float  # in the channel's unit
+    offset_ci95: float  # half-width
+    gain: float | None  # None where the channel's load does not vary enough to pin a gain
+    gain_ci95: float | None
+    blocks: int  # independent blocks the interval rests on
+    load_scale: float  # the channel's typical load, for the practical threshold
+    from_s: float  # fitted from this time (s from the first frame): the onset of a finding, or 0
+
+    def needs_recalibration(self, model: str) -> bool:
+        """Offset or gain off beyond its own interval and beyond what the estimate can vouch for.
+
+        The intervals measure noise only; the estimate's own systematic error (about the detectors' trust floors:
+        FLOOR_SWING of the load scale for an offset, the model's stance floor for a gain) comes on top, so that
+        an estimator artefact is not sent to the workshop as a sensor calibration.
+        """
+        off_bad = abs(self.offset) > 2 * self.offset_ci95 + FLOOR_SWING * self.load_scale
+        gain_trust = FLOOR_STANCE.get(model, 0.1)
+        gain_bad = self.gain is not None and abs(self.gain - 1.0) > 2 * (self.gain_ci95 or 0.0) + gain_trust
+        return off_bad or gain_bad
+
+
+@dataclass(frozen=True)
+class MassConsistency:
+    ratio: float  # measured total vertical force / estimated, observable frames
+    ratio_ci95: float
+    blocks: int
+
+    @property
+    def model_mass_off(self) -> bool:
+        return abs(self.ratio - 1.0) > max(MASS_RATIO_TOLERANCE, 2 * self.ratio_ci95)
+
+
+def _fit(m: np.ndarray, e: np.ndarray, with_gain: bool) -> tuple[float, float]:
+    """Least-squares offset and gain of m = o + g e (g fixed to 1 without ``with_gain``)."""
+    if not with_gain:
+        return float(np.mean(m - e)), 1.0
+    x = np.column_stack([np.ones_like(e), e])
+    (o, g), *_ = np.linalg.lstsq(x, m, rcond=None)
+    return float(o), float(g)
+
+
+def calibrate_channel(
+    ch: ChannelResidual, since_ns: int | None = None, min_frames: int = 200
+) -> ChannelCalibration | None:
+    """Offset and gain of one channel with 95 % intervals, or None when too little is observable.
+
+    ``since_ns``: fit only from then on (the onset of a finding), so that the numbers describe the sensor as it
+    is now rather than an average over before and after a fault.
+    """
+    use = (ch.swing | ch.stance) & np.isfinite(ch.measured) & np.isfinite(ch.expected)
+    if since_ns is not None:
+        use &= ch.t_ns >= since_ns
+    if use.sum() < min_frames:
+        return None
+    with_gain = bool(np.ptp(ch.expected[use]) > MIN_GAIN_RANGE * ch.load_scale)
+    o, g = _fit(ch.measured[use], ch.expected[use], with_gain)
+    t = (ch.t_ns - ch.t_ns[0]) * 1e-9
+    block = (t // CALIBRATION_BLOCK_S).astype(np.int64)
+    ests = []
+    for b in np.unique(block[use]):
+        sel = use & (block == b)
+        # With a gain, a block needs both a low and a loaded part for its gain to mean anything.
+        if sel.sum() >= 50 and (
+            not with_gain or np.ptp(ch.expected[sel]) > 0.5 * MIN_GAIN_RANGE * ch.load_scale
+        ):
+            ests.append(_fit(ch.measured[sel], ch.expected[sel], with_gain))
+    if len(ests) >= 3:
+        arr = np.array(ests)
+        o_ci, g_ci = (T_95 * arr.std(axis=0, ddof=1) / np.sqrt(len(arr))).tolist()
+    else:
+        o_ci, g_ci = float("inf"), float("inf")
+    from_s = 0.0 if since_ns is None else round((since_ns - int(ch.t_ns[0])) * 1e-9, 3)
+    return ChannelCalibration(
+        ch.sensor,
+        ch.channel,
+        ch.unit,
+        o,
+        o_ci,
+        g if with_gain else None,
+        g_ci if with_gain else None,
+        len(ests),
+        ch.load_scale,
+        from_s,
+    )
+
+
+def calibrate(
+    channels: list[ChannelResidual], onsets_ns: dict[tuple[str, str], int]
+) -> list[ChannelCalibration]:
+    """Calibration of every F/T channel (pressure points are judged through combinations, not calibrated).
+
+    ``onsets_ns``: (sensor, channel) -> onset of the latest offset/gain finding on it, if any.
+    """
+    out = []
+    for ch in channels:
+        if ch.kind != "force_torque":
+            continue
+        c = calibrate_channel(ch, onsets_ns.get((ch.sensor, ch.channel)))
+        if c is not None:
+            out.append(c)
+    return out
+
+
+def mass_consistency(
+    t_ns: np.ndarray, measured_fz_sum: np.ndarray, estimated_fz_sum: np.ndarray, valid: np.ndarray
+) -> MassConsistency | None:
+    """Ratio of the measured to the estimated total vertical ground force (all feet), with a 95 % interval."""
+    use = valid & np.isfinite(measured_fz_sum) & np.isfinite(estimated_fz_sum) & (estimated_fz_sum > 0)
+    if use.sum() < 200:
+        return None
+    ratio = float(np.sum(measured_fz_sum[use]) / np.sum(estimated_fz_sum[use]))
+    t = (t_ns - t_ns[0]) * 1e-9
+    block = (t // CALIBRATION_BLOCK_S).astype(np.int64)
+    per = [
+        np.sum(measured_fz_sum[use & (block == b)]) / np.sum(estimated_fz_sum[use & (block == b)])
+        for b in np.unique(block[use])
+        if (use & (block == b)).sum() >= 50
+    ]
+    ci = float(T_95 * np.std(per, ddof=1) / np.sqrt(len(per))) if len(per) >= 3 else float("inf")
+    return MassConsistency(ratio, ci, len(per))
