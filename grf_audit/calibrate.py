@@ -23,8 +23,8 @@ from .detect import FLOOR_STANCE, FLOOR_SWING
 
 CALIBRATION_BLOCK_S = 2.0
 T_95 = 2.0  # two-sided 95 % for the block counts we see (a Student t with >= 5 blocks is within 15 % of it)
-MASS_RATIO_TOLERANCE = 0.005
-MIN_GAIN_RANGE = 0.1  # a gain is fitted only where the expected value spans this much of the load scale  # beyond this, with a 95 % interval that excludes 1, the model's mass is off
+MASS_RATIO_TOLERANCE = 0.005  # beyond this, with a 95 % interval that excludes 1, the model's mass is off
+MIN_GAIN_RANGE = 0.1  # a gain is fitted only where the expected value spans this much of the load scale
 
 
 @dataclass(frozen=True)

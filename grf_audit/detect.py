@@ -30,8 +30,8 @@ K_SIGMA = 6.0  # window medians beyond this many robust deviations of the trial'
 FLOOR_SWING = 0.015
 FLOOR_STANCE = {"paper": 0.10, "centroidal": 0.04}
 MIN_WINDOWS_FOR_SPREAD = 6
-MIN_FINDING_S = 1.0
-MERGE_GAP_S = 2.0  # two pieces of one offset this close, alike in size, are one finding  # an offset must persist this long to be a finding (two windows)
+MIN_FINDING_S = 1.0  # an offset must persist this long to be a finding (two windows)
+MERGE_GAP_S = 2.0  # two pieces of one offset this close, alike in size, are one finding
 MIN_DROPOUT_S = 0.05
 
 
