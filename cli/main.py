@@ -62,6 +62,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def _audit(args: argparse.Namespace) -> int:
     from grf_audit.pipeline import run_audit
+    from grf_audit.report import summary_text
     from grf_audit.viz import RerunTarget
 
     out = args.out if args.out is not None else Path(f"audit-{args.log.name.split('.')[0]}")
@@ -74,7 +75,8 @@ def _audit(args: argparse.Namespace) -> int:
     if args.format == "json":
         print(json.dumps(result.report, indent=2))
     else:
-        print(result.summary)
+        colour = sys.stdout.isatty() and not os.environ.get("NO_COLOR") and os.environ.get("TERM") != "dumb"
+        print(summary_text(result.report, colour=colour))
         print("wrote " + ", ".join(str(f) for f in result.files))
     return EXIT_FAULTY if result.exit_code else EXIT_OK
 

@@ -23,6 +23,7 @@ from .errors import InputError
 from .estimate.estimator import Estimates, estimate, to_dataframe
 from .io.reader import read_log
 from .report import build_report, report_json, summary_text
+from .report_html import render_html
 from .robots.config import RobotConfig, config_from_metadata, load_config_file
 from .types import TrialLog
 
@@ -99,6 +100,7 @@ def run_audit(
     staging = Path(tempfile.mkdtemp(prefix=".grf_audit-", dir=out_dir))
     try:
         (staging / "report.json").write_text(report_json(report), encoding="utf-8")
+        (staging / "report.html").write_text(render_html(report, channels), encoding="utf-8")
         to_dataframe(est, config).to_parquet(staging / "estimates.parquet", index=False)
         from .viz import RerunTarget  # Rerun is imported only when a recording is written
 

@@ -163,15 +163,23 @@ def report_json(report: dict[str, Any]) -> str:
     return json.dumps(report, indent=2, sort_keys=False) + "\n"
 
 
-def summary_text(report: dict[str, Any]) -> str:
-    """A few lines for the terminal: one per sensor, then one per finding."""
+ANSI = {"ok": "\033[32m", "suspect": "\033[33m", "faulty": "\033[1;31m", "reset": "\033[0m"}
+
+
+def summary_text(report: dict[str, Any], colour: bool = False) -> str:
+    """A few lines for the terminal: one per sensor, then one per finding (status in colour if asked)."""
+
+    def paint(status: str, text: str) -> str:
+        return f"{ANSI[status]}{text}{ANSI['reset']}" if colour else text
+
     log = report["log"]
     lines = [
         f"grf_audit {report['tool']['version']}: {log['path']} ({log['duration_s']:.1f} s, "
         f"robot {report['robot']['name']}, model {report['estimator']['model']})"
     ]
     for s in report["sensors"]:
-        lines.append(f"  {s['sensor']:<18} {s['status'].upper():<8} {s['topic']}")
+        status = paint(s["status"], f"{s['status'].upper():<8}")
+        lines.append(f"  {s['sensor']:<18} {status} {s['topic']}")
         for f in s["findings"]:
             end = "end" if f["end_s"] is None else f"{f['end_s']:.2f} s"
             lines.append(
@@ -190,7 +198,8 @@ def summary_text(report: dict[str, Any]) -> str:
     if model and model["mass_ratio"] is not None:
         lines.append(f"  model: {model['text']}")
     faulty = report["verdict"]["faulty"]
-    lines.append("verdict: " + ("FAULTY: " + ", ".join(faulty) if faulty else "no faulty sensor"))
+    verdict = paint("faulty", "FAULTY: " + ", ".join(faulty)) if faulty else paint("ok", "no faulty sensor")
+    lines.append("verdict: " + verdict)
     return "\n".join(lines)
 
 
