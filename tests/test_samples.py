@@ -57,7 +57,12 @@ def test_faulty_sample_names_the_injected_fault(audits):
 
 def test_outputs_and_estimates_against_truth(audits):
     res, d = audits["walk_healthy"]
-    assert sorted(p.name for p in d.iterdir()) == ["estimates.parquet", "report.json", "walk_healthy.rrd"]
+    assert sorted(p.name for p in d.iterdir()) == [
+        "estimates.parquet",
+        "report.html",
+        "report.json",
+        "walk_healthy.rrd",
+    ]
     est = pd.read_parquet(d / "estimates.parquet")
     truth = pd.read_parquet(SAMPLES / "walk_healthy.truth.parquet")
     assert list(est.columns) == list(truth.columns)

@@ -34,6 +34,7 @@ from ..robots.config import FtSensorConfig, RobotConfig
 from ..types import F64, I64, TrialLog
 from .contact import PHASE_LEFT, PHASE_NONE, PHASE_RIGHT, ContactParams, detect_contact
 from .point_qp import DEFAULT_POINT_REGULARIZATION, build_point_qp, solve_point_qp
+from .smoothing import DEFAULT_CUTOFF_HZ, SMOOTHING_MODES, kalman_smooth, smoothing_gain, zero_lag_smooth
 from .wrench_qp import (
     DEFAULT_REGULARIZATION,
     STATUS_FAILED,
@@ -132,6 +133,8 @@ def estimate(
     method: str = "auto",
     contact_params: ContactParams | None = None,
     derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
+    smoothing: str = "none",
+    smoothing_cutoff_hz: float = DEFAULT_CUTOFF_HZ,
     allow_missing_joints: bool = False,
 ) -> Estimates:
     """Estimate every frame of a trial (see ``estimate_aligned`` for the parameters)."""
@@ -148,6 +151,8 @@ def estimate(
         method=method,
         contact_params=contact_params,
         derivative_window_s=derivative_window_s,
+        smoothing=smoothing,
+        smoothing_cutoff_hz=smoothing_cutoff_hz,
     )
     est.frames_per_s["align"] = aligned.n / align_s if align_s > 0 else float("inf")
     return est
@@ -164,6 +169,8 @@ def estimate_aligned(
     method: str = "auto",
     contact_params: ContactParams | None = None,
     derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
+    smoothing: str = "none",
+    smoothing_cutoff_hz: float = DEFAULT_CUTOFF_HZ,
 ) -> Estimates:
     """The pipeline after alignment.
 
@@ -171,10 +178,15 @@ def estimate_aligned(
     and QP (20); regularize: "null_space" (W acts on the unobservable directions only) | "identity" (W = w I,
     the print; wrench_qp and point_qp docstrings); method: "auto" (closed form where no constraint binds, an
     exact vectorised active-set solve where one does, Clarabel for what that leaves) | "cvxpy" (CVXPY +
-    Clarabel on every frame: the reference).
+    Clarabel on every frame: the reference); smoothing: "none" | "zero_lag" (offline, of the total wrench d over each
+    interval with a foot on the ground, before QP (13)) | "kalman" (the paper's causal filter, of QP (13)'s
+    wrenches before QP (20) and the CoP), with cut-off
+    ``smoothing_cutoff_hz`` (smoothing module).
     """
     if model not in MODELS:
         raise ValueError(f"model must be one of {MODELS}, not {model!r}")
+    if smoothing not in SMOOTHING_MODES:
+        raise ValueError(f"smoothing must be one of {SMOOTHING_MODES}, not {smoothing!r}")
     if set(config.feet) != {"left", "right"}:
         raise ConfigError(
             config.source,
@@ -196,6 +208,12 @@ def estimate_aligned(
     timed("contact", t0)
 
     d = newton_euler_rhs(kin, model)
+    gain = smoothing_gain(smoothing_cutoff_hz, float(np.median(np.diff(aligned.t_s)))) if n > 1 else 1.0
+    if smoothing == "zero_lag":
+        # Smooth what the data say (the total wrench), not each foot's share: the double-support split jumps
+        # at every touchdown by construction, and smoothing the feet apart would break their sum.
+        loaded = np.any(np.stack(list(contact.contact.values())), axis=0) & np.all(np.isfinite(d), axis=1)
+        d = zero_lag_smooth(d, loaded, gain)
     t0 = time.perf_counter()
     qp = build_wrench_qp(config, regularization, regularize)
     res = solve_wrench_qp(
@@ -208,6 +226,10 @@ def estimate_aligned(
         method=method,
     )
     timed("wrench_qp", t0)
+    wrench_sole = dict(res.wrench_sole)
+    if smoothing == "kalman":  # the paper's: on the estimated forces, through the contact switches
+        for f in config.feet:
+            wrench_sole[f] = kalman_smooth(wrench_sole[f], gain)
 
     t0 = time.perf_counter()
     points: dict[str, F64] = {}
@@ -215,12 +237,12 @@ def estimate_aligned(
     null: dict[str, F64] = {}
     for f, fc in config.feet.items():
         pqp = build_point_qp(fc, point_regularization, regularize)
-        pr = solve_point_qp(pqp, res.wrench_sole[f], contact.contact[f], method=method)
+        pr = solve_point_qp(pqp, wrench_sole[f], contact.contact[f], method=method)
         points[f], point_status[f], null[f] = pr.normal_force, pr.status, pqp.null_space
     timed("point_qp", t0)
 
     min_fz = _COP_MIN_FZ_FRACTION * kin.total_mass_kg * abs(GRAVITY_WORLD[2])
-    cop = {f: cop_from_wrench(res.wrench_sole[f], contact.contact[f], min_fz) for f in config.feet}
+    cop = {f: cop_from_wrench(wrench_sole[f], contact.contact[f], min_fz) for f in config.feet}
 
     ft = {s.name: ft_to_ground_wrench_sole(aligned, kin, s) for s in config.ft_sensors}
     valid = res.status != STATUS_NO_DATA
@@ -234,7 +256,7 @@ def estimate_aligned(
         f: FootEstimate(
             name=f,
             contact=contact.contact[f],
-            wrench_sole=res.wrench_sole[f],
+            wrench_sole=wrench_sole[f],
             cop_sole=cop[f],
             point_names=fc.point_names,
             point_normal_force=points[f],

@@ -24,10 +24,13 @@ N = 0 is always feasible: the QP always has a solution.
 Solving: the problem is built once per set of feet in contact (``build_wrench_qp``), as a CVXPY problem with
 Parameters C, d and W's square root, and as the matrices it stands for (P = 2 (C^T C + W), q = -2 C^T d,
 G x <= 0) in a Clarabel solver whose data are updated per frame; ``solve_wrench_qp`` then solves every frame:
-- method "auto" (default): the unconstrained minimiser ``(C^T C + W)^{-1} C^T d`` of every frame at once
-  (vectorised); where it satisfies all constraints it *is* the QP's optimum (a convex problem); the other
-  frames go to a vectorised active-set iteration (``active_set_qp``, exact: it stops on the KKT conditions),
-  and what it leaves (singular or cycling active sets) to Clarabel directly (about 0.2 ms a frame);
+- method "auto" (default): the unconstrained minimiser of every frame at once (vectorised; with the null-space
+  W the minimum-norm fit ``C^T (C C^T)^-1 d``, ``unconstrained_optimum``); where it satisfies all
+  constraints it *is* the QP's optimum (a convex problem); the other frames (about 20 % while walking) go
+  to a vectorised active-set iteration in the multipliers' space (``active_set_reduced``, exact: it stops
+  on the KKT conditions), and what it leaves (singular or cycling active sets) to Clarabel directly. About
+  150,000 frames/s on one core, objective within 1e-11 of the CVXPY reference (benchmarks/qp_speed.py);
+  tests/test_estimate_fast_path.py checks the fast path's matrices against the CVXPY model;
 - method "cvxpy": CVXPY + Clarabel on every frame with a foot in contact: the reference (about 2 ms a frame).
 """
 
@@ -193,7 +196,7 @@ def newton_euler_matrix(com_world: F64, sole_position_world: F64, sole_rotation_
     out = np.zeros((n, 6, 6))
     out[:, :3, :3] = r
     out[:, 3:, 3:] = r
-    out[:, 3:, :3] = np.einsum("nij,njk->nik", skew(f), r)
+    out[:, 3:, :3] = skew(f) @ r
     return out
 
 
@@ -292,6 +295,132 @@ def active_set_qp(
     return x, done
 
 
+def unconstrained_optimum(c: F64, d: F64, w: float, regularize: str) -> F64:
+    """argmin ||C x - d||^2 + x^T W x for a batch (C (m, 6, k), d (m, 6)), without forming W.
+
+    Null-space W: the minimum-norm exact fit C^+ d = C^T (C C^T)^-1 d (it lies in range(C^T), where W is
+    zero, and fits exactly, so (C^T C + W) x = C^T d); in single support C is square: C^-1 d. Identity W: the
+    ridge solution. Raises LinAlgError for a singular C (the caller falls back per frame)."""
+    if regularize == "identity":
+        ct = np.swapaxes(c, 1, 2)
+        return np.asarray(
+            np.linalg.solve(ct @ c + w * np.eye(c.shape[2]), ct @ d[..., None])[..., 0], np.float64
+        )
+    if c.shape[1] == c.shape[2]:
+        return np.asarray(np.linalg.solve(c, d[..., None])[..., 0], np.float64)
+    ct = np.swapaxes(c, 1, 2)
+    return (ct @ np.linalg.solve(c @ ct, d[..., None]))[..., 0]
+
+
+def hessian_inverse(c: F64, w: float, regularize: str) -> F64:
+    """(C^T C + W)^-1 (m, k, k) for a batch, W as in ``regularization_matrix``.
+
+    Null-space W: on range(C^T) the Hessian is C^T C, on null(C) it is w I, so its inverse is
+    C^+ C^+^T + P / w with P = I - C^+ C (C^-1 C^-T in single support)."""
+    k = c.shape[2]
+    if regularize == "identity":
+        return np.asarray(np.linalg.inv(np.swapaxes(c, 1, 2) @ c + w * np.eye(k)), np.float64)
+    if c.shape[1] == k:
+        ci = np.asarray(np.linalg.inv(c), np.float64)
+        return ci @ np.swapaxes(ci, 1, 2)
+    ct = np.swapaxes(c, 1, 2)
+    cp_ = ct @ np.linalg.inv(c @ ct)  # C^+ (m, k, 6)
+    return cp_ @ np.swapaxes(cp_, 1, 2) + (np.eye(k) - cp_ @ c) / w
+
+
+def active_set_reduced(x_u: F64, hinv: F64, g: F64, tol: F64, max_iter: int = 30) -> tuple[F64, np.ndarray]:
+    """Exact solution of a batch of ``min x^T H x - 2 b^T x`` s.t. ``G x <= 0`` from the unconstrained optimum
+    x_u = H^-1 b (m, n) and H^-1 (m, n, n); G (r, n) shared.
+
+    The same KKT iteration as ``active_set_qp`` in the space of the multipliers: with M = G H^-1 G^T and
+    v = G x_u, the active rows A have multipliers lam_A = M_AA^-1 v_A >= 0, x = x_u - H^-1 G_A^T lam_A, and the
+    slacks are v - M lam. One r x r system per frame and iteration instead of (n + r)^2, and the first
+    iteration starts from the most violated row (x_u is known to violate one). Returns x (m, n) and the
+    frames that met the KKT conditions within ``tol`` (m,); the others are for a general solver.
+    """
+    m, _ = x_u.shape
+    r = g.shape[0]
+    hg = hinv @ g.T  # H^-1 G^T (m, n, r)
+    mm = g @ hg  # (m, r, r)
+    v = x_u @ g.T  # (m, r)
+    lam_all = np.zeros((m, r))
+    done = np.zeros(m, dtype=bool)
+    active = np.zeros((m, r), dtype=bool)
+    active[np.arange(m), np.argmax(v, axis=1)] = True
+    eye = np.eye(r, dtype=bool)
+    todo = np.arange(m)
+    for it in range(max_iter):
+        act = active[todo]
+        both = act[:, :, None] & act[:, None, :]
+        s = np.where(both, mm[todo], 0.0) + np.where(eye & ~act[:, None, :], 1.0, 0.0)
+        rhs = np.where(act, v[todo], 0.0)
+        try:
+            lam = np.linalg.solve(s, rhs[..., None])[..., 0]
+        except np.linalg.LinAlgError:
+            lam = np.full_like(rhs, np.nan)
+            for j in range(todo.size):  # a singular active set (dependent rows): leave that frame to Clarabel
+                try:
+                    lam[j] = np.linalg.solve(s[j], rhs[j])
+                except np.linalg.LinAlgError:
+                    pass
+        slack = v[todo] - (mm[todo] @ lam[..., None])[..., 0]
+        viol = np.where(act, -np.inf, slack)
+        t = tol[todo][:, None]
+        finite = np.all(np.isfinite(lam), axis=1)
+        dual_bad = np.any(lam < -t, axis=1)
+        primal_bad = np.any(viol > t, axis=1)
+        ok = finite & ~dual_bad & ~primal_bad
+        lam_all[todo[ok]] = lam[ok]
+        done[todo[ok]] = True
+        if it == max_iter - 1:
+            break
+        drop = finite & dual_bad
+        active[todo[drop], np.argmin(lam[drop], axis=1)] = False
+        add = finite & ~dual_bad & primal_bad
+        active[todo[add], np.argmax(viol[add], axis=1)] = True
+        todo = todo[drop | add]
+        if todo.size == 0:
+            break
+    x = x_u - (hg @ lam_all[..., None])[..., 0]
+    return x, done
+
+
+def _solve_auto(
+    prob: _Problem, cmat: F64, dd: F64, w: float, regularize: str
+) -> tuple[F64, np.ndarray, np.ndarray]:
+    """The fast exact path of one set of feet: closed form, reduced active set, Clarabel for the rest.
+    Returns x (m, 6k), status (m,) and the indices solved by Clarabel."""
+    m, _, k = cmat.shape
+    st = np.full(m, STATUS_SOLVED, dtype=np.int8)
+    try:
+        x = unconstrained_optimum(cmat, dd, w, regularize)
+    except np.linalg.LinAlgError:
+        x = np.full((m, k), np.nan)  # a singular C somewhere: everything to the general solver below
+    tol = _FEASIBILITY_RTOL * np.maximum(1.0, np.linalg.norm(dd, axis=1))
+    ok = np.all(np.isfinite(x), axis=1) & np.all(x @ prob.g.T <= tol[:, None], axis=1)
+    st[ok] = STATUS_EXACT
+    bad = np.flatnonzero(~ok & np.all(np.isfinite(x), axis=1))
+    conv = np.zeros(bad.size, dtype=bool)
+    if bad.size:
+        try:
+            hinv = hessian_inverse(cmat[bad], w, regularize)
+            xa, conv = active_set_reduced(x[bad], hinv, prob.g, tol[bad])
+            x[bad[conv]] = xa[conv]
+        except np.linalg.LinAlgError:
+            conv[:] = False
+    todo = np.concatenate([bad[~conv], np.flatnonzero(~np.all(np.isfinite(x), axis=1))])
+    todo = np.unique(todo)
+    if todo.size:
+        wmat = regularization_matrix(cmat[todo], w, regularize)
+        for jj, j in enumerate(todo):
+            hess = cmat[j].T @ cmat[j] + wmat[jj]
+            # d scaled to order 1 for Clarabel's tolerances (homogeneous constraints: x scales with d).
+            scale = max(1.0, float(np.linalg.norm(dd[j])))
+            xj, st[j] = prob.direct.solve(2.0 * hess, -2.0 * cmat[j].T @ (dd[j] / scale))
+            x[j] = xj * scale
+    return x, st, todo
+
+
 def solve_wrench_qp(
     qp: WrenchQp,
     com_world: F64,
@@ -336,7 +465,7 @@ def solve_wrench_qp(
         for i, f in enumerate(subset):
             wrench[f][idx] = x[:, 6 * i : 6 * i + 6]
         status[idx] = st
-        residual[idx] = np.linalg.norm(np.einsum("mij,mj->mi", cmat, x) - dd, axis=1)
+        residual[idx] = np.linalg.norm((cmat @ x[..., None])[..., 0] - dd, axis=1)
     for f in feet:
         wrench[f][~finite] = np.nan
     status[~finite] = STATUS_NO_DATA

@@ -1,0 +1,121 @@
+"""The fast QP path states the same problem as the CVXPY model, and the smoothing options behave as claimed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from grf_audit.estimate.smoothing import kalman_smooth, smoothing_gain, zero_lag_smooth
+from grf_audit.estimate.wrench_qp import (
+    build_wrench_qp,
+    hessian_inverse,
+    newton_euler_matrix,
+    regularization_matrix,
+    unconstrained_optimum,
+)
+from grf_audit.robots import suralp
+from grf_audit.robots.config import parse_config
+
+MG = suralp.TOTAL_MASS_KG * 9.81
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    return parse_config(suralp.config_document(), suralp.urdf(), "suralp test config")
+
+
+def _c(subset: tuple[str, ...], n: int, rng: np.random.Generator) -> np.ndarray:
+    com = np.column_stack([rng.normal(0, 0.05, n), rng.normal(0, 0.05, n), np.full(n, 0.75)])
+    blocks = []
+    for f in subset:
+        y = 0.09 if f == "left" else -0.09
+        pos = np.column_stack([rng.uniform(-0.1, 0.1, n), np.full(n, y), np.zeros(n)])
+        rot = Rotation.from_euler("zyx", rng.uniform(-0.3, 0.3, (n, 3))).as_matrix()
+        blocks.append(newton_euler_matrix(com, pos, rot))
+    return np.concatenate(blocks, axis=2)
+
+
+@pytest.mark.parametrize("regularize", ["null_space", "identity"])
+def test_fast_path_matrices_are_the_cvxpy_models(cfg, regularize) -> None:
+    """For every set of feet: the CVXPY objective at random N equals the fast path's quadratic
+    N^T H N - 2 d^T C N + d^T d with H^-1 from ``hessian_inverse``, the CVXPY constraint is G N <= 0 with the
+    fast path's G, and the closed form zeroes the objective's gradient."""
+    qp = build_wrench_qp(cfg, regularize=regularize)
+    rng = np.random.default_rng(5)
+    for subset, prob in qp.problems.items():
+        n = 5
+        c = _c(subset, n, rng)
+        d = np.column_stack(
+            [rng.normal(0, 50, (n, 2)), rng.uniform(0.5, 1.5, n) * MG, rng.normal(0, 20, (n, 3))]
+        )
+        w = regularization_matrix(c, qp.regularization, regularize)
+        hinv = hessian_inverse(c, qp.regularization, regularize)
+        x_u = unconstrained_optimum(c, d, qp.regularization, regularize)
+        for j in range(n):
+            h = np.linalg.inv(hinv[j])
+            np.testing.assert_allclose(h, c[j].T @ c[j] + w[j], rtol=1e-6, atol=1e-6 * np.abs(h).max())
+            lam, vec = np.linalg.eigh(w[j])
+            prob.w_sqrt.value = (vec * np.sqrt(np.clip(lam, 0, None))) @ vec.T
+            prob.c.value, prob.d.value = c[j], d[j]
+            for _ in range(3):
+                x = rng.normal(0, 100, c.shape[2])
+                prob.x.value = x
+                fast = x @ h @ x - 2 * d[j] @ c[j] @ x + d[j] @ d[j]
+                assert prob.problem.objective.value == pytest.approx(fast, rel=1e-8)
+                (con,) = prob.problem.constraints
+                np.testing.assert_allclose(con.expr.value, prob.g @ x, rtol=1e-12, atol=1e-9)
+            grad = 2 * h @ x_u[j] - 2 * c[j].T @ d[j]
+            assert np.max(np.abs(grad)) < 1e-7 * MG
+
+
+def test_zero_lag_smoothing_has_no_lag_no_transient_and_keeps_intervals_apart() -> None:
+    dt = 1e-3
+    t = np.arange(2000) * dt
+    x = np.column_stack([500 + 100 * np.sin(2 * np.pi * 2.0 * t), np.full(t.size, 300.0)])
+    on = np.ones(t.size, bool)
+    on[1000:1100] = False
+    x[1000:1100] = 0.0
+    y = zero_lag_smooth(x, on, smoothing_gain(25.0, dt))
+    np.testing.assert_allclose(y[:, 1][on], 300.0, rtol=1e-12)  # initialised from the data: no transient
+    np.testing.assert_array_equal(y[1000:1100], 0.0)  # the gap is left alone and does not leak
+    # A 2 Hz sine through a 25 Hz forward-backward filter: no phase lag, under 1 % amplitude loss.
+    inner = slice(200, 800)
+    lag = np.argmax(np.correlate(y[inner, 0] - 500, x[inner, 0] - 500, "full")) - (600 - 1)
+    assert lag == 0
+    assert np.max(np.abs(y[inner, 0] - x[inner, 0])) < 1.0
+
+
+def test_paper_kalman_starts_from_zero_and_lags() -> None:
+    dt = 1e-3
+    x = np.full((300, 1), 600.0)
+    y = kalman_smooth(x, smoothing_gain(25.0, dt))
+    assert y[0, 0] < 0.5 * 600.0  # the start-up transient of the paper's Figs. 6-7
+    assert y[-1, 0] == pytest.approx(600.0, rel=1e-6)
+    step = np.r_[np.zeros(100), np.full(200, 1.0)][:, None]
+    ys = kalman_smooth(step, smoothing_gain(25.0, dt))
+    assert 0.3 < ys[106, 0] < 0.8  # causal: about 1 / (2 pi 25 Hz) = 6.4 ms to reach 1 - 1/e
+
+
+def test_smoothing_options_on_a_simulated_trial(sim_trials) -> None:
+    from grf_audit.estimate import estimate
+    from grf_audit.estimate.wrench_qp import sole_constraint_matrix
+    from grf_audit.pipeline import load_trial
+
+    log, cfg = load_trial(sim_trials["healthy"], None)
+    base = estimate(log, cfg)
+    for mode in ("zero_lag", "kalman"):
+        est = estimate(log, cfg, smoothing=mode)
+        np.testing.assert_array_equal(est.phase, base.phase)
+        tot = sum(est.wrench_sole[f][:, 2] for f in est.feet)
+        tot0 = sum(base.wrench_sole[f][:, 2] for f in base.feet)
+        late = (est.t_ns - est.t_ns[0]) * 1e-9 > 0.3
+        assert np.sqrt(np.mean((tot - tot0)[late] ** 2)) < 0.06 * MG
+        for f in est.feet:
+            g = sole_constraint_matrix(cfg.friction_coefficient, cfg.feet[f].sole_polygon_bounds)
+            assert np.all(
+                est.wrench_sole[f] @ g.T <= 1e-7 * MG
+            )  # still inside the cone (convex combinations)
+    assert abs(tot[0]) < 0.5 * MG  # kalman: starts from zero as in the paper
+    with pytest.raises(ValueError, match="smoothing"):
+        estimate(log, cfg, smoothing="median")
