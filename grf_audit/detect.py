@@ -30,6 +30,7 @@ K_SIGMA = 6.0  # window medians beyond this many robust deviations of the trial'
 FLOOR_SWING = 0.015
 FLOOR_STANCE = {"paper": 0.10, "centroidal": 0.04}
 MIN_WINDOWS_FOR_SPREAD = 6
+MIN_RELATIVE_LOAD = 0.2  # relative residuals only where the expected load is this much of the load scale
 MIN_FINDING_S = 1.0  # an offset must persist this long to be a finding (two windows)
 MERGE_GAP_S = 2.0  # two pieces of one offset this close, alike in size, are one finding
 MIN_DROPOUT_S = 0.05
@@ -46,6 +47,9 @@ class Finding:
     unit: str
     confidence: float  # 0..1
     text: str
+    # Median |residual| over the finding's observable frames, in the channel's unit: how much of the mismatch
+    # this channel carries (compares findings of different types on one sensor). 0 where not applicable.
+    evidence: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -99,9 +103,21 @@ class OffsetDetector:
         n_win = int(win[-1]) + 1
         ratio = np.zeros(n_win)
         judged = np.zeros(n_win, dtype=bool)  # windows with anything observable in them
-        for cond, floor_frac in ((ch.swing, FLOOR_SWING), (ch.stance, FLOOR_STANCE.get(ctx.model, 0.1))):
-            valid = cond & np.isfinite(ch.residual)
-            med = _window_medians(ch.residual, win, valid, n_win)
+        stance_floor = FLOOR_STANCE.get(ctx.model, 0.1)
+        # Three views of one residual: absolute in swing and in stance, and relative to the load in loaded
+        # stance (a gain error is a constant fraction of the load, which the absolute view blurs across windows
+        # of light and heavy load).
+        with np.errstate(divide="ignore", invalid="ignore"):
+            relative = ch.residual / ch.expected
+        loaded = ch.stance & (np.abs(ch.expected) > MIN_RELATIVE_LOAD * ch.load_scale)
+        views = (
+            (ch.residual, ch.swing, FLOOR_SWING * ch.load_scale),
+            (ch.residual, ch.stance, stance_floor * ch.load_scale),
+            (relative, loaded, stance_floor),
+        )
+        for values, cond, floor in views:
+            valid = cond & np.isfinite(values)
+            med = _window_medians(values, win, valid, n_win)
             have = np.isfinite(med)
             judged |= have
             if not have.any():
@@ -110,7 +126,7 @@ class OffsetDetector:
             spread = 0.0
             if have.sum() >= MIN_WINDOWS_FOR_SPREAD:
                 spread = 1.4826 * float(np.median(np.abs(np.diff(med[have])))) / np.sqrt(2.0)
-            thr = max(K_SIGMA * spread, floor_frac * ch.load_scale)
+            thr = max(K_SIGMA * spread, floor)
             ratio = np.maximum(ratio, np.abs(np.nan_to_num(med)) / thr)
         flagged = ratio > 1.0
         # Bridge single-window holes (a window without a usable condition inside a fault).
@@ -169,6 +185,7 @@ class OffsetDetector:
             unit,
             round(conf, 3),
             text,
+            float(np.median(np.abs(r))),
         )
 
 
@@ -491,11 +508,18 @@ def _merge_split(fs: list[Finding]) -> list[Finding]:
 
 
 def _keep_dominant(fs: list[Finding]) -> list[Finding]:
+    """Drop the leaks of a single-point pressure fault onto the other points (see ``_consolidate``)."""
+    offsets = ("bias", "drift", "gain")
     keep = []
     for f in fs:
-        rivals = [g for g in fs if g is not f and g.type == f.type and _overlaps_any(g, [f])]
-        if any(abs(g.magnitude) > 2.0 * abs(f.magnitude) for g in rivals):
-            continue
+        if f.type in offsets:
+            rivals = [g for g in fs if g is not f and g.type in offsets and _overlaps_any(g, [f])]
+            if any(g.evidence > 2.0 * f.evidence for g in rivals):
+                continue
+        else:
+            rivals = [g for g in fs if g is not f and g.type == f.type and _overlaps_any(g, [f])]
+            if any(abs(g.magnitude) > 2.0 * abs(f.magnitude) for g in rivals):
+                continue
         keep.append(f)
     return keep
 

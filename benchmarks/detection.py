@@ -1,0 +1,183 @@
+"""Fault-detection benchmark on simulated trials, against a naive baseline, in one run.
+
+    python benchmarks/detection.py [--seeds 2] [--duration 10.6] [--model centroidal] [--jobs 2]
+
+A suite of trials with one injected fault each (every type, on F/T and pressure channels, several magnitudes,
+onsets and seeds) and healthy trials. An event is found when the right sensor and channel are flagged with an
+interval overlapping the injected one. Prints per fault type: events, recall, precision, type accuracy,
+median detection delay and median relative magnitude error; and false alarms per hour on healthy trials. The
+naive baseline flags |measured - expected| > 10 % of body weight (forces, pressure) or 10 % of body weight x
+half a foot length (torques) for 0.5 s on the same residuals, with no notion of observability.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tempfile
+import time
+from collections import defaultdict
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+# (spec template, magnitudes): {m} is the magnitude, {t0} the onset.
+SUITE = [
+    ("ft_right.fz:bias:{m}@{t0}", [25.0, 60.0]),
+    ("ft_left.fx:bias:{m}@{t0}", [-25.0]),
+    ("ft_left.ty:bias:{m}@{t0}", [4.0]),
+    ("ft_left.fz:drift:{m}@{t0}", [8.0]),
+    ("ft_right.fz:gain:{m}@{t0}", [1.15, 0.8]),
+    ("ft_right.fy:stuck@{t0}", [None]),
+    ("ft_left:dropout@{t0}-{t1}", [None]),
+    ("ft_right.fz:noise:{m}@{t0}", [20.0]),
+    ("ft_left.fz:saturation:{m}@{t0}", [600.0]),
+    ("ft_right.fx:spikes:{m}@{t0}", [120.0]),
+    ("ft_left.fz:delay:{m}@{t0}", [0.03]),
+    ("pressure_left.p2:bias:{m}@{t0}", [30.0]),
+    ("pressure_right.p3:stuck@{t0}", [None]),
+    ("pressure_left.p1:gain:{m}@{t0}", [1.3]),
+]
+ONSETS = [3.0, 5.0]
+
+
+def _cases(seeds: int) -> list[tuple[str, int, str | None]]:
+    cases: list[tuple[str, int, str | None]] = [(f"healthy-{s}", 1000 + s, None) for s in range(seeds * 2)]
+    k = 0
+    for tmpl, mags in SUITE:
+        for m in mags:
+            for s in range(seeds):
+                t0 = ONSETS[s % len(ONSETS)]
+                spec = tmpl.format(m=m, t0=t0, t1=t0 + 1.0)
+                cases.append((spec, 2000 + k, spec))
+                k += 1
+    return cases
+
+
+def _run_case(args: tuple[str, int, str | None, float, str, str]) -> dict:
+    import os
+
+    os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")
+    from grf_audit.compare import ft_residuals, pressure_residuals
+    from grf_audit.detect import DetectionContext, detect_all
+    from grf_audit.estimate.estimator import estimate
+    from grf_audit.pipeline import load_trial
+    from grf_audit.sim.faults import parse_fault
+    from grf_audit.sim.simulate import simulate_trial
+
+    name, seed, spec, duration, model, tmp = args
+    log_path = Path(tmp) / f"{seed}.mcap"
+    simulate_trial(log_path, duration_s=duration, seed=seed, faults=[parse_fault(spec)] if spec else [])
+    log, cfg = load_trial(log_path, None)
+    est = estimate(log, cfg, model=model)
+    chans = ft_residuals(est, cfg, est.total_mass_kg) + pressure_residuals(est, cfg, est.total_mass_kg)
+    ctx = DetectionContext(log.start_ns, log.end_ns, model)
+    found = [(f.sensor, f.channel, f.type, f.start_s, f.end_s, f.magnitude) for f in detect_all(chans, ctx)]
+    naive = _naive(chans, log.start_ns, est.total_mass_kg * 9.81)
+    for p in Path(tmp).glob(f"{seed}.*"):
+        p.unlink()
+    return {"name": name, "spec": spec, "found": found, "naive": naive, "duration": duration}
+
+
+def _naive(chans, start_ns: int, weight: float) -> list[tuple]:
+    out = []
+    for ch in chans:
+        thr = 0.1 * weight if ch.unit == "N" else 0.1 * weight * 0.116
+        bad = np.abs(np.nan_to_num(ch.residual)) > thr
+        # 0.5 s of consecutive exceedance
+        d = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
+        for i0, i1 in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True):
+            if (ch.t_ns[i1 - 1] - ch.t_ns[i0]) * 1e-9 >= 0.5:
+                out.append(
+                    (
+                        ch.sensor,
+                        ch.channel,
+                        "offset",
+                        (ch.t_ns[i0] - start_ns) * 1e-9,
+                        (ch.t_ns[i1 - 1] - start_ns) * 1e-9,
+                        0.0,
+                    )
+                )
+    return out
+
+
+def _overlaps(a0, a1, b0, b1) -> bool:
+    a1 = math.inf if a1 is None else a1
+    b1 = math.inf if b1 is None else b1
+    return a0 <= b1 and b0 <= a1
+
+
+def _score(results: list[dict], key: str) -> None:
+    from grf_audit.sim.faults import parse_fault
+
+    rows = defaultdict(lambda: {"n": 0, "hit": 0, "typed": 0, "fp": 0, "delay": [], "mag": []})
+    healthy_false, healthy_hours = 0, 0.0
+    for r in results:
+        found = r[key]
+        if r["spec"] is None:
+            healthy_false += len(found)
+            healthy_hours += r["duration"] / 3600
+            continue
+        f = parse_fault(r["spec"])
+        row = rows[f.type]
+        row["n"] += 1
+        wanted = None if f.channel in ("*", None) else (f.channel, "all")
+        hits = [
+            x
+            for x in found
+            if x[0] == f.sensor
+            and (wanted is None or x[1] in wanted)
+            and _overlaps(x[3], x[4], f.start_s, f.end_s)
+        ]
+        row["fp"] += len([x for x in found if x not in hits])
+        if hits:
+            row["hit"] += 1
+            row["delay"].append(max(0.0, min(h[3] for h in hits) - f.start_s))
+            typed = [h for h in hits if h[2] == f.type]
+            if typed:
+                row["typed"] += 1
+                if f.magnitude and f.type not in ("stuck", "dropout"):
+                    row["mag"].append(abs(typed[0][5] - f.magnitude) / abs(f.magnitude))
+    print(f"\n## {key}\n")
+    print(
+        "| fault type | events | recall | precision | type accuracy | median delay s | median magnitude error |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for t, row in sorted(rows.items()):
+        prec = row["hit"] / max(row["hit"] + row["fp"], 1)
+        typ = row["typed"] / max(row["hit"], 1)
+        delay = f"{np.median(row['delay']):.2f}" if row["delay"] else "-"
+        mag = f"{100 * np.median(row['mag']):.0f} %" if row["mag"] else "-"
+        print(
+            f"| {t} | {row['n']} | {row['hit'] / row['n']:.2f} | {prec:.2f} | {typ:.2f} | {delay} | {mag} |"
+        )
+    print(
+        f"\nfalse findings on healthy trials: {healthy_false} in {healthy_hours * 3600:.0f} s "
+        f"({healthy_false / max(healthy_hours, 1e-9):.0f} per hour)"
+    )
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, default=2)
+    ap.add_argument("--duration", type=float, default=10.6)
+    ap.add_argument("--model", default="centroidal")
+    ap.add_argument("--jobs", type=int, default=2)
+    args = ap.parse_args()
+    tmp = tempfile.mkdtemp()
+    cases = _cases(args.seeds)
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(args.jobs) as pool:
+        results = list(
+            pool.map(_run_case, [(n, s, sp, args.duration, args.model, tmp) for n, s, sp in cases])
+        )
+    print(
+        f"{len(cases)} trials of {args.duration} s, model {args.model}, in {time.perf_counter() - t0:.0f} s"
+    )
+    _score(results, "found")
+    _score(results, "naive")
+
+
+if __name__ == "__main__":
+    main()
