@@ -30,10 +30,15 @@ K_SIGMA = 6.0  # window medians beyond this many robust deviations of the trial'
 FLOOR_SWING = 0.015
 FLOOR_STANCE = {"paper": 0.10, "centroidal": 0.04}
 MIN_WINDOWS_FOR_SPREAD = 6
-MIN_RELATIVE_LOAD = 0.2  # relative residuals only where the expected load is this much of the load scale
+MIN_RELATIVE_LOAD = 0.5  # relative residuals only under at least half the load scale (the stance trust
+# floor is a fraction of the load scale: at lighter loads a relative error says less than an absolute one)
 MIN_FINDING_S = 1.0  # an offset must persist this long to be a finding (two windows)
 MERGE_GAP_S = 2.0  # two pieces of one offset this close, alike in size, are one finding
 MIN_DROPOUT_S = 0.05
+DELAY_SEGMENT_S = 2.0
+DELAY_MAX_S = 0.1  # lags searched up to this
+DELAY_MIN_S = 0.015  # the estimate's own timing is good to a few ms (its derivative windows span 31 ms)
+DELAY_MIN_IMPROVEMENT = 0.3
 
 
 @dataclass(frozen=True)
@@ -417,9 +422,88 @@ class SaturationDetector:
         return out
 
 
+class DelayDetector:
+    """A time offset: the sensor reads what the estimate said a little earlier.
+
+    A channel that lags by tau reads x(t - tau). Per segment of DELAY_SEGMENT_S, the lag that best aligns the
+    measured value with the expected one is searched on single-support stance frames, where the estimate is
+    determined and varies with the gait; a segment is flagged when that lag is positive (sensors lag, they do
+    not lead), at least DELAY_MIN_S and two samples, and removes most of the mismatch
+    (DELAY_MIN_IMPROVEMENT of the squared error). Channels that barely change in stance (Fz in single
+    support) carry little timing information there and are not judged.
+    """
+
+    name = "delay"
+
+    def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
+        if ch.t_ns.size < 200:
+            return []
+        dt = float(np.median(np.diff(ch.t_ns))) * 1e-9
+        max_lag = max(2, int(round(DELAY_MAX_S / dt)))
+        t = (ch.t_ns - ch.t_ns[0]) * 1e-9
+        seg = (t // DELAY_SEGMENT_S).astype(np.int64)
+        flagged = np.zeros(int(seg[-1]) + 1, dtype=bool)
+        lag_s = np.full(flagged.size, np.nan)
+        for i0, i1 in _segments(seg):
+            use = ch.stance[i0:i1] & np.isfinite(ch.measured[i0:i1])
+            if use.sum() < 100:
+                continue
+            m = ch.measured[i0:i1]
+
+            def mse(lag: int) -> float:
+                j0 = i0 - lag  # expected(t - lag)
+                if j0 < 0:
+                    return np.inf
+                e = ch.expected[j0 : i1 - lag]
+                ok = use & np.isfinite(e)
+                return float(np.mean((m[ok] - e[ok]) ** 2)) if ok.sum() >= 100 else np.inf
+
+            # Coarse search over non-negative lags, then refined around the best one.
+            step = max(1, max_lag // 20)
+            coarse = {lag: mse(lag) for lag in range(0, max_lag + 1, step)}
+            best = min(coarse, key=lambda k: coarse[k])
+            fine = {lag: mse(lag) for lag in range(max(0, best - step), min(max_lag, best + step) + 1)}
+            best = min(fine, key=lambda k: fine[k])
+            sse0, best_sse = coarse[0], fine[best]
+            if not np.isfinite(sse0) or sse0 <= 0:
+                continue
+            k = seg[i0]
+            lag_s[k] = best * dt
+            flagged[k] = (
+                best >= 2 and best * dt >= DELAY_MIN_S and best_sse < (1.0 - DELAY_MIN_IMPROVEMENT) * sse0
+            )
+        out = []
+        last_t = int(ch.t_ns[-1])
+        for s0, s1 in _runs(flagged):
+            i0 = int(np.flatnonzero(seg >= s0)[0])
+            i1 = int(np.flatnonzero(seg < s1)[-1])
+            mag = float(np.nanmedian(lag_s[s0:s1]))
+            out.append(
+                Finding(
+                    ch.sensor,
+                    ch.channel,
+                    "delay",
+                    _to_s(int(ch.t_ns[i0]), ctx),
+                    _end_s(int(ch.t_ns[i1]), ctx, last_t),
+                    round(mag, 4),
+                    "s",
+                    0.8,
+                    f"{ch.sensor}.{ch.channel} lags the estimate by {mag * 1e3:.0f} ms",
+                )
+            )
+        return out
+
+
 DETECTORS: dict[str, Detector] = {
     d.name: d
-    for d in (OffsetDetector(), DropoutDetector(), StuckDetector(), NoiseDetector(), SaturationDetector())
+    for d in (
+        OffsetDetector(),
+        DelayDetector(),
+        DropoutDetector(),
+        StuckDetector(),
+        NoiseDetector(),
+        SaturationDetector(),
+    )
 }
 
 
@@ -429,7 +513,7 @@ def detect_all(channels: list[ChannelResidual], ctx: DetectionContext) -> list[F
     for ch in channels:
         found = [f for d in DETECTORS.values() for f in d.detect(ch, ctx)]
         # A stuck or saturated channel also disagrees with the estimate: report the cause, not the symptom.
-        causes = [f for f in found if f.type in ("stuck", "saturation", "dropout")]
+        causes = [f for f in found if f.type in ("stuck", "saturation", "dropout", "delay")]
         if causes:
             found = [
                 f for f in found if f.type not in ("bias", "drift", "gain") or not _overlaps_any(f, causes)
