@@ -450,13 +450,8 @@ class DelayDetector:
                 continue
             m = ch.measured[i0:i1]
 
-            def mse(lag: int) -> float:
-                j0 = i0 - lag  # expected(t - lag)
-                if j0 < 0:
-                    return np.inf
-                e = ch.expected[j0 : i1 - lag]
-                ok = use & np.isfinite(e)
-                return float(np.mean((m[ok] - e[ok]) ** 2)) if ok.sum() >= 100 else np.inf
+            def mse(lag: int, i0: int = i0, i1: int = i1, use=use, m=m) -> float:
+                return _lagged_mse(ch.expected, m, use, i0, i1, lag)
 
             # Coarse search over non-negative lags, then refined around the best one.
             step = max(1, max_lag // 20)
@@ -492,6 +487,16 @@ class DelayDetector:
                 )
             )
         return out
+
+
+def _lagged_mse(expected, measured_seg, use, i0: int, i1: int, lag: int) -> float:
+    """Mean squared mismatch of measured[i0:i1] against expected(t - lag), on ``use`` frames."""
+    j0 = i0 - lag
+    if j0 < 0:
+        return float("inf")
+    e = expected[j0 : i1 - lag]
+    ok = use & np.isfinite(e)
+    return float(np.mean((measured_seg[ok] - e[ok]) ** 2)) if ok.sum() >= 100 else float("inf")
 
 
 DETECTORS: dict[str, Detector] = {
