@@ -70,10 +70,15 @@ def _with_fault(kind: str):
         m[on] += np.random.default_rng(3).normal(0, 40.0, on.sum())
     elif kind == "saturation":
         m = np.minimum(m, 900.0)
+    elif kind == "delay":
+        lag = 30  # samples at 1 kHz
+        m[lag:] = np.where(on[lag:], measured[:-lag], m[lag:])
     return t_ns, _channel(t_ns, stance, swing, expected, m)
 
 
-@pytest.mark.parametrize("kind", ["bias", "gain", "drift", "stuck", "dropout", "noise", "saturation"])
+@pytest.mark.parametrize(
+    "kind", ["bias", "gain", "drift", "stuck", "dropout", "noise", "saturation", "delay"]
+)
 def test_fault_is_found_with_its_type_and_onset(kind):
     t_ns, ch = _with_fault(kind)
     found = detect_all([ch], _ctx(t_ns))
@@ -83,6 +88,8 @@ def test_fault_is_found_with_its_type_and_onset(kind):
     assert f.sensor == "ft_right"
     if kind not in ("saturation",):
         assert 3.0 <= f.start_s <= 5.1, f
+    if kind == "delay":
+        assert f.magnitude == pytest.approx(0.03, abs=0.005)
     assert sensor_status(found) == "faulty"
 
 
