@@ -75,6 +75,21 @@ class TopicInfo:
 
 
 @dataclass(frozen=True)
+class StreamIssue:
+    """Something wrong with a stream that the audit works around and reports (the reader's findings).
+
+    kind: "non_finite" | "gap" | "duplicate_stamps" | "non_monotonic" | "clock_jump" | "out_of_order" |
+    "started_late" | "stopped_early". Times are the log's clock, ns; ``detail`` is one line for the report.
+    """
+
+    topic: str
+    kind: str
+    start_ns: int
+    end_ns: int
+    detail: str
+
+
+@dataclass(frozen=True)
 class TrialLog:
     """Everything an audit reads from one recording."""
 
@@ -87,3 +102,4 @@ class TrialLog:
     wrenches: dict[str, WrenchStream] = field(default_factory=dict)  # keyed by topic
     pressures: dict[str, PressureStream] = field(default_factory=dict)  # keyed by topic
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)  # MCAP metadata records by name
+    issues: tuple[StreamIssue, ...] = ()  # problems found in the audit's streams (``grf_audit.io.checks``)

@@ -78,3 +78,44 @@ def test_topic_of_the_wrong_type(tmp_path: Path, good_mcap: bytes) -> None:
     p.write_bytes(good_mcap)
     with pytest.raises(InputError, match="/ft/left is geometry_msgs/msg/WrenchStamped"):
         read_log(p, config)
+
+
+def test_flipped_byte_in_a_compressed_chunk(tmp_path: Path, good_mcap: bytes) -> None:
+    first_chunk = good_mcap.index(b"zstd")
+    for k, at in enumerate((first_chunk + 40, first_chunk + 1000, first_chunk + 3000)):
+        data = bytearray(good_mcap)
+        data[at] ^= 0x5A
+        p = tmp_path / f"flip{k}.mcap"
+        p.write_bytes(bytes(data))
+        with pytest.raises(InputError, match="chunk at byte") as err:
+            read_log(p)
+        assert str(p) in str(err.value)
+
+
+def test_unknown_message_type_on_a_configured_topic(tmp_path: Path) -> None:
+    from mcap.writer import Writer
+
+    p = tmp_path / "vendor.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start("ros2", "test")
+        sid = w.register_schema("vendor_msgs/msg/Inertial", "ros2msg", b"float64 x\n")
+        cid = w.register_channel("/imu", "cdr", sid)
+        w.add_message(cid, log_time=1, data=b"\x00\x01\x00\x00" + bytes(8), publish_time=1)
+        w.finish()
+    config = parse_config(suralp.config_document(), suralp.urdf(), "cfg.json")
+    with pytest.raises(InputError, match="/imu is vendor_msgs/msg/Inertial, the robot configuration expects"):
+        read_log(p, config)
+    assert read_log(p).imu is None  # without a configuration it is just another topic
+
+
+def test_configured_topic_absent(tmp_path: Path, good_mcap: bytes) -> None:
+    doc = suralp.config_document()
+    doc["ft_sensors"][0]["topic"] = "/ft/left_ankle"
+    config = parse_config(doc, suralp.urdf(), "cfg.json")
+    p = tmp_path / "good.mcap"
+    p.write_bytes(good_mcap)
+    with pytest.raises(
+        InputError, match=r"cfg.json absent: /ft/left_ankle \(ft_sensors .*WrenchStamped topics: /ft/l"
+    ):
+        read_log(p, config)

@@ -107,8 +107,11 @@ def _gather(dec: ChannelDecoder, fields: list[str]) -> F64:
     return out
 
 
-def _stamps(dec: ChannelDecoder) -> I64:
-    """Header stamps in ns; the log time where a message's stamp is zero (publisher never set it)."""
+def stamps(dec: ChannelDecoder, use_header: bool = True) -> I64:
+    """Stamps in ns in recording order: the header stamps (the log time where a message's stamp is zero: its
+    publisher never set it), or the log times when ``use_header`` is False."""
+    if not use_header:
+        return dec.log_time()
     t = np.zeros(dec.count, dtype=np.int64)
     for g in dec.groups:
         pos = g.position()
@@ -127,8 +130,8 @@ def _order(t: I64) -> NDArray[np.int64]:
     return np.argsort(t, kind="stable")
 
 
-def imu_stream(dec: ChannelDecoder) -> ImuStream:
-    t = _stamps(dec)
+def imu_stream(dec: ChannelDecoder, use_header: bool = True) -> ImuStream:
+    t = stamps(dec, use_header)
     gyro = _gather(dec, [f"angular_velocity.{a}" for a in "xyz"])
     accel = _gather(dec, [f"linear_acceleration.{a}" for a in "xyz"])
     q = _gather(dec, [f"orientation.{a}" for a in "xyzw"])
@@ -148,9 +151,9 @@ def imu_stream(dec: ChannelDecoder) -> ImuStream:
     )
 
 
-def joint_stream(dec: ChannelDecoder) -> JointStream:
+def joint_stream(dec: ChannelDecoder, use_header: bool = True) -> JointStream:
     """Joint positions by name; groups with other name lists fill their own columns (NaN elsewhere)."""
-    t = _stamps(dec)
+    t = stamps(dec, use_header)
     names: list[str] = []
     for g in dec.groups:
         for nm in g.layout.strings.get("name", ()):
@@ -177,8 +180,8 @@ def joint_stream(dec: ChannelDecoder) -> JointStream:
     )
 
 
-def wrench_stream(dec: ChannelDecoder) -> WrenchStream:
-    t = _stamps(dec)
+def wrench_stream(dec: ChannelDecoder, use_header: bool = True) -> WrenchStream:
+    t = stamps(dec, use_header)
     force = _gather(dec, [f"wrench.force.{a}" for a in "xyz"])
     torque = _gather(dec, [f"wrench.torque.{a}" for a in "xyz"])
     o = _order(t)
@@ -188,9 +191,9 @@ def wrench_stream(dec: ChannelDecoder) -> WrenchStream:
 
 
 def pressure_stream(
-    dec: ChannelDecoder, default_point_names: tuple[str, ...] | None = None
+    dec: ChannelDecoder, default_point_names: tuple[str, ...] | None = None, use_header: bool = True
 ) -> PressureStream:
-    t = _stamps(dec)
+    t = stamps(dec, use_header)
     width = max((g.layout.field("normal_force").count for g in dec.groups), default=0)
     force = np.full((dec.count, width), np.nan)
     names: tuple[str, ...] = ()

@@ -25,7 +25,7 @@ import zstandard
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.records import Channel, ChunkIndex, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.stream_reader import CRCValidationError, StreamReader
 from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
@@ -117,7 +117,11 @@ class McapFile:
         self.f.seek(0)
         messages: dict[int, list[Message]] = {}
         metadata: dict[str, dict[str, str]] = {}
-        for rec in StreamReader(self.f, skip_magic=False, validate_crcs=True).records:
+        try:
+            records = list(StreamReader(self.f, skip_magic=False, validate_crcs=True).records)
+        except CRCValidationError as err:
+            raise McapFormatError(f"corrupted MCAP record (CRC mismatch): {err}") from None
+        for rec in records:
             if isinstance(rec, Schema):
                 self.schemas[rec.id] = rec
             elif isinstance(rec, Channel):
@@ -155,7 +159,9 @@ class McapFile:
                 if nbytes % 16 or 6 + nbytes > length:
                     raise McapFormatError(f"malformed message index for channel {cid} at byte {start + pos}")
                 pairs = np.frombuffer(region, dtype="<u8", count=nbytes // 8, offset=body + 6).reshape(-1, 2)
-                out[cid] = (pairs[:, 0].astype(np.int64), pairs[:, 1].astype(np.int64))
+                # File order is recording order (the out-of-order check needs it); writers may index by time.
+                o = np.argsort(pairs[:, 1], kind="stable")
+                out[cid] = (pairs[o, 0].astype(np.int64), pairs[o, 1].astype(np.int64))
             pos = body + length
         return out
 
@@ -258,4 +264,12 @@ class McapFile:
         return iter(sorted(self.channels))
 
 
-LIBRARY_ERRORS = (McapError, struct.error, EOFError, UnicodeDecodeError, KeyError, IndexError)
+LIBRARY_ERRORS = (
+    McapError,
+    CRCValidationError,
+    struct.error,
+    EOFError,
+    UnicodeDecodeError,
+    KeyError,
+    IndexError,
+)

@@ -16,21 +16,33 @@ not a recording, truncated, corrupted, a topic of the wrong type — raises ``In
 
 from __future__ import annotations
 
+import functools
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 import zstandard
 from rosbags.typesys import Stores as _Stores
-from rosbags.typesys import get_types_from_idl, get_types_from_msg, get_typestore
+from rosbags.typesys import TypesysError, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from ..errors import InputError
 from ..robots.config import RobotConfig
-from ..types import ImuStream, JointStream, PressureStream, TopicInfo, TrialLog, WrenchStream
+from ..types import (
+    F64,
+    ImuStream,
+    JointStream,
+    PressureStream,
+    StreamIssue,
+    TopicInfo,
+    TrialLog,
+    WrenchStream,
+)
 from .cdr import CdrError
+from .checks import check_stream
 from .decode import ChannelDecoder, imu_stream, joint_stream, pressure_stream, wrench_stream
+from .decode import stamps as recorded_stamps
 from .mcap_reader import LIBRARY_ERRORS, MAGIC, McapFile, McapFormatError
 from .typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore
 
@@ -119,14 +131,40 @@ def select_topics(
     return sel
 
 
-def read_log(path: str | Path, config: RobotConfig | None = None) -> TrialLog:
-    """Read the audit's streams and the topic list of a recording (MCAP file, ROS 1 bag, rosbag2)."""
+def require_configured_topics(types: dict[str, str], config: RobotConfig, path: str | Path) -> None:
+    """InputError naming every topic of the configuration the log lacks (and what it has of that type)."""
+    want = [(config.imu.topic, IMU, "imu")]
+    want.append((config.joint_topic, JOINT_STATE, "joint_states"))
+    want += [(s.topic, WRENCH_STAMPED, f"ft_sensors {s.name}") for s in config.ft_sensors]
+    want += [(s.topic, FOOT_PRESSURE, f"pressure_sensors {s.name}") for s in config.pressure_sensors]
+    absent = []
+    for topic, typ, what in want:
+        if topic not in types:
+            have = sorted(t for t, ty in types.items() if ty == typ)
+            absent.append(f"{topic} ({what}; the log's {typ} topics: {', '.join(have) or 'none'})")
+    if absent:
+        raise InputError(
+            path, f"topics of the robot configuration {config.source} absent: " + "; ".join(absent)
+        )
+
+
+def read_log(path: str | Path, config: RobotConfig | None = None, stamps: str | None = None) -> TrialLog:
+    """Read the audit's streams and the topic list of a recording (MCAP file, ROS 1 bag, rosbag2).
+
+    stamps: "header" (each sample's header stamp; the default) or "log_time" (when the recorder wrote it);
+    None takes the configuration's choice. Problems the audit can work around are in ``TrialLog.issues``.
+    """
     p = Path(path)
     kind = detect_format(p)
+    if stamps is None:
+        stamps = "header" if config is None or config.use_header_stamps else "log_time"
+    if stamps not in ("header", "log_time"):
+        raise ValueError(f"stamps must be 'header' or 'log_time', not {stamps!r}")
+    use_header = stamps == "header"
     try:
         if kind == "mcap":
-            return _read_mcap(p, config)
-        return _read_bag(p, config)
+            return _read_mcap(p, config, use_header)
+        return _read_bag(p, config, use_header=use_header)
     except InputError:
         raise
     except (McapFormatError, CdrError) as err:
@@ -136,17 +174,29 @@ def read_log(path: str | Path, config: RobotConfig | None = None) -> TrialLog:
 
 
 def typestore_from_schemas(schemas: list[tuple[str, str, str]]) -> Typestore:
-    """A typestore of the file's definitions (name, encoding, text), then ours and Humble's for the rest."""
+    """A typestore of the file's definitions (name, encoding, text), then ours and Humble's for the rest.
+
+    Cached by the definitions: building one registers ~150 types (0.3-0.6 s), more than reading a short log.
+    Callers only read the store.
+    """
+    return _typestore_for(tuple(schemas))
+
+
+@functools.lru_cache(maxsize=16)
+def _typestore_for(schemas: tuple[tuple[str, str, str], ...]) -> Typestore:
     store = get_typestore(_Stores.EMPTY)
     for name, encoding, text in schemas:
         if not text.strip():
             continue
-        if encoding == "ros2msg":
-            types = get_types_from_msg(text, name)
-        elif encoding == "ros2idl":
-            types = get_types_from_idl(text)
-        else:
-            continue
+        try:
+            if encoding == "ros2msg":
+                types = get_types_from_msg(text, name)
+            elif encoding == "ros2idl":
+                types = get_types_from_idl(text)
+            else:
+                continue
+        except TypesysError as err:
+            raise McapFormatError(f"schema {name!r} is not a valid {encoding} definition: {err}") from None
         store.register({k: v for k, v in types.items() if k not in store.fielddefs})
     fallback = default_typestore().fielddefs
     store.register({k: v for k, v in fallback.items() if k not in store.fielddefs})
@@ -159,22 +209,77 @@ def _build(
     decoders: dict[str, ChannelDecoder],
     infos: list[TopicInfo],
     metadata: dict[str, dict[str, str]],
+    use_header: bool = True,
 ) -> TrialLog:
     def has(topic: str | None) -> bool:
         return topic is not None and topic in decoders and decoders[topic].count > 0
 
     try:
-        imu: ImuStream | None = imu_stream(decoders[sel.imu]) if has(sel.imu) else None  # type: ignore[index]
-        joints: JointStream | None = (
-            joint_stream(decoders[sel.joints]) if has(sel.joints) else None  # type: ignore[index]
+        imu: ImuStream | None = (
+            imu_stream(decoders[sel.imu], use_header) if has(sel.imu) else None  # type: ignore[index]
         )
-        wrenches: dict[str, WrenchStream] = {t: wrench_stream(decoders[t]) for t in sel.wrenches if has(t)}
+        joints: JointStream | None = (
+            joint_stream(decoders[sel.joints], use_header) if has(sel.joints) else None  # type: ignore[index]
+        )
+        wrenches: dict[str, WrenchStream] = {
+            t: wrench_stream(decoders[t], use_header) for t in sel.wrenches if has(t)
+        }
         pressures: dict[str, PressureStream] = {
-            t: pressure_stream(decoders[t], sel.point_names.get(t)) for t in sel.pressures if has(t)
+            t: pressure_stream(decoders[t], sel.point_names.get(t), use_header)
+            for t in sel.pressures
+            if has(t)
         }
     except (CdrError, KeyError) as err:
         raise InputError(path, f"message does not match its schema: {err}") from None
     counted = [i for i in infos if i.count]
+    streams: dict[str, dict[str, F64]] = {}
+    if imu is not None:
+        streams[imu.topic] = {
+            "angular_velocity": imu.angular_velocity_imu,
+            "linear_acceleration": imu.specific_force_imu,
+        }
+        if imu.orientation_xyzw is not None:
+            streams[imu.topic]["orientation"] = imu.orientation_xyzw
+    if joints is not None:
+        streams[joints.topic] = {"position": joints.position}
+    for w in wrenches.values():
+        streams[w.topic] = {"force": w.force_sensor, "torque": w.torque_sensor}
+    for ps in pressures.values():
+        streams[ps.topic] = {"normal_force": ps.normal_force}
+    issues: list[StreamIssue] = []
+    if streams:
+        logs = {t: decoders[t].log_time() for t in streams}
+        span = (min(int(v.min()) for v in logs.values()), max(int(v.max()) for v in logs.values()))
+        for topic, values in streams.items():
+            t_rec = recorded_stamps(decoders[topic], use_header)
+            order = np.argsort(t_rec, kind="stable")  # the streams' row order (decode._order)
+            unsorted = {}
+            for k, v in values.items():
+                u = np.empty_like(v)
+                u[order] = v
+                unsorted[k] = u
+            issues += check_stream(topic, t_rec, logs[topic], unsorted, span)
+    # The estimator's reference signals cannot carry NaN: drop those samples (reported above as non_finite);
+    # the audited sensors keep theirs for the detectors to judge.
+    if imu is not None:
+        ok = np.isfinite(imu.angular_velocity_imu).all(1) & np.isfinite(imu.specific_force_imu).all(1)
+        if imu.orientation_xyzw is not None:
+            ok &= np.isfinite(imu.orientation_xyzw).all(1)
+        if not ok.all() and ok.any():
+            q = None if imu.orientation_xyzw is None else imu.orientation_xyzw[ok]
+            imu = replace(
+                imu,
+                t_ns=imu.t_ns[ok],
+                angular_velocity_imu=imu.angular_velocity_imu[ok],
+                specific_force_imu=imu.specific_force_imu[ok],
+                orientation_xyzw=q,
+            )
+    if joints is not None:
+        cols = np.isfinite(joints.position).any(0)  # a joint never reported stays NaN: align names it
+        ok = np.isfinite(joints.position[:, cols]).all(1)
+        if not ok.all() and ok.any():
+            vel = None if joints.velocity is None else joints.velocity[ok]
+            joints = replace(joints, t_ns=joints.t_ns[ok], position=joints.position[ok], velocity=vel)
     return TrialLog(
         path=str(path),
         start_ns=min((i.first_ns for i in counted), default=0),
@@ -185,10 +290,11 @@ def _build(
         wrenches=wrenches,
         pressures=pressures,
         metadata=metadata,
+        issues=tuple(issues),
     )
 
 
-def _read_mcap(path: Path, config: RobotConfig | None) -> TrialLog:
+def _read_mcap(path: Path, config: RobotConfig | None, use_header: bool = True) -> TrialLog:
     with McapFile(path) as mf:
         times = mf.channel_times()
         topic_types: dict[str, str] = {}
@@ -212,6 +318,8 @@ def _read_mcap(path: Path, config: RobotConfig | None) -> TrialLog:
             last = max((t.last_ns for t in ts), default=0)
             infos.append(TopicInfo(topic, topic_types[topic], count, first, last))
         sel = select_topics(topic_types, counts, config, path)
+        if config is not None:
+            require_configured_topics(topic_types, config, path)
         wanted = sel.wanted()
         store = typestore_from_schemas(
             [(s.name, s.encoding, s.data.decode("utf-8", errors="replace")) for s in mf.schemas.values()]
@@ -226,10 +334,12 @@ def _read_mcap(path: Path, config: RobotConfig | None) -> TrialLog:
                     raise InputError(path, f"topic {topic} is encoded as {enc!r}; grf_audit reads ROS 2 CDR")
                 by_channel[cid] = dec
         mf.read(by_channel)
-        return _build(path, sel, decoders, infos, mf.metadata)
+        return _build(path, sel, decoders, infos, mf.metadata, use_header)
 
 
-def _read_bag(path: Path, config: RobotConfig | None, decode: bool = True) -> TrialLog:
+def _read_bag(
+    path: Path, config: RobotConfig | None, decode: bool = True, use_header: bool = True
+) -> TrialLog:
     from rosbags.highlevel import AnyReader
 
     try:
@@ -244,6 +354,8 @@ def _read_bag(path: Path, config: RobotConfig | None, decode: bool = True) -> Tr
             topic_types.setdefault(c.topic, c.msgtype)
             counts[c.topic] += c.msgcount
         sel = select_topics(topic_types, counts, config, path)
+        if config is not None and decode:
+            require_configured_topics(topic_types, config, path)
         wanted = sel.wanted() if decode else {}
         decoders = {t: ChannelDecoder(reader.typestore, typ, t) for t, typ in wanted.items()}
         raw: dict[str, list[bytes]] = defaultdict(list)
@@ -275,7 +387,7 @@ def _read_bag(path: Path, config: RobotConfig | None, decode: bool = True) -> Tr
         infos = [
             TopicInfo(t, ty, n.get(t, 0), first.get(t, 0), last.get(t, 0)) for t, ty in topic_types.items()
         ]
-        return _build(path, sel, decoders, infos, {})
+        return _build(path, sel, decoders, infos, {}, use_header)
     finally:
         reader.close()
 

@@ -178,13 +178,14 @@ def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | N
         if foot not in feet:
             raise ConfigError(source, f"contact/feet names foot {foot!r}; feet are {sorted(feet)}")
     frames = _urdf_frames(root)
-    where = [("base_link", doc["base_link"]), ("imu/link", imu_link)]
-    where += [(f"feet/{n}/sole_frame", f.sole_frame) for n, f in feet.items()]
-    where += [(f"ft_sensors/{k}/frame", s["frame"]) for k, s in enumerate(doc.get("ft_sensors", []))]
-    for field_name, frame in where:
+    frame_refs = [("base_link", doc["base_link"]), ("imu/link", imu_link)]
+    frame_refs += [(f"feet/{n}/sole_frame", f.sole_frame) for n, f in feet.items()]
+    frame_refs += [(f"ft_sensors/{k}/frame", s["frame"]) for k, s in enumerate(doc.get("ft_sensors", []))]
+    for field_name, frame in frame_refs:
         if frame not in frames:
             raise ConfigError(
-                source, f"invalid robot configuration at {field_name}: {frame!r} is not a link or joint of the URDF"
+                source,
+                f"invalid robot configuration at {field_name}: {frame!r} is not a link or joint of the URDF",
             )
     js = doc.get("joint_states", {})
     return RobotConfig(
@@ -204,7 +205,12 @@ def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | N
         feet=feet,
         ft_sensors=tuple(
             FtSensorConfig(
-                s["name"], s["topic"], s["foot"], s["frame"], float(s.get("sign", 1.0)), s.get("kind", "ankle")
+                s["name"],
+                s["topic"],
+                s["foot"],
+                s["frame"],
+                float(s.get("sign", 1.0)),
+                s.get("kind", "ankle"),
             )
             for s in doc.get("ft_sensors", [])
         ),
@@ -241,10 +247,13 @@ def _fix_joints(root: ET.Element, names: tuple[str, ...], source: str) -> str:
     for n in names:
         j = joints.get(n)
         if j is None or j.get("type") in ("fixed", "floating", "planar"):
-            movable = sorted(k for k, v in joints.items() if v.get("type") not in ("fixed", "floating", "planar"))
+            movable = sorted(
+                k for k, v in joints.items() if v.get("type") not in ("fixed", "floating", "planar")
+            )
             raise ConfigError(
-                source, f"invalid robot configuration at fixed_joints: {n!r} is not a moving joint of the URDF "
-                f"(moving joints: {movable})"
+                source,
+                f"invalid robot configuration at fixed_joints: {n!r} is not a moving joint of the URDF "
+                f"(moving joints: {movable})",
             )
         j.set("type", "fixed")
         for tag in ("axis", "limit", "dynamics", "safety_controller", "calibration", "mimic"):
@@ -259,20 +268,25 @@ def _imu_mount(
     """IMU link, xyz and rpy in it: from the document, or from the URDF ``<sensor>`` element it names."""
     if "sensor" not in imu:
         if "link" not in imu:
-            raise ConfigError(source, "invalid robot configuration at imu: give 'link' (with xyz/rpy) or 'sensor'")
+            raise ConfigError(
+                source, "invalid robot configuration at imu: give 'link' (with xyz/rpy) or 'sensor'"
+            )
         xyz = tuple(float(v) for v in imu.get("xyz", [0.0, 0.0, 0.0]))
         rpy = tuple(float(v) for v in imu.get("rpy", [0.0, 0.0, 0.0]))
         return imu["link"], xyz, rpy  # type: ignore[return-value]
     if any(k in imu for k in ("link", "xyz", "rpy")):
-        raise ConfigError(source, "invalid robot configuration at imu: 'sensor' excludes 'link', 'xyz' and 'rpy'")
+        raise ConfigError(
+            source, "invalid robot configuration at imu: 'sensor' excludes 'link', 'xyz' and 'rpy'"
+        )
     name = imu["sensor"]
     # Top-level <sensor> elements only (the URDF sensor extension); Gazebo's copies under <gazebo> use <pose>.
     found = [e for e in root.findall("sensor") if e.get("name") == name]
     if not found:
         names = sorted({str(e.get("name")) for e in root.findall("sensor")})
         raise ConfigError(
-            source, f"invalid robot configuration at imu/sensor: no <sensor name={name!r}> in the URDF "
-            f"(sensors: {names[:20]}{' ...' if len(names) > 20 else ''})"
+            source,
+            f"invalid robot configuration at imu/sensor: no <sensor name={name!r}> in the URDF "
+            f"(sensors: {names[:20]}{' ...' if len(names) > 20 else ''})",
         )
     parent = found[0].find("parent")
     if parent is None or parent.get("link") is None:
