@@ -74,6 +74,16 @@ def build_report(
             }
             for v in verdicts
         ],
+        "stream_issues": [
+            {
+                "topic": i.topic,
+                "kind": i.kind,
+                "start_s": round((i.start_ns - log.start_ns) * 1e-9, 6),
+                "end_s": round((i.end_ns - log.start_ns) * 1e-9, 6),
+                "detail": i.detail,
+            }
+            for i in getattr(log, "issues", ())
+        ],
         "calibration": [_calibration_json(c, model) for c in (calibration or [])],
         "model": _model_json(mass_check, mass_kg),
         "verdict": {
@@ -186,6 +196,10 @@ def summary_text(report: dict[str, Any], colour: bool = False) -> str:
                 f"      {f['channel']:<4} {f['type']:<10} {f['magnitude']:+.4g} {f['unit']:<6} "
                 f"from {f['start_s']:.2f} s to {end}"
             )
+    for i in report.get("stream_issues", []):
+        lines.append(
+            f"  stream {i['topic']}: {i['kind']} from {i['start_s']:.2f} s to {i['end_s']:.2f} s ({i['detail']})"
+        )
     for c in report.get("calibration", []):
         if c["recalibrate"]:
             parts = [f"{c['channel']} offset {c['offset']:+.3g} {c['unit']}" + _pm(c["offset_ci95"])]

@@ -48,6 +48,18 @@ def render_html(report: dict[str, Any], channels: list[ChannelResidual]) -> str:
                 f"<img alt='measured and expected {escape(s['sensor'])}.{escape(f['channel'])}' "
                 f"src='data:image/png;base64,{_plot_finding(ch, f, log['start_ns'])}'>"
             )
+    issues = report.get("stream_issues", [])
+    if issues:
+        parts.append(
+            "<h2>Stream issues</h2><table><tr><th>topic</th><th>kind</th><th>from</th><th>to</th>"
+            "<th>detail</th></tr>"
+        )
+        for i in issues:
+            parts.append(
+                f"<tr><td><code>{escape(i['topic'])}</code></td><td>{escape(i['kind'])}</td>"
+                f"<td>{i['start_s']:.2f} s</td><td>{i['end_s']:.2f} s</td><td>{escape(i['detail'])}</td></tr>"
+            )
+        parts.append("</table>")
     parts.append("<h2>Calibration</h2>")
     parts.append(_calibration_table(report))
     parts.append("<h2>Trial</h2>")
