@@ -28,6 +28,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     a.add_argument("log", type=Path)
     a.add_argument("--robot", type=Path, help="robot configuration (JSON); default: the one the log carries")
+    a.add_argument("--urdf", type=Path, help="URDF to use instead of the one the configuration names")
     a.add_argument("--out", type=Path, default=None, help="output folder (default: ./audit-<log stem>)")
     a.add_argument(
         "--model",
@@ -71,7 +72,7 @@ def _audit(args: argparse.Namespace) -> int:
         target = RerunTarget(spawn=True)
     elif args.connect:
         target = RerunTarget(connect_url=args.connect)
-    result = run_audit(args.log, out, robot_config=args.robot, model=args.model, rerun=target)
+    result = run_audit(args.log, out, robot_config=args.robot, model=args.model, rerun=target, urdf=args.urdf)
     if args.format == "json":
         print(json.dumps(result.report, indent=2))
     else:

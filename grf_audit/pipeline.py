@@ -43,9 +43,16 @@ class AuditResult:
         return 1 if self.report["verdict"]["faulty"] else 0
 
 
-def load_trial(log_path: str | Path, robot_config: str | Path | None) -> tuple[TrialLog, RobotConfig]:
-    """Read a log and find its robot configuration (the given file, else the one the log carries)."""
-    config = load_config_file(robot_config) if robot_config is not None else None
+def load_trial(
+    log_path: str | Path, robot_config: str | Path | None, urdf: str | Path | None = None
+) -> tuple[TrialLog, RobotConfig]:
+    """Read a log and find its robot configuration (the given file, else the one the log carries).
+
+    ``urdf`` overrides the configuration's URDF path (a URDF kept elsewhere than the configuration says).
+    """
+    if urdf is not None and robot_config is None:
+        raise InputError(urdf, "--urdf needs --robot CONFIG (the configuration it belongs to)")
+    config = load_config_file(robot_config, urdf=urdf) if robot_config is not None else None
     log = read_log(log_path, config)
     if config is None:
         config = config_from_metadata(log.metadata, str(log_path))
@@ -69,11 +76,12 @@ def run_audit(
     robot_config: str | Path | None = None,
     model: str = "centroidal",
     rerun: Any | None = None,
+    urdf: str | Path | None = None,
 ) -> AuditResult:
     """Audit one log. ``rerun`` is a ``grf_audit.viz.RerunTarget``; None writes ``out_dir/<log stem>.rrd``."""
     log_path = Path(log_path)
     out_dir = Path(out_dir)
-    log, config = load_trial(log_path, robot_config)
+    log, config = load_trial(log_path, robot_config, urdf)
     est = estimate(log, config, model=model)
     mass = float(est.total_mass_kg)
     channels = ft_residuals(est, config, mass) + pressure_residuals(est, config, mass)
@@ -201,21 +209,14 @@ def _write_rerun(
             truth_series(entity, f"{pressure_foot[ch.sensor]}.{ch.channel}.fz", ch.unit)
         series.append(Series(entity, "residual", ch.residual, ch.unit))
 
-    masks = {(ch.sensor, ch.channel): (ch.swing, ch.stance) for ch in channels}
     for foot, fe in est.feet.items():
         ft_here = [
             s.name for s in config.ft_sensors if s.foot == foot and s.name in est.measured_ft_wrench_sole
         ]
         for j, name in enumerate(WRENCH_COLUMNS):
             entity, unit = f"feet/{foot}/{name}", ("N" if j < 3 else "N*m")
-            if (
-                ft_here
-            ):  # the band from the first F/T sensor's sole-frame residual (same masks as its channels)
-                swing, stance = masks.get((ft_here[0], "fz"), (fe.observable, fe.observable))
-                resid = est.measured_ft_wrench_sole[ft_here[0]][:, j] - fe.wrench_sole[:, j]
-                with_band(entity, fe.wrench_sole[:, j], _residual_band(resid, swing, stance), unit)
-            else:
-                series.append(Series(entity, "estimated", fe.wrench_sole[:, j], unit))
+            # The band is on the sensor tabs; here it would add 24 series (+15 % to a file of ~3 MB per s).
+            series.append(Series(entity, "estimated", fe.wrench_sole[:, j], unit))
             for s in ft_here:
                 series.append(Series(entity, f"measured_{s}", est.measured_ft_wrench_sole[s][:, j], unit))
             truth_series(entity, f"{foot}.{name}", unit)
