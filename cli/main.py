@@ -53,6 +53,18 @@ def _parser() -> argparse.ArgumentParser:
         help="inject a sensor fault, e.g. ft_right.fz:bias:+80@3.0-8.0 (repeatable; see README)",
     )
 
+    b = sub.add_parser("batch", help="audit many logs in parallel on Dask and write a fleet summary")
+    b.add_argument("logs", nargs="+", help="log files, directories, globs, or list files (one path per line)")
+    b.add_argument(
+        "--out", type=Path, required=True, help="output folder (one sub-folder per log + fleet files)"
+    )
+    b.add_argument("--robot", type=Path, help="robot configuration for every log (default: each log's own)")
+    b.add_argument("--model", choices=("paper", "centroidal"), default="centroidal")
+    b.add_argument(
+        "--scheduler", metavar="ADDRESS", help="an existing Dask scheduler (default: a local cluster)"
+    )
+    b.add_argument("--workers", type=int, help="local cluster size (default: one per core)")
+
     i = sub.add_parser(
         "inspect", help="list a log's topics, types, counts, rates and the signals an audit uses"
     )
@@ -97,6 +109,22 @@ def _simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _batch(args: argparse.Namespace) -> int:
+    from grf_audit.batch import run_batch
+
+    logs = args.logs[0] if len(args.logs) == 1 else args.logs
+    result = run_batch(
+        logs,
+        args.out,
+        robot_config=args.robot,
+        model=args.model,
+        scheduler=args.scheduler,
+        n_workers=args.workers,
+    )
+    print(result.summary)
+    return result.exit_code
+
+
 def _inspect(args: argparse.Namespace) -> int:
     from grf_audit.io.inspect import format_inspect, inspect_log
 
@@ -109,7 +137,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")  # Rerun collects usage data unless told not to
     args = _parser().parse_args(argv)
     try:
-        return {"audit": _audit, "simulate": _simulate, "inspect": _inspect}[args.command](args)
+        commands = {"audit": _audit, "simulate": _simulate, "batch": _batch, "inspect": _inspect}
+        return commands[args.command](args)
     except GrfAuditError as err:
         print(f"grf-audit: error: {err}", file=sys.stderr)
         return EXIT_ERROR

@@ -245,15 +245,16 @@ class StuckDetector:
         win = _windows(ch.t_ns)
         n_win = int(win[-1]) + 1
         stuck = np.zeros(n_win, dtype=bool)
-        for w in range(n_win):
-            sel = (win == w) & np.isfinite(ch.measured)
-            if sel.sum() < 10:
+        for i0, i1 in _segments(win):
+            ok = np.isfinite(ch.measured[i0:i1])
+            if ok.sum() < 10:
                 continue
-            m = ch.measured[sel]
-            e = ch.expected[sel]
+            m = ch.measured[i0:i1][ok]
+            e = ch.expected[i0:i1]
+            e = e[np.isfinite(e)]
             # A live sensor's noise never repeats one value for a whole window; a constant reading is stuck
             # unless the expected value is itself constant (a pressure point reading 0 in swing).
-            stuck[w] = np.ptp(m) == 0.0 and np.ptp(e[np.isfinite(e)]) > 0.005 * ch.load_scale
+            stuck[win[i0]] = np.ptp(m) == 0.0 and e.size > 0 and np.ptp(e) > 0.005 * ch.load_scale
         out = []
         last_t = int(ch.t_ns[-1])
         for w0, w1 in _runs(stuck):
