@@ -27,7 +27,9 @@ import functools
 import math
 import os
 import re
+import tempfile
 import uuid
+import xml.etree.ElementTree as ET
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -142,6 +144,9 @@ class RobotScene:
 
     Frames: world (z up, as the robot configuration's gravity), and each foot's sole frame. Forces are the
     normal forces at the sole's contact points (Table I order), positive when the ground pushes the foot.
+    With ``urdf_xml``, ``base_*_world`` and ``joint_positions`` the robot itself is drawn from its URDF
+    (Rerun's URDF loader: visual geometry, plus a stick skeleton of the joint origins, which is all a URDF whose
+    meshes are missing shows), posed at every frame by the floating base and the encoders.
     """
 
     sole_position_world: Mapping[str, F64]  # foot -> (n, 3) m, sole origin in the world
@@ -157,10 +162,24 @@ class RobotScene:
     cop_measured_sole: Mapping[str, F64] = field(default_factory=dict)
     rate_hz: float = 50.0  # frames per second of the 3-D scene: the log's rate is decimated to this
     force_scale_m_per_n: float = 1e-3  # arrow length per newton
+    # The robot body: URDF text, the pose of its root link (the floating base) and URDF joint -> (n,) values.
+    urdf_xml: str | None = None
+    base_position_world: F64 | None = None  # (n, 3) m
+    base_rotation_world: F64 | None = None  # (n, 3, 3)
+    joint_positions: Mapping[str, F64] = field(default_factory=dict)  # URDF joint name -> (n,) rad or m
+    ground_height_m: float = 0.0  # world z of the ground, where the CoM is projected
+    # Friction pyramid (10) of a foot, drawn at its estimated CoP at the frames where it binds.
+    friction_coefficient: float | None = None
+    friction_active: Mapping[str, NDArray[np.bool_]] = field(default_factory=dict)  # foot -> (n,) bool
+    force_estimated_sole: Mapping[str, F64] = field(default_factory=dict)  # foot -> (n, 3) N, sole frame
 
     @property
     def feet(self) -> tuple[str, ...]:
         return tuple(self.sole_position_world)
+
+    @property
+    def has_body(self) -> bool:
+        return self.urdf_xml is not None and self.base_position_world is not None
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -342,6 +361,17 @@ def _check_robot(n: int, robot: RobotScene) -> None:
                 raise ValueError(
                     f"RobotScene.{name}[{foot!r}]: shape {np.shape(cops[foot])}, expected ({n}, 2|3)"
                 )
+        if foot in robot.friction_active:
+            expect(f"friction_active[{foot!r}]", robot.friction_active[foot], (n,))
+        if foot in robot.force_estimated_sole:
+            expect(f"force_estimated_sole[{foot!r}]", robot.force_estimated_sole[foot], (n, 3))
+    if robot.urdf_xml is not None:
+        if robot.base_position_world is None or robot.base_rotation_world is None:
+            raise ValueError("RobotScene: urdf_xml needs base_position_world and base_rotation_world")
+        expect("base_position_world", robot.base_position_world, (n, 3))
+        expect("base_rotation_world", robot.base_rotation_world, (n, 3, 3))
+        for joint, q in robot.joint_positions.items():
+            expect(f"joint_positions[{joint!r}]", q, (n,))
 
 
 @dataclass(frozen=True)
@@ -397,12 +427,26 @@ def _rgb(c: tuple[int, int, int]) -> list[int]:
     return [c[0], c[1], c[2]]
 
 
+# The uncertainty band of an estimate: two thin lines in its colour, translucent (Rerun draws no filled areas).
+BAND_LABELS = ("estimated_lo", "estimated_hi")
+
+
 def _series_style(s: Series, channel_index: int) -> rr.SeriesLines:
     unit = f" [{s.unit}]" if s.unit else ""
     if s.label == "residual":
         # Shown with the group's other residuals, so the name carries the channel.
         color = _PALETTE[channel_index % len(_PALETTE)]
         name = f"{s.channel_path.rsplit('/', 1)[-1]} residual{unit}"
+    elif s.label in BAND_LABELS:
+        c = _LABEL_COLORS["estimated"]
+        side = "lower" if s.label == "estimated_lo" else "upper"
+        return rr.SeriesLines(
+            colors=[[c[0], c[1], c[2], 110]], names=[f"estimated, {side} bound{unit}"], widths=[0.8]
+        )
+    elif s.label.startswith("measured_"):
+        # A second measurement of the same quantity (e.g. one per sensor): measured's colour family.
+        color = _LABEL_COLORS["measured"]
+        name = f"{s.label.replace('_', ' ', 1)}{unit}"
     else:
         color = _LABEL_COLORS.get(s.label, _PALETTE[(channel_index + 3) % len(_PALETTE)])
         name = f"{s.label}{unit}"
@@ -537,6 +581,11 @@ def _sweep(events: list[tuple[int, int, str]]) -> tuple[I64, list[str]]:
 # 3-D scene
 
 
+_FRICTION_CONE_HEIGHT_M = 0.12  # drawn size of the friction pyramid (its shape, not a force)
+_SKELETON_COLOR = (70, 70, 70)
+_BODY_ENTITY = "world/body"  # our transforms and skeleton; the loader's geometry is world/<robot name>
+
+
 def _decimate(t: I64, rate_hz: float) -> NDArray[np.intp]:
     """Indices of the frames closest after each tick of a ``rate_hz`` grid (robust to an irregular clock)."""
     if t.size == 0:
@@ -554,28 +603,44 @@ def _polygon(points_sole: F64) -> F64:
     return np.vstack((p[order], p[order[:1]]))
 
 
+def _finite_rows(*arrays: F64) -> NDArray[np.bool_]:
+    """Rows where every array is finite (kinematics is NaN where the IMU gave nothing)."""
+    ok = np.ones(arrays[0].shape[0], dtype=bool)
+    for a in arrays:
+        ok &= np.all(np.isfinite(a.reshape(a.shape[0], -1)), axis=1)
+    return ok
+
+
+def _transform_columns(
+    translation: F64, quat_xyzw: F64, frames: tuple[str, str] | None = None
+) -> rr.ComponentColumnList:
+    m = translation.shape[0]
+    if frames is None:
+        return rr.Transform3D.columns(translation=translation, quaternion=quat_xyzw)
+    return rr.Transform3D.columns(
+        translation=translation,
+        quaternion=quat_xyzw,
+        parent_frame=[frames[0]] * m,
+        child_frame=[frames[1]] * m,
+    )
+
+
 def _log_robot(rec: rr.RecordingStream, clock: _Clock, t: I64, robot: RobotScene) -> None:
     idx = _decimate(t, robot.rate_hz)
     times = [clock.column(t[idx])]
     m = idx.size
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    rec.send_columns(
-        "world/com",
-        indexes=times,
-        columns=rr.Points3D.columns(positions=np.asarray(robot.com_world, dtype=np.float64)[idx]),
-    )
-    rec.log("world/com", rr.Points3D.from_fields(colors=[[0, 0, 0]], radii=[0.02]), static=True)
+    _log_com(rec, times, np.asarray(robot.com_world, dtype=np.float64)[idx], robot.ground_height_m)
+    if robot.has_body:
+        _log_body(rec, clock, t[idx], robot, idx)
     for foot in robot.feet:
         sole = f"world/{foot}/sole"
+        pos = np.asarray(robot.sole_position_world[foot], dtype=np.float64)[idx]
         rot = np.asarray(robot.sole_rotation_world[foot], dtype=np.float64)[idx]
-        quat_xyzw = Rotation.from_matrix(rot).as_quat() if m else np.zeros((0, 4))
+        ok = _finite_rows(pos, rot)  # no pose, no row: the viewer keeps the last one
+        quat_xyzw = Rotation.from_matrix(rot[ok]).as_quat() if ok.any() else np.zeros((0, 4))
         rec.send_columns(
-            sole,
-            indexes=times,
-            columns=rr.Transform3D.columns(
-                translation=np.asarray(robot.sole_position_world[foot], dtype=np.float64)[idx],
-                quaternion=quat_xyzw,
-            ),
+            sole, indexes=[clock.column(t[idx][ok])], columns=_transform_columns(pos[ok], quat_xyzw)
         )
         points = np.asarray(robot.contact_points_sole[foot], dtype=np.float64)
         k = points.shape[0]
@@ -620,6 +685,145 @@ def _log_robot(rec: rr.RecordingStream, clock: _Clock, t: I64, robot: RobotScene
                 indexes=times,
                 columns=rr.Points3D.columns(positions=xyz[present]).partition(present.astype(np.int32)),
             )
+        if robot.friction_coefficient is not None and foot in robot.friction_active:
+            _log_friction_cone(rec, times, robot, foot, idx)
+
+
+def _log_com(rec: rr.RecordingStream, times: list[rr.TimeColumn], com: F64, ground_z: float) -> None:
+    """The CoM, its vertical projection on the ground and the plumb line between them."""
+    ok = _finite_rows(com)
+    rows = ok.astype(np.int32)
+    ground = com.copy()
+    ground[:, 2] = ground_z
+    rec.log("world/com", rr.Points3D.from_fields(colors=[[0, 0, 0]], radii=[0.02]), static=True)
+    rec.send_columns(
+        "world/com", indexes=times, columns=rr.Points3D.columns(positions=com[ok]).partition(rows)
+    )
+    rec.log("world/com/ground", rr.Points3D.from_fields(colors=[[0, 0, 0]], radii=[0.012]), static=True)
+    rec.send_columns(
+        "world/com/ground", indexes=times, columns=rr.Points3D.columns(positions=ground[ok]).partition(rows)
+    )
+    rec.log("world/com/plumb", rr.LineStrips3D.from_fields(colors=[[0, 0, 0]], radii=[0.002]), static=True)
+    strips = np.stack((com[ok], ground[ok]), axis=1)  # (frames, 2, 3)
+    rec.send_columns(
+        "world/com/plumb", indexes=times, columns=rr.LineStrips3D.columns(strips=list(strips)).partition(rows)
+    )
+
+
+def friction_pyramid(mu: float, apex_sole: F64, height_m: float = _FRICTION_CONE_HEIGHT_M) -> list[F64]:
+    """Line strips of the friction pyramid |Fx|, |Fy| <= mu Fz (eq. (10)) with its apex at ``apex_sole``: the
+    four edges and the rim, in the sole frame."""
+    a = np.asarray(apex_sole, dtype=np.float64)
+    rim = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1], [1, 1]], dtype=np.float64) * mu * height_m
+    rim3 = a + np.column_stack((rim, np.full(5, height_m)))
+    return [np.vstack((a, rim3[i])) for i in range(4)] + [rim3]
+
+
+def _log_friction_cone(
+    rec: rr.RecordingStream, times: list[rr.TimeColumn], robot: RobotScene, foot: str, idx: NDArray[np.intp]
+) -> None:
+    """The pyramid at the estimated CoP on the frames where the friction constraint binds (empty elsewhere),
+    with the foot's estimated force from the same apex: when it binds the force lies on a face."""
+    mu = float(robot.friction_coefficient or 0.0)
+    active = np.asarray(robot.friction_active[foot], dtype=bool)[idx]
+    cop = np.zeros((idx.size, 3))
+    if foot in robot.cop_estimated_sole:
+        c = np.asarray(robot.cop_estimated_sole[foot], dtype=np.float64)[idx]
+        cop[:, : c.shape[1]] = np.nan_to_num(c, nan=0.0)
+    strips: list[F64] = []
+    for i in np.flatnonzero(active):
+        strips.extend(friction_pyramid(mu, cop[i]))
+    path = f"world/{foot}/sole/friction_cone"
+    rec.log(path, rr.LineStrips3D.from_fields(colors=[[214, 39, 40]], radii=[0.002]), static=True)
+    rec.send_columns(
+        path,
+        indexes=times,
+        columns=rr.LineStrips3D.columns(strips=strips).partition(active.astype(np.int32) * 5),
+    )
+    if foot in robot.force_estimated_sole:
+        f = np.asarray(robot.force_estimated_sole[foot], dtype=np.float64)[idx][active]
+        force_path = f"{path}/force"
+        rec.log(force_path, rr.Arrows3D.from_fields(colors=[[214, 39, 40]], radii=[0.006]), static=True)
+        rec.send_columns(
+            force_path,
+            indexes=times,
+            columns=rr.Arrows3D.columns(origins=cop[active], vectors=f * robot.force_scale_m_per_n).partition(
+                active.astype(np.int32)
+            ),
+        )
+
+
+def _joint_motion(joint: Any, q: F64) -> tuple[F64, F64]:
+    """Translation (m, 3) and quaternion xyzw (m, 4) of a URDF joint's child frame in its parent link frame at
+    values ``q``: the joint's origin, then the motion about or along its axis (URDF semantics)."""
+    r_origin = Rotation.from_euler("xyz", joint.origin_rpy)
+    xyz = np.asarray(joint.origin_xyz, dtype=np.float64)
+    axis = np.asarray(joint.axis, dtype=np.float64)
+    axis = axis / (np.linalg.norm(axis) or 1.0)
+    m = q.shape[0]
+    if joint.joint_type in ("revolute", "continuous"):
+        quat = (r_origin * Rotation.from_rotvec(q[:, None] * axis)).as_quat()
+        return np.tile(xyz, (m, 1)), quat
+    if joint.joint_type == "prismatic":
+        return xyz + q[:, None] * r_origin.apply(axis), np.tile(r_origin.as_quat(), (m, 1))
+    return np.tile(xyz, (m, 1)), np.tile(r_origin.as_quat(), (m, 1))  # fixed (and anything immobile)
+
+
+def _log_body(
+    rec: rr.RecordingStream, clock: _Clock, t_sel: I64, robot: RobotScene, idx: NDArray[np.intp]
+) -> None:
+    """The robot from its URDF: geometry by Rerun's loader, posed through named transform frames (the root
+    link's frame in the world from the floating base; each joint's child in its parent from the encoders)."""
+    from rerun.urdf import UrdfTree
+
+    with tempfile.TemporaryDirectory(prefix="grf_audit_urdf_") as tmp:
+        path = Path(tmp) / "robot.urdf"
+        path.write_text(str(robot.urdf_xml), encoding="utf-8")
+        try:
+            # Meshes the URDF names but the machine lacks are skipped by the loader (with a warning).
+            tree = UrdfTree.from_file_path(path, entity_path_prefix=_BODY_ENTITY.split("/")[0])
+            rec.send_chunks(tree.stream(include_joint_transforms=False))
+        except (RuntimeError, ValueError, OSError) as err:
+            raise InputError(None, f"Rerun cannot load the robot's URDF: {err}") from err
+    root = tree.root_link().name
+    base_pos = np.asarray(robot.base_position_world, dtype=np.float64)[idx]
+    base_rot = np.asarray(robot.base_rotation_world, dtype=np.float64)[idx]
+    ok = _finite_rows(base_pos, base_rot)
+    base_quat = Rotation.from_matrix(base_rot[ok]).as_quat() if ok.any() else np.zeros((0, 4))
+    rec.send_columns(
+        f"{_BODY_ENTITY}/base",
+        indexes=[clock.column(t_sel[ok])],
+        columns=_transform_columns(base_pos[ok], base_quat, ("tf#/world", root)),
+    )
+    skeleton: dict[str, list[F64]] = {}
+    for joint in tree.joints():
+        entity = f"{_BODY_ENTITY}/joints/{rr.escape_entity_path_part(joint.name)}"
+        frames = (joint.parent_link, joint.child_link)
+        values = robot.joint_positions.get(joint.name)
+        skeleton.setdefault(joint.parent_link, []).append(
+            np.vstack((np.zeros(3), np.asarray(joint.origin_xyz, dtype=np.float64)))
+        )
+        if joint.joint_type == "fixed" or values is None:
+            # Immobile, or not in the log: at its zero (URDF origin), for the whole trial.
+            xyz, quat = _joint_motion(joint, np.zeros(1))
+            rec.log(
+                entity,
+                rr.Transform3D(
+                    translation=xyz[0], quaternion=quat[0], parent_frame=frames[0], child_frame=frames[1]
+                ),
+                static=True,
+            )
+            continue
+        q = np.asarray(values, dtype=np.float64)[idx]
+        good = np.isfinite(q)
+        xyz, quat = _joint_motion(joint, q[good])
+        rec.send_columns(
+            entity, indexes=[clock.column(t_sel[good])], columns=_transform_columns(xyz, quat, frames)
+        )
+    for link, strips in skeleton.items():
+        entity = f"{_BODY_ENTITY}/skeleton/{rr.escape_entity_path_part(link)}"
+        rec.log(entity, rr.CoordinateFrame(link), static=True)
+        rec.log(entity, rr.LineStrips3D(strips, colors=[_rgb(_SKELETON_COLOR)], radii=0.006), static=True)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -635,13 +839,22 @@ def build_blueprint(series: Sequence[Series], *, robot: RobotScene | None = None
         parent, _, _channel = s.channel_path.rpartition("/")
         groups.setdefault(parent or s.channel_path, {}).setdefault(s.channel_path, []).append(s.label)
     linked = rrb.TimeAxis(link=rrb.components.LinkAxis.LinkToGlobal)
+    legend = rrb.PlotLegend(corner=rrb.components.Corner2D.LeftTop)
     tabs: list[rrb.Container] = []
     for group, channels in groups.items():
         views: list[rrb.View] = []
         for channel, labels in channels.items():
             shown = [f"+ $origin/{lab}" for lab in labels if lab != "residual"]
             if shown:
-                views.append(rrb.TimeSeriesView(origin=channel, contents=shown, name=channel, axis_x=linked))
+                views.append(
+                    rrb.TimeSeriesView(
+                        origin=channel,
+                        contents=shown,
+                        name=" ".join(channel.split("/")[-2:]),  # e.g. "ft_left fz": the tab names the rest
+                        axis_x=linked,
+                        plot_legend=legend,
+                    )
+                )
         residuals = [f"+ /{ch}/residual" for ch, labels in channels.items() if "residual" in labels]
         if residuals:
             views.append(rrb.TimeSeriesView(contents=residuals, name=f"{group} residuals", axis_x=linked))
@@ -650,12 +863,27 @@ def build_blueprint(series: Sequence[Series], *, robot: RobotScene | None = None
     left = rrb.Vertical(rrb.Tabs(*tabs) if tabs else rrb.Tabs(), bands, row_shares=[4, 1])
     right_views: list[rrb.View] = []
     if robot is not None:
-        right_views.append(rrb.Spatial3DView(origin="world", name="robot"))
+        contents = ["+ $origin/**"]
+        name = _urdf_robot_name(robot.urdf_xml) if robot.urdf_xml is not None else None
+        if name is not None:
+            contents.append(f"- /world/{rr.escape_entity_path_part(name)}/collision_geometries/**")
+        right_views.append(rrb.Spatial3DView(origin="world", contents=contents, name="robot"))
     right_views.append(rrb.TextLogView(origin="findings/log", name="findings"))
     right_views.append(rrb.TextDocumentView(origin="summary", name="summary"))
     return rrb.Blueprint(
-        rrb.Horizontal(left, rrb.Vertical(*right_views), column_shares=[3, 2]),
-        rrb.TimePanel(timeline=TIMELINE),
+        rrb.Horizontal(
+            left, rrb.Vertical(*right_views, row_shares=[3, 1, 1][-len(right_views) :]), column_shares=[3, 2]
+        ),
+        # Room for the views: the blueprint and selection panels start folded, the time panel open.
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=TIMELINE, state="expanded"),
         auto_views=False,
-        collapse_panels=False,
     )
+
+
+def _urdf_robot_name(urdf_xml: str) -> str | None:
+    try:
+        return ET.fromstring(urdf_xml).get("name")
+    except ET.ParseError:
+        return None

@@ -7,6 +7,7 @@ import os
 os.environ["RERUN_TELEMETRY_ENABLED"] = "no"  # before rerun is imported anywhere
 
 import socket
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -318,3 +319,122 @@ def test_connect_to_a_running_server_and_fail_cleanly() -> None:
     # Nobody listening: an error naming the target, not a hang (rerun retries for ~6 s, then gives up).
     with pytest.raises(GrfAuditError, match="could not send the recording to the Rerun viewer at"):
         write_recording(RerunTarget(connect_url=f"rerun+http://127.0.0.1:{_free_port()}/proxy"), **_trial())
+
+
+def _robot_with_body() -> RobotScene:
+    from grf_audit.robots import suralp
+
+    s = np.arange(N) * 1e-3
+    base_rot = Rotation.from_euler("z", 0.2 * s[:, None]).as_matrix()
+    knee = 0.3 + 0.2 * np.sin(2 * np.pi * s)
+    active = np.zeros(N, dtype=bool)
+    active[1000:1400] = True
+    return replace(
+        _robot(),
+        urdf_xml=suralp.urdf(),
+        base_position_world=np.column_stack((0.1 * s, np.zeros(N), np.full(N, 0.8))),
+        base_rotation_world=base_rot,
+        joint_positions={"l_knee": knee, "r_knee": knee[::-1].copy()},
+        friction_coefficient=0.8,
+        friction_active={"left": active},
+        force_estimated_sole={"left": np.column_stack((np.full(N, 80.0), np.zeros(N), np.full(N, 100.0)))},
+    )
+
+
+def test_robot_body_from_urdf(tmp_path: Path) -> None:
+    from rerun.urdf import UrdfTree
+
+    from grf_audit.robots import suralp
+
+    robot = _robot_with_body()
+    out = tmp_path / "trial.rrd"
+    write_recording(RerunTarget(save_path=out), robot=robot, **_trial())
+    tables, static = _read(out)
+
+    # Rerun's loader gave the URDF's box visuals; our transforms pose them.
+    assert "/world/suralp_like/visual_geometries/trunk/visual_0" in static
+    base = tables["/world/body/base"]
+    assert base.num_rows == 75
+    assert base.column("Transform3D:child_frame").to_pylist()[0] == ["trunk"]
+    assert base.column("Transform3D:parent_frame").to_pylist()[0] == ["tf#/world"]
+    idx = (_times_ns(base) // DT_NS).astype(int)
+    np.testing.assert_allclose(
+        np.array(base.column("Transform3D:translation").to_pylist())[:, 0], robot.base_position_world[idx]
+    )
+
+    # A joint from the encoders, checked against Rerun's own URDF joint transform.
+    knee = tables["/world/body/joints/l_knee"]
+    assert knee.num_rows == 75
+    path = tmp_path / "robot.urdf"
+    path.write_text(suralp.urdf(), encoding="utf-8")
+    joint = UrdfTree.from_file_path(path).get_joint_by_name("l_knee")
+    assert joint is not None
+    k = 30
+    expected = joint.compute_transform(float(robot.joint_positions["l_knee"][idx[k]]))
+    got_q = np.array(knee.column("Transform3D:quaternion").to_pylist()[k][0])
+    want_q = np.array(expected.quaternion.as_arrow_array().to_pylist()[0])
+    assert min(np.abs(got_q - want_q).max(), np.abs(got_q + want_q).max()) < 1e-6
+    np.testing.assert_allclose(
+        knee.column("Transform3D:translation").to_pylist()[k][0],
+        expected.translation.as_arrow_array().to_pylist()[0],
+        atol=1e-7,
+    )
+    assert "/world/body/joints/l_hip_pitch" in static  # not in the log: held at its zero
+    assert "/world/body/joints/l_sole_fixed" in static
+    assert static["/world/body/skeleton/trunk"]["CoordinateFrame:frame"] == [["trunk"]]
+
+    # CoM, its ground projection and the plumb line between them.
+    com = np.array([r[0] for r in tables["/world/com"].column("Points3D:positions").to_pylist()])
+    ground = np.array([r[0] for r in tables["/world/com/ground"].column("Points3D:positions").to_pylist()])
+    np.testing.assert_allclose(ground[:, :2], com[:, :2])
+    np.testing.assert_array_equal(ground[:, 2], 0.0)
+
+    # The friction pyramid only while the constraint binds: 5 strips (4 edges and the rim) per such frame.
+    cone = tables["/world/left/sole/friction_cone"].column("LineStrips3D:strips").to_pylist()
+    counts = [len(r) for r in cone]
+    assert counts == [5 if 1000 <= i < 1400 else 0 for i in idx]
+    rim = np.array(cone[counts.index(5)][4])
+    apex = np.array(cone[counts.index(5)][0][0])
+    height = rim[0, 2] - apex[2]
+    np.testing.assert_allclose(np.abs(rim[:, :2] - apex[:2]), 0.8 * height, rtol=1e-6)  # |Fx| = mu Fz
+
+
+def test_pipeline_recording(tmp_path: Path) -> None:
+    import pandas as pd
+
+    from grf_audit.pipeline import run_audit
+
+    samples = Path(__file__).resolve().parents[1] / "sample_logs"
+    result = run_audit(samples / "walk_ft_right_bias.mcap", tmp_path)
+    rrd = tmp_path / "walk_ft_right_bias.rrd"
+    assert rrd in result.files
+    est = pd.read_parquet(tmp_path / "estimates.parquet")
+    n = len(est)
+    tables, static = _read(rrd)
+
+    for label in ("measured", "estimated", "estimated_lo", "estimated_hi", "residual"):
+        assert tables[f"/sensors/ft_right/fz/{label}"].num_rows == n
+    fz = tables["/feet/left/fz/estimated"]
+    np.testing.assert_array_equal(_times_ns(fz), est["t_ns"].to_numpy())
+    values = np.array([r[0] if r else np.nan for r in fz.column("Scalars:scalars").to_pylist()])
+    np.testing.assert_allclose(values, est["left.fz"].to_numpy(), equal_nan=True)
+    assert "/feet/left/fz/truth" in tables and "/feet/left/p1/truth" in tables  # the .truth.parquet beside it
+
+    # The band: symmetric about the estimate, where the channel is observable (swing or single stance).
+    col = "Scalars:scalars"
+    lo, mid, hi = (
+        np.array(
+            [r[0] if r else np.nan for r in tables[f"/sensors/ft_right/fz/{lab}"].column(col).to_pylist()]
+        )
+        for lab in ("estimated_lo", "estimated", "estimated_hi")
+    )
+    has = np.isfinite(lo)
+    assert 0.3 * n < has.sum() < n
+    np.testing.assert_allclose(hi[has] - mid[has], mid[has] - lo[has], rtol=1e-9, atol=1e-9)
+    assert np.all(hi[has] > lo[has])
+
+    assert any(t.startswith("ft_right fz: bias") for r in tables["/findings/log"].column("TextLog:text").to_pylist()
+               for t in r)  # fmt: skip
+    assert tables["/world/left/sole"].num_rows == pytest.approx(n / 20, abs=2)  # 1 kHz -> 50 Hz
+    assert len([e for e in tables if e.startswith("/world/body/joints/")]) == 12
+    assert "/summary" in static
