@@ -40,6 +40,9 @@ from typing import Any
 # No usage data leaves the machine unless the user asked for it; read by rerun when it is imported.
 os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")
 os.environ.setdefault("TELEMETRY_ENABLED", "false")  # rerun 0.41's OpenTelemetry switch (SDK and viewer)
+# Rerun's URDF loader warns once per mesh it cannot resolve (a URDF whose meshes are not installed, as iCub's
+# here): dozens of lines that bury our one-line summary. Errors still show; RUST_LOG set by the user wins.
+os.environ.setdefault("RUST_LOG", "error")
 
 import numpy as np  # noqa: E402
 import pyarrow as pa  # noqa: E402
