@@ -121,6 +121,24 @@ def test_hysteresis_and_minimum_duration(cfg) -> None:
     assert not cr.contact["right"][150:].any()
 
 
+def test_liftoff_is_measured_from_the_resting_height(cfg) -> None:
+    """A foot that rested 2 mm above the lower foot's estimate lifts off as soon as it rises a fraction of a
+    millimetre from there, moving up; once rising it does not touch down again while still low and slow."""
+    n = 1200
+    p = ContactParams()
+    t = np.arange(n) * 1e-3
+    z = np.full(n, 0.002)
+    # From frame 600 it accelerates upwards at 4 m/s^2 (a lift-off as the simulator's feet do it).
+    z[600:] += 0.5 * 4.0 * (t[600:] - t[600]) ** 2
+    cr = detect_contact(_kin({"left": np.zeros(n), "right": z}), cfg)
+    off = np.flatnonzero(np.diff(cr.contact["right"].astype(int)) == -1)
+    assert cr.contact["right"][:600].all() and off.size == 1
+    rise = z[off[0] + 1] - 0.002
+    assert p.liftoff_height_m < rise < 0.0005  # well before it climbs the 2 mm offset again
+    assert 5 <= off[0] - 600 <= 20  # within 20 ms of leaving, not after the ground estimate's uncertainty
+    assert not cr.contact["right"][off[0] + 1 :].any()
+
+
 def test_tilted_foot_touches_with_its_heel(cfg) -> None:
     n = 600
     # Right sole origin 1 cm up, toe raised by 10 deg: the heel corner (x = -0.11) is 1 cm - 1.9 cm < 0.

@@ -37,10 +37,12 @@ def _c(subset: tuple[str, ...], n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 @pytest.mark.parametrize("regularize", ["null_space", "identity"])
-def test_fast_path_matrices_are_the_cvxpy_models(cfg, regularize) -> None:
+@pytest.mark.parametrize("scaled", [False, True])
+def test_fast_path_matrices_are_the_cvxpy_models(cfg, regularize, scaled) -> None:
     """For every set of feet: the CVXPY objective at random N equals the fast path's quadratic
     N^T H N - 2 d^T C N + d^T d with H^-1 from ``hessian_inverse``, the CVXPY constraint is G N <= 0 with the
-    fast path's G, and the closed form zeroes the objective's gradient."""
+    fast path's G, and the closed form zeroes the objective's gradient; also with per-foot scales (the ZMP
+    split's W = S^-1 W_0(C S) S^-1, which the fast path solves as y = S^-1 N with C S)."""
     qp = build_wrench_qp(cfg, regularize=regularize)
     rng = np.random.default_rng(5)
     for subset, prob in qp.problems.items():
@@ -49,9 +51,12 @@ def test_fast_path_matrices_are_the_cvxpy_models(cfg, regularize) -> None:
         d = np.column_stack(
             [rng.normal(0, 50, (n, 2)), rng.uniform(0.5, 1.5, n) * MG, rng.normal(0, 20, (n, 3))]
         )
-        w = regularization_matrix(c, qp.regularization, regularize)
-        hinv = hessian_inverse(c, qp.regularization, regularize)
-        x_u = unconstrained_optimum(c, d, qp.regularization, regularize)
+        k = len(subset)
+        share = rng.dirichlet(np.ones(k), n) if k > 1 else np.ones((n, 1))
+        scale = np.sqrt(k * np.clip(share, 0.02, None)) if scaled else None
+        w = regularization_matrix(c, qp.regularization, regularize, scale)
+        hinv = hessian_inverse(c, qp.regularization, regularize, scale)
+        x_u = unconstrained_optimum(c, d, qp.regularization, regularize, scale)
         for j in range(n):
             h = np.linalg.inv(hinv[j])
             np.testing.assert_allclose(h, c[j].T @ c[j] + w[j], rtol=1e-6, atol=1e-6 * np.abs(h).max())

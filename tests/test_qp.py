@@ -119,16 +119,24 @@ def test_closed_form_is_the_least_squares_solution(cfg, qp) -> None:
     d[:, :2] += np.random.default_rng(3).normal(0, 20.0, (n, 2))
     contact = {"left": np.ones(n, bool), "right": np.r_[np.ones(50, bool), np.zeros(50, bool)]}
     res = solve_wrench_qp(qp, com, pos, rot, d, contact)
-    paper_qp = build_wrench_qp(cfg, 0.01, "identity")
+    even = solve_wrench_qp(build_wrench_qp(cfg, split="even"), com, pos, rot, d, contact)
+    paper_qp = build_wrench_qp(cfg, 0.01, "identity", split="even")
     paper = solve_wrench_qp(paper_qp, com, pos, rot, d, contact)
-    for k in np.flatnonzero(res.status == STATUS_EXACT):
+    assert res.share is not None
+    for k in np.flatnonzero((res.status == STATUS_EXACT) & (even.status == STATUS_EXACT)):
         feet = [f for f in FEET if contact[f][k]]
         blocks = [newton_euler_matrix(com[k : k + 1], pos[f][k : k + 1], rot[f][k : k + 1])[0] for f in feet]
         c = np.concatenate(blocks, axis=1)
-        # Null-space W: the minimum-norm exact fit (lstsq) in double support, the exact solve in single.
+        # Null-space W: the minimum-norm exact fit (lstsq) in double support, the exact solve in single; with
+        # the ZMP split the S^-2-weighted one: x = S lstsq(C S, d), S = sqrt(2 share) per foot.
         x = np.linalg.lstsq(c, d[k], rcond=None)[0]
+        np.testing.assert_allclose(np.concatenate([even.wrench_sole[f][k] for f in feet]), x, atol=1e-7 * MG)
+        s = np.repeat([np.sqrt(len(feet) * res.share[f][k]) for f in feet], 6)
+        x = s * np.linalg.lstsq(c * s, d[k], rcond=None)[0]
         got = np.concatenate([res.wrench_sole[f][k] for f in feet])
         np.testing.assert_allclose(got, x, atol=1e-7 * MG)
+        # Either way the data's part, the total wrench, is fitted exactly: only the split differs.
+        np.testing.assert_allclose(c @ got, d[k], atol=1e-7 * MG)
         if paper.status[k] == STATUS_EXACT:  # the print's W = w I: ridge regression, lstsq on [C; sqrt(w) I]
             a = np.vstack([c, np.sqrt(0.01) * np.eye(c.shape[1])])
             x = np.linalg.lstsq(a, np.concatenate([d[k], np.zeros(c.shape[1])]), rcond=None)[0]
@@ -217,7 +225,9 @@ def test_clarabel_fallback_agrees_with_the_active_set(cfg, qp) -> None:
     res = solve_wrench_qp(qp, com, pos, rot, d, both)
     prob = qp.problems[FEET]
     c = np.concatenate([newton_euler_matrix(com, pos[f], rot[f]) for f in FEET], axis=2)
-    w = regularization_matrix(c, qp.regularization, qp.regularize)
+    assert res.share is not None
+    scale = np.sqrt(2.0 * np.column_stack([res.share[f] for f in FEET]))
+    w = regularization_matrix(c, qp.regularization, qp.regularize, scale)
     bound = np.flatnonzero(res.status == STATUS_SOLVED)
     assert bound.size > 10
     for k in bound:
@@ -228,3 +238,39 @@ def test_clarabel_fallback_agrees_with_the_active_set(cfg, qp) -> None:
         np.testing.assert_allclose(
             x * scale, np.concatenate([res.wrench_sole[f][k] for f in FEET]), atol=1e-5 * MG
         )
+
+
+def test_zmp_split_loads_the_foot_under_the_zmp_and_keeps_the_sum(cfg) -> None:
+    """Double support, feet side by side: a ZMP midway splits evenly, a ZMP inside one sole puts all but the
+    floor share on it (Kajita's distribution), in between the load follows the distances; the observable
+    total is fitted, and the CVXPY reference agrees with the fast path."""
+    n = 5
+    pos = {"left": np.tile([0.0, 0.09, 0.0], (n, 1)), "right": np.tile([0.0, -0.09, 0.0], (n, 1))}
+    rot = {f: np.tile(np.eye(3), (n, 1, 1)) for f in FEET}
+    zmp_y = np.array([0.0, 0.09, -0.09, 0.01, -0.015])  # midway, on the left, on the right, two between
+    com = np.column_stack([np.zeros(n), zmp_y, np.full(n, 0.75)])  # CoM over the ZMP, static: d = [0 0 mg 0]
+    d = np.tile([0.0, 0.0, MG, 0.0, 0.0, 0.0], (n, 1))
+    both = {f: np.ones(n, bool) for f in FEET}
+    qp = build_wrench_qp(cfg)
+    res = solve_wrench_qp(qp, com, pos, rot, d, both)
+    ref = solve_wrench_qp(qp, com, pos, rot, d, both, method="cvxpy")
+    even = solve_wrench_qp(build_wrench_qp(cfg, split="even"), com, pos, rot, d, both)
+    assert res.share is not None
+    fz = {f: res.wrench_sole[f][:, 2] for f in FEET}
+    np.testing.assert_allclose(fz["left"][0], fz["right"][0], rtol=1e-9)
+    floor = qp.min_share
+    assert fz["left"][1] > (1 - 1.5 * floor) * MG and fz["right"][1] < 1.5 * floor * MG
+    assert fz["right"][2] > (1 - 1.5 * floor) * MG and fz["left"][2] < 1.5 * floor * MG
+    # The boxes' inner edges are at y = +-0.0225. ZMP at y = 0.01: 0.0125 m from the left box, 0.0325 m from the
+    # right one, share 0.72 left; at -0.015: 0.0375 and 0.0075 m, share 0.83 right.
+    np.testing.assert_allclose(res.share["left"][3], 0.0325 / 0.045)
+    np.testing.assert_allclose(res.share["right"][4], 0.0375 / 0.045)
+    assert 0.62 * MG < fz["left"][3] < 0.82 * MG
+    assert 0.73 * MG < fz["right"][4] < 0.93 * MG
+    for f in FEET:
+        np.testing.assert_allclose(res.wrench_sole[f], ref.wrench_sole[f], atol=1e-5 * MG)
+    # The data (the total) are fitted exactly. The even split cannot do that with the ZMP over one sole: it
+    # loads the far foot, whose CoP bound then binds, and the fit gives way.
+    assert np.all(res.residual < 1e-6 * MG)  # ||C N - d||: forces and moments about the CoM
+    assert np.all(even.residual[1:3] > 1.0)
+    np.testing.assert_allclose(res.share["left"] + res.share["right"], 1.0)

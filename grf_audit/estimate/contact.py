@@ -5,8 +5,10 @@ relative to it. With IMU and encoders only, the ground's height is not measured:
 is on it, so heights are taken above the lower foot's lowest point. Both feet are off the ground only in free
 fall, which the accelerometer sees (|specific force| far below g).
 
-Hysteresis (a lower threshold to touch down than to lift off) and a minimum duration (short blips removed)
-keep the phase from chattering; the paper's on/off contact (Section IV) is this binary signal.
+Hysteresis and a minimum duration (short blips removed) keep the phase from chattering: a foot touches down
+when low and slow (and not rising), and lifts off when it rises above the height it rested at in this
+stance while moving up. The paper's on/off contact (Section IV) is this binary signal; the double-support
+weights that soften it are the distribution module's.
 """
 
 from __future__ import annotations
@@ -27,13 +29,16 @@ PHASE_NONE = 3  # no foot on the ground
 
 @dataclass(frozen=True)
 class ContactParams:
-    # Chosen on simulated SURALP trials of four seeds (noisy sensors, 0.2 deg orientation error): 97.6-98.0 %
-    # of frames agree with the engine's contacts (ideal signals: 98.6 %); the rest is lift-off latency (the
-    # foot unloads before it rises). A real robot's compliant links and uneven floor may need a few mm more.
+    # Chosen on simulated SURALP trials (three gaits, seeds 0-2; checked on seeds 3-5; noisy sensors, 0.2 deg
+    # orientation error): 98.3 % of frames agree with the engine's contacts, against 95.5 % when lift-off was
+    # measured from the ground estimate (1.5 mm) and a just-lifted foot could "touch down" again. The rest is
+    # the engine's own contact chatter and the ~10 ms a foot stays flat, unloaded, before it rises. A real
+    # robot's compliant links and uneven floor may need a larger lift-off rise.
     touchdown_height_m: float = 0.004  # the lowest point must come within this of the ground to touch down
-    liftoff_height_m: float = 0.0015  # ... and rise above this, moving up, to lift off
+    liftoff_height_m: float = 0.0001  # ... and rise this far above its resting height, moving up, to lift off
     touchdown_speed_m_s: float = 0.1  # touch down only when slower than this vertically (relative to ground)
-    liftoff_speed_m_s: float = 0.02  # upward speed that, above liftoff_height_m, means the foot has left
+    liftoff_speed_m_s: float = 0.02  # upward speed that, with that rise, means the foot has left; a foot
+    # rising faster than this does not touch down
     max_stance_height_m: float = 0.01  # above this a foot is in the air whatever its speed
     min_duration_s: float = 0.02  # contact or flight intervals shorter than this are removed
     free_fall_fraction: float = 0.3  # |specific force| < this * g: nothing holds the robot (no contact)
@@ -103,20 +108,29 @@ def support_phase(left: np.ndarray | None, right: np.ndarray | None) -> np.ndarr
 def _hysteresis(
     h: F64, v: F64, h_on: float, h_off: float, v_on: float, v_off: float, h_max: float
 ) -> np.ndarray:
-    """Touch down when low and slow; lift off when above ``h_off`` and rising, or above ``h_max``.
+    """Touch down when low and slow; lift off when ``h_off`` above the height the foot rested at and rising,
+    or above ``h_max``.
 
     A landed foot may rest a millimetre or two above the lower foot's estimate (orientation error times the
-    stride, uneven sinkage): that must not read as swing, so lift-off asks for upward motion, not height alone.
+    stride, uneven sinkage): that must not read as swing, so lift-off is measured from the foot's own resting
+    height in this stance (the lowest it has been since touchdown), not from the ground estimate, and asks for
+    upward motion, not height alone. Measured so, a sub-millimetre rise is a clear signal (encoder noise moves
+    the height by hundredths of a millimetre) and the lift-off is seen within a few milliseconds of the foot
+    leaving, not after it has climbed the ground estimate's uncertainty.
     """
     out = np.zeros(h.shape[0], dtype=bool)
     on = bool(np.isfinite(h[0]) and h[0] < h_on)
+    rest = h[0] if on else np.inf
     for k in range(h.shape[0]):
         if not np.isfinite(h[k]):
             on = False
         elif on:
-            on = not ((h[k] > h_off and v[k] > v_off) or h[k] > h_max)
+            rest = min(rest, h[k])
+            on = not ((h[k] - rest > h_off and v[k] > v_off) or h[k] > h_max)
         else:
-            on = h[k] < h_on and abs(v[k]) < v_on
+            # Not while rising: a foot that has just left is still low and slow.
+            on = h[k] < h_on and -v_on < v[k] <= v_off
+            rest = h[k]
         out[k] = on
     return out
 

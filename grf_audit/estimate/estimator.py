@@ -130,6 +130,7 @@ def estimate(
     regularization: float = DEFAULT_REGULARIZATION,
     point_regularization: float = DEFAULT_POINT_REGULARIZATION,
     regularize: str = "null_space",
+    split: str = "zmp",
     method: str = "auto",
     contact_params: ContactParams | None = None,
     derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
@@ -148,6 +149,7 @@ def estimate(
         regularization=regularization,
         point_regularization=point_regularization,
         regularize=regularize,
+        split=split,
         method=method,
         contact_params=contact_params,
         derivative_window_s=derivative_window_s,
@@ -166,6 +168,7 @@ def estimate_aligned(
     regularization: float = DEFAULT_REGULARIZATION,
     point_regularization: float = DEFAULT_POINT_REGULARIZATION,
     regularize: str = "null_space",
+    split: str = "zmp",
     method: str = "auto",
     contact_params: ContactParams | None = None,
     derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
@@ -176,7 +179,9 @@ def estimate_aligned(
 
     model: "paper" | "centroidal" (module docstring); regularization, point_regularization: w of W in QP (13)
     and QP (20); regularize: "null_space" (W acts on the unobservable directions only) | "identity" (W = w I,
-    the print; wrench_qp and point_qp docstrings); method: "auto" (closed form where no constraint binds, an
+    the print; wrench_qp and point_qp docstrings); split: "zmp" (double-support weights of W from the
+    whole-body ZMP, distribution module) | "even" (the print's equal weights); method: "auto" (closed form
+    where no constraint binds, an
     exact vectorised active-set solve where one does, Clarabel for what that leaves) | "cvxpy" (CVXPY +
     Clarabel on every frame: the reference); smoothing: "none" | "zero_lag" (offline, of the total wrench d over each
     interval with a foot on the ground, before QP (13)) | "kalman" (the paper's causal filter, of QP (13)'s
@@ -215,7 +220,7 @@ def estimate_aligned(
         loaded = np.any(np.stack(list(contact.contact.values())), axis=0) & np.all(np.isfinite(d), axis=1)
         d = zero_lag_smooth(d, loaded, gain)
     t0 = time.perf_counter()
-    qp = build_wrench_qp(config, regularization, regularize)
+    qp = build_wrench_qp(config, regularization, regularize, split)
     res = solve_wrench_qp(
         qp,
         kin.com_world,

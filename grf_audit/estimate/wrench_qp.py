@@ -7,6 +7,12 @@ Departures from the print (NOTES.md errata):
   with SI units it is not negligible against C^T C, and a single-support F_z comes out 1.0 % of the body
   weight low (11 N on SURALP against the simulator; 0.02 % with the projector). Where no constraint binds, the
   projector makes the optimum the minimum-norm exact fit, the limit of the paper's W = w I as w -> 0;
+- double support (split "zmp", default): W's blocks are weighted per frame by each foot's share of the load
+  from the whole-body ZMP (distribution module): W = S^-1 W_0(C S) S^-1 with S = sqrt(k share) per foot, so
+  the optimum is the S^-2-weighted minimum-norm fit, and an even share is the plain W. The fast path solves
+  it as y = S^-1 N with C S (the constraints are per foot and homogeneous, so unchanged). Against the
+  simulator this cut the single-support stance F_z error from 7.1 to 0.4 % of the body weight: a foot the
+  contact detection still holds down after lift-off no longer takes half the weight (split "even": the print);
 - a foot not in contact has its whole wrench zeroed (erratum 2): its variables are simply absent;
 - the friction pyramid (10) and the CoP bounds (9) are written directly per foot in that foot's SOLE frame
   with moments about the sole origin, the CoP box being the contact polygon's bounds, not +-delta/2
@@ -47,9 +53,13 @@ import scipy.sparse as sp
 
 from ..robots.config import RobotConfig
 from ..types import F64
+from .distribution import DEFAULT_MIN_SHARE, zmp_foot_shares
 
 DEFAULT_REGULARIZATION = 0.01  # w of W (Section IV: W = 0.01 I)
 REGULARIZE_MODES = ("null_space", "identity")  # W = w P (default) | W = w I (the print)
+# Double-support split: "zmp" (default) weights each foot's block of W by its share of the load from the
+# whole-body ZMP (distribution module); "even" leaves W as above, the print's equal-weight split.
+SPLIT_MODES = ("zmp", "even")
 
 STATUS_EXACT = 0  # the unconstrained optimum satisfies every constraint, so it is the QP's optimum
 STATUS_SOLVED = 1  # a constraint is active: solved by Clarabel
@@ -148,6 +158,9 @@ class WrenchQp:
     regularize: str
     constraint_sole: dict[str, F64]  # foot -> G (9, 6)
     problems: dict[tuple[str, ...], _Problem]
+    split: str = "zmp"  # SPLIT_MODES
+    min_share: float = DEFAULT_MIN_SHARE  # floor of a foot's share of the load ("zmp" split)
+    sole_bounds: dict[str, tuple[float, float, float, float]] | None = None  # foot -> CoP box (sole frame)
 
 
 @dataclass(frozen=True)
@@ -158,16 +171,26 @@ class WrenchQpResult:
     residual: F64  # (n,) ||C N - d|| (N and N m mixed, as in the objective)
     solver_frames: int  # frames that needed Clarabel
     frames_per_s: float
+    share: dict[str, F64] | None = None  # foot -> (n,) its weight in W's split (1 / 0 in single support)
 
     def status_counts(self) -> dict[str, int]:
         return {name: int(np.sum(self.status == i)) for i, name in enumerate(STATUS_NAMES)}
 
 
 def build_wrench_qp(
-    config: RobotConfig, regularization: float = DEFAULT_REGULARIZATION, regularize: str = "null_space"
+    config: RobotConfig,
+    regularization: float = DEFAULT_REGULARIZATION,
+    regularize: str = "null_space",
+    split: str = "zmp",
+    min_share: float = DEFAULT_MIN_SHARE,
 ) -> WrenchQp:
+    """QP (13) for ``config``'s feet; ``regularize`` and ``split`` choose W (module docstring)."""
     if regularize not in REGULARIZE_MODES:
         raise ValueError(f"regularize must be one of {REGULARIZE_MODES}, not {regularize!r}")
+    if split not in SPLIT_MODES:
+        raise ValueError(f"split must be one of {SPLIT_MODES}, not {split!r}")
+    if not 0.0 < min_share <= 0.5:
+        raise ValueError(f"min_share must be in (0, 0.5], not {min_share!r}")
     feet = tuple(config.feet)
     mu = config.friction_coefficient
     g_sole = {f: sole_constraint_matrix(mu, config.feet[f].sole_polygon_bounds) for f in feet}
@@ -185,7 +208,8 @@ def build_wrench_qp(
             )
             direct = DirectQp(nv, g, [clarabel.NonnegativeConeT(g.shape[0])])
             problems[subset] = _Problem(subset, prob, x, c, d, w_sqrt, g, direct)
-    return WrenchQp(feet, mu, regularization, regularize, g_sole, problems)
+    bounds = {f: config.feet[f].sole_polygon_bounds for f in feet}
+    return WrenchQp(feet, mu, regularization, regularize, g_sole, problems, split, min_share, bounds)
 
 
 def newton_euler_matrix(com_world: F64, sole_position_world: F64, sole_rotation_world: F64) -> F64:
@@ -200,8 +224,28 @@ def newton_euler_matrix(com_world: F64, sole_position_world: F64, sole_rotation_
     return out
 
 
-def regularization_matrix(c: F64, w: float, regularize: str) -> F64:
-    """W (m, k, k) for a batch of C (m, 6, k): w I, or w times the projector onto null(C)."""
+def column_scale(foot_scale: F64 | None, k: int) -> F64 | None:
+    """The diagonal of S (m, k) from per-foot scales (m, feet): each foot's six variables share its scale."""
+    if foot_scale is None:
+        return None
+    return np.repeat(np.asarray(foot_scale, np.float64), k // foot_scale.shape[1], axis=1)
+
+
+def regularization_matrix(c: F64, w: float, regularize: str, foot_scale: F64 | None = None) -> F64:
+    """W (m, k, k) for a batch of C (m, 6, k): w I, or w times the projector onto null(C).
+
+    With per-foot scales s (m, feet) (the "zmp" split, module docstring): W = S^-1 W_0(C S) S^-1, S the
+    diagonal of the scales, W_0 the unscaled W of the scaled C. For W = w I that is the diagonal w S^-2; in
+    the null-space form it still vanishes on the fitted directions (on range(S^2 C^T)), so the optimum is the
+    S^-2-weighted minimum-norm fit instead of the plain one."""
+    cols = column_scale(foot_scale, c.shape[2])
+    if cols is None:
+        return _regularization_matrix(c, w, regularize)
+    w0 = _regularization_matrix(c * cols[:, None, :], w, regularize)
+    return w0 / (cols[:, :, None] * cols[:, None, :])
+
+
+def _regularization_matrix(c: F64, w: float, regularize: str) -> F64:
     k = c.shape[2]
     if regularize == "identity":
         return np.broadcast_to(w * np.eye(k), (c.shape[0], k, k)).copy()
@@ -295,12 +339,20 @@ def active_set_qp(
     return x, done
 
 
-def unconstrained_optimum(c: F64, d: F64, w: float, regularize: str) -> F64:
+def unconstrained_optimum(c: F64, d: F64, w: float, regularize: str, foot_scale: F64 | None = None) -> F64:
     """argmin ||C x - d||^2 + x^T W x for a batch (C (m, 6, k), d (m, 6)), without forming W.
 
     Null-space W: the minimum-norm exact fit C^+ d = C^T (C C^T)^-1 d (it lies in range(C^T), where W is
     zero, and fits exactly, so (C^T C + W) x = C^T d); in single support C is square: C^-1 d. Identity W: the
-    ridge solution. Raises LinAlgError for a singular C (the caller falls back per frame)."""
+    ridge solution. With ``foot_scale`` (``regularization_matrix``): x = S y, y the unscaled optimum for C S.
+    Raises LinAlgError for a singular C (the caller falls back per frame)."""
+    cols = column_scale(foot_scale, c.shape[2])
+    if cols is None:
+        return _unconstrained_optimum(c, d, w, regularize)
+    return cols * _unconstrained_optimum(c * cols[:, None, :], d, w, regularize)
+
+
+def _unconstrained_optimum(c: F64, d: F64, w: float, regularize: str) -> F64:
     if regularize == "identity":
         ct = np.swapaxes(c, 1, 2)
         return np.asarray(
@@ -312,11 +364,20 @@ def unconstrained_optimum(c: F64, d: F64, w: float, regularize: str) -> F64:
     return (ct @ np.linalg.solve(c @ ct, d[..., None]))[..., 0]
 
 
-def hessian_inverse(c: F64, w: float, regularize: str) -> F64:
+def hessian_inverse(c: F64, w: float, regularize: str, foot_scale: F64 | None = None) -> F64:
     """(C^T C + W)^-1 (m, k, k) for a batch, W as in ``regularization_matrix``.
 
     Null-space W: on range(C^T) the Hessian is C^T C, on null(C) it is w I, so its inverse is
-    C^+ C^+^T + P / w with P = I - C^+ C (C^-1 C^-T in single support)."""
+    C^+ C^+^T + P / w with P = I - C^+ C (C^-1 C^-T in single support). With ``foot_scale``: the Hessian is
+    S^-1 H_0(C S) S^-1, so its inverse is S H_0(C S)^-1 S."""
+    cols = column_scale(foot_scale, c.shape[2])
+    if cols is None:
+        return _hessian_inverse(c, w, regularize)
+    h0 = _hessian_inverse(c * cols[:, None, :], w, regularize)
+    return h0 * (cols[:, :, None] * cols[:, None, :])
+
+
+def _hessian_inverse(c: F64, w: float, regularize: str) -> F64:
     k = c.shape[2]
     if regularize == "identity":
         return np.asarray(np.linalg.inv(np.swapaxes(c, 1, 2) @ c + w * np.eye(k)), np.float64)
@@ -442,6 +503,7 @@ def solve_wrench_qp(
     for f in feet:
         finite &= np.all(np.isfinite(c_foot[f]), axis=(1, 2))
     wrench = {f: np.zeros((n, 6)) for f in feet}
+    share = {f: np.zeros(n) for f in feet}
     status = np.full(n, STATUS_NO_CONTACT, dtype=np.int8)
     residual = np.linalg.norm(np.where(finite[:, None], d, np.nan), axis=1)
     solver_frames = 0
@@ -453,10 +515,35 @@ def solve_wrench_qp(
         cmat = np.concatenate([c_foot[f][idx] for f in subset], axis=2)  # (m, 6, 6k)
         dd = d[idx]
         st = np.full(idx.size, STATUS_SOLVED, dtype=np.int8)
-        if method == "auto":
-            x, st, todo = _solve_auto(prob, cmat, dd, qp.regularization, qp.regularize)
+        scale = None
+        if len(subset) > 1 and qp.split == "zmp":
+            bounds = qp.sole_bounds or {}
+            sh = zmp_foot_shares(
+                com_world[idx],
+                [sole_position_world[f][idx] for f in subset],
+                [sole_rotation_world[f][idx] for f in subset],
+                [bounds[f] for f in subset],
+                dd,
+                qp.min_share,
+            )
+            for i, f in enumerate(subset):
+                share[f][idx] = sh[:, i]
+            # S = sqrt(k share): W = S^-1 W_0(C S) S^-1 (regularization_matrix); an even split is S = I.
+            scale = np.sqrt(len(subset) * sh)
         else:
-            wmat = regularization_matrix(cmat, qp.regularization, qp.regularize)
+            for f in subset:
+                share[f][idx] = 1.0 / len(subset)
+        if method == "auto":
+            cols = column_scale(scale, cmat.shape[2])
+            if cols is None:
+                x, st, todo = _solve_auto(prob, cmat, dd, qp.regularization, qp.regularize)
+            else:
+                # Solved for y = S^-1 x with C S and the unscaled W: the same QP, since G's rows are per foot
+                # and homogeneous, so G S y <= 0 exactly when G y <= 0.
+                y, st, todo = _solve_auto(prob, cmat * cols[:, None, :], dd, qp.regularization, qp.regularize)
+                x = y * cols
+        else:
+            wmat = regularization_matrix(cmat, qp.regularization, qp.regularize, scale)
             x = np.full((idx.size, cmat.shape[2]), np.nan)
             todo = np.arange(idx.size)
             for j in todo:
@@ -468,6 +555,7 @@ def solve_wrench_qp(
         residual[idx] = np.linalg.norm((cmat @ x[..., None])[..., 0] - dd, axis=1)
     for f in feet:
         wrench[f][~finite] = np.nan
+        share[f][~finite] = np.nan
     status[~finite] = STATUS_NO_DATA
     elapsed = time.perf_counter() - started
     return WrenchQpResult(
@@ -477,6 +565,7 @@ def solve_wrench_qp(
         residual=residual,
         solver_frames=solver_frames,
         frames_per_s=float(n / elapsed) if elapsed > 0 else float("inf"),
+        share=share,
     )
 
 
