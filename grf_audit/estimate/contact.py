@@ -13,10 +13,11 @@ weights that soften it are the distribution module's.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
+from ..errors import ConfigError
 from ..kinematics import GRAVITY_M_S2, KinematicsResult, smooth_derivative
 from ..robots.config import RobotConfig
 from ..types import F64, I64
@@ -54,11 +55,36 @@ class ContactResult:
     vertical_speed_m_s: dict[str, F64]  # foot -> (n,) d/dt height
 
 
+def contact_params_from_config(config: RobotConfig) -> dict[str, ContactParams] | None:
+    """Per-foot parameters from the configuration's ``contact`` section (global fields, then ``feet`` overrides),
+    or None when it has none. Unknown field names are a ConfigError naming them."""
+    doc = config.contact
+    if not doc:
+        return None
+    known = {f.name for f in fields(ContactParams)}
+    glob = {k: v for k, v in doc.items() if k != "feet"}
+    per_foot_docs = doc.get("feet", {})
+    for name in [*glob, *(k for d in per_foot_docs.values() for k in d)]:
+        if name not in known:
+            raise ConfigError(
+                config.source, f"contact/{name} is not a contact parameter; they are {sorted(known)}"
+            )
+    base = replace(ContactParams(), **glob)
+    return {f: replace(base, **per_foot_docs.get(f, {})) for f in config.feet}
+
+
 def detect_contact(
-    kin: KinematicsResult, config: RobotConfig, params: ContactParams | None = None
+    kin: KinematicsResult,
+    config: RobotConfig,
+    params: ContactParams | dict[str, ContactParams] | None = None,
 ) -> ContactResult:
-    """Per-foot contact and the support phase (from the feet "left" and "right")."""
-    p = params or ContactParams()
+    """Per-foot contact and the support phase (from the feet "left" and "right").
+
+    ``params``: one set for every foot, or one per foot name (a robot configuration's ``contact`` section, see
+    ``contact_params_from_config``); the defaults when None.
+    """
+    per_foot = params if isinstance(params, dict) else {f: params or ContactParams() for f in config.feet}
+    p = next(iter(per_foot.values()))  # window, free-fall and duration settings are whole-robot
     t = (kin.t_ns - kin.t_ns[0]).astype(np.float64) * 1e-9
     feet = list(config.feet)
     lowest = {}
@@ -78,14 +104,15 @@ def detect_contact(
 
     contact = {}
     for f in feet:
+        pf = per_foot[f]
         raw = _hysteresis(
             heights[f],
             speeds[f],
-            p.touchdown_height_m,
-            p.liftoff_height_m,
-            p.touchdown_speed_m_s,
-            p.liftoff_speed_m_s,
-            p.max_stance_height_m,
+            pf.touchdown_height_m,
+            pf.liftoff_height_m,
+            pf.touchdown_speed_m_s,
+            pf.liftoff_speed_m_s,
+            pf.max_stance_height_m,
         )
         raw &= ~free_fall
         raw[~kin.valid] = False

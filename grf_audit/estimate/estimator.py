@@ -32,7 +32,14 @@ from ..kinematics import (
 )
 from ..robots.config import FtSensorConfig, RobotConfig
 from ..types import F64, I64, TrialLog
-from .contact import PHASE_LEFT, PHASE_NONE, PHASE_RIGHT, ContactParams, detect_contact
+from .contact import (
+    PHASE_LEFT,
+    PHASE_NONE,
+    PHASE_RIGHT,
+    ContactParams,
+    contact_params_from_config,
+    detect_contact,
+)
 from .point_qp import DEFAULT_POINT_REGULARIZATION, build_point_qp, solve_point_qp
 from .smoothing import DEFAULT_CUTOFF_HZ, SMOOTHING_MODES, kalman_smooth, smoothing_gain, zero_lag_smooth
 from .wrench_qp import (
@@ -208,7 +215,8 @@ def estimate_aligned(
     kin_rel = compute_kinematics(aligned, config, derivative_window_s=derivative_window_s)
     timed("kinematics", t0)
     t0 = time.perf_counter()
-    contact = detect_contact(kin_rel, config, contact_params)
+    params = contact_params if contact_params is not None else contact_params_from_config(config)
+    contact = detect_contact(kin_rel, config, params)
     kin = anchor_to_feet(kin_rel, contact.contact, derivative_window_s=derivative_window_s)
     timed("contact", t0)
 
@@ -331,8 +339,16 @@ def ft_to_ground_wrench_sole(aligned: AlignedTrial, kin: KinematicsResult, senso
     """
     raw = aligned.ft[sensor.name]
     frame = kin.ft_frame[sensor.name]
-    body = kin.below_ft[sensor.name]
     sole = kin.sole[sensor.foot]
+    rt = np.transpose(sole.rotation_world, (0, 2, 1))
+    if sensor.kind == "sole_wrench":
+        # The robot already turned its F/T reading into the contact wrench (iCub's /wrench/*_sole): no foot to
+        # compensate, only a change of frame from the reading's frame to the sole about the sole origin.
+        f_w = np.einsum("nij,nj->ni", frame.rotation_world, sensor.sign * raw[:, :3])
+        m_w = np.einsum("nij,nj->ni", frame.rotation_world, sensor.sign * raw[:, 3:])
+        m_w = m_w + np.cross(frame.position_world - sole.position_world, f_w)
+        return np.hstack([np.einsum("nij,nj->ni", rt, f_w), np.einsum("nij,nj->ni", rt, m_w)])
+    body = kin.below_ft[sensor.name]
     leg_on_foot = -sensor.sign * raw
     f_leg = np.einsum("nij,nj->ni", frame.rotation_world, leg_on_foot[:, :3])
     m_leg_s = np.einsum("nij,nj->ni", frame.rotation_world, leg_on_foot[:, 3:])
@@ -341,7 +357,6 @@ def ft_to_ground_wrench_sole(aligned: AlignedTrial, kin: KinematicsResult, senso
     f_ground = body.mass_kg * (body.com_acceleration_world - GRAVITY_WORLD) - f_leg
     m_ground_c = body.angular_momentum_rate_world - m_leg_c
     m_ground_sole = m_ground_c + np.cross(c - sole.position_world, f_ground)
-    rt = np.transpose(sole.rotation_world, (0, 2, 1))
     return np.hstack([np.einsum("nij,nj->ni", rt, f_ground), np.einsum("nij,nj->ni", rt, m_ground_sole)])
 
 
