@@ -79,17 +79,6 @@ def main() -> None:
     def sub(idx: np.ndarray) -> tuple:
         return (com[idx], {f: pos[f][idx] for f in feet}, {f: rot[f][idx] for f in feet}, d[idx])
 
-    # Per-frame matrices of QP (13) on the reference subset: C, W, G, and the feet in contact.
-    frames = []
-    for k in ref_idx:
-        subset = tuple(f for f in feet if on[f][k])
-        c = np.concatenate(
-            [newton_euler_matrix(com[k : k + 1], pos[f][k : k + 1], rot[f][k : k + 1])[0] for f in subset],
-            axis=1,
-        )
-        w = regularization_matrix(c[None], qp.regularization, qp.regularize)[0]
-        frames.append((subset, c, d[k], w, qp.problems[subset].g))
-
     print(f"{Path(args.log).name}: {n} frames, {loaded.size} with a foot in contact; model {args.model}")
     print(f"reference: CVXPY with parameters on {ref_idx.size} random loaded frames\n")
 
@@ -97,6 +86,21 @@ def main() -> None:
     t0 = time.perf_counter()
     ref = solve_wrench_qp(qp, *sub(ref_idx), {f: on[f][ref_idx] for f in feet}, method="cvxpy")
     ref_fps = ref_idx.size / (time.perf_counter() - t0)
+
+    # Per-frame matrices of QP (13) on the reference subset: C, W (with the reference's per-frame ZMP split,
+    # S = sqrt(k share), as the estimator builds it), G, and the feet in contact.
+    frames = []
+    for j, k in enumerate(ref_idx):
+        subset = tuple(f for f in feet if on[f][k])
+        c = np.concatenate(
+            [newton_euler_matrix(com[k : k + 1], pos[f][k : k + 1], rot[f][k : k + 1])[0] for f in subset],
+            axis=1,
+        )
+        scale = None
+        if ref.share is not None and len(subset) > 1:
+            scale = np.sqrt(len(subset) * np.array([[ref.share[f][j] for f in subset]]))
+        w = regularization_matrix(c[None], qp.regularization, qp.regularize, scale)[0]
+        frames.append((subset, c, d[k], w, qp.problems[subset].g))
     x_ref = [np.concatenate([ref.wrench_sole[f][j] for f in fr[0]]) for j, fr in enumerate(frames)]
 
     rows: list[tuple[str, int, float, list[np.ndarray]]] = [
