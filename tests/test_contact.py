@@ -164,3 +164,25 @@ def test_support_phase_codes() -> None:
     np.testing.assert_array_equal(
         support_phase(left, right), [PHASE_DOUBLE, PHASE_LEFT, PHASE_RIGHT, PHASE_NONE]
     )
+
+
+def test_contact_parameters_from_the_configuration() -> None:
+    from grf_audit.errors import ConfigError
+    from grf_audit.estimate.contact import contact_params_from_config
+    from grf_audit.robots import suralp
+    from grf_audit.robots.config import parse_config
+
+    doc = suralp.config_document()
+    assert contact_params_from_config(parse_config(doc, suralp.urdf(), "x")) is None
+    doc["contact"] = {"touchdown_height_m": 0.008, "feet": {"right": {"liftoff_height_m": 0.003}}}
+    per_foot = contact_params_from_config(parse_config(doc, suralp.urdf(), "x"))
+    assert per_foot["left"].touchdown_height_m == per_foot["right"].touchdown_height_m == 0.008
+    assert per_foot["right"].liftoff_height_m == 0.003
+    assert per_foot["left"].liftoff_height_m == ContactParams().liftoff_height_m
+    doc["contact"] = {"touchdown_hight_m": 0.008}
+    try:
+        contact_params_from_config(parse_config(doc, suralp.urdf(), "robot.json"))
+    except ConfigError as err:
+        assert "touchdown_hight_m" in str(err) and "robot.json" in str(err)
+    else:
+        raise AssertionError("an unknown contact parameter must be a ConfigError")
