@@ -33,9 +33,11 @@ MIN_WINDOWS_FOR_SPREAD = 6
 MIN_RELATIVE_LOAD = 0.5  # relative residuals only under at least half the load scale (the stance trust
 # floor is a fraction of the load scale: at lighter loads a relative error says less than an absolute one)
 MIN_FINDING_S = 1.0  # an offset must persist this long to be a finding (two windows)
+MAX_BRIDGE_S = 4.0  # longest stretch without clean evidence bridged inside one offset finding
 MERGE_GAP_S = 2.0  # two pieces of one offset this close, alike in size, are one finding
 MIN_DROPOUT_S = 0.05
 DELAY_SEGMENT_S = 2.0
+DELAY_MIN_SEGMENTS = 2
 DELAY_MAX_S = 0.1  # lags searched up to this
 DELAY_MIN_S = 0.015  # the estimate's own timing is good to a few ms (its derivative windows span 31 ms)
 DELAY_MIN_IMPROVEMENT = 0.3
@@ -120,13 +122,17 @@ class OffsetDetector:
             (ch.residual, ch.stance, stance_floor * ch.load_scale),
             (relative, loaded, stance_floor),
         )
-        for values, cond, floor in views:
+        # Windows where the exact view (swing) clearly sees nothing: evidence that a fault is absent there.
+        clean = np.zeros(n_win, dtype=bool)
+        for k, (values, cond, floor) in enumerate(views):
             valid = cond & np.isfinite(values)
             med = _window_medians(values, win, valid, n_win)
             have = np.isfinite(med)
             judged |= have
             if not have.any():
                 continue
+            if k == 0:
+                clean = have & (np.abs(np.nan_to_num(med)) < 0.5 * floor)
             # Too few windows say nothing about the spread (a short trial): the trust floor alone decides.
             spread = 0.0
             if have.sum() >= MIN_WINDOWS_FOR_SPREAD:
@@ -134,9 +140,12 @@ class OffsetDetector:
             thr = max(K_SIGMA * spread, floor)
             ratio = np.maximum(ratio, np.abs(np.nan_to_num(med)) / thr)
         flagged = ratio > 1.0
-        # Bridge single-window holes (a window without a usable condition inside a fault).
-        hole = ~flagged[1:-1] & flagged[:-2] & flagged[2:]
-        flagged[1:-1] |= hole
+        # Bridge holes between flagged runs that hold no clean swing window (stance windows under the looser
+        # stance floor say nothing against a small offset), up to MAX_BRIDGE_S.
+        runs = _runs(flagged)
+        for (_, a1), (b0, _) in zip(runs[:-1], runs[1:], strict=True):
+            if (b0 - a1) * WINDOW_S <= MAX_BRIDGE_S and not clean[a1:b0].any():
+                flagged[a1:b0] = True
         out = []
         last_t = int(ch.t_ns[-1])
         for w0, w1 in _runs(flagged):
@@ -471,6 +480,8 @@ class DelayDetector:
         out = []
         last_t = int(ch.t_ns[-1])
         for s0, s1 in _runs(flagged):
+            if s1 - s0 < DELAY_MIN_SEGMENTS:
+                continue  # a lag persists; one segment can be a step (a bias's onset) that a shift mimics
             i0 = int(np.flatnonzero(seg >= s0)[0])
             i1 = int(np.flatnonzero(seg < s1)[-1])
             mag = float(np.nanmedian(lag_s[s0:s1]))
@@ -491,13 +502,15 @@ class DelayDetector:
 
 
 def _lagged_mse(expected, measured_seg, use, i0: int, i1: int, lag: int) -> float:
-    """Mean squared mismatch of measured[i0:i1] against expected(t - lag), on ``use`` frames."""
+    """Variance of the mismatch of measured[i0:i1] against expected(t - lag), on ``use`` frames."""
     j0 = i0 - lag
     if j0 < 0:
         return float("inf")
     e = expected[j0 : i1 - lag]
     ok = use & np.isfinite(e)
-    return float(np.mean((measured_seg[ok] - e[ok]) ** 2)) if ok.sum() >= 100 else float("inf")
+    # Offset removed: a constant bias must not pass for a lag (a shifted gait-shaped signal can mimic a
+    # constant over a segment), and a biased sensor's lag is still found.
+    return float(np.var(measured_seg[ok] - e[ok])) if ok.sum() >= 100 else float("inf")
 
 
 DETECTORS: dict[str, Detector] = {
