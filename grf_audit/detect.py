@@ -28,7 +28,10 @@ WINDOW_S = 0.5
 K_SIGMA = 6.0  # window medians beyond this many robust deviations of the trial's own spread
 # Trust floors (fraction of the channel's load scale); see module docstring.
 FLOOR_SWING = 0.015
-FLOOR_STANCE = {"paper": 0.10, "centroidal": 0.04}
+# "cross_check": sensor against sensor (crosscheck.py), no estimate in between: limited by the two sensors'
+# own accuracy (a pressure array is the coarser of the two), not by the estimate's.
+FLOOR_CROSS_CHECK = 0.01
+FLOOR_STANCE = {"paper": 0.10, "centroidal": 0.04, "cross_check": FLOOR_CROSS_CHECK}
 MIN_WINDOWS_FOR_SPREAD = 6
 MIN_RELATIVE_LOAD = 0.5  # relative residuals only under at least half the load scale (the stance trust
 # floor is a fraction of the load scale: at lighter loads a relative error says less than an absolute one)
@@ -117,8 +120,9 @@ class OffsetDetector:
         with np.errstate(divide="ignore", invalid="ignore"):
             relative = ch.residual / ch.expected
         loaded = ch.stance & (np.abs(ch.expected) > MIN_RELATIVE_LOAD * ch.load_scale)
+        swing_floor = FLOOR_CROSS_CHECK if ctx.model == "cross_check" else FLOOR_SWING
         views = (
-            (ch.residual, ch.swing, FLOOR_SWING * ch.load_scale),
+            (ch.residual, ch.swing, swing_floor * ch.load_scale),
             (ch.residual, ch.stance, stance_floor * ch.load_scale),
             (relative, loaded, stance_floor),
         )

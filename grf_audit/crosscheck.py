@@ -1,0 +1,105 @@
+"""Cross-check of redundant sensors: a foot's pressure array against its ankle F/T sensor.
+
+Both measure the same foot's normal load, so the sum of the pressure points must equal the F/T sensor's
+ground Fz at the sole (foot inertia removed) in every phase, double support included, with no estimate in
+between: a mismatch between them is seen far below the estimate's trust floors. It does not say which of the
+two is wrong; the estimate does, where it is observable (single-support stance): the sensor that disagrees
+with the estimate is blamed. When the estimate cannot tell them apart, both are reported as suspects.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .compare import ChannelResidual, _guarded, _masks
+from .detect import DetectionContext, Finding, OffsetDetector
+from .robots.config import RobotConfig
+
+# The estimate sides with one sensor when the other's mismatch with it is this many times larger.
+BLAME_RATIO = 2.0
+
+
+def cross_check(est, config: RobotConfig, ctx: DetectionContext) -> list[Finding]:
+    """Findings from the pressure-sum vs F/T-Fz comparison of every foot that has both sensors."""
+    out: list[Finding] = []
+    weight = est.total_mass_kg * 9.81
+    for p in config.pressure_sensors:
+        fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in est.measured_ft_wrench_sole]
+        if not fts or p.name not in est.measured_pressure:
+            continue
+        ft = fts[0]
+        p_sum = np.sum(est.measured_pressure[p.name], axis=1)
+        ft_fz = est.measured_ft_wrench_sole[ft.name][:, 2]
+        contact = np.asarray(est.feet[p.foot].contact, dtype=bool)
+        # Swing: both must read zero; contact (any phase): both read the same load.
+        swing = _guarded(~contact, contact, est.t_ns)
+        loaded = _guarded(contact, contact, est.t_ns)
+        ch = ChannelResidual(
+            sensor=f"{p.name}~{ft.name}",
+            kind="cross_check",
+            channel="fz",
+            unit="N",
+            t_ns=est.t_ns,
+            measured=p_sum,
+            expected=ft_fz,
+            residual=p_sum - ft_fz,
+            swing=swing,
+            stance=loaded,
+            load_scale=weight,
+        )
+        est_fz = est.feet[p.foot].wrench_sole[:, 2]
+        _, stance = _masks(est, p.foot)
+        for f in OffsetDetector().detect(ch, DetectionContext(ctx.start_ns, ctx.end_ns, "cross_check")):
+            out.extend(_blame(f, p.name, ft.name, p_sum, ft_fz, est_fz, stance, est.t_ns, ctx))
+    return out
+
+
+def _blame(f: Finding, p_name: str, ft_name: str, p_sum, ft_fz, est_fz, stance, t_ns, ctx) -> list[Finding]:
+    t0 = ctx.start_ns + int(f.start_s * 1e9)
+    t1 = ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
+    sel = stance & (t_ns >= t0) & (t_ns <= t1)
+    sel &= np.isfinite(p_sum) & np.isfinite(ft_fz)
+    what = {"bias": "offset", "drift": "drift", "gain": "scale"}.get(f.type, f.type)
+    if sel.sum() >= 50:
+        dev_p = float(np.median(np.abs(p_sum[sel] - est_fz[sel])))
+        dev_ft = float(np.median(np.abs(ft_fz[sel] - est_fz[sel])))
+    else:
+        dev_p = dev_ft = 0.0
+
+    def finding(sensor: str, channel: str, magnitude: float, confidence: float, text: str) -> Finding:
+        return Finding(
+            sensor, channel, f.type, f.start_s, f.end_s, magnitude, f.unit, confidence, text, f.evidence
+        )
+
+    if dev_ft > BLAME_RATIO * max(dev_p, 1e-9):
+        mag = -f.magnitude if f.type == "bias" else f.magnitude  # the residual is pressure minus F/T
+        text = f"{ft_name}.fz {what} {mag:+.3g} {f.unit} against {p_name}; the estimate sides with {p_name}"
+        return [finding(ft_name, "fz", mag, f.confidence, text)]
+    if dev_p > BLAME_RATIO * max(dev_ft, 1e-9):
+        text = (
+            f"{p_name} sum {what} {f.magnitude:+.3g} {f.unit} against {ft_name}.fz; "
+            f"the estimate sides with {ft_name}"
+        )
+        return [finding(p_name, "sum", f.magnitude, f.confidence, text)]
+    text = f"{p_name} sum and {ft_name}.fz disagree by {f.magnitude:+.3g} {f.unit}; the estimate cannot tell which"
+    return [finding(ft_name, "fz", f.magnitude, 0.5, text), finding(p_name, "sum", f.magnitude, 0.5, text)]
+
+
+def add_cross_check(findings: list[Finding], extra: list[Finding]) -> list[Finding]:
+    """``findings`` plus the cross-check's, minus those that repeat a finding already on that sensor/channel."""
+    inf = float("inf")
+
+    def overlaps(a: Finding, b: Finding) -> bool:
+        return a.start_s <= (b.end_s if b.end_s is not None else inf) and b.start_s <= (
+            a.end_s if a.end_s is not None else inf
+        )
+
+    new = [
+        x
+        for x in extra
+        if not any(
+            (f.sensor, f.channel) in ((x.sensor, x.channel), (x.sensor, "all")) and overlaps(f, x)
+            for f in findings
+        )
+    ]
+    return sorted(findings + new, key=lambda f: (f.sensor, f.start_s, f.channel, f.type))

@@ -1,0 +1,46 @@
+"""Pressure array against ankle F/T on the same foot: small faults below the estimate's trust floors are found,
+and the estimate says which of the two sensors is wrong."""
+
+import pytest
+
+from grf_audit.compare import ft_residuals, pressure_residuals
+from grf_audit.crosscheck import add_cross_check, cross_check
+from grf_audit.detect import DetectionContext, detect_all
+from grf_audit.estimate.estimator import estimate
+from grf_audit.pipeline import load_trial
+
+
+@pytest.fixture(scope="module")
+def small_faults(tmp_path_factory):
+    pytest.importorskip("mujoco")
+    from grf_audit.sim.faults import parse_fault
+    from grf_audit.sim.simulate import simulate_trial
+
+    log = tmp_path_factory.mktemp("xc") / "small.mcap"
+    faults = [parse_fault("ft_left.fz:bias:+13@2"), parse_fault("pressure_right.p2:bias:+14@2")]
+    simulate_trial(log, duration_s=6.0, seed=8, faults=faults)
+    return log
+
+
+def test_cross_check_blames_the_right_sensor(small_faults):
+    log, cfg = load_trial(small_faults, None)
+    est = estimate(log, cfg)
+    ctx = DetectionContext(log.start_ns, log.end_ns, "centroidal")
+    extra = cross_check(est, cfg, ctx)
+    assert {(f.sensor, f.channel) for f in extra} == {("ft_left", "fz"), ("pressure_right", "sum")}
+    ft = next(f for f in extra if f.sensor == "ft_left")
+    assert ft.type == "bias" and ft.magnitude == pytest.approx(13.0, rel=0.3) and 1.5 <= ft.start_s <= 3.0
+    p = next(f for f in extra if f.sensor == "pressure_right")
+    assert p.magnitude == pytest.approx(14.0, rel=0.3)
+    # Merged with the per-sensor findings without repeating what they already say.
+    chans = ft_residuals(est, cfg, est.total_mass_kg) + pressure_residuals(est, cfg, est.total_mass_kg)
+    merged = add_cross_check(detect_all(chans, ctx), extra)
+    assert len([f for f in merged if f.sensor == "ft_left" and f.channel == "fz"]) == 1
+
+
+def test_healthy_sample_has_no_cross_check_finding():
+    from conftest import SAMPLES
+
+    log, cfg = load_trial(SAMPLES / "walk_healthy.mcap", None)
+    est = estimate(log, cfg)
+    assert cross_check(est, cfg, DetectionContext(log.start_ns, log.end_ns, "centroidal")) == []
