@@ -60,6 +60,7 @@ def _run_case(args: tuple[str, int, str | None, float, str, str]) -> dict:
 
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")
     from grf_audit.compare import ft_residuals, pressure_residuals
+    from grf_audit.crosscheck import add_cross_check, cross_check
     from grf_audit.detect import DetectionContext, detect_all
     from grf_audit.estimate.estimator import estimate
     from grf_audit.pipeline import load_trial
@@ -73,7 +74,8 @@ def _run_case(args: tuple[str, int, str | None, float, str, str]) -> dict:
     est = estimate(log, cfg, model=model)
     chans = ft_residuals(est, cfg, est.total_mass_kg) + pressure_residuals(est, cfg, est.total_mass_kg)
     ctx = DetectionContext(log.start_ns, log.end_ns, model)
-    found = [(f.sensor, f.channel, f.type, f.start_s, f.end_s, f.magnitude) for f in detect_all(chans, ctx)]
+    findings = add_cross_check(detect_all(chans, ctx), cross_check(est, cfg, ctx))
+    found = [(f.sensor, f.channel, f.type, f.start_s, f.end_s, f.magnitude) for f in findings]
     naive = _naive(chans, log.start_ns, est.total_mass_kg * 9.81)
     for p in Path(tmp).glob(f"{seed}.*"):
         p.unlink()
@@ -122,7 +124,7 @@ def _score(results: list[dict], key: str) -> None:
         f = parse_fault(r["spec"])
         row = rows[f.type]
         row["n"] += 1
-        wanted = None if f.channel in ("*", None) else (f.channel, "all")
+        wanted = None if f.channel in ("*", None) else (f.channel, "all", "sum")
         hits = [
             x
             for x in found
