@@ -124,7 +124,7 @@ def _score(results: list[dict], key: str) -> None:
         f = parse_fault(r["spec"])
         row = rows[f.type]
         row["n"] += 1
-        wanted = None if f.channel in ("*", None) else (f.channel, "all", "sum")
+        wanted = None if f.channel in ("*", None) else (f.channel, "all")
         hits = [
             x
             for x in found
