@@ -135,7 +135,10 @@ def compute_kinematics(
     qj = aligned.q_joints[:, cols]
     dqj = aligned.dq_joints[:, cols]
     n = aligned.n
-    t = aligned.t_s
+    # Derivatives and the gyro integration run on the sampling clock, not on the stamps' jitter (iCub's
+    # stamps jump 0.2-27 ms around a steady 10.1 ms: differentiating its encoders against them errs by 6.5x
+    # the joint speeds, against the regularised clock by 0.33x).
+    t = regular_sample_times(aligned.t_s)
 
     imu_fid = frame_id(model, config.imu.link, "imu.link", src)
     sole_fid = {
@@ -222,17 +225,26 @@ def compute_kinematics(
     elapsed = time.perf_counter() - started
     fps = float(valid.sum() / elapsed) if elapsed > 0 else float("inf")
 
-    # Accelerations: accelerometer + relative motion (module docstring).
+    # Accelerations: accelerometer + relative motion (module docstring). The relative motion is taken in the
+    # base frame (encoders only) and carried to the world with the gyro's rates (rotating-frame kinematics),
+    # never by differentiating the estimated orientation: its step-to-step noise (accelerometer corrections,
+    # stamp jitter) would be amplified by 1/dt^2 (on the iCub log that alone made the total F_z err by ~10 %
+    # of the weight RMS).
     spec_world = np.einsum("nij,nj->ni", imu_rot, acc)
     a_imu = spec_world + GRAVITY_WORLD
-    com_acc = a_imu + smooth_derivative(com - imu_pos, t, 2, derivative_window_s)
-    h_rate = smooth_derivative(h_ang, t, 1, derivative_window_s)
+    w_dot_base = smooth_derivative(w_base, t, 1, derivative_window_s)
+    com_acc = a_imu + relative_acceleration(
+        base_rot, com - imu_pos, w_base, w_dot_base, t, derivative_window_s
+    )
+    h_rate = rotating_rate(base_rot, h_ang, w_base, t, derivative_window_s)
 
     below: dict[str, BodyBelowSensor] = {}
     for s, b in bodies.items():
         name, links, mass, c_s, i_s = b
         c_world = ft_pos[s] + np.einsum("nij,j->ni", ft_rot[s], c_s)
-        a_c = a_imu + smooth_derivative(c_world - imu_pos, t, 2, derivative_window_s)
+        a_c = a_imu + relative_acceleration(
+            base_rot, c_world - imu_pos, w_base, w_dot_base, t, derivative_window_s
+        )
         # Angular momentum of the rigid foot about its CoM: R I R^T w (world), then its rate.
         i_world = np.einsum("nij,jk,nlk->nil", ft_rot[s], i_s, ft_rot[s])
         l_world = np.einsum("nij,nj->ni", i_world, ft_omega[s])
@@ -244,7 +256,7 @@ def compute_kinematics(
             inertia_com_sensor=i_s,
             com_position_world=c_world,
             com_acceleration_world=a_c,
-            angular_momentum_rate_world=smooth_derivative(l_world, t, 1, derivative_window_s),
+            angular_momentum_rate_world=rotating_rate(base_rot, l_world, w_base, t, derivative_window_s),
         )
 
     return KinematicsResult(
@@ -344,6 +356,59 @@ def _base_from_moving_imu(
         base_rot[k] = r_world_link[k] @ r_bl.T
         w_base[k] = r_bl @ w_link[k] - w_rel  # base axes (= world axes here, base at identity)
     return base_rot, w_base
+
+
+def regular_sample_times(t: F64, window_s: float = 1.0) -> F64:
+    """The sampling clock behind jittered stamps: a local straight line through the stamps against the sample
+    index (a first-order Savitzky-Golay fit over ``window_s``). Stamps of a uniform clock come back unchanged
+    (a line is fitted exactly); stamps that scatter around a steady rate (a receiver's time of arrival) come
+    back evenly spaced; a slow drift of the rate is kept. A stamp step above 3 median periods is taken for a
+    real gap (dropped samples) and each side of it is regularised on its own."""
+    t = np.asarray(t, dtype=np.float64)
+    if t.shape[0] < 5:
+        return t.copy()
+    d = np.diff(t)
+    med = float(np.median(d))
+    if med <= 0:
+        return t.copy()
+    out = t.copy()
+    cuts = np.concatenate([[0], np.flatnonzero(d > 3.0 * med) + 1, [t.shape[0]]])
+    win = max(5, int(round(window_s / med)) | 1)
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        w = min(win, b - a if (b - a) % 2 else b - a - 1)  # odd, at most the run's length
+        if w >= 3:
+            out[a:b] = savgol_filter(t[a:b], w, 1, mode="interp")
+    # Keep it strictly increasing (a fit never reorders a steady clock; this guards degenerate input).
+    if np.any(np.diff(out) <= 0):
+        return t.copy()
+    return out
+
+
+def relative_acceleration(
+    r_world_base: F64, rel_world: F64, w_base: F64, w_dot_base: F64, t: F64, window_s: float
+) -> F64:
+    """d^2/dt^2 of a vector ``rel_world`` (n, 3) fixed to the robot's kinematic tree, differentiated in the
+    base frame (where it depends on the encoders only) and carried to the world with the base's angular
+    velocity ``w_base`` and its rate (base axes):
+    ``R (r'' + 2 w x r' + w' x r + w x (w x r))`` with ``r = R^T rel`` (rotating-frame kinematics)."""
+    r_b = np.einsum("nji,nj->ni", r_world_base, rel_world)
+    v_b = smooth_derivative(r_b, t, 1, window_s)
+    a_b = smooth_derivative(r_b, t, 2, window_s)
+    a = (
+        a_b
+        + 2.0 * np.cross(w_base, v_b)
+        + np.cross(w_dot_base, r_b)
+        + np.cross(w_base, np.cross(w_base, r_b))
+    )
+    return np.einsum("nij,nj->ni", r_world_base, a)
+
+
+def rotating_rate(r_world_base: F64, x_world: F64, w_base: F64, t: F64, window_s: float) -> F64:
+    """d/dt of a world vector (n, 3) through the base frame: ``R (x_b' + w x x_b)``, ``x_b = R^T x``."""
+    x_b = np.einsum("nji,nj->ni", r_world_base, x_world)
+    return np.einsum(
+        "nij,nj->ni", r_world_base, smooth_derivative(x_b, t, 1, window_s) + np.cross(w_base, x_b)
+    )
 
 
 def smooth_derivative(x: F64, t: F64, order: int, window_s: float) -> F64:
