@@ -41,6 +41,9 @@ def build_report(
     mass_check: MassConsistency | None = None,
 ) -> dict[str, Any]:
     verdicts = sensor_verdicts(config, findings, sensors_present)
+    # Recalibration is advised only where a detector found an offset-type fault: the fit alone also absorbs
+    # the estimate's own errors on channels it follows poorly, which is not the sensor's doing.
+    flagged = {(f.sensor, f.channel) for f in findings if f.type in ("bias", "drift", "gain")}
     counts = np.bincount(np.asarray(phase, dtype=np.int64), minlength=4) if len(phase) else np.zeros(4)
     n = int(len(phase))
     report = {
@@ -84,7 +87,7 @@ def build_report(
             }
             for i in getattr(log, "issues", ())
         ],
-        "calibration": [_calibration_json(c, model) for c in (calibration or [])],
+        "calibration": [_calibration_json(c, model, flagged) for c in (calibration or [])],
         "model": _model_json(mass_check, mass_kg),
         "verdict": {
             "faulty": [v.sensor for v in verdicts if v.status == "faulty"],
@@ -122,7 +125,7 @@ def _finding_json(f: Finding) -> dict[str, Any]:
     }
 
 
-def _calibration_json(c: ChannelCalibration, model: str) -> dict[str, Any]:
+def _calibration_json(c: ChannelCalibration, model: str, flagged: set[tuple[str, str]]) -> dict[str, Any]:
     return {
         "sensor": c.sensor,
         "channel": c.channel,
@@ -133,7 +136,7 @@ def _calibration_json(c: ChannelCalibration, model: str) -> dict[str, Any]:
         "gain_ci95": None if c.gain_ci95 is None else _finite(c.gain_ci95),
         "blocks": c.blocks,
         "from_s": c.from_s,
-        "recalibrate": c.needs_recalibration(model),
+        "recalibrate": (c.sensor, c.channel) in flagged and c.needs_recalibration(model),
     }
 
 
