@@ -74,7 +74,8 @@ def _run_case(args: tuple[str, int, str | None, float, str, str]) -> dict:
     est = estimate(log, cfg, model=model)
     chans = ft_residuals(est, cfg, est.total_mass_kg) + pressure_residuals(est, cfg, est.total_mass_kg)
     ctx = DetectionContext(log.start_ns, log.end_ns, model)
-    findings = add_cross_check(detect_all(chans, ctx), cross_check(est, cfg, ctx))
+    findings = detect_all(chans, ctx)
+    findings = add_cross_check(findings, cross_check(est, cfg, ctx, findings))
     found = [(f.sensor, f.channel, f.type, f.start_s, f.end_s, f.magnitude) for f in findings]
     naive = _naive(chans, log.start_ns, est.total_mass_kg * 9.81)
     for p in Path(tmp).glob(f"{seed}.*"):

@@ -19,8 +19,14 @@ from .robots.config import RobotConfig
 BLAME_RATIO = 2.0
 
 
-def cross_check(est, config: RobotConfig, ctx: DetectionContext) -> list[Finding]:
-    """Findings from the pressure-sum vs F/T-Fz comparison of every foot that has both sensors."""
+def cross_check(
+    est, config: RobotConfig, ctx: DetectionContext, known: list[Finding] | None = None
+) -> list[Finding]:
+    """Findings from the pressure-sum vs F/T-Fz comparison of every foot that has both sensors.
+
+    A mismatch already explained by a ``known`` finding (on the F/T sensor's Fz, or on any point or all of the
+    pressure array, overlapping in time) is not reported again.
+    """
     out: list[Finding] = []
     weight = est.total_mass_kg * 9.81
     for p in config.pressure_sensors:
@@ -49,7 +55,14 @@ def cross_check(est, config: RobotConfig, ctx: DetectionContext) -> list[Finding
         )
         est_fz = est.feet[p.foot].wrench_sole[:, 2]
         _, stance = _masks(est, p.foot)
+        explains = [
+            k
+            for k in (known or [])
+            if (k.sensor == ft.name and k.channel in ("fz", "all")) or k.sensor == p.name
+        ]
         for f in OffsetDetector().detect(ch, DetectionContext(ctx.start_ns, ctx.end_ns, "cross_check")):
+            if any(_overlap(f, k) for k in explains):
+                continue
             out.extend(_blame(f, p.name, ft.name, p_sum, ft_fz, est_fz, stance, est.t_ns, ctx))
     return out
 
@@ -85,20 +98,20 @@ def _blame(f: Finding, p_name: str, ft_name: str, p_sum, ft_fz, est_fz, stance, 
     return [finding(ft_name, "fz", f.magnitude, 0.5, text), finding(p_name, "sum", f.magnitude, 0.5, text)]
 
 
+def _overlap(a: Finding, b: Finding) -> bool:
+    inf = float("inf")
+    return a.start_s <= (b.end_s if b.end_s is not None else inf) and b.start_s <= (
+        a.end_s if a.end_s is not None else inf
+    )
+
+
 def add_cross_check(findings: list[Finding], extra: list[Finding]) -> list[Finding]:
     """``findings`` plus the cross-check's, minus those that repeat a finding already on that sensor/channel."""
-    inf = float("inf")
-
-    def overlaps(a: Finding, b: Finding) -> bool:
-        return a.start_s <= (b.end_s if b.end_s is not None else inf) and b.start_s <= (
-            a.end_s if a.end_s is not None else inf
-        )
-
     new = [
         x
         for x in extra
         if not any(
-            (f.sensor, f.channel) in ((x.sensor, x.channel), (x.sensor, "all")) and overlaps(f, x)
+            (f.sensor, f.channel) in ((x.sensor, x.channel), (x.sensor, "all")) and _overlap(f, x)
             for f in findings
         )
     ]
