@@ -1,12 +1,15 @@
 """Time to write the Rerun recording of a long trial, as ``grf-audit audit`` writes it.
 
-    python benchmarks/rerun_write.py [--minutes 10] [--log sample_logs/walk_ft_right_bias.mcap] [--rate-3d 50]
+    python benchmarks/rerun_write.py [--minutes 10 60] [--series-rate HZ] [--rate-3d 50]
+                                     [--log sample_logs/walk_ft_right_bias.mcap]
 
 The sample trial (10.6 s at 1 kHz) is audited once; the exact inputs the pipeline hands to
 ``grf_audit.viz.write_recording`` (every series, gait phases, findings, the 3-D scene with the URDF robot) are
-captured and tiled to ``--minutes`` of 1 kHz frames, then written to a ``.rrd`` file. Printed: the split of the
-write between the time series (``send_columns``, one Arrow chunk per 65,536 rows) and the 3-D scene
-(decimated to ``--rate-3d`` Hz), the file size, and the same for the sample trial itself.
+captured and tiled to each ``--minutes`` of 1 kHz frames, then written to a ``.rrd`` file. Printed per trial:
+the Scalars entities the series become, the rows per entity (every frame, or the min/max envelope of a long
+trial: automatic unless ``--series-rate``), the time of the whole write, of the time series alone and of the
+3-D scene alone (decimated to ``--rate-3d`` Hz), and the file size. An hour needs ~7 GB of RAM for the tiled
+inputs.
 """
 
 from __future__ import annotations
@@ -87,23 +90,29 @@ def tile(kwargs: dict[str, Any], n_out: int) -> dict[str, Any]:
     }
 
 
-def timed_write(kwargs: dict[str, Any], path: Path) -> dict[str, float]:
-    """Total write time, and the time with the 3-D scene left out (the difference is the scene's)."""
-    started = time.perf_counter()
-    viz.write_recording(viz.RerunTarget(save_path=path), **kwargs)
-    total = time.perf_counter() - started
-    size = path.stat().st_size
-    started = time.perf_counter()
-    viz.write_recording(
-        viz.RerunTarget(save_path=path.with_suffix(".series.rrd")), **{**kwargs, "robot": None}
-    )
-    series_only = time.perf_counter() - started
-    return {"total_s": total, "series_s": series_only, "scene_s": total - series_only, "size_mb": size / 1e6}
+def timed_write(kwargs: dict[str, Any], path: Path, series_rate_hz: float | None) -> dict[str, float]:
+    """Time of the whole write, of the series alone and of the 3-D scene alone (each measured: on a shared
+    machine a difference of two runs can come out negative); size of the whole file."""
+    result: dict[str, float] = {}
+    parts = (("total_s", {}), ("series_s", {"robot": None}), ("scene_s", {"series": []}))
+    for key, change in parts:
+        started = time.perf_counter()
+        viz.write_recording(
+            viz.RerunTarget(save_path=path, series_rate_hz=series_rate_hz), **{**kwargs, **change}
+        )
+        result[key] = time.perf_counter() - started
+        if key == "total_s":
+            result["size_mb"] = path.stat().st_size / 1e6
+        path.unlink()
+    return result
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--minutes", type=float, default=10.0)
+    parser.add_argument("--minutes", type=float, nargs="+", default=[10.0, 60.0])
+    parser.add_argument(
+        "--series-rate", type=float, default=None, help="rows per second (default: automatic)"
+    )
     parser.add_argument("--log", type=Path, default=REPO / "sample_logs" / "walk_ft_right_bias.mcap")
     parser.add_argument("--rate-3d", type=float, default=50.0, help="frames per second of the 3-D scene")
     args = parser.parse_args()
@@ -112,20 +121,40 @@ def main() -> None:
         base = capture(args.log, tmp_path / "audit")
         if base["robot"] is not None:
             base["robot"] = replace(base["robot"], rate_hz=args.rate_3d)
-        n_long = round(args.minutes * 60 * 1000)
         rows = []
-        for label, kwargs in (("sample trial", base), (f"{args.minutes:g} min", tile(base, n_long))):
-            n = kwargs["t_ns"].size
-            result = timed_write(kwargs, tmp_path / "bench.rrd")
-            rows.append((label, n, len(kwargs["series"]), result))
-    print(f"Rerun recording write (rerun-sdk {viz.rr.__version__}; 3-D scene at {args.rate_3d:g} Hz)")
-    header = f"{'trial':<14}{'frames':>9}{'series':>8}{'total s':>9}{'series s':>10}{'3-D s':>8}{'MB':>8}"
+        trials = [("sample trial", base)] + [(f"{m:g} min", round(m * 60 * 1000)) for m in args.minutes]
+        for label, trial in trials:
+            kwargs = trial if isinstance(trial, dict) else tile(base, trial)
+            t = kwargs["t_ns"]
+            bins = viz.series_bin_frames(t, args.series_rate)
+            n_rows = t.size if bins == 1 else int(viz._envelope_rows(t, bins)[0].size)
+            result = timed_write(kwargs, tmp_path / "bench.rrd", args.series_rate)
+            rows.append(
+                (
+                    label,
+                    t.size,
+                    len(kwargs["series"]),
+                    len(viz.plot_entities(kwargs["series"])),
+                    n_rows,
+                    result,
+                )
+            )
+            del kwargs, trial
+    rate = "automatic" if args.series_rate is None else f"{args.series_rate:g} Hz"
+    print(
+        f"Rerun recording write (rerun-sdk {viz.rr.__version__}; series rate {rate}; "
+        f"3-D scene at {args.rate_3d:g} Hz)"
+    )
+    header = (
+        f"{'trial':<14}{'frames':>9}{'series':>8}{'entities':>10}{'rows/entity':>13}"
+        f"{'total s':>9}{'series s':>10}{'3-D s':>8}{'MB':>8}"
+    )
     print(header)
     print("-" * len(header))
-    for label, n, n_series, r in rows:
+    for label, n, n_series, n_entities, n_rows, r in rows:
         print(
-            f"{label:<14}{n:>9}{n_series:>8}{r['total_s']:>9.2f}{r['series_s']:>10.2f}"
-            f"{r['scene_s']:>8.2f}{r['size_mb']:>8.0f}"
+            f"{label:<14}{n:>9}{n_series:>8}{n_entities:>10}{n_rows:>13}{r['total_s']:>9.2f}"
+            f"{r['series_s']:>10.2f}{r['scene_s']:>8.2f}{r['size_mb']:>8.0f}"
         )
 
 

@@ -87,7 +87,8 @@ def run_audit(
     mass = float(est.total_mass_kg)
     channels = ft_residuals(est, config, mass) + pressure_residuals(est, config, mass)
     ctx = DetectionContext(start_ns=log.start_ns, end_ns=log.end_ns, model=model)
-    findings = add_cross_check(detect_all(channels, ctx), cross_check(est, config, ctx))
+    findings = detect_all(channels, ctx)
+    findings = add_cross_check(findings, cross_check(est, config, ctx, findings))
     calibration, mass_check = _calibration(log, config, est, channels, findings)
     present = set(est.measured_ft_wrench_sole) | set(est.measured_pressure)
     report = build_report(
@@ -182,9 +183,11 @@ def _write_rerun(
     summary: str,
     truth: pd.DataFrame | None,
 ) -> None:
-    """The audit's Rerun recording: per sensor channel measured, estimated with its band and the residual
-    (``sensors/<sensor>/<channel>``); per foot the sole-frame wrench and point forces against the F/T and
-    pressure sensors and the simulator's truth (``feet/<foot>/...``); the 3-D scene (``world/...``)."""
+    """The audit's Rerun recording: per sensor channel measured, estimated with its band (and the truth of a
+    pressure point) as the lines of ``sensors/<sensor>/<channel>``, the sensor's residuals as the lines of
+    ``sensors/<sensor>/residual``; per foot the sole-frame wrench and point forces against the F/T and
+    pressure sensors and the simulator's truth (``feet/<foot>/<channel>``); the 3-D scene (``world/...``).
+    ``target.series_rate_hz`` decides how long trials are decimated (see ``viz.series_bin_frames``)."""
     from .estimate.estimator import WRENCH_COLUMNS
     from .viz import Series, write_recording
 
@@ -216,7 +219,7 @@ def _write_rerun(
         ]
         for j, name in enumerate(WRENCH_COLUMNS):
             entity, unit = f"feet/{foot}/{name}", ("N" if j < 3 else "N*m")
-            # The band is on the sensor tabs; here it would add 24 series (+15 % to a file of ~3 MB per s).
+            # The band is on the sensor tabs; here it would add 24 lines to 168 (+14 % to the file).
             series.append(Series(entity, "estimated", fe.wrench_sole[:, j], unit))
             for s in ft_here:
                 series.append(Series(entity, f"measured_{s}", est.measured_ft_wrench_sole[s][:, j], unit))

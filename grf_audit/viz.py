@@ -9,12 +9,21 @@ they never mix with it.
 
 Entity tree::
 
-    forces/left/fz/{estimated,measured,truth,residual}   one Scalars entity per Series (path + label)
+    forces/left/fz                                       Scalars, one instance per Series of the channel
+                                                         (estimated, measured, truth, band, ...)
+    forces/left/residual                                 Scalars, one instance per channel of the group
     gait/phase                                           StateChange band: double / left / right / no support
     findings/log                                         TextLog, one entry per finding at its start
     findings/<sensor>/<channel>                          StateChange band: the finding's type while it lasts
     summary                                              TextDocument (markdown)
     world/...                                            3-D scene, when a RobotScene is given
+
+The lines of a plot are instances of one entity, so that they share one time column and one row id per
+frame, and values travel as float32 (a 24-bit mantissa, 6e-8 relative: far below a pixel; the audit's
+numbers are in report.json and estimates.parquet): an hour at 1 kHz of a 40-channel audit is 5x smaller and
+faster than with a float64 entity per line. A NaN is drawn as a gap. Long trials are decimated to a min/max
+envelope (see :func:`series_bin_frames`) so that the file and the viewer stay responsive while every spike
+stays visible.
 
 Styling (colours, names) is static; the viewer layout is a blueprint declared in :func:`build_blueprint`
 and sent with the data. Rerun's Python API changes between releases: this module is written for
@@ -49,7 +58,6 @@ import pyarrow as pa  # noqa: E402
 import rerun as rr  # noqa: E402
 import rerun.blueprint as rrb  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
-from rerun import components as rrc  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from .errors import GrfAuditError, InputError  # noqa: E402
@@ -81,6 +89,9 @@ _PALETTE = (
 # Rows per Arrow chunk. A 10-minute 1 kHz series is ~10 chunks: large enough that per-call overhead vanishes,
 # small enough for the viewer to page and for the writer not to hold the whole column twice.
 _BLOCK_ROWS = 65_536
+# Rows per time series kept at the log's full rate; a longer trial becomes a min/max envelope of this many rows
+# (10 minutes at 1 kHz: ~0.4 GB for the audit's 40 channels, written in ~5 s; the viewer stays fluid).
+FULL_RATE_MAX_ROWS = 600_000
 # A log clock that starts after 2000-01-01 is Unix time; before that it counts from zero (simulation).
 _UNIX_TIME_FROM_NS = 946_684_800 * 10**9
 _PATH_PART = re.compile(r"^[A-Za-z0-9_.\-]+$")
@@ -93,8 +104,10 @@ _RRD_FOOTER_MAGIC = b"RRF2FOOT"  # an RRD file (format 2, rerun 0.2x-0.4x) ends 
 class Series:
     """One time series on the recording's clock: ``values[i]`` belongs to ``t_ns[i]``; NaN marks a gap.
 
-    It is logged at ``<entity>/<label>``, e.g. ``forces/left/fz/estimated``: the series of one channel share
-    ``entity`` and are overlaid in one plot.
+    The series of one ``entity`` (a channel, e.g. ``forces/left/fz``) are the instances of one Scalars entity
+    at that path, in the order given, overlaid in one plot; a ``residual`` goes instead to the channel group's
+    residual entity (``forces/left/residual``, one instance per channel), plotted with its siblings. ``path``
+    (``forces/left/fz/estimated``) names the series in messages.
     """
 
     entity: str  # e.g. "forces/left/fz"
@@ -122,16 +135,24 @@ class Series:
 
 @dataclass(frozen=True)
 class RerunTarget:
-    """Where a recording goes: exactly one of a ``.rrd`` file, a new viewer, or a running viewer by URL."""
+    """Where a recording goes: exactly one of a ``.rrd`` file, a new viewer, or a running viewer by URL.
+
+    ``series_rate_hz`` is the time series' rows per second: None (automatic) keeps every frame of a trial up
+    to :data:`FULL_RATE_MAX_ROWS` frames and makes a longer one a min/max envelope of that many rows; a number
+    asks for that many envelope rows per second (``math.inf``: every frame, however long the trial).
+    """
 
     save_path: Path | None = None
     spawn: bool = False
     connect_url: str | None = None  # e.g. DEFAULT_CONNECT_URL
+    series_rate_hz: float | None = None
 
     def __post_init__(self) -> None:
         chosen = (self.save_path is not None) + bool(self.spawn) + (self.connect_url is not None)
         if chosen != 1:
             raise ValueError("RerunTarget needs exactly one of save_path, spawn=True or connect_url")
+        if self.series_rate_hz is not None and not self.series_rate_hz > 0:
+            raise ValueError(f"RerunTarget.series_rate_hz must be positive, got {self.series_rate_hz}")
 
     def describe(self) -> str:
         if self.save_path is not None:
@@ -206,8 +227,10 @@ def write_recording(
     ``t_ns`` (int64, non-decreasing) is the log clock of every per-frame array: ``series`` values, ``phases``
     (int8: 0 double support, 1 left single, 2 right single, 3 none) and the ``robot`` scene. ``findings`` are
     dicts with keys sensor, channel, type, start_s, end_s, magnitude, text, times in seconds from
-    ``start_ns``. A ``.rrd`` file appears complete or not at all: it is written under a temporary name in the
-    same directory and renamed when finished.
+    ``start_ns``. The series are sent at the rate ``target.series_rate_hz`` asks for (automatic: every frame
+    up to :data:`FULL_RATE_MAX_ROWS` frames, else a min/max envelope; see :func:`series_bin_frames`). A
+    ``.rrd`` file appears complete or not at all: it is written under a temporary name in the same directory
+    and renamed when finished.
     """
     t = _check_clock(t_ns)
     _check_inputs(t, series, phases, robot)
@@ -223,7 +246,8 @@ def write_recording(
         if start_ns > 0:
             rec.send_recording_start_time_nanos(int(start_ns))
         rec.log("summary", rr.TextDocument(summary_markdown, media_type="text/markdown"), static=True)
-        _log_series(rec, clock, t, series, flush=functools.partial(_flush, rec, target))
+        bins = series_bin_frames(t, target.series_rate_hz)
+        _log_series(rec, clock, t, series, bins, flush=functools.partial(_flush, rec, target))
         if phases is not None:
             _log_phases(rec, clock, t, np.asarray(phases))
         _log_findings(rec, clock, checked_findings, int(start_ns))
@@ -327,6 +351,10 @@ def _check_inputs(
         if s.path in seen:
             raise ValueError(f"Series {s.path} given twice")
         seen.add(s.path)
+    channels = {s.channel_path for s in series}
+    clash = sorted(channels & {residual_entity(s.channel_path) for s in series if s.label == "residual"})
+    if clash:
+        raise ValueError(f"Series entity {clash[0]!r} is also the residual plot of its group: rename it")
     if phases is not None:
         p = np.asarray(phases)
         if p.shape != (n,):
@@ -434,52 +462,167 @@ def _rgb(c: tuple[int, int, int]) -> list[int]:
 BAND_LABELS = ("estimated_lo", "estimated_hi")
 
 
-def _series_style(s: Series, channel_index: int) -> rr.SeriesLines:
+def residual_entity(channel_path: str) -> str:
+    """Where a channel's residual goes: its group's residual entity, one instance per channel (a channel at the
+    top level has a group of its own)."""
+    parent = channel_path.rpartition("/")[0]
+    return f"{parent or channel_path}/residual"
+
+
+@dataclass(frozen=True)
+class _Line:
+    series: Series
+    name: str
+    color: list[int]  # RGB or RGBA
+    width: float
+
+
+def _line(s: Series, channel_index: int) -> _Line:
     unit = f" [{s.unit}]" if s.unit else ""
     if s.label == "residual":
         # Shown with the group's other residuals, so the name carries the channel.
         color = _PALETTE[channel_index % len(_PALETTE)]
-        name = f"{s.channel_path.rsplit('/', 1)[-1]} residual{unit}"
-    elif s.label in BAND_LABELS:
+        return _Line(s, f"{s.channel_path.rsplit('/', 1)[-1]} residual{unit}", _rgb(color), 1.5)
+    if s.label in BAND_LABELS:
         c = _LABEL_COLORS["estimated"]
         side = "lower" if s.label == "estimated_lo" else "upper"
-        return rr.SeriesLines(
-            colors=[[c[0], c[1], c[2], 110]], names=[f"estimated, {side} bound{unit}"], widths=[0.8]
-        )
-    elif s.label.startswith("measured_"):
+        return _Line(s, f"estimated, {side} bound{unit}", [c[0], c[1], c[2], 110], 0.8)
+    if s.label.startswith("measured_"):
         # A second measurement of the same quantity (e.g. one per sensor): measured's colour family.
-        color = _LABEL_COLORS["measured"]
-        name = f"{s.label.replace('_', ' ', 1)}{unit}"
-    else:
-        color = _LABEL_COLORS.get(s.label, _PALETTE[(channel_index + 3) % len(_PALETTE)])
-        name = f"{s.label}{unit}"
-    return rr.SeriesLines(colors=[_rgb(color)], names=[name], widths=[1.5])
+        return _Line(s, f"{s.label.replace('_', ' ', 1)}{unit}", _rgb(_LABEL_COLORS["measured"]), 1.5)
+    color = _LABEL_COLORS.get(s.label, _PALETTE[(channel_index + 3) % len(_PALETTE)])
+    return _Line(s, f"{s.label}{unit}", _rgb(color), 1.5)
 
 
-def _scalar_column(values: F64) -> rr.ComponentColumn:
-    """One row per sample; a NaN sample is an empty row, which the time-series view draws as a gap."""
-    finite = np.isfinite(values)
-    offsets = np.zeros(values.size + 1, dtype=np.int32)
-    np.cumsum(finite, out=offsets[1:])
-    # Handing over an Arrow array skips the SDK's per-value conversion (zero-copy from NumPy).
-    batch = rrc.ScalarBatch(pa.array(np.ascontiguousarray(values[finite], dtype=np.float64)))
+def plot_entities(series: Sequence[Series]) -> dict[str, list[str]]:
+    """Entity path -> the instance names of its lines, in instance order (what the viewer's legend shows)."""
+    return {path: [line.name for line in lines] for path, lines in _plot_lines(series).items()}
+
+
+def _plot_lines(series: Sequence[Series]) -> dict[str, list[_Line]]:
+    channel_index = {ch: i for i, ch in enumerate(dict.fromkeys(s.channel_path for s in series))}
+    entities: dict[str, list[_Line]] = {}
+    for s in series:
+        path = residual_entity(s.channel_path) if s.label == "residual" else s.channel_path
+        entities.setdefault(path, []).append(_line(s, channel_index[s.channel_path]))
+    return entities
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Decimation of long time series
+
+
+def series_bin_frames(t_ns: NDArray[np.int64], rate_hz: float | None = None) -> int:
+    """Frames per bin of the min/max envelope that the time series are sent as (1: every frame).
+
+    Automatic (``rate_hz`` None): every frame up to :data:`FULL_RATE_MAX_ROWS` frames, else the smallest bin
+    whose two rows per bin fit that budget (an hour at 1 kHz: bins of 12 ms). With ``rate_hz``, bins of
+    ``2 / rate_hz`` seconds at the log's mean frame rate; a rate at or above the frame rate keeps
+    every frame (bins of two frames would give as many rows)."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    n = t.size
+    if rate_hz is None:
+        return 1 if n <= FULL_RATE_MAX_ROWS else math.ceil(2 * n / FULL_RATE_MAX_ROWS)
+    duration_s = (int(t[-1]) - int(t[0])) * 1e-9 if n > 1 else 0.0
+    if duration_s <= 0 or math.isinf(rate_hz):
+        return 1
+    bin_frames = math.floor(2 * ((n - 1) / duration_s) / rate_hz + 1e-6)  # 19.9999... is 20
+    return bin_frames if bin_frames > 2 else 1
+
+
+def _envelope_rows(t: I64, bin_frames: int) -> tuple[I64, NDArray[np.bool_]]:
+    """Times of the envelope's rows (each bin's first and last frame) and which of the 2 per bin are kept (a
+    bin whose first and last frame share a time gives one row: two values at one time would be aggregated)."""
+    starts = np.arange(0, t.size, bin_frames)
+    ends = np.minimum(starts + bin_frames - 1, t.size - 1)
+    times = np.column_stack((t[starts], t[ends])).reshape(-1)
+    keep = np.ones(times.size, dtype=bool)
+    keep[1::2] = t[ends] != t[starts]
+    return times[keep], keep
+
+
+def min_max_envelope(values: NDArray[np.floating], bin_frames: int) -> NDArray[np.floating]:
+    """Per bin of ``bin_frames`` frames of ``values`` (n,): the bin's minimum and maximum in the order they
+    occur, two per bin, so that a spike keeps its exact height and lands in its bin; NaN where the whole bin is
+    NaN (a gap shorter than a bin is bridged). Rows as :func:`_envelope_rows` times them, before ``keep``."""
+    v = np.asarray(values)
+    full = v.size // bin_frames * bin_frames
+    parts = [_bins_envelope(v[:full].reshape(-1, bin_frames))]  # a view: no copy of a long column
+    if full < v.size:
+        tail = np.full((1, bin_frames), np.nan, dtype=v.dtype)
+        tail[0, : v.size - full] = v[full:]
+        parts.append(_bins_envelope(tail))
+    return np.concatenate(parts).reshape(-1)
+
+
+def _bins_envelope(bins: NDArray[np.floating]) -> NDArray[np.floating]:
+    """(bins, 2): first and second extreme of each row of ``bins``, NaN ignored unless the row is all NaN."""
+    i_lo, i_hi = bins.argmin(axis=1), bins.argmax(axis=1)  # the first NaN's index where a bin has one
+    rows = np.arange(bins.shape[0])
+    with_nan = np.flatnonzero(np.isnan(bins[rows, i_lo]))  # the rare bins with a gap: NaN-aware, slower
+    if with_nan.size:
+        sub = bins[with_nan]
+        finite = np.isfinite(sub)
+        i_lo[with_nan] = np.where(finite, sub, np.inf).argmin(axis=1)  # all NaN: index 0, a NaN
+        i_hi[with_nan] = np.where(finite, sub, -np.inf).argmax(axis=1)
+    lo, hi = bins[rows, i_lo], bins[rows, i_hi]
+    min_first = i_lo <= i_hi
+    return np.column_stack((np.where(min_first, lo, hi), np.where(min_first, hi, lo)))
+
+
+def _scalar_column(values: NDArray[np.float32]) -> rr.ComponentColumn:
+    """One row per frame with one scalar per line (NaN included: the viewer draws it as a gap)."""
+    m, k = values.shape
+    offsets = np.arange(m + 1, dtype=np.int32) * k
+    batch = _ArrowBatch(pa.array(np.ascontiguousarray(values, dtype=np.float32).reshape(-1)))
     return rr.ComponentColumn(rr.Scalars.descriptor_scalars(), batch, offsets=offsets)
 
 
+@dataclass(frozen=True)
+class _ArrowBatch:
+    """An Arrow array handed to Rerun as it is (zero-copy from NumPy): ``rrc.ScalarBatch`` would widen float32
+    to float64, which Rerun's time-series view does not need (it plots any float or integer type)."""
+
+    array: pa.Array
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
 def _log_series(
-    rec: rr.RecordingStream, clock: _Clock, t: I64, series: Sequence[Series], *, flush: Callable[[], None]
+    rec: rr.RecordingStream,
+    clock: _Clock,
+    t: I64,
+    series: Sequence[Series],
+    bin_frames: int,
+    *,
+    flush: Callable[[], None],
 ) -> None:
-    channel_index = {ch: i for i, ch in enumerate(dict.fromkeys(s.channel_path for s in series))}
-    blocks = [(lo, min(lo + _BLOCK_ROWS, t.size)) for lo in range(0, t.size, _BLOCK_ROWS)]
-    indexes = [clock.column(t[lo:hi]) for lo, hi in blocks]  # shared by every series
-    for s in series:
-        rec.log(s.path, _series_style(s, channel_index[s.channel_path]), static=True)
-        values = np.asarray(s.values, dtype=np.float64)
+    if bin_frames > 1:
+        row_t, keep = _envelope_rows(t, bin_frames)
+    else:
+        row_t, keep = t, None
+    blocks = [(lo, min(lo + _BLOCK_ROWS, row_t.size)) for lo in range(0, row_t.size, _BLOCK_ROWS)]
+    indexes = [clock.column(row_t[lo:hi]) for lo, hi in blocks]  # shared by every entity
+    for path, lines in _plot_lines(series).items():
+        rec.log(
+            path,
+            rr.SeriesLines(
+                colors=[line.color for line in lines],
+                names=[line.name for line in lines],
+                widths=[line.width for line in lines],
+            ),
+            static=True,
+        )
+        columns = [np.asarray(line.series.values).astype(np.float32) for line in lines]
+        if keep is not None:  # float32 first: half the memory traffic, and the extremes are the same values
+            columns = [min_max_envelope(c, bin_frames)[keep] for c in columns]
+        rows = np.column_stack(columns)
         for (lo, hi), index in zip(blocks, indexes, strict=True):
-            rec.send_columns(s.path, indexes=[index], columns=[_scalar_column(values[lo:hi])])
-        if t.size > _BLOCK_ROWS:
-            # The encoder is slower than send_columns: waiting for it after each long series bounds the queue
-            # to one series (an hour of 40 series at 1 kHz: peak RSS 3.5 -> 1.5 GB, and 25 -> 16 s).
+            rec.send_columns(path, indexes=[index], columns=[_scalar_column(rows[lo:hi])])
+        if row_t.size > _BLOCK_ROWS:
+            # The encoder is slower than send_columns: waiting for it after each long entity bounds the queue
+            # to one entity (an hour of 40 series at 1 kHz: peak RSS 3.5 -> 1.5 GB, and 25 -> 16 s).
             flush()
 
 
@@ -835,8 +978,8 @@ def _log_body(
 
 def build_blueprint(series: Sequence[Series], *, robot: RobotScene | None = None) -> rrb.Blueprint:
     """The viewer layout: a tab per series group (e.g. ``forces/left``) with a plot per channel (estimated,
-    measured and truth overlaid) and one of the group's residuals; gait phases and findings as bands below;
-    the 3-D scene, findings log and summary on the right."""
+    measured, truth and band overlaid: the channel entity's instances) and one of the group's residuals; gait
+    phases and findings as bands below; the 3-D scene, findings log and summary on the right."""
     groups: dict[str, dict[str, list[str]]] = {}
     for s in series:
         parent, _, _channel = s.channel_path.rpartition("/")
@@ -847,20 +990,21 @@ def build_blueprint(series: Sequence[Series], *, robot: RobotScene | None = None
     for group, channels in groups.items():
         views: list[rrb.View] = []
         for channel, labels in channels.items():
-            shown = [f"+ $origin/{lab}" for lab in labels if lab != "residual"]
-            if shown:
+            if any(lab != "residual" for lab in labels):
                 views.append(
                     rrb.TimeSeriesView(
                         origin=channel,
-                        contents=shown,
+                        contents=["+ $origin"],  # the channel's lines, not the entities below it
                         name=" ".join(channel.split("/")[-2:]),  # e.g. "ft_left fz": the tab names the rest
                         axis_x=linked,
                         plot_legend=legend,
                     )
                 )
-        residuals = [f"+ /{ch}/residual" for ch, labels in channels.items() if "residual" in labels]
-        if residuals:
-            views.append(rrb.TimeSeriesView(contents=residuals, name=f"{group} residuals", axis_x=linked))
+        residuals = sorted({residual_entity(ch) for ch, labels in channels.items() if "residual" in labels})
+        for path in residuals:
+            views.append(
+                rrb.TimeSeriesView(contents=[f"+ /{path}"], name=f"{group} residuals", axis_x=linked)
+            )
         tabs.append(rrb.Grid(*views, name=group))
     bands = rrb.StateTimelineView(contents=["+ /gait/**", "+ /findings/**"], name="gait phases and findings")
     left = rrb.Vertical(rrb.Tabs(*tabs) if tabs else rrb.Tabs(), bands, row_shares=[4, 1])

@@ -6,6 +6,7 @@ import os
 
 os.environ["RERUN_TELEMETRY_ENABLED"] = "no"  # before rerun is imported anywhere
 
+import math
 import socket
 from dataclasses import replace
 from pathlib import Path
@@ -131,6 +132,11 @@ def _times_ns(table: pa.Table) -> np.ndarray:
     return table.column("log_time").combine_chunks().cast(pa.int64()).to_numpy()
 
 
+def _scalars(table: pa.Table) -> np.ndarray:
+    """A Scalars entity's rows as a (rows, instances) array."""
+    return np.array(table.column("Scalars:scalars").to_pylist(), dtype=np.float64)
+
+
 def test_time_series_round_trip(tmp_path: Path) -> None:
     trial = _trial()
     out = tmp_path / "trial.rrd"
@@ -140,28 +146,82 @@ def test_time_series_round_trip(tmp_path: Path) -> None:
     reader = RrdReader(out)
     assert len(reader.recordings()) == 1 and len(reader.blueprints()) == 1  # the layout travels in the file
     tables, static = _read(out)
-    for s in trial["series"]:
-        table = tables[f"/{s.path}"]
+    # One entity per channel (its lines are instances), one per group for the residuals.
+    layout = {"/forces/left/fz": ["estimated", "measured", "truth"], "/forces/left/residual": ["residual"],
+              "/forces/right/fz": ["estimated", "measured"], "/cop/left/x": ["estimated"]}  # fmt: skip
+    assert {e for e in tables if not e.startswith(("/gait", "/findings"))} == set(layout)
+    by_path = {s.path: s for s in trial["series"]}
+    for entity, labels in layout.items():
+        table = tables[entity]
         assert table.num_rows == N  # one row per frame, gaps included
         assert pa.types.is_duration(table.schema.field("log_time").type)  # a clock from zero: durations
+        assert table.schema.field("Scalars:scalars").type.value_type == pa.float32()
         np.testing.assert_array_equal(_times_ns(table), trial["t_ns"])
-        rows = table.column("Scalars:scalars").to_pylist()
-        finite = np.isfinite(s.values)
-        assert [len(r) for r in rows] == finite.astype(int).tolist()  # NaN -> an empty row (a gap)
-        np.testing.assert_array_equal(np.concatenate([r for r in rows if r]), s.values[finite])
-        style = static[f"/{s.path}"]
-        name = style["SeriesLines:names"][0][0]
-        assert name == (f"fz residual [{s.unit}]" if s.label == "residual" else f"{s.label} [{s.unit}]")
-    colors = {
-        lab: static[f"/forces/left/fz/{lab}"]["SeriesLines:colors"][0][0] for lab in ("estimated", "truth")
-    }
-    assert colors["estimated"] != colors["truth"]
+        values = _scalars(table)
+        channel = "/forces/left/fz" if entity == "/forces/left/residual" else entity
+        for i, label in enumerate(labels):
+            want = by_path[f"{channel[1:]}/{label}"].values
+            # float32 on the wire; a NaN stays a NaN (the viewer draws a gap).
+            np.testing.assert_array_equal(values[:, i], want.astype(np.float32))
+        names = static[entity]["SeriesLines:names"][0]
+        unit = " [m]" if entity.startswith("/cop") else " [N]"
+        assert names == [("fz residual" if lab == "residual" else lab) + unit for lab in labels]
+    assert np.isnan(_scalars(tables["/forces/left/fz"])[1200:1350, 1]).all()  # the sensor's dropout
+    colors = static["/forces/left/fz"]["SeriesLines:colors"][0]
+    assert len(set(colors)) == 3  # estimated, measured and truth: three colours
     assert static["/summary"]["TextDocument:text"] == [[trial["summary_markdown"]]]
     assert static["/summary"]["TextDocument:media_type"] == [["text/markdown"]]
     assert static["/__properties"]["RecordingInfo:name"] == [["synthetic walk"]]
     # Only our log_time: Rerun's wall-clock log_time / log_tick were switched off.
     for table in tables.values():
         assert [n for n in table.column_names if n in ("log_tick",)] == []
+
+
+def test_long_trial_becomes_a_min_max_envelope(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Past the full-rate budget each bin sends its minimum and maximum: spikes and gaps survive."""
+    monkeypatch.setattr(viz, "FULL_RATE_MAX_ROWS", 1000)  # 3000 frames -> bins of 6 frames, 2 rows each
+    trial = _trial()
+    estimated = trial["series"][0].values.copy()
+    estimated[1777] += 900.0  # a one-frame spike
+    estimated[2000:2003] = np.nan  # a gap shorter than a bin: bridged
+    trial["series"][0] = replace(trial["series"][0], values=estimated)
+    out = tmp_path / "trial.rrd"
+    write_recording(RerunTarget(save_path=out), **trial)
+    tables, _ = _read(out)
+
+    table = tables["/forces/left/fz"]
+    assert table.num_rows == 1000
+    t = trial["t_ns"]
+    np.testing.assert_array_equal(_times_ns(table), np.column_stack((t[0::6], t[5::6])).reshape(-1))
+    values = _scalars(table)
+    est_rows = values[:, 0].reshape(-1, 2)
+    assert np.nanmax(values[:, 0]) == np.float32(estimated[1777])  # the spike at its exact height
+    assert est_rows[1777 // 6].max() == np.float32(estimated[1777])  # in its own bin
+    bins = estimated.reshape(-1, 6)
+    np.testing.assert_array_equal(est_rows.min(axis=1), np.nanmin(bins, axis=1).astype(np.float32))
+    np.testing.assert_array_equal(est_rows.max(axis=1), np.nanmax(bins, axis=1).astype(np.float32))
+    measured = values[:, 1].reshape(-1, 2)
+    gap = np.isnan(measured).all(axis=1)
+    assert np.flatnonzero(gap).tolist() == list(range(200, 225))  # frames 1200-1349 are bins 200-224
+    assert not np.isnan(est_rows).any()
+    # The residual group's entity shares the rows' times.
+    np.testing.assert_array_equal(_times_ns(tables["/forces/left/residual"]), _times_ns(table))
+
+
+def test_series_rate() -> None:
+    hour = np.arange(3_600_000, dtype=np.int64) * DT_NS
+    assert viz.series_bin_frames(hour) == 12  # automatic: 2 rows per 12 ms bin -> 600,000 rows
+    assert viz.series_bin_frames(hour[: viz.FULL_RATE_MAX_ROWS]) == 1  # 10 minutes: every frame
+    assert viz.series_bin_frames(hour, 100.0) == 20
+    assert viz.series_bin_frames(hour, 500.0) == 4
+    assert viz.series_bin_frames(hour, 1000.0) == 1  # bins of two frames would save nothing
+    assert viz.series_bin_frames(hour, math.inf) == 1
+    times, keep = viz._envelope_rows(np.array([0, 1, 2, 3, 4, 5, 6], dtype=np.int64) * DT_NS, 3)
+    np.testing.assert_array_equal(times // DT_NS, [0, 2, 3, 5, 6])  # a one-frame last bin: one row
+    rows = viz.min_max_envelope(np.array([3.0, 1.0, 2.0, 5.0, 9.0, 4.0, 7.0]), 3)[keep]
+    np.testing.assert_array_equal(rows, [3.0, 1.0, 9.0, 4.0, 7.0])  # the extremes in their order
+    gaps = viz.min_max_envelope(np.array([np.nan, 2.0, 1.0, np.nan, np.nan, np.nan], dtype=np.float32), 3)
+    np.testing.assert_array_equal(gaps, [2.0, 1.0, np.nan, np.nan])  # NaN ignored unless the whole bin is
 
 
 def test_phases_and_findings(tmp_path: Path) -> None:
@@ -249,9 +309,7 @@ def test_long_series_are_sent_as_columns(tmp_path: Path) -> None:
         series=[Series("forces/left/fz", "estimated", values, "N")], phases=None, findings=[],
         summary_markdown="", start_ns=0,
     )  # fmt: skip
-    chunks = [
-        c for c in RrdReader(out).stream() if c.entity_path == "/forces/left/fz/estimated" and not c.is_static
-    ]
+    chunks = [c for c in RrdReader(out).stream() if c.entity_path == "/forces/left/fz" and not c.is_static]
     rows = sorted((c.num_rows for c in chunks), reverse=True)
     assert rows == [viz._BLOCK_ROWS] * 3 + [n - 3 * viz._BLOCK_ROWS]
 
@@ -300,6 +358,11 @@ def test_targets_and_inputs_are_checked(tmp_path: Path) -> None:
         )
     with pytest.raises(ValueError, match="parts must be"):
         Series("forces/left fz", "estimated", np.zeros(3), "N")
+    clash = [*trial["series"], Series("forces/left/residual", "estimated", np.zeros(N), "N")]
+    with pytest.raises(ValueError, match="also the residual plot"):
+        write_recording(RerunTarget(save_path=tmp_path / "a.rrd"), **{**trial, "series": clash})
+    with pytest.raises(ValueError, match="must be positive"):
+        RerunTarget(save_path=tmp_path / "a.rrd", series_rate_hz=0.0)
     assert not any(tmp_path.iterdir())
 
 
@@ -412,25 +475,34 @@ def test_pipeline_recording(tmp_path: Path) -> None:
     n = len(est)
     tables, static = _read(rrd)
 
-    for label in ("measured", "estimated", "estimated_lo", "estimated_hi", "residual"):
-        assert tables[f"/sensors/ft_right/fz/{label}"].num_rows == n
-    fz = tables["/feet/left/fz/estimated"]
+    labels = ["measured", "estimated", "estimated_lo", "estimated_hi"]
+    names = static["/sensors/ft_right/fz"]["SeriesLines:names"][0]
+    assert [n.split(",")[0].split(" [")[0] for n in names] == [
+        "measured",
+        "estimated",
+        "estimated",
+        "estimated",
+    ]
+    sensor = tables["/sensors/ft_right/fz"]
+    assert sensor.num_rows == n and _scalars(sensor).shape == (n, len(labels))
+    residuals = tables["/sensors/ft_right/residual"]  # the sensor's six channels in one entity
+    assert _scalars(residuals).shape == (n, 6)
+    assert static["/sensors/ft_right/residual"]["SeriesLines:names"][0][2] == "fz residual [N]"
+    fz = tables["/feet/left/fz"]
     np.testing.assert_array_equal(_times_ns(fz), est["t_ns"].to_numpy())
-    values = np.array([r[0] if r else np.nan for r in fz.column("Scalars:scalars").to_pylist()])
-    np.testing.assert_allclose(values, est["left.fz"].to_numpy(), equal_nan=True)
-    assert "/feet/left/fz/truth" in tables and "/feet/left/p1/truth" in tables  # the .truth.parquet beside it
+    np.testing.assert_allclose(_scalars(fz)[:, 0], est["left.fz"].to_numpy(), rtol=1e-6, equal_nan=True)
+    truth_names = static["/feet/left/fz"]["SeriesLines:names"][0]
+    assert (
+        truth_names[-1] == "truth [N]" and static["/feet/left/p1"]["SeriesLines:names"][0][-1] == "truth [N]"
+    )
 
     # The band: symmetric about the estimate, where the channel is observable (swing or single stance).
-    col = "Scalars:scalars"
-    lo, mid, hi = (
-        np.array(
-            [r[0] if r else np.nan for r in tables[f"/sensors/ft_right/fz/{lab}"].column(col).to_pylist()]
-        )
-        for lab in ("estimated_lo", "estimated", "estimated_hi")
-    )
+    mid, lo, hi = _scalars(sensor)[:, 1:4].T
     has = np.isfinite(lo)
     assert 0.3 * n < has.sum() < n
-    np.testing.assert_allclose(hi[has] - mid[has], mid[has] - lo[has], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(
+        hi[has] - mid[has], mid[has] - lo[has], rtol=1e-3, atol=2e-4 * np.abs(mid).max()
+    )
     assert np.all(hi[has] > lo[has])
 
     assert any(t.startswith("ft_right fz: bias") for r in tables["/findings/log"].column("TextLog:text").to_pylist()
