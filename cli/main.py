@@ -37,6 +37,13 @@ def _parser() -> argparse.ArgumentParser:
         help="whole-body force model: centroidal (default; Note 1 done) or paper (eq. 1 as printed)",
     )
     a.add_argument("--format", choices=("text", "json"), default="text", help="what to print")
+    a.add_argument(
+        "--rerun-rate",
+        type=float,
+        metavar="HZ",
+        help="rows per second of the recording's time series (default: every frame up to 10 min, "
+        "then a min/max envelope that keeps spikes)",
+    )
     rr = a.add_mutually_exclusive_group()
     rr.add_argument("--spawn", action="store_true", help="stream the recording to a new Rerun viewer")
     rr.add_argument("--connect", metavar="URL", help="stream the recording to a running Rerun viewer")
@@ -81,10 +88,20 @@ def _audit(args: argparse.Namespace) -> int:
     out = args.out if args.out is not None else Path(f"audit-{args.log.name.split('.')[0]}")
     target = None
     if args.spawn:
-        target = RerunTarget(spawn=True)
+        target = RerunTarget(spawn=True, series_rate_hz=args.rerun_rate)
     elif args.connect:
-        target = RerunTarget(connect_url=args.connect)
-    result = run_audit(args.log, out, robot_config=args.robot, model=args.model, rerun=target, urdf=args.urdf)
+        target = RerunTarget(connect_url=args.connect, series_rate_hz=args.rerun_rate)
+    if args.rerun_rate is not None and not args.rerun_rate > 0:
+        raise GrfAuditError(f"--rerun-rate must be a positive rate in Hz, got {args.rerun_rate}")
+    result = run_audit(
+        args.log,
+        out,
+        robot_config=args.robot,
+        model=args.model,
+        rerun=target,
+        urdf=args.urdf,
+        rerun_rate_hz=args.rerun_rate,
+    )
     if args.format == "json":
         print(json.dumps(result.report, indent=2))
     else:

@@ -78,6 +78,7 @@ def run_audit(
     model: str = "centroidal",
     rerun: Any | None = None,
     urdf: str | Path | None = None,
+    rerun_rate_hz: float | None = None,
 ) -> AuditResult:
     """Audit one log. ``rerun`` is a ``grf_audit.viz.RerunTarget``; None writes ``out_dir/<log stem>.rrd``."""
     log_path = Path(log_path)
@@ -114,7 +115,7 @@ def run_audit(
         to_dataframe(est, config).to_parquet(staging / "estimates.parquet", index=False)
         from .viz import RerunTarget  # Rerun is imported only when a recording is written
 
-        target = rerun if rerun is not None else RerunTarget(save_path=staging / f"{stem}.rrd")
+        target = rerun or RerunTarget(save_path=staging / f"{stem}.rrd", series_rate_hz=rerun_rate_hz)
         _write_rerun(target, stem, log, config, est, channels, findings, summary, _truth_beside(log_path))
         files = []
         for f in sorted(staging.iterdir()):
