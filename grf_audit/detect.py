@@ -126,6 +126,10 @@ class OffsetDetector:
             (ch.residual, ch.stance, stance_floor * ch.load_scale),
             (relative, loaded, stance_floor),
         )
+        if ctx.model == "cross_check":
+            # Sensor against sensor: the "expected" side is itself noisy, so selecting its loaded frames biases
+            # the ratio; a scale mismatch under these loads shows in the absolute view anyway.
+            views = views[:2]
         # Windows where the exact view (swing) clearly sees nothing: evidence that a fault is absent there.
         clean = np.zeros(n_win, dtype=bool)
         for k, (values, cond, floor) in enumerate(views):
@@ -308,6 +312,7 @@ class NoiseDetector:
         n_win = int(win[-1]) + 1
         floor = 0.005 * ch.load_scale
         noisy = np.zeros(n_win, dtype=bool)
+        quiet = np.zeros(n_win, dtype=bool)  # windows clearly at the typical level: evidence of no noise
         spike_flags = np.zeros(ch.t_ns.shape, dtype=bool)
         fast_all = np.full(ch.t_ns.shape, np.nan)
         typicals = []
@@ -325,11 +330,17 @@ class NoiseDetector:
             typical = float(np.percentile(level[have], 20))
             typicals.append(typical)
             noisy |= have & (np.nan_to_num(level) > max(4.0 * typical, floor))
+            quiet |= have & (np.nan_to_num(level) < 2.0 * typical)
             big = np.abs(np.nan_to_num(fast)) > max(12.0 * typical, 5 * floor)
             for i0, i1 in _runs(big):
                 if i1 - i0 <= self.MAX_SPIKE_SAMPLES:
                     spike_flags[i0:i1] = True
             fast_all = np.where(np.isfinite(fast), fast, fast_all)
+        # One noise episode split by windows that say nothing (no usable frames, or in between levels).
+        runs = _runs(noisy)
+        for (_, a1), (b0, _) in zip(runs[:-1], runs[1:], strict=True):
+            if (b0 - a1) * WINDOW_S <= MAX_BRIDGE_S and not quiet[a1:b0].any():
+                noisy[a1:b0] = True
         out: list[Finding] = []
         last_t = int(ch.t_ns[-1])
         for w0, w1 in _runs(noisy):
