@@ -40,10 +40,19 @@ SUITE = [
     ("pressure_left.p1:gain:{m}@{t0}", [1.3]),
 ]
 ONSETS = [3.0, 5.0]
+# Healthy trials with harder gaits (no fault): the detectors must stay quiet on them too.
+HARD_GAITS = {
+    "fast": {"single_support_s": 0.45, "double_support_s": 0.15},
+    "long": {"step_length_m": 0.2},
+    "fast-long": {"single_support_s": 0.45, "double_support_s": 0.15, "step_length_m": 0.2},
+}
 
 
 def _cases(seeds: int) -> list[tuple[str, int, str | None]]:
     cases: list[tuple[str, int, str | None]] = [(f"healthy-{s}", 1000 + s, None) for s in range(seeds * 2)]
+    cases += [
+        (f"healthy-{g}-{s}", 1100 + 10 * i + s, None) for i, g in enumerate(HARD_GAITS) for s in range(seeds)
+    ]
     k = 0
     for tmpl, mags in SUITE:
         for m in mags:
@@ -60,7 +69,7 @@ def _run_case(args: tuple[str, int, str | None, float, str, str]) -> dict:
 
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")
     from grf_audit.compare import ft_residuals, pressure_residuals
-    from grf_audit.crosscheck import add_cross_check, cross_check
+    from grf_audit.crosscheck import add_cross_check, cross_check, drop_estimate_errors
     from grf_audit.detect import DetectionContext, detect_all
     from grf_audit.estimate.estimator import estimate
     from grf_audit.pipeline import load_trial
@@ -69,12 +78,15 @@ def _run_case(args: tuple[str, int, str | None, float, str, str]) -> dict:
 
     name, seed, spec, duration, model, tmp = args
     log_path = Path(tmp) / f"{seed}.mcap"
-    simulate_trial(log_path, duration_s=duration, seed=seed, faults=[parse_fault(spec)] if spec else [])
+    gait = next((g for key, g in HARD_GAITS.items() if name.rsplit("-", 1)[0] == f"healthy-{key}"), None)
+    simulate_trial(
+        log_path, duration_s=duration, seed=seed, faults=[parse_fault(spec)] if spec else [], gait=gait
+    )
     log, cfg = load_trial(log_path, None)
     est = estimate(log, cfg, model=model)
     chans = ft_residuals(est, cfg, est.total_mass_kg) + pressure_residuals(est, cfg, est.total_mass_kg)
     ctx = DetectionContext(log.start_ns, log.end_ns, model)
-    findings = detect_all(chans, ctx)
+    findings = drop_estimate_errors(detect_all(chans, ctx), est, cfg, ctx)
     findings = add_cross_check(findings, cross_check(est, cfg, ctx, findings))
     found = [(f.sensor, f.channel, f.type, f.start_s, f.end_s, f.magnitude) for f in findings]
     naive = _naive(chans, log.start_ns, est.total_mass_kg * 9.81)

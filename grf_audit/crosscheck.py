@@ -17,6 +17,9 @@ from .robots.config import RobotConfig
 
 # The estimate sides with one sensor when the other's mismatch with it is this many times larger.
 BLAME_RATIO = 2.0
+# The two sensors of a foot "agree" when their mutual mismatch is under this share of their mismatch with the
+# estimate.
+SENSORS_AGREE_RATIO = 0.3
 
 
 def cross_check(
@@ -116,3 +119,58 @@ def add_cross_check(findings: list[Finding], extra: list[Finding]) -> list[Findi
         )
     ]
     return sorted(findings + new, key=lambda f: (f.sensor, f.start_s, f.channel, f.type))
+
+
+def drop_estimate_errors(
+    findings: list[Finding], est, config: RobotConfig, ctx: DetectionContext
+) -> list[Finding]:
+    """Drop offset-type findings that the foot's two redundant sensors contradict.
+
+    Where a foot has both a pressure array and an F/T sensor, the array gives the same three observable
+    combinations as the F/T sensor (Fz, Mx, My about the sole origin). When, over a finding's interval, the two
+    sensors agree with each other far better than either agrees with the estimate, it is the estimate that is
+    off there (a misjudged contact, a slip), not a sensor: its bias/drift/gain findings on that foot are
+    dropped. Sensor-level findings (stuck, dropout, noise, spikes, saturation, delay) are kept.
+    """
+    weight = est.total_mass_kg * 9.81
+    pairs = {}
+    for p in config.pressure_sensors:
+        fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in est.measured_ft_wrench_sole]
+        if fts and p.name in est.measured_pressure:
+            pairs[p.foot] = (p.name, fts[0].name)
+    if not pairs:
+        return findings
+    foot_of = {s.name: s.foot for s in config.ft_sensors}
+    foot_of.update({s.name: s.foot for s in config.pressure_sensors})
+    keep = []
+    for f in findings:
+        foot = foot_of.get(f.sensor)
+        if f.type not in ("bias", "drift", "gain") or foot not in pairs:
+            keep.append(f)
+            continue
+        p_name, ft_name = pairs[foot]
+        if not _sensors_agree_estimate_off(f, est, config, foot, p_name, ft_name, weight, ctx):
+            keep.append(f)
+    return keep
+
+
+def _sensors_agree_estimate_off(f, est, config, foot, p_name, ft_name, weight, ctx) -> bool:
+    pts = config.feet[foot].contact_points_sole
+    p = est.measured_pressure[p_name]
+    # The array's wrench about the sole origin: Fz = sum p, Mx = sum y p, My = -sum x p.
+    from_p = np.column_stack([p.sum(axis=1), p @ pts[:, 1], -(p @ pts[:, 0])])
+    ft = est.measured_ft_wrench_sole[ft_name][:, [2, 3, 4]]
+    e = est.feet[foot].wrench_sole[:, [2, 3, 4]]
+    half_x = float(np.ptp(pts[:, 0])) / 2
+    half_y = float(np.ptp(pts[:, 1])) / 2
+    norm = np.array([weight, weight * half_y, weight * half_x])
+    t0 = ctx.start_ns + int(f.start_s * 1e9)
+    t1 = ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
+    _, stance = _masks(est, foot)
+    sel = stance & (est.t_ns >= t0) & (est.t_ns <= t1)
+    sel &= np.all(np.isfinite(from_p), axis=1) & np.all(np.isfinite(ft), axis=1)
+    if sel.sum() < 50:
+        return False
+    d_pair = float(np.median(np.linalg.norm((from_p[sel] - ft[sel]) / norm, axis=1)))
+    d_est = float(np.median(np.linalg.norm((ft[sel] - e[sel]) / norm, axis=1)))
+    return d_pair < SENSORS_AGREE_RATIO * d_est

@@ -39,6 +39,9 @@ MIN_FINDING_S = 1.0  # an offset must persist this long to be a finding (two win
 MAX_BRIDGE_S = 4.0  # longest stretch without clean evidence bridged inside one offset finding
 MERGE_GAP_S = 2.0  # two pieces of one offset this close, alike in size, are one finding
 MIN_DROPOUT_S = 0.05
+# A noise level or spike must also exceed this share of the load scale: the estimate's own fast error varies
+# with the gait (impacts, harder gaits), and the trial's quiet windows alone understate it.
+NOISE_FLOOR = 0.01
 DELAY_SEGMENT_S = 2.0
 DELAY_MIN_SEGMENTS = 2
 DELAY_MAX_S = 0.1  # lags searched up to this
@@ -121,7 +124,7 @@ class OffsetDetector:
             relative = ch.residual / ch.expected
         loaded = ch.stance & (np.abs(ch.expected) > MIN_RELATIVE_LOAD * ch.load_scale)
         swing_floor = FLOOR_CROSS_CHECK if ctx.model == "cross_check" else FLOOR_SWING
-        views = (
+        views: tuple[tuple[NDArray[np.float64], NDArray[np.bool_], float], ...] = (
             (ch.residual, ch.swing, swing_floor * ch.load_scale),
             (ch.residual, ch.stance, stance_floor * ch.load_scale),
             (relative, loaded, stance_floor),
@@ -310,7 +313,7 @@ class NoiseDetector:
     def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
         win = _windows(ch.t_ns)
         n_win = int(win[-1]) + 1
-        floor = 0.005 * ch.load_scale
+        floor = NOISE_FLOOR * ch.load_scale
         noisy = np.zeros(n_win, dtype=bool)
         quiet = np.zeros(n_win, dtype=bool)  # windows clearly at the typical level: evidence of no noise
         spike_flags = np.zeros(ch.t_ns.shape, dtype=bool)

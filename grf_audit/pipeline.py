@@ -18,7 +18,7 @@ import pandas as pd
 
 from .calibrate import ChannelCalibration, MassConsistency, calibrate, mass_consistency
 from .compare import ChannelResidual, ft_residuals, pressure_residuals
-from .crosscheck import add_cross_check, cross_check
+from .crosscheck import add_cross_check, cross_check, drop_estimate_errors
 from .detect import DetectionContext, Finding, detect_all
 from .errors import InputError
 from .estimate.estimator import Estimates, estimate, to_dataframe
@@ -88,7 +88,7 @@ def run_audit(
     mass = float(est.total_mass_kg)
     channels = ft_residuals(est, config, mass) + pressure_residuals(est, config, mass)
     ctx = DetectionContext(start_ns=log.start_ns, end_ns=log.end_ns, model=model)
-    findings = detect_all(channels, ctx)
+    findings = drop_estimate_errors(detect_all(channels, ctx), est, config, ctx)
     findings = add_cross_check(findings, cross_check(est, config, ctx, findings))
     calibration, mass_check = _calibration(log, config, est, channels, findings)
     present = set(est.measured_ft_wrench_sole) | set(est.measured_pressure)

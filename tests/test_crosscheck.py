@@ -44,3 +44,21 @@ def test_healthy_sample_has_no_cross_check_finding():
     log, cfg = load_trial(SAMPLES / "walk_healthy.mcap", None)
     est = estimate(log, cfg)
     assert cross_check(est, cfg, DetectionContext(log.start_ns, log.end_ns, "centroidal")) == []
+
+
+def test_estimate_error_seen_by_both_sensors_is_not_a_sensor_fault(tmp_path):
+    """A fast, long-step walk where the estimate errs for a moment on one foot (both of that foot's sensors
+    disagree with it, and agree with each other): no sensor is blamed. With a real bias on the same trial,
+    the sensor still is."""
+    pytest.importorskip("mujoco")
+    from grf_audit.pipeline import run_audit
+    from grf_audit.sim.faults import parse_fault
+    from grf_audit.sim.simulate import simulate_trial
+
+    gait = {"single_support_s": 0.45, "double_support_s": 0.15, "step_length_m": 0.2}
+    log = tmp_path / "hard.mcap"
+    simulate_trial(log, duration_s=10.6, seed=1120, gait=gait)
+    assert run_audit(log, tmp_path / "o").report["verdict"] == {"faulty": [], "suspect": []}
+    simulate_trial(log, duration_s=10.6, seed=1120, gait=gait, faults=[parse_fault("ft_right.tx:bias:-8@3")])
+    report = run_audit(log, tmp_path / "o2").report
+    assert report["verdict"]["faulty"] == ["ft_right"]

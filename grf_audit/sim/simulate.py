@@ -63,8 +63,12 @@ def simulate_trial(
     duration_s: float = 10.6,
     seed: int = 0,
     faults: tuple[FaultSpec, ...] | list[FaultSpec] = (),
+    gait: dict[str, Any] | None = None,
 ) -> SimulateResult:
-    """Simulate a walking trial with MuJoCo and write its log, ground truth and injected faults."""
+    """Simulate a walking trial with MuJoCo and write its log, ground truth and injected faults.
+
+    ``gait``: GaitParams fields to change (e.g. ``{"single_support_s": 0.45, "step_length_m": 0.2}``).
+    """
     try:
         import mujoco  # noqa: F401 - the optional simulator; physics needs it
     except ImportError as err:
@@ -72,7 +76,10 @@ def simulate_trial(
     from . import physics
 
     t0 = time.perf_counter()
-    rec = physics.simulate_walk(duration_s, seed)
+    from .gait import GaitParams
+
+    params = GaitParams(**gait) if gait else None
+    rec = physics.simulate_walk(duration_s, seed, gait_params=params)
     physics_s = time.perf_counter() - t0
     return write_trial(out_path, rec, seed, faults, physics_s=physics_s)
 
