@@ -231,6 +231,21 @@ def column_scale(foot_scale: F64 | None, k: int) -> F64 | None:
     return np.repeat(np.asarray(foot_scale, np.float64), k // foot_scale.shape[1], axis=1)
 
 
+def _solve_batch(a: F64, b: F64) -> F64:
+    """Solve a batch of linear systems a x = b; a frame whose system is singular (an active set with dependent
+    rows) gets NaN and is left to Clarabel."""
+    try:
+        return np.asarray(np.linalg.solve(a, b[..., None])[..., 0], dtype=np.float64)
+    except np.linalg.LinAlgError:
+        x = np.full_like(b, np.nan)
+        for j in range(b.shape[0]):
+            try:
+                x[j] = np.linalg.solve(a[j], b[j])
+            except np.linalg.LinAlgError:
+                pass
+        return x
+
+
 def regularization_matrix(c: F64, w: float, regularize: str, foot_scale: F64 | None = None) -> F64:
     """W (m, k, k) for a batch of C (m, 6, k): w I, or w times the projector onto null(C).
 
@@ -307,15 +322,7 @@ def active_set_qp(
         k[:, diag, diag] = np.where(act, 0.0, 1.0)
         b = rhs[todo].copy()
         b[:, n + e :] = np.where(act, h[todo], 0.0)
-        try:
-            sol = np.linalg.solve(k, b[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            sol = np.full_like(b, np.nan)
-            for j in range(todo.size):  # a singular active set (dependent rows): leave that frame to Clarabel
-                try:
-                    sol[j] = np.linalg.solve(k[j], b[j])
-                except np.linalg.LinAlgError:
-                    pass
+        sol = _solve_batch(k, b)
         xs = sol[:, :n]
         lam = np.where(act, sol[:, n + e :], 0.0)
         viol = np.where(act, -np.inf, xs @ g.T - h[todo])
@@ -415,15 +422,7 @@ def active_set_reduced(x_u: F64, hinv: F64, g: F64, tol: F64, max_iter: int = 30
         both = act[:, :, None] & act[:, None, :]
         s = np.where(both, mm[todo], 0.0) + np.where(eye & ~act[:, None, :], 1.0, 0.0)
         rhs = np.where(act, v[todo], 0.0)
-        try:
-            lam = np.linalg.solve(s, rhs[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            lam = np.full_like(rhs, np.nan)
-            for j in range(todo.size):  # a singular active set (dependent rows): leave that frame to Clarabel
-                try:
-                    lam[j] = np.linalg.solve(s[j], rhs[j])
-                except np.linalg.LinAlgError:
-                    pass
+        lam = _solve_batch(s, rhs)
         slack = v[todo] - (mm[todo] @ lam[..., None])[..., 0]
         viol = np.where(act, -np.inf, slack)
         t = tol[todo][:, None]
