@@ -36,6 +36,7 @@ MIN_WINDOWS_FOR_SPREAD = 6
 MIN_RELATIVE_LOAD = 0.5  # relative residuals only under at least half the load scale (the stance trust
 # floor is a fraction of the load scale: at lighter loads a relative error says less than an absolute one)
 MIN_FINDING_S = 1.0  # an offset must persist this long to be a finding (two windows)
+ONSET_SEARCH_S = 1.5  # an offset's onset is searched this far before its first flagged window
 MAX_BRIDGE_S = 4.0  # longest stretch without clean evidence bridged inside one offset finding
 MERGE_GAP_S = 2.0  # two pieces of one offset this close, alike in size, are one finding
 MIN_DROPOUT_S = 0.05
@@ -200,6 +201,8 @@ class OffsetDetector:
         else:
             ftype, mag, unit = "bias", a, ch.unit
             text = f"{ch.sensor}.{ch.channel} offset {a:+.3g} {ch.unit}"
+        if ftype in ("bias", "gain"):
+            start_ns = _refine_onset(ch, t0, a if ftype == "bias" else None, b_gain)
         return Finding(
             ch.sensor,
             ch.channel,
@@ -212,6 +215,25 @@ class OffsetDetector:
             text,
             float(np.median(np.abs(r))),
         )
+
+
+def _refine_onset(ch: ChannelResidual, t0: int, bias: float | None, gain_b: float) -> int:
+    """Least-squares change point of an offset near the first flagged window's start ``t0``.
+
+    The windows only say in which half second the fault became visible; among the observable frames from
+    ONSET_SEARCH_S before ``t0`` to one window after it, the onset t* minimises
+    sum_{t < t*} r^2 + sum_{t >= t*} (r - model)^2, the model being the fitted offset or ``gain_b * expected``.
+    """
+    lo, hi = t0 - int(ONSET_SEARCH_S * 1e9), t0 + int(WINDOW_S * 1e9)
+    idx = np.flatnonzero((ch.t_ns >= lo) & (ch.t_ns < hi) & (ch.swing | ch.stance) & np.isfinite(ch.residual))
+    if idx.size < 20:
+        return t0
+    r = ch.residual[idx]
+    model = np.full(r.shape, bias) if bias is not None else gain_b * ch.expected[idx]
+    gain_from = (r - model) ** 2 - r**2  # what starting the fault at each frame changes in the squared error
+    suffix = np.cumsum(gain_from[::-1])[::-1]  # the change if the fault starts at idx[k]
+    k = int(np.argmin(suffix))
+    return int(ch.t_ns[idx[k]]) if suffix[k] < 0 else t0
 
 
 def _window_medians(x, win, valid, n_win) -> NDArray[np.float64]:
