@@ -22,6 +22,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from .errors import ConfigError
+from .kinematics import GRAVITY_M_S2
 from .robots.config import FtSensorConfig, RobotConfig
 from .types import F64, I64
 
@@ -95,7 +96,7 @@ def ft_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[Channel
     """Residuals of every F/T sensor, per channel of the sensor's own frame."""
     model = pin.buildModelFromXML(config.urdf_xml, pin.JointModelFreeFlyer())
     out: list[ChannelResidual] = []
-    weight = total_mass_kg * 9.81
+    weight = total_mass_kg * GRAVITY_M_S2
     for s in config.ft_sensors:
         if s.name not in est.measured_ft_wrench_sole:
             continue
@@ -147,7 +148,7 @@ def pressure_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[C
     """Residuals of every pressure array: per point, the single-point fault that best explains the observable
     part of the mismatch (in stance) or the reading itself (in swing, where every point must read zero)."""
     out: list[ChannelResidual] = []
-    weight = total_mass_kg * 9.81
+    weight = total_mass_kg * GRAVITY_M_S2
     for s in config.pressure_sensors:
         if s.name not in est.measured_pressure:
             continue

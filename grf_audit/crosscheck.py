@@ -13,6 +13,7 @@ import numpy as np
 
 from .compare import ChannelResidual, _guarded, _masks
 from .detect import DetectionContext, Finding, OffsetDetector
+from .kinematics import GRAVITY_M_S2
 from .robots.config import RobotConfig
 
 # The estimate sides with one sensor when the other's mismatch with it is this many times larger.
@@ -31,7 +32,7 @@ def cross_check(
     pressure array, overlapping in time) is not reported again.
     """
     out: list[Finding] = []
-    weight = est.total_mass_kg * 9.81
+    weight = est.total_mass_kg * GRAVITY_M_S2
     for p in config.pressure_sensors:
         fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in est.measured_ft_wrench_sole]
         if not fts or p.name not in est.measured_pressure:
@@ -132,7 +133,7 @@ def drop_estimate_errors(
     off there (a misjudged contact, a slip), not a sensor: its bias/drift/gain findings on that foot are
     dropped. Sensor-level findings (stuck, dropout, noise, spikes, saturation, delay) are kept.
     """
-    weight = est.total_mass_kg * 9.81
+    weight = est.total_mass_kg * GRAVITY_M_S2
     pairs = {}
     for p in config.pressure_sensors:
         fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in est.measured_ft_wrench_sole]

@@ -23,6 +23,7 @@ from .detect import DetectionContext, Finding, detect_all
 from .errors import InputError
 from .estimate.estimator import Estimates, estimate, to_dataframe
 from .io.reader import read_log
+from .kinematics import GRAVITY_M_S2
 from .report import build_report, report_json, summary_text
 from .report_html import render_html
 from .robots.config import RobotConfig, config_from_metadata, load_config_file
@@ -288,7 +289,7 @@ def _robot_scene(log: TrialLog, config: RobotConfig, est: Estimates) -> Any:
 
     kin = est.kinematics
     n = est.n
-    weight = est.total_mass_kg * 9.81
+    weight = est.total_mass_kg * GRAVITY_M_S2
     joints: dict[str, np.ndarray] = {}
     if log.joints is not None and log.joints.t_ns.size:
         jt = log.joints.t_ns
