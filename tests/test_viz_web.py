@@ -36,7 +36,7 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="needs Chromium (apt-get install -y chromium)")
 # The residual plot's line (the first channel's residual colour): no part of Rerun's own UI uses it.
 MARKER_COLOR = viz._PALETTE[0]
-DEADLINE_S = 60.0  # the wasm viewer loads in ~7 s here; a loaded CI machine gets room
+DEADLINE_S = 120.0  # the wasm viewer loads in ~7 s here; a loaded CI machine (software rendering) gets room
 
 _SERVER = """
 import os, sys, time
@@ -80,11 +80,12 @@ class _DevTools:
         self._ws = ws
         self._id = 0
 
-    def call(self, method: str, **params: object) -> dict:
+    def call(self, method: str, timeout: float = 30.0, **params: object) -> dict:
+        """Send one command and wait for its own reply (a late reply to an earlier command is skipped)."""
         self._id += 1
         self._ws.send(json.dumps({"id": self._id, "method": method, "params": params}))
         while True:
-            msg = json.loads(self._ws.recv(timeout=30))
+            msg = json.loads(self._ws.recv(timeout=timeout))
             if msg.get("id") == self._id:
                 if "error" in msg:
                     raise RuntimeError(f"{method}: {msg['error']}")
@@ -167,9 +168,13 @@ def test_web_viewer_shows_the_recording(tmp_path: Path) -> None:
             devtools.call("Page.navigate", url=viewer)
 
             def screenshot_if_loaded() -> bytes | None:
+                left = max(1.0, deadline - time.monotonic())
                 try:
-                    png = base64.b64decode(devtools.call("Page.captureScreenshot", format="png")["data"])
+                    reply = devtools.call("Page.captureScreenshot", timeout=min(30.0, left), format="png")
+                    png = base64.b64decode(reply["data"])
                 except RuntimeError:  # between navigation and the page's first frame
+                    return None
+                except TimeoutError:  # a software-rendered frame still being drawn: ask again
                     return None
                 (tmp_path / "viewer.png").write_bytes(png)  # the last one stays for a look after a failure
                 return png if _loaded(_rgb(png)) else None
