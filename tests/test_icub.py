@@ -81,12 +81,15 @@ def test_relative_acceleration_matches_the_exact_second_derivative() -> None:
 def _vicon(log_path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Motion-capture stamps and orientations (xyzw) of root_link: a reference to check against only."""
     from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
+    from rosbags.typesys import Stores, get_typestore
 
+    store = get_typestore(Stores.ROS2_HUMBLE)
     t, q = [], []
     with open(log_path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        for _, _, _, m in reader.iter_decoded_messages(topics=["/vicon/root_link"]):
+        reader = make_reader(f)
+        for schema, _, message in reader.iter_messages(topics=["/vicon/root_link"]):
+            assert schema is not None
+            m = store.deserialize_cdr(message.data, schema.name)
             o = m.pose.orientation
             t.append(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec)
             q.append([o.x, o.y, o.z, o.w])
