@@ -41,15 +41,61 @@ class AlignedTrial:
     missing_joints: tuple[str, ...] = ()  # URDF joints the log lacks, held at 0 (allow_missing_joints=True)
     source: str = ""  # the log's path, for error messages
     notes: tuple[str, ...] = field(default_factory=tuple)
+    # The trial's clock (``TrialClock``): a window of a streaming audit shares the whole trial's. None (an
+    # AlignedTrial made by hand): derived from ``t_ns`` alone.
+    clock: TrialClock | None = None
 
     @property
     def n(self) -> int:
         return int(self.t_ns.shape[0])
 
     @property
+    def t0_ns(self) -> int:
+        return int(self.t_ns[0]) if self.clock is None else self.clock.t0_ns
+
+    @property
     def t_s(self) -> F64:
-        """Seconds from the first frame (float64 keeps ns precision over days)."""
-        return (self.t_ns - self.t_ns[0]).astype(np.float64) * 1e-9
+        """Seconds from the trial's first frame (float64 keeps ns precision over days)."""
+        return _seconds(self.t_ns, np.int64(self.t0_ns))
+
+    def sampling_clock(self) -> tuple[F64, float]:
+        """The frames' regularised sampling times (s from ``t0_ns``) and the nominal step (s): what derivatives
+        are taken against (``grf_audit.kinematics.regular_sample_times``)."""
+        from .kinematics import regular_sample_times
+
+        if self.clock is None:
+            t = regular_sample_times(self.t_s)
+            return t, float(np.median(np.diff(t))) if t.shape[0] > 1 else 1e-3
+        k = np.searchsorted(self.clock.frame_t_ns, self.t_ns)
+        return self.clock.regular_s[k], self.clock.period_s
+
+
+@dataclass(frozen=True)
+class TrialClock:
+    """What every window of a trial must share with the whole trial for its frames to come out exactly as a
+    whole-trial run computes them: the time origin, the regularised sampling clock of the timeline and its
+    nominal step, and each stream's nominal period (what counts as a gap)."""
+
+    t0_ns: int
+    frame_t_ns: I64  # (n,) the whole timeline: sorted, distinct joint-state stamps
+    regular_s: F64  # (n,) its regularised sampling times, s from t0_ns
+    period_s: float  # median step of regular_s
+    stream_period_ns: dict[str, float]  # topic -> median spacing of its stamps
+
+    @classmethod
+    def of(cls, frame_t_ns: I64, stream_stamps: dict[str, I64]) -> TrialClock:
+        """The clock of a trial from its timeline and its streams' sorted stamps."""
+        from .kinematics import regular_sample_times
+
+        t0 = int(frame_t_ns[0])
+        regular = regular_sample_times(_seconds(frame_t_ns, np.int64(t0)))
+        period = float(np.median(np.diff(regular))) if regular.shape[0] > 1 else 1e-3
+        periods = {topic: _median_step(np.unique(ts)) for topic, ts in stream_stamps.items()}
+        return cls(t0, frame_t_ns, regular, period, periods)
+
+
+def _median_step(ts: I64) -> float:
+    return float(np.median(np.diff(ts))) if ts.shape[0] > 1 else 0.0
 
 
 def urdf_moving_joints(urdf_xml: str, source: str = "URDF") -> tuple[str, ...]:
@@ -65,7 +111,26 @@ def urdf_moving_joints(urdf_xml: str, source: str = "URDF") -> tuple[str, ...]:
     )
 
 
-def align(log: TrialLog, config: RobotConfig, *, allow_missing_joints: bool = False) -> AlignedTrial:
+def trial_clock(log: TrialLog) -> TrialClock:
+    """The clock of a whole trial read into memory."""
+    if log.joints is None or log.joints.t_ns.shape[0] == 0:
+        raise InputError(log.path, "no joint states: the audit's timeline is the joint-state stamps")
+    stamps = {s.topic: np.sort(s.t_ns) for s in _streams(log)}
+    return TrialClock.of(np.unique(log.joints.t_ns), stamps)
+
+
+def _streams(log: TrialLog) -> list:
+    out: list = [s for s in (log.imu, log.joints) if s is not None]
+    return out + list(log.wrenches.values()) + list(log.pressures.values())
+
+
+def align(
+    log: TrialLog,
+    config: RobotConfig,
+    *,
+    allow_missing_joints: bool = False,
+    clock: TrialClock | None = None,
+) -> AlignedTrial:
     """Resample a trial onto its joint-state stamps and map joint names to the URDF.
 
     URDF joints absent from the log raise ConfigError (naming them and the log's names), unless
@@ -82,20 +147,27 @@ def align(log: TrialLog, config: RobotConfig, *, allow_missing_joints: bool = Fa
         )
     js = log.joints
     t_ns, order = _timeline(js.t_ns, log.path, js.topic)
-    if t_ns.shape[0] < 3:
-        raise InputError(log.path, f"{js.topic}: {t_ns.shape[0]} joint-state samples, at least 3 are needed")
-    t = _seconds(t_ns, t_ns[0])
+    if clock is None:
+        if t_ns.shape[0] < 3:
+            raise InputError(
+                log.path, f"{js.topic}: {t_ns.shape[0]} joint-state samples, at least 3 are needed"
+            )
+        clock = trial_clock(log)
+    t0 = np.int64(clock.t0_ns)
+    t = _seconds(t_ns, t0)
+    periods = clock.stream_period_ns
 
     names, q, dq, vel_source, missing = _map_joints(log, config, order, t, allow_missing_joints)
 
     imu = log.imu
-    it_ns, iorder = _timeline(imu.t_ns, log.path, imu.topic)
-    ti = _seconds(it_ns, t_ns[0])
-    gyro = _resample(ti, imu.angular_velocity_imu[iorder], t)
-    acc = _resample(ti, imu.specific_force_imu[iorder], t)
+    it_ns, iorder = _timeline(imu.t_ns, log.path, imu.topic, allow_empty=True)
+    ti = _seconds(it_ns, t0)
+    ip = periods.get(imu.topic, 0.0)
+    gyro = _resample(ti, imu.angular_velocity_imu[iorder], t, ip)
+    acc = _resample(ti, imu.specific_force_imu[iorder], t, ip)
     quat = None
     if imu.orientation_xyzw is not None:
-        quat = _resample_quaternion(ti, imu.orientation_xyzw[iorder], t)
+        quat = _resample_quaternion(ti, imu.orientation_xyzw[iorder], t, ip)
 
     missing_topics: list[str] = []
     ft: dict[str, F64] = {}
@@ -105,9 +177,9 @@ def align(log: TrialLog, config: RobotConfig, *, allow_missing_joints: bool = Fa
             missing_topics.append(s.topic)
             ft[s.name] = np.full((t.shape[0], 6), np.nan)
             continue
-        wt_ns, worder = _timeline(w.t_ns, log.path, w.topic)
+        wt_ns, worder = _timeline(w.t_ns, log.path, w.topic, allow_empty=True)
         vals = np.hstack([w.force_sensor, w.torque_sensor])[worder]
-        ft[s.name] = _resample(_seconds(wt_ns, t_ns[0]), vals, t)
+        ft[s.name] = _resample(_seconds(wt_ns, t0), vals, t, periods.get(w.topic, 0.0))
     pressure: dict[str, F64] = {}
     pnames: dict[str, tuple[str, ...]] = {}
     for p in config.pressure_sensors:
@@ -118,14 +190,14 @@ def align(log: TrialLog, config: RobotConfig, *, allow_missing_joints: bool = Fa
             pressure[p.name] = np.full((t.shape[0], len(foot_points)), np.nan)
             pnames[p.name] = foot_points
             continue
-        pt_ns, porder = _timeline(ps.t_ns, log.path, ps.topic)
+        pt_ns, porder = _timeline(ps.t_ns, log.path, ps.topic, allow_empty=True)
         vals = ps.normal_force[porder]
         cols = ps.point_names
         if set(cols) == set(foot_points) and len(cols) == len(foot_points):
             # Same cells as the foot's contact points: put them in the configuration's order.
             idx = [cols.index(n) for n in foot_points]
             vals, cols = vals[:, idx], foot_points
-        pressure[p.name] = _resample(_seconds(pt_ns, t_ns[0]), vals, t)
+        pressure[p.name] = _resample(_seconds(pt_ns, t0), vals, t, periods.get(ps.topic, 0.0))
         pnames[p.name] = tuple(cols)
 
     return AlignedTrial(
@@ -143,6 +215,7 @@ def align(log: TrialLog, config: RobotConfig, *, allow_missing_joints: bool = Fa
         missing_topics=tuple(missing_topics),
         missing_joints=missing,
         source=log.path,
+        clock=clock,
     )
 
 
@@ -188,10 +261,11 @@ def _map_joints(
     return urdf_names, q, dq, source, missing
 
 
-def _timeline(t_ns: I64, path: str, topic: str) -> tuple[I64, I64]:
-    """Sorted, duplicate-free stamps of a stream and the row order giving them (last duplicate wins)."""
+def _timeline(t_ns: I64, path: str, topic: str, allow_empty: bool = False) -> tuple[I64, I64]:
+    """Sorted, duplicate-free stamps of a stream and the row order giving them (last duplicate wins). A
+    window of a streaming audit may hold no sample of a stream (``allow_empty``): its frames are NaN."""
     t_ns = np.asarray(t_ns, dtype=np.int64)
-    if t_ns.ndim != 1 or t_ns.shape[0] == 0:
+    if t_ns.ndim != 1 or (t_ns.shape[0] == 0 and not allow_empty):
         raise InputError(path, f"{topic}: no samples")
     order = np.argsort(t_ns, kind="stable")
     ts = t_ns[order]
@@ -204,14 +278,16 @@ def _seconds(t_ns: I64, t0_ns: np.int64) -> F64:
     return (t_ns - t0_ns).astype(np.float64) * 1e-9
 
 
-def _gap_mask(ts: F64, t: F64) -> np.ndarray:
-    """True where ``t`` lies inside the stream's span and not inside one of its gaps."""
+def _gap_mask(ts: F64, t: F64, period_ns: float) -> np.ndarray:
+    """True where ``t`` lies inside the stream's span and not inside one of its gaps (steps of more than
+    MAX_GAP_PERIODS of the stream's nominal period ``period_ns``, the whole trial's median)."""
+    if ts.shape[0] == 0:
+        return np.zeros(t.shape[0], dtype=bool)
     inside = (t >= ts[0]) & (t <= ts[-1])
     if ts.shape[0] < 2:
         return inside & (t == ts[0])
     dt = np.diff(ts)
-    period = float(np.median(dt))
-    gaps = np.flatnonzero(dt > MAX_GAP_PERIODS * period)
+    gaps = np.flatnonzero(dt > MAX_GAP_PERIODS * period_ns * 1e-9)
     if gaps.size:
         k = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, ts.shape[0] - 2)
         in_gap = np.isin(k, gaps) & (t > ts[k]) & (t < ts[k + 1])
@@ -219,11 +295,11 @@ def _gap_mask(ts: F64, t: F64) -> np.ndarray:
     return inside
 
 
-def _resample(ts: F64, values: F64, t: F64) -> F64:
+def _resample(ts: F64, values: F64, t: F64, period_ns: float) -> F64:
     """Linear interpolation of the columns of ``values`` (m, c) from ``ts`` onto ``t``; NaN if unsupported."""
     values = np.asarray(values, dtype=np.float64)
     out = np.full((t.shape[0], values.shape[1]), np.nan)
-    ok = _gap_mask(ts, t)
+    ok = _gap_mask(ts, t, period_ns)
     if ts.shape[0] == 1:
         out[ok] = values[0]
         return out
@@ -232,7 +308,7 @@ def _resample(ts: F64, values: F64, t: F64) -> F64:
     return out
 
 
-def _resample_quaternion(ts: F64, quat_xyzw: F64, t: F64) -> F64:
+def _resample_quaternion(ts: F64, quat_xyzw: F64, t: F64, period_ns: float) -> F64:
     """Normalised lerp between neighbouring samples after making the sequence sign-continuous.
 
     q and -q are the same rotation; flipping each sample into the hemisphere of its predecessor makes linear
@@ -248,5 +324,5 @@ def _resample_quaternion(ts: F64, quat_xyzw: F64, t: F64) -> F64:
     dots = np.einsum("ij,ij->i", q[1:], q[:-1])
     flips[1:] = np.cumprod(np.where(dots < 0, -1.0, 1.0))
     q *= flips[:, None]
-    out = _resample(ts, q, t)
+    out = _resample(ts, q, t, period_ns)
     return out / np.linalg.norm(out, axis=1, keepdims=True)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -82,10 +83,49 @@ class KinematicsResult:
     anchored: bool
     orientation_source: str  # "log" | "complementary_filter"
     loop_frames_per_s: float  # speed of the per-frame Pinocchio loop (diagnostic)
+    # The sampling clock derivatives are taken against (s from the trial's first frame) and its nominal step.
+    sample_time_s: F64 | None = None
+    sample_period_s: float | None = None
+    # State of the recursive filters at the frame a streaming audit's next window starts them from
+    # (``Window``); None outside a streaming audit.
+    orientation_state: OrientationState | None = None
+    odometry_state: OdometryState | None = None
 
     @property
     def n(self) -> int:
         return int(self.t_ns.shape[0])
+
+
+@dataclass(frozen=True)
+class Window:
+    """Where a streaming audit's window starts each recursive filter and where it reads their state for the
+    next window (frame indices in this window). A filter started at frame ``start`` with ``state`` computes
+    every frame from there exactly as one run over the whole trial does, provided its inputs are exact there:
+    each stage starts a margin after the one it depends on (``grf_audit.stream``). Frames before a filter's
+    start are NaN (not contact) in its outputs. ``capture`` None: nothing to hand on (the last window)."""
+
+    start: int = 0
+    state: Any = None
+    capture: int | None = None
+
+
+@dataclass(frozen=True)
+class OrientationState:
+    """The complementary filter before a frame: orientation (world <- IMU) and the last sample it used."""
+
+    r_world_imu: F64
+    t_prev_s: float
+    gyro_prev: F64
+
+
+@dataclass(frozen=True)
+class OdometryState:
+    """Leg odometry before a frame: the base's position (before anchoring), its last step, and the anchor
+    (the offset that puts the first frame's sole midpoint at the origin), once known."""
+
+    base_raw: F64
+    last_step: F64
+    anchor: F64 | None
 
 
 def build_model(config: RobotConfig) -> pin.Model:
@@ -116,8 +156,12 @@ def compute_kinematics(
     *,
     derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
     tilt_time_constant_s: float = DEFAULT_TILT_TIME_CONSTANT_S,
+    orientation_window: Window | None = None,
 ) -> KinematicsResult:
-    """Forward kinematics, CoM and centroidal momentum of every frame, with the base at the world origin."""
+    """Forward kinematics, CoM and centroidal momentum of every frame, with the base at the world origin.
+
+    ``orientation_window``: where the complementary filter (a log without orientation) starts and hands on
+    its state, in a streaming audit."""
     model = build_model(config)
     data = model.createData()
     src = config.source
@@ -138,7 +182,7 @@ def compute_kinematics(
     # Derivatives and the gyro integration run on the sampling clock, not on the stamps' jitter (iCub's
     # stamps jump 0.2-27 ms around a steady 10.1 ms: differentiating its encoders against them errs by 6.5x
     # the joint speeds, against the regularised clock by 0.33x).
-    t = regular_sample_times(aligned.t_s)
+    t, dt = aligned.sampling_clock()
 
     imu_fid = frame_id(model, config.imu.link, "imu.link", src)
     sole_fid = {
@@ -164,9 +208,16 @@ def compute_kinematics(
         if valid.any():
             r_world_imu[valid] = Rotation.from_quat(quat[valid]).as_matrix()
         orientation_source = "log"
+        orientation_state = None
     else:
         valid = np.all(np.isfinite(gyro), axis=1) & np.all(np.isfinite(acc), axis=1)
-        r_world_imu = complementary_filter(t, gyro, acc, valid, tilt_time_constant_s)
+        ow = orientation_window or Window()
+        r_world_imu, orientation_state = complementary_filter(
+            t, gyro, acc, valid, tilt_time_constant_s, start=ow.start, state=ow.state, capture=ow.capture
+        )
+        valid &= np.all(
+            np.isfinite(r_world_imu[:, :, 0]), axis=1
+        )  # before the filter's start: no orientation
         orientation_source = "complementary_filter"
 
     # Base orientation and angular velocity (root joint, LOCAL axes) of every frame. With the IMU rigid on the
@@ -232,18 +283,18 @@ def compute_kinematics(
     # of the weight RMS).
     spec_world = np.einsum("nij,nj->ni", imu_rot, acc)
     a_imu = spec_world + GRAVITY_WORLD
-    w_dot_base = smooth_derivative(w_base, t, 1, derivative_window_s)
+    w_dot_base = smooth_derivative(w_base, t, 1, derivative_window_s, dt)
     com_acc = a_imu + relative_acceleration(
-        base_rot, com - imu_pos, w_base, w_dot_base, t, derivative_window_s
+        base_rot, com - imu_pos, w_base, w_dot_base, t, derivative_window_s, dt
     )
-    h_rate = rotating_rate(base_rot, h_ang, w_base, t, derivative_window_s)
+    h_rate = rotating_rate(base_rot, h_ang, w_base, t, derivative_window_s, dt)
 
     below: dict[str, BodyBelowSensor] = {}
     for s, b in bodies.items():
         name, links, mass, c_s, i_s = b
         c_world = ft_pos[s] + np.einsum("nij,j->ni", ft_rot[s], c_s)
         a_c = a_imu + relative_acceleration(
-            base_rot, c_world - imu_pos, w_base, w_dot_base, t, derivative_window_s
+            base_rot, c_world - imu_pos, w_base, w_dot_base, t, derivative_window_s, dt
         )
         # Angular momentum of the rigid foot about its CoM: R I R^T w (world), then its rate.
         i_world = np.einsum("nij,jk,nlk->nil", ft_rot[s], i_s, ft_rot[s])
@@ -256,7 +307,7 @@ def compute_kinematics(
             inertia_com_sensor=i_s,
             com_position_world=c_world,
             com_acceleration_world=a_c,
-            angular_momentum_rate_world=rotating_rate(base_rot, l_world, w_base, t, derivative_window_s),
+            angular_momentum_rate_world=rotating_rate(base_rot, l_world, w_base, t, derivative_window_s, dt),
         )
 
     return KinematicsResult(
@@ -279,6 +330,9 @@ def compute_kinematics(
         anchored=False,
         orientation_source=orientation_source,
         loop_frames_per_s=fps,
+        sample_time_s=t,
+        sample_period_s=dt,
+        orientation_state=orientation_state,
     )
 
 
@@ -287,14 +341,18 @@ def anchor_to_feet(
     contact: dict[str, np.ndarray],
     *,
     derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
+    window: Window | None = None,
 ) -> KinematicsResult:
     """Add the base position by leg odometry and translate every position into the anchored world.
 
     Between two frames the base moves opposite to the mean displacement (relative to the base) of the soles
     in contact at both frames: a foot on the ground does not move. Without any foot in contact the base keeps
     its last velocity. At the first frame (with data) the midpoint between the soles is the origin.
+    ``window``: where the odometry starts and hands on its state (``OdometryState``), in a streaming audit.
     """
+    w = window or Window()
     n = kin.n
+    s0 = min(max(w.start, 0), n)
     feet = list(kin.sole)
     rel = np.stack([kin.sole[f].position_world for f in feet])  # (feet, n, 3), base at origin
     on = np.stack([np.asarray(contact[f], dtype=bool) for f in feet])  # (feet, n)
@@ -302,24 +360,45 @@ def anchor_to_feet(
     both = on[:, 1:] & on[:, :-1] & np.all(np.isfinite(d_rel), axis=2)
     count = both.sum(axis=0)
     step = -np.where(both[..., None], d_rel, 0.0).sum(axis=0) / np.maximum(count, 1)[:, None]
-    base = np.zeros((n, 3))
-    last = np.zeros(3)
-    for k in range(n - 1):
-        if count[k] > 0:
-            last = step[k]
-        base[k + 1] = base[k] + last
+    state: OdometryState | None = w.state
+    base0 = np.zeros(3) if state is None else state.base_raw
+    last0 = np.zeros(3) if state is None else state.last_step
+    # base[k+1] = base[k] + last, last = the step of the latest frame with a foot down at both ends: a forward
+    # fill, then a running sum (np.cumsum adds in order, as the frame-by-frame loop does).
+    k = np.arange(s0, n - 1)
+    have = count[s0:] > 0 if n > s0 else np.zeros(0, dtype=bool)
+    src = np.where(have, k, -1)
+    np.maximum.accumulate(src, out=src)
+    last = np.where((src >= 0)[:, None], step[np.maximum(src, 0)], last0[None, :])
+    base = np.full((n, 3), np.nan)
+    if n > s0:
+        base[s0:] = np.cumsum(np.vstack([base0[None, :], last]), axis=0)
     # Anchor at the first frame with kinematics: the soles' midpoint there is the world origin.
-    first = np.flatnonzero(kin.valid & np.all(np.isfinite(rel), axis=(0, 2)))
-    if first.size:
-        base -= base[first[0]] + rel[:, first[0], :].mean(axis=0)
+    anchor = None if state is None else state.anchor
+    if anchor is None:
+        first = np.flatnonzero(kin.valid[s0:] & np.all(np.isfinite(rel[:, s0:]), axis=(0, 2)))
+        if first.size:
+            f0 = s0 + int(first[0])
+            anchor = base[f0] + rel[:, f0, :].mean(axis=0)
+    raw = base.copy()
+    if anchor is not None:
+        base -= anchor
     base[~kin.valid] = np.nan
-    t = (kin.t_ns - kin.t_ns[0]).astype(np.float64) * 1e-9
+    odometry_state = None
+    if w.capture is not None and s0 <= w.capture < n:
+        c = w.capture
+        last_c = last0 if c == s0 else last[c - s0 - 1]
+        known = anchor is not None and (
+            state is not None and state.anchor is not None or _anchored_before(kin, rel, s0, c)
+        )
+        odometry_state = OdometryState(raw[c].copy(), np.array(last_c), anchor if known else None)
+    t = kin.sample_time_s if kin.sample_time_s is not None else (kin.t_ns - kin.t_ns[0]) * 1e-9
     com = kin.com_world + base
     return replace(
         kin,
         base_position_world=base,
         com_world=com,
-        com_velocity_world=smooth_derivative(com, t, 1, derivative_window_s),
+        com_velocity_world=smooth_derivative(com, t, 1, derivative_window_s, kin.sample_period_s),
         imu_position_world=kin.imu_position_world + base,
         sole={f: replace(p, position_world=p.position_world + base) for f, p in kin.sole.items()},
         ft_frame={s: replace(p, position_world=p.position_world + base) for s, p in kin.ft_frame.items()},
@@ -327,7 +406,14 @@ def anchor_to_feet(
             s: replace(b, com_position_world=b.com_position_world + base) for s, b in kin.below_ft.items()
         },
         anchored=True,
+        odometry_state=odometry_state,
     )
+
+
+def _anchored_before(kin: KinematicsResult, rel: F64, s0: int, c: int) -> bool:
+    """Whether the anchor frame (the first with kinematics from ``s0``) lies before frame ``c``."""
+    first = np.flatnonzero(kin.valid[s0:c] & np.all(np.isfinite(rel[:, s0:c]), axis=(0, 2)))
+    return bool(first.size)
 
 
 def _base_from_moving_imu(
@@ -385,15 +471,21 @@ def regular_sample_times(t: F64, window_s: float = 1.0) -> F64:
 
 
 def relative_acceleration(
-    r_world_base: F64, rel_world: F64, w_base: F64, w_dot_base: F64, t: F64, window_s: float
+    r_world_base: F64,
+    rel_world: F64,
+    w_base: F64,
+    w_dot_base: F64,
+    t: F64,
+    window_s: float,
+    dt: float | None = None,
 ) -> F64:
     """d^2/dt^2 of a vector ``rel_world`` (n, 3) fixed to the robot's kinematic tree, differentiated in the
     base frame (where it depends on the encoders only) and carried to the world with the base's angular
     velocity ``w_base`` and its rate (base axes):
     ``R (r'' + 2 w x r' + w' x r + w x (w x r))`` with ``r = R^T rel`` (rotating-frame kinematics)."""
     r_b = np.einsum("nji,nj->ni", r_world_base, rel_world)
-    v_b = smooth_derivative(r_b, t, 1, window_s)
-    a_b = smooth_derivative(r_b, t, 2, window_s)
+    v_b = smooth_derivative(r_b, t, 1, window_s, dt)
+    a_b = smooth_derivative(r_b, t, 2, window_s, dt)
     a = (
         a_b
         + 2.0 * np.cross(w_base, v_b)
@@ -403,15 +495,17 @@ def relative_acceleration(
     return np.einsum("nij,nj->ni", r_world_base, a)
 
 
-def rotating_rate(r_world_base: F64, x_world: F64, w_base: F64, t: F64, window_s: float) -> F64:
+def rotating_rate(
+    r_world_base: F64, x_world: F64, w_base: F64, t: F64, window_s: float, dt: float | None = None
+) -> F64:
     """d/dt of a world vector (n, 3) through the base frame: ``R (x_b' + w x x_b)``, ``x_b = R^T x``."""
     x_b = np.einsum("nji,nj->ni", r_world_base, x_world)
     return np.einsum(
-        "nij,nj->ni", r_world_base, smooth_derivative(x_b, t, 1, window_s) + np.cross(w_base, x_b)
+        "nij,nj->ni", r_world_base, smooth_derivative(x_b, t, 1, window_s, dt) + np.cross(w_base, x_b)
     )
 
 
-def smooth_derivative(x: F64, t: F64, order: int, window_s: float) -> F64:
+def smooth_derivative(x: F64, t: F64, order: int, window_s: float, dt: float | None = None) -> F64:
     """d^order x / dt^order along axis 0: a cubic Savitzky-Golay fit over ``window_s`` (zero lag), at least 5
     samples wide (at 100 Hz central differences of encoder data make H_dot useless: 120 % of the weight RMS on
     the iCub log); ``window_s <= 0``: central differences. Assumes near-uniform stamps (median step). Each run
@@ -419,7 +513,9 @@ def smooth_derivative(x: F64, t: F64, order: int, window_s: float) -> F64:
     out = np.full_like(x, np.nan, dtype=np.float64)
     if x.shape[0] < 3:
         return out
-    dt = float(np.median(np.diff(t)))
+    # The nominal step: the whole trial's (``dt``) in a streaming audit, so that every window differentiates
+    # with the same filter; else the median step of ``t``.
+    dt = float(np.median(np.diff(t))) if dt is None else dt
     finite = np.all(np.isfinite(x.reshape(x.shape[0], -1)), axis=1)
     edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
     for a, b in zip(edges[::2], edges[1::2], strict=True):
@@ -441,28 +537,50 @@ def _derivative_run(x: F64, t: F64, order: int, window_s: float, dt: float) -> F
 
 
 def complementary_filter(
-    t: F64, gyro_imu: F64, acc_imu: F64, valid: np.ndarray, time_constant_s: float
-) -> F64:
+    t: F64,
+    gyro_imu: F64,
+    acc_imu: F64,
+    valid: np.ndarray,
+    time_constant_s: float,
+    *,
+    start: int = 0,
+    state: OrientationState | None = None,
+    capture: int | None = None,
+) -> tuple[F64, OrientationState | None]:
     """IMU orientation in a gravity-aligned world when the log has no estimate: gyro integration corrected
     towards the accelerometer's "up" with time constant ``time_constant_s`` (only while |f| is within 20 %
     of g, i.e. not during impacts). Initialised from the data (the mean accelerometer direction of the first
     0.2 s), so there is no start-up transient (NOTES.md erratum 8). Yaw starts at 0 and follows the gyro; it
-    does not matter
-    for the estimate (every constraint is in a sole frame, and Newton-Euler is rotation-invariant).
+    does not matter for the estimate (every constraint is in a sole frame, and Newton-Euler is
+    rotation-invariant).
+
+    Streaming (``Window``): the filter runs from frame ``start`` on, from ``state`` (None: initialised at the
+    first valid frame), and returns its state before frame ``capture`` (None when not asked or not started).
     """
     n = t.shape[0]
     out = np.full((n, 3, 3), np.nan)
     idx = np.flatnonzero(valid)
-    if idx.size == 0:
-        return out
-    first = idx[t[idx] <= t[idx[0]] + 0.2]
-    up = acc_imu[first].mean(axis=0)
-    r = _rotation_taking(up / np.linalg.norm(up), np.array([0.0, 0.0, 1.0]))  # world <- imu
-    out[idx[0]] = r
-    prev = idx[0]
-    for k in idx[1:]:
-        dt = t[k] - t[prev]
-        w = 0.5 * (gyro_imu[k] + gyro_imu[prev])
+    idx = idx[idx >= start]
+    captured: OrientationState | None = None
+    if state is None:
+        if idx.size == 0:
+            return out, None
+        first = idx[t[idx] <= t[idx[0]] + 0.2]
+        up = acc_imu[first].mean(axis=0)
+        r = _rotation_taking(up / np.linalg.norm(up), np.array([0.0, 0.0, 1.0]))  # world <- imu
+        out[idx[0]] = r
+        t_prev, w_prev = float(t[idx[0]]), gyro_imu[idx[0]]
+        rest = idx[1:]
+        pending = capture is not None and capture > idx[0]  # before the first frame: nothing to hand on
+    else:
+        r, t_prev, w_prev = state.r_world_imu, state.t_prev_s, state.gyro_prev
+        rest = idx
+        pending = capture is not None
+    for k in rest:
+        if pending and k >= capture:
+            captured, pending = OrientationState(r, t_prev, w_prev), False
+        dt = t[k] - t_prev
+        w = 0.5 * (gyro_imu[k] + w_prev)
         r = r @ Rotation.from_rotvec(w * dt).as_matrix()
         f = acc_imu[k]
         nf = float(np.linalg.norm(f))
@@ -474,8 +592,10 @@ def complementary_filter(
         u, _, vt = np.linalg.svd(r)  # keep it a rotation
         r = u @ vt
         out[k] = r
-        prev = k
-    return out
+        t_prev, w_prev = float(t[k]), gyro_imu[k]
+    if pending:
+        captured = OrientationState(r, t_prev, w_prev)
+    return out, captured
 
 
 def _rotation_taking(a: F64, b: F64) -> F64:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from ..errors import ConfigError
-from ..kinematics import GRAVITY_M_S2, KinematicsResult, smooth_derivative
+from ..kinematics import GRAVITY_M_S2, KinematicsResult, Window, smooth_derivative
 from ..robots.config import RobotConfig
 from ..types import F64, I64
 
@@ -53,6 +53,7 @@ class ContactResult:
     phase: np.ndarray  # (n,) int8: PHASE_DOUBLE, PHASE_LEFT, PHASE_RIGHT, PHASE_NONE
     height_m: dict[str, F64]  # foot -> (n,) lowest contact point above the ground estimate
     vertical_speed_m_s: dict[str, F64]  # foot -> (n,) d/dt height
+    state: dict[str, tuple[bool, float]] | None = None  # foot -> hysteresis state at ``Window.capture``
 
 
 def contact_params_from_config(config: RobotConfig) -> dict[str, ContactParams] | None:
@@ -77,15 +78,21 @@ def detect_contact(
     kin: KinematicsResult,
     config: RobotConfig,
     params: ContactParams | dict[str, ContactParams] | None = None,
+    window: Window | None = None,
 ) -> ContactResult:
     """Per-foot contact and the support phase (from the feet "left" and "right").
 
     ``params``: one set for every foot, or one per foot name (a robot configuration's ``contact`` section, see
-    ``contact_params_from_config``); the defaults when None.
+    ``contact_params_from_config``); the defaults when None. ``window``: where the hysteresis starts (from its
+    state, foot -> (on, resting height)) and hands on its state, in a streaming audit.
     """
+    w = window or Window()
     per_foot = params if isinstance(params, dict) else {f: params or ContactParams() for f in config.feet}
     p = next(iter(per_foot.values()))  # window, free-fall and duration settings are whole-robot
-    t = (kin.t_ns - kin.t_ns[0]).astype(np.float64) * 1e-9
+    t = kin.sample_time_s if kin.sample_time_s is not None else (kin.t_ns - kin.t_ns[0]) * 1e-9
+    dt = kin.sample_period_s
+    if dt is None:
+        dt = float(np.median(np.diff(t))) if t.shape[0] > 1 else 1e-3
     feet = list(config.feet)
     lowest = {}
     for f in feet:
@@ -95,17 +102,17 @@ def detect_contact(
         lowest[f] = z.min(axis=1)
     ground = np.min(np.stack([lowest[f] for f in feet]), axis=0)
     heights = {f: lowest[f] - ground for f in feet}
-    speeds = {f: smooth_derivative(heights[f], t, 1, p.speed_window_s) for f in feet}
+    speeds = {f: smooth_derivative(heights[f], t, 1, p.speed_window_s, dt) for f in feet}
 
     spec = np.linalg.norm(kin.specific_force_world, axis=1)
-    dt = float(np.median(np.diff(t))) if t.shape[0] > 1 else 1e-3
     min_len = max(1, int(round(p.min_duration_s / dt)))
     free_fall = _remove_short(spec < p.free_fall_fraction * GRAVITY_M_S2, min_len)
 
     contact = {}
+    states: dict[str, tuple[bool, float]] = {}
     for f in feet:
         pf = per_foot[f]
-        raw = _hysteresis(
+        raw, states[f] = _hysteresis(
             heights[f],
             speeds[f],
             pf.touchdown_height_m,
@@ -113,12 +120,15 @@ def detect_contact(
             pf.touchdown_speed_m_s,
             pf.liftoff_speed_m_s,
             pf.max_stance_height_m,
+            start=w.start,
+            state=None if w.state is None else w.state[f],
+            capture=w.capture,
         )
         raw &= ~free_fall
         raw[~kin.valid] = False
         contact[f] = _remove_short(raw, min_len)
     phase = support_phase(contact.get("left"), contact.get("right"))
-    return ContactResult(kin.t_ns, contact, phase, heights, speeds)
+    return ContactResult(kin.t_ns, contact, phase, heights, speeds, states if w.capture is not None else None)
 
 
 def support_phase(left: np.ndarray | None, right: np.ndarray | None) -> np.ndarray:
@@ -133,8 +143,18 @@ def support_phase(left: np.ndarray | None, right: np.ndarray | None) -> np.ndarr
 
 
 def _hysteresis(
-    h: F64, v: F64, h_on: float, h_off: float, v_on: float, v_off: float, h_max: float
-) -> np.ndarray:
+    h: F64,
+    v: F64,
+    h_on: float,
+    h_off: float,
+    v_on: float,
+    v_off: float,
+    h_max: float,
+    *,
+    start: int = 0,
+    state: tuple[bool, float] | None = None,
+    capture: int | None = None,
+) -> tuple[np.ndarray, tuple[bool, float]]:
     """Touch down when low and slow; lift off when ``h_off`` above the height the foot rested at and rising,
     or above ``h_max``.
 
@@ -144,22 +164,40 @@ def _hysteresis(
     upward motion, not height alone. Measured so, a sub-millimetre rise is a clear signal (encoder noise moves
     the height by hundredths of a millimetre) and the lift-off is seen within a few milliseconds of the foot
     leaving, not after it has climbed the ground estimate's uncertainty.
+
+    Runs from frame ``start`` on (False before), from ``state`` (on, resting height) or the first frame's;
+    returns the contact and the state before frame ``capture``.
     """
-    out = np.zeros(h.shape[0], dtype=bool)
-    on = bool(np.isfinite(h[0]) and h[0] < h_on)
-    rest = h[0] if on else np.inf
-    for k in range(h.shape[0]):
-        if not np.isfinite(h[k]):
+    n = h.shape[0]
+    out = np.zeros(n, dtype=bool)
+    start = min(max(start, 0), n)
+    hs, vs = h[start:].tolist(), v[start:].tolist()  # Python floats: the loop runs 5x faster on lists
+    if state is None:
+        h0 = hs[0] if hs else np.nan
+        on = bool(np.isfinite(h0) and h0 < h_on)
+        rest = h0 if on else np.inf
+    else:
+        on, rest = state
+    captured = (on, rest)
+    c = -1 if capture is None else capture - start
+    flags = [False] * len(hs)
+    for k, (hk, vk) in enumerate(zip(hs, vs, strict=True)):
+        if k == c:
+            captured = (on, rest)
+        if hk != hk or hk in (np.inf, -np.inf):  # not finite
             on = False
         elif on:
-            rest = min(rest, h[k])
-            on = not ((h[k] - rest > h_off and v[k] > v_off) or h[k] > h_max)
+            rest = min(rest, hk)
+            on = not ((hk - rest > h_off and vk > v_off) or hk > h_max)
         else:
             # Not while rising: a foot that has just left is still low and slow.
-            on = h[k] < h_on and -v_on < v[k] <= v_off
-            rest = h[k]
-        out[k] = on
-    return out
+            on = hk < h_on and -v_on < vk <= v_off
+            rest = hk
+        flags[k] = on
+    if c >= len(hs):
+        captured = (on, rest)
+    out[start:] = flags
+    return out, captured
 
 
 def _remove_short(x: np.ndarray, min_len: int) -> np.ndarray:

@@ -17,16 +17,18 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pandas as pd
 
-from ..align import AlignedTrial, align
+from ..align import AlignedTrial, TrialClock, align
 from ..errors import ConfigError
 from ..kinematics import (
     DEFAULT_DERIVATIVE_WINDOW_S,
     GRAVITY_WORLD,
     KinematicsResult,
+    Window,
     anchor_to_feet,
     compute_kinematics,
 )
@@ -99,6 +101,7 @@ class Estimates:
     measured_pressure_point_names: dict[str, tuple[str, ...]]
     kinematics: KinematicsResult
     frames_per_s: dict[str, float]  # stage -> speed
+    carry: Carry | None = None  # the recursive filters' states for a streaming audit's next window
 
     @property
     def n(self) -> int:
@@ -129,6 +132,25 @@ class Estimates:
         return bad
 
 
+@dataclass(frozen=True)
+class Carry:
+    """What the next window of a streaming audit starts its recursive filters from (``StageWindows``)."""
+
+    orientation: Any  # kinematics.OrientationState | None
+    contact: dict[str, tuple[bool, float]] | None
+    odometry: Any  # kinematics.OdometryState | None
+
+
+@dataclass(frozen=True)
+class StageWindows:
+    """A streaming window's three recursive stages, each started a margin after the one it depends on:
+    orientation (complementary filter) -> contact (hysteresis) -> leg odometry."""
+
+    orientation: Window
+    contact: Window
+    odometry: Window
+
+
 def estimate(
     log: TrialLog,
     config: RobotConfig,
@@ -144,10 +166,13 @@ def estimate(
     smoothing: str = "none",
     smoothing_cutoff_hz: float = DEFAULT_CUTOFF_HZ,
     allow_missing_joints: bool = False,
+    clock: TrialClock | None = None,
+    windows: StageWindows | None = None,
 ) -> Estimates:
-    """Estimate every frame of a trial (see ``estimate_aligned`` for the parameters)."""
+    """Estimate every frame of a trial (see ``estimate_aligned`` for the parameters); ``clock`` and ``windows``
+    for one window of a streaming audit (``grf_audit.stream``)."""
     started = time.perf_counter()
-    aligned = align(log, config, allow_missing_joints=allow_missing_joints)
+    aligned = align(log, config, allow_missing_joints=allow_missing_joints, clock=clock)
     align_s = time.perf_counter() - started
     est = estimate_aligned(
         aligned,
@@ -162,6 +187,7 @@ def estimate(
         derivative_window_s=derivative_window_s,
         smoothing=smoothing,
         smoothing_cutoff_hz=smoothing_cutoff_hz,
+        windows=windows,
     )
     est.frames_per_s["align"] = aligned.n / align_s if align_s > 0 else float("inf")
     return est
@@ -181,6 +207,7 @@ def estimate_aligned(
     derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
     smoothing: str = "none",
     smoothing_cutoff_hz: float = DEFAULT_CUTOFF_HZ,
+    windows: StageWindows | None = None,
 ) -> Estimates:
     """The pipeline after alignment.
 
@@ -193,7 +220,8 @@ def estimate_aligned(
     Clarabel on every frame: the reference); smoothing: "none" | "zero_lag" (offline, of the total wrench d over each
     interval with a foot on the ground, before QP (13)) | "kalman" (the paper's causal filter, of QP (13)'s
     wrenches before QP (20) and the CoP), with cut-off
-    ``smoothing_cutoff_hz`` (smoothing module).
+    ``smoothing_cutoff_hz`` (smoothing module). windows: where a streaming window starts its recursive
+    filters and hands on their states (``Estimates.carry``); None: the whole trial at once.
     """
     if model not in MODELS:
         raise ValueError(f"model must be one of {MODELS}, not {model!r}")
@@ -211,17 +239,30 @@ def estimate_aligned(
         dt = time.perf_counter() - t0
         fps[stage] = n / dt if dt > 0 else float("inf")
 
+    if windows is not None and smoothing != "none":
+        raise ValueError("a streaming window needs smoothing 'none' (the smoothers run over whole intervals)")
     t0 = time.perf_counter()
-    kin_rel = compute_kinematics(aligned, config, derivative_window_s=derivative_window_s)
+    kin_rel = compute_kinematics(
+        aligned,
+        config,
+        derivative_window_s=derivative_window_s,
+        orientation_window=None if windows is None else windows.orientation,
+    )
     timed("kinematics", t0)
     t0 = time.perf_counter()
     params = contact_params if contact_params is not None else contact_params_from_config(config)
-    contact = detect_contact(kin_rel, config, params)
-    kin = anchor_to_feet(kin_rel, contact.contact, derivative_window_s=derivative_window_s)
+    contact = detect_contact(kin_rel, config, params, None if windows is None else windows.contact)
+    kin = anchor_to_feet(
+        kin_rel,
+        contact.contact,
+        derivative_window_s=derivative_window_s,
+        window=None if windows is None else windows.odometry,
+    )
     timed("contact", t0)
+    carry = None if windows is None else Carry(kin_rel.orientation_state, contact.state, kin.odometry_state)
 
     d = newton_euler_rhs(kin, model)
-    gain = smoothing_gain(smoothing_cutoff_hz, float(np.median(np.diff(aligned.t_s)))) if n > 1 else 1.0
+    gain = smoothing_gain(smoothing_cutoff_hz, aligned.sampling_clock()[1]) if n > 1 else 1.0
     if smoothing == "zero_lag":
         # Smooth what the data say (the total wrench), not each foot's share: the double-support split jumps
         # at every touchdown by construction, and smoothing the feet apart would break their sum.
@@ -299,6 +340,7 @@ def estimate_aligned(
         measured_pressure_point_names=dict(aligned.pressure_point_names),
         kinematics=kin,
         frames_per_s=fps,
+        carry=carry,
     )
 
 

@@ -37,13 +37,22 @@ class Group:
 class ChannelDecoder:
     """Accumulates one topic's messages, decoded into per-shape groups."""
 
-    def __init__(self, store: Typestore, type_name: str, topic: str) -> None:
+    def __init__(
+        self, store: Typestore, type_name: str, topic: str, layouts: list[Layout] | None = None
+    ) -> None:
         self.store = store
         self.type_name = type_name
         self.topic = topic
-        self.groups: list[Group] = []
+        self.groups: list[Group] = []  # the shapes seen in this decoder's messages
+        # Every shape seen so far, shared with the decoders of later batches (``fresh``): one template walk
+        # per shape for the whole log, not per batch.
+        self.layouts: list[Layout] = [] if layouts is None else layouts
         self.log_times: list[I64] = []
         self.count = 0
+
+    def fresh(self) -> ChannelDecoder:
+        """An empty decoder of the same topic that knows this one's message shapes."""
+        return ChannelDecoder(self.store, self.type_name, self.topic, self.layouts)
 
     def add(self, buf: NDArray[np.uint8], offsets: I64, lengths: I64, log_times: I64) -> None:
         """Messages whose data are ``buf[offsets[i] : offsets[i] + lengths[i]]``, logged at ``log_times``."""
@@ -68,22 +77,30 @@ class ChannelDecoder:
     def _add_rows(self, rows: NDArray[np.uint8], positions: NDArray[np.int64]) -> None:
         remaining = np.ones(rows.shape[0], dtype=bool)
         size = rows.shape[1]
-        for g in self.groups:
-            if g.layout.size != size:
+        for layout in self.layouts:
+            if layout.size != size:
                 continue
-            ok = remaining & g.layout.matches(rows)
+            ok = remaining & layout.matches(rows)
             if ok.any():
-                self._take(g, rows, positions, ok)
+                self._take(self._group(layout), rows, positions, ok)
                 remaining &= ~ok
             if not remaining.any():
                 return
         while remaining.any():
             first = int(np.flatnonzero(remaining)[0])
-            g = Group(layout_of(self.store, self.type_name, rows[first].tobytes()))
-            self.groups.append(g)
-            ok = remaining & g.layout.matches(rows)
-            self._take(g, rows, positions, ok)
+            layout = layout_of(self.store, self.type_name, rows[first].tobytes())
+            self.layouts.append(layout)
+            ok = remaining & layout.matches(rows)
+            self._take(self._group(layout), rows, positions, ok)
             remaining &= ~ok
+
+    def _group(self, layout: Layout) -> Group:
+        for g in self.groups:
+            if g.layout is layout:
+                return g
+        g = Group(layout)
+        self.groups.append(g)
+        return g
 
     @staticmethod
     def _take(g: Group, rows: NDArray[np.uint8], positions: NDArray[np.int64], ok: NDArray[np.bool_]) -> None:
@@ -126,11 +143,12 @@ def _frame(dec: ChannelDecoder) -> str:
     return str(dec.groups[0].layout.strings.get("header.frame_id", "")) if dec.groups else ""
 
 
-def _order(t: I64) -> NDArray[np.int64]:
-    return np.argsort(t, kind="stable")
+def _order(t: I64, sort: bool) -> NDArray[np.int64] | slice:
+    """Row order of a stream: by stamp (stable: equal stamps keep their recording order), or as recorded."""
+    return np.argsort(t, kind="stable") if sort else slice(None)
 
 
-def imu_stream(dec: ChannelDecoder, use_header: bool = True) -> ImuStream:
+def imu_stream(dec: ChannelDecoder, use_header: bool = True, sort: bool = True) -> ImuStream:
     t = stamps(dec, use_header)
     gyro = _gather(dec, [f"angular_velocity.{a}" for a in "xyz"])
     accel = _gather(dec, [f"linear_acceleration.{a}" for a in "xyz"])
@@ -140,7 +158,7 @@ def imu_stream(dec: ChannelDecoder, use_header: bool = True) -> ImuStream:
     for g in dec.groups:
         missing[g.position()] = g.column("orientation_covariance")[:, 0] == -1.0
     q[missing] = np.nan
-    o = _order(t)
+    o = _order(t, sort)
     return ImuStream(
         topic=dec.topic,
         frame_id=_frame(dec),
@@ -151,7 +169,7 @@ def imu_stream(dec: ChannelDecoder, use_header: bool = True) -> ImuStream:
     )
 
 
-def joint_stream(dec: ChannelDecoder, use_header: bool = True) -> JointStream:
+def joint_stream(dec: ChannelDecoder, use_header: bool = True, sort: bool = True) -> JointStream:
     """Joint positions by name; groups with other name lists fill their own columns (NaN elsewhere)."""
     t = stamps(dec, use_header)
     names: list[str] = []
@@ -174,24 +192,27 @@ def joint_stream(dec: ChannelDecoder, use_header: bool = True) -> JointStream:
         if velocity.shape[1] == len(gnames) and len(gnames):
             vel[np.ix_(p, cols)] = velocity
             any_vel = True
-    o = _order(t)
+    o = _order(t, sort)
     return JointStream(
         topic=dec.topic, names=tuple(names), t_ns=t[o], position=pos[o], velocity=vel[o] if any_vel else None
     )
 
 
-def wrench_stream(dec: ChannelDecoder, use_header: bool = True) -> WrenchStream:
+def wrench_stream(dec: ChannelDecoder, use_header: bool = True, sort: bool = True) -> WrenchStream:
     t = stamps(dec, use_header)
     force = _gather(dec, [f"wrench.force.{a}" for a in "xyz"])
     torque = _gather(dec, [f"wrench.torque.{a}" for a in "xyz"])
-    o = _order(t)
+    o = _order(t, sort)
     return WrenchStream(
         topic=dec.topic, frame_id=_frame(dec), t_ns=t[o], force_sensor=force[o], torque_sensor=torque[o]
     )
 
 
 def pressure_stream(
-    dec: ChannelDecoder, default_point_names: tuple[str, ...] | None = None, use_header: bool = True
+    dec: ChannelDecoder,
+    default_point_names: tuple[str, ...] | None = None,
+    use_header: bool = True,
+    sort: bool = True,
 ) -> PressureStream:
     t = stamps(dec, use_header)
     width = max((g.layout.field("normal_force").count for g in dec.groups), default=0)
@@ -207,7 +228,7 @@ def pressure_stream(
             if default_point_names and len(default_point_names) == width
             else tuple(f"p{i + 1}" for i in range(width))
         )
-    o = _order(t)
+    o = _order(t, sort)
     return PressureStream(
         topic=dec.topic, frame_id=_frame(dec), point_names=names, t_ns=t[o], normal_force=force[o]
     )

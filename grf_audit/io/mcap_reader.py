@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import struct
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
@@ -225,22 +225,36 @@ class McapFile:
 
     def read(self, decoders: dict[int, ChannelDecoder]) -> None:
         """Feed every message of the channels in ``decoders`` to its decoder, chunk by chunk in time order."""
-        if not decoders:
+        for _ in self.read_batches(lambda: decoders, set(decoders)):
+            pass
+
+    def read_batches(
+        self, new_decoders: Callable[[], dict[int, ChannelDecoder]], channels: set[int]
+    ) -> Iterator[dict[int, ChannelDecoder]]:
+        """Decode the messages of ``channels`` one chunk at a time: for each chunk, fresh decoders from
+        ``new_decoders()`` receive its messages and are yielded (a file without chunk indexes: one batch)."""
+        if not channels:
             return
         if self._stream_messages is not None:
-            for cid, dec in decoders.items():
+            decoders = new_decoders()
+            for cid in channels:
                 msgs = self._stream_messages.get(cid, [])
-                dec.add_bytes([m.data for m in msgs], np.array([m.log_time for m in msgs], dtype=np.int64))
+                decoders[cid].add_bytes(
+                    [m.data for m in msgs], np.array([m.log_time for m in msgs], dtype=np.int64)
+                )
+            yield decoders
             return
         for ci, idx in zip(self.chunk_indexes, self._indexes, strict=True):
-            if not any(cid in idx for cid in decoders):
+            if not any(cid in idx for cid in channels):
                 continue
             buf = self.chunk_data(ci)
+            decoders = new_decoders()
             for cid, (_, offsets) in idx.items():
-                if cid not in decoders or offsets.size == 0:
+                if cid not in channels or offsets.size == 0:
                     continue
                 data_off, data_len, log = self._locate(buf, offsets, cid, ci.chunk_start_offset)
                 decoders[cid].add(buf, data_off, data_len, log)
+            yield decoders
 
     @staticmethod
     def _locate(buf: NDArray[np.uint8], offsets: I64, cid: int, chunk_at: int) -> tuple[I64, I64, I64]:

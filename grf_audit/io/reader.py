@@ -17,8 +17,9 @@ not a recording, truncated, corrupted, a topic of the wrong type — raises ``In
 from __future__ import annotations
 
 import functools
+import tempfile
 from collections import defaultdict
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -30,23 +31,17 @@ from rosbags.typesys.store import Typestore
 from ..errors import InputError
 from ..robots.config import RobotConfig
 from ..types import (
-    F64,
-    ImuStream,
-    JointStream,
-    PressureStream,
-    StreamIssue,
     TopicInfo,
     TrialLog,
-    WrenchStream,
 )
 from .cdr import CdrError
-from .checks import check_stream
 from .decode import ChannelDecoder, imu_stream, joint_stream, pressure_stream, wrench_stream
-from .decode import stamps as recorded_stamps
 from .mcap_reader import LIBRARY_ERRORS, MAGIC, McapFile, McapFormatError
+from .spill import SpilledLog, SpillWriter
 from .typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
+_BAG_BATCH_MESSAGES = 20_000  # raw bag messages decoded and spilled at a time
 SQLITE_MAGIC = b"SQLite format 3\x00"
 
 
@@ -153,7 +148,18 @@ def read_log(path: str | Path, config: RobotConfig | None = None, stamps: str | 
 
     stamps: "header" (each sample's header stamp; the default) or "log_time" (when the recorder wrote it);
     None takes the configuration's choice. Problems the audit can work around are in ``TrialLog.issues``.
+    The whole trial in memory; ``spill_log`` reads it to disk for a windowed (streaming) audit.
     """
+    with tempfile.TemporaryDirectory(prefix="grf_audit-read-") as scratch:
+        spilled = spill_log(path, Path(scratch), config, stamps)
+        return spilled.window()
+
+
+def spill_log(
+    path: str | Path, directory: Path, config: RobotConfig | None = None, stamps: str | None = None
+) -> SpilledLog:
+    """Read a recording batch by batch into ``directory`` (see ``grf_audit.io.spill``); memory holds one
+    batch (an MCAP chunk, or a few thousand bag messages) and the streams' stamps."""
     p = Path(path)
     kind = detect_format(p)
     if stamps is None:
@@ -161,16 +167,19 @@ def read_log(path: str | Path, config: RobotConfig | None = None, stamps: str | 
     if stamps not in ("header", "log_time"):
         raise ValueError(f"stamps must be 'header' or 'log_time', not {stamps!r}")
     use_header = stamps == "header"
+    writer = SpillWriter(directory)
     try:
         if kind == "mcap":
-            return _read_mcap(p, config, use_header)
-        return _read_bag(p, config, use_header=use_header)
+            infos, metadata, sel = _read_mcap(p, config, writer, use_header)
+        else:
+            infos, metadata, sel = _read_bag(p, config, writer, use_header=use_header)
     except InputError:
         raise
     except (McapFormatError, CdrError) as err:
         raise InputError(p, str(err)) from None
     except (*LIBRARY_ERRORS, zstandard.ZstdError, OSError) as err:
         raise InputError(p, f"corrupt {kind} file: {type(err).__name__}: {err}") from None
+    return SpilledLog(str(p), writer, tuple(sorted(infos, key=lambda i: i.topic)), metadata, sel.wanted())
 
 
 def typestore_from_schemas(schemas: list[tuple[str, str, str]]) -> Typestore:
@@ -203,98 +212,32 @@ def _typestore_for(schemas: tuple[tuple[str, str, str], ...]) -> Typestore:
     return store
 
 
-def _build(
-    path: Path,
-    sel: Selection,
-    decoders: dict[str, ChannelDecoder],
-    infos: list[TopicInfo],
-    metadata: dict[str, dict[str, str]],
-    use_header: bool = True,
-) -> TrialLog:
-    def has(topic: str | None) -> bool:
-        return topic is not None and topic in decoders and decoders[topic].count > 0
-
+def _spill_batch(
+    path: Path, sel: Selection, decoders: dict[str, ChannelDecoder], writer: SpillWriter, use_header: bool
+) -> None:
+    """Decode one batch's messages into streams (recording order) and append them to ``writer``."""
     try:
-        imu: ImuStream | None = (
-            imu_stream(decoders[sel.imu], use_header) if has(sel.imu) else None  # type: ignore[index]
-        )
-        joints: JointStream | None = (
-            joint_stream(decoders[sel.joints], use_header) if has(sel.joints) else None  # type: ignore[index]
-        )
-        wrenches: dict[str, WrenchStream] = {
-            t: wrench_stream(decoders[t], use_header) for t in sel.wrenches if has(t)
-        }
-        pressures: dict[str, PressureStream] = {
-            t: pressure_stream(decoders[t], sel.point_names.get(t), use_header)
-            for t in sel.pressures
-            if has(t)
-        }
+        for topic, dec in decoders.items():
+            if dec.count == 0:
+                continue
+            log = dec.log_time()
+            if topic == sel.imu:
+                writer.add_imu(imu_stream(dec, use_header, sort=False), log)
+            elif topic == sel.joints:
+                writer.add_joints(joint_stream(dec, use_header, sort=False), log)
+            elif topic in sel.wrenches:
+                writer.add_wrench(wrench_stream(dec, use_header, sort=False), log)
+            elif topic in sel.pressures:
+                writer.add_pressure(
+                    pressure_stream(dec, sel.point_names.get(topic), use_header, sort=False), log
+                )
     except (CdrError, KeyError) as err:
         raise InputError(path, f"message does not match its schema: {err}") from None
-    counted = [i for i in infos if i.count]
-    streams: dict[str, dict[str, F64]] = {}
-    if imu is not None:
-        streams[imu.topic] = {
-            "angular_velocity": imu.angular_velocity_imu,
-            "linear_acceleration": imu.specific_force_imu,
-        }
-        if imu.orientation_xyzw is not None:
-            streams[imu.topic]["orientation"] = imu.orientation_xyzw
-    if joints is not None:
-        streams[joints.topic] = {"position": joints.position}
-    for w in wrenches.values():
-        streams[w.topic] = {"force": w.force_sensor, "torque": w.torque_sensor}
-    for ps in pressures.values():
-        streams[ps.topic] = {"normal_force": ps.normal_force}
-    issues: list[StreamIssue] = []
-    if streams:
-        logs = {t: decoders[t].log_time() for t in streams}
-        span = (min(int(v.min()) for v in logs.values()), max(int(v.max()) for v in logs.values()))
-        for topic, values in streams.items():
-            t_rec = recorded_stamps(decoders[topic], use_header)
-            order = np.argsort(t_rec, kind="stable")  # the streams' row order (decode._order)
-            unsorted = {}
-            for k, v in values.items():
-                u = np.empty_like(v)
-                u[order] = v
-                unsorted[k] = u
-            issues += check_stream(topic, t_rec, logs[topic], unsorted, span)
-    # The estimator's reference signals cannot carry NaN: drop those samples (reported above as non_finite);
-    # the audited sensors keep theirs for the detectors to judge.
-    if imu is not None:
-        ok = np.isfinite(imu.angular_velocity_imu).all(1) & np.isfinite(imu.specific_force_imu).all(1)
-        if imu.orientation_xyzw is not None:
-            ok &= np.isfinite(imu.orientation_xyzw).all(1)
-        if not ok.all() and ok.any():
-            q = None if imu.orientation_xyzw is None else imu.orientation_xyzw[ok]
-            imu = replace(
-                imu,
-                t_ns=imu.t_ns[ok],
-                angular_velocity_imu=imu.angular_velocity_imu[ok],
-                specific_force_imu=imu.specific_force_imu[ok],
-                orientation_xyzw=q,
-            )
-    if joints is not None:
-        cols = np.isfinite(joints.position).any(0)  # a joint never reported stays NaN: align names it
-        ok = np.isfinite(joints.position[:, cols]).all(1)
-        if not ok.all() and ok.any():
-            vel = None if joints.velocity is None else joints.velocity[ok]
-            joints = replace(joints, t_ns=joints.t_ns[ok], position=joints.position[ok], velocity=vel)
-    return TrialLog(
-        path=str(path),
-        start_ns=min((i.first_ns for i in counted), default=0),
-        end_ns=max((i.last_ns for i in counted), default=0),
-        topics=tuple(sorted(infos, key=lambda i: i.topic)),
-        imu=imu,
-        joints=joints,
-        wrenches=wrenches,
-        pressures=pressures,
-        metadata=metadata,
-        issues=tuple(issues),
-    )
 
 
-def _read_mcap(path: Path, config: RobotConfig | None, use_header: bool = True) -> TrialLog:
+def _read_mcap(
+    path: Path, config: RobotConfig | None, writer: SpillWriter, use_header: bool = True
+) -> tuple[list[TopicInfo], dict[str, dict[str, str]], Selection]:
     with McapFile(path) as mf:
         times = mf.channel_times()
         topic_types: dict[str, str] = {}
@@ -324,22 +267,30 @@ def _read_mcap(path: Path, config: RobotConfig | None, use_header: bool = True) 
         store = typestore_from_schemas(
             [(s.name, s.encoding, s.data.decode("utf-8", errors="replace")) for s in mf.schemas.values()]
         )
-        decoders: dict[str, ChannelDecoder] = {}
-        by_channel: dict[int, ChannelDecoder] = {}
-        for topic, typ in wanted.items():
-            dec = decoders[topic] = ChannelDecoder(store, typ, topic)
+        for topic in wanted:
             for cid in topic_channels[topic]:
                 enc = mf.channels[cid].message_encoding
                 if enc != "cdr":
                     raise InputError(path, f"topic {topic} is encoded as {enc!r}; grf_audit reads ROS 2 CDR")
-                by_channel[cid] = dec
-        mf.read(by_channel)
-        return _build(path, sel, decoders, infos, mf.metadata, use_header)
+        decoders = {t: ChannelDecoder(store, typ, t) for t, typ in wanted.items()}
+
+        def fresh() -> dict[int, ChannelDecoder]:
+            decoders.update({t: d.fresh() for t, d in decoders.items()})
+            return {cid: decoders[t] for t in wanted for cid in topic_channels[t]}
+
+        channels = {cid for t in wanted for cid in topic_channels[t]}
+        for _ in mf.read_batches(fresh, channels):
+            _spill_batch(path, sel, decoders, writer, use_header)
+        return infos, mf.metadata, sel
 
 
 def _read_bag(
-    path: Path, config: RobotConfig | None, decode: bool = True, use_header: bool = True
-) -> TrialLog:
+    path: Path,
+    config: RobotConfig | None,
+    writer: SpillWriter | None,
+    decode: bool = True,
+    use_header: bool = True,
+) -> tuple[list[TopicInfo], dict[str, dict[str, str]], Selection]:
     from rosbags.highlevel import AnyReader
 
     try:
@@ -356,10 +307,22 @@ def _read_bag(
         sel = select_topics(topic_types, counts, config, path)
         if config is not None and decode:
             require_configured_topics(topic_types, config, path)
-        wanted = sel.wanted() if decode else {}
-        decoders = {t: ChannelDecoder(reader.typestore, typ, t) for t, typ in wanted.items()}
+        wanted = sel.wanted() if decode and writer is not None else {}
         raw: dict[str, list[bytes]] = defaultdict(list)
         raw_t: dict[str, list[int]] = defaultdict(list)
+        pending = 0
+        decoders = {t: ChannelDecoder(reader.typestore, typ, t) for t, typ in wanted.items()}
+
+        def flush() -> None:
+            # One batch of raw messages decoded and spilled: memory holds a batch, not the bag.
+            assert writer is not None
+            decoders.update({t: d.fresh() for t, d in decoders.items()})
+            for topic, dec in decoders.items():
+                dec.add_bytes(raw[topic], np.array(raw_t[topic], dtype=np.int64))
+            _spill_batch(path, sel, decoders, writer, use_header)
+            raw.clear()
+            raw_t.clear()
+
         first: dict[str, int] = {}
         last: dict[str, int] = {}
         n: dict[str, int] = defaultdict(int)
@@ -378,16 +341,20 @@ def _read_bag(
                         bytes(reader.typestore.ros1_to_cdr(data, conn.msgtype)) if ros1 else data
                     )
                     raw_t[topic].append(t)
+                    pending += 1
+                    if pending >= _BAG_BATCH_MESSAGES:
+                        flush()
+                        pending = 0
+            if pending:
+                flush()
         except InputError:
             raise
         except Exception as err:
             raise InputError(path, f"corrupt ROS bag: {type(err).__name__}: {err}") from None
-        for topic, dec in decoders.items():
-            dec.add_bytes(raw[topic], np.array(raw_t[topic], dtype=np.int64))
         infos = [
             TopicInfo(t, ty, n.get(t, 0), first.get(t, 0), last.get(t, 0)) for t, ty in topic_types.items()
         ]
-        return _build(path, sel, decoders, infos, {}, use_header)
+        return infos, {}, sel
     finally:
         reader.close()
 
@@ -412,8 +379,8 @@ def list_topics(path: str | Path) -> tuple[str, tuple[TopicInfo, ...], dict[str,
                         a[3] = t.last_ns if a[3] is None else max(a[3], t.last_ns)
                 infos = [TopicInfo(k, v[0], v[1], v[2] or 0, v[3] or 0) for k, v in acc.items()]
                 return kind, tuple(sorted(infos, key=lambda i: i.topic)), mf.metadata
-        log = _read_bag(p, None, decode=False)
-        return kind, log.topics, log.metadata
+        infos, metadata, _ = _read_bag(p, None, None, decode=False)
+        return kind, tuple(sorted(infos, key=lambda i: i.topic)), metadata
     except InputError:
         raise
     except (McapFormatError, CdrError) as err:
