@@ -14,6 +14,7 @@ rather than at one sensor.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -119,7 +120,7 @@ def calibrate_channel(
 
 
 def calibrate(
-    channels: list[ChannelResidual], onsets_ns: dict[tuple[str, str], int]
+    channels: Iterable[ChannelResidual], onsets_ns: dict[tuple[str, str], int]
 ) -> list[ChannelCalibration]:
     """Calibration of every F/T channel (pressure points are judged through combinations, not calibrated).
 

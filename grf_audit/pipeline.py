@@ -7,26 +7,33 @@ never leaves half-written files behind.
 
 from __future__ import annotations
 
+import functools
 import shutil
 import tempfile
-from dataclasses import dataclass
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from .calibrate import ChannelCalibration, MassConsistency, calibrate, mass_consistency
-from .compare import ChannelResidual, ft_residuals, pressure_residuals
+from .compare import ChannelResidual, _masks, ft_residuals, pressure_residuals
 from .crosscheck import add_cross_check, cross_check, drop_estimate_errors
 from .detect import DetectionContext, Finding, detect_all
 from .errors import InputError
-from .estimate.estimator import Estimates, estimate, to_dataframe
-from .io.reader import read_log
+from .estimate.estimator import Estimates, to_dataframe
+from .io.reader import spill_log
+from .io.spill import SpilledLog
 from .kinematics import GRAVITY_M_S2
+from .progress import Progress
+from .record import ColumnStore, LazyArray, LazyMapping
 from .report import build_report, report_json, summary_text
 from .report_html import render_html
 from .robots.config import RobotConfig, config_from_metadata, load_config_file
+from .stream import DEFAULT_WINDOW_S, WindowPlan, estimate_windows, slice_frames
 from .types import TrialLog
 
 START_UP_S = 0.3  # the first frames carry the smoothers' start-up; not used for model checks
@@ -45,31 +52,42 @@ class AuditResult:
         return 1 if self.report["verdict"]["faulty"] else 0
 
 
-def load_trial(
-    log_path: str | Path, robot_config: str | Path | None, urdf: str | Path | None = None
-) -> tuple[TrialLog, RobotConfig]:
-    """Read a log and find its robot configuration (the given file, else the one the log carries).
-
-    ``urdf`` overrides the configuration's URDF path (a URDF kept elsewhere than the configuration says).
-    """
+def open_trial(
+    log_path: str | Path,
+    robot_config: str | Path | None,
+    urdf: str | Path | None,
+    scratch: Path,
+) -> tuple[SpilledLog, RobotConfig]:
+    """Read a log into ``scratch`` (``grf_audit.io.spill``) and find its robot configuration (the given
+    file, else the one the log carries). ``urdf`` overrides the configuration's URDF path."""
     if urdf is not None and robot_config is None:
         raise InputError(urdf, "--urdf needs --robot CONFIG (the configuration it belongs to)")
     config = load_config_file(robot_config, urdf=urdf) if robot_config is not None else None
-    log = read_log(log_path, config)
+    spilled = spill_log(log_path, scratch, config)
     if config is None:
-        config = config_from_metadata(log.metadata, str(log_path))
+        config = config_from_metadata(spilled.metadata, str(log_path))
     if config is None:
         raise InputError(log_path, "the log carries no robot configuration: pass one with --robot CONFIG")
+    kinds = {s.kind for s in spilled.streams.values()}
     missing = []
-    if log.imu is None:
+    if "imu" not in kinds:
         missing.append(f"IMU ({config.imu.topic}, sensor_msgs/msg/Imu)")
-    if log.joints is None:
+    if "joints" not in kinds:
         missing.append(f"joint states ({config.joint_topic}, sensor_msgs/msg/JointState)")
-    if not log.wrenches and not log.pressures:
+    if not kinds & {"wrench", "pressure"}:
         missing.append("any F/T (geometry_msgs/msg/WrenchStamped) or pressure sensor to audit")
     if missing:
         raise InputError(log_path, "missing signals: " + "; ".join(missing))
-    return log, config
+    return spilled, config
+
+
+def load_trial(
+    log_path: str | Path, robot_config: str | Path | None, urdf: str | Path | None = None
+) -> tuple[TrialLog, RobotConfig]:
+    """Read a whole log into memory and find its robot configuration (see ``open_trial``)."""
+    with tempfile.TemporaryDirectory(prefix="grf_audit-read-") as scratch:
+        spilled, config = open_trial(log_path, robot_config, urdf, Path(scratch))
+        return spilled.window(), config
 
 
 def run_audit(
@@ -80,14 +98,64 @@ def run_audit(
     rerun: Any | None = None,
     urdf: str | Path | None = None,
     rerun_rate_hz: float | None = None,
+    window_s: float = DEFAULT_WINDOW_S,
+    show_progress: bool | None = None,
 ) -> AuditResult:
-    """Audit one log. ``rerun`` is a ``grf_audit.viz.RerunTarget``; None writes ``out_dir/<log stem>.rrd``."""
+    """Audit one log. ``rerun`` is a ``grf_audit.viz.RerunTarget``; None writes ``out_dir/<log stem>.rrd``.
+
+    The trial is estimated ``window_s`` seconds at a time (``grf_audit.stream``: every frame as one
+    whole-trial run gives it, so the report does not depend on ``window_s``); what the detectors and the
+    recording need of every frame waits on disk (``grf_audit.record``), so memory does not grow with the
+    trial's length. ``show_progress``: a bar with rate and time left (None: when stdout is a terminal)."""
     log_path = Path(log_path)
     out_dir = Path(out_dir)
-    log, config = load_trial(log_path, robot_config, urdf)
-    est = estimate(log, config, model=model)
+    scratch = Path(tempfile.mkdtemp(prefix="grf_audit-"))
+    try:
+        spilled, config = open_trial(log_path, robot_config, urdf, scratch / "log")
+        acc = _Accumulator(config, ColumnStore(scratch / "record"), scratch / "estimates.parquet")
+        span_s = (spilled.end_ns - spilled.start_ns) * 1e-9
+        with Progress(enabled=show_progress) as bars:
+            task = bars.add_task(f"audit {log_path.name}", total=span_s, unit="s")
+            for plan, est, wlog in estimate_windows(spilled, config, model, window_s=window_s):
+                acc.add(plan, est, wlog)
+                done_ns = int(est.t_ns[plan.keep[1] - plan.first - 1]) - spilled.start_ns
+                task.update(completed=done_ns * 1e-9)
+        log = _summary_log(spilled)
+        spilled.close()
+        view, channels = acc.finish()
+        return _finish(log_path, out_dir, log, config, model, view, channels, acc, rerun, rerun_rate_hz)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+def _summary_log(spilled: SpilledLog) -> TrialLog:
+    """The log's summary for the report (path, span, topics, metadata, stream issues), without its streams."""
+    return TrialLog(
+        path=spilled.path,
+        start_ns=spilled.start_ns,
+        end_ns=spilled.end_ns,
+        topics=spilled.topics,
+        imu=None,
+        joints=None,
+        metadata=spilled.metadata,
+        issues=spilled.issues,
+    )
+
+
+def _finish(
+    log_path: Path,
+    out_dir: Path,
+    log: TrialLog,
+    config: RobotConfig,
+    model: str,
+    est: EstimatesView,
+    channels: StoredChannels,
+    acc: _Accumulator,
+    rerun: Any | None,
+    rerun_rate_hz: float | None,
+) -> AuditResult:
+    """Detection, report and recording over the whole trial, from the stored per-frame results."""
     mass = float(est.total_mass_kg)
-    channels = ft_residuals(est, config, mass) + pressure_residuals(est, config, mass)
     ctx = DetectionContext(start_ns=log.start_ns, end_ns=log.end_ns, model=model)
     findings = drop_estimate_errors(detect_all(channels, ctx), est, config, ctx)
     findings = add_cross_check(findings, cross_check(est, config, ctx, findings))
@@ -112,12 +180,16 @@ def run_audit(
     staging = Path(tempfile.mkdtemp(prefix=".grf_audit-", dir=out_dir))
     try:
         (staging / "report.json").write_text(report_json(report), encoding="utf-8")
-        (staging / "report.html").write_text(render_html(report, channels), encoding="utf-8")
-        to_dataframe(est, config).to_parquet(staging / "estimates.parquet", index=False)
+        flagged = {(f.sensor, f.channel) for f in findings}
+        shown = [ch for ch in channels.select(flagged)]
+        (staging / "report.html").write_text(render_html(report, shown), encoding="utf-8")
+        acc.parquet_path.replace(staging / "estimates.parquet")
         from .viz import RerunTarget  # Rerun is imported only when a recording is written
 
         target = rerun or RerunTarget(save_path=staging / f"{stem}.rrd", series_rate_hz=rerun_rate_hz)
-        _write_rerun(target, stem, log, config, est, channels, findings, summary, _truth_beside(log_path))
+        _write_rerun(
+            target, stem, log, config, est, channels, acc, findings, summary, _truth_beside(log_path)
+        )
         files = []
         for f in sorted(staging.iterdir()):
             dest = out_dir / f.name
@@ -128,11 +200,268 @@ def run_audit(
     return AuditResult(report, summary, out_dir, tuple(files))
 
 
+class _Accumulator:
+    """Collects each window's kept frames: small per-frame arrays in memory, the rest in the column store,
+    the estimates table in a Parquet file, the 3-D scene at its own rate."""
+
+    def __init__(self, config: RobotConfig, store: ColumnStore, parquet_path: Path) -> None:
+        self.config = config
+        self.store = store
+        self.parquet_path = parquet_path
+        self._parquet: Any = None
+        self.small: dict[str, list[np.ndarray]] = {}
+        self.channels: list[_ChannelMeta] = []
+        self.scene_rows: list[Any] = []
+        self.scene_t: list[np.ndarray] = []
+        self.mass = float("nan")
+        self.model = ""
+        self.measured_ft: tuple[str, ...] = ()
+        self.measured_pressure: tuple[str, ...] = ()
+        self._t0_ns = 0
+
+    def _small(self, name: str, values: np.ndarray) -> None:
+        self.small.setdefault(name, []).append(np.asarray(values))
+
+    def add(self, plan: WindowPlan, est: Estimates, wlog: TrialLog) -> None:
+        k0, k1 = plan.keep[0] - plan.first, plan.keep[1] - plan.first
+        config, store = self.config, self.store
+        self.mass, self.model = float(est.total_mass_kg), est.model
+        self.measured_ft = tuple(est.measured_ft_wrench_sole)
+        self.measured_pressure = tuple(est.measured_pressure)
+        # Channels on the whole window (their transition guards look past the kept span), then kept.
+        chans = ft_residuals(est, config, self.mass) + pressure_residuals(est, config, self.mass)
+        first = not self.channels and not self.small
+        for ch in chans:
+            key = f"ch/{ch.sensor}/{ch.channel}"
+            if first:
+                foot = _foot_of(config, ch.sensor)
+                self.channels.append(
+                    _ChannelMeta(key, ch.sensor, ch.kind, ch.channel, ch.unit, ch.load_scale, foot)
+                )
+            for part in ("measured", "expected", "residual"):
+                store.append(f"{key}/{part}", getattr(ch, part)[k0:k1])
+        kept = slice_frames(est, k0, k1, est.n)
+        self._small("t_ns", kept.t_ns)
+        self._small("phase", kept.phase)
+        self._small("qp_failed", kept.qp_failed)
+        for foot, fe in kept.feet.items():
+            self._small(f"contact/{foot}", fe.contact)
+            store.append(f"feet/{foot}/wrench", fe.wrench_sole)
+            store.append(f"feet/{foot}/points", fe.point_normal_force)
+        for foot in config.feet:
+            swing, stance = _masks(est, foot)
+            self._small(f"swing/{foot}", swing[k0:k1])
+            self._small(f"stance/{foot}", stance[k0:k1])
+        for s, w in kept.measured_ft_wrench_sole.items():
+            store.append(f"ft/{s}/sole", w)
+        store.append("total_force_world", kept.total_force_world)
+        table = pa.Table.from_pandas(to_dataframe(kept, config), preserve_index=False)
+        if self._parquet is None:
+            self._parquet = pq.ParquetWriter(self.parquet_path, table.schema)
+        self._parquet.write_table(table)
+        # The 3-D scene at its rate, on the whole trial's tick grid (as ``viz.decimate`` picks frames: the
+        # first frame at or after each tick), so that it does not depend on the windows.
+        scene = _robot_scene(wlog, config, est)
+        if plan.keep[0] == 0:
+            self._t0_ns = int(est.t_ns[0])
+        step = max(1, round(1e9 / scene.rate_hz))
+        ticks_passed = (est.t_ns - self._t0_ns) // step
+        j = np.arange(max(k0, 1), k1)
+        rows = j[ticks_passed[j] > ticks_passed[j - 1]]
+        if plan.keep[0] == 0:
+            rows = np.concatenate([[0], rows]).astype(np.intp)
+        self.scene_rows.append(slice_rows(scene, rows))
+        self.scene_t.append(est.t_ns[rows])
+
+    def finish(self) -> tuple[EstimatesView, StoredChannels]:
+        if self._parquet is not None:
+            self._parquet.close()
+        small = {k: np.concatenate(v) for k, v in self.small.items()}
+        masks = {f: (small[f"swing/{f}"], small[f"stance/{f}"]) for f in self.config.feet}
+        channels = StoredChannels(self.store, self.channels, small["t_ns"], masks)
+        view = EstimatesView(
+            self.config, self.store, small, self.mass, self.model, self.measured_ft, channels
+        )
+        return view, channels
+
+
+def _foot_of(config: RobotConfig, sensor: str) -> str:
+    for s in config.ft_sensors:
+        if s.name == sensor:
+            return s.foot
+    for p in config.pressure_sensors:
+        if p.name == sensor:
+            return p.foot
+    raise KeyError(sensor)
+
+
+def slice_rows(scene: Any, rows: np.ndarray) -> Any:
+    """A RobotScene's per-frame arrays at ``rows``."""
+    changes: dict[str, Any] = {}
+    for name in (
+        "sole_position_world",
+        "sole_rotation_world",
+        "point_force_estimated",
+        "point_force_measured",
+        "cop_estimated_sole",
+        "cop_measured_sole",
+        "joint_positions",
+        "friction_active",
+        "force_estimated_sole",
+    ):
+        changes[name] = {k: np.asarray(v)[rows] for k, v in getattr(scene, name).items()}
+    for name in ("com_world", "base_position_world", "base_rotation_world"):
+        v = getattr(scene, name)
+        changes[name] = None if v is None else np.asarray(v)[rows]
+    return replace(scene, **changes)
+
+
+def _concat_scenes(scenes: list[Any]) -> Any:
+    first = scenes[0]
+    changes: dict[str, Any] = {}
+    for name in (
+        "sole_position_world",
+        "sole_rotation_world",
+        "point_force_estimated",
+        "point_force_measured",
+        "cop_estimated_sole",
+        "cop_measured_sole",
+        "joint_positions",
+        "friction_active",
+        "force_estimated_sole",
+    ):
+        changes[name] = {
+            k: np.concatenate([getattr(s, name)[k] for s in scenes]) for k in getattr(first, name)
+        }
+    for name in ("com_world", "base_position_world", "base_rotation_world"):
+        v = getattr(first, name)
+        changes[name] = None if v is None else np.concatenate([getattr(s, name) for s in scenes])
+    return replace(first, **changes)
+
+
+@dataclass(frozen=True)
+class _ChannelMeta:
+    key: str
+    sensor: str
+    kind: str
+    channel: str
+    unit: str
+    load_scale: float
+    foot: str
+
+
+class StoredChannels:
+    """The trial's channel residuals, each read from the column store when it is reached (a sequence of
+    ``ChannelResidual``): the detectors, the calibration and the report visit them one at a time."""
+
+    def __init__(
+        self,
+        store: ColumnStore,
+        meta: list[_ChannelMeta],
+        t_ns: np.ndarray,
+        masks: dict[str, tuple[np.ndarray, np.ndarray]],
+    ) -> None:
+        self.store, self.meta, self.t_ns, self.masks = store, meta, t_ns, masks
+
+    def __len__(self) -> int:
+        return len(self.meta)
+
+    def __iter__(self) -> Iterator[ChannelResidual]:
+        for m in self.meta:
+            yield self._load(m)
+
+    def __getitem__(self, i: int) -> ChannelResidual:
+        return self._load(self.meta[i])
+
+    def select(self, keys: set[tuple[str, str]]) -> Iterator[ChannelResidual]:
+        for m in self.meta:
+            if (m.sensor, m.channel) in keys:
+                yield self._load(m)
+
+    def _load(self, m: _ChannelMeta) -> ChannelResidual:
+        swing, stance = self.masks[m.foot]
+        return ChannelResidual(
+            sensor=m.sensor,
+            kind=m.kind,
+            channel=m.channel,
+            unit=m.unit,
+            t_ns=self.t_ns,
+            measured=self.store.load(f"{m.key}/measured"),
+            expected=self.store.load(f"{m.key}/expected"),
+            residual=self.store.load(f"{m.key}/residual"),
+            swing=swing,
+            stance=stance,
+            load_scale=m.load_scale,
+        )
+
+
+@dataclass
+class _FootView:
+    name: str
+    contact: np.ndarray
+    _store: ColumnStore
+
+    @property
+    def wrench_sole(self) -> np.ndarray:
+        return self._store.load(f"feet/{self.name}/wrench")
+
+    @property
+    def point_normal_force(self) -> np.ndarray:
+        return self._store.load(f"feet/{self.name}/points")
+
+
+class EstimatesView:
+    """The parts of ``Estimates`` that detection, cross-checks and calibration read, over the whole trial:
+    small arrays in memory, large ones read from the column store on each access."""
+
+    def __init__(
+        self,
+        config: RobotConfig,
+        store: ColumnStore,
+        small: dict[str, np.ndarray],
+        mass: float,
+        model: str,
+        measured_ft: tuple[str, ...],
+        channels: StoredChannels,
+    ) -> None:
+        self.t_ns = small["t_ns"]
+        self.phase = small["phase"]
+        self.qp_failed = small["qp_failed"]
+        self.total_mass_kg = mass
+        self.model = model
+        self.store = store
+        self.feet = {f: _FootView(f, small[f"contact/{f}"], store) for f in config.feet}
+        self.measured_ft_wrench_sole = LazyMapping(
+            {s: functools.partial(store.load, f"ft/{s}/sole") for s in measured_ft}
+        )
+        self.measured_ft_foot = {s.name: s.foot for s in config.ft_sensors}
+        by_sensor: dict[str, list[str]] = {}
+        for m in channels.meta:
+            if m.kind == "pressure":
+                by_sensor.setdefault(m.sensor, []).append(f"{m.key}/measured")
+        self.measured_pressure = LazyMapping(
+            {s: functools.partial(_stack, store, keys) for s, keys in by_sensor.items()}
+        )
+        self.measured_pressure_foot = {p.name: p.foot for p in config.pressure_sensors}
+
+    @property
+    def n(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    @property
+    def total_force_world(self) -> np.ndarray:
+        return self.store.load("total_force_world")
+
+
+def _stack(store: ColumnStore, keys: list[str]) -> np.ndarray:
+    return np.column_stack([store.load(k) for k in keys])
+
+
 def _calibration(
     log: TrialLog,
     config: RobotConfig,
-    est: Estimates,
-    channels: list[ChannelResidual],
+    est: Any,
+    channels: Any,
     findings: list[Finding],
 ) -> tuple[list[ChannelCalibration], MassConsistency | None]:
     """Per-channel offset/gain (fitted since the latest offset finding on that channel) and the model's mass
@@ -163,75 +492,98 @@ def _calibration(
     return calibration, mass_check
 
 
-def _truth_beside(log_path: Path) -> pd.DataFrame | None:
+def _truth_beside(log_path: Path) -> Path | None:
     """The simulator's ground-truth sidecar ``<log>.truth.parquet``, when there is one."""
     cand = log_path.with_name(log_path.name.split(".")[0] + ".truth.parquet")
-    if cand.is_file():
-        try:
-            return pd.read_parquet(cand)
-        except (OSError, ValueError):
-            return None
-    return None
+    return cand if cand.is_file() else None
+
+
+def _truth_column(path: Path, column: str, t_ns: np.ndarray) -> np.ndarray:
+    """One truth column on the audit's timeline (NaN if the sidecar cannot be read)."""
+    try:
+        table = pq.read_table(path, columns=["t_ns", column])
+    except (OSError, ValueError, pa.ArrowException):
+        return np.full(t_ns.shape, np.nan)
+    tt = table.column("t_ns").to_numpy()
+    return np.interp(t_ns, tt, table.column(column).to_numpy().astype(np.float64))
+
+
+def _truth_columns(path: Path | None) -> set[str]:
+    if path is None:
+        return set()
+    try:
+        return set(pq.read_schema(path).names)
+    except (OSError, ValueError, pa.ArrowException):
+        return set()
 
 
 def _write_rerun(
-    target,
+    target: Any,
     stem: str,
     log: TrialLog,
     config: RobotConfig,
-    est: Estimates,
-    channels: list[ChannelResidual],
+    est: EstimatesView,
+    channels: StoredChannels,
+    acc: _Accumulator,
     findings: list[Finding],
     summary: str,
-    truth: pd.DataFrame | None,
+    truth: Path | None,
 ) -> None:
     """The audit's Rerun recording: per sensor channel measured, estimated with its band (and the truth of a
     pressure point) as the lines of ``sensors/<sensor>/<channel>``, the sensor's residuals as the lines of
     ``sensors/<sensor>/residual``; per foot the sole-frame wrench and point forces against the F/T and
     pressure sensors and the simulator's truth (``feet/<foot>/<channel>``); the 3-D scene (``world/...``).
-    ``target.series_rate_hz`` decides how long trials are decimated (see ``viz.series_bin_frames``)."""
+    ``target.series_rate_hz`` decides how long trials are decimated (see ``viz.series_bin_frames``). Every
+    series is read from the column store when it is sent."""
     from .estimate.estimator import WRENCH_COLUMNS
     from .viz import Series, write_recording
 
+    store, t_ns, n = channels.store, est.t_ns, est.n
     series: list[Series] = []
-    truth_t = np.zeros(0, dtype=np.int64) if truth is None else truth["t_ns"].to_numpy()
+    truth_cols = _truth_columns(truth)
 
     def truth_series(entity: str, column: str, unit: str) -> None:
-        if truth is not None and column in truth:
-            vals = np.interp(est.t_ns, truth_t, truth[column].to_numpy(dtype=np.float64))
-            series.append(Series(entity, "truth", vals, unit))
-
-    def with_band(entity: str, estimated: np.ndarray, band: np.ndarray, unit: str) -> None:
-        series.append(Series(entity, "estimated", estimated, unit))
-        series.append(Series(entity, "estimated_lo", estimated - band, unit))
-        series.append(Series(entity, "estimated_hi", estimated + band, unit))
+        if truth is not None and column in truth_cols:
+            loader = functools.partial(_truth_column, truth, column, t_ns)
+            series.append(Series(entity, "truth", LazyArray(loader, (n,), np.float64), unit))
 
     pressure_foot = {p.name: p.foot for p in config.pressure_sensors}
-    for ch in channels:
-        entity = f"sensors/{ch.sensor}/{ch.channel}"
-        series.append(Series(entity, "measured", ch.measured, ch.unit))
-        with_band(entity, ch.expected, _residual_band(ch.residual, ch.swing, ch.stance), ch.unit)
-        if ch.kind == "pressure":  # a pressure channel reads the point's normal force itself
-            truth_series(entity, f"{pressure_foot[ch.sensor]}.{ch.channel}.fz", ch.unit)
-        series.append(Series(entity, "residual", ch.residual, ch.unit))
+    for m in channels.meta:
+        entity = f"sensors/{m.sensor}/{m.channel}"
+        series.append(Series(entity, "measured", store.lazy(f"{m.key}/measured"), m.unit))
+        residual = store.load(f"{m.key}/residual")
+        swing, stance = channels.masks[m.foot]
+        band = _residual_band(residual, swing, stance)
+        del residual
+        series.append(Series(entity, "estimated", store.lazy(f"{m.key}/expected"), m.unit))
+        for label, sign in (("estimated_lo", -1.0), ("estimated_hi", 1.0)):
+            loader = functools.partial(_banded, store, f"{m.key}/expected", band, sign)
+            series.append(Series(entity, label, LazyArray(loader, (n,), np.float64), m.unit))
+        if m.kind == "pressure":  # a pressure channel reads the point's normal force itself
+            truth_series(entity, f"{pressure_foot[m.sensor]}.{m.channel}.fz", m.unit)
+        series.append(Series(entity, "residual", store.lazy(f"{m.key}/residual"), m.unit))
 
-    for foot, fe in est.feet.items():
+    for foot in config.feet:
         ft_here = [
             s.name for s in config.ft_sensors if s.foot == foot and s.name in est.measured_ft_wrench_sole
         ]
+        wrench = store.lazy(f"feet/{foot}/wrench")
         for j, name in enumerate(WRENCH_COLUMNS):
             entity, unit = f"feet/{foot}/{name}", ("N" if j < 3 else "N*m")
             # The band is on the sensor tabs; here it would add 24 lines to 168 (+14 % to the file).
-            series.append(Series(entity, "estimated", fe.wrench_sole[:, j], unit))
+            series.append(Series(entity, "estimated", wrench[:, j], unit))
             for s in ft_here:
-                series.append(Series(entity, f"measured_{s}", est.measured_ft_wrench_sole[s][:, j], unit))
+                series.append(Series(entity, f"measured_{s}", store.lazy(f"ft/{s}/sole")[:, j], unit))
             truth_series(entity, f"{foot}.{name}", unit)
+        points = store.lazy(f"feet/{foot}/points")
         for i, point in enumerate(config.feet[foot].point_names):
             entity = f"feet/{foot}/{point}"
-            series.append(Series(entity, "estimated", fe.point_normal_force[:, i], "N"))
-            for s, f in est.measured_pressure_foot.items():
-                if f == foot and s in est.measured_pressure:
-                    series.append(Series(entity, f"measured_{s}", est.measured_pressure[s][:, i], "N"))
+            series.append(Series(entity, "estimated", points[:, i], "N"))
+            for m in channels.meta:
+                if m.kind == "pressure" and m.foot == foot and m.channel == point:
+                    series.append(
+                        Series(entity, f"measured_{m.sensor}", store.lazy(f"{m.key}/measured"), "N")
+                    )
             truth_series(entity, f"{foot}.{point}.fz", "N")
 
     findings_json = [
@@ -249,14 +601,19 @@ def _write_rerun(
     write_recording(
         target,
         recording_name=stem,
-        t_ns=est.t_ns,
+        t_ns=t_ns,
         series=series,
         phases=est.phase,
         findings=findings_json,
         summary_markdown="```\n" + summary + "\n```",
         start_ns=log.start_ns,
-        robot=_robot_scene(log, config, est),
+        robot=_concat_scenes(acc.scene_rows),
+        robot_t_ns=np.concatenate(acc.scene_t),
     )
+
+
+def _banded(store: ColumnStore, key: str, band: np.ndarray, sign: float) -> np.ndarray:
+    return store.load(key) + sign * band
 
 
 # Half-width of an estimate's band: this many robust standard deviations of the residual (about 95 %).

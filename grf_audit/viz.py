@@ -112,7 +112,7 @@ class Series:
 
     entity: str  # e.g. "forces/left/fz"
     label: str  # "estimated", "measured", "truth", "residual" or any other single path part
-    values: F64  # (n,)
+    values: Any  # (n,) array, or an array-like with ``shape`` that NumPy reads on demand (record.LazyArray)
     unit: str  # e.g. "N", "N·m", "m"; "" for none
 
     def __post_init__(self) -> None:
@@ -221,19 +221,26 @@ def write_recording(
     summary_markdown: str,
     start_ns: int,
     robot: RobotScene | None = None,
+    robot_t_ns: NDArray[np.int64] | None = None,
 ) -> None:
     """Send one audited trial to ``target``.
 
     ``t_ns`` (int64, non-decreasing) is the log clock of every per-frame array: ``series`` values, ``phases``
     (int8: 0 double support, 1 left single, 2 right single, 3 none) and the ``robot`` scene. ``findings`` are
     dicts with keys sensor, channel, type, start_s, end_s, magnitude, text, times in seconds from
-    ``start_ns``. The series are sent at the rate ``target.series_rate_hz`` asks for (automatic: every frame
+    ``start_ns``. ``robot_t_ns``: the ``robot`` scene is on this clock of its own, already decimated to its
+    rate (a streaming audit keeps only those frames); None: on ``t_ns``. Series values may be any array-like
+    with ``shape`` that NumPy can read (``grf_audit.record.LazyArray``): each is read when it is sent. The
+    series are sent at the rate ``target.series_rate_hz`` asks for (automatic: every frame
     up to :data:`FULL_RATE_MAX_ROWS` frames, else a min/max envelope; see :func:`series_bin_frames`). A
     ``.rrd`` file appears complete or not at all: it is written under a temporary name in the same directory
     and renamed when finished.
     """
     t = _check_clock(t_ns)
-    _check_inputs(t, series, phases, robot)
+    _check_inputs(t, series, phases, robot if robot_t_ns is None else None)
+    robot_t = t if robot_t_ns is None else _check_clock(robot_t_ns)
+    if robot is not None and robot_t_ns is not None:
+        _check_robot(robot_t.size, robot)
     checked_findings = [_check_finding(i, f) for i, f in enumerate(findings)]
     blueprint = build_blueprint(series, robot=robot)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
@@ -252,7 +259,7 @@ def write_recording(
             _log_phases(rec, clock, t, np.asarray(phases))
         _log_findings(rec, clock, checked_findings, int(start_ns))
         if robot is not None:
-            _log_robot(rec, clock, t, robot)
+            _log_robot(rec, clock, robot_t, robot, decimated=robot_t_ns is not None)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -732,7 +739,7 @@ _SKELETON_COLOR = (70, 70, 70)
 _BODY_ENTITY = "world/body"  # our transforms and skeleton; the loader's geometry is world/<robot name>
 
 
-def _decimate(t: I64, rate_hz: float) -> NDArray[np.intp]:
+def decimate(t: I64, rate_hz: float) -> NDArray[np.intp]:
     """Indices of the frames closest after each tick of a ``rate_hz`` grid (robust to an irregular clock)."""
     if t.size == 0:
         return np.zeros(0, dtype=np.intp)
@@ -771,8 +778,10 @@ def _transform_columns(
     )
 
 
-def _log_robot(rec: rr.RecordingStream, clock: _Clock, t: I64, robot: RobotScene) -> None:
-    idx = _decimate(t, robot.rate_hz)
+def _log_robot(
+    rec: rr.RecordingStream, clock: _Clock, t: I64, robot: RobotScene, decimated: bool = False
+) -> None:
+    idx = np.arange(t.size) if decimated else decimate(t, robot.rate_hz)
     times = [clock.column(t[idx])]
     m = idx.size
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)

@@ -1,0 +1,148 @@
+"""The per-frame results of a streaming audit, kept on disk column by column until the trial is complete.
+
+A streaming audit estimates a trial window by window (``grf_audit.stream``); what the later stages need of
+every frame (each sensor channel's measured and expected values, the feet's estimated wrenches and point
+forces, the sensors' readings in the sole frame, the total force) is appended here, one raw file per column.
+Those stages then load one column, or one channel, at a time (``load``, ``LazyArray``), so that memory holds a
+window and a column, not the trial. Small per-frame arrays (stamps, contact flags, phases) stay in memory.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+_BLOCK_ROWS = 65_536  # rows a column gathers in memory before it is written
+
+
+@dataclass
+class _Column:
+    path: Path
+    dtype: np.dtype
+    rows: int = 0
+    pending: list[np.ndarray] = field(default_factory=list)
+
+    def write(self, values: np.ndarray) -> None:
+        self.pending.append(np.array(values, dtype=self.dtype))
+        self.rows += values.shape[0]
+        if sum(p.shape[0] for p in self.pending) >= _BLOCK_ROWS:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.pending:
+            with open(self.path, "ab") as fh:
+                np.concatenate(self.pending).tofile(fh)
+            self.pending = []
+
+    def load(self) -> np.ndarray:
+        self.flush()
+        if self.rows == 0:
+            return np.zeros(0, dtype=self.dtype)
+        return np.fromfile(self.path, dtype=self.dtype, count=self.rows)
+
+
+class ColumnStore:
+    """Named arrays of one length, appended window by window: (m,) arrays, or (m, k) as k columns."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = Path(directory)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self._columns: dict[str, list[_Column]] = {}
+        self._two_d: set[str] = set()  # names appended as (m, k) arrays
+
+    def append(self, name: str, values: np.ndarray) -> None:
+        v = np.asarray(values)
+        width = 1 if v.ndim == 1 else v.shape[1]
+        cols = self._columns.get(name)
+        if cols is None:
+            cols = self._columns[name] = [
+                _Column(self.directory / f"{len(self._columns)}_{j}.bin", v.dtype) for j in range(width)
+            ]
+        if len(cols) != width:
+            raise ValueError(f"{name}: {width} columns, earlier windows had {len(cols)}")
+        if v.ndim == 2:
+            self._two_d.add(name)
+        if v.ndim == 1:
+            cols[0].write(v)
+        else:
+            for j, c in enumerate(cols):
+                c.write(v[:, j])
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._columns
+
+    def load(self, name: str, column: int | None = None) -> np.ndarray:
+        """The whole array (or one of its columns), read from disk into memory."""
+        cols = self._columns[name]
+        if column is not None:
+            return cols[column].load()
+        if name not in self._two_d:
+            return cols[0].load()
+        return np.column_stack([c.load() for c in cols])
+
+    def rows(self, name: str) -> int:
+        return self._columns[name][0].rows
+
+    def lazy(self, name: str, column: int | None = None) -> LazyArray:
+        """The array (or one column) as a stand-in that reads it only when NumPy asks for its values."""
+        cols = self._columns[name]
+        n = cols[0].rows
+        shape = (n, len(cols)) if column is None and name in self._two_d else (n,)
+        return LazyArray(lambda: self.load(name, column), shape, cols[0].dtype)
+
+    def close(self) -> None:
+        shutil.rmtree(self.directory, ignore_errors=True)
+
+
+class LazyArray:
+    """An array on disk: shape and dtype known, values read on ``np.asarray`` (and dropped after use)."""
+
+    def __init__(self, loader: Callable[[], np.ndarray], shape: tuple[int, ...], dtype: Any) -> None:
+        self._loader = loader
+        self.shape = shape
+        self.dtype = np.dtype(dtype)
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        a = self._loader()
+        return a if dtype is None else a.astype(dtype)
+
+    def __getitem__(self, key: Any) -> Any:
+        # ``a[:, j]`` of a 2-D array stays lazy (a column); anything else reads the array.
+        if (
+            self.ndim == 2
+            and isinstance(key, tuple)
+            and len(key) == 2
+            and key[0] == slice(None)
+            and isinstance(key[1], int | np.integer)
+        ):
+            j = int(key[1])
+            return LazyArray(lambda: np.asarray(self)[:, j], (self.shape[0],), self.dtype)
+        return np.asarray(self)[key]
+
+
+class LazyMapping(Mapping[str, Any]):
+    """name -> array, each read from disk when looked up."""
+
+    def __init__(self, loaders: dict[str, Callable[[], np.ndarray]]) -> None:
+        self._loaders = loaders
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self._loaders[key]()
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._loaders)
+
+    def __len__(self) -> int:
+        return len(self._loaders)
