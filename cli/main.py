@@ -73,7 +73,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--workers", type=int, help="local cluster size (default: one per core)")
 
     i = sub.add_parser(
-        "inspect", help="list a log's topics, types, counts, rates and the signals an audit uses"
+        "inspect",
+        help="list a log's topics, types, counts, rates, gaps and stream issues, and the signals an audit uses",
     )
     i.add_argument("log", type=Path)
     i.add_argument("--json", action="store_true", help="print JSON instead of a table")
@@ -143,10 +144,14 @@ def _batch(args: argparse.Namespace) -> int:
 
 
 def _inspect(args: argparse.Namespace) -> int:
+    from grf_audit.errors import InputError
     from grf_audit.io.inspect import format_inspect, inspect_log
 
     info = inspect_log(args.log)
     print(json.dumps(info, indent=2) if args.json else format_inspect(info))
+    if info["streams_error"]:
+        # What could be listed is shown; the streams an audit needs do not read: that is bad input (exit 2).
+        raise InputError(args.log, info["streams_error"])
     return EXIT_OK
 
 
