@@ -16,6 +16,7 @@ the CoM's: NOTES.md erratum 7) and the acceleration of each foot below its F/T s
 
 from __future__ import annotations
 
+import functools
 import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, replace
@@ -29,6 +30,7 @@ from scipy.spatial.transform import Rotation
 from .align import AlignedTrial
 from .errors import ConfigError
 from .robots.config import RobotConfig
+from .tree_kinematics import TreeKinematics, matmul_stacked, matvec_stacked
 from .types import F64, I64
 
 GRAVITY_M_S2 = 9.81  # MuJoCo's default and the simulator's
@@ -82,7 +84,7 @@ class KinematicsResult:
     valid: np.ndarray  # (n,) bool: IMU and orientation available (else every output row is NaN)
     anchored: bool
     orientation_source: str  # "log" | "complementary_filter"
-    loop_frames_per_s: float  # speed of the per-frame Pinocchio loop (diagnostic)
+    loop_frames_per_s: float  # speed of the batched tree kinematics, frames/s (diagnostic)
     # The sampling clock derivatives are taken against (s from the trial's first frame) and its nominal step.
     sample_time_s: F64 | None = None
     sample_period_s: float | None = None
@@ -163,7 +165,6 @@ def compute_kinematics(
     ``orientation_window``: where the complementary filter (a log without orientation) starts and hands on
     its state, in a streaming audit."""
     model = build_model(config)
-    data = model.createData()
     src = config.source
     urdf_joint_names = [model.names[j] for j in range(2, model.njoints)]
     if set(urdf_joint_names) != set(aligned.joint_names):
@@ -230,51 +231,59 @@ def compute_kinematics(
         base_rot = np.einsum("nij,kj->nik", r_world_link, r_root_link)
         w_base = np.einsum("ij,nj->ni", r_root_link, w_link)
     else:
-        base_rot, w_base = _base_from_moving_imu(model, data, imu_fid, qj, dqj, r_world_link, w_link, valid)
-    base_quat = np.full((n, 4), np.nan)
-    if valid.any():
-        base_quat[valid] = Rotation.from_matrix(base_rot[valid]).as_quat()
+        try:
+            base_rot, w_base = _base_from_moving_imu(
+                config.urdf_xml, imu_fid, qj, dqj, r_world_link, w_link, valid
+            )
+        except ValueError as err:  # a joint type or tree shape tree_kinematics does not handle
+            raise ConfigError(src, str(err)) from err
 
     total_mass = float(pin.computeTotalMass(model))
-    com = np.full((n, 3), np.nan)
-    h_ang = np.full((n, 3), np.nan)
-    imu_pos = np.full((n, 3), np.nan)
-    imu_rot = np.full((n, 3, 3), np.nan)
-    sole_pos = {f: np.full((n, 3), np.nan) for f in sole_fid}
-    sole_rot = {f: np.full((n, 3, 3), np.nan) for f in sole_fid}
-    ft_pos = {s: np.full((n, 3), np.nan) for s in ft_fid}
-    ft_rot = {s: np.full((n, 3, 3), np.nan) for s in ft_fid}
-    ft_omega = {s: np.full((n, 3), np.nan) for s in ft_fid}
-    m_link_imu = pin.SE3(r_link_imu, p_link_imu)
-
-    q = pin.neutral(model)
-    v = np.zeros(model.nv)
-    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-    oMf = data.oMf
+    # Every frame at once (tree_kinematics: the NumPy counterpart of Pinocchio's computeCentroidalMomentum,
+    # updateFramePlacements and getFrameVelocity(LOCAL_WORLD_ALIGNED), base at the origin with zero linear
+    # velocity: the centroidal angular momentum does not depend on it). Invalid frames stay NaN.
+    m_link_imu = np.eye(4)
+    m_link_imu[:3, :3], m_link_imu[:3, 3] = r_link_imu, p_link_imu
+    frames = (
+        ("imu", imu_fid, m_link_imu),
+        *((f"sole/{f}", fid, np.eye(4)) for f, fid in sole_fid.items()),
+        *((f"ft/{s}", fid, np.eye(4)) for s, fid in ft_fid.items()),
+    )
+    try:
+        tree = _tree_kinematics(
+            config.urdf_xml,
+            tuple((name, fid, tuple(m.ravel())) for name, fid, m in frames),
+            tuple(f"ft/{s}" for s in ft_fid),
+        )
+    except ValueError as err:  # a joint type or tree shape it does not handle
+        raise ConfigError(src, str(err)) from err
+    rows = np.flatnonzero(valid)
+    every = rows.size == n  # the usual case: no row gather, no scatter
     started = time.perf_counter()
-    for k in np.flatnonzero(valid):
-        q[3:7] = base_quat[k]
-        q[7:] = qj[k]
-        v[3:6] = w_base[k]
-        v[6:] = dqj[k]
-        # One pass: joint placements and velocities, CoM and centroidal momentum (about the CoM, world axes;
-        # its angular part does not depend on the base's unknown linear velocity, set to 0 here).
-        pin.computeCentroidalMomentum(model, data, q, v)
-        pin.updateFramePlacements(model, data)
-        com[k] = data.com[0]
-        h_ang[k] = data.hg.angular
-        m_imu = oMf[imu_fid] * m_link_imu
-        imu_rot[k] = m_imu.rotation
-        imu_pos[k] = m_imu.translation
-        for f, fid in sole_fid.items():
-            sole_pos[f][k] = oMf[fid].translation
-            sole_rot[f][k] = oMf[fid].rotation
-        for s, fid in ft_fid.items():
-            ft_pos[s][k] = oMf[fid].translation
-            ft_rot[s][k] = oMf[fid].rotation
-            ft_omega[s][k] = pin.getFrameVelocity(model, data, fid, lwa).angular
+    if every:
+        kin = tree.compute(qj, dqj, w_base, base_rot)
+    else:
+        kin = tree.compute(qj[rows], dqj[rows], w_base[rows], base_rot[rows])
     elapsed = time.perf_counter() - started
-    fps = float(valid.sum() / elapsed) if elapsed > 0 else float("inf")
+    fps = float(rows.size / elapsed) if elapsed > 0 else float("inf")
+
+    def at_valid(x: F64) -> F64:
+        if every:
+            return x
+        full = np.full((n, *x.shape[1:]), np.nan)
+        full[rows] = x
+        return full
+
+    assert kin.com is not None and kin.angular_momentum is not None
+    com = at_valid(kin.com)
+    h_ang = at_valid(kin.angular_momentum)
+    imu_pos = at_valid(kin.position["imu"])
+    imu_rot = at_valid(kin.rotation["imu"])
+    sole_pos = {f: at_valid(kin.position[f"sole/{f}"]) for f in sole_fid}
+    sole_rot = {f: at_valid(kin.rotation[f"sole/{f}"]) for f in sole_fid}
+    ft_pos = {s: at_valid(kin.position[f"ft/{s}"]) for s in ft_fid}
+    ft_rot = {s: at_valid(kin.rotation[f"ft/{s}"]) for s in ft_fid}
+    ft_omega = {s: at_valid(kin.angular_velocity[f"ft/{s}"]) for s in ft_fid}
 
     # Accelerations: accelerometer + relative motion (module docstring). The relative motion is taken in the
     # base frame (encoders only) and carried to the world with the gyro's rates (rotating-frame kinematics),
@@ -416,9 +425,19 @@ def _anchored_before(kin: KinematicsResult, rel: F64, s0: int, c: int) -> bool:
     return bool(first.size)
 
 
+@functools.lru_cache(maxsize=4)
+def _tree_kinematics(
+    urdf_xml: str, frames: tuple[tuple[str, int, tuple[float, ...]], ...], angular_velocity: tuple[str, ...]
+) -> TreeKinematics:
+    """The compiled kinematics of a URDF for these frames (name, Pinocchio frame id, 4x4 offset in the frame,
+    flattened), shared by the calls on one trial's windows: compiling costs 20-60 ms."""
+    model = pin.buildModelFromXML(urdf_xml, pin.JointModelFreeFlyer())
+    spec = {name: (fid, pin.SE3(np.reshape(m, (4, 4)))) for name, fid, m in frames}
+    return TreeKinematics(model, spec, angular_velocity)
+
+
 def _base_from_moving_imu(
-    model: pin.Model,
-    data: pin.Data,
+    urdf_xml: str,
     imu_fid: int,
     qj: F64,
     dqj: F64,
@@ -430,17 +449,14 @@ def _base_from_moving_imu(
     n = qj.shape[0]
     base_rot = np.full((n, 3, 3), np.nan)
     w_base = np.full((n, 3), np.nan)
-    q = pin.neutral(model)
-    v = np.zeros(model.nv)
-    for k in np.flatnonzero(valid):
-        q[7:] = qj[k]
-        v[6:] = dqj[k]
-        pin.forwardKinematics(model, data, q, v)
-        pin.updateFramePlacement(model, data, imu_fid)
-        r_bl = data.oMf[imu_fid].rotation  # IMU link in the base (base at identity)
-        w_rel = pin.getFrameVelocity(model, data, imu_fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).angular
-        base_rot[k] = r_world_link[k] @ r_bl.T
-        w_base[k] = r_bl @ w_link[k] - w_rel  # base axes (= world axes here, base at identity)
+    rows = np.flatnonzero(valid)
+    # The IMU link relative to the base (base at identity and at rest): its rotation in the base and its
+    # angular velocity relative to the base, base axes.
+    tree = _tree_kinematics(urdf_xml, (("imu_link", imu_fid, tuple(np.eye(4).ravel())),), ("imu_link",))
+    rel = tree.compute(qj[rows], dqj[rows], momentum=False)
+    r_bl = rel.rotation["imu_link"]
+    base_rot[rows] = matmul_stacked(r_world_link[rows], np.swapaxes(r_bl, 1, 2))
+    w_base[rows] = matvec_stacked(r_bl, w_link[rows]) - rel.angular_velocity["imu_link"]
     return base_rot, w_base
 
 
