@@ -90,8 +90,17 @@ class TrialClock:
         t0 = int(frame_t_ns[0])
         regular = regular_sample_times(_seconds(frame_t_ns, np.int64(t0)))
         period = float(np.median(np.diff(regular))) if regular.shape[0] > 1 else 1e-3
-        periods = {topic: _median_step(np.unique(ts)) for topic, ts in stream_stamps.items()}
+        periods = {topic: _median_step(_distinct_sorted(ts)) for topic, ts in stream_stamps.items()}
         return cls(t0, frame_t_ns, regular, period, periods)
+
+
+def _distinct_sorted(ts: I64) -> I64:
+    """The distinct values of a sorted array (np.unique without its sort)."""
+    if ts.shape[0] < 2:
+        return ts
+    keep = np.ones(ts.shape[0], dtype=bool)
+    keep[1:] = ts[1:] != ts[:-1]
+    return ts[keep]
 
 
 def _median_step(ts: I64) -> float:

@@ -74,6 +74,14 @@ def _fit(m: np.ndarray, e: np.ndarray, with_gain: bool) -> tuple[float, float]:
     return float(o), float(g)
 
 
+def _blocks(t_ns: np.ndarray, use: np.ndarray) -> list[np.ndarray]:
+    """Indices of the ``use`` frames, per CALIBRATION_BLOCK_S block of the (sorted) clock, in order."""
+    idx = np.flatnonzero(use)
+    block = ((t_ns[idx] - t_ns[0]) * 1e-9 // CALIBRATION_BLOCK_S).astype(np.int64)
+    cuts = np.flatnonzero(np.diff(block)) + 1
+    return np.split(idx, cuts) if idx.size else []
+
+
 def calibrate_channel(
     ch: ChannelResidual, since_ns: int | None = None, min_frames: int = 200
 ) -> ChannelCalibration | None:
@@ -89,13 +97,10 @@ def calibrate_channel(
         return None
     with_gain = bool(np.ptp(ch.expected[use]) > MIN_GAIN_RANGE * ch.load_scale)
     o, g = _fit(ch.measured[use], ch.expected[use], with_gain)
-    t = (ch.t_ns - ch.t_ns[0]) * 1e-9
-    block = (t // CALIBRATION_BLOCK_S).astype(np.int64)
     ests = []
-    for b in np.unique(block[use]):
-        sel = use & (block == b)
+    for sel in _blocks(ch.t_ns, use):
         # With a gain, a block needs both a low and a loaded part for its gain to mean anything.
-        if sel.sum() >= 50 and (
+        if sel.size >= 50 and (
             not with_gain or np.ptp(ch.expected[sel]) > 0.5 * MIN_GAIN_RANGE * ch.load_scale
         ):
             ests.append(_fit(ch.measured[sel], ch.expected[sel], with_gain))
@@ -144,12 +149,10 @@ def mass_consistency(
     if use.sum() < 200:
         return None
     ratio = float(np.sum(measured_fz_sum[use]) / np.sum(estimated_fz_sum[use]))
-    t = (t_ns - t_ns[0]) * 1e-9
-    block = (t // CALIBRATION_BLOCK_S).astype(np.int64)
     per = [
-        np.sum(measured_fz_sum[use & (block == b)]) / np.sum(estimated_fz_sum[use & (block == b)])
-        for b in np.unique(block[use])
-        if (use & (block == b)).sum() >= 50
+        np.sum(measured_fz_sum[sel]) / np.sum(estimated_fz_sum[sel])
+        for sel in _blocks(t_ns, use)
+        if sel.size >= 50
     ]
     ci = float(T_95 * np.std(per, ddof=1) / np.sqrt(len(per))) if len(per) >= 3 else float("inf")
     return MassConsistency(ratio, ci, len(per))

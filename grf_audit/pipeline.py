@@ -29,7 +29,7 @@ from .io.reader import spill_log
 from .io.spill import SpilledLog
 from .kinematics import GRAVITY_M_S2
 from .progress import Progress
-from .record import ColumnStore, LazyArray, LazyMapping
+from .record import ColumnStore, LazyArray, LazyMapping, release_memory
 from .report import build_report, report_json, summary_text
 from .report_html import render_html
 from .robots.config import RobotConfig, config_from_metadata, load_config_file
@@ -116,10 +116,13 @@ def run_audit(
         span_s = (spilled.end_ns - spilled.start_ns) * 1e-9
         with Progress(enabled=show_progress) as bars:
             task = bars.add_task(f"audit {log_path.name}", total=span_s, unit="s")
+            release_memory()
             for plan, est, wlog in estimate_windows(spilled, config, model, window_s=window_s):
                 acc.add(plan, est, wlog)
                 done_ns = int(est.t_ns[plan.keep[1] - plan.first - 1]) - spilled.start_ns
                 task.update(completed=done_ns * 1e-9)
+                del est, wlog
+                release_memory()
         log = _summary_log(spilled)
         spilled.close()
         view, channels = acc.finish()
@@ -187,6 +190,7 @@ def _finish(
         from .viz import RerunTarget  # Rerun is imported only when a recording is written
 
         target = rerun or RerunTarget(save_path=staging / f"{stem}.rrd", series_rate_hz=rerun_rate_hz)
+        release_memory()
         _write_rerun(
             target, stem, log, config, est, channels, acc, findings, summary, _truth_beside(log_path)
         )
@@ -567,18 +571,16 @@ def _write_rerun(
         ft_here = [
             s.name for s in config.ft_sensors if s.foot == foot and s.name in est.measured_ft_wrench_sole
         ]
-        wrench = store.lazy(f"feet/{foot}/wrench")
         for j, name in enumerate(WRENCH_COLUMNS):
             entity, unit = f"feet/{foot}/{name}", ("N" if j < 3 else "N*m")
             # The band is on the sensor tabs; here it would add 24 lines to 168 (+14 % to the file).
-            series.append(Series(entity, "estimated", wrench[:, j], unit))
+            series.append(Series(entity, "estimated", store.lazy(f"feet/{foot}/wrench", j), unit))
             for s in ft_here:
-                series.append(Series(entity, f"measured_{s}", store.lazy(f"ft/{s}/sole")[:, j], unit))
+                series.append(Series(entity, f"measured_{s}", store.lazy(f"ft/{s}/sole", j), unit))
             truth_series(entity, f"{foot}.{name}", unit)
-        points = store.lazy(f"feet/{foot}/points")
         for i, point in enumerate(config.feet[foot].point_names):
             entity = f"feet/{foot}/{point}"
-            series.append(Series(entity, "estimated", points[:, i], "N"))
+            series.append(Series(entity, "estimated", store.lazy(f"feet/{foot}/points", i), "N"))
             for m in channels.meta:
                 if m.kind == "pressure" and m.foot == foot and m.channel == point:
                     series.append(

@@ -9,6 +9,7 @@ window and a column, not the trial. Small per-frame arrays (stamps, contact flag
 
 from __future__ import annotations
 
+import ctypes
 import shutil
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -97,6 +98,25 @@ class ColumnStore:
 
     def close(self) -> None:
         shutil.rmtree(self.directory, ignore_errors=True)
+
+
+def release_memory() -> None:
+    """Give the heap's free pages back to the system (glibc's ``malloc_trim``; a no-op elsewhere).
+
+    A window's arrays are freed when the next window starts, but glibc keeps the freed pages mapped; without
+    this the process's resident size keeps the high-water mark of every stage (measured on a 10-minute trial:
+    170 MB after reading the log alone)."""
+    global _TRIM
+    if _TRIM is None:
+        try:
+            _TRIM = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            _TRIM = False
+    if _TRIM:
+        _TRIM(0)
+
+
+_TRIM: Any = None
 
 
 class LazyArray:

@@ -23,15 +23,15 @@ from typing import Any
 
 import numpy as np
 
-from .align import TrialClock
+from .align import TrialClock, _distinct_sorted
 from .estimate.estimator import Estimates, StageWindows, estimate
 from .io.spill import SpilledLog
 from .kinematics import Window
 from .robots.config import RobotConfig
 from .types import I64, TrialLog
 
-DEFAULT_WINDOW_S = 60.0  # kept seconds per window: ~70 MB of working memory at 1 kHz
-DEFAULT_MARGIN_S = 0.5  # E above: well beyond every window of the stages (the largest is 0.06 s)
+DEFAULT_WINDOW_S = 20.0  # kept seconds per window: ~160 MB of working memory at 1 kHz (8 kB a frame)
+DEFAULT_MARGIN_S = 0.25  # E above: 4x the widest window of any stage (the 0.06 s transition guard)
 PAD_MARGINS = 4  # a window reads 4 E before and after its kept span
 
 
@@ -89,7 +89,7 @@ def plan_windows(
 def spilled_clock(spilled: SpilledLog, joint_topic: str) -> TrialClock:
     """The trial's clock from a spilled log (as ``align.trial_clock`` gives it for the log in memory)."""
     stamps = {t: spilled.usable_sorted_stamps(t) for t in spilled.streams}
-    return TrialClock.of(np.unique(stamps[joint_topic]), stamps)
+    return TrialClock.of(_distinct_sorted(stamps[joint_topic]), stamps)
 
 
 def estimate_windows(

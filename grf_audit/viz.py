@@ -61,6 +61,7 @@ from numpy.typing import NDArray  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 from .errors import GrfAuditError, InputError  # noqa: E402
+from .record import release_memory
 from .types import F64, I64  # noqa: E402
 
 APPLICATION_ID = "grf_audit"
@@ -294,6 +295,7 @@ def _flush(rec: rr.RecordingStream, target: RerunTarget) -> None:
         rec.flush(timeout_sec=_FLUSH_TIMEOUT_S)
     except RuntimeError as err:
         raise GrfAuditError(f"could not send the recording to {target.describe()}: {err}") from err
+    release_memory()  # the entity's columns are written: their pages go back to the system
 
 
 @contextmanager

@@ -7,11 +7,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import shared_path
 
 from grf_audit.pipeline import run_audit
 from grf_audit.stream import PAD_MARGINS, plan_windows
-
-from conftest import shared_path
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "sample_logs" / "walk_ft_right_bias.mcap"

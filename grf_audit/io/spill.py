@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ..types import (
     F64,
@@ -173,10 +174,9 @@ def _cat(parts: list[np.ndarray], dtype: type) -> np.ndarray:
 
 @dataclass
 class _Index:
-    """A stream's stamps: recording order, the stable order by stamp, and the sorted stamps."""
+    """A stream's stamps: the stable order by stamp (recording positions) and the sorted stamps."""
 
-    stamps: I64
-    order: I64
+    order: NDArray[np.int64] | NDArray[np.int32]
     sorted_ns: I64
     keep: np.ndarray | None  # (n,) recording order: sample usable (reference signals: all finite)
 
@@ -230,8 +230,10 @@ class SpilledLog:
                     ok = self._joint_rows_finite(s)
                 keep = ok if (not ok.all() and ok.any()) else None
             order = np.argsort(t_rec, kind="stable")
-            self.index[topic] = _Index(t_rec, order, t_rec[order], keep)
-            s.stamps, s.log_times, s.bad = [t_rec], [], {}
+            small = order.astype(np.int32) if s.rows < 2**31 else order  # 4 bytes a message
+            self.index[topic] = _Index(small, t_rec[order], keep)
+            del order, t_rec
+            s.stamps, s.log_times, s.bad = [], [], {}
         self.issues = tuple(issues)
 
     def _joint_rows_finite(self, s: _SpilledStream) -> np.ndarray:
@@ -279,10 +281,11 @@ class SpilledLog:
                 if hi_ns is None
                 else int(np.searchsorted(ix.sorted_ns, hi_ns, side="left"))
             )
-            rows = ix.order[a:b]
+            rows = ix.order[a:b].astype(np.int64)
+            t = ix.sorted_ns[a:b]
             if ix.keep is not None:
-                rows = rows[ix.keep[rows]]
-            t = ix.stamps[rows]
+                use = ix.keep[rows]
+                rows, t = rows[use], t[use]
 
             def cols(prefix: str, k: int, s: _SpilledStream = s, rows: I64 = rows) -> F64:
                 return (
