@@ -33,10 +33,11 @@ from .record import ColumnStore, LazyArray, LazyMapping, release_memory
 from .report import build_report, report_json, summary_text
 from .report_html import render_html
 from .robots.config import RobotConfig, config_from_metadata, load_config_file
-from .stream import DEFAULT_WINDOW_S, WindowPlan, estimate_windows, slice_frames
+from .stream import DEFAULT_WINDOW_S, WindowPlan, estimate_windows, slice_frames, take_frames
 from .types import TrialLog
 
 START_UP_S = 0.3  # the first frames carry the smoothers' start-up; not used for model checks
+SCENE_RATE_HZ = 50.0  # frames per second of the 3-D scene (viz.RobotScene.rate_hz)
 
 
 @dataclass(frozen=True)
@@ -265,16 +266,16 @@ class _Accumulator:
         self._parquet.write_table(table)
         # The 3-D scene at its rate, on the whole trial's tick grid (as ``viz.decimate`` picks frames: the
         # first frame at or after each tick), so that it does not depend on the windows.
-        scene = _robot_scene(wlog, config, est)
         if plan.keep[0] == 0:
             self._t0_ns = int(est.t_ns[0])
-        step = max(1, round(1e9 / scene.rate_hz))
+        step = max(1, round(1e9 / SCENE_RATE_HZ))
         ticks_passed = (est.t_ns - self._t0_ns) // step
         j = np.arange(max(k0, 1), k1)
         rows = j[ticks_passed[j] > ticks_passed[j - 1]]
         if plan.keep[0] == 0:
             rows = np.concatenate([[0], rows]).astype(np.intp)
-        self.scene_rows.append(slice_rows(scene, rows))
+        # Only the scene's frames (kinematics, wrenches and sensors picked first: 1/20 of the work).
+        self.scene_rows.append(_robot_scene(wlog, config, take_frames(est, rows, est.n)))
         self.scene_t.append(est.t_ns[rows])
 
     def finish(self) -> tuple[EstimatesView, StoredChannels]:
@@ -297,27 +298,6 @@ def _foot_of(config: RobotConfig, sensor: str) -> str:
         if p.name == sensor:
             return p.foot
     raise KeyError(sensor)
-
-
-def slice_rows(scene: Any, rows: np.ndarray) -> Any:
-    """A RobotScene's per-frame arrays at ``rows``."""
-    changes: dict[str, Any] = {}
-    for name in (
-        "sole_position_world",
-        "sole_rotation_world",
-        "point_force_estimated",
-        "point_force_measured",
-        "cop_estimated_sole",
-        "cop_measured_sole",
-        "joint_positions",
-        "friction_active",
-        "force_estimated_sole",
-    ):
-        changes[name] = {k: np.asarray(v)[rows] for k, v in getattr(scene, name).items()}
-    for name in ("com_world", "base_position_world", "base_rotation_world"):
-        v = getattr(scene, name)
-        changes[name] = None if v is None else np.asarray(v)[rows]
-    return replace(scene, **changes)
 
 
 def _concat_scenes(scenes: list[Any]) -> Any:
@@ -683,6 +663,7 @@ def _robot_scene(log: TrialLog, config: RobotConfig, est: Estimates) -> Any:
         tol = 1e-4 * np.linalg.norm(g, axis=1)[None, :] * np.linalg.norm(w, axis=1)[:, None]
         active[foot] = np.asarray(fe.contact, dtype=bool) & (w[:, 2] > 0) & np.any(slack > -tol, axis=1)
     return RobotScene(
+        rate_hz=SCENE_RATE_HZ,
         sole_position_world={f: kin.sole[f].position_world for f in config.feet},
         sole_rotation_world={f: kin.sole[f].rotation_world for f in config.feet},
         contact_points_sole={f: fc.contact_points_sole for f, fc in config.feet.items()},

@@ -139,13 +139,18 @@ _NOT_PER_FRAME = frozenset({"point_null_space", "com_sensor", "inertia_com_senso
 
 def slice_frames(obj: Any, a: int, b: int, n: int) -> Any:
     """``obj`` (estimates, kinematics, ... : dataclasses, dicts and arrays) restricted to frames [a, b) of n."""
+    return take_frames(obj, slice(a, b), n)
+
+
+def take_frames(obj: Any, rows: slice | np.ndarray, n: int) -> Any:
+    """``obj`` restricted to the frames ``rows`` (a slice or indices) of its n frames."""
     if isinstance(obj, np.ndarray):
-        return obj[a:b] if obj.ndim >= 1 and obj.shape[0] == n else obj
+        return obj[rows] if obj.ndim >= 1 and obj.shape[0] == n else obj
     if isinstance(obj, dict):
-        return {k: slice_frames(v, a, b, n) for k, v in obj.items()}
+        return {k: take_frames(v, rows, n) for k, v in obj.items()}
     if is_dataclass(obj) and not isinstance(obj, type):
         changes = {
-            f.name: slice_frames(getattr(obj, f.name), a, b, n)
+            f.name: take_frames(getattr(obj, f.name), rows, n)
             for f in fields(obj)
             if f.name not in _NOT_PER_FRAME and f.init
         }

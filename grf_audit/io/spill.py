@@ -2,8 +2,8 @@
 
 Reading a log decodes it batch by batch (an MCAP chunk, or a few thousand messages of a bag) and appends
 each stream's columns to raw files in a scratch directory (``SpillWriter``), so that memory holds one batch,
-not the trial. ``SpilledLog`` then keeps only each stream's stamps in memory (8 bytes a message) and hands out
-any time window of the trial as an ordinary in-memory ``TrialLog`` (``window``): the messages whose stamps
+not the trial. ``SpilledLog`` keeps each stream's index (its stable order by stamp) on disk too, and hands
+out any time window of the trial as an ordinary in-memory ``TrialLog`` (``window``): the messages whose stamps
 fall in the window, sorted by stamp exactly as a whole-trial read sorts them (stable: equal stamps keep their
 recording order), with the reference signals' non-finite samples dropped the same way. A window covering the
 whole trial is the whole-trial read, so both paths are one code.
@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from numpy.typing import NDArray
 
 from ..types import (
     F64,
@@ -29,10 +28,12 @@ from ..types import (
     TrialLog,
     WrenchStream,
 )
-from .checks import check_stream, median_period_ns
+from .checks import check_stream
 
 KINDS = ("imu", "joints", "wrench", "pressure")
 _FLOAT = np.dtype(np.float64)
+_INT = np.dtype(np.int64)
+_BOOL = np.dtype(np.uint8)
 _WRITE_BLOCK_ROWS = 65_536  # per column: 0.5 MB
 
 
@@ -58,6 +59,32 @@ class _Column:
                 np.concatenate(self.pending).tofile(fh)
             self.pending, self.pending_rows = [], 0
 
+    def memmap(self) -> np.memmap:
+        self.close()
+        return np.memmap(self.path, dtype=self.dtype, mode="r", shape=(self.rows,))
+
+    def load(self) -> np.ndarray:
+        self.close()
+        if self.rows == 0:
+            return np.zeros(0, dtype=self.dtype)
+        return np.fromfile(self.path, dtype=self.dtype, count=self.rows)
+
+    def read(self, a: int, b: int) -> np.ndarray:
+        """Rows [a, b), read from disk."""
+        self.close()
+        if b <= a:
+            return np.zeros(0, dtype=self.dtype)
+        with open(self.path, "rb") as fh:
+            fh.seek(a * self.dtype.itemsize)
+            return np.fromfile(fh, dtype=self.dtype, count=b - a)
+
+    def take(self, rows: np.ndarray) -> np.ndarray:
+        """The given rows (mostly a contiguous stretch), read through a memory map that is dropped after."""
+        if rows.size == 0:
+            return np.zeros(0, dtype=self.dtype)
+        lo, hi = int(rows.min()), int(rows.max()) + 1
+        return self.read(lo, hi)[rows - lo]
+
 
 @dataclass
 class _SpilledStream:
@@ -70,32 +97,33 @@ class _SpilledStream:
     names: list[str] = field(default_factory=list)  # joint names / pressure point names (column order)
     has_velocity: bool = False
     has_orientation: bool = False
+    # Columns, also the stamps ("@stamp"), log times ("@log") and per-field non-finite flags ("@bad:<field>").
     columns: dict[str, _Column] = field(default_factory=dict)
-    stamps: list[I64] = field(default_factory=list)  # per batch, recording order (the audit's stamps)
-    log_times: list[I64] = field(default_factory=list)
-    bad: dict[str, list[np.ndarray]] = field(default_factory=dict)  # field -> per batch (n,) non-finite
     rows: int = 0
 
-    def append(self, name: str, values: np.ndarray) -> None:
+    def append(self, name: str, values: np.ndarray, dtype: np.dtype = _FLOAT) -> None:
         col = self.columns.get(name)
         if col is None:
-            col = self.columns[name] = _Column(self.directory / f"{len(self.columns)}.bin", _FLOAT)
-            if self.rows:  # a column first seen now (a joint name new in this batch): NaN before
-                col.write(np.full(self.rows, np.nan))
+            col = self.columns[name] = _Column(self.directory / f"{len(self.columns)}.bin", dtype)
+            if self.rows:  # a column first seen now (a joint name new in this batch): NaN (not bad) before
+                col.write(_filler(dtype, self.rows))
         col.write(values)
 
     def finish_batch(self, n: int) -> None:
         self.rows += n
-        for col in self.columns.values():  # a column this batch did not carry: NaN
+        for col in self.columns.values():  # a column this batch did not carry: NaN (not bad)
             if col.rows < self.rows:
-                col.write(np.full(self.rows - col.rows, np.nan))
+                col.write(_filler(col.dtype, self.rows - col.rows))
 
     def note_bad(self, name: str, values: np.ndarray, n: int) -> None:
-        b = ~np.isfinite(values).reshape(n, -1).all(axis=1)
-        lst = self.bad.get(name)
-        if lst is None:  # a field first seen now: its earlier rows were not bad
-            lst = self.bad[name] = [np.zeros(self.rows, dtype=bool)]
-        lst.append(b)
+        self.append(f"@bad:{name}", ~np.isfinite(values).reshape(n, -1).all(axis=1), _BOOL)
+
+    def bad_fields(self) -> list[str]:
+        return [k.split(":", 1)[1] for k in self.columns if k.startswith("@bad:")]
+
+
+def _filler(dtype: np.dtype, n: int) -> np.ndarray:
+    return np.full(n, np.nan) if dtype == _FLOAT else np.zeros(n, dtype=dtype)
 
 
 class SpillWriter:
@@ -114,8 +142,8 @@ class SpillWriter:
         return s
 
     def _stamps(self, s: _SpilledStream, t_ns: I64, log_ns: I64, frame_id: str) -> None:
-        s.stamps.append(np.asarray(t_ns, dtype=np.int64))
-        s.log_times.append(np.asarray(log_ns, dtype=np.int64))
+        s.append("@stamp", t_ns, _INT)
+        s.append("@log", log_ns, _INT)
         s.frame_id = s.frame_id or frame_id
 
     def add_imu(self, imu: ImuStream, log_ns: I64) -> None:
@@ -168,17 +196,21 @@ class SpillWriter:
         s.finish_batch(n)
 
 
-def _cat(parts: list[np.ndarray], dtype: type) -> np.ndarray:
-    return np.concatenate(parts) if parts else np.zeros(0, dtype=dtype)
-
-
 @dataclass
 class _Index:
-    """A stream's stamps: the stable order by stamp (recording positions) and the sorted stamps."""
+    """A stream's stamps on disk: the stable order by stamp (recording positions), the sorted stamps, and
+    which samples are usable (reference signals: all finite; None: all)."""
 
-    order: NDArray[np.int64] | NDArray[np.int32]
-    sorted_ns: I64
-    keep: np.ndarray | None  # (n,) recording order: sample usable (reference signals: all finite)
+    order: _Column
+    sorted_ns: _Column
+    keep: _Column | None
+
+    def searchsorted(self, t_ns: int) -> int:
+        mm = self.sorted_ns.memmap()
+        try:
+            return int(np.searchsorted(mm, t_ns, side="left"))
+        finally:
+            del mm
 
 
 class SpilledLog:
@@ -205,18 +237,22 @@ class SpilledLog:
         self.end_ns = max((i.last_ns for i in counted), default=0)
         self.index: dict[str, _Index] = {}
         issues: list[StreamIssue] = []
-        logs = {t: _cat(s.log_times, np.int64) for t, s in self.streams.items()}
-        span = (
-            (min(int(v.min()) for v in logs.values()), max(int(v.max()) for v in logs.values()))
-            if logs
-            else (0, 0)
-        )
+        # One stream at a time in memory: its stamps, log times and flags, for the checks and its index.
+        spans = [
+            (int(v.min()), int(v.max())) for v in (s.columns["@log"].load() for s in self.streams.values())
+        ]
+        span = (min(a for a, _ in spans), max(b for _, b in spans)) if spans else (0, 0)
         for topic, s in self.streams.items():
-            t_rec = _cat(s.stamps, np.int64)
-            bad = {k: _cat(v, bool) for k, v in s.bad.items() if k != "orientation" or s.has_orientation}
+            t_rec = s.columns["@stamp"].load()
+            bad = {
+                k: s.columns[f"@bad:{k}"].load().astype(bool)
+                for k in s.bad_fields()
+                if k != "orientation" or s.has_orientation
+            }
             # check_stream reads non-finite values: hand it the per-sample flags as NaN / 0.
             flags = {k: np.where(b, np.nan, 0.0) for k, b in bad.items()}
-            issues += check_stream(topic, t_rec, logs[topic], flags, span)
+            issues += check_stream(topic, t_rec, s.columns["@log"].load(), flags, span)
+            del flags
             keep = None
             if s.kind in ("imu", "joints"):
                 # The estimator's reference signals cannot carry NaN: those samples are dropped (reported
@@ -230,10 +266,18 @@ class SpilledLog:
                     ok = self._joint_rows_finite(s)
                 keep = ok if (not ok.all() and ok.any()) else None
             order = np.argsort(t_rec, kind="stable")
-            small = order.astype(np.int32) if s.rows < 2**31 else order  # 4 bytes a message
-            self.index[topic] = _Index(small, t_rec[order], keep)
-            del order, t_rec
-            s.stamps, s.log_times, s.bad = [], [], {}
+            d = s.directory
+            ix = _Index(_Column(d / "order.bin", _INT), _Column(d / "sorted.bin", _INT), None)
+            ix.order.write(order)
+            ix.sorted_ns.write(t_rec[order])
+            if keep is not None:
+                ix.keep = _Column(d / "keep.bin", _BOOL)
+                ix.keep.write(keep)
+            for c in (ix.order, ix.sorted_ns, ix.keep):
+                if c is not None:
+                    c.close()
+            self.index[topic] = ix
+            del order, t_rec, bad
         self.issues = tuple(issues)
 
     def _joint_rows_finite(self, s: _SpilledStream) -> np.ndarray:
@@ -247,25 +291,21 @@ class SpilledLog:
     @staticmethod
     def _column(s: _SpilledStream, name: str, rows: I64 | None = None) -> np.ndarray:
         col = s.columns[name]
-        mm = np.memmap(col.path, dtype=col.dtype, mode="r", shape=(col.rows,))
-        try:
-            return np.array(mm if rows is None else mm[rows])
-        finally:
-            del mm  # unmapped: the pages read do not stay in this process's memory
+        return col.load() if rows is None else col.take(rows)
 
     def topic_of(self, kind: str) -> list[str]:
         return [t for t, s in self.streams.items() if s.kind == kind]
 
     def sorted_stamps(self, topic: str) -> I64:
         """A stream's stamps sorted (stable), before dropping non-finite reference samples."""
-        return self.index[topic].sorted_ns
+        return self.index[topic].sorted_ns.load()
 
     def usable_sorted_stamps(self, topic: str) -> I64:
         """The sorted stamps of the samples a window hands out (reference signals: finite ones only)."""
         ix = self.index[topic]
         if ix.keep is None:
-            return ix.sorted_ns
-        return ix.sorted_ns[ix.keep[ix.order]]
+            return ix.sorted_ns.load()
+        return ix.sorted_ns.load()[ix.keep.load().astype(bool)[ix.order.load()]]
 
     def window(self, lo_ns: int | None = None, hi_ns: int | None = None) -> TrialLog:
         """The trial restricted to the samples stamped in ``[lo_ns, hi_ns)`` (None: unbounded)."""
@@ -275,16 +315,12 @@ class SpilledLog:
         pressures: dict[str, PressureStream] = {}
         for topic, s in self.streams.items():
             ix = self.index[topic]
-            a = 0 if lo_ns is None else int(np.searchsorted(ix.sorted_ns, lo_ns, side="left"))
-            b = (
-                ix.sorted_ns.shape[0]
-                if hi_ns is None
-                else int(np.searchsorted(ix.sorted_ns, hi_ns, side="left"))
-            )
-            rows = ix.order[a:b].astype(np.int64)
-            t = ix.sorted_ns[a:b]
+            a = 0 if lo_ns is None else ix.searchsorted(lo_ns)
+            b = ix.sorted_ns.rows if hi_ns is None else ix.searchsorted(hi_ns)
+            rows = ix.order.read(a, b)
+            t = ix.sorted_ns.read(a, b)
             if ix.keep is not None:
-                use = ix.keep[rows]
+                use = ix.keep.take(rows).astype(bool)
                 rows, t = rows[use], t[use]
 
             def cols(prefix: str, k: int, s: _SpilledStream = s, rows: I64 = rows) -> F64:
@@ -346,9 +382,6 @@ class SpilledLog:
             issues=self.issues,
         )
 
-    def nominal_period_ns(self, topic: str) -> float:
-        """Median spacing of a stream's (sorted, distinct) stamps over the whole trial."""
-        return median_period_ns(np.unique(self.usable_sorted_stamps(topic)))
-
     def close(self) -> None:
+        self.streams, self.index = {}, {}
         shutil.rmtree(self.directory, ignore_errors=True)
