@@ -8,9 +8,11 @@ never leaves half-written files behind.
 from __future__ import annotations
 
 import functools
+import multiprocessing as mp
+import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -158,51 +160,120 @@ def _finish(
     rerun: Any | None,
     rerun_rate_hz: float | None,
 ) -> AuditResult:
-    """Detection, report and recording over the whole trial, from the stored per-frame results."""
-    mass = float(est.total_mass_kg)
-    ctx = DetectionContext(start_ns=log.start_ns, end_ns=log.end_ns, model=model)
-    findings = drop_estimate_errors(detect_all(channels, ctx), est, config, ctx)
-    findings = add_cross_check(findings, cross_check(est, config, ctx, findings))
-    calibration, mass_check = _calibration(log, config, est, channels, findings)
-    present = set(est.measured_ft_wrench_sole) | set(est.measured_pressure)
-    report = build_report(
-        log,
-        config,
-        mass,
-        model,
-        est.phase,
-        int(np.sum(est.qp_failed)),
-        findings,
-        present,
-        calibration=calibration,
-        mass_check=mass_check,
-    )
-    summary = summary_text(report)
+    """Detection, report and recording over the whole trial, from the stored per-frame results.
 
+    The verdict (detectors, cross-checks, calibration) is computed in a forked child process while this one
+    writes the recording's time series: on two cores the two take the time of the longer one. Both read the
+    column store; nothing is shared but the files. The recording's findings and summary go in last."""
+    mass = float(est.total_mass_kg)
+    present = set(est.measured_ft_wrench_sole) | set(est.measured_pressure)
+    acc.store.flush()  # the child must see every row on disk (and must not write any itself)
+    verdict = _InChild(_verdict, log, config, model, est, channels)
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = log_path.name.split(".")[0] if log_path.is_file() else log_path.name
     staging = Path(tempfile.mkdtemp(prefix=".grf_audit-", dir=out_dir))
     try:
-        (staging / "report.json").write_text(report_json(report), encoding="utf-8")
-        flagged = {(f.sensor, f.channel) for f in findings}
-        shown = [ch for ch in channels.select(flagged)]
-        (staging / "report.html").write_text(render_html(report, shown), encoding="utf-8")
-        acc.parquet_path.replace(staging / "estimates.parquet")
         from .viz import RerunTarget  # Rerun is imported only when a recording is written
 
         target = rerun or RerunTarget(save_path=staging / f"{stem}.rrd", series_rate_hz=rerun_rate_hz)
         release_memory()
-        _write_rerun(
-            target, stem, log, config, est, channels, acc, findings, summary, _truth_beside(log_path)
-        )
+        outcome: dict[str, Any] = {}
+
+        def conclude() -> tuple[list[Finding], str]:
+            findings, calibration, mass_check = verdict.result()
+            report = build_report(
+                log,
+                config,
+                mass,
+                model,
+                est.phase,
+                int(np.sum(est.qp_failed)),
+                findings,
+                present,
+                calibration=calibration,
+                mass_check=mass_check,
+            )
+            outcome.update(findings=findings, report=report, summary=summary_text(report))
+            return findings, outcome["summary"]
+
+        _write_rerun(target, stem, log, config, est, channels, acc, conclude, _truth_beside(log_path))
+        if not outcome:  # the recording did not ask for them (no sink): conclude anyway
+            conclude()
+        findings, report, summary = outcome["findings"], outcome["report"], outcome["summary"]
+        (staging / "report.json").write_text(report_json(report), encoding="utf-8")
+        flagged = {(f.sensor, f.channel) for f in findings}
+        shown = list(channels.select(flagged))
+        (staging / "report.html").write_text(render_html(report, shown), encoding="utf-8")
+        acc.parquet_path.replace(staging / "estimates.parquet")
         files = []
         for f in sorted(staging.iterdir()):
             dest = out_dir / f.name
             f.replace(dest)
             files.append(dest)
     finally:
+        verdict.close()
         shutil.rmtree(staging, ignore_errors=True)
     return AuditResult(report, summary, out_dir, tuple(files))
+
+
+def _verdict(
+    log: TrialLog, config: RobotConfig, model: str, est: EstimatesView, channels: StoredChannels
+) -> tuple[list[Finding], list[ChannelCalibration], MassConsistency | None]:
+    """Findings (detectors, estimate errors dropped, cross-checks), calibration and mass consistency."""
+    ctx = DetectionContext(start_ns=log.start_ns, end_ns=log.end_ns, model=model)
+    findings = drop_estimate_errors(detect_all(channels, ctx), est, config, ctx)
+    findings = add_cross_check(findings, cross_check(est, config, ctx, findings))
+    calibration, mass_check = _calibration(log, config, est, channels, findings)
+    return findings, calibration, mass_check
+
+
+class _InChild:
+    """``fn(*args)`` in a forked child process (its result comes back pickled), or here where fork is not
+    available, in a daemonic process, or with ``GRF_AUDIT_PARALLEL=0``. A child that fails is not trusted
+    gives."""
+
+    def __init__(self, fn: Callable[..., Any], *args: Any) -> None:
+        self._fn, self._args = fn, args
+        self._proc: Any = None
+        self._conn: Any = None
+        if (
+            os.environ.get("GRF_AUDIT_PARALLEL", "1") != "0"
+            and "fork" in mp.get_all_start_methods()
+            and not mp.current_process().daemon  # e.g. a Dask worker: it may not have children
+        ):
+            ctx = mp.get_context("fork")
+            self._conn, child_conn = ctx.Pipe(duplex=False)
+            self._proc = ctx.Process(target=_child_main, args=(fn, args, child_conn), daemon=True)
+            self._proc.start()
+            child_conn.close()
+
+    def result(self) -> Any:
+        if self._proc is not None:
+            try:
+                ok, value = self._conn.recv()
+            except (EOFError, OSError):
+                ok, value = False, None
+            self.close()
+            if ok:
+                return value
+        return self._fn(*self._args)
+
+    def close(self) -> None:
+        if self._proc is not None:
+            self._conn.close()
+            self._proc.join(timeout=10)
+            if self._proc.is_alive():
+                self._proc.kill()
+            self._proc = None
+
+
+def _child_main(fn: Callable[..., Any], args: tuple[Any, ...], conn: Any) -> None:
+    try:
+        conn.send((True, fn(*args)))
+    except BaseException:  # noqa: BLE001 (the parent repeats the call and raises the error itself)
+        conn.send((False, None))
+    finally:
+        conn.close()
 
 
 class _Accumulator:
@@ -509,8 +580,7 @@ def _write_rerun(
     est: EstimatesView,
     channels: StoredChannels,
     acc: _Accumulator,
-    findings: list[Finding],
-    summary: str,
+    conclude: Callable[[], tuple[list[Finding], str]],
     truth: Path | None,
 ) -> None:
     """The audit's Rerun recording: per sensor channel measured, estimated with its band (and the truth of a
@@ -568,26 +638,29 @@ def _write_rerun(
                     )
             truth_series(entity, f"{foot}.{point}.fz", "N")
 
-    findings_json = [
-        {
-            "sensor": f.sensor,
-            "channel": f.channel,
-            "type": f.type,
-            "start_s": f.start_s,
-            "end_s": f.end_s,
-            "magnitude": f.magnitude,
-            "text": f.text,
-        }
-        for f in findings
-    ]
+    def findings_and_summary() -> tuple[list[dict[str, Any]], str]:
+        findings, summary = conclude()
+        findings_json = [
+            {
+                "sensor": f.sensor,
+                "channel": f.channel,
+                "type": f.type,
+                "start_s": f.start_s,
+                "end_s": f.end_s,
+                "magnitude": f.magnitude,
+                "text": f.text,
+            }
+            for f in findings
+        ]
+        return findings_json, "```\n" + summary + "\n```"
+
     write_recording(
         target,
         recording_name=stem,
         t_ns=t_ns,
         series=series,
         phases=est.phase,
-        findings=findings_json,
-        summary_markdown="```\n" + summary + "\n```",
+        findings=findings_and_summary,
         start_ns=log.start_ns,
         robot=_concat_scenes(acc.scene_rows),
         robot_t_ns=np.concatenate(acc.scene_t),

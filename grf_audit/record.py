@@ -74,6 +74,12 @@ class ColumnStore:
             for j, c in enumerate(cols):
                 c.write(v[:, j])
 
+    def flush(self) -> None:
+        """Write every pending row (before another process reads the store)."""
+        for cols in self._columns.values():
+            for c in cols:
+                c.flush()
+
     def __contains__(self, name: str) -> bool:
         return name in self._columns
 

@@ -218,9 +218,9 @@ def write_recording(
     t_ns: NDArray[np.int64],
     series: Sequence[Series],
     phases: NDArray[np.int8] | None,
-    findings: Sequence[Mapping[str, Any]],
-    summary_markdown: str,
-    start_ns: int,
+    findings: Sequence[Mapping[str, Any]] | Callable[[], tuple[Sequence[Mapping[str, Any]], str]],
+    summary_markdown: str = "",
+    start_ns: int = 0,
     robot: RobotScene | None = None,
     robot_t_ns: NDArray[np.int64] | None = None,
 ) -> None:
@@ -229,12 +229,14 @@ def write_recording(
     ``t_ns`` (int64, non-decreasing) is the log clock of every per-frame array: ``series`` values, ``phases``
     (int8: 0 double support, 1 left single, 2 right single, 3 none) and the ``robot`` scene. ``findings`` are
     dicts with keys sensor, channel, type, start_s, end_s, magnitude, text, times in seconds from
-    ``start_ns``. ``robot_t_ns``: the ``robot`` scene is on this clock of its own, already decimated to its
-    rate (a streaming audit keeps only those frames); None: on ``t_ns``. Series values may be any array-like
-    with ``shape`` that NumPy can read (``grf_audit.record.LazyArray``): each is read when it is sent. The
-    series are sent at the rate ``target.series_rate_hz`` asks for (automatic: every frame
-    up to :data:`FULL_RATE_MAX_ROWS` frames, else a min/max envelope; see :func:`series_bin_frames`). A
-    ``.rrd`` file appears complete or not at all: it is written under a temporary name in the same directory
+    ``start_ns``; or a function returning them and the summary, called once the series and the scene are
+    sent (a streaming audit computes its verdict meanwhile). ``robot_t_ns``: the ``robot`` scene is on this
+    clock of its own, already decimated to its rate (a streaming audit keeps only those frames); None: on
+    ``t_ns``. Series values may be any array-like with ``shape`` that NumPy can read
+    (``grf_audit.record.LazyArray``): each is read when it is sent. The series are sent at the rate
+    ``target.series_rate_hz`` asks for (automatic: every frame up to :data:`FULL_RATE_MAX_ROWS` frames, else
+    a min/max envelope; see :func:`series_bin_frames`). A ``.rrd`` file appears complete or not at all: it is
+    written under a temporary name in the same directory
     and renamed when finished.
     """
     t = _check_clock(t_ns)
@@ -242,7 +244,8 @@ def write_recording(
     robot_t = t if robot_t_ns is None else _check_clock(robot_t_ns)
     if robot is not None and robot_t_ns is not None:
         _check_robot(robot_t.size, robot)
-    checked_findings = [_check_finding(i, f) for i, f in enumerate(findings)]
+    if not callable(findings):
+        checked_findings = [_check_finding(i, f) for i, f in enumerate(findings)]
     blueprint = build_blueprint(series, robot=robot)
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
     # Our "log_time" is the log's clock: Rerun's wall-clock "log_time" and "log_tick" must not mix with it.
@@ -253,14 +256,17 @@ def write_recording(
         rec.send_recording_name(recording_name)
         if start_ns > 0:
             rec.send_recording_start_time_nanos(int(start_ns))
-        rec.log("summary", rr.TextDocument(summary_markdown, media_type="text/markdown"), static=True)
         bins = series_bin_frames(t, target.series_rate_hz)
         _log_series(rec, clock, t, series, bins, flush=functools.partial(_flush, rec, target))
         if phases is not None:
             _log_phases(rec, clock, t, np.asarray(phases))
-        _log_findings(rec, clock, checked_findings, int(start_ns))
         if robot is not None:
             _log_robot(rec, clock, robot_t, robot, decimated=robot_t_ns is not None)
+        if callable(findings):  # known only now (computed while the series were sent)
+            found, summary_markdown = findings()
+            checked_findings = [_check_finding(i, f) for i, f in enumerate(found)]
+        rec.log("summary", rr.TextDocument(summary_markdown, media_type="text/markdown"), static=True)
+        _log_findings(rec, clock, checked_findings, int(start_ns))
 
 
 # ----------------------------------------------------------------------------------------------------------
