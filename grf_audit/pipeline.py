@@ -556,11 +556,16 @@ def _truth_beside(log_path: Path) -> Path | None:
 def _truth_column(path: Path, column: str, t_ns: np.ndarray) -> np.ndarray:
     """One truth column on the audit's timeline (NaN if the sidecar cannot be read)."""
     try:
-        table = pq.read_table(path, columns=["t_ns", column])
+        table = pq.read_table(path, columns=["t_ns", column], memory_map=True)
     except (OSError, ValueError, pa.ArrowException):
         return np.full(t_ns.shape, np.nan)
     tt = table.column("t_ns").to_numpy()
-    return np.interp(t_ns, tt, table.column(column).to_numpy().astype(np.float64))
+    values = table.column(column).to_numpy().astype(np.float64)
+    del table
+    out = np.interp(t_ns, tt, values)
+    del tt, values
+    release_memory()
+    return out
 
 
 def _truth_columns(path: Path | None) -> set[str]:

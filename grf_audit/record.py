@@ -120,6 +120,9 @@ def release_memory() -> None:
             _TRIM = False
     if _TRIM:
         _TRIM(0)
+    import pyarrow as pa  # Arrow's own pool (mimalloc) keeps freed Parquet buffers until asked
+
+    pa.default_memory_pool().release_unused()
 
 
 _TRIM: Any = None

@@ -10,9 +10,8 @@ cannot be padded that way; each starts from the state the previous window handed
 
 each a margin E after the one it depends on, so that its inputs are exact where it starts. The trial's clock
 (time origin, regularised sampling times, nominal periods: ``TrialClock``) is the whole trial's, never a
-window's. Stamps and log times that disagree by more than the pad (a clock jump of seconds) are the one case
-where the margins do not cover the difference; such a log is reported (``clock_jump``) and its windows are
-exact only away from the jump.
+window's, and a window's samples are chosen by stamp from the whole log's sorted index (``SpilledLog``), so
+late or out-of-order messages land where a whole-trial read puts them.
 """
 
 from __future__ import annotations

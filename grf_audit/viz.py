@@ -261,7 +261,14 @@ def write_recording(
         if phases is not None:
             _log_phases(rec, clock, t, np.asarray(phases))
         if robot is not None:
-            _log_robot(rec, clock, robot_t, robot, decimated=robot_t_ns is not None)
+            _log_robot(
+                rec,
+                clock,
+                robot_t,
+                robot,
+                decimated=robot_t_ns is not None,
+                flush=functools.partial(_flush, rec, target),
+            )
         if callable(findings):  # known only now (computed while the series were sent)
             found, summary_markdown = findings()
             checked_findings = [_check_finding(i, f) for i, f in enumerate(found)]
@@ -787,15 +794,24 @@ def _transform_columns(
 
 
 def _log_robot(
-    rec: rr.RecordingStream, clock: _Clock, t: I64, robot: RobotScene, decimated: bool = False
+    rec: rr.RecordingStream,
+    clock: _Clock,
+    t: I64,
+    robot: RobotScene,
+    decimated: bool = False,
+    flush: Callable[[], None] | None = None,
 ) -> None:
+    """The 3-D scene; ``flush`` (waiting for the encoder) after each part of a long one bounds its queue."""
     idx = np.arange(t.size) if decimated else decimate(t, robot.rate_hz)
     times = [clock.column(t[idx])]
     m = idx.size
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    long_scene = flush is not None and idx.size > _BLOCK_ROWS // 10
     _log_com(rec, times, np.asarray(robot.com_world, dtype=np.float64)[idx], robot.ground_height_m)
     if robot.has_body:
         _log_body(rec, clock, t[idx], robot, idx)
+    if long_scene:
+        flush()  # type: ignore[misc]
     for foot in robot.feet:
         sole = f"world/{foot}/sole"
         pos = np.asarray(robot.sole_position_world[foot], dtype=np.float64)[idx]
@@ -850,6 +866,8 @@ def _log_robot(
             )
         if robot.friction_coefficient is not None and foot in robot.friction_active:
             _log_friction_cone(rec, times, robot, foot, idx)
+        if long_scene:
+            flush()  # type: ignore[misc]
 
 
 def _log_com(rec: rr.RecordingStream, times: list[rr.TimeColumn], com: F64, ground_z: float) -> None:
