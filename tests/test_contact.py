@@ -186,3 +186,53 @@ def test_contact_parameters_from_the_configuration() -> None:
         assert "touchdown_hight_m" in str(err) and "robot.json" in str(err)
     else:
         raise AssertionError("an unknown contact parameter must be a ConfigError")
+
+
+def _hysteresis_frame_by_frame(h, v, h_on, h_off, v_on, v_off, h_max, start=0, state=None, capture=None):
+    """The rule of ``contact._hysteresis`` applied one frame at a time: the reference for its event loop."""
+    n = h.shape[0]
+    out = np.zeros(n, dtype=bool)
+    if state is None:
+        on = bool(np.isfinite(h[start]) and h[start] < h_on)
+        rest = float(h[start]) if on else np.inf
+    else:
+        on, rest = state
+    captured = (on, rest)
+    for k in range(start, n):
+        if k == capture:
+            captured = (on, rest)
+        hk, vk = float(h[k]), float(v[k])
+        if not np.isfinite(hk):
+            on = False
+        elif on:
+            rest = min(rest, hk)
+            on = not ((hk - rest > h_off and vk > v_off) or hk > h_max)
+        else:
+            on = hk < h_on and -v_on < vk <= v_off
+            rest = hk
+        out[k] = on
+    return out, (captured if capture is not None and capture < n else (on, rest))
+
+
+def test_hysteresis_event_loop_equals_the_frame_by_frame_rule() -> None:
+    from grf_audit.estimate.contact import _hysteresis
+
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        n = int(rng.integers(2, 4000))
+        t = np.arange(n) * 1e-3
+        h = np.maximum(0.03 * np.sin(2 * np.pi * rng.uniform(0.3, 3.0) * t), 0.0)
+        h += 2e-4 * rng.standard_normal(n)
+        v = np.gradient(h, 1e-3)
+        for arr in (h, v):
+            bad = rng.random(n) < 0.005
+            arr[bad] = rng.choice([np.nan, np.inf, -np.inf], int(bad.sum()))
+        start = int(rng.integers(0, n))
+        capture = int(rng.integers(start, n)) if rng.random() < 0.7 else None
+        state = None if rng.random() < 0.5 else (bool(rng.random() < 0.5), float(rng.uniform(0, 0.01)))
+        args = (h, v, 0.004, 0.0001, 0.1, 0.02, 0.01)
+        got, got_state = _hysteresis(*args, start=start, state=state, capture=capture)
+        want, want_state = _hysteresis_frame_by_frame(*args, start=start, state=state, capture=capture)
+        np.testing.assert_array_equal(got, want)
+        assert got_state == want_state
+    assert want.any() and not want.all()  # the last case has both contact and flight
