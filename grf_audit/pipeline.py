@@ -292,7 +292,6 @@ class _Accumulator:
         self.mass = float("nan")
         self.model = ""
         self.measured_ft: tuple[str, ...] = ()
-        self.measured_pressure: tuple[str, ...] = ()
         self._t0_ns = 0
 
     def _small(self, name: str, values: np.ndarray) -> None:
@@ -303,7 +302,6 @@ class _Accumulator:
         config, store = self.config, self.store
         self.mass, self.model = float(est.total_mass_kg), est.model
         self.measured_ft = tuple(est.measured_ft_wrench_sole)
-        self.measured_pressure = tuple(est.measured_pressure)
         # Channels on the whole window (their transition guards look past the kept span), then kept.
         chans = ft_residuals(est, config, self.mass) + pressure_residuals(est, config, self.mass)
         first = not self.channels and not self.small

@@ -92,9 +92,6 @@ class ColumnStore:
             return cols[0].load()
         return np.column_stack([c.load() for c in cols])
 
-    def rows(self, name: str) -> int:
-        return self._columns[name][0].rows
-
     def lazy(self, name: str, column: int | None = None) -> LazyArray:
         """The array (or one column) as a stand-in that reads it only when NumPy asks for its values."""
         cols = self._columns[name]

@@ -296,10 +296,6 @@ class SpilledLog:
     def topic_of(self, kind: str) -> list[str]:
         return [t for t, s in self.streams.items() if s.kind == kind]
 
-    def sorted_stamps(self, topic: str) -> I64:
-        """A stream's stamps sorted (stable), before dropping non-finite reference samples."""
-        return self.index[topic].sorted_ns.load()
-
     def usable_sorted_stamps(self, topic: str) -> I64:
         """The sorted stamps of the samples a window hands out (reference signals: finite ones only)."""
         ix = self.index[topic]
