@@ -2,10 +2,13 @@
 
     python benchmarks/detection.py [--seeds 2] [--duration 10.6] [--model centroidal] [--jobs 2]
 
+The documented detectable size of each fault type comes from the magnitude sweep, ``detection_sweep.py``.
+
 A suite of trials with one injected fault each (every type, on F/T and pressure channels, several magnitudes,
 onsets and seeds) and healthy trials. An event is found when the right sensor and channel are flagged with an
-interval overlapping the injected one. Prints per fault type: events, recall, precision, type accuracy,
-median detection delay and median relative magnitude error; and false alarms per hour on healthy trials. The
+interval overlapping the injected one (see ``score``). Prints per fault type: events, recall, precision, type
+accuracy, median onset error and median relative magnitude error; and false alarms per hour on healthy
+trials. The
 naive baseline flags |measured - expected| > 10 % of body weight (forces, pressure) or 10 % of body weight x
 half a foot length (torques) for 0.5 s on the same residuals, with no notion of observability.
 """
@@ -65,14 +68,6 @@ def _cases(seeds: int) -> list[tuple[str, int, str | None]]:
 
 
 def _run_case(args: tuple[str, int, str | None, float, str, str]) -> dict:
-    import os
-
-    os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")
-    from grf_audit.compare import ft_residuals, pressure_residuals
-    from grf_audit.crosscheck import add_cross_check, cross_check, drop_estimate_errors
-    from grf_audit.detect import DetectionContext, detect_all
-    from grf_audit.estimate.estimator import estimate
-    from grf_audit.pipeline import load_trial
     from grf_audit.sim.faults import parse_fault
     from grf_audit.sim.simulate import simulate_trial
 
@@ -82,6 +77,24 @@ def _run_case(args: tuple[str, int, str | None, float, str, str]) -> dict:
     simulate_trial(
         log_path, duration_s=duration, seed=seed, faults=[parse_fault(spec)] if spec else [], gait=gait
     )
+    found, naive, _ = audit_log(log_path, model)
+    for p in Path(tmp).glob(f"{seed}.*"):
+        p.unlink()
+    return {"name": name, "spec": spec, "found": found, "naive": naive, "duration": duration}
+
+
+def audit_log(log_path: Path, model: str) -> tuple[list[tuple], list[tuple], list]:
+    """The audit's findings on one log (detection, estimate-error filter, cross-check, as the pipeline does),
+    the naive baseline's, and the residual channels, as (sensor, channel, type, start_s, end_s, magnitude)."""
+    import os
+
+    os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")
+    from grf_audit.compare import ft_residuals, pressure_residuals
+    from grf_audit.crosscheck import add_cross_check, cross_check, drop_estimate_errors
+    from grf_audit.detect import DetectionContext, detect_all
+    from grf_audit.estimate.estimator import estimate
+    from grf_audit.pipeline import load_trial
+
     log, cfg = load_trial(log_path, None)
     est = estimate(log, cfg, model=model)
     chans = ft_residuals(est, cfg, est.total_mass_kg) + pressure_residuals(est, cfg, est.total_mass_kg)
@@ -89,16 +102,15 @@ def _run_case(args: tuple[str, int, str | None, float, str, str]) -> dict:
     findings = drop_estimate_errors(detect_all(chans, ctx), est, cfg, ctx)
     findings = add_cross_check(findings, cross_check(est, cfg, ctx, findings))
     found = [(f.sensor, f.channel, f.type, f.start_s, f.end_s, f.magnitude) for f in findings]
-    naive = _naive(chans, log.start_ns, est.total_mass_kg * 9.81)
-    for p in Path(tmp).glob(f"{seed}.*"):
-        p.unlink()
-    return {"name": name, "spec": spec, "found": found, "naive": naive, "duration": duration}
+    return found, _naive(chans, log.start_ns), chans
 
 
-def _naive(chans, start_ns: int, weight: float) -> list[tuple]:
+def _naive(chans, start_ns: int) -> list[tuple]:
     out = []
     for ch in chans:
-        thr = 0.1 * weight if ch.unit == "N" else 0.1 * weight * 0.116
+        # 10 % of the channel's load scale: body weight (forces, pressure), body weight x half a foot length
+        # (torques).
+        thr = 0.1 * ch.load_scale
         bad = np.abs(np.nan_to_num(ch.residual)) > thr
         # 0.5 s of consecutive exceedance
         d = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
@@ -123,21 +135,27 @@ def _overlaps(a0, a1, b0, b1) -> bool:
     return a0 <= b1 and b0 <= a1
 
 
-def _score(results: list[dict], key: str) -> None:
+def score(results: list[dict], key: str = "found") -> dict:
+    """Per-event figures of trials with one injected fault each (``spec``) and their findings (``key``):
+    tuples (sensor, channel, type, start_s, end_s, magnitude).
+
+    An event is found when a finding on its sensor and channel (or ``all``) overlaps its interval; every other
+    finding of the trial is false, except a cross-check finding on a faulty pressure array's ``sum``, which
+    names the right sensor but no point (neither found nor false). Onset error: |start of the first such
+    finding - the injected start|. Magnitude error, of the earliest finding of the right type, relative:
+    gain of the factor's deviation from 1, saturation of the clip level (either sign), dropout of its
+    duration.
+    """
     from grf_audit.sim.faults import parse_fault
 
-    rows = defaultdict(lambda: {"n": 0, "hit": 0, "typed": 0, "fp": 0, "delay": [], "mag": []})
-    healthy_false, healthy_hours = 0, 0.0
+    n = hit = typed = fp = 0
+    onset, mag = [], []
+    misses, false = [], []
     for r in results:
-        found = r[key]
-        if r["spec"] is None:
-            healthy_false += len(found)
-            healthy_hours += r["duration"] / 3600
-            continue
         f = parse_fault(r["spec"])
-        row = rows[f.type]
-        row["n"] += 1
+        n += 1
         wanted = None if f.channel in ("*", None) else (f.channel, "all")
+        found = r[key]
         hits = [
             x
             for x in found
@@ -145,27 +163,69 @@ def _score(results: list[dict], key: str) -> None:
             and (wanted is None or x[1] in wanted)
             and _overlaps(x[3], x[4], f.start_s, f.end_s)
         ]
-        row["fp"] += len([x for x in found if x not in hits])
-        if hits:
-            row["hit"] += 1
-            row["delay"].append(max(0.0, min(h[3] for h in hits) - f.start_s))
-            typed = [h for h in hits if h[2] == f.type]
-            if typed:
-                row["typed"] += 1
-                if f.magnitude and f.type not in ("stuck", "dropout"):
-                    row["mag"].append(abs(typed[0][5] - f.magnitude) / abs(f.magnitude))
+        others = [
+            x
+            for x in found
+            if x not in hits
+            and not (x[0] == f.sensor and x[1] == "sum" and _overlaps(x[3], x[4], f.start_s, f.end_s))
+        ]
+        fp += len(others)
+        false += [(r["spec"], x) for x in others]
+        if not hits:
+            misses.append(r["spec"])
+            continue
+        hit += 1
+        onset.append(abs(min(h[3] for h in hits) - f.start_s))
+        right = [h for h in hits if h[2] == f.type]
+        if not right:
+            continue
+        typed += 1
+        h = min(right, key=lambda h: h[3])
+        if f.type == "gain":
+            mag.append(abs((h[5] - 1.0) - (f.magnitude - 1.0)) / abs(f.magnitude - 1.0))
+        elif f.type == "dropout" and f.end_s is not None:
+            mag.append(abs(h[5] - (f.end_s - f.start_s)) / (f.end_s - f.start_s))
+        elif f.type == "saturation":  # clips at +-M: either sign's finding is the level
+            mag.append(abs(abs(h[5]) - f.magnitude) / f.magnitude)
+        elif f.magnitude and f.type != "stuck":
+            mag.append(abs(h[5] - f.magnitude) / abs(f.magnitude))
+    return {
+        "events": n,
+        "recall": hit / max(n, 1),
+        "precision": hit / max(hit + fp, 1),
+        "type_accuracy": typed / max(hit, 1),
+        "onset_error_s": float(np.median(onset)) if onset else None,
+        "magnitude_error": float(np.median(mag)) if mag else None,
+        "magnitude_error_p90": float(np.percentile(mag, 90)) if mag else None,
+        "misses": misses,
+        "false": false,
+    }
+
+
+def _table(results: list[dict], key: str) -> None:
+    from grf_audit.sim.faults import parse_fault
+
+    by_type: dict[str, list[dict]] = defaultdict(list)
+    healthy_false, healthy_hours = 0, 0.0
+    for r in results:
+        if r["spec"] is None:
+            healthy_false += len(r[key])
+            healthy_hours += r["duration"] / 3600
+        else:
+            by_type[parse_fault(r["spec"]).type].append(r)
     print(f"\n## {key}\n")
     print(
-        "| fault type | events | recall | precision | type accuracy | median delay s | median magnitude error |"
+        "| fault type | events | recall | precision | type accuracy | median onset error s "
+        "| median magnitude error |"
     )
     print("|---|---|---|---|---|---|---|")
-    for t, row in sorted(rows.items()):
-        prec = row["hit"] / max(row["hit"] + row["fp"], 1)
-        typ = row["typed"] / max(row["hit"], 1)
-        delay = f"{np.median(row['delay']):.2f}" if row["delay"] else "-"
-        mag = f"{100 * np.median(row['mag']):.0f} %" if row["mag"] else "-"
+    for t, rs in sorted(by_type.items()):
+        s = score(rs, key)
+        onset = f"{s['onset_error_s']:.2f}" if s["onset_error_s"] is not None else "-"
+        mag = f"{100 * s['magnitude_error']:.0f} %" if s["magnitude_error"] is not None else "-"
         print(
-            f"| {t} | {row['n']} | {row['hit'] / row['n']:.2f} | {prec:.2f} | {typ:.2f} | {delay} | {mag} |"
+            f"| {t} | {s['events']} | {s['recall']:.2f} | {s['precision']:.2f} | {s['type_accuracy']:.2f} "
+            f"| {onset} | {mag} |"
         )
     print(
         f"\nfalse findings on healthy trials: {healthy_false} in {healthy_hours * 3600:.0f} s "
@@ -190,8 +250,8 @@ def main() -> None:
     print(
         f"{len(cases)} trials of {args.duration} s, model {args.model}, in {time.perf_counter() - t0:.0f} s"
     )
-    _score(results, "found")
-    _score(results, "naive")
+    _table(results, "found")
+    _table(results, "naive")
 
 
 if __name__ == "__main__":

@@ -122,6 +122,10 @@ def add_cross_check(findings: list[Finding], extra: list[Finding]) -> list[Findi
     return sorted(findings + new, key=lambda f: (f.sensor, f.start_s, f.channel, f.type))
 
 
+# F/T channels (sensor frame, aligned with the sole on the feet we know) that a pressure array also measures.
+_PAIR_CHANNELS = ("fz", "tx", "ty")
+
+
 def drop_estimate_errors(
     findings: list[Finding], est, config: RobotConfig, ctx: DetectionContext
 ) -> list[Finding]:
@@ -141,12 +145,15 @@ def drop_estimate_errors(
             pairs[p.foot] = (p.name, fts[0].name)
     if not pairs:
         return findings
+    ft_names = {s.name for s in config.ft_sensors}
     foot_of = {s.name: s.foot for s in config.ft_sensors}
     foot_of.update({s.name: s.foot for s in config.pressure_sensors})
     keep = []
     for f in findings:
         foot = foot_of.get(f.sensor)
-        if f.type not in ("bias", "drift", "gain") or foot not in pairs:
+        # The pair compares Fz, Mx, My only: it says nothing about an F/T sensor's Fx, Fy or Mz.
+        unjudged = f.sensor in ft_names and f.channel not in _PAIR_CHANNELS
+        if f.type not in ("bias", "drift", "gain") or foot not in pairs or unjudged:
             keep.append(f)
             continue
         p_name, ft_name = pairs[foot]

@@ -9,12 +9,15 @@ Thresholds come from the trial itself and from the estimate's claimed accuracy, 
 - a floor, as a fraction of the channel's load scale (body weight for forces), says how far the estimate can be
   trusted at all in that condition: swing is exact up to the foot's inertia; single-support stance carries the
   model's error (the paper's model: 4-9 % of body weight RMS, feasibility notes).
-A window is abnormal when its median residual exceeds both; runs of abnormal windows become findings.
+A window is abnormal when its statistic (the median residual in swing and in stance, the relative residual
+under load, the residual's projection on the expected load) exceeds both; runs of abnormal windows become
+findings, placed frame by frame at their ends.
 """
 
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from typing import Protocol
 
@@ -33,6 +36,7 @@ FLOOR_SWING = 0.015
 FLOOR_CROSS_CHECK = 0.01
 FLOOR_STANCE = {"paper": 0.10, "centroidal": 0.04, "cross_check": FLOOR_CROSS_CHECK}
 MIN_WINDOWS_FOR_SPREAD = 6
+MAX_CLIP_PASSES = 5  # re-estimations of the spread without the flagged windows (the set only grows: a cap)
 MIN_RELATIVE_LOAD = 0.5  # relative residuals only under at least half the load scale (the stance trust
 # floor is a fraction of the load scale: at lighter loads a relative error says less than an absolute one)
 MIN_FINDING_S = 1.0  # an offset must persist this long to be a finding (two windows)
@@ -43,11 +47,40 @@ MIN_DROPOUT_S = 0.05
 # A noise level or spike must also exceed this share of the load scale: the estimate's own fast error varies
 # with the gait (impacts, harder gaits), and the trial's quiet windows alone understate it.
 NOISE_FLOOR = 0.01
-DELAY_SEGMENT_S = 2.0
+FAST_MEDIAN_SIZE = 9  # samples of the running median that separates the fast part of a residual
+# A noise level's typical value: a low percentile of the windows with enough frames for a steady robust
+# estimate (MAD of 100 samples: about 10 %), not of every window (a short one can be quiet by chance).
+TYPICAL_MIN_FRAMES = 100
+TYPICAL_PERCENTILE = 2.0
+LAG_CHUNK = 1 << 15  # frames of the lag search at once (bounds its (frames, lags) temporaries)
+# Lag segments: one gait cycle or so, so that a delay of a few seconds spans two whole ones and a segment
+# holds a single-support stance (100 frames at least).
+DELAY_SEGMENT_S = 1.0
 DELAY_MIN_SEGMENTS = 2
 DELAY_MAX_S = 0.1  # lags searched up to this
 DELAY_MIN_S = 0.015  # the estimate's own timing is good to a few ms (its derivative windows span 31 ms)
 DELAY_MIN_IMPROVEMENT = 0.3
+
+
+OFFSET_TYPES = ("bias", "drift", "gain")
+# Faults whose wrong reading leaks into the other points of a pressure array like an offset does.
+LEAKING_CAUSES = ("stuck", "saturation", "delay")
+# A pressure point's offset finding is another point's leak when its stance residual is at most this share of
+# that point's (a single-point fault leaks a third of itself on four corners; the other point's own estimate
+# error follows the same load and adds to the fitted share, up to a half in simulation).
+LEAK_MAX_SHARE = 0.75
+
+
+@dataclass(frozen=True)
+class _Kept:
+    """What the leak test between pressure points needs of a channel (see ``_is_leak``)."""
+
+    t_ns: NDArray[np.int64]
+    residual: NDArray[np.float64]
+    stance: NDArray[np.bool_]
+    swing: NDArray[np.bool_]
+    swing_floor: float
+    stance_floor: float
 
 
 @dataclass(frozen=True)
@@ -99,15 +132,80 @@ def _end_s(t_ns: int, ctx: DetectionContext, last_t_ns: int) -> float | None:
     return None if t_ns >= last_t_ns else _to_s(t_ns, ctx)
 
 
+@dataclass(frozen=True)
+class _View:
+    """One way of judging a channel's residual window by window (see ``OffsetDetector``)."""
+
+    cond: NDArray[np.bool_]  # frames it looks at
+    floor: float  # trust floor, in the statistic's unit
+    kind: str = "median"  # "median": window median; "relative": median of residual / expected;
+    # "projection": the residual's component along the expected value (see _window_stat)
+
+
+def _window_stat(view: _View, r, e, win, n_win) -> NDArray[np.float64]:
+    """Per window, the view's statistic of residual ``r`` against expected ``e`` (NaN: nothing to judge).
+
+    "projection" is sum(r e) / sqrt(n sum(e^2)): the least-squares scale error of the window times the RMS of
+    the expected value, i.e. the RMS of the part of the residual a gain error would explain, signed. A median
+    averages a scale error away on a channel whose load changes sign within a window (the tipping torques); the
+    projection does not, and on a channel of constant load it equals the window's mean residual.
+    """
+    if view.kind == "projection":
+        ok = view.cond & np.isfinite(r) & np.isfinite(e)
+        n = np.bincount(win[ok], minlength=n_win).astype(np.float64)
+        re = np.bincount(win[ok], weights=r[ok] * e[ok], minlength=n_win)
+        ee = np.bincount(win[ok], weights=e[ok] ** 2, minlength=n_win)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = re / np.sqrt(n * ee)
+        return np.where((n >= 10) & (ee > 0), out, np.nan)
+    if view.kind == "relative":
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = r / e
+    return _window_medians(r, win, view.cond & np.isfinite(r), n_win)
+
+
+def _spread(stat: NDArray[np.float64], use: NDArray[np.bool_]) -> float:
+    """Robust window-to-window spread of a view's statistic, from the successive differences of the windows
+    that have one; only differences between two ``use`` windows count (a step or a fault is not spread)."""
+    have = np.flatnonzero(np.isfinite(stat))
+    d = np.diff(stat[have])
+    d = d[use[have[:-1]] & use[have[1:]]]
+    # Too few windows say nothing about the spread (a short trial): the trust floor alone decides.
+    if d.size < MIN_WINDOWS_FOR_SPREAD - 1:
+        return 0.0
+    return 1.4826 * float(np.median(np.abs(d))) / np.sqrt(2.0)
+
+
+def _excursions(stat: NDArray[np.float64], floor: float) -> NDArray[np.bool_]:
+    """Windows in a run of at least two successive judged windows beyond the trust floor, all of one sign.
+
+    Such a run is a candidate fault, not the trial's healthy spread: a scale error under a changing load
+    steps from window to window and would otherwise inflate the spread that is to reveal it. An isolated
+    window beyond the floor (an estimate's bad moment) stays in the spread.
+    """
+    have = np.flatnonzero(np.isfinite(stat))
+    side = np.sign(stat[have]) * (np.abs(stat[have]) > floor)
+    out = np.zeros(stat.shape, dtype=bool)
+    for sgn in (1.0, -1.0):
+        for i0, i1 in _runs(side == sgn):
+            if i1 - i0 >= 2:
+                out[have[i0:i1]] = True
+    return out
+
+
 class OffsetDetector:
     """Persistent mismatch between measured and expected: bias, drift or gain (scale) error.
 
-    Per window and per condition (swing, stance), the median residual is compared with the trial's own
-    window-to-window spread and the trust floor. The spread is taken from successive differences of the window
-    medians, so that a step (the onset of a bias) does not inflate it. Flagged windows are merged; the
-    interval's residual is then explained by the best of three models: a constant (bias), a constant plus a
-    linear trend (drift), or a multiple of the expected value (gain). A non-constant model must halve the
-    squared error to be chosen.
+    Per window and per view (median residual in swing and in stance, median relative residual under load,
+    projection of the stance residual on the expected value), the statistic is compared with the trial's own
+    window-to-window spread and the trust floor. The spread is taken from successive differences, so that a step
+    (the onset of a bias) does not inflate it, and only between windows outside runs beyond the trust floor and
+    not flagged: the spread is re-estimated without the flagged windows until the set stops growing (a fault
+    that changes from window to window, a scale error under a changing load, would otherwise pass for the
+    trial's healthy spread).
+    Flagged windows are merged; the interval's residual is then explained by the best of three models: a
+    constant (bias), a constant plus a linear trend (drift), or a multiple of the expected value (gain). A
+    non-constant model must halve the squared error to be chosen.
     """
 
     name = "offset"
@@ -115,49 +213,62 @@ class OffsetDetector:
     def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
         win = _windows(ch.t_ns)
         n_win = int(win[-1]) + 1
-        ratio = np.zeros(n_win)
-        judged = np.zeros(n_win, dtype=bool)  # windows with anything observable in them
         stance_floor = FLOOR_STANCE.get(ctx.model, 0.1)
-        # Three views of one residual: absolute in swing and in stance, and relative to the load in loaded
-        # stance (a gain error is a constant fraction of the load, which the absolute view blurs across windows
-        # of light and heavy load).
-        with np.errstate(divide="ignore", invalid="ignore"):
-            relative = ch.residual / ch.expected
+        # Views of one residual: absolute in swing and in stance; relative to the load in loaded stance (a gain
+        # error is a constant fraction of the load, which the absolute view blurs across windows of light and
+        # heavy load); and its projection on the load's shape in stance (see _window_stat).
         loaded = ch.stance & (np.abs(ch.expected) > MIN_RELATIVE_LOAD * ch.load_scale)
         swing_floor = FLOOR_CROSS_CHECK if ctx.model == "cross_check" else FLOOR_SWING
-        views: tuple[tuple[NDArray[np.float64], NDArray[np.bool_], float], ...] = (
-            (ch.residual, ch.swing, swing_floor * ch.load_scale),
-            (ch.residual, ch.stance, stance_floor * ch.load_scale),
-            (relative, loaded, stance_floor),
-        )
-        if ctx.model == "cross_check":
+        views = [
+            _View(ch.swing, swing_floor * ch.load_scale),
+            _View(ch.stance, stance_floor * ch.load_scale),
+        ]
+        if ctx.model != "cross_check":
             # Sensor against sensor: the "expected" side is itself noisy, so selecting its loaded frames biases
             # the ratio; a scale mismatch under these loads shows in the absolute view anyway.
-            views = views[:2]
+            views += [
+                _View(loaded, stance_floor, "relative"),
+                _View(ch.stance, stance_floor * ch.load_scale, "projection"),
+            ]
+        stats = [_window_stat(v, ch.residual, ch.expected, win, n_win) for v in views]
+        judged = np.zeros(n_win, dtype=bool)  # windows with anything observable in them
+        for st in stats:
+            judged |= np.isfinite(st)
         # Windows where the exact view (swing) clearly sees nothing: evidence that a fault is absent there.
-        clean = np.zeros(n_win, dtype=bool)
-        for k, (values, cond, floor) in enumerate(views):
-            valid = cond & np.isfinite(values)
-            med = _window_medians(values, win, valid, n_win)
-            have = np.isfinite(med)
-            judged |= have
-            if not have.any():
-                continue
-            if k == 0:
-                clean = have & (np.abs(np.nan_to_num(med)) < 0.5 * floor)
-            # Too few windows say nothing about the spread (a short trial): the trust floor alone decides.
-            spread = 0.0
-            if have.sum() >= MIN_WINDOWS_FOR_SPREAD:
-                spread = 1.4826 * float(np.median(np.abs(np.diff(med[have])))) / np.sqrt(2.0)
-            thr = max(K_SIGMA * spread, floor)
-            ratio = np.maximum(ratio, np.abs(np.nan_to_num(med)) / thr)
-        flagged = ratio > 1.0
+        clean = np.isfinite(stats[0]) & (np.abs(np.nan_to_num(stats[0])) < 0.5 * views[0].floor)
+        flagged = np.zeros(n_win, dtype=bool)
+        excursions = [_excursions(st, v.floor) for v, st in zip(views, stats, strict=True)]
+        for _ in range(MAX_CLIP_PASSES):
+            thrs = [
+                max(K_SIGMA * _spread(st, ~flagged & ~exc), v.floor)
+                for v, st, exc in zip(views, stats, excursions, strict=True)
+            ]
+            ratio = _ratio(stats, thrs, n_win)
+            grown = flagged | (ratio > 1.0)
+            if (grown == flagged).all():
+                break
+            flagged = grown
         # Bridge holes between flagged runs that hold no clean swing window (stance windows under the looser
         # stance floor say nothing against a small offset), up to MAX_BRIDGE_S.
         runs = _runs(flagged)
         for (_, a1), (b0, _) in zip(runs[:-1], runs[1:], strict=True):
             if (b0 - a1) * WINDOW_S <= MAX_BRIDGE_S and not clean[a1:b0].any():
                 flagged[a1:b0] = True
+        # A scale error is small where the load is (swing): its clean windows are what it predicts, not
+        # evidence that it has ended. Runs one gain explains, gap included, are one finding.
+        runs = _runs(flagged)
+        k = 0
+        while k + 1 < len(runs):
+            (a0, a1), (b0, b1) = runs[k], runs[k + 1]
+            if (b0 - a1) * WINDOW_S <= MAX_BRIDGE_S and _gain_explains(ch, win, a0, b1, views, thrs):
+                runs[k : k + 2] = [(a0, b1)]
+            else:
+                k += 1
+        # Nor has a scale error been seen to end while what follows the last run is what it predicts.
+        if runs and runs[-1][1] < n_win and _gain_explains(ch, win, runs[-1][0], n_win, views, thrs):
+            runs[-1] = (runs[-1][0], n_win)
+        for a0, a1 in runs:
+            flagged[a0:a1] = True
         out = []
         last_t = int(ch.t_ns[-1])
         for w0, w1 in _runs(flagged):
@@ -173,7 +284,10 @@ class OffsetDetector:
             )
             # Nothing observable after the interval (the robot stands at the end): the fault has not been
             # seen to end, so it is reported as lasting to the end of the log.
-            end_t = int(ch.t_ns[i1]) if judged[w1:].any() else last_t
+            end_t = last_t
+            if judged[w1:].any():
+                sel, i1 = _trim_end(ch, win, sel, w1)
+                end_t = int(ch.t_ns[i1])
             out.append(self._classify(ch, sel, int(ch.t_ns[i0]), end_t, last_t, conf, ctx))
         return out
 
@@ -182,12 +296,7 @@ class OffsetDetector:
         e = ch.expected[sel]
         t = (ch.t_ns[sel] - t0) * 1e-9
         a = float(np.median(r))
-        ss_bias = float(np.sum((r - np.mean(r)) ** 2)) + 1e-12
-        x_drift = np.column_stack([np.ones_like(t), t])
-        c_drift, *_ = np.linalg.lstsq(x_drift, r, rcond=None)
-        ss_drift = float(np.sum((r - x_drift @ c_drift) ** 2))
-        b_gain = float(e @ r / (e @ e)) if e @ e > 0 else 0.0
-        ss_gain = float(np.sum((r - b_gain * e) ** 2))
+        ss_bias, ss_drift, ss_gain, b_gain, c_drift = _fits(r, e, t)
         start_ns = t0
         if ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift:
             ftype, mag, unit = "gain", 1.0 + b_gain, "1"
@@ -236,17 +345,79 @@ def _refine_onset(ch: ChannelResidual, t0: int, bias: float | None, gain_b: floa
     return int(ch.t_ns[idx[k]]) if suffix[k] < 0 else t0
 
 
+def _trim_end(ch: ChannelResidual, win, sel, w1: int) -> tuple[NDArray[np.bool_], int]:
+    """The end of an offset that ends in its last flagged window (or the one after), frame by frame.
+
+    The windows only say in which half second the fault was last visible; a window where it ended still
+    carries part of it, and the frames after its end (zero residual) would pass for part of a drift or a bias
+    that is not one. Among the observable frames of the run and of the next window, the end t* minimises
+    sum_{t < t*} (r - mean)^2 + sum_{t >= t*} r^2, t* at or after the last window's start. Returns the run's
+    frames up to t* and the index of its last frame.
+    """
+    nxt = (win == w1) & (ch.swing | ch.stance) & np.isfinite(ch.residual)
+    idx = np.flatnonzero(sel | nxt)
+    r = ch.residual[idx]
+    n = np.arange(1, idx.size + 1)
+    s1, s2 = np.cumsum(r), np.cumsum(r**2)
+    inside = s2 - s1**2 / n  # sum of squares about the mean of the first k+1 frames
+    after = s2[-1] - s2  # sum of squares of the frames after k
+    cost = inside + after
+    ok = win[idx] >= w1 - 1
+    k = int(np.flatnonzero(ok)[np.argmin(cost[ok])]) if ok.any() else idx.size - 1
+    keep = np.zeros_like(sel)
+    keep[idx[: k + 1]] = True
+    return keep & sel, int(idx[k])
+
+
+def _ratio(stats: list[NDArray[np.float64]], thrs: list[float], n_win: int) -> NDArray[np.float64]:
+    """Per window, the largest |statistic| / threshold over the views (0 where no view judges)."""
+    ratio = np.zeros(n_win)
+    for st, thr in zip(stats, thrs, strict=True):
+        ratio = np.maximum(ratio, np.abs(np.nan_to_num(st)) / thr)
+    return ratio
+
+
+def _fits(r, e, t) -> tuple[float, float, float, float, NDArray[np.float64]]:
+    """Squared errors of the bias, drift and gain models of residual ``r`` (expected ``e``, time ``t`` in s),
+    the gain model's scale error b (r = b e) and the drift model's coefficients."""
+    ss_bias = float(np.sum((r - np.mean(r)) ** 2)) + 1e-12
+    x_drift = np.column_stack([np.ones_like(t), t])
+    c_drift, *_ = np.linalg.lstsq(x_drift, r, rcond=None)
+    ss_drift = float(np.sum((r - x_drift @ c_drift) ** 2))
+    b_gain = float(e @ r / (e @ e)) if e @ e > 0 else 0.0
+    ss_gain = float(np.sum((r - b_gain * e) ** 2))
+    return ss_bias, ss_drift, ss_gain, b_gain, c_drift
+
+
+def _gain_explains(ch: ChannelResidual, win, w0: int, w1: int, views: list[_View], thrs: list[float]) -> bool:
+    """Whether one scale error explains windows [w0, w1): it is the best model of their residual, and with it
+    removed no window of any view is beyond that view's threshold (the gaps between flagged runs included)."""
+    sel = (
+        (win >= w0)
+        & (win < w1)
+        & (ch.swing | ch.stance)
+        & np.isfinite(ch.residual)
+        & np.isfinite(ch.expected)
+    )
+    if sel.sum() < 20:
+        return False
+    t = (ch.t_ns[sel] - ch.t_ns[sel][0]) * 1e-9
+    ss_bias, ss_drift, ss_gain, b, _ = _fits(ch.residual[sel], ch.expected[sel], t)
+    if not (ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift):
+        return False
+    part = (win >= w0) & (win < w1)
+    rest = np.where(part, ch.residual - b * ch.expected, np.nan)
+    n_win = int(win[-1]) + 1
+    for v, thr in zip(views, thrs, strict=True):
+        st = _window_stat(v, rest, ch.expected, win, n_win)[w0:w1]
+        if (np.abs(np.nan_to_num(st)) > thr).any():
+            return False
+    return True
+
+
 def _window_medians(x, win, valid, n_win) -> NDArray[np.float64]:
-    med = np.full(n_win, np.nan)
-    idx = np.flatnonzero(valid)
-    if idx.size == 0:
-        return med
-    w = win[idx]
-    bounds = np.flatnonzero(np.diff(w)) + 1
-    for seg in np.split(idx, bounds):
-        if seg.size >= 10:
-            med[win[seg[0]]] = np.median(x[seg])
-    return med
+    """Median of ``x`` over the ``valid`` frames of each window (NaN where fewer than 10)."""
+    return _grouped_median(x[valid], win[valid], n_win, 10)
 
 
 class DropoutDetector:
@@ -258,8 +429,10 @@ class DropoutDetector:
         bad = ~np.isfinite(ch.measured)
         out = []
         last_t = int(ch.t_ns[-1])
+        dt_ns = int(np.median(np.diff(ch.t_ns))) if ch.t_ns.size > 1 else 0
         for i0, i1 in _runs(bad):
-            dur = (ch.t_ns[i1 - 1] - ch.t_ns[i0]) * 1e-9
+            # From the first missing frame to the next valid one: n missing frames last n frame periods.
+            dur = ((ch.t_ns[i1] if i1 < ch.t_ns.size else ch.t_ns[i1 - 1] + dt_ns) - ch.t_ns[i0]) * 1e-9
             if dur < MIN_DROPOUT_S:
                 continue
             out.append(
@@ -286,25 +459,28 @@ class StuckDetector:
     def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
         win = _windows(ch.t_ns)
         n_win = int(win[-1]) + 1
+        starts = np.array([i0 for i0, _ in _segments(win)])
+        m_lo, m_hi, m_n = _window_range(ch.measured, starts)
+        e_lo, e_hi, e_n = _window_range(ch.expected, starts)
+        # A live sensor's noise never repeats one value for a whole window; a constant reading is stuck
+        # unless the expected value is itself constant (a pressure point reading 0 in swing).
         stuck = np.zeros(n_win, dtype=bool)
-        for i0, i1 in _segments(win):
-            ok = np.isfinite(ch.measured[i0:i1])
-            if ok.sum() < 10:
-                continue
-            m = ch.measured[i0:i1][ok]
-            e = ch.expected[i0:i1]
-            e = e[np.isfinite(e)]
-            # A live sensor's noise never repeats one value for a whole window; a constant reading is stuck
-            # unless the expected value is itself constant (a pressure point reading 0 in swing).
-            stuck[win[i0]] = np.ptp(m) == 0.0 and e.size > 0 and np.ptp(e) > 0.005 * ch.load_scale
+        stuck[win[starts]] = (m_n >= 10) & (m_hi == m_lo) & (e_n > 0) & (e_hi - e_lo > 0.005 * ch.load_scale)
         out = []
         last_t = int(ch.t_ns[-1])
+        m = ch.measured
         for w0, w1 in _runs(stuck):
             if (w1 - w0) * WINDOW_S < MIN_FINDING_S:
                 continue
             i0 = int(np.flatnonzero(win >= w0)[0])
             i1 = int(np.flatnonzero(win < w1)[-1])
-            value = float(ch.measured[i0])
+            value = float(m[i0])
+            # The windows only say which half seconds were constant: the fault holds its value from the
+            # first frame of that unbroken run to its last.
+            before = np.flatnonzero(m[:i0] != value)
+            after = np.flatnonzero(m[i1 + 1 :] != value)
+            i0 = int(before[-1]) + 1 if before.size else 0
+            i1 = i1 + int(after[0]) if after.size else m.size - 1
             out.append(
                 Finding(
                     ch.sensor,
@@ -321,12 +497,22 @@ class StuckDetector:
         return out
 
 
+def _window_range(x: NDArray[np.float64], starts: NDArray[np.int64]):
+    """Per window (starting at frame indices ``starts``): min and max of the finite values, and their count."""
+    ok = np.isfinite(x)
+    lo = np.minimum.reduceat(np.where(ok, x, np.inf), starts)
+    hi = np.maximum.reduceat(np.where(ok, x, -np.inf), starts)
+    n = np.add.reduceat(ok.astype(np.int64), starts)
+    return lo, hi, n
+
+
 class NoiseDetector:
     """Noise increase and spikes: the residual's fast part, windowed, against the trial's own typical level.
 
     Swing and stance are judged apart: in swing the residual's fast part is the sensor's own noise, in stance it
-    also carries the estimate's (differentiated encoders), so each has its own typical level. The quiet fifth
-    of the windows sets that level, so that a noise increase over most of the trial still shows.
+    also carries the estimate's (differentiated encoders), so each has its own typical level. The quietest
+    well-sampled windows set that level (TYPICAL_PERCENTILE of those with TYPICAL_MIN_FRAMES frames), so
+    that a noise increase over most of the trial still shows.
     """
 
     name = "noise"
@@ -343,16 +529,16 @@ class NoiseDetector:
         typicals = []
         for cond in (ch.swing, ch.stance):
             fast = _fast_part(np.where(cond, ch.residual, np.nan))
-            level = np.full(n_win, np.nan)
-            for w0, w1 in _segments(win):
-                v = fast[w0:w1]
-                v = v[np.isfinite(v)]
-                if v.size >= 10:
-                    level[win[w0]] = 1.4826 * np.median(np.abs(v))
+            ok = np.isfinite(fast)
+            level = 1.4826 * _grouped_median(np.abs(fast[ok]), win[ok], n_win, 10)
             have = np.isfinite(level)
             if have.sum() < 3:
                 continue
-            typical = float(np.percentile(level[have], 20))
+            # The typical level: the quietest well-sampled windows (a low percentile of those with at least
+            # TYPICAL_MIN_FRAMES usable frames: a noise increase may cover most of a short trial).
+            count = np.bincount(win[ok], minlength=n_win)
+            sampled = have & (count >= TYPICAL_MIN_FRAMES)
+            typical = float(np.percentile(level[sampled if sampled.any() else have], TYPICAL_PERCENTILE))
             typicals.append(typical)
             noisy |= have & (np.nan_to_num(level) > max(4.0 * typical, floor))
             quiet |= have & (np.nan_to_num(level) < 2.0 * typical)
@@ -411,12 +597,52 @@ def _fast_part(r: NDArray[np.float64]) -> NDArray[np.float64]:
     """``r`` minus its 9-sample running median: removes the slow model error, keeps noise and spikes.
 
     Filtered run by run of finite samples (a condition's frames come in runs of a few hundred), so that no
-    window mixes two stances and no NaN enters the median.
+    window mixes two stances and no NaN enters the median; each run's ends repeat its edge sample (the
+    "nearest" mode of a median filter). One filter over all runs placed end to end, then the frames within
+    half a filter of a run's edge (whose windows reached into the next run) are filtered again on their own.
     """
     out = np.full(r.shape, np.nan)
-    for i0, i1 in _runs(np.isfinite(r)):
-        seg = r[i0:i1]
-        out[i0:i1] = seg - median_filter(seg, size=9, mode="nearest")
+    ok = np.isfinite(r)
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return out
+    x = r[idx]
+    med = median_filter(x, size=FAST_MEDIAN_SIZE, mode="nearest")
+    half = FAST_MEDIAN_SIZE // 2
+    breaks = np.flatnonzero(np.diff(idx) > 1) + 1
+    starts = np.concatenate([[0], breaks])
+    ends = np.concatenate([breaks, [idx.size]])
+    # Frames of the joined array within half a filter of a run's start or end.
+    near = np.zeros(idx.size, dtype=bool)
+    for off in range(half):
+        near[np.minimum(starts + off, idx.size - 1)] = True
+        near[np.maximum(ends - 1 - off, 0)] = True
+    k = np.flatnonzero(near)
+    run = np.searchsorted(starts, k, side="right") - 1
+    nb = np.clip(
+        k[:, None] + np.arange(-half, half + 1)[None, :], starts[run][:, None], ends[run][:, None] - 1
+    )
+    med[k] = np.median(x[nb], axis=1)
+    out[idx] = x - med
+    return out
+
+
+def _grouped_median(x: NDArray[np.float64], groups: NDArray[np.int64], n_groups: int, min_count: int):
+    """Median of ``x`` (finite) per group index in [0, n_groups) (``groups`` ascending, as windows of frames in
+    time order are), NaN where fewer than ``min_count``; the same numbers as ``np.median`` group by group.
+
+    All groups at once: one row per group (padded with +inf, which sorts last), sorted along the rows.
+    """
+    out = np.full(n_groups, np.nan)
+    if x.size == 0:
+        return out
+    counts = np.bincount(groups, minlength=n_groups)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    rows = np.full((n_groups, int(counts.max())), np.inf)
+    rows[groups, np.arange(x.size) - starts[groups]] = x
+    rows.sort(axis=1)
+    ok = np.flatnonzero(counts >= max(min_count, 1))
+    out[ok] = 0.5 * (rows[ok, (counts[ok] - 1) // 2] + rows[ok, counts[ok] // 2])
     return out
 
 
@@ -445,6 +671,8 @@ class SaturationDetector:
             return []
         out = []
         margin = 0.02 * ch.load_scale
+        swing_floor = FLOOR_SWING * ch.load_scale
+        stance_floor = FLOOR_STANCE.get(ctx.model, 0.1) * ch.load_scale
         for sign in (1.0, -1.0):
             v = sign * m
             loaded = ok & (v > 0.01 * ch.load_scale)
@@ -454,7 +682,18 @@ class SaturationDetector:
             level = float(vals[np.argmax(counts)])
             at = loaded & (v == level)
             beyond = at & (sign * ch.expected > level + margin)
-            if at.sum() >= max(20, 0.01 * ok.sum()) and beyond.sum() >= 0.3 * at.sum():
+            # A clipped sensor reads the truth below its ceiling: readings at the level where the load is
+            # observed (swing, single-support stance) to be below it by more than the estimate's trust floor
+            # there contradict a clip (a biased pressure point repeats its offset in the air).
+            below = at & (
+                (ch.swing & (sign * ch.expected < level - swing_floor))
+                | (ch.stance & (sign * ch.expected < level - stance_floor))
+            )
+            if (
+                at.sum() >= max(20, 0.01 * ok.sum())
+                and beyond.sum() >= 0.3 * at.sum()
+                and below.sum() < beyond.sum()
+            ):
                 idx = np.flatnonzero(at)
                 out.append(
                     Finding(
@@ -478,9 +717,11 @@ class DelayDetector:
     A channel that lags by tau reads x(t - tau). Per segment of DELAY_SEGMENT_S, the lag that best aligns the
     measured value with the expected one is searched on single-support stance frames, where the estimate is
     determined and varies with the gait; a segment is flagged when that lag is positive (sensors lag, they do
-    not lead), at least DELAY_MIN_S and two samples, and removes most of the mismatch
+    not lead), at least DELAY_MIN_S and two samples, inside the searched range, and removes most of the mismatch
     (DELAY_MIN_IMPROVEMENT of the squared error). Channels that barely change in stance (Fz in single
-    support) carry little timing information there and are not judged.
+    support) carry little timing information there and so are seldom flagged. DELAY_MIN_SEGMENTS successive
+    flagged segments make a finding, at their median lag; its onset and end are then placed frame by frame
+    (``_lag_change_points``).
     """
 
     name = "delay"
@@ -490,48 +731,59 @@ class DelayDetector:
             return []
         dt = float(np.median(np.diff(ch.t_ns))) * 1e-9
         max_lag = max(2, int(round(DELAY_MAX_S / dt)))
-        t = (ch.t_ns - ch.t_ns[0]) * 1e-9
-        seg = (t // DELAY_SEGMENT_S).astype(np.int64)
-        flagged = np.zeros(int(seg[-1]) + 1, dtype=bool)
-        lag_s = np.full(flagged.size, np.nan)
-        for i0, i1 in _segments(seg):
-            use = ch.stance[i0:i1] & np.isfinite(ch.measured[i0:i1])
-            if use.sum() < 100:
-                continue
-            m = ch.measured[i0:i1]
-
-            def mse(lag: int, i0: int = i0, i1: int = i1, use=use, m=m) -> float:
-                return _lagged_mse(ch.expected, m, use, i0, i1, lag)
-
-            # Coarse search over non-negative lags, then refined around the best one.
-            step = max(1, max_lag // 20)
-            coarse = {lag: mse(lag) for lag in range(0, max_lag + 1, step)}
-            best = min(coarse, key=lambda k: coarse[k])
-            fine = {lag: mse(lag) for lag in range(max(0, best - step), min(max_lag, best + step) + 1)}
-            best = min(fine, key=lambda k: fine[k])
-            sse0, best_sse = coarse[0], fine[best]
-            if not np.isfinite(sse0) or sse0 <= 0:
-                continue
-            k = seg[i0]
-            lag_s[k] = best * dt
-            flagged[k] = (
-                best >= 2 and best * dt >= DELAY_MIN_S and best_sse < (1.0 - DELAY_MIN_IMPROVEMENT) * sse0
-            )
+        seg = ((ch.t_ns - ch.t_ns[0]) // int(DELAY_SEGMENT_S * 1e9)).astype(np.int64)
+        n_seg = int(seg[-1]) + 1
+        use = ch.stance & np.isfinite(ch.measured)
+        count = np.bincount(seg[use], minlength=n_seg)
+        idx = np.flatnonzero(use & (count[seg] >= 100))
+        # Coarse search over non-negative lags, then refined around the best one; every segment at once.
+        step = max(1, max_lag // 20)
+        coarse = np.arange(0, max_lag + 1, step)
+        mse = _segment_lagged_mse(ch.expected, ch.measured, idx, seg, n_seg, coarse[None, :])
+        best_coarse = coarse[np.argmin(mse, axis=1)]
+        lo = np.maximum(0, best_coarse - step)
+        hi = np.minimum(max_lag, best_coarse + step)
+        fine = lo[:, None] + np.arange(2 * step + 1)[None, :]  # per segment; beyond hi masked below
+        fine_mse = _segment_lagged_mse(
+            ch.expected, ch.measured, idx, seg, n_seg, np.minimum(fine, hi[:, None])
+        )
+        fine_mse = np.where(fine <= hi[:, None], fine_mse, np.inf)
+        k_best = np.argmin(fine_mse, axis=1)
+        lag_n = fine[np.arange(n_seg), k_best]
+        best_sse = fine_mse[np.arange(n_seg), k_best]
+        sse0 = mse[:, 0]
+        judged = np.isfinite(sse0) & (sse0 > 0)
+        # A lag at the edge of the searched range is no estimate (the fit would go on improving beyond it: a
+        # scale error on a ramping load, not a shift).
+        flagged = (
+            judged
+            & (lag_n >= 2)
+            & (lag_n < max_lag)
+            & (lag_n * dt >= DELAY_MIN_S)
+            & (best_sse < (1.0 - DELAY_MIN_IMPROVEMENT) * sse0)
+        )
         out = []
         last_t = int(ch.t_ns[-1])
-        for s0, s1 in _runs(flagged):
-            if s1 - s0 < DELAY_MIN_SEGMENTS:
+        # Runs of flagged segments among the judged ones: a segment without stance frames says nothing.
+        have = np.flatnonzero(judged)
+        for r0, r1 in _runs(flagged[have]):
+            if r1 - r0 < DELAY_MIN_SEGMENTS:
                 continue  # a lag persists; one segment can be a step (a bias's onset) that a shift mimics
+            s0, s1 = int(have[r0]), int(have[r1 - 1]) + 1
+            lag = int(np.median(lag_n[have[r0:r1]]))
             i0 = int(np.flatnonzero(seg >= s0)[0])
-            i1 = int(np.flatnonzero(seg < s1)[-1])
-            mag = float(np.nanmedian(lag_s[s0:s1]))
+            i1 = int(np.flatnonzero(seg < s1)[-1]) + 1
+            t0, t1 = _lag_change_points(ch, i0, i1, lag, int(DELAY_SEGMENT_S / dt))
+            if not judged[s1:].any():
+                t1 = last_t  # nothing judged after it: not seen to end
+            mag = lag * dt
             out.append(
                 Finding(
                     ch.sensor,
                     ch.channel,
                     "delay",
-                    _to_s(int(ch.t_ns[i0]), ctx),
-                    _end_s(int(ch.t_ns[i1]), ctx, last_t),
+                    _to_s(t0, ctx),
+                    _end_s(t1, ctx, last_t),
                     round(mag, 4),
                     "s",
                     0.8,
@@ -541,16 +793,94 @@ class DelayDetector:
         return out
 
 
-def _lagged_mse(expected, measured_seg, use, i0: int, i1: int, lag: int) -> float:
-    """Variance of the mismatch of measured[i0:i1] against expected(t - lag), on ``use`` frames."""
-    j0 = i0 - lag
-    if j0 < 0:
-        return float("inf")
-    e = expected[j0 : i1 - lag]
-    ok = use & np.isfinite(e)
-    # Offset removed: a constant bias must not pass for a lag (a shifted gait-shaped signal can mimic a
-    # constant over a segment), and a biased sensor's lag is still found.
-    return float(np.var(measured_seg[ok] - e[ok])) if ok.sum() >= 100 else float("inf")
+def _segment_lagged_mse(expected, measured, idx, seg, n_seg: int, lags) -> NDArray[np.float64]:
+    """Per segment and lag, the variance of measured - expected(t - lag) over the frames ``idx`` of that
+    segment where both are finite; ``lags`` (1, k) for all segments or (n_seg, k) per segment. inf where fewer
+    than 100 frames count, or where the lag reaches before the first frame of the segment's frames.
+
+    The offset is removed: a constant bias must not pass for a lag (a shifted gait-shaped signal can mimic a
+    constant over a segment), and a biased sensor's lag is still found. Computed in chunks of whole segments.
+    """
+    k = lags.shape[1]
+    out = np.full((n_seg, k), np.inf)
+    if idx.size == 0:
+        return out
+    s_of = seg[idx]
+    bounds = np.flatnonzero(np.diff(s_of)) + 1
+    starts = np.concatenate([[0], bounds])
+    ends = np.concatenate([bounds, [idx.size]])
+    c0 = 0
+    while c0 < starts.size:
+        # Whole segments up to about LAG_CHUNK frames (bounds the (frames, lags) temporaries).
+        c1 = int(np.searchsorted(ends, ends[c0 - 1] + LAG_CHUNK if c0 else LAG_CHUNK, side="right"))
+        c1 = max(c1, c0 + 1)
+        f0, f1 = int(starts[c0]), int(ends[c1 - 1])
+        i = idx[f0:f1]
+        g = s_of[f0:f1]
+        lag = lags if lags.shape[0] == 1 else lags[g]
+        j = i[:, None] - lag
+        rel = starts[c0:c1] - f0  # each segment's first row in the chunk
+        segs = g[rel]
+        lo_j = int(i[0]) - int(lags.max())
+        if lo_j >= 0 and np.isfinite(expected[lo_j : int(i[-1]) + 1]).all():
+            # Every shifted value exists: sums of d and d^2 about the segment's mean reading (the variance does
+            # not change with a common shift, and the two sums cancel less).
+            n = np.diff(np.concatenate([rel, [i.size]])).astype(np.float64)[:, None]
+            ref = np.add.reduceat(measured[i], rel) / n[:, 0]
+            rows = np.repeat(np.arange(rel.size), n[:, 0].astype(np.int64))
+            d = (measured[i] - ref[rows])[:, None] - (expected[j] - ref[rows][:, None])
+            mean = np.add.reduceat(d, rel, axis=0) / n
+            var = np.maximum(np.add.reduceat(d * d, rel, axis=0) / n - mean**2, 0.0)
+            n = np.broadcast_to(n, var.shape)
+        else:
+            d = measured[i][:, None] - np.where(j >= 0, expected[np.clip(j, 0, None)], np.nan)
+            ok = np.isfinite(d)
+            rows = np.repeat(np.arange(rel.size), np.diff(np.concatenate([rel, [i.size]])))
+            n = np.add.reduceat(ok.astype(np.float64), rel, axis=0)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                mean = np.add.reduceat(np.where(ok, d, 0.0), rel, axis=0) / n
+                var = np.add.reduceat(np.where(ok, d - mean[rows], 0.0) ** 2, rel, axis=0) / n
+        first = i[rel]
+        reach = (first[:, None] - (lags if lags.shape[0] == 1 else lags[segs])) >= 0
+        out[segs] = np.where((n >= 100) & reach, var, np.inf)
+        c0 = c1
+    return out
+
+
+def _lag_change_points(ch: ChannelResidual, i0: int, i1: int, lag: int, reach: int) -> tuple[int, int]:
+    """Onset and end (ns) of a lag found on frames [i0, i1), placed where the lagged fit starts and stops
+    being the better one.
+
+    The segments only say which of them carried the lag. On the observable frames (swing and stance), the
+    improvement of each frame's squared mismatch when the expected value is shifted by ``lag`` is d(t)
+    (negative where the sensor does not lag: shifting then hurts); the onset is the frame t* within ``reach``
+    frames of i0 that maximises the sum of d over [t*, i0 + reach), the end the one within ``reach`` of i1 that
+    maximises the sum over [i1 - reach, end). Each side's offset is removed first, as in the lag search.
+    """
+    n = ch.t_ns.size
+    lo, hi = max(lag, i0 - reach), min(n, i1 + reach)
+    obs = (ch.swing | ch.stance)[lo:hi] & np.isfinite(ch.measured[lo:hi])
+    e_now, e_then = ch.expected[lo:hi], ch.expected[lo - lag : hi - lag]
+    obs &= np.isfinite(e_now) & np.isfinite(e_then)
+    m = ch.measured[lo:hi]
+    if obs.sum() < 20:
+        return int(ch.t_ns[i0]), int(ch.t_ns[i1 - 1])
+    r0 = m - e_now
+    r1 = m - e_then
+    r0 = r0 - np.median(r0[obs])
+    r1 = r1 - np.median(r1[obs])
+    d = np.where(obs, r0**2 - r1**2, 0.0)
+    # Onset: among frames [lo, i0 + reach), the start of the suffix with the largest sum.
+    a_hi = min(hi, i0 + reach) - lo
+    head = d[:a_hi]
+    suffix = np.cumsum(head[::-1])[::-1]
+    onset = lo + int(np.argmax(np.where(obs[:a_hi], suffix, -np.inf)))
+    # End: among frames [i1 - reach, hi), the end of the prefix with the largest sum.
+    b_lo = max(0, i1 - reach - lo)
+    tail = d[b_lo:]
+    prefix = np.cumsum(tail)
+    end = lo + b_lo + int(np.argmax(np.where(obs[b_lo:], prefix, -np.inf)))
+    return int(ch.t_ns[onset]), int(ch.t_ns[max(end, onset)])
 
 
 DETECTORS: dict[str, Detector] = {
@@ -566,11 +896,17 @@ DETECTORS: dict[str, Detector] = {
 }
 
 
-def detect_all(channels: list[ChannelResidual], ctx: DetectionContext) -> list[Finding]:
-    """Every detector on every channel, then the verdict-level clean-ups (see ``_consolidate``)."""
+def detect_all(channels: Iterable[ChannelResidual], ctx: DetectionContext) -> list[Finding]:
+    """Every detector on every channel, then the verdict-level clean-ups (see ``_consolidate``). Channels
+    are visited once, in order (a streaming audit reads each from disk when it is reached)."""
     findings: list[Finding] = []
+    kinds: dict[str, str] = {}
+    n_channels: Counter[str] = Counter()
+    residuals: dict[tuple[str, str], _Kept] = {}
     for ch in channels:
-        found = [f for d in DETECTORS.values() for f in d.detect(ch, ctx)]
+        kinds[ch.sensor] = ch.kind
+        n_channels[ch.sensor] += 1
+        found = found0 = [f for d in DETECTORS.values() for f in d.detect(ch, ctx)]
         # A stuck or saturated channel also disagrees with the estimate: report the cause, not the symptom.
         causes = [f for f in found if f.type in ("stuck", "saturation", "dropout", "delay")]
         if causes:
@@ -578,9 +914,18 @@ def detect_all(channels: list[ChannelResidual], ctx: DetectionContext) -> list[F
                 f for f in found if f.type not in ("bias", "drift", "gain") or not _overlaps_any(f, causes)
             ]
         findings.extend(found)
-    kinds = {ch.sensor: ch.kind for ch in channels}
-    n_channels = Counter(ch.sensor for ch in channels)
-    return _consolidate(findings, kinds, n_channels)
+        if ch.kind == "pressure" and any(f.type in OFFSET_TYPES + LEAKING_CAUSES for f in found0):
+            # Kept for the leak test between the array's points (_keep_dominant); only channels with an offset
+            # finding, so that a streamed audit holds at most a few.
+            residuals[(ch.sensor, ch.channel)] = _Kept(
+                ch.t_ns,
+                ch.residual,
+                ch.stance,
+                ch.swing,
+                FLOOR_SWING * ch.load_scale,
+                FLOOR_STANCE.get(ctx.model, 0.1) * ch.load_scale,
+            )
+    return _consolidate(findings, kinds, n_channels, residuals, ctx.start_ns)
 
 
 def _overlaps_any(f: Finding, others: list[Finding]) -> bool:
@@ -591,15 +936,24 @@ def _overlaps_any(f: Finding, others: list[Finding]) -> bool:
     )
 
 
-def _consolidate(findings: list[Finding], kinds: dict[str, str], n_channels: dict[str, int]) -> list[Finding]:
+def _consolidate(
+    findings: list[Finding],
+    kinds: dict[str, str],
+    n_channels: dict[str, int],
+    residuals: dict[tuple[str, str], _Kept] | None = None,
+    start_ns: int = 0,
+) -> list[Finding]:
     """Merge what is one fault seen several times.
 
     - A dropout on every channel of a sensor at once (its messages are missing) is one finding on ``all``.
     - One fault split in two by a stretch without evidence (windows with nothing observable, or stance windows
-      under the looser stance floor) is one finding when the pieces agree in type, sign and size.
-    - Pressure arrays: a single-point fault leaks a third of its size into the other points' observable
-      estimates (four corners); keep, per overlapping group of one type, the channel with the largest magnitude
-      when the others are at most half of it.
+      under the looser stance floor; a segment whose lag is not significant) is one finding when the pieces
+      agree in type, sign and size (offsets, delays).
+    - Pressure arrays: a single-point fault leaks a share of its size (a third, four corners) into the other
+      points' observable estimates: an offset finding whose stance residual is mostly a fraction of an
+      overlapping finding's residual is that finding's leak (``_is_leak``); for the other types, keep per
+      overlapping group of one type the channel with the largest magnitude when the others are at most half
+      of it.
     """
     out: list[Finding] = []
     by_sensor: dict[str, list[Finding]] = {}
@@ -619,7 +973,7 @@ def _consolidate(findings: list[Finding], kinds: dict[str, str], n_channels: dic
                 merged.extend(same)
         merged = _merge_split(merged)
         if kinds.get(sensor) == "pressure":
-            merged = _keep_dominant(merged)
+            merged = _keep_dominant(merged, residuals or {}, start_ns)
         out.extend(merged)
     out.sort(key=lambda f: (f.sensor, f.start_s, f.channel, f.type))
     return out
@@ -632,7 +986,7 @@ def _merge_split(fs: list[Finding]) -> list[Finding]:
         prev = out[-1] if out else None
         if (
             prev is not None
-            and prev.type in ("bias", "gain", "drift")
+            and prev.type in OFFSET_TYPES + ("delay",)
             and (prev.channel, prev.type) == (f.channel, f.type)
             and prev.end_s is not None
             and f.start_s - prev.end_s <= MERGE_GAP_S
@@ -641,7 +995,7 @@ def _merge_split(fs: list[Finding]) -> list[Finding]:
         ):
             out[-1] = replace(
                 prev,
-                end_s=f.end_s,
+                end_s=None if f.end_s is None else max(prev.end_s, f.end_s),
                 magnitude=0.5 * (prev.magnitude + f.magnitude),
                 confidence=max(prev.confidence, f.confidence),
             )
@@ -650,14 +1004,22 @@ def _merge_split(fs: list[Finding]) -> list[Finding]:
     return out
 
 
-def _keep_dominant(fs: list[Finding]) -> list[Finding]:
+def _keep_dominant(
+    fs: list[Finding], residuals: dict[tuple[str, str], _Kept], start_ns: int
+) -> list[Finding]:
     """Drop the leaks of a single-point pressure fault onto the other points (see ``_consolidate``)."""
-    offsets = ("bias", "drift", "gain")
     keep = []
     for f in fs:
-        if f.type in offsets:
-            rivals = [g for g in fs if g is not f and g.type in offsets and _overlaps_any(g, [f])]
-            if any(g.evidence > 2.0 * f.evidence for g in rivals):
+        if f.type in OFFSET_TYPES:
+            rivals = [
+                g
+                for g in fs
+                if g is not f
+                and g.channel != f.channel
+                and g.type in OFFSET_TYPES + LEAKING_CAUSES
+                and _overlaps_any(g, [f])
+            ]
+            if any(_is_leak(f, g, residuals, start_ns) for g in rivals):
                 continue
         else:
             rivals = [g for g in fs if g is not f and g.type == f.type and _overlaps_any(g, [f])]
@@ -665,6 +1027,44 @@ def _keep_dominant(fs: list[Finding]) -> list[Finding]:
                 continue
         keep.append(f)
     return keep
+
+
+def _is_leak(f: Finding, g: Finding, residuals: dict[tuple[str, str], _Kept], start_ns: int) -> bool:
+    """Whether offset finding ``f`` is the leak of ``g`` (an offset, or a stuck, clipped or late point) onto
+    another point of the same array.
+
+    A fault on one point shows on another point's observable residual in stance as a fixed multiple of its
+    own (the projection's off-diagonal share), and not at all in swing, where each point is compared directly.
+    So, over their common interval: in stance ``f``'s residual is a least-squares multiple c of ``g``'s with
+    |c| <= LEAK_MAX_SHARE, and what remains of it once that multiple is removed is within the stance trust
+    floor in every window (nothing of its own would have been flagged); and in swing ``f`` shows nothing (its
+    median within half the swing floor; a real fault on that point, a bias, would show there). Without the
+    residuals, the larger evidence wins (twice as large).
+    """
+    a = residuals.get((f.sensor, f.channel))
+    b = residuals.get((g.sensor, g.channel))
+    if a is None or b is None:
+        return g.evidence > 2.0 * f.evidence
+    inf = float("inf")
+    lo = max(f.start_s, g.start_s)
+    hi = min(f.end_s if f.end_s is not None else inf, g.end_s if g.end_s is not None else inf)
+    t = (a.t_ns - start_ns) * 1e-9
+    during = (t >= lo) & (t <= hi) & np.isfinite(a.residual) & np.isfinite(b.residual)
+    sel = during & a.stance
+    if sel.sum() < 50:
+        return g.evidence > 2.0 * f.evidence
+    x, y = b.residual[sel], a.residual[sel]
+    if x @ x <= 0:
+        return False
+    c = float(x @ y / (x @ x))
+    if abs(c) > LEAK_MAX_SHARE:
+        return False
+    win = _windows(a.t_ns)[sel]
+    rest = _grouped_median(y - c * x, win - win[0], int(win[-1] - win[0]) + 1, 10)
+    if (np.abs(np.nan_to_num(rest)) >= a.stance_floor).any():
+        return False
+    swing = during & a.swing
+    return swing.sum() < 10 or abs(float(np.median(a.residual[swing]))) < 0.5 * a.swing_floor
 
 
 def sensor_status(findings: list[Finding]) -> str:

@@ -608,13 +608,13 @@ def _write_rerun(
     for m in channels.meta:
         entity = f"sensors/{m.sensor}/{m.channel}"
         series.append(Series(entity, "measured", store.lazy(f"{m.key}/measured"), m.unit))
-        residual = store.load(f"{m.key}/residual")
         swing, stance = channels.masks[m.foot]
-        band = _residual_band(residual, swing, stance)
-        del residual
+        # Two numbers per channel, spread over the frames only when sent (a band per frame and channel
+        # held for the whole recording was 280 MB on a 30-minute trial).
+        widths = _residual_band_widths(store.load(f"{m.key}/residual"), swing, stance)
         series.append(Series(entity, "estimated", store.lazy(f"{m.key}/expected"), m.unit))
         for label, sign in (("estimated_lo", -1.0), ("estimated_hi", 1.0)):
-            loader = functools.partial(_banded, store, f"{m.key}/expected", band, sign)
+            loader = functools.partial(_banded, store, f"{m.key}/expected", widths, swing, stance, sign)
             series.append(Series(entity, label, LazyArray(loader, (n,), np.float64), m.unit))
         if m.kind == "pressure":  # a pressure channel reads the point's normal force itself
             truth_series(entity, f"{pressure_foot[m.sensor]}.{m.channel}.fz", m.unit)
@@ -670,8 +670,15 @@ def _write_rerun(
     )
 
 
-def _banded(store: ColumnStore, key: str, band: np.ndarray, sign: float) -> np.ndarray:
-    return store.load(key) + sign * band
+def _banded(
+    store: ColumnStore,
+    key: str,
+    widths: tuple[float, float],
+    swing: np.ndarray,
+    stance: np.ndarray,
+    sign: float,
+) -> np.ndarray:
+    return store.load(key) + sign * _band_per_frame(widths, swing, stance)
 
 
 # Half-width of an estimate's band: this many robust standard deviations of the residual (about 95 %).
@@ -681,16 +688,26 @@ _BAND_MIN_FRAMES = 20
 _MEASURED_COP_MIN_LOAD = 0.02
 
 
-def _residual_band(residual: np.ndarray, swing: np.ndarray, stance: np.ndarray) -> np.ndarray:
-    """Band half-width per frame: 2 robust std (1.4826 MAD about the median, so a fault's offset does not widen
-    it) of the residual over the swing frames where the foot swings, over the stance frames in single-support
-    stance; NaN where the channel is not observable (double support, transitions) or too few frames."""
-    band = np.full(residual.shape, np.nan)
+def _residual_band_widths(residual: np.ndarray, swing: np.ndarray, stance: np.ndarray) -> tuple[float, float]:
+    """Band half-widths in swing and in single-support stance: 2 robust std (1.4826 MAD about the median, so
+    a fault's offset does not widen it) of the residual over those frames; NaN with too few frames."""
+    out = []
     for mask in (swing, stance):
         sel = np.asarray(mask, dtype=bool) & np.isfinite(residual)
+        width = np.nan
         if sel.sum() >= _BAND_MIN_FRAMES:
             r = residual[sel]
-            band[mask] = _BAND_SIGMAS * 1.4826 * float(np.median(np.abs(r - np.median(r))))
+            width = _BAND_SIGMAS * 1.4826 * float(np.median(np.abs(r - np.median(r))))
+        out.append(width)
+    return out[0], out[1]
+
+
+def _band_per_frame(widths: tuple[float, float], swing: np.ndarray, stance: np.ndarray) -> np.ndarray:
+    """The band half-width at each frame: the swing width where the foot swings, the stance width in
+    single-support stance, NaN where the channel is not observable (double support, transitions)."""
+    band = np.full(swing.shape, np.nan)
+    band[swing] = widths[0]
+    band[stance] = widths[1]
     return band
 
 

@@ -636,10 +636,15 @@ def _log_series(
             ),
             static=True,
         )
-        columns = [np.asarray(line.series.values).astype(np.float32) for line in lines]
-        if keep is not None:  # float32 first: half the memory traffic, and the extremes are the same values
-            columns = [min_max_envelope(c, bin_frames)[keep] for c in columns]
+        # One line at a time, reduced to its envelope before the next is read (float32 first: half the memory
+        # traffic, and the extremes are the same values), so that a long trial holds one full line at most.
+        columns = []
+        for line in lines:
+            c = np.asarray(line.series.values).astype(np.float32)
+            columns.append(c if keep is None else min_max_envelope(c, bin_frames)[keep])
+            del c
         rows = np.column_stack(columns)
+        del columns
         for (lo, hi), index in zip(blocks, indexes, strict=True):
             rec.send_columns(path, indexes=[index], columns=[_scalar_column(rows[lo:hi])])
         if row_t.size > _BLOCK_ROWS:
