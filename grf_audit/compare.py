@@ -188,3 +188,34 @@ def pressure_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[C
                 )
             )
     return out
+
+
+def claimed_accuracy(ch: ChannelResidual, model: str, flagged: list[tuple[int, int]]) -> dict[str, object]:
+    """What the estimate vouches for on one channel of this trial: the robust spread (1.4826 MAD) of the
+    residual in swing and in single-support stance, outside the intervals ``flagged`` (ns) of this channel's
+    findings, next to the trust floors the detectors judge it by (NOTES.md: only these frames are observable)."""
+    from .detect import FLOOR_STANCE, FLOOR_SWING
+
+    ok = np.isfinite(ch.residual)
+    for a, b in flagged:
+        ok &= (ch.t_ns < a) | (ch.t_ns > b)
+
+    def spread(mask: NDArray[np.bool_]) -> tuple[float | None, int]:
+        r = ch.residual[mask & ok]
+        if r.size < 20:
+            return None, int(r.size)
+        return round(1.4826 * float(np.median(np.abs(r - np.median(r)))), 4), int(r.size)
+
+    sw, n_sw = spread(ch.swing)
+    st, n_st = spread(ch.stance)
+    return {
+        "sensor": ch.sensor,
+        "channel": ch.channel,
+        "unit": ch.unit,
+        "swing_sigma": sw,
+        "stance_sigma": st,
+        "swing_frames": n_sw,
+        "stance_frames": n_st,
+        "swing_floor": round(FLOOR_SWING * ch.load_scale, 4),
+        "stance_floor": round(FLOOR_STANCE.get(model, 0.1) * ch.load_scale, 4),
+    }

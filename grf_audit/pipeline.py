@@ -22,7 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .calibrate import ChannelCalibration, MassConsistency, calibrate, mass_consistency
-from .compare import ChannelResidual, _masks, ft_residuals, pressure_residuals
+from .compare import ChannelResidual, _masks, claimed_accuracy, ft_residuals, pressure_residuals
 from .crosscheck import add_cross_check, cross_check, drop_estimate_errors
 from .detect import DetectionContext, Finding, detect_all
 from .errors import InputError
@@ -180,7 +180,7 @@ def _finish(
         outcome: dict[str, Any] = {}
 
         def conclude() -> tuple[list[Finding], str]:
-            findings, calibration, mass_check = verdict.result()
+            findings, calibration, mass_check, accuracy = verdict.result()
             report = build_report(
                 log,
                 config,
@@ -192,6 +192,7 @@ def _finish(
                 present,
                 calibration=calibration,
                 mass_check=mass_check,
+                accuracy=accuracy,
             )
             outcome.update(findings=findings, report=report, summary=summary_text(report))
             return findings, outcome["summary"]
@@ -218,13 +219,26 @@ def _finish(
 
 def _verdict(
     log: TrialLog, config: RobotConfig, model: str, est: EstimatesView, channels: StoredChannels
-) -> tuple[list[Finding], list[ChannelCalibration], MassConsistency | None]:
-    """Findings (detectors, estimate errors dropped, cross-checks), calibration and mass consistency."""
+) -> tuple[list[Finding], list[ChannelCalibration], MassConsistency | None, list[dict[str, Any]]]:
+    """Findings (detectors, estimate errors dropped, cross-checks), calibration, mass consistency, and the
+    accuracy the estimate claims per channel (``compare.claimed_accuracy``)."""
     ctx = DetectionContext(start_ns=log.start_ns, end_ns=log.end_ns, model=model)
     findings = drop_estimate_errors(detect_all(channels, ctx), est, config, ctx)
     findings = add_cross_check(findings, cross_check(est, config, ctx, findings))
     calibration, mass_check = _calibration(log, config, est, channels, findings)
-    return findings, calibration, mass_check
+    spans: dict[tuple[str, str], list[tuple[int, int]]] = {}
+    for f in findings:
+        a = log.start_ns + int(round(f.start_s * 1e9))
+        b = log.end_ns if f.end_s is None else log.start_ns + int(round(f.end_s * 1e9))
+        for ch in (f.channel,) if f.channel != "all" else ():
+            spans.setdefault((f.sensor, ch), []).append((a, b))
+        if f.channel == "all":
+            spans.setdefault((f.sensor, "*"), []).append((a, b))
+    accuracy = [
+        claimed_accuracy(ch, model, spans.get((ch.sensor, ch.channel), []) + spans.get((ch.sensor, "*"), []))
+        for ch in channels
+    ]
+    return findings, calibration, mass_check, accuracy
 
 
 class _InChild:

@@ -39,6 +39,7 @@ def build_report(
     sensors_present: set[str],
     calibration: list[ChannelCalibration] | None = None,
     mass_check: MassConsistency | None = None,
+    accuracy: list[dict[str, Any]] | None = None,
 ) -> dict[str, Any]:
     verdicts = sensor_verdicts(config, findings, sensors_present)
     # Recalibration is advised only where a detector found an offset-type fault: the fit alone also absorbs
@@ -47,7 +48,7 @@ def build_report(
     counts = np.bincount(np.asarray(phase, dtype=np.int64), minlength=4) if len(phase) else np.zeros(4)
     n = int(len(phase))
     report = {
-        "report_version": 1,
+        "report_version": 2,
         "tool": {"name": "grf_audit", "version": __version__},
         "log": {
             "path": log.path,
@@ -66,6 +67,8 @@ def build_report(
             "frames": n,
             "qp_failures": int(qp_failures),
             "gait": {PHASE_NAMES[i]: round(float(counts[i]) / max(n, 1), 4) for i in range(4)},
+            # What the estimate vouches for on this trial, per channel (compare.claimed_accuracy).
+            "accuracy": list(accuracy or []),
         },
         "sensors": [
             {

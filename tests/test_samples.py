@@ -85,3 +85,18 @@ def test_outputs_and_estimates_against_truth(audits):
     tt = np.interp(est["t_ns"], truth["t_ns"], truth["left.fz"] + truth["right.fz"])
     keep = t > 0.3
     assert np.sqrt(np.mean((total[keep] - tt[keep]) ** 2)) / MG < 0.02
+
+
+def test_report_states_the_accuracy_the_estimate_claims(audits):
+    """Per channel, the residual's spread where it is observable, next to the detectors' trust floors: on a
+    healthy simulated trial the estimate must be well inside its floors, and the faulty channel's own fault
+    interval must not inflate its figure."""
+    healthy = audits["walk_healthy"][0].report["estimator"]["accuracy"]
+    assert len(healthy) == 2 * 6 + 2 * 4  # every F/T axis and every pressure point
+    for a in healthy:
+        assert a["swing_frames"] > 500 and a["stance_frames"] > 500
+        assert a["swing_sigma"] < 0.5 * a["swing_floor"], a
+        assert a["stance_sigma"] < a["stance_floor"], a
+    faulty = audits["walk_ft_right_bias"][0].report["estimator"]["accuracy"]
+    fz = next(a for a in faulty if a["sensor"] == "ft_right" and a["channel"] == "fz")
+    assert fz["swing_sigma"] < 0.5 * fz["swing_floor"]  # the +90 N offset is excluded, not averaged in
