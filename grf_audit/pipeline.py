@@ -169,7 +169,9 @@ def _finish(
     present = set(est.measured_ft_wrench_sole) | set(est.measured_pressure)
     acc.store.flush()  # the child must see every row on disk (and must not write any itself)
     verdict = _InChild(_verdict, log, config, model, est, channels)
+    created = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
+    done = False
     stem = log_path.name.split(".")[0] if log_path.is_file() else log_path.name
     staging = Path(tempfile.mkdtemp(prefix=".grf_audit-", dir=out_dir))
     try:
@@ -205,14 +207,18 @@ def _finish(
         flagged = {(f.sensor, f.channel) for f in findings}
         shown = list(channels.select(flagged))
         (staging / "report.html").write_text(render_html(report, shown), encoding="utf-8")
-        acc.parquet_path.replace(staging / "estimates.parquet")
+        # The scratch directory may be on another file system (a tmpfs /tmp): move, not rename.
+        shutil.move(acc.parquet_path, staging / "estimates.parquet")
         files = []
         for f in sorted(staging.iterdir()):
             dest = out_dir / f.name
             f.replace(dest)
             files.append(dest)
+        done = True
     finally:
         verdict.close()
+        if not done and created:  # an error: leave no trace, not even the directory made for the outputs
+            shutil.rmtree(out_dir, ignore_errors=True)
         shutil.rmtree(staging, ignore_errors=True)
     return AuditResult(report, summary, out_dir, tuple(files))
 
