@@ -126,26 +126,12 @@ def run_audit(
                 task.update(completed=done_ns * 1e-9)
                 del est, wlog
                 release_memory()
-        log = _summary_log(spilled)
+        log = spilled.summary()
         spilled.close()
         view, channels = acc.finish()
         return _finish(log_path, out_dir, log, config, model, view, channels, acc, rerun, rerun_rate_hz)
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
-
-
-def _summary_log(spilled: SpilledLog) -> TrialLog:
-    """The log's summary for the report (path, span, topics, metadata, stream issues), without its streams."""
-    return TrialLog(
-        path=spilled.path,
-        start_ns=spilled.start_ns,
-        end_ns=spilled.end_ns,
-        topics=spilled.topics,
-        imu=None,
-        joints=None,
-        metadata=spilled.metadata,
-        issues=spilled.issues,
-    )
 
 
 def _finish(

@@ -303,6 +303,10 @@ class SpilledLog:
             return ix.sorted_ns.load()
         return ix.sorted_ns.load()[ix.keep.load().astype(bool)[ix.order.load()]]
 
+    def summary(self) -> TrialLog:
+        """The log without its streams: path, span, topics, metadata and stream issues (for the report)."""
+        return self._trial_log(None, None, {}, {})
+
     def window(self, lo_ns: int | None = None, hi_ns: int | None = None) -> TrialLog:
         """The trial restricted to the samples stamped in ``[lo_ns, hi_ns)`` (None: unbounded)."""
         imu: ImuStream | None = None
@@ -365,6 +369,15 @@ class SpilledLog:
                     t_ns=t,
                     normal_force=cols("p", k),
                 )
+        return self._trial_log(imu, joints, wrenches, pressures)
+
+    def _trial_log(
+        self,
+        imu: ImuStream | None,
+        joints: JointStream | None,
+        wrenches: dict[str, WrenchStream],
+        pressures: dict[str, PressureStream],
+    ) -> TrialLog:
         return TrialLog(
             path=self.path,
             start_ns=self.start_ns,
