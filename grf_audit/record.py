@@ -18,33 +18,60 @@ from typing import Any
 
 import numpy as np
 
-_BLOCK_ROWS = 65_536  # rows a column gathers in memory before it is written
+_BLOCK_ROWS = 65_536  # rows a column gathers in memory before it is written (0.5 MB of float64)
 
 
 @dataclass
-class _Column:
+class Column:
+    """One raw column file appended in blocks (callers hand it small pieces: an MCAP chunk's ~100 samples,
+    or a window's kept frames), read back whole, by row range, or by rows. Shared by the spilled log
+    (``grf_audit.io.spill``) and the results store below."""
+
     path: Path
     dtype: np.dtype
     rows: int = 0
-    pending: list[np.ndarray] = field(default_factory=list)
+    pending: list[np.ndarray] = field(default_factory=list)  # rows not yet on disk
+    pending_rows: int = 0
 
     def write(self, values: np.ndarray) -> None:
+        # A copy: a slice of a window's array must not keep the whole window alive until the block is written.
         self.pending.append(np.array(values, dtype=self.dtype))
+        self.pending_rows += values.shape[0]
         self.rows += values.shape[0]
-        if sum(p.shape[0] for p in self.pending) >= _BLOCK_ROWS:
+        if self.pending_rows >= _BLOCK_ROWS:
             self.flush()
 
     def flush(self) -> None:
         if self.pending:
             with open(self.path, "ab") as fh:
                 np.concatenate(self.pending).tofile(fh)
-            self.pending = []
+            self.pending, self.pending_rows = [], 0
+
+    def memmap(self) -> np.memmap:
+        self.flush()
+        return np.memmap(self.path, dtype=self.dtype, mode="r", shape=(self.rows,))
 
     def load(self) -> np.ndarray:
         self.flush()
         if self.rows == 0:
             return np.zeros(0, dtype=self.dtype)
         return np.fromfile(self.path, dtype=self.dtype, count=self.rows)
+
+    def read(self, a: int, b: int) -> np.ndarray:
+        """Rows [a, b), read from disk."""
+        self.flush()
+        if b <= a:
+            return np.zeros(0, dtype=self.dtype)
+        with open(self.path, "rb") as fh:
+            fh.seek(a * self.dtype.itemsize)
+            return np.fromfile(fh, dtype=self.dtype, count=b - a)
+
+    def take(self, rows: np.ndarray) -> np.ndarray:
+        """The given rows (mostly one contiguous stretch): their span is read, then indexed."""
+        if rows.size == 0:
+            return np.zeros(0, dtype=self.dtype)
+        lo, hi = int(rows.min()), int(rows.max()) + 1
+        return self.read(lo, hi)[rows - lo]
 
 
 class ColumnStore:
@@ -53,7 +80,7 @@ class ColumnStore:
     def __init__(self, directory: Path) -> None:
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
-        self._columns: dict[str, list[_Column]] = {}
+        self._columns: dict[str, list[Column]] = {}
         self._two_d: set[str] = set()  # names appended as (m, k) arrays
 
     def append(self, name: str, values: np.ndarray) -> None:
@@ -62,7 +89,7 @@ class ColumnStore:
         cols = self._columns.get(name)
         if cols is None:
             cols = self._columns[name] = [
-                _Column(self.directory / f"{len(self._columns)}_{j}.bin", v.dtype) for j in range(width)
+                Column(self.directory / f"{len(self._columns)}_{j}.bin", v.dtype) for j in range(width)
             ]
         if len(cols) != width:
             raise ValueError(f"{name}: {width} columns, earlier windows had {len(cols)}")

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..record import Column
 from ..types import (
     F64,
     I64,
@@ -34,56 +35,6 @@ KINDS = ("imu", "joints", "wrench", "pressure")
 _FLOAT = np.dtype(np.float64)
 _INT = np.dtype(np.int64)
 _BOOL = np.dtype(np.uint8)
-_WRITE_BLOCK_ROWS = 65_536  # per column: 0.5 MB
-
-
-@dataclass
-class _Column:
-    path: Path
-    dtype: np.dtype
-    rows: int = 0
-    pending: list[np.ndarray] = field(default_factory=list)  # rows not yet on disk
-    pending_rows: int = 0
-
-    def write(self, values: np.ndarray) -> None:
-        # Batches are small (an MCAP chunk holds ~100 samples of a topic): write them in blocks.
-        self.pending.append(np.asarray(values, dtype=self.dtype))
-        self.pending_rows += values.shape[0]
-        self.rows += values.shape[0]
-        if self.pending_rows >= _WRITE_BLOCK_ROWS:
-            self.close()
-
-    def close(self) -> None:
-        if self.pending:
-            with open(self.path, "ab") as fh:
-                np.concatenate(self.pending).tofile(fh)
-            self.pending, self.pending_rows = [], 0
-
-    def memmap(self) -> np.memmap:
-        self.close()
-        return np.memmap(self.path, dtype=self.dtype, mode="r", shape=(self.rows,))
-
-    def load(self) -> np.ndarray:
-        self.close()
-        if self.rows == 0:
-            return np.zeros(0, dtype=self.dtype)
-        return np.fromfile(self.path, dtype=self.dtype, count=self.rows)
-
-    def read(self, a: int, b: int) -> np.ndarray:
-        """Rows [a, b), read from disk."""
-        self.close()
-        if b <= a:
-            return np.zeros(0, dtype=self.dtype)
-        with open(self.path, "rb") as fh:
-            fh.seek(a * self.dtype.itemsize)
-            return np.fromfile(fh, dtype=self.dtype, count=b - a)
-
-    def take(self, rows: np.ndarray) -> np.ndarray:
-        """The given rows (mostly a contiguous stretch), read through a memory map that is dropped after."""
-        if rows.size == 0:
-            return np.zeros(0, dtype=self.dtype)
-        lo, hi = int(rows.min()), int(rows.max()) + 1
-        return self.read(lo, hi)[rows - lo]
 
 
 @dataclass
@@ -98,13 +49,13 @@ class _SpilledStream:
     has_velocity: bool = False
     has_orientation: bool = False
     # Columns, also the stamps ("@stamp"), log times ("@log") and per-field non-finite flags ("@bad:<field>").
-    columns: dict[str, _Column] = field(default_factory=dict)
+    columns: dict[str, Column] = field(default_factory=dict)
     rows: int = 0
 
     def append(self, name: str, values: np.ndarray, dtype: np.dtype = _FLOAT) -> None:
         col = self.columns.get(name)
         if col is None:
-            col = self.columns[name] = _Column(self.directory / f"{len(self.columns)}.bin", dtype)
+            col = self.columns[name] = Column(self.directory / f"{len(self.columns)}.bin", dtype)
             if self.rows:  # a column first seen now (a joint name new in this batch): NaN (not bad) before
                 col.write(_filler(dtype, self.rows))
         col.write(values)
@@ -201,9 +152,9 @@ class _Index:
     """A stream's stamps on disk: the stable order by stamp (recording positions), the sorted stamps, and
     which samples are usable (reference signals: all finite; None: all)."""
 
-    order: _Column
-    sorted_ns: _Column
-    keep: _Column | None
+    order: Column
+    sorted_ns: Column
+    keep: Column | None
 
     def searchsorted(self, t_ns: int) -> int:
         mm = self.sorted_ns.memmap()
@@ -230,7 +181,7 @@ class SpilledLog:
         self.metadata = metadata
         for s in writer.streams.values():
             for col in s.columns.values():
-                col.close()
+                col.flush()
         self.streams = {t: s for t, s in writer.streams.items() if t in roles and s.rows > 0}
         counted = [i for i in topics if i.count]
         self.start_ns = min((i.first_ns for i in counted), default=0)
@@ -267,15 +218,15 @@ class SpilledLog:
                 keep = ok if (not ok.all() and ok.any()) else None
             order = np.argsort(t_rec, kind="stable")
             d = s.directory
-            ix = _Index(_Column(d / "order.bin", _INT), _Column(d / "sorted.bin", _INT), None)
+            ix = _Index(Column(d / "order.bin", _INT), Column(d / "sorted.bin", _INT), None)
             ix.order.write(order)
             ix.sorted_ns.write(t_rec[order])
             if keep is not None:
-                ix.keep = _Column(d / "keep.bin", _BOOL)
+                ix.keep = Column(d / "keep.bin", _BOOL)
                 ix.keep.write(keep)
             for c in (ix.order, ix.sorted_ns, ix.keep):
                 if c is not None:
-                    c.close()
+                    c.flush()
             self.index[topic] = ix
             del order, t_rec, bad
         self.issues = tuple(issues)
