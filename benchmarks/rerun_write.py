@@ -18,7 +18,7 @@ import argparse
 import os
 import tempfile
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -33,61 +33,102 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def capture(log: Path, out_dir: Path) -> dict[str, Any]:
-    """Run the audit, keeping the arguments of its one write_recording call."""
-    captured: dict[str, Any] = {}
-    real = viz.write_recording
+    """Run the audit (its recording written in this process), keeping what it sends to the recording: the
+    plots' series (read back in full once the trial is done), the 3-D scene's blocks joined, the phases, the
+    findings and the summary, as ``write_recording``'s arguments."""
+    captured: dict[str, Any] = {"scenes": [], "scene_t": []}
+    real = viz.RecordingWriter
 
-    def keep(target: viz.RerunTarget, **kwargs: Any) -> None:
-        captured.update(kwargs)
-        real(target, **kwargs)
+    class Keep(real):  # type: ignore[misc, valid-type]
+        def __init__(self, target: viz.RerunTarget, **kwargs: Any) -> None:
+            super().__init__(target, **kwargs)
+            captured.update(kwargs)
 
-    viz.write_recording = keep  # the pipeline imports it from the module at call time
+        def send_robot(self, robot: viz.RobotScene, t_ns: Any, *, decimated: bool = True) -> None:
+            super().send_robot(robot, t_ns, decimated=decimated)
+            captured["scenes"].append(robot)
+            captured["scene_t"].append(np.asarray(t_ns))
+
+        def send_phases(self, phases: Any) -> None:
+            super().send_phases(phases)
+            captured["phases"] = np.asarray(phases)
+
+        def send_conclusion(self, findings: Any, summary_markdown: str) -> None:
+            super().send_conclusion(findings, summary_markdown)
+            captured.update(findings=list(findings), summary_markdown=summary_markdown)
+            # Every value while the audit's column store still exists.
+            captured["series"] = [replace(s, values=np.asarray(s.values)) for s in captured["series"]]
+
+    viz.RecordingWriter = Keep  # the audit's writer looks it up in the module when it opens the recording
+    os.environ["GRF_AUDIT_PARALLEL"] = "0"  # ... in this process
     try:
         run_audit(log, out_dir)
     finally:
-        viz.write_recording = real
+        viz.RecordingWriter = real
+        del os.environ["GRF_AUDIT_PARALLEL"]
+    scenes, scene_t = captured.pop("scenes"), captured.pop("scene_t")
+    captured["robot"] = _join(scenes, [t.size for t in scene_t]) if scenes else None
+    captured["robot_t_ns"] = np.concatenate(scene_t) if scenes else None
     return captured
 
 
+def _join(scenes: list[viz.RobotScene], sizes: list[int]) -> viz.RobotScene:
+    """Blocks of one scene as one (per-frame arrays joined; the rest, e.g. contact points, from the first)."""
+
+    def join(values: list[Any]) -> Any:
+        if isinstance(values[0], dict):
+            return {k: join([v[k] for v in values]) for k in values[0]}
+        if isinstance(values[0], np.ndarray) and all(
+            v.shape[:1] == (m,) for v, m in zip(values, sizes, strict=True)
+        ):
+            return np.concatenate(values)
+        return values[0]
+
+    first = scenes[0]
+    return replace(first, **{f.name: join([getattr(s, f.name) for s in scenes]) for f in fields(first)})
+
+
 def tile(kwargs: dict[str, Any], n_out: int) -> dict[str, Any]:
-    """The same trial repeated to ``n_out`` frames on a continued clock."""
+    """The same trial repeated to ``n_out`` frames on a continued clock (the 3-D scene, on its own decimated
+    clock, repeated as many times)."""
     t = np.asarray(kwargs["t_ns"], dtype=np.int64)
     n = t.size
     reps = -(-n_out // n)
     period = int(t[-1] - t[0]) + int(np.median(np.diff(t)))
-    t_out = (t[None, :] + period * np.arange(reps)[:, None]).reshape(-1)[:n_out]
 
-    def rows(a: Any) -> Any:
-        a = np.asarray(a)
-        return np.resize(a, (n_out, *a.shape[1:])) if a.ndim and a.shape[0] == n else a
+    def repeat_clock(times: Any, m_out: int) -> np.ndarray:
+        times = np.asarray(times, dtype=np.int64)
+        return (times[None, :] + period * np.arange(reps)[:, None]).reshape(-1)[:m_out]
 
-    def per_key(d: Any) -> Any:
-        return {k: rows(v) for k, v in d.items()}
+    def tiler(m: int, m_out: int) -> Any:
+        def rows(a: Any) -> Any:
+            if isinstance(a, dict):
+                return {k: rows(v) for k, v in a.items()}
+            if isinstance(a, np.ndarray) and a.ndim and a.shape[0] == m:
+                return np.resize(a, (m_out, *a.shape[1:]))
+            return a
 
+        return rows
+
+    rows = tiler(n, n_out)
+    out = {
+        **kwargs,
+        "t_ns": repeat_clock(t, n_out),
+        "series": [replace(s, values=rows(np.asarray(s.values))) for s in kwargs["series"]],
+        "phases": rows(kwargs["phases"]),
+    }
     robot = kwargs["robot"]
     if robot is not None:
-        robot = replace(
+        m = int(np.asarray(kwargs["robot_t_ns"]).size)
+        m_out = -(-m * n_out // n)
+        scene_rows = tiler(m, m_out)
+        keep = {"contact_points_sole"}  # per contact point, not per frame
+        out["robot"] = replace(
             robot,
-            sole_position_world=per_key(robot.sole_position_world),
-            sole_rotation_world=per_key(robot.sole_rotation_world),
-            com_world=rows(robot.com_world),
-            point_force_estimated=per_key(robot.point_force_estimated),
-            point_force_measured=per_key(robot.point_force_measured),
-            cop_estimated_sole=per_key(robot.cop_estimated_sole),
-            cop_measured_sole=per_key(robot.cop_measured_sole),
-            base_position_world=rows(robot.base_position_world),
-            base_rotation_world=rows(robot.base_rotation_world),
-            joint_positions=per_key(robot.joint_positions),
-            friction_active=per_key(robot.friction_active),
-            force_estimated_sole=per_key(robot.force_estimated_sole),
+            **{f.name: scene_rows(getattr(robot, f.name)) for f in fields(robot) if f.name not in keep},
         )
-    return {
-        **kwargs,
-        "t_ns": t_out,
-        "series": [replace(s, values=rows(s.values)) for s in kwargs["series"]],
-        "phases": rows(kwargs["phases"]),
-        "robot": robot,
-    }
+        out["robot_t_ns"] = repeat_clock(kwargs["robot_t_ns"], m_out)
+    return out
 
 
 def timed_write(kwargs: dict[str, Any], path: Path, series_rate_hz: float | None) -> dict[str, float]:

@@ -8,12 +8,10 @@ never leaves half-written files behind.
 from __future__ import annotations
 
 import functools
-import multiprocessing as mp
-import os
 import shutil
 import tempfile
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass, replace
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -31,11 +29,19 @@ from .io.reader import spill_log
 from .io.spill import SpilledLog
 from .kinematics import GRAVITY_M_S2
 from .progress import Progress
-from .record import ColumnStore, LazyArray, LazyMapping, release_memory
+from .record import ColumnStore, LazyMapping, release_memory
+from .recording import RecordingProcess, save_scene
 from .report import build_report, report_json, summary_text
 from .report_html import render_html
 from .robots.config import RobotConfig, config_from_metadata, load_config_file
-from .stream import DEFAULT_WINDOW_S, WindowPlan, estimate_windows, slice_frames, take_frames
+from .stream import (
+    DEFAULT_WINDOW_S,
+    WindowPlan,
+    estimate_windows,
+    slice_frames,
+    take_frames,
+    trial_timeline,
+)
 from .types import TrialLog
 
 START_UP_S = 0.3  # the first frames carry the smoothers' start-up; not used for model checks
@@ -109,104 +115,130 @@ def run_audit(
     The trial is estimated ``window_s`` seconds at a time (``grf_audit.stream``: every frame as one
     whole-trial run gives it, so the report does not depend on ``window_s``); what the detectors and the
     recording need of every frame waits on disk (``grf_audit.record``), so memory does not grow with the
-    trial's length. ``show_progress``: a bar with rate and time left (None: when stdout is a terminal)."""
+    trial's length. The recording is written meanwhile by a process of its own (``grf_audit.recording``).
+    ``show_progress``: a bar with rate and time left (None: when stdout is a terminal)."""
     log_path = Path(log_path)
     out_dir = Path(out_dir)
     scratch = Path(tempfile.mkdtemp(prefix="grf_audit-"))
+    created = False
+    done = False
+    staging: Path | None = None
+    writer: RecordingProcess | None = None
     try:
         spilled, config = open_trial(log_path, robot_config, urdf, scratch / "log")
-        acc = _Accumulator(config, ColumnStore(scratch / "record"), scratch / "estimates.parquet")
-        span_s = (spilled.end_ns - spilled.start_ns) * 1e-9
-        with Progress(enabled=show_progress) as bars:
-            task = bars.add_task(f"audit {log_path.name}", total=span_s, unit="s")
-            release_memory()
-            for plan, est, wlog in estimate_windows(spilled, config, model, window_s=window_s):
-                acc.add(plan, est, wlog)
-                done_ns = int(est.t_ns[plan.keep[1] - plan.first - 1]) - spilled.start_ns
-                task.update(completed=done_ns * 1e-9)
-                del est, wlog
-                release_memory()
-        log = spilled.summary()
-        spilled.close()
-        view, channels = acc.finish()
-        return _finish(log_path, out_dir, log, config, model, view, channels, acc, rerun, rerun_rate_hz)
-    finally:
-        shutil.rmtree(scratch, ignore_errors=True)
-
-
-def _finish(
-    log_path: Path,
-    out_dir: Path,
-    log: TrialLog,
-    config: RobotConfig,
-    model: str,
-    est: EstimatesView,
-    channels: StoredChannels,
-    acc: _Accumulator,
-    rerun: Any | None,
-    rerun_rate_hz: float | None,
-) -> AuditResult:
-    """Detection, report and recording over the whole trial, from the stored per-frame results.
-
-    The verdict (detectors, cross-checks, calibration) is computed in a forked child process while this one
-    writes the recording's time series: on two cores the two take the time of the longer one. Both read the
-    column store; nothing is shared but the files. The recording's findings and summary go in last."""
-    mass = float(est.total_mass_kg)
-    present = set(est.measured_ft_wrench_sole) | set(est.measured_pressure)
-    acc.store.flush()  # the child must see every row on disk (and must not write any itself)
-    verdict = _InChild(_verdict, log, config, model, est, channels)
-    created = not out_dir.exists()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    done = False
-    stem = log_path.name.split(".")[0] if log_path.is_file() else log_path.name
-    staging = Path(tempfile.mkdtemp(prefix=".grf_audit-", dir=out_dir))
-    try:
+        created = not out_dir.exists()
+        out_dir.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".grf_audit-", dir=out_dir))
+        stem = log_path.name.split(".")[0] if log_path.is_file() else log_path.name
         from .viz import RerunTarget  # Rerun is imported only when a recording is written
 
         target = rerun or RerunTarget(save_path=staging / f"{stem}.rrd", series_rate_hz=rerun_rate_hz)
         release_memory()
-        outcome: dict[str, Any] = {}
-
-        def conclude() -> tuple[list[Finding], str]:
-            findings, calibration, mass_check, accuracy = verdict.result()
-            report = build_report(
-                log,
-                config,
-                mass,
-                model,
-                est.phase,
-                int(np.sum(est.qp_failed)),
-                findings,
-                present,
-                calibration=calibration,
-                mass_check=mass_check,
-                accuracy=accuracy,
-            )
-            outcome.update(findings=findings, report=report, summary=summary_text(report))
-            return findings, outcome["summary"]
-
-        _write_rerun(target, stem, log, config, est, channels, acc, conclude, _truth_beside(log_path))
-        if not outcome:  # the recording did not ask for them (no sink): conclude anyway
-            conclude()
-        findings, report, summary = outcome["findings"], outcome["report"], outcome["summary"]
-        (staging / "report.json").write_text(report_json(report), encoding="utf-8")
-        flagged = {(f.sensor, f.channel) for f in findings}
+        # Forked now, while this process is small: the writer's resident size starts from this one's.
+        writer = RecordingProcess(target, stem, spilled.start_ns, _truth_beside(log_path), scratch / "writer")
+        acc = _Accumulator(config, ColumnStore(scratch / "record"), scratch / "estimates.parquet")
+        span_s = (spilled.end_ns - spilled.start_ns) * 1e-9
+        clock = trial_timeline(spilled)
+        with Progress(enabled=show_progress) as bars:
+            task = bars.add_task(f"audit {log_path.name}", total=span_s, unit="s")
+            for i, (plan, est, wlog) in enumerate(
+                estimate_windows(spilled, config, model, window_s=window_s, clock=clock)
+            ):
+                scene, scene_t = acc.add(plan, est, wlog)
+                acc.store.flush()  # the writer reads the window's rows from disk
+                scene_file = save_scene(scratch / f"scene{i}.pkl", scene, scene_t) if scene_t.size else None
+                if i == 0:
+                    assert clock is not None
+                    writer.send(
+                        "open",
+                        config,
+                        clock.frame_t_ns,
+                        acc.store.reader(clock.frame_t_ns.size),
+                        acc.channels,
+                        acc.measured_ft,
+                        scene_file,
+                    )
+                writer.send("window", plan.keep[1], scene_file)
+                done_ns = int(est.t_ns[plan.keep[1] - plan.first - 1]) - spilled.start_ns
+                task.update(completed=done_ns * 1e-9)
+                del est, wlog, scene
+                release_memory()
+        log = spilled.summary()
+        spilled.close()
+        est_view, channels = acc.finish()
+        writer.send("end", channels.masks, est_view.phase)
+        result = _conclude(log_path, log, config, model, est_view, channels)
+        findings_json = [
+            {
+                "sensor": f.sensor,
+                "channel": f.channel,
+                "type": f.type,
+                "start_s": f.start_s,
+                "end_s": f.end_s,
+                "magnitude": f.magnitude,
+                "text": f.text,
+            }
+            for f in result.findings
+        ]
+        writer.send("conclude", findings_json, "```\n" + result.summary + "\n```")
+        (staging / "report.json").write_text(report_json(result.report), encoding="utf-8")
+        flagged = {(f.sensor, f.channel) for f in result.findings}
         shown = list(channels.select(flagged))
-        (staging / "report.html").write_text(render_html(report, shown), encoding="utf-8")
+        (staging / "report.html").write_text(render_html(result.report, shown), encoding="utf-8")
+        del shown
         # The scratch directory may be on another file system (a tmpfs /tmp): move, not rename.
         shutil.move(acc.parquet_path, staging / "estimates.parquet")
+        writer.wait()
         files = []
         for f in sorted(staging.iterdir()):
             dest = out_dir / f.name
             f.replace(dest)
             files.append(dest)
         done = True
+        return AuditResult(result.report, result.summary, out_dir, tuple(files))
     finally:
-        verdict.close()
+        if writer is not None:
+            writer.close()
+        if staging is not None:
+            shutil.rmtree(staging, ignore_errors=True)
         if not done and created:  # an error: leave no trace, not even the directory made for the outputs
             shutil.rmtree(out_dir, ignore_errors=True)
-        shutil.rmtree(staging, ignore_errors=True)
-    return AuditResult(report, summary, out_dir, tuple(files))
+        shutil.rmtree(scratch, ignore_errors=True)
+
+
+@dataclass(frozen=True)
+class _Conclusion:
+    findings: list[Finding]
+    report: dict[str, Any]
+    summary: str
+
+
+def _conclude(
+    log_path: Path,
+    log: TrialLog,
+    config: RobotConfig,
+    model: str,
+    est: EstimatesView,
+    channels: StoredChannels,
+) -> _Conclusion:
+    """The verdict over the whole trial (from the stored per-frame results) and the report."""
+    mass = float(est.total_mass_kg)
+    present = set(est.measured_ft_wrench_sole) | set(est.measured_pressure)
+    findings, calibration, mass_check, accuracy = _verdict(log, config, model, est, channels)
+    report = build_report(
+        log,
+        config,
+        mass,
+        model,
+        est.phase,
+        int(np.sum(est.qp_failed)),
+        findings,
+        present,
+        calibration=calibration,
+        mass_check=mass_check,
+        accuracy=accuracy,
+    )
+    return _Conclusion(findings, report, summary_text(report))
 
 
 def _verdict(
@@ -233,55 +265,6 @@ def _verdict(
     return findings, calibration, mass_check, accuracy
 
 
-class _InChild:
-    """``fn(*args)`` in a forked child process (its result comes back pickled), or here where fork is not
-    available, in a daemonic process, or with ``GRF_AUDIT_PARALLEL=0``. A child that fails is not trusted
-    gives."""
-
-    def __init__(self, fn: Callable[..., Any], *args: Any) -> None:
-        self._fn, self._args = fn, args
-        self._proc: Any = None
-        self._conn: Any = None
-        if (
-            os.environ.get("GRF_AUDIT_PARALLEL", "1") != "0"
-            and "fork" in mp.get_all_start_methods()
-            and not mp.current_process().daemon  # e.g. a Dask worker: it may not have children
-        ):
-            ctx = mp.get_context("fork")
-            self._conn, child_conn = ctx.Pipe(duplex=False)
-            self._proc = ctx.Process(target=_child_main, args=(fn, args, child_conn), daemon=True)
-            self._proc.start()
-            child_conn.close()
-
-    def result(self) -> Any:
-        if self._proc is not None:
-            try:
-                ok, value = self._conn.recv()
-            except (EOFError, OSError):
-                ok, value = False, None
-            self.close()
-            if ok:
-                return value
-        return self._fn(*self._args)
-
-    def close(self) -> None:
-        if self._proc is not None:
-            self._conn.close()
-            self._proc.join(timeout=10)
-            if self._proc.is_alive():
-                self._proc.kill()
-            self._proc = None
-
-
-def _child_main(fn: Callable[..., Any], args: tuple[Any, ...], conn: Any) -> None:
-    try:
-        conn.send((True, fn(*args)))
-    except BaseException:  # noqa: BLE001 (the parent repeats the call and raises the error itself)
-        conn.send((False, None))
-    finally:
-        conn.close()
-
-
 class _Accumulator:
     """Collects each window's kept frames: small per-frame arrays in memory, the rest in the column store,
     the estimates table in a Parquet file, the 3-D scene at its own rate."""
@@ -293,8 +276,6 @@ class _Accumulator:
         self._parquet: Any = None
         self.small: dict[str, list[np.ndarray]] = {}
         self.channels: list[_ChannelMeta] = []
-        self.scene_rows: list[Any] = []
-        self.scene_t: list[np.ndarray] = []
         self.mass = float("nan")
         self.model = ""
         self.measured_ft: tuple[str, ...] = ()
@@ -303,7 +284,8 @@ class _Accumulator:
     def _small(self, name: str, values: np.ndarray) -> None:
         self.small.setdefault(name, []).append(np.asarray(values))
 
-    def add(self, plan: WindowPlan, est: Estimates, wlog: TrialLog) -> None:
+    def add(self, plan: WindowPlan, est: Estimates, wlog: TrialLog) -> tuple[Any, np.ndarray]:
+        """Keeps the window's frames; returns its 3-D scene and the scene's times."""
         k0, k1 = plan.keep[0] - plan.first, plan.keep[1] - plan.first
         config, store = self.config, self.store
         self.mass, self.model = float(est.total_mass_kg), est.model
@@ -350,8 +332,7 @@ class _Accumulator:
         if plan.keep[0] == 0:
             rows = np.concatenate([[0], rows]).astype(np.intp)
         # Only the scene's frames (kinematics, wrenches and sensors picked first: 1/20 of the work).
-        self.scene_rows.append(_robot_scene(wlog, config, take_frames(est, rows, est.n)))
-        self.scene_t.append(est.t_ns[rows])
+        return _robot_scene(wlog, config, take_frames(est, rows, est.n)), est.t_ns[rows]
 
     def finish(self) -> tuple[EstimatesView, StoredChannels]:
         if self._parquet is not None:
@@ -373,29 +354,6 @@ def _foot_of(config: RobotConfig, sensor: str) -> str:
         if p.name == sensor:
             return p.foot
     raise KeyError(sensor)
-
-
-def _concat_scenes(scenes: list[Any]) -> Any:
-    first = scenes[0]
-    changes: dict[str, Any] = {}
-    for name in (
-        "sole_position_world",
-        "sole_rotation_world",
-        "point_force_estimated",
-        "point_force_measured",
-        "cop_estimated_sole",
-        "cop_measured_sole",
-        "joint_positions",
-        "friction_active",
-        "force_estimated_sole",
-    ):
-        changes[name] = {
-            k: np.concatenate([getattr(s, name)[k] for s in scenes]) for k in getattr(first, name)
-        }
-    for name in ("com_world", "base_position_world", "base_rotation_world"):
-        v = getattr(first, name)
-        changes[name] = None if v is None else np.concatenate([getattr(s, name) for s in scenes])
-    return replace(first, **changes)
 
 
 @dataclass(frozen=True)
@@ -557,164 +515,8 @@ def _truth_beside(log_path: Path) -> Path | None:
     return cand if cand.is_file() else None
 
 
-def _truth_column(path: Path, column: str, t_ns: np.ndarray) -> np.ndarray:
-    """One truth column on the audit's timeline (NaN if the sidecar cannot be read)."""
-    try:
-        table = pq.read_table(path, columns=["t_ns", column], memory_map=True)
-    except (OSError, ValueError, pa.ArrowException):
-        return np.full(t_ns.shape, np.nan)
-    tt = table.column("t_ns").to_numpy()
-    values = table.column(column).to_numpy().astype(np.float64)
-    del table
-    out = np.interp(t_ns, tt, values)
-    del tt, values
-    release_memory()
-    return out
-
-
-def _truth_columns(path: Path | None) -> set[str]:
-    if path is None:
-        return set()
-    try:
-        return set(pq.read_schema(path).names)
-    except (OSError, ValueError, pa.ArrowException):
-        return set()
-
-
-def _write_rerun(
-    target: Any,
-    stem: str,
-    log: TrialLog,
-    config: RobotConfig,
-    est: EstimatesView,
-    channels: StoredChannels,
-    acc: _Accumulator,
-    conclude: Callable[[], tuple[list[Finding], str]],
-    truth: Path | None,
-) -> None:
-    """The audit's Rerun recording: per sensor channel measured, estimated with its band (and the truth of a
-    pressure point) as the lines of ``sensors/<sensor>/<channel>``, the sensor's residuals as the lines of
-    ``sensors/<sensor>/residual``; per foot the sole-frame wrench and point forces against the F/T and
-    pressure sensors and the simulator's truth (``feet/<foot>/<channel>``); the 3-D scene (``world/...``).
-    ``target.series_rate_hz`` decides how long trials are decimated (see ``viz.series_bin_frames``). Every
-    series is read from the column store when it is sent."""
-    from .estimate.estimator import WRENCH_COLUMNS
-    from .viz import Series, write_recording
-
-    store, t_ns, n = channels.store, est.t_ns, est.n
-    series: list[Series] = []
-    truth_cols = _truth_columns(truth)
-
-    def truth_series(entity: str, column: str, unit: str) -> None:
-        if truth is not None and column in truth_cols:
-            loader = functools.partial(_truth_column, truth, column, t_ns)
-            series.append(Series(entity, "truth", LazyArray(loader, (n,), np.float64), unit))
-
-    pressure_foot = {p.name: p.foot for p in config.pressure_sensors}
-    for m in channels.meta:
-        entity = f"sensors/{m.sensor}/{m.channel}"
-        series.append(Series(entity, "measured", store.lazy(f"{m.key}/measured"), m.unit))
-        swing, stance = channels.masks[m.foot]
-        # Two numbers per channel, spread over the frames only when sent (a band per frame and channel
-        # held for the whole recording was 280 MB on a 30-minute trial).
-        widths = _residual_band_widths(store.load(f"{m.key}/residual"), swing, stance)
-        series.append(Series(entity, "estimated", store.lazy(f"{m.key}/expected"), m.unit))
-        for label, sign in (("estimated_lo", -1.0), ("estimated_hi", 1.0)):
-            loader = functools.partial(_banded, store, f"{m.key}/expected", widths, swing, stance, sign)
-            series.append(Series(entity, label, LazyArray(loader, (n,), np.float64), m.unit))
-        if m.kind == "pressure":  # a pressure channel reads the point's normal force itself
-            truth_series(entity, f"{pressure_foot[m.sensor]}.{m.channel}.fz", m.unit)
-        series.append(Series(entity, "residual", store.lazy(f"{m.key}/residual"), m.unit))
-
-    for foot in config.feet:
-        ft_here = [
-            s.name for s in config.ft_sensors if s.foot == foot and s.name in est.measured_ft_wrench_sole
-        ]
-        for j, name in enumerate(WRENCH_COLUMNS):
-            entity, unit = f"feet/{foot}/{name}", ("N" if j < 3 else "N*m")
-            # The band is on the sensor tabs; here it would add 24 lines to 168 (+14 % to the file).
-            series.append(Series(entity, "estimated", store.lazy(f"feet/{foot}/wrench", j), unit))
-            for s in ft_here:
-                series.append(Series(entity, f"measured_{s}", store.lazy(f"ft/{s}/sole", j), unit))
-            truth_series(entity, f"{foot}.{name}", unit)
-        for i, point in enumerate(config.feet[foot].point_names):
-            entity = f"feet/{foot}/{point}"
-            series.append(Series(entity, "estimated", store.lazy(f"feet/{foot}/points", i), "N"))
-            for m in channels.meta:
-                if m.kind == "pressure" and m.foot == foot and m.channel == point:
-                    series.append(
-                        Series(entity, f"measured_{m.sensor}", store.lazy(f"{m.key}/measured"), "N")
-                    )
-            truth_series(entity, f"{foot}.{point}.fz", "N")
-
-    def findings_and_summary() -> tuple[list[dict[str, Any]], str]:
-        findings, summary = conclude()
-        findings_json = [
-            {
-                "sensor": f.sensor,
-                "channel": f.channel,
-                "type": f.type,
-                "start_s": f.start_s,
-                "end_s": f.end_s,
-                "magnitude": f.magnitude,
-                "text": f.text,
-            }
-            for f in findings
-        ]
-        return findings_json, "```\n" + summary + "\n```"
-
-    write_recording(
-        target,
-        recording_name=stem,
-        t_ns=t_ns,
-        series=series,
-        phases=est.phase,
-        findings=findings_and_summary,
-        start_ns=log.start_ns,
-        robot=_concat_scenes(acc.scene_rows),
-        robot_t_ns=np.concatenate(acc.scene_t),
-    )
-
-
-def _banded(
-    store: ColumnStore,
-    key: str,
-    widths: tuple[float, float],
-    swing: np.ndarray,
-    stance: np.ndarray,
-    sign: float,
-) -> np.ndarray:
-    return store.load(key) + sign * _band_per_frame(widths, swing, stance)
-
-
-# Half-width of an estimate's band: this many robust standard deviations of the residual (about 95 %).
-_BAND_SIGMAS = 2.0
-_BAND_MIN_FRAMES = 20
 # Measured CoP only where the foot carries this fraction of the body weight (below, the ratio is noise).
 _MEASURED_COP_MIN_LOAD = 0.02
-
-
-def _residual_band_widths(residual: np.ndarray, swing: np.ndarray, stance: np.ndarray) -> tuple[float, float]:
-    """Band half-widths in swing and in single-support stance: 2 robust std (1.4826 MAD about the median, so
-    a fault's offset does not widen it) of the residual over those frames; NaN with too few frames."""
-    out = []
-    for mask in (swing, stance):
-        sel = np.asarray(mask, dtype=bool) & np.isfinite(residual)
-        width = np.nan
-        if sel.sum() >= _BAND_MIN_FRAMES:
-            r = residual[sel]
-            width = _BAND_SIGMAS * 1.4826 * float(np.median(np.abs(r - np.median(r))))
-        out.append(width)
-    return out[0], out[1]
-
-
-def _band_per_frame(widths: tuple[float, float], swing: np.ndarray, stance: np.ndarray) -> np.ndarray:
-    """The band half-width at each frame: the swing width where the foot swings, the stance width in
-    single-support stance, NaN where the channel is not observable (double support, transitions)."""
-    band = np.full(swing.shape, np.nan)
-    band[swing] = widths[0]
-    band[stance] = widths[1]
-    return band
 
 
 def _robot_scene(log: TrialLog, config: RobotConfig, est: Estimates) -> Any:

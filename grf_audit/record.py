@@ -119,12 +119,35 @@ class ColumnStore:
             return cols[0].load()
         return np.column_stack([c.load() for c in cols])
 
+    def read(self, name: str, a: int, b: int, column: int | None = None) -> np.ndarray:
+        """Rows [a, b) of the array (or of one of its columns)."""
+        cols = self._columns[name]
+        if column is not None:
+            return cols[column].read(a, b)
+        if name not in self._two_d:
+            return cols[0].read(a, b)
+        return np.column_stack([c.read(a, b) for c in cols])
+
     def lazy(self, name: str, column: int | None = None) -> LazyArray:
-        """The array (or one column) as a stand-in that reads it only when NumPy asks for its values."""
+        """The array (or one column) as a stand-in that reads it only when NumPy asks for its values (or a
+        block of rows, ``read(a, b)``)."""
         cols = self._columns[name]
         n = cols[0].rows
         shape = (n, len(cols)) if column is None and name in self._two_d else (n,)
-        return LazyArray(lambda: self.load(name, column), shape, cols[0].dtype)
+        return LazyArray(
+            lambda: self.load(name, column), shape, cols[0].dtype, lambda a, b: self.read(name, a, b, column)
+        )
+
+    def reader(self, rows: int) -> ColumnStore:
+        """A read-only copy for another process: the same files, with the ``rows`` they will have once every
+        window is appended (``flush`` after each one; read only rows written so far)."""
+        copy = ColumnStore.__new__(ColumnStore)
+        copy.directory = self.directory
+        copy._columns = {
+            k: [Column(c.path, c.dtype, rows) for c in cols] for k, cols in self._columns.items()
+        }
+        copy._two_d = set(self._two_d)
+        return copy
 
     def close(self) -> None:
         shutil.rmtree(self.directory, ignore_errors=True)
@@ -155,10 +178,21 @@ _TRIM: Any = None
 class LazyArray:
     """An array on disk: shape and dtype known, values read on ``np.asarray`` (and dropped after use)."""
 
-    def __init__(self, loader: Callable[[], np.ndarray], shape: tuple[int, ...], dtype: Any) -> None:
+    def __init__(
+        self,
+        loader: Callable[[], np.ndarray],
+        shape: tuple[int, ...],
+        dtype: Any,
+        ranged: Callable[[int, int], np.ndarray] | None = None,
+    ) -> None:
         self._loader = loader
+        self._ranged = ranged
         self.shape = shape
         self.dtype = np.dtype(dtype)
+
+    def read(self, a: int, b: int) -> np.ndarray:
+        """Rows [a, b) (only those are read where the source allows it)."""
+        return self._ranged(a, b) if self._ranged is not None else np.asarray(self)[a:b]
 
     @property
     def ndim(self) -> int:

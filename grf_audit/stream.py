@@ -91,6 +91,12 @@ def spilled_clock(spilled: SpilledLog, joint_topic: str) -> TrialClock:
     return TrialClock.of(_distinct_sorted(stamps[joint_topic]), stamps)
 
 
+def trial_timeline(spilled: SpilledLog) -> TrialClock | None:
+    """The trial's clock, its frames at the joint-state stamps (None: the log has no joint states)."""
+    joints = spilled.topic_of("joints")
+    return spilled_clock(spilled, joints[0]) if joints else None
+
+
 def estimate_windows(
     spilled: SpilledLog,
     config: RobotConfig,
@@ -99,12 +105,13 @@ def estimate_windows(
     window_s: float = DEFAULT_WINDOW_S,
     margin_s: float = DEFAULT_MARGIN_S,
     allow_missing_joints: bool = False,
+    clock: TrialClock | None = None,
 ) -> Iterator[tuple[WindowPlan, Estimates, TrialLog]]:
-    """Estimate each window in turn; yields its plan, its estimates (all its frames) and its log."""
-    joints = spilled.topic_of("joints")
-    if not joints:
+    """Estimate each window in turn; yields its plan, its estimates (all its frames) and its log.
+    ``clock``: the trial's (``trial_timeline``), when the caller has it already."""
+    clock = clock or trial_timeline(spilled)
+    if clock is None:
         return
-    clock = spilled_clock(spilled, joints[0])
     plans = plan_windows(clock.frame_t_ns, window_s, margin_s)
     carry = None
     for p in plans:

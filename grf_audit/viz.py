@@ -32,7 +32,6 @@ rerun-sdk 0.41.
 
 from __future__ import annotations
 
-import functools
 import math
 import os
 import re
@@ -41,7 +40,7 @@ import uuid
 import xml.etree.ElementTree as ET
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -230,50 +229,164 @@ def write_recording(
     (int8: 0 double support, 1 left single, 2 right single, 3 none) and the ``robot`` scene. ``findings`` are
     dicts with keys sensor, channel, type, start_s, end_s, magnitude, text, times in seconds from
     ``start_ns``; or a function returning them and the summary, called once the series and the scene are
-    sent (a streaming audit computes its verdict meanwhile). ``robot_t_ns``: the ``robot`` scene is on this
-    clock of its own, already decimated to its rate (a streaming audit keeps only those frames); None: on
-    ``t_ns``. Series values may be any array-like with ``shape`` that NumPy can read
-    (``grf_audit.record.LazyArray``): each is read when it is sent. The series are sent at the rate
-    ``target.series_rate_hz`` asks for (automatic: every frame up to :data:`FULL_RATE_MAX_ROWS` frames, else
-    a min/max envelope; see :func:`series_bin_frames`). A ``.rrd`` file appears complete or not at all: it is
-    written under a temporary name in the same directory
-    and renamed when finished.
+    sent. ``robot_t_ns``: the ``robot`` scene is on this clock of its own, already decimated to its rate;
+    None: on ``t_ns``. Series values may be any array-like with ``shape`` that NumPy can read
+    (``grf_audit.record.LazyArray``; with a ``read(a, b)`` method, a block of frames at a time). The series
+    are sent at the rate ``target.series_rate_hz`` asks for (automatic: every frame up to
+    :data:`FULL_RATE_MAX_ROWS` frames, else a min/max envelope; see :func:`series_bin_frames`). A ``.rrd``
+    file appears complete or not at all: it is written under a temporary name in the same directory and
+    renamed when finished. (A streaming audit sends its trial in pieces through :class:`RecordingWriter`.)
     """
     t = _check_clock(t_ns)
     _check_inputs(t, series, phases, robot if robot_t_ns is None else None)
     robot_t = t if robot_t_ns is None else _check_clock(robot_t_ns)
-    if robot is not None and robot_t_ns is not None:
-        _check_robot(robot_t.size, robot)
     if not callable(findings):
-        checked_findings = [_check_finding(i, f) for i, f in enumerate(findings)]
-    blueprint = build_blueprint(series, robot=robot)
-    rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
-    # Our "log_time" is the log's clock: Rerun's wall-clock "log_time" and "log_tick" must not mix with it.
-    rec.set_log_time_enabled(False)
-    rec.set_log_tick_enabled(False)
-    clock = _Clock(is_unix_time=t.size > 0 and int(t[0]) >= _UNIX_TIME_FROM_NS)
-    with _sink(target, rec, blueprint):
-        rec.send_recording_name(recording_name)
-        if start_ns > 0:
-            rec.send_recording_start_time_nanos(int(start_ns))
-        bins = series_bin_frames(t, target.series_rate_hz)
-        _log_series(rec, clock, t, series, bins, flush=functools.partial(_flush, rec, target))
+        for i, f in enumerate(findings):
+            _check_finding(i, f)  # before anything is written
+    with RecordingWriter(
+        target, recording_name=recording_name, t_ns=t, series=series, start_ns=start_ns, robot=robot
+    ) as writer:
+        writer.send_series(0, t.size)
         if phases is not None:
-            _log_phases(rec, clock, t, np.asarray(phases))
+            writer.send_phases(np.asarray(phases))
         if robot is not None:
-            _log_robot(
-                rec,
-                clock,
-                robot_t,
-                robot,
-                decimated=robot_t_ns is not None,
-                flush=functools.partial(_flush, rec, target),
-            )
+            writer.send_robot(robot, robot_t, decimated=robot_t_ns is not None)
         if callable(findings):  # known only now (computed while the series were sent)
-            found, summary_markdown = findings()
-            checked_findings = [_check_finding(i, f) for i, f in enumerate(found)]
+            findings, summary_markdown = findings()
+        writer.send_conclusion(findings, summary_markdown)
+
+
+class RecordingWriter:
+    """An open recording that a trial is sent to in pieces: frame ranges of its series, blocks of its 3-D
+    scene, the gait phases, then the findings and the summary. Entered, it opens the sink (see
+    :func:`write_recording`); left without an error, it finishes it (a ``.rrd`` file is renamed into place).
+
+    ``series`` fixes the recording's plots and layout up front (their values are read only when a range is
+    sent); ``robot``, when given, is a scene whose static parts (URDF, soles) describe the layout too. Static
+    data (styling, geometry) is sent once however many pieces follow."""
+
+    def __init__(
+        self,
+        target: RerunTarget,
+        *,
+        recording_name: str,
+        t_ns: NDArray[np.int64],
+        series: Sequence[Series],
+        start_ns: int = 0,
+        robot: RobotScene | None = None,
+    ) -> None:
+        self.target = target
+        self.t = _check_clock(t_ns)
+        self.lines = _plot_lines(series)
+        self.bin_frames = series_bin_frames(self.t, target.series_rate_hz)
+        self._blueprint = build_blueprint(series, robot=robot)
+        self._name = recording_name
+        self._start_ns = int(start_ns)
+        self.clock = _Clock(is_unix_time=self.t.size > 0 and int(self.t[0]) >= _UNIX_TIME_FROM_NS)
+        self._stack = ExitStack()
+        self.rec: _Recording | None = None
+
+    def __enter__(self) -> RecordingWriter:
+        rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
+        if not rec.is_enabled():  # Rerun's own switch would drop every call and leave no file, silently
+            raise GrfAuditError(f"{self.target.describe()}: Rerun is switched off here (RERUN=off): unset it")
+        # Our "log_time" is the log's clock: Rerun's wall-clock "log_time" and "log_tick" must not mix with it.
+        rec.set_log_time_enabled(False)
+        rec.set_log_tick_enabled(False)
+        self._stack.enter_context(_sink(self.target, rec, self._blueprint))
+        self.rec = _Recording(rec)
+        rec.send_recording_name(self._name)
+        if self._start_ns > 0:
+            rec.send_recording_start_time_nanos(self._start_ns)
+        return self
+
+    def __exit__(self, *exc: Any) -> bool:
+        return bool(self._stack.__exit__(*exc))
+
+    def flush(self) -> None:
+        """Wait for the encoder (bounds its queue; raises if the sink failed)."""
+        _flush(self._open(), self.target)
+
+    def _open(self) -> _Recording:
+        if self.rec is None:
+            raise RuntimeError("RecordingWriter used outside its with block")
+        return self.rec
+
+    def series_end(self, b: int) -> int:
+        """The largest frame index <= ``b`` that a range of :meth:`send_series` may end at (an envelope
+        bin is sent whole)."""
+        return b if b >= self.t.size else b - b % self.bin_frames
+
+    def send_series(self, a: int, b: int, paths: Sequence[str] | None = None) -> None:
+        """Frames [a, b) of the plots at ``paths`` (None: all). ``a`` must start an envelope bin and ``b`` end
+        one (see :meth:`series_end`), so that pieces give the rows the whole trial gives."""
+        if a % self.bin_frames or self.series_end(b) != b or not 0 <= a <= b <= self.t.size:
+            raise ValueError(f"series range [{a}, {b}) does not fall on bins of {self.bin_frames} frames")
+        rec = self._open()
+        step = _BLOCK_ROWS if self.bin_frames == 1 else self.bin_frames * (_BLOCK_ROWS // 2)
+        for path in self.lines if paths is None else paths:
+            lines = self.lines[path]
+            rec.log(
+                path,
+                rr.SeriesLines(
+                    colors=[line.color for line in lines],
+                    names=[line.name for line in lines],
+                    widths=[line.width for line in lines],
+                ),
+                static=True,
+            )
+            for lo in range(a, b, step):
+                hi = min(lo + step, b)
+                _send_series_rows(rec, self.clock, path, self.t[lo:hi], lines, lo, self.bin_frames)
+            if b - a > _BLOCK_ROWS:
+                # The encoder is slower than send_columns: waiting for it after each long entity bounds the
+                # queue to one entity (an hour of 40 series at 1 kHz: peak RSS 3.5 -> 1.5 GB, 25 -> 16 s).
+                self.flush()
+
+    def send_phases(self, phases: NDArray[np.integer]) -> None:
+        """The gait phase of every frame of the trial (codes of :data:`PHASE_NAMES`)."""
+        _log_phases(self._open(), self.clock, self.t, np.asarray(phases))
+
+    def send_robot(self, robot: RobotScene, t_ns: NDArray[np.int64], *, decimated: bool = True) -> None:
+        """A block of the 3-D scene: its frames at ``t_ns`` (``decimated``: already at the scene's rate)."""
+        t = _check_clock(t_ns)
+        _check_robot(t.size, robot)
+        if t.size:
+            _log_robot(self._open(), self.clock, t, robot, decimated=decimated, flush=self.flush)
+
+    def send_conclusion(self, findings: Sequence[Mapping[str, Any]], summary_markdown: str) -> None:
+        """The findings (dicts as :func:`write_recording` takes them) and the summary (markdown)."""
+        checked = [_check_finding(i, f) for i, f in enumerate(findings)]
+        rec = self._open()
         rec.log("summary", rr.TextDocument(summary_markdown, media_type="text/markdown"), static=True)
-        _log_findings(rec, clock, checked_findings, int(start_ns))
+        _log_findings(rec, self.clock, checked, self._start_ns)
+
+
+class _Recording:
+    """A recording stream that sends each static entry (entity path and archetype) once: a scene sent in
+    blocks repeats none of its geometry or styling."""
+
+    def __init__(self, rec: rr.RecordingStream) -> None:
+        self.stream = rec
+        self._sent: set[tuple[str, str]] = set()
+        self.urdf_tree: Any = None  # the robot's URDF as Rerun loaded it (its geometry is sent once)
+
+    def log(self, path: str, entry: Any, *, static: bool = False) -> None:
+        if static:
+            key = (path, type(entry).__name__)
+            if key in self._sent:
+                return
+            self._sent.add(key)
+        self.stream.log(path, entry, static=static)
+
+    def send_columns(self, path: str, **kwargs: Any) -> None:
+        self.stream.send_columns(path, **kwargs)
+
+    def send_chunks(self, chunks: Any) -> None:
+        self.stream.send_chunks(chunks)
+
+    def flush(self, timeout_sec: float) -> None:
+        self.stream.flush(timeout_sec=timeout_sec)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -302,7 +415,7 @@ def _sink(target: RerunTarget, rec: rr.RecordingStream, blueprint: rrb.Blueprint
         rec.disconnect()
 
 
-def _flush(rec: rr.RecordingStream, target: RerunTarget) -> None:
+def _flush(rec: rr.RecordingStream | _Recording, target: RerunTarget) -> None:
     """Wait until everything sent so far is written or delivered (rerun raises RuntimeError if it cannot)."""
     try:
         rec.flush(timeout_sec=_FLUSH_TIMEOUT_S)
@@ -611,53 +724,36 @@ class _ArrowBatch:
         return self.array
 
 
-def _log_series(
-    rec: rr.RecordingStream,
-    clock: _Clock,
-    t: I64,
-    series: Sequence[Series],
-    bin_frames: int,
-    *,
-    flush: Callable[[], None],
+def _read_range(values: Any, a: int, b: int) -> np.ndarray:
+    """Frames [a, b) of a series' values: ``read(a, b)`` where the values offer it (a column on disk reads just
+    those rows), else a slice."""
+    read = getattr(values, "read", None)
+    return np.asarray(read(a, b) if read is not None else np.asarray(values)[a:b])
+
+
+def _send_series_rows(
+    rec: _Recording, clock: _Clock, path: str, t: I64, lines: Sequence[_Line], a: int, bin_frames: int
 ) -> None:
+    """Frames [a, a + len(t)) of the entity at ``path`` (whole envelope bins when ``bin_frames`` > 1) as one
+    chunk."""
+    b = a + t.size
     if bin_frames > 1:
         row_t, keep = _envelope_rows(t, bin_frames)
     else:
         row_t, keep = t, None
-    blocks = [(lo, min(lo + _BLOCK_ROWS, row_t.size)) for lo in range(0, row_t.size, _BLOCK_ROWS)]
-    indexes = [clock.column(row_t[lo:hi]) for lo, hi in blocks]  # shared by every entity
-    for path, lines in _plot_lines(series).items():
-        rec.log(
-            path,
-            rr.SeriesLines(
-                colors=[line.color for line in lines],
-                names=[line.name for line in lines],
-                widths=[line.width for line in lines],
-            ),
-            static=True,
-        )
-        # One line at a time, reduced to its envelope before the next is read (float32 first: half the memory
-        # traffic, and the extremes are the same values), so that a long trial holds one full line at most.
-        columns = []
-        for line in lines:
-            c = np.asarray(line.series.values).astype(np.float32)
-            columns.append(c if keep is None else min_max_envelope(c, bin_frames)[keep])
-            del c
-        rows = np.column_stack(columns)
-        del columns
-        for (lo, hi), index in zip(blocks, indexes, strict=True):
-            rec.send_columns(path, indexes=[index], columns=[_scalar_column(rows[lo:hi])])
-        if row_t.size > _BLOCK_ROWS:
-            # The encoder is slower than send_columns: waiting for it after each long entity bounds the queue
-            # to one entity (an hour of 40 series at 1 kHz: peak RSS 3.5 -> 1.5 GB, and 25 -> 16 s).
-            flush()
+    # float32 first: half the memory traffic, and the envelope's extremes are the same values.
+    columns = []
+    for line in lines:
+        c = _read_range(line.series.values, a, b).astype(np.float32)
+        columns.append(c if keep is None else min_max_envelope(c, bin_frames)[keep])
+    rec.send_columns(path, indexes=[clock.column(row_t)], columns=[_scalar_column(np.column_stack(columns))])
 
 
 # ----------------------------------------------------------------------------------------------------------
 # Gait phases and findings
 
 
-def _log_phases(rec: rr.RecordingStream, clock: _Clock, t: I64, phases: NDArray[np.integer]) -> None:
+def _log_phases(rec: _Recording, clock: _Clock, t: I64, phases: NDArray[np.integer]) -> None:
     codes = sorted(PHASE_NAMES)
     rec.log(
         "gait/phase",
@@ -701,9 +797,7 @@ def finding_lane(sensor: str, channel: str) -> str:
     )
 
 
-def _log_findings(
-    rec: rr.RecordingStream, clock: _Clock, findings: Sequence[_Finding], start_ns: int
-) -> None:
+def _log_findings(rec: _Recording, clock: _Clock, findings: Sequence[_Finding], start_ns: int) -> None:
     if not findings:
         return
 
@@ -799,7 +893,7 @@ def _transform_columns(
 
 
 def _log_robot(
-    rec: rr.RecordingStream,
+    rec: _Recording,
     clock: _Clock,
     t: I64,
     robot: RobotScene,
@@ -875,7 +969,7 @@ def _log_robot(
             flush()  # type: ignore[misc]
 
 
-def _log_com(rec: rr.RecordingStream, times: list[rr.TimeColumn], com: F64, ground_z: float) -> None:
+def _log_com(rec: _Recording, times: list[rr.TimeColumn], com: F64, ground_z: float) -> None:
     """The CoM, its vertical projection on the ground and the plumb line between them."""
     ok = _finite_rows(com)
     rows = ok.astype(np.int32)
@@ -906,7 +1000,7 @@ def friction_pyramid(mu: float, apex_sole: F64, height_m: float = _FRICTION_CONE
 
 
 def _log_friction_cone(
-    rec: rr.RecordingStream, times: list[rr.TimeColumn], robot: RobotScene, foot: str, idx: NDArray[np.intp]
+    rec: _Recording, times: list[rr.TimeColumn], robot: RobotScene, foot: str, idx: NDArray[np.intp]
 ) -> None:
     """The pyramid at the estimated CoP on the frames where the friction constraint binds (empty elsewhere),
     with the foot's estimated force from the same apex: when it binds the force lies on a face."""
@@ -955,22 +1049,23 @@ def _joint_motion(joint: Any, q: F64) -> tuple[F64, F64]:
     return np.tile(xyz, (m, 1)), np.tile(r_origin.as_quat(), (m, 1))  # fixed (and anything immobile)
 
 
-def _log_body(
-    rec: rr.RecordingStream, clock: _Clock, t_sel: I64, robot: RobotScene, idx: NDArray[np.intp]
-) -> None:
+def _log_body(rec: _Recording, clock: _Clock, t_sel: I64, robot: RobotScene, idx: NDArray[np.intp]) -> None:
     """The robot from its URDF: geometry by Rerun's loader, posed through named transform frames (the root
     link's frame in the world from the floating base; each joint's child in its parent from the encoders)."""
     from rerun.urdf import UrdfTree
 
-    with tempfile.TemporaryDirectory(prefix="grf_audit_urdf_") as tmp:
-        path = Path(tmp) / "robot.urdf"
-        path.write_text(str(robot.urdf_xml), encoding="utf-8")
-        try:
-            # Meshes the URDF names but the machine lacks are skipped by the loader (with a warning).
-            tree = UrdfTree.from_file_path(path, entity_path_prefix=_BODY_ENTITY.split("/")[0])
-            rec.send_chunks(tree.stream(include_joint_transforms=False))
-        except (RuntimeError, ValueError, OSError) as err:
-            raise InputError(None, f"Rerun cannot load the robot's URDF: {err}") from err
+    tree = rec.urdf_tree
+    if tree is None:  # the first block of the scene: the robot's geometry, once
+        with tempfile.TemporaryDirectory(prefix="grf_audit_urdf_") as tmp:
+            path = Path(tmp) / "robot.urdf"
+            path.write_text(str(robot.urdf_xml), encoding="utf-8")
+            try:
+                # Meshes the URDF names but the machine lacks are skipped by the loader (with a warning).
+                tree = UrdfTree.from_file_path(path, entity_path_prefix=_BODY_ENTITY.split("/")[0])
+                rec.send_chunks(tree.stream(include_joint_transforms=False))
+            except (RuntimeError, ValueError, OSError) as err:
+                raise InputError(None, f"Rerun cannot load the robot's URDF: {err}") from err
+        rec.urdf_tree = tree
     root = tree.root_link().name
     base_pos = np.asarray(robot.base_position_world, dtype=np.float64)[idx]
     base_rot = np.asarray(robot.base_rotation_world, dtype=np.float64)[idx]
