@@ -1,7 +1,7 @@
 """Reading speed and memory: grf_audit's MCAP reader against rosbags' AnyReader + deserialize, same file.
 
     /work/venv/bin/grf-audit simulate /tmp/walk600.mcap --duration 600     # ~75 s, once
-    /work/venv/bin/python benchmarks/read_speed.py /tmp/walk600.mcap [--repeat 3]
+    /work/venv/bin/python benchmarks/read_speed.py /tmp/walk600.mcap [--repeat 3] [--no-rosbags]
 
 Prints messages per second of both for the fixed-layout types (Imu, JointState, WrenchStamped, and our
 FootPressure), the ratio, and whether every decoded value is bit-identical (stamps and floats compared as
@@ -171,15 +171,28 @@ def main() -> None:
     ap.add_argument(
         "--repeat", type=int, default=3, help="runs of our reader (best taken); rosbags runs once"
     )
+    ap.add_argument(
+        "--no-rosbags", action="store_true", help="skip the baseline (a minute on a 10-minute trial)"
+    )
     ap.add_argument("--child", choices=READERS, help=argparse.SUPPRESS)
     ap.add_argument("--out", type=Path, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         _child(args.child, args.log, args.out, args.repeat if args.child == "grf_audit" else 1)
         return
+    readers = READERS[:2] if args.no_rosbags else READERS
     with tempfile.TemporaryDirectory(prefix="read_speed-") as tmp:
-        results = {r: run_child(r, args.log, args.repeat, Path(tmp)) for r in READERS}
-    (_, _, floor), (ours, ours_a, ours_rss), (base, base_a, base_rss) = (results[r] for r in READERS)
+        results = {r: run_child(r, args.log, args.repeat, Path(tmp)) for r in readers}
+    (_, _, floor), (ours, ours_a, ours_rss) = results["imports"], results["grf_audit"]
+    if args.no_rosbags:
+        n = ours["messages"]
+        print(
+            f"{args.log}: grf_audit read_log (best of {args.repeat}) {ours['seconds']:.2f} s, "
+            f"{n / ours['seconds']:,.0f} msg/s, peak RSS {ours_rss:.0f} MiB ({ours_rss - floor:.0f} above "
+            f"imports; decoded arrays {ours['arrays_bytes'] / 2**20:.1f} MiB)"
+        )
+        return
+    base, base_a, base_rss = results["rosbags"]
     same = identical(ours_a, base_a)
     mb = args.log.stat().st_size / 1e6
     n_ours, n_base, best, t_base = ours["messages"], base["messages"], ours["seconds"], base["seconds"]

@@ -288,7 +288,7 @@ class RecordingWriter:
 
     def __enter__(self) -> RecordingWriter:
         rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
-        if not rec.is_enabled():  # Rerun's own switch would drop every call and leave no file, silently
+        if not rr.is_enabled(rec):  # Rerun's own switch would drop every call and leave no file, silently
             raise GrfAuditError(f"{self.target.describe()}: Rerun is switched off here (RERUN=off): unset it")
         # Our "log_time" is the log's clock: Rerun's wall-clock "log_time" and "log_tick" must not mix with it.
         rec.set_log_time_enabled(False)

@@ -18,6 +18,7 @@ differently and are rejected.
 
 from __future__ import annotations
 
+import functools
 import struct
 from dataclasses import dataclass
 
@@ -89,6 +90,48 @@ class Layout:
         for a, b in self.structural:
             ok &= (rows[:, a:b] == tmpl[a:b]).all(axis=1)
         return ok
+
+    @functools.cached_property
+    def padded_size(self) -> int:
+        """The row width rounded up to 8 bytes: rows read that wide are compared 8 bytes at a time."""
+        return -(-self.size // 8) * 8
+
+    @functools.cached_property
+    def _words(self) -> tuple[NDArray[np.intp], NDArray[np.uint64], NDArray[np.uint64]]:
+        """The 8-byte words of a padded row that hold structural bytes, their template values and masks."""
+        width = self.padded_size
+        mask = np.zeros(width, dtype=np.uint8)
+        for a, b in self.structural:
+            mask[a:b] = 0xFF
+        tmpl = np.zeros(width, dtype=np.uint8)
+        tmpl[: self.size] = np.frombuffer(self.template, dtype=np.uint8)
+        m64, t64 = mask.view("<u8"), tmpl.view("<u8")
+        words = np.flatnonzero(m64)
+        return words, t64[words] & m64[words], m64[words]
+
+    def matches_padded(self, rows: NDArray[np.uint8]) -> NDArray[np.bool_]:
+        """``matches`` for C-contiguous rows (n, padded_size) (the bytes past ``size`` are not looked at),
+        comparing whole 8-byte words under a mask of the structural bytes: the same answer, far faster than
+        one comparison per byte range when a row has long strings."""
+        words, t64, m64 = self._words
+        if words.size == 0:
+            return np.ones(rows.shape[0], dtype=bool)
+        w = rows.view("<u8")[:, words]
+        w &= m64
+        return (w == t64).all(axis=1)
+
+    @functools.cached_property
+    def padded_dtype(self) -> np.dtype:
+        """``dtype`` laid over rows of ``padded_size`` bytes."""
+        formats: list[object] = [f.dtype if not f.is_array else (f.dtype, (f.count,)) for f in self.fields]
+        return np.dtype(
+            {
+                "names": [f.name for f in self.fields],
+                "formats": formats,
+                "offsets": [f.offset for f in self.fields],
+                "itemsize": self.padded_size,
+            }
+        )
 
     def field(self, name: str) -> NumericField:
         for f in self.fields:

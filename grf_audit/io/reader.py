@@ -21,11 +21,13 @@ import tempfile
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zstandard
 from rosbags.typesys import Stores as _Stores
 from rosbags.typesys import TypesysError, get_types_from_idl, get_types_from_msg, get_typestore
+from rosbags.typesys.base import Nodetype
 from rosbags.typesys.store import Typestore
 
 from ..errors import InputError
@@ -35,7 +37,7 @@ from ..types import (
     TrialLog,
 )
 from .cdr import CdrError
-from .decode import ChannelDecoder, imu_stream, joint_stream, pressure_stream, wrench_stream
+from .decode import ChannelDecoder, imu_batch, joint_batch, pressure_batch, wrench_batch
 from .mcap_reader import LIBRARY_ERRORS, MAGIC, McapFile, McapFormatError
 from .spill import SpilledLog, SpillWriter
 from .typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore
@@ -182,17 +184,21 @@ def spill_log(
     return SpilledLog(str(p), writer, tuple(sorted(infos, key=lambda i: i.topic)), metadata, sel.wanted())
 
 
-def typestore_from_schemas(schemas: list[tuple[str, str, str]]) -> Typestore:
+def typestore_from_schemas(
+    schemas: list[tuple[str, str, str]], needed: tuple[str, ...] | None = None
+) -> Typestore:
     """A typestore of the file's definitions (name, encoding, text), then ours and Humble's for the rest.
 
-    Cached by the definitions: building one registers ~150 types (0.3-0.6 s), more than reading a short log.
-    Callers only read the store.
+    With ``needed`` (the message types to decode), ours and Humble's are added only when the file's
+    definitions leave one of the types those messages are made of undefined: registering them costs more
+    (~0.3 s) than reading a short log, and a file that carries its schemas does not need them. Cached by
+    the arguments. Callers only read the store.
     """
-    return _typestore_for(tuple(schemas))
+    return _typestore_for(tuple(schemas), needed)
 
 
 @functools.lru_cache(maxsize=16)
-def _typestore_for(schemas: tuple[tuple[str, str, str], ...]) -> Typestore:
+def _typestore_for(schemas: tuple[tuple[str, str, str], ...], needed: tuple[str, ...] | None) -> Typestore:
     store = get_typestore(_Stores.EMPTY)
     for name, encoding, text in schemas:
         if not text.strip():
@@ -206,10 +212,35 @@ def _typestore_for(schemas: tuple[tuple[str, str, str], ...]) -> Typestore:
                 continue
         except TypesysError as err:
             raise McapFormatError(f"schema {name!r} is not a valid {encoding} definition: {err}") from None
-        store.register({k: v for k, v in types.items() if k not in store.fielddefs})
+        try:
+            store.register({k: v for k, v in types.items() if k not in store.fielddefs})
+        except SyntaxError:  # rosbags writes a class per type: a type name no identifier can hold
+            raise McapFormatError(f"schema {name!r} defines a type whose name is not valid") from None
+    if needed is not None and _defined(store, needed):
+        return store
     fallback = default_typestore().fielddefs
     store.register({k: v for k, v in fallback.items() if k not in store.fielddefs})
     return store
+
+
+def _defined(store: Typestore, types: tuple[str, ...]) -> bool:
+    """Whether ``types`` and every type their fields are made of have a definition in ``store``."""
+    todo, seen = list(types), set()
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        if name not in store.fielddefs:
+            return False
+        descs: list[Any] = [desc for _, desc in store.fielddefs[name][1]]
+        while descs:
+            kind, arg = descs.pop()
+            if kind == Nodetype.NAME:
+                todo.append(str(arg))
+            elif kind in (Nodetype.ARRAY, Nodetype.SEQUENCE):
+                descs.append(arg[0])
+    return True
 
 
 def _spill_batch(
@@ -222,15 +253,13 @@ def _spill_batch(
                 continue
             log = dec.log_time()
             if topic == sel.imu:
-                writer.add_imu(imu_stream(dec, use_header, sort=False), log)
+                writer.add_imu(imu_batch(dec, use_header), log)
             elif topic == sel.joints:
-                writer.add_joints(joint_stream(dec, use_header, sort=False), log)
+                writer.add_joints(joint_batch(dec, use_header), log)
             elif topic in sel.wrenches:
-                writer.add_wrench(wrench_stream(dec, use_header, sort=False), log)
+                writer.add_wrench(wrench_batch(dec, use_header), log)
             elif topic in sel.pressures:
-                writer.add_pressure(
-                    pressure_stream(dec, sel.point_names.get(topic), use_header, sort=False), log
-                )
+                writer.add_pressure(pressure_batch(dec, sel.point_names.get(topic), use_header), log)
     except (CdrError, KeyError) as err:
         raise InputError(path, f"message does not match its schema: {err}") from None
 
@@ -265,7 +294,8 @@ def _read_mcap(
             require_configured_topics(topic_types, config, path)
         wanted = sel.wanted()
         store = typestore_from_schemas(
-            [(s.name, s.encoding, s.data.decode("utf-8", errors="replace")) for s in mf.schemas.values()]
+            [(s.name, s.encoding, s.data.decode("utf-8", errors="replace")) for s in mf.schemas.values()],
+            tuple(sorted(set(wanted.values()))),
         )
         for topic in wanted:
             for cid in topic_channels[topic]:

@@ -1,17 +1,22 @@
 """A decoded recording kept on disk, column by column, and cut into time windows for a streaming audit.
 
-Reading a log decodes it batch by batch (an MCAP chunk, or a few thousand messages of a bag) and appends
+Reading a log decodes it batch by batch (a few MCAP chunks, or a few thousand messages of a bag) and appends
 each stream's columns to raw files in a scratch directory (``SpillWriter``), so that memory holds one batch,
 not the trial. ``SpilledLog`` keeps each stream's index (its stable order by stamp) on disk too, and hands
 out any time window of the trial as an ordinary in-memory ``TrialLog`` (``window``): the messages whose stamps
 fall in the window, sorted by stamp exactly as a whole-trial read sorts them (stable: equal stamps keep their
 recording order), with the reference signals' non-finite samples dropped the same way. A window covering the
 whole trial is the whole-trial read, so both paths are one code.
+
+The stream checks and the index are built a chunk at a time (``checks.check_stream_chunked``) when a stream's
+stamps never decrease in recording order, the usual case, so that reading a log takes the same memory however
+long it is; a stream whose stamps go backwards is sorted whole in memory, one stream at a time.
 """
 
 from __future__ import annotations
 
 import shutil
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,7 +34,8 @@ from ..types import (
     TrialLog,
     WrenchStream,
 )
-from .checks import check_stream
+from .checks import CHUNK_ROWS, check_stream, check_stream_chunked
+from .decode import ImuBatch, JointBatch, PressureBatch, WrenchBatch
 
 KINDS = ("imu", "joints", "wrench", "pressure")
 _FLOAT = np.dtype(np.float64)
@@ -66,11 +72,21 @@ class _SpilledStream:
             if col.rows < self.rows:
                 col.write(_filler(col.dtype, self.rows - col.rows))
 
-    def note_bad(self, name: str, values: np.ndarray, n: int) -> None:
-        self.append(f"@bad:{name}", ~np.isfinite(values).reshape(n, -1).all(axis=1), _BOOL)
+    def note_bad(self, name: str, columns: list[np.ndarray], n: int) -> None:
+        self.append(f"@bad:{name}", bad_rows(columns, n), _BOOL)
 
     def bad_fields(self) -> list[str]:
         return [k.split(":", 1)[1] for k in self.columns if k.startswith("@bad:")]
+
+
+def bad_rows(columns: list[np.ndarray], n: int) -> np.ndarray:
+    """Rows with a NaN or infinite value in any of the (n,) ``columns``: ``~np.isfinite(a).all(axis=1)`` of
+    the (n, k) array they make (no column: no bad row), one column at a time, which is ~20x faster than
+    reducing along a short last axis."""
+    ok = np.ones(n, dtype=bool)
+    for c in columns:
+        ok &= np.isfinite(c)
+    return ~ok
 
 
 def _filler(dtype: np.dtype, n: int) -> np.ndarray:
@@ -97,53 +113,53 @@ class SpillWriter:
         s.append("@log", log_ns, _INT)
         s.frame_id = s.frame_id or frame_id
 
-    def add_imu(self, imu: ImuStream, log_ns: I64) -> None:
-        s = self._stream("imu", imu.topic)
-        n = imu.t_ns.shape[0]
-        self._stamps(s, imu.t_ns, log_ns, imu.frame_id)
-        q = imu.orientation_xyzw if imu.orientation_xyzw is not None else np.full((n, 4), np.nan)
-        s.has_orientation |= imu.orientation_xyzw is not None
+    def add_imu(self, b: ImuBatch, log_ns: I64) -> None:
+        s = self._stream("imu", b.topic)
+        n = b.t_ns.shape[0]
+        self._stamps(s, b.t_ns, log_ns, b.frame_id)
+        q = b.orientation if b.orientation is not None else [np.full(n, np.nan)] * 4
+        s.has_orientation |= b.orientation is not None
         s.note_bad("orientation", q, n)  # counted only if the stream has an orientation at all
-        for name, arr in (("gyro", imu.angular_velocity_imu), ("acc", imu.specific_force_imu), ("quat", q)):
-            for c in range(arr.shape[1]):
-                s.append(f"{name}{c}", arr[:, c])
-        s.note_bad("angular_velocity", imu.angular_velocity_imu, n)
-        s.note_bad("linear_acceleration", imu.specific_force_imu, n)
+        for name, cols in (("gyro", b.angular_velocity), ("acc", b.specific_force), ("quat", q)):
+            for c, col in enumerate(cols):
+                s.append(f"{name}{c}", col)
+        s.note_bad("angular_velocity", b.angular_velocity, n)
+        s.note_bad("linear_acceleration", b.specific_force, n)
         s.finish_batch(n)
 
-    def add_joints(self, js: JointStream, log_ns: I64) -> None:
-        s = self._stream("joints", js.topic)
-        n = js.t_ns.shape[0]
-        self._stamps(s, js.t_ns, log_ns, "")
-        for c, name in enumerate(js.names):
+    def add_joints(self, b: JointBatch, log_ns: I64) -> None:
+        s = self._stream("joints", b.topic)
+        n = b.t_ns.shape[0]
+        self._stamps(s, b.t_ns, log_ns, "")
+        for c, name in enumerate(b.names):
             if name not in s.names:
                 s.names.append(name)
-            s.append(f"q:{name}", js.position[:, c])
-            if js.velocity is not None:
+            s.append(f"q:{name}", b.position[c])
+            if b.velocity is not None:
                 s.has_velocity = True
-                s.append(f"v:{name}", js.velocity[:, c])
-        s.note_bad("position", js.position, n)
+                s.append(f"v:{name}", b.velocity[c])
+        s.note_bad("position", b.position, n)
         s.finish_batch(n)
 
-    def add_wrench(self, w: WrenchStream, log_ns: I64) -> None:
-        s = self._stream("wrench", w.topic)
-        n = w.t_ns.shape[0]
-        self._stamps(s, w.t_ns, log_ns, w.frame_id)
+    def add_wrench(self, b: WrenchBatch, log_ns: I64) -> None:
+        s = self._stream("wrench", b.topic)
+        n = b.t_ns.shape[0]
+        self._stamps(s, b.t_ns, log_ns, b.frame_id)
         for c in range(3):
-            s.append(f"f{c}", w.force_sensor[:, c])
-            s.append(f"m{c}", w.torque_sensor[:, c])
-        s.note_bad("force", w.force_sensor, n)
-        s.note_bad("torque", w.torque_sensor, n)
+            s.append(f"f{c}", b.force[c])
+            s.append(f"m{c}", b.torque[c])
+        s.note_bad("force", b.force, n)
+        s.note_bad("torque", b.torque, n)
         s.finish_batch(n)
 
-    def add_pressure(self, p: PressureStream, log_ns: I64) -> None:
-        s = self._stream("pressure", p.topic)
-        n = p.t_ns.shape[0]
-        self._stamps(s, p.t_ns, log_ns, p.frame_id)
-        s.names = s.names or list(p.point_names)
-        for c in range(p.normal_force.shape[1]):
-            s.append(f"p{c}", p.normal_force[:, c])
-        s.note_bad("normal_force", p.normal_force, n)
+    def add_pressure(self, b: PressureBatch, log_ns: I64) -> None:
+        s = self._stream("pressure", b.topic)
+        n = b.t_ns.shape[0]
+        self._stamps(s, b.t_ns, log_ns, b.frame_id)
+        s.names = s.names or list(b.point_names)
+        for c, col in enumerate(b.normal_force):
+            s.append(f"p{c}", col)
+        s.note_bad("normal_force", b.normal_force, n)
         s.finish_batch(n)
 
 
@@ -188,48 +204,133 @@ class SpilledLog:
         self.end_ns = max((i.last_ns for i in counted), default=0)
         self.index: dict[str, _Index] = {}
         issues: list[StreamIssue] = []
-        # One stream at a time in memory: its stamps, log times and flags, for the checks and its index.
-        spans = [
-            (int(v.min()), int(v.max())) for v in (s.columns["@log"].load() for s in self.streams.values())
-        ]
+        spans = [self._log_span(s) for s in self.streams.values()]
         span = (min(a for a, _ in spans), max(b for _, b in spans)) if spans else (0, 0)
         for topic, s in self.streams.items():
-            t_rec = s.columns["@stamp"].load()
-            bad = {
-                k: s.columns[f"@bad:{k}"].load().astype(bool)
-                for k in s.bad_fields()
-                if k != "orientation" or s.has_orientation
-            }
-            # check_stream reads non-finite values: hand it the per-sample flags as NaN / 0.
-            flags = {k: np.where(b, np.nan, 0.0) for k, b in bad.items()}
-            issues += check_stream(topic, t_rec, s.columns["@log"].load(), flags, span)
-            del flags
-            keep = None
-            if s.kind in ("imu", "joints"):
-                # The estimator's reference signals cannot carry NaN: those samples are dropped (reported
-                # above as non_finite); the audited sensors keep theirs for the detectors to judge. Joint
-                # columns never reported at all stay NaN for the aligner to name.
-                ok = np.ones(s.rows, dtype=bool)
-                if s.kind == "imu":
-                    for b in bad.values():
-                        ok &= ~b
-                else:
-                    ok = self._joint_rows_finite(s)
-                keep = ok if (not ok.all() and ok.any()) else None
-            order = np.argsort(t_rec, kind="stable")
-            d = s.directory
-            ix = _Index(Column(d / "order.bin", _INT), Column(d / "sorted.bin", _INT), None)
-            ix.order.write(order)
-            ix.sorted_ns.write(t_rec[order])
-            if keep is not None:
-                ix.keep = Column(d / "keep.bin", _BOOL)
-                ix.keep.write(keep)
-            for c in (ix.order, ix.sorted_ns, ix.keep):
-                if c is not None:
-                    c.flush()
-            self.index[topic] = ix
-            del order, t_rec, bad
+            # A stream whose stamps never decrease (the usual case) is checked and indexed a chunk at a
+            # time, so that memory does not grow with the log; any other is sorted whole in memory.
+            found = self._check_chunked(topic, s, span)
+            issues += found if found is not None else self._check_in_memory(topic, s, span)
         self.issues = tuple(issues)
+
+    @staticmethod
+    def _log_span(s: _SpilledStream) -> tuple[int, int]:
+        col = s.columns["@log"]
+        lo, hi = None, None
+        for a in range(0, s.rows, CHUNK_ROWS):
+            v = col.read(a, min(s.rows, a + CHUNK_ROWS))
+            vlo, vhi = int(v.min()), int(v.max())
+            lo = vlo if lo is None else min(lo, vlo)
+            hi = vhi if hi is None else max(hi, vhi)
+        assert lo is not None and hi is not None  # a stream kept here has rows
+        return lo, hi
+
+    @staticmethod
+    def _flag_fields(s: _SpilledStream) -> list[str]:
+        return [k for k in s.bad_fields() if k != "orientation" or s.has_orientation]
+
+    def _check_chunked(
+        self, topic: str, s: _SpilledStream, span: tuple[int, int]
+    ) -> list[StreamIssue] | None:
+        """The stream's issues and index, read a chunk at a time (None: its stamps go backwards somewhere)."""
+        stamp, log = s.columns["@stamp"], s.columns["@log"]
+        fields = self._flag_fields(s)
+        flag_cols = [s.columns[f"@bad:{k}"] for k in fields]
+
+        def read(a: int, b: int) -> tuple[I64, I64, dict[str, np.ndarray]]:
+            flags = {k: c.read(a, b).astype(bool) for k, c in zip(fields, flag_cols, strict=True)}
+            return stamp.read(a, b), log.read(a, b), flags
+
+        found = check_stream_chunked(topic, s.rows, read, span)
+        if found is None:
+            return None
+        keep_rows = self._keep_rows(s, fields)
+        d = s.directory
+        ix = _Index(Column(d / "order.bin", _INT), Column(d / "sorted.bin", _INT), None)
+        # Stamps that never decrease: the stable order by stamp is the recording order.
+        for a in range(0, s.rows, CHUNK_ROWS):
+            b = min(s.rows, a + CHUNK_ROWS)
+            ix.order.write(np.arange(a, b, dtype=np.int64))
+            ix.sorted_ns.write(stamp.read(a, b))
+        if keep_rows is not None:
+            kept = sum(
+                int(keep_rows(a, min(s.rows, a + CHUNK_ROWS)).sum()) for a in range(0, s.rows, CHUNK_ROWS)
+            )
+            if 0 < kept < s.rows:  # as in memory: a keep list only when it drops some rows, not all
+                ix.keep = Column(d / "keep.bin", _BOOL)
+                for a in range(0, s.rows, CHUNK_ROWS):
+                    ix.keep.write(keep_rows(a, min(s.rows, a + CHUNK_ROWS)))
+        for c in (ix.order, ix.sorted_ns, ix.keep):
+            if c is not None:
+                c.flush()
+        self.index[topic] = ix
+        return found
+
+    def _keep_rows(self, s: _SpilledStream, fields: list[str]) -> Callable[[int, int], np.ndarray] | None:
+        """Which of the rows [a, b) the estimator can use (reference signals; None for the audited ones):
+        the IMU's finite samples, the joint states' rows finite in every joint ever reported."""
+        if s.kind == "imu":
+            cols = [s.columns[f"@bad:{k}"] for k in fields]
+
+            def imu_ok(a: int, b: int) -> np.ndarray:
+                ok = np.ones(b - a, dtype=bool)
+                for c in cols:
+                    ok &= ~c.read(a, b).astype(bool)
+                return ok
+
+            return imu_ok
+        if s.kind == "joints":
+            reported = [
+                s.columns[f"q:{name}"]
+                for name in s.names
+                if any(
+                    np.isfinite(s.columns[f"q:{name}"].read(a, min(s.rows, a + CHUNK_ROWS))).any()
+                    for a in range(0, s.rows, CHUNK_ROWS)
+                )
+            ]
+
+            def joints_ok(a: int, b: int) -> np.ndarray:
+                ok = np.ones(b - a, dtype=bool)
+                for c in reported:
+                    ok &= np.isfinite(c.read(a, b))
+                return ok
+
+            return joints_ok
+        return None
+
+    def _check_in_memory(self, topic: str, s: _SpilledStream, span: tuple[int, int]) -> list[StreamIssue]:
+        """The stream's issues and index with the whole stream in memory (its stamps, log times, flags)."""
+        t_rec = s.columns["@stamp"].load()
+        bad = {k: s.columns[f"@bad:{k}"].load().astype(bool) for k in self._flag_fields(s)}
+        # check_stream reads non-finite values: hand it the per-sample flags as NaN / 0.
+        flags = {k: np.where(b, np.nan, 0.0) for k, b in bad.items()}
+        issues = check_stream(topic, t_rec, s.columns["@log"].load(), flags, span)
+        del flags
+        keep = None
+        if s.kind in ("imu", "joints"):
+            # The estimator's reference signals cannot carry NaN: those samples are dropped (reported
+            # above as non_finite); the audited sensors keep theirs for the detectors to judge. Joint
+            # columns never reported at all stay NaN for the aligner to name.
+            ok = np.ones(s.rows, dtype=bool)
+            if s.kind == "imu":
+                for b in bad.values():
+                    ok &= ~b
+            else:
+                ok = self._joint_rows_finite(s)
+            keep = ok if (not ok.all() and ok.any()) else None
+        order = np.argsort(t_rec, kind="stable")
+        d = s.directory
+        ix = _Index(Column(d / "order.bin", _INT), Column(d / "sorted.bin", _INT), None)
+        ix.order.write(order)
+        ix.sorted_ns.write(t_rec[order])
+        if keep is not None:
+            ix.keep = Column(d / "keep.bin", _BOOL)
+            ix.keep.write(keep)
+        for c in (ix.order, ix.sorted_ns, ix.keep):
+            if c is not None:
+                c.flush()
+        self.index[topic] = ix
+        return issues
 
     def _joint_rows_finite(self, s: _SpilledStream) -> np.ndarray:
         ok = np.ones(s.rows, dtype=bool)
@@ -240,9 +341,12 @@ class SpilledLog:
         return ok
 
     @staticmethod
-    def _column(s: _SpilledStream, name: str, rows: I64 | None = None) -> np.ndarray:
+    def _column(s: _SpilledStream, name: str, rows: I64 | tuple[int, int] | None = None) -> np.ndarray:
+        """A column whole, at the given rows, or over a (first, end) range of rows (read, not indexed)."""
         col = s.columns[name]
-        return col.load() if rows is None else col.take(rows)
+        if rows is None:
+            return col.load()
+        return col.read(*rows) if isinstance(rows, tuple) else col.take(rows)
 
     def topic_of(self, kind: str) -> list[str]:
         return [t for t, s in self.streams.items() if s.kind == kind]
@@ -273,12 +377,19 @@ class SpilledLog:
             if ix.keep is not None:
                 use = ix.keep.take(rows).astype(bool)
                 rows, t = rows[use], t[use]
+            n = rows.shape[0]
+            # Rows in recording order without a hole (stamps that never decrease): each column is read
+            # as one stretch instead of read and indexed.
+            run = n > 0 and int(rows[-1]) - int(rows[0]) == n - 1 and bool((np.diff(rows) == 1).all())
+            at: I64 | tuple[int, int] = (int(rows[0]), int(rows[-1]) + 1) if run else rows
 
-            def cols(prefix: str, k: int, s: _SpilledStream = s, rows: I64 = rows) -> F64:
+            def cols(
+                prefix: str, k: int, s: _SpilledStream = s, at: I64 | tuple[int, int] = at, n: int = n
+            ) -> F64:
                 return (
-                    np.column_stack([self._column(s, f"{prefix}{c}", rows) for c in range(k)])
+                    np.column_stack([self._column(s, f"{prefix}{c}", at) for c in range(k)])
                     if k
-                    else np.zeros((rows.shape[0], 0))
+                    else np.zeros((n, 0))
                 )
 
             if s.kind == "imu":
@@ -291,15 +402,15 @@ class SpilledLog:
                     orientation_xyzw=cols("quat", 4) if s.has_orientation else None,
                 )
             elif s.kind == "joints":
-                pos = np.column_stack([self._column(s, f"q:{n}", rows) for n in s.names])
+                pos = np.column_stack([self._column(s, f"q:{name}", at) for name in s.names])
                 vel = None
                 if s.has_velocity:
                     vel = np.column_stack(
                         [
-                            self._column(s, f"v:{n}", rows)
-                            if f"v:{n}" in s.columns
+                            self._column(s, f"v:{name}", at)
+                            if f"v:{name}" in s.columns
                             else np.full(rows.shape, np.nan)
-                            for n in s.names
+                            for name in s.names
                         ]
                     )
                 joints = JointStream(topic=topic, names=tuple(s.names), t_ns=t, position=pos, velocity=vel)
@@ -308,8 +419,8 @@ class SpilledLog:
                     topic=topic,
                     frame_id=s.frame_id,
                     t_ns=t,
-                    force_sensor=np.column_stack([self._column(s, f"f{c}", rows) for c in range(3)]),
-                    torque_sensor=np.column_stack([self._column(s, f"m{c}", rows) for c in range(3)]),
+                    force_sensor=np.column_stack([self._column(s, f"f{c}", at) for c in range(3)]),
+                    torque_sensor=np.column_stack([self._column(s, f"m{c}", at) for c in range(3)]),
                 )
             else:
                 k = sum(1 for c in s.columns if c.startswith("p"))
