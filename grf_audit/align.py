@@ -9,6 +9,7 @@ data a sensor never sent.
 
 from __future__ import annotations
 
+import functools
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 
@@ -16,6 +17,7 @@ import numpy as np
 
 from .errors import ConfigError, InputError
 from .robots.config import RobotConfig
+from .tree_kinematics import row_norms
 from .types import F64, I64, TrialLog
 
 # A stream counts as interrupted where two consecutive samples are more than this many median periods apart.
@@ -107,8 +109,10 @@ def _median_step(ts: I64) -> float:
     return float(np.median(np.diff(ts))) if ts.shape[0] > 1 else 0.0
 
 
+@functools.lru_cache(maxsize=16)
 def urdf_moving_joints(urdf_xml: str, source: str = "URDF") -> tuple[str, ...]:
-    """Names of the URDF's non-fixed joints, in file order."""
+    """Names of the URDF's non-fixed joints, in file order (parsed once per URDF: every streaming window
+    asks)."""
     try:
         root = ET.fromstring(urdf_xml)
     except ET.ParseError as err:
@@ -229,7 +233,7 @@ def align(
 
 
 def _map_joints(
-    log: TrialLog, config: RobotConfig, order: I64, t: F64, allow_missing: bool
+    log: TrialLog, config: RobotConfig, order: I64 | slice, t: F64, allow_missing: bool
 ) -> tuple[tuple[str, ...], F64, F64, str, tuple[str, ...]]:
     js = log.joints
     assert js is not None
@@ -246,18 +250,31 @@ def _map_joints(
             f"(after joint_map) are {mapped}; URDF joints are {list(urdf_names)}",
         )
     n = t.shape[0]
-    q = np.zeros((n, len(urdf_names)))
-    dq = np.zeros((n, len(urdf_names)))
-    pos = js.position[order]
-    vel = None if js.velocity is None else js.velocity[order]
+    # One gather of the columns the URDF uses, rows in timeline order.
+    have = [j for j, name in enumerate(urdf_names) if name in col]
+    src = [col[urdf_names[j]] for j in have]
+
+    def columns(a: F64) -> F64:
+        a = np.asarray(a, dtype=np.float64)
+        if isinstance(order, np.ndarray):
+            a = np.take(a, order, axis=0)
+        out = np.take(a, src, axis=1)
+        if len(have) == len(urdf_names):
+            return out
+        full = np.zeros((n, len(urdf_names)))
+        full[:, have] = out
+        return full
+
+    q = columns(js.position)
+    vel_ok = np.zeros(len(urdf_names), dtype=bool)  # read at the columns in ``have`` only
+    if js.velocity is not None and have:
+        dq = columns(js.velocity)
+        vel_ok = np.asarray(np.isfinite(dq).all(axis=0), dtype=bool)
+    else:
+        dq = np.zeros((n, len(urdf_names)))
     used_log = used_fd = False
-    for j, name in enumerate(urdf_names):
-        if name not in col:
-            continue
-        c = col[name]
-        q[:, j] = pos[:, c]
-        if vel is not None and np.all(np.isfinite(vel[:, c])):
-            dq[:, j] = vel[:, c]
+    for j in have:
+        if vel_ok[j]:
             used_log = True
         else:
             # Central differences on the (possibly uneven) stamps: second order inside, first at the ends.
@@ -270,12 +287,15 @@ def _map_joints(
     return urdf_names, q, dq, source, missing
 
 
-def _timeline(t_ns: I64, path: str, topic: str, allow_empty: bool = False) -> tuple[I64, I64]:
-    """Sorted, duplicate-free stamps of a stream and the row order giving them (last duplicate wins). A
+def _timeline(t_ns: I64, path: str, topic: str, allow_empty: bool = False) -> tuple[I64, I64 | slice]:
+    """Sorted, duplicate-free stamps of a stream and the row order giving them (last duplicate wins): rows
+    to take, or ``slice(None)`` when the stamps already are strictly increasing (the usual case: no copy). A
     window of a streaming audit may hold no sample of a stream (``allow_empty``): its frames are NaN."""
     t_ns = np.asarray(t_ns, dtype=np.int64)
     if t_ns.ndim != 1 or (t_ns.shape[0] == 0 and not allow_empty):
         raise InputError(path, f"{topic}: no samples")
+    if t_ns.shape[0] < 2 or bool(np.all(t_ns[1:] > t_ns[:-1])):
+        return t_ns, slice(None)
     order = np.argsort(t_ns, kind="stable")
     ts = t_ns[order]
     keep = np.ones(ts.shape[0], dtype=bool)
@@ -307,14 +327,27 @@ def _gap_mask(ts: F64, t: F64, period_ns: float) -> np.ndarray:
 def _resample(ts: F64, values: F64, t: F64, period_ns: float) -> F64:
     """Linear interpolation of the columns of ``values`` (m, c) from ``ts`` onto ``t``; NaN if unsupported."""
     values = np.asarray(values, dtype=np.float64)
-    out = np.full((t.shape[0], values.shape[1]), np.nan)
+    if ts.shape == t.shape and np.array_equal(ts, t):
+        # Sampled at the timeline's stamps (a simulator, a robot that stamps all sensors with one clock):
+        # np.interp returns the samples themselves there, and no frame is outside the span or in a gap.
+        return np.array(values, dtype=np.float64, order="C", copy=True)
     ok = _gap_mask(ts, t, period_ns)
     if ts.shape[0] == 1:
+        out = np.full((t.shape[0], values.shape[1]), np.nan)
         out[ok] = values[0]
         return out
+    # Column by column on contiguous copies (np.interp copies a strided column itself), the frames outside
+    # the stream's support chosen once.
+    every = bool(ok.all())
+    tt = t if every else t[ok]
+    cols = np.ascontiguousarray(values.T)
+    out_t = np.full((values.shape[1], t.shape[0]), np.nan)
     for c in range(values.shape[1]):
-        out[ok, c] = np.interp(t[ok], ts, values[:, c])
-    return out
+        if every:
+            out_t[c] = np.interp(tt, ts, cols[c])
+        else:
+            out_t[c, ok] = np.interp(tt, ts, cols[c])
+    return np.ascontiguousarray(out_t.T)
 
 
 def _resample_quaternion(ts: F64, quat_xyzw: F64, t: F64, period_ns: float) -> F64:
@@ -325,7 +358,7 @@ def _resample_quaternion(ts: F64, quat_xyzw: F64, t: F64, period_ns: float) -> F
     IMU's own noise.
     """
     q = np.asarray(quat_xyzw, dtype=np.float64).copy()
-    norms = np.linalg.norm(q, axis=1)
+    norms = row_norms(q)
     if np.any(~np.isfinite(norms)) or np.any(norms < 1e-6):
         q[~(norms >= 1e-6)] = np.nan
     q /= norms[:, None]
@@ -334,4 +367,4 @@ def _resample_quaternion(ts: F64, quat_xyzw: F64, t: F64, period_ns: float) -> F
     flips[1:] = np.cumprod(np.where(dots < 0, -1.0, 1.0))
     q *= flips[:, None]
     out = _resample(ts, q, t, period_ns)
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
+    return out / row_norms(out)[:, None]

@@ -17,6 +17,7 @@ the CoM's: NOTES.md erratum 7) and the acceleration of each foot below its F/T s
 from __future__ import annotations
 
 import functools
+import threading
 import time
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, replace
@@ -24,7 +25,8 @@ from typing import Any
 
 import numpy as np
 import pinocchio as pin
-from scipy.signal import savgol_filter
+from scipy.ndimage import convolve1d
+from scipy.signal import savgol_coeffs, savgol_filter
 from scipy.spatial.transform import Rotation
 
 from .align import AlignedTrial
@@ -131,10 +133,78 @@ class OdometryState:
 
 
 def build_model(config: RobotConfig) -> pin.Model:
+    """A new Pinocchio model of the configuration's URDF (free-flyer root); ConfigError if it cannot load."""
+    return _load_model(config.urdf_xml, config.source)
+
+
+def _load_model(urdf_xml: str, source: str) -> pin.Model:
     try:
-        return pin.buildModelFromXML(config.urdf_xml, pin.JointModelFreeFlyer())
+        return pin.buildModelFromXML(urdf_xml, pin.JointModelFreeFlyer())
     except (RuntimeError, ValueError) as err:
-        raise ConfigError(config.source, f"Pinocchio cannot load the URDF: {err}") from err
+        raise ConfigError(source, f"Pinocchio cannot load the URDF: {err}") from err
+
+
+@functools.lru_cache(maxsize=8)
+def _shared_model(urdf_xml: str, source: str) -> pin.Model:
+    """The model of a URDF, built once per URDF (content and where it came from) and shared by every window
+    of a streaming audit: only read, never modified (a failed load is not cached: it raises every time)."""
+    return _load_model(urdf_xml, source)
+
+
+@dataclass(frozen=True)
+class _RobotModel:
+    """What ``compute_kinematics`` reads from the URDF and the configuration, the same for every window."""
+
+    model: pin.Model
+    imu_fid: int
+    sole_fid: dict[str, int]
+    ft_fid: dict[str, int]
+    bodies: dict[str, tuple[str, tuple[str, ...], float, F64, F64]]  # _body_below per F/T sensor
+    total_mass_kg: float
+    r_link_imu: F64  # the IMU sensor frame in its link
+    p_link_imu: F64
+
+
+_ROBOT_MODELS: dict[tuple[Any, ...], _RobotModel] = {}
+_ROBOT_MODELS_MAX = 8
+_ROBOT_MODELS_LOCK = threading.Lock()
+
+
+def _robot_model(config: RobotConfig, model: pin.Model) -> _RobotModel:
+    """``_RobotModel`` of a configuration (``model``: its ``_shared_model``), built once per URDF (content
+    and source) and the configuration fields it reads, and shared by every window of a streaming audit (only
+    read, never modified). What fails to build is not cached: it raises every time."""
+    key = (
+        config.urdf_xml,
+        config.source,
+        config.base_link,
+        config.imu.link,
+        tuple(config.imu.rpy_link),
+        tuple(config.imu.xyz_link),
+        tuple((f, fc.sole_frame) for f, fc in config.feet.items()),
+        tuple((s.name, s.frame) for s in config.ft_sensors),
+    )
+    found = _ROBOT_MODELS.get(key)
+    if found is not None:
+        return found
+    src = config.source
+    frame_id(model, config.base_link, "base_link", src)
+    imu_fid = frame_id(model, config.imu.link, "imu.link", src)
+    sole_fid = {
+        f: frame_id(model, fc.sole_frame, f"foot {f!r} sole_frame", src) for f, fc in config.feet.items()
+    }
+    ft_fid = {s.name: frame_id(model, s.frame, f"ft_sensor {s.name!r} frame", src) for s in config.ft_sensors}
+    bodies = {s.name: _body_below(model, config, s.frame, s.name) for s in config.ft_sensors}
+    # The IMU sensor frame in its link (URDF rpy = extrinsic x-y-z).
+    r_link_imu = Rotation.from_euler("xyz", config.imu.rpy_link).as_matrix()
+    p_link_imu = np.asarray(config.imu.xyz_link, dtype=np.float64)
+    total_mass = float(pin.computeTotalMass(model))
+    built = _RobotModel(model, imu_fid, sole_fid, ft_fid, bodies, total_mass, r_link_imu, p_link_imu)
+    with _ROBOT_MODELS_LOCK:
+        while len(_ROBOT_MODELS) >= _ROBOT_MODELS_MAX:
+            _ROBOT_MODELS.pop(next(iter(_ROBOT_MODELS)))  # the oldest
+        _ROBOT_MODELS[key] = built
+    return built
 
 
 def frame_id(model: pin.Model, name: str, what: str, source: str) -> int:
@@ -164,7 +234,7 @@ def compute_kinematics(
 
     ``orientation_window``: where the complementary filter (a log without orientation) starts and hands on
     its state, in a streaming audit."""
-    model = build_model(config)
+    model = _shared_model(config.urdf_xml, config.source)
     src = config.source
     urdf_joint_names = [model.names[j] for j in range(2, model.njoints)]
     if set(urdf_joint_names) != set(aligned.joint_names):
@@ -175,43 +245,35 @@ def compute_kinematics(
         raise ConfigError(
             src, "only 1-DOF (revolute or prismatic) joints are supported below the floating base"
         )
-    frame_id(model, config.base_link, "base_link", src)
+    robot = _robot_model(config, model)
     cols = [aligned.joint_names.index(n) for n in urdf_joint_names]  # aligned columns in model joint order
-    qj = aligned.q_joints[:, cols]
-    dqj = aligned.dq_joints[:, cols]
+    in_order = cols == list(range(len(cols)))
+    qj = aligned.q_joints if in_order else aligned.q_joints[:, cols]
+    dqj = aligned.dq_joints if in_order else aligned.dq_joints[:, cols]
     n = aligned.n
     # Derivatives and the gyro integration run on the sampling clock, not on the stamps' jitter (iCub's
     # stamps jump 0.2-27 ms around a steady 10.1 ms: differentiating its encoders against them errs by 6.5x
     # the joint speeds, against the regularised clock by 0.33x).
     t, dt = aligned.sampling_clock()
 
-    imu_fid = frame_id(model, config.imu.link, "imu.link", src)
-    sole_fid = {
-        f: frame_id(model, fc.sole_frame, f"foot {f!r} sole_frame", src) for f, fc in config.feet.items()
-    }
-    ft_fid = {s.name: frame_id(model, s.frame, f"ft_sensor {s.name!r} frame", src) for s in config.ft_sensors}
-    bodies = {s.name: _body_below(model, config, s.frame, s.name) for s in config.ft_sensors}
-
-    # The IMU sensor frame in its link (URDF rpy = extrinsic x-y-z).
-    r_link_imu = Rotation.from_euler("xyz", config.imu.rpy_link).as_matrix()
-    p_link_imu = np.asarray(config.imu.xyz_link, dtype=np.float64)
+    imu_fid, sole_fid, ft_fid, bodies = robot.imu_fid, robot.sole_fid, robot.ft_fid, robot.bodies
+    r_link_imu, p_link_imu = robot.r_link_imu, robot.p_link_imu
 
     gyro = aligned.imu_angular_velocity_imu
     acc = aligned.imu_specific_force_imu
     if config.imu.use_orientation and aligned.imu_orientation_xyzw is not None:
         quat = aligned.imu_orientation_xyzw
-        valid = (
-            np.all(np.isfinite(quat), axis=1)
-            & np.all(np.isfinite(gyro), axis=1)
-            & np.all(np.isfinite(acc), axis=1)
-        )
-        r_world_imu = np.full((n, 3, 3), np.nan)
-        if valid.any():
-            r_world_imu[valid] = Rotation.from_quat(quat[valid]).as_matrix()
+        valid = finite_rows(quat) & finite_rows(gyro) & finite_rows(acc)
+        if valid.all():
+            r_world_imu = Rotation.from_quat(quat).as_matrix()
+        else:
+            r_world_imu = np.full((n, 3, 3), np.nan)
+            if valid.any():
+                r_world_imu[valid] = Rotation.from_quat(quat[valid]).as_matrix()
         orientation_source = "log"
         orientation_state = None
     else:
-        valid = np.all(np.isfinite(gyro), axis=1) & np.all(np.isfinite(acc), axis=1)
+        valid = finite_rows(gyro) & finite_rows(acc)
         ow = orientation_window or Window()
         r_world_imu, orientation_state = complementary_filter(
             t, gyro, acc, valid, tilt_time_constant_s, start=ow.start, state=ow.state, capture=ow.capture
@@ -223,13 +285,13 @@ def compute_kinematics(
 
     # Base orientation and angular velocity (root joint, LOCAL axes) of every frame. With the IMU rigid on the
     # base this is a constant transform (vectorised); on a moving link the joints' share is removed per frame.
-    r_world_link = np.einsum("nij,kj->nik", r_world_imu, r_link_imu)
-    w_link = np.einsum("ij,nj->ni", r_link_imu, gyro)
+    r_world_link = _times_constant_transpose(r_world_imu, r_link_imu)
+    w_link = _constant_times(r_link_imu, gyro)
     imu_on_base = model.frames[imu_fid].parentJoint == 1
     if imu_on_base:
         r_root_link = model.frames[imu_fid].placement.rotation
-        base_rot = np.einsum("nij,kj->nik", r_world_link, r_root_link)
-        w_base = np.einsum("ij,nj->ni", r_root_link, w_link)
+        base_rot = _times_constant_transpose(r_world_link, r_root_link)
+        w_base = _constant_times(r_root_link, w_link)
     else:
         try:
             base_rot, w_base = _base_from_moving_imu(
@@ -238,7 +300,7 @@ def compute_kinematics(
         except ValueError as err:  # a joint type or tree shape tree_kinematics does not handle
             raise ConfigError(src, str(err)) from err
 
-    total_mass = float(pin.computeTotalMass(model))
+    total_mass = robot.total_mass_kg
     # Every frame at once (tree_kinematics: the NumPy counterpart of Pinocchio's computeCentroidalMomentum,
     # updateFramePlacements and getFrameVelocity(LOCAL_WORLD_ALIGNED), base at the origin with zero linear
     # velocity: the centroidal angular momentum does not depend on it). Invalid frames stay NaN.
@@ -292,31 +354,42 @@ def compute_kinematics(
     # of the weight RMS).
     spec_world = np.einsum("nij,nj->ni", imu_rot, acc)
     a_imu = spec_world + GRAVITY_WORLD
-    w_dot_base = smooth_derivative(w_base, t, 1, derivative_window_s, dt)
-    com_acc = a_imu + relative_acceleration(
-        base_rot, com - imu_pos, w_base, w_dot_base, t, derivative_window_s, dt
-    )
-    h_rate = rotating_rate(base_rot, h_ang, w_base, t, derivative_window_s, dt)
+    c_world = {s: ft_pos[s] + np.einsum("nij,j->ni", ft_rot[s], bodies[s][3]) for s in bodies}
+    # Angular momentum of each rigid foot about its CoM: R I R^T w (world), as R (I (R^T w)).
+    l_world = {
+        s: np.einsum(
+            "nij,nj->ni", ft_rot[s], _constant_times(bodies[s][4], _transpose_times(ft_rot[s], ft_omega[s]))
+        )
+        for s in bodies
+    }
+    # relative_acceleration of the CoM and of each foot's CoM, rotating_rate of the centroidal momentum and
+    # of each foot's: every vector in the base frame, each derivative order in one filter pass.
+    r_b = [_transpose_times(base_rot, com - imu_pos)]
+    r_b += [_transpose_times(base_rot, c_world[s] - imu_pos) for s in bodies]
+    x_b = [_transpose_times(base_rot, h_ang)] + [_transpose_times(base_rot, l_world[s]) for s in bodies]
+    first = smooth_derivatives([w_base, *r_b, *x_b], t, 1, derivative_window_s, dt)
+    second = smooth_derivatives(r_b, t, 2, derivative_window_s, dt)
+    w_dot_base, v_b, x_b_dot = first[0], first[1 : 1 + len(r_b)], first[1 + len(r_b) :]
+    rel_acc = [
+        _carried_acceleration(base_rot, r, v, a, w_base, w_dot_base)
+        for r, v, a in zip(r_b, v_b, second, strict=True)
+    ]
+    rates = [_carried_rate(base_rot, x, xd, w_base) for x, xd in zip(x_b, x_b_dot, strict=True)]
+    com_acc = a_imu + rel_acc[0]
+    h_rate = rates[0]
 
     below: dict[str, BodyBelowSensor] = {}
-    for s, b in bodies.items():
+    for i, (s, b) in enumerate(bodies.items()):
         name, links, mass, c_s, i_s = b
-        c_world = ft_pos[s] + np.einsum("nij,j->ni", ft_rot[s], c_s)
-        a_c = a_imu + relative_acceleration(
-            base_rot, c_world - imu_pos, w_base, w_dot_base, t, derivative_window_s, dt
-        )
-        # Angular momentum of the rigid foot about its CoM: R I R^T w (world), then its rate.
-        i_world = np.einsum("nij,jk,nlk->nil", ft_rot[s], i_s, ft_rot[s])
-        l_world = np.einsum("nij,nj->ni", i_world, ft_omega[s])
         below[s] = BodyBelowSensor(
             sensor=name,
             links=links,
             mass_kg=mass,
             com_sensor=c_s,
             inertia_com_sensor=i_s,
-            com_position_world=c_world,
-            com_acceleration_world=a_c,
-            angular_momentum_rate_world=rotating_rate(base_rot, l_world, w_base, t, derivative_window_s, dt),
+            com_position_world=c_world[s],
+            com_acceleration_world=a_imu + rel_acc[1 + i],
+            angular_momentum_rate_world=rates[1 + i],
         )
 
     return KinematicsResult(
@@ -366,7 +439,7 @@ def anchor_to_feet(
     rel = np.stack([kin.sole[f].position_world for f in feet])  # (feet, n, 3), base at origin
     on = np.stack([np.asarray(contact[f], dtype=bool) for f in feet])  # (feet, n)
     d_rel = np.diff(rel, axis=1)  # (feet, n-1, 3)
-    both = on[:, 1:] & on[:, :-1] & np.all(np.isfinite(d_rel), axis=2)
+    both = on[:, 1:] & on[:, :-1] & np.stack([finite_rows(d) for d in d_rel])
     count = both.sum(axis=0)
     step = -np.where(both[..., None], d_rel, 0.0).sum(axis=0) / np.maximum(count, 1)[:, None]
     state: OdometryState | None = w.state
@@ -460,6 +533,43 @@ def _base_from_moving_imu(
     return base_rot, w_base
 
 
+def finite_rows(x: np.ndarray) -> np.ndarray:
+    """(n,) bool: every entry of row i of ``x`` (n, ...) is finite; ``np.all(np.isfinite(x), axis=1)``
+    column by column (a reduction along a short axis costs ten times as much)."""
+    flat = x.reshape(x.shape[0], -1)
+    if flat.shape[1] == 0:
+        return np.ones(x.shape[0], dtype=bool)
+    out = np.isfinite(flat[:, 0])
+    for j in range(1, flat.shape[1]):
+        out &= np.isfinite(flat[:, j])
+    return out
+
+
+def all_rows(mask: np.ndarray) -> np.ndarray:
+    """(n,) bool: ``np.all(mask, axis=1)`` for a boolean (n, k), column by column (see ``finite_rows``)."""
+    if mask.shape[1] == 0:
+        return np.ones(mask.shape[0], dtype=bool)
+    out = mask[:, 0].copy()
+    for j in range(1, mask.shape[1]):
+        out &= mask[:, j]
+    return out
+
+
+def _times_constant_transpose(r: F64, k: F64) -> F64:
+    """``r K^T`` for stacked matrices r (n, 3, 3) and a constant K; r itself when K is the identity (the usual
+    mount: a product with exact zeros and ones changes no value)."""
+    if np.array_equal(k, np.eye(3)):
+        return r
+    return np.einsum("nij,kj->nik", r, k)
+
+
+def _constant_times(k: F64, v: F64) -> F64:
+    """``K v`` for stacked vectors v (n, 3) and a constant K; v itself when K is the identity."""
+    if np.array_equal(k, np.eye(3)):
+        return v
+    return np.einsum("ij,nj->ni", k, v)
+
+
 def regular_sample_times(t: F64, window_s: float = 1.0) -> F64:
     """The sampling clock behind jittered stamps: a local straight line through the stamps against the sample
     index (a first-order Savitzky-Golay fit over ``window_s``). Stamps of a uniform clock come back unchanged
@@ -499,26 +609,45 @@ def relative_acceleration(
     base frame (where it depends on the encoders only) and carried to the world with the base's angular
     velocity ``w_base`` and its rate (base axes):
     ``R (r'' + 2 w x r' + w' x r + w x (w x r))`` with ``r = R^T rel`` (rotating-frame kinematics)."""
-    r_b = np.einsum("nji,nj->ni", r_world_base, rel_world)
-    v_b = smooth_derivative(r_b, t, 1, window_s, dt)
-    a_b = smooth_derivative(r_b, t, 2, window_s, dt)
-    a = (
-        a_b
-        + 2.0 * np.cross(w_base, v_b)
-        + np.cross(w_dot_base, r_b)
-        + np.cross(w_base, np.cross(w_base, r_b))
-    )
-    return np.einsum("nij,nj->ni", r_world_base, a)
+    r_b = _transpose_times(r_world_base, rel_world)
+    v_b, a_b = (smooth_derivatives([r_b], t, k, window_s, dt)[0] for k in (1, 2))
+    return _carried_acceleration(r_world_base, r_b, v_b, a_b, w_base, w_dot_base)
 
 
 def rotating_rate(
     r_world_base: F64, x_world: F64, w_base: F64, t: F64, window_s: float, dt: float | None = None
 ) -> F64:
     """d/dt of a world vector (n, 3) through the base frame: ``R (x_b' + w x x_b)``, ``x_b = R^T x``."""
-    x_b = np.einsum("nji,nj->ni", r_world_base, x_world)
-    return np.einsum(
-        "nij,nj->ni", r_world_base, smooth_derivative(x_b, t, 1, window_s, dt) + np.cross(w_base, x_b)
-    )
+    x_b = _transpose_times(r_world_base, x_world)
+    return _carried_rate(r_world_base, x_b, smooth_derivatives([x_b], t, 1, window_s, dt)[0], w_base)
+
+
+def _carried_acceleration(r: F64, r_b: F64, v_b: F64, a_b: F64, w: F64, w_dot: F64) -> F64:
+    """``R (r'' + 2 w x r' + w' x r + w x (w x r))`` from r, r', r'' (base axes): ``relative_acceleration``."""
+    a = a_b + 2.0 * cross3(w, v_b) + cross3(w_dot, r_b) + cross3(w, cross3(w, r_b))
+    return np.einsum("nij,nj->ni", r, a)
+
+
+def _carried_rate(r: F64, x_b: F64, x_b_dot: F64, w: F64) -> F64:
+    """``R (x_b' + w x x_b)``: ``rotating_rate``."""
+    return np.einsum("nij,nj->ni", r, x_b_dot + cross3(w, x_b))
+
+
+def _transpose_times(r: F64, x: F64) -> F64:
+    """``R^T x`` for stacked matrices (n, 3, 3) and vectors (n, 3)."""
+    return np.einsum("nji,nj->ni", r, x)
+
+
+def cross3(a: F64, b: F64) -> F64:
+    """``a x b`` for stacked 3-vectors (..., 3): ``np.cross``'s arithmetic (the same values) without its
+    generic-axis overhead (a third of its time on a window's columns)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    np.subtract(a1 * b2, a2 * b1, out=out[..., 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[..., 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[..., 2])
+    return out
 
 
 def smooth_derivative(x: F64, t: F64, order: int, window_s: float, dt: float | None = None) -> F64:
@@ -526,30 +655,108 @@ def smooth_derivative(x: F64, t: F64, order: int, window_s: float, dt: float | N
     samples wide (at 100 Hz central differences of encoder data make H_dot useless: 120 % of the weight RMS on
     the iCub log); ``window_s <= 0``: central differences. Assumes near-uniform stamps (median step). Each run
     of finite rows is differentiated on its own; non-finite rows stay NaN."""
-    out = np.full_like(x, np.nan, dtype=np.float64)
-    if x.shape[0] < 3:
-        return out
+    return smooth_derivatives([x], t, order, window_s, dt)[0]
+
+
+def smooth_derivatives(
+    xs: list[F64], t: F64, order: int, window_s: float, dt: float | None = None
+) -> list[F64]:
+    """``smooth_derivative`` of each array of ``xs`` (all (n, ...)), with the same values: arrays whose rows
+    are finite at the same frames go through the filter as the columns of one array (a column's result does
+    not depend on the others: the filter works column by column)."""
+    n = t.shape[0]
+    if n < 3:
+        return [np.full_like(x, np.nan, dtype=np.float64) for x in xs]
     # The nominal step: the whole trial's (``dt``) in a streaming audit, so that every window differentiates
     # with the same filter; else the median step of ``t``.
     dt = float(np.median(np.diff(t))) if dt is None else dt
-    finite = np.all(np.isfinite(x.reshape(x.shape[0], -1)), axis=1)
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
-    for a, b in zip(edges[::2], edges[1::2], strict=True):
-        out[a:b] = _derivative_run(x[a:b], t[a:b], order, window_s, dt)
-    return out
+    flat = [np.asarray(x, dtype=np.float64).reshape(n, -1) for x in xs]
+    groups: list[tuple[np.ndarray, list[int]]] = []
+    for i, x in enumerate(flat):
+        finite = finite_rows(x)
+        for mask, members in groups:
+            if np.array_equal(mask, finite):
+                members.append(i)
+                break
+        else:
+            groups.append((finite, [i]))
+    outs: list[F64] = [np.empty(0)] * len(xs)
+    for finite, members in groups:
+        widths = [flat[i].shape[1] for i in members]
+        # Component-major (one contiguous row per column): the filter runs along rows, twice as fast.
+        stacked = np.empty((sum(widths), n))
+        row = 0
+        for i, w in zip(members, widths, strict=True):
+            stacked[row : row + w] = flat[i].T
+            row += w
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], finite.astype(np.int8), [0]])))
+        if edges.size == 2 and edges[0] == 0 and edges[1] == n:  # every row finite: one run
+            result = _derivative_run(stacked, t, order, window_s, dt)
+        else:
+            result = np.full_like(stacked, np.nan)
+            for a, b in zip(edges[::2], edges[1::2], strict=True):
+                result[:, a:b] = _derivative_run(stacked[:, a:b], t[a:b], order, window_s, dt)
+        row = 0
+        for i, w in zip(members, widths, strict=True):
+            outs[i] = np.ascontiguousarray(result[row : row + w].T).reshape(np.shape(xs[i]))
+            row += w
+    return outs
 
 
 def _derivative_run(x: F64, t: F64, order: int, window_s: float, dt: float) -> F64:
-    if x.shape[0] < 3:
+    """The derivative of one run of finite samples, x (columns, m) along its rows."""
+    m = x.shape[1]
+    if m < 3:
         return np.full_like(x, np.nan)
     if window_s > 0:
         win = max(5, int(round(window_s / dt)) | 1)
-        if x.shape[0] >= win:
-            return savgol_filter(x, win, 3, deriv=order, delta=dt, axis=0, mode="interp")
+        if m >= win:
+            return _savgol(x, win, order, dt)
     out = x
     for _ in range(order):
-        out = np.gradient(out, t, axis=0)
+        out = np.gradient(out, t, axis=1)
     return out
+
+
+def _savgol(x: F64, win: int, order: int, delta: float) -> F64:
+    """``savgol_filter(x, win, 3, deriv=order, delta=delta, axis=1, mode="interp")``: the same convolution
+    inside (the same values), and at each end the derivative of the cubic fitted to the first / last ``win``
+    samples, as scipy's, but as one precomputed linear map per end instead of a polynomial fit per call."""
+    coeffs, left, right = _savgol_operators(win, order, delta)
+    y = convolve1d(x, coeffs, axis=1, mode="constant")
+    half = win // 2
+    m = x.shape[1]
+    y[:, :half] = _apply_edge(left, x[:, :win])
+    y[:, m - half :] = _apply_edge(right, x[:, m - win :])
+    return y
+
+
+def _apply_edge(op: F64, x: F64) -> F64:
+    """``x @ op.T`` (columns of x: samples) summed sample by sample, so that a column's result does not
+    depend on how many columns there are (a BLAS product's blocking may)."""
+    out = x[:, 0:1] * op[:, 0]
+    for k in range(1, op.shape[1]):
+        out += x[:, k : k + 1] * op[:, k]
+    return out
+
+
+@functools.lru_cache(maxsize=64)
+def _savgol_operators(win: int, order: int, delta: float) -> tuple[F64, F64, F64]:
+    """Savitzky-Golay (cubic) convolution coefficients (scipy's) and the edge maps (half, win): row i gives
+    the order-th derivative at sample i (left) or win - half + i (right) of the least-squares cubic through
+    the window's samples. The fit is done on positions centred and scaled to [-1, 1] (well conditioned)."""
+    coeffs = savgol_coeffs(win, 3, deriv=order, delta=delta)
+    half = win // 2
+    pos = np.arange(win, dtype=np.float64)
+    u = (pos - half) / half
+    vander = np.vander(u, 4, increasing=True)  # (win, 4): 1, u, u^2, u^3
+    fit = np.linalg.pinv(vander)  # (4, win): polynomial coefficients in u from the samples
+    # d^order/dk^order of u^p at u = (k - half) / half: p!/(p-order)! u^(p-order) / half^order.
+    deriv = np.zeros((win, 4))
+    for p in range(order, 4):
+        deriv[:, p] = np.prod(np.arange(p - order + 1, p + 1)) * u ** (p - order) / half**order
+    full = deriv @ fit / delta**order  # (win, win): derivative at every sample of the window
+    return coeffs, np.ascontiguousarray(full[:half]), np.ascontiguousarray(full[win - half :])
 
 
 def complementary_filter(

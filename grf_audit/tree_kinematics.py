@@ -841,3 +841,15 @@ def matvec_stacked(a: F64, x: F64) -> F64:
     for i in range(3):
         out[..., i] = a[..., i, 0] * x[..., 0] + a[..., i, 1] * x[..., 1] + a[..., i, 2] * x[..., 2]
     return out
+
+
+def row_norms(x: F64) -> F64:
+    """``np.linalg.norm(x, axis=1)`` for x (n, k) with k < 8, at a fifth of the cost of a reduction along
+    the short axis, with the same values: NumPy sums fewer than 8 terms one after the other, as here."""
+    if x.shape[1] >= 8:
+        return np.asarray(np.linalg.norm(x, axis=1), np.float64)
+    sq = x * x
+    total = sq[:, 0].copy()
+    for j in range(1, x.shape[1]):
+        total += sq[:, j]
+    return np.sqrt(total)

@@ -133,3 +133,23 @@ def test_unsorted_duplicate_stamps_and_missing_streams(cfg) -> None:
         align(dataclasses.replace(log, imu=None), cfg)
     with pytest.raises(InputError, match="no joint states"):
         align(dataclasses.replace(log, joints=None), cfg)
+
+
+def test_streams_stamped_on_the_timeline_are_taken_as_interpolation_gives_them() -> None:
+    """A stream sampled at the timeline's own stamps is copied, not interpolated: the same values as
+    np.interp (which returns the samples at their stamps), NaN samples included, and no alias of the log."""
+    from grf_audit.align import _resample
+
+    rng = np.random.default_rng(4)
+    t = np.cumsum(rng.uniform(0.5e-3, 1.5e-3, 500))
+    values = rng.normal(size=(500, 4))
+    values[100:103, 1] = np.nan
+    got = _resample(t, values, t, 1e6)
+    want = np.column_stack([np.interp(t, t, values[:, c]) for c in range(4)])
+    assert np.array_equal(got, want, equal_nan=True)
+    got[0, 0] = 123.0
+    assert values[0, 0] != 123.0
+    # Off the stamps (half-way): the interpolating path, with the stream's gaps NaN.
+    mid = 0.5 * (t[1:] + t[:-1])
+    half = _resample(t, values, mid, 1e6)
+    np.testing.assert_allclose(half[:, 0], 0.5 * (values[1:, 0] + values[:-1, 0]), rtol=1e-12, atol=1e-12)

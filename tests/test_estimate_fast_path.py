@@ -124,3 +124,104 @@ def test_smoothing_options_on_a_simulated_trial(sim_trials) -> None:
     assert abs(tot[0]) < 0.5 * MG  # kalman: starts from zero as in the paper
     with pytest.raises(ValueError, match="smoothing"):
         estimate(log, cfg, smoothing="median")
+
+
+def _poses(
+    n: int, rng: np.random.Generator
+) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, np.ndarray]]:
+    com = np.column_stack([rng.normal(0, 0.05, n), rng.normal(0, 0.05, n), np.full(n, 0.75)])
+    pos, rot = {}, {}
+    for f, y in (("left", 0.09), ("right", -0.09)):
+        pos[f] = np.column_stack([rng.uniform(-0.15, 0.15, n), np.full(n, y), rng.normal(0, 0.01, n)])
+        rot[f] = Rotation.from_euler("zyx", rng.uniform(-0.4, 0.4, (n, 3))).as_matrix()
+    return com, pos, rot
+
+
+@pytest.mark.parametrize("split", ["zmp", "even"])
+def test_closed_form_wrench_qp_is_the_matrix_fast_path(cfg, split) -> None:
+    """QP (13) with the null-space W is solved without forming C where no constraint binds (the blocks of
+    C C^T in closed form): the same wrenches and statuses as the path through the matrices C (``_solve_auto``
+    on C S), in single and double support, with and without the ZMP split, bound frames included."""
+    from grf_audit.estimate.wrench_qp import _solve_auto, column_scale, solve_wrench_qp
+
+    qp = build_wrench_qp(cfg, split=split)
+    rng = np.random.default_rng(11)
+    n = 3000
+    com, pos, rot = _poses(n, rng)
+    d = np.column_stack(
+        [rng.normal(0, 0.25 * MG, (n, 2)), rng.uniform(0.3, 1.5, n) * MG, rng.normal(0, 60.0, (n, 3))]
+    )
+    contact = {"left": rng.random(n) < 0.7, "right": rng.random(n) < 0.7}
+    res = solve_wrench_qp(qp, com, pos, rot, d, contact)
+    for subset, prob in qp.problems.items():
+        idx = np.flatnonzero(
+            (contact["left"] == ("left" in subset)) & (contact["right"] == ("right" in subset))
+        )
+        c = np.concatenate([newton_euler_matrix(com[idx], pos[f][idx], rot[f][idx]) for f in subset], axis=2)
+        scale = None
+        if len(subset) > 1 and split == "zmp":
+            assert res.share is not None
+            scale = np.sqrt(2.0 * np.column_stack([res.share[f][idx] for f in subset]))
+        cols = column_scale(scale, c.shape[2])
+        cs = c if cols is None else c * cols[:, None, :]
+        y, st, _ = _solve_auto(prob, cs, d[idx], qp.regularization, "null_space")
+        x = y if cols is None else y * cols
+        got = np.concatenate([res.wrench_sole[f][idx] for f in subset], axis=1)
+        np.testing.assert_allclose(got, x, rtol=0, atol=1e-9 * MG)
+        np.testing.assert_array_equal(res.status[idx], st)
+        assert np.count_nonzero(st == 0) > 20 and np.count_nonzero(st == 1) > 20  # free and bound frames
+        cx = np.einsum("mij,mj->mi", c, got)
+        np.testing.assert_allclose(res.residual[idx], np.linalg.norm(cx - d[idx], axis=1), atol=1e-9 * MG)
+
+
+def test_point_qp_active_set_is_the_kkt_iteration(cfg) -> None:
+    """QP (20)'s bound frames (a CoP near or past the sole's edge) go through the multipliers' iteration with
+    the active sets' systems inverted once per foot: the same forces as the full KKT iteration
+    (``active_set_qp``), exact zeros on the points that carry nothing."""
+    from grf_audit.estimate.point_qp import build_point_qp, solve_point_qp
+    from grf_audit.estimate.wrench_qp import active_set_qp
+
+    foot = cfg.feet["left"]
+    pqp = build_point_qp(foot)
+    rng = np.random.default_rng(12)
+    n = 4000
+    fz = rng.uniform(10.0, 1200.0, n)
+    cop = np.column_stack([rng.uniform(-0.2, 0.2, n), rng.uniform(-0.1, 0.1, n)])  # partly off the sole
+    w = np.zeros((n, 6))
+    w[:, 2], w[:, 3], w[:, 4] = fz, fz * cop[:, 1], -fz * cop[:, 0]
+    res = solve_point_qp(pqp, w, np.ones(n, bool))
+    bound = np.flatnonzero(res.status == 1)
+    assert bound.size > 500
+    k = pqp.points_sole.shape[0]
+    c = np.vstack([pqp.points_sole[:, 0], pqp.points_sole[:, 1]])
+    rhs = np.column_stack([-w[bound, 4], w[bound, 3]])
+    ref, conv = active_set_qp(
+        np.broadcast_to(pqp.hessian, (bound.size, k, k)),
+        -(rhs @ c),
+        -np.eye(k),
+        np.zeros((bound.size, k)),
+        1e-9 * fz[bound],
+        a_eq=np.ones((1, k)),
+        b_eq=fz[bound, None],
+    )
+    assert conv.all()
+    assert np.all(np.abs(res.normal_force[bound] - ref) <= 1e-9 * fz[bound, None])
+    assert np.min(res.normal_force) == 0.0  # active points: exactly zero, not a rounding residue below
+    np.testing.assert_allclose(res.normal_force.sum(axis=1), fz, rtol=1e-12)
+
+
+def test_built_qps_are_reused_within_a_thread(cfg) -> None:
+    """Each streaming window asks for the QPs again: within a thread they are built once (their solvers are
+    updated in place, so another thread builds its own)."""
+    import threading
+
+    from grf_audit.estimate.point_qp import build_point_qp
+
+    a, b = build_wrench_qp(cfg), build_wrench_qp(cfg)
+    assert a is b and build_wrench_qp(cfg, split="even") is not a
+    assert build_point_qp(cfg.feet["left"]) is build_point_qp(cfg.feet["left"])
+    other: list = []
+    th = threading.Thread(target=lambda: other.append(build_wrench_qp(cfg)))
+    th.start()
+    th.join()
+    assert other[0] is not a

@@ -155,3 +155,69 @@ def test_unknown_frame_lists_valid_frames(cfg) -> None:
     bad = dataclasses.replace(cfg, imu=dataclasses.replace(cfg.imu, link="imu_link_typo"))
     with pytest.raises(ConfigError, match=r"imu_link_typo.*frames are \[.*'l_sole'"):
         compute_kinematics(_aligned(cfg, t, q, dq, r_base, 0.0), bad)
+
+
+def test_savgol_inside_is_scipys_and_its_ends_differentiate_the_fitted_cubic() -> None:
+    """The derivative filter: inside, exactly scipy's Savitzky-Golay convolution; in the first and last half
+    windows, the derivative of the cubic fitted there (exact on a cubic), column by column whatever the
+    number of columns (one filter pass serves several signals: streaming needs a frame's value not to depend
+    on what is filtered with it)."""
+    from scipy.signal import savgol_filter
+
+    from grf_audit.kinematics import _savgol
+
+    rng = np.random.default_rng(2)
+    t = np.arange(400) * DT
+    x = np.column_stack([np.sin(3 * t), t**3 - 2 * t**2 + 0.5, rng.normal(size=t.size)])
+    for order in (1, 2):
+        ref = savgol_filter(x, 31, 3, deriv=order, delta=DT, axis=0, mode="interp")
+        got = _savgol(np.ascontiguousarray(x.T), 31, order, DT).T
+        assert np.array_equal(got[15:-15], ref[15:-15])
+        np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+        exact = 3 * t**2 - 4 * t if order == 1 else 6 * t - 4
+        np.testing.assert_allclose(got[:, 1], exact, atol=1e-6)
+        one = _savgol(np.ascontiguousarray(x[:, 2:].T), 31, order, DT).T
+        assert np.array_equal(one[:, 0], got[:, 2])
+
+
+def test_smooth_derivatives_together_are_each_on_its_own() -> None:
+    """Several signals differentiated in one pass get exactly their separate derivatives, also when their
+    NaN rows differ (they then go through the filter apart, each run of finite rows on its own)."""
+    from grf_audit.kinematics import smooth_derivative, smooth_derivatives
+
+    rng = np.random.default_rng(3)
+    t = np.arange(300) * DT
+    a = rng.normal(size=(300, 3))
+    b = rng.normal(size=(300, 3))
+    c = rng.normal(size=300)
+    b[40:45] = np.nan
+    c[3:5] = np.nan  # leaves a 3-row run at the start, shorter than the window: central differences
+    for order in (1, 2):
+        together = smooth_derivatives([a, b, c, a], t, order, 0.011, DT)
+        for x, got in zip([a, b, c, a], together, strict=True):
+            assert got.shape == x.shape
+            assert np.array_equal(got, smooth_derivative(x, t, order, 0.011, DT), equal_nan=True)
+        assert np.isnan(together[1][40:45]).all() and np.isfinite(together[1][:40]).all()
+
+
+def test_the_model_is_read_once_per_urdf(cfg, monkeypatch) -> None:
+    """A streaming audit computes kinematics window after window: the URDF is loaded by Pinocchio once, not
+    once per window."""
+    t, q, dq, _, r_base = _motion(60, 0.0)
+    aligned = _aligned(cfg, t, q, dq, r_base, 0.0)
+    fresh = dataclasses.replace(cfg, source="suralp test config (model cache)")  # not cached yet
+    builds = []
+    real = pin.buildModelFromXML
+
+    def counting(*args, **kwargs):
+        builds.append(1)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pin, "buildModelFromXML", counting)
+    first = compute_kinematics(aligned, fresh)
+    assert len(builds) <= 2  # the shared model (and, if not cached yet, the compiled tree's)
+    builds.clear()
+    second = compute_kinematics(aligned, fresh)
+    assert builds == []
+    np.testing.assert_array_equal(first.com_acceleration_world, second.com_acceleration_world)
+    assert first.below_ft["ft_left"].mass_kg == second.below_ft["ft_left"].mass_kg

@@ -20,6 +20,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..kinematics import GRAVITY_M_S2, KinematicsResult, Window, smooth_derivative
 from ..robots.config import RobotConfig
+from ..tree_kinematics import row_norms
 from ..types import F64, I64
 
 PHASE_DOUBLE = 0  # both feet on the ground (or standing)
@@ -99,12 +100,12 @@ def detect_contact(
         pts = config.feet[f].contact_points_sole  # (k, 3)
         sole = kin.sole[f]
         z = sole.position_world[:, None, 2] + np.einsum("nj,kj->nk", sole.rotation_world[:, 2, :], pts)
-        lowest[f] = z.min(axis=1)
+        lowest[f] = np.minimum.reduce([z[:, j] for j in range(z.shape[1])])  # z.min(axis=1), faster
     ground = np.min(np.stack([lowest[f] for f in feet]), axis=0)
     heights = {f: lowest[f] - ground for f in feet}
     speeds = {f: smooth_derivative(heights[f], t, 1, p.speed_window_s, dt) for f in feet}
 
-    spec = np.linalg.norm(kin.specific_force_world, axis=1)
+    spec = row_norms(kin.specific_force_world)
     min_len = max(1, int(round(p.min_duration_s / dt)))
     free_fall = _remove_short(spec < p.free_fall_fraction * GRAVITY_M_S2, min_len)
 

@@ -31,6 +31,7 @@ from ..kinematics import (
     Window,
     anchor_to_feet,
     compute_kinematics,
+    cross3,
 )
 from ..robots.config import FtSensorConfig, RobotConfig
 from ..types import F64, I64, TrialLog
@@ -388,18 +389,22 @@ def ft_to_ground_wrench_sole(aligned: AlignedTrial, kin: KinematicsResult, senso
         # compensate, only a change of frame from the reading's frame to the sole about the sole origin.
         f_w = np.einsum("nij,nj->ni", frame.rotation_world, sensor.sign * raw[:, :3])
         m_w = np.einsum("nij,nj->ni", frame.rotation_world, sensor.sign * raw[:, 3:])
-        m_w = m_w + np.cross(frame.position_world - sole.position_world, f_w)
+        m_w = m_w + cross3(frame.position_world - sole.position_world, f_w)
         return np.hstack([np.einsum("nij,nj->ni", rt, f_w), np.einsum("nij,nj->ni", rt, m_w)])
     body = kin.below_ft[sensor.name]
     leg_on_foot = -sensor.sign * raw
     f_leg = np.einsum("nij,nj->ni", frame.rotation_world, leg_on_foot[:, :3])
     m_leg_s = np.einsum("nij,nj->ni", frame.rotation_world, leg_on_foot[:, 3:])
     c = body.com_position_world
-    m_leg_c = m_leg_s + np.cross(frame.position_world - c, f_leg)
+    m_leg_c = m_leg_s + cross3(frame.position_world - c, f_leg)
     f_ground = body.mass_kg * (body.com_acceleration_world - GRAVITY_WORLD) - f_leg
     m_ground_c = body.angular_momentum_rate_world - m_leg_c
-    m_ground_sole = m_ground_c + np.cross(c - sole.position_world, f_ground)
-    return np.hstack([np.einsum("nij,nj->ni", rt, f_ground), np.einsum("nij,nj->ni", rt, m_ground_sole)])
+    m_ground_sole = m_ground_c + cross3(c - sole.position_world, f_ground)
+    out = np.empty((raw.shape[0], 6))
+    # R^T x as "nji" on the rotations themselves: the same sums as "nij" on their transposed view, faster.
+    out[:, :3] = np.einsum("nji,nj->ni", sole.rotation_world, f_ground)
+    out[:, 3:] = np.einsum("nji,nj->ni", sole.rotation_world, m_ground_sole)
+    return out
 
 
 def to_dataframe(est: Estimates, config: RobotConfig | None = None) -> pd.DataFrame:

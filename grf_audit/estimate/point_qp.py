@@ -31,7 +31,9 @@ import cvxpy as cp
 import numpy as np
 from scipy.linalg import null_space
 
+from ..kinematics import all_rows, finite_rows
 from ..robots.config import FootConfig
+from ..tree_kinematics import row_norms
 from ..types import F64
 from .wrench_qp import (
     CLARABEL_TOLERANCES,
@@ -44,10 +46,13 @@ from .wrench_qp import (
     STATUS_SOLVED,
     DirectQp,
     active_set_qp,
+    cache_put,
+    thread_cache,
 )
 
 DEFAULT_POINT_REGULARIZATION = 1e-6  # w of W = w B B^T (module docstring)
 _FEASIBILITY_RTOL = 1e-9
+_MAX_PATTERN_POINTS = 8  # up to 2^8 active sets precomputed; more contact points: the general active set
 
 
 @dataclass(frozen=True)
@@ -65,6 +70,10 @@ class PointQp:
     d: cp.Parameter
     fz: cp.Parameter
     direct: DirectQp
+    # Per active set (index: bit j set when f_j = 0 is active), the forces and the multipliers of f >= 0 as
+    # linear maps (2^k, k, 3) of [-M_y, M_x, F_z]; NaN where the set leaves no solution; None: many points.
+    force_maps: F64 | None = None
+    multiplier_maps: F64 | None = None
 
 
 @dataclass(frozen=True)
@@ -88,6 +97,17 @@ def build_point_qp(
     if regularize not in REGULARIZE_MODES:
         raise ValueError(f"regularize must be one of {REGULARIZE_MODES}, not {regularize!r}")
     pts = np.asarray(foot.contact_points_sole, dtype=np.float64)
+    # Built once per thread and foot (wrench_qp.thread_cache: reusing the solver changes no result).
+    key = (foot.name, tuple(foot.point_names), pts.shape, pts.tobytes(), regularization, regularize)
+    cache = thread_cache("point_qp")
+    found = cache.get(key)
+    if found is None:
+        found = _build_point_qp(foot, pts.copy(), regularization, regularize)
+        cache_put(cache, key, found)
+    return found
+
+
+def _build_point_qp(foot: FootConfig, pts: F64, regularization: float, regularize: str) -> PointQp:
     k = pts.shape[0]
     c = np.vstack([pts[:, 0], pts[:, 1]])  # (2, k), eq. (18) for one foot
     ns = null_space(observation_matrix(pts))
@@ -106,6 +126,8 @@ def build_point_qp(
     rhs[:k, :2] = 2.0 * c.T
     rhs[k, 2] = 1.0
     closed = np.linalg.solve(kkt, rhs)[:k]
+    # Every active set's solution as a linear map of [-M_y, M_x, F_z] (``_active_set_points``).
+    force_maps, multiplier_maps = _active_set_maps(h, c) if k <= _MAX_PATTERN_POINTS else (None, None)
     f = cp.Variable(k)
     d = cp.Parameter(2)
     fz = cp.Parameter()
@@ -117,7 +139,21 @@ def build_point_qp(
     a = np.vstack([np.ones((1, k)), -np.eye(k)])  # [1^T f = Fz (zero cone); -f <= 0]
     direct = DirectQp(k, a, [clarabel.ZeroConeT(1), clarabel.NonnegativeConeT(k)])
     return PointQp(
-        foot.name, foot.point_names, pts, regularization, regularize, h, closed, ns, prob, f, d, fz, direct
+        foot.name,
+        foot.point_names,
+        pts,
+        regularization,
+        regularize,
+        h,
+        closed,
+        ns,
+        prob,
+        f,
+        d,
+        fz,
+        direct,
+        force_maps,
+        multiplier_maps,
     )
 
 
@@ -136,7 +172,7 @@ def solve_point_qp(
     c = np.vstack([pqp.points_sole[:, 0], pqp.points_sole[:, 1]])
     out = np.zeros((n, k))
     status = np.full(n, STATUS_NO_CONTACT, dtype=np.int8)
-    finite = np.all(np.isfinite(wrench_sole), axis=1)
+    finite = finite_rows(wrench_sole)
     on = np.asarray(contact, dtype=bool) & finite
     fz = np.maximum(wrench_sole[:, 2], 0.0)
     rhs = np.stack([-wrench_sole[:, 4], wrench_sole[:, 3], fz], axis=1)  # [F_z x_CoP, F_z y_CoP, F_z]
@@ -146,19 +182,24 @@ def solve_point_qp(
         if method == "auto":
             x = rhs[idx] @ pqp.closed_form.T
             tol = _FEASIBILITY_RTOL * np.maximum(1.0, fz[idx])
-            bad = np.any(x < -tol[:, None], axis=1)
+            bad = ~all_rows(~(x < -tol[:, None]))  # np.any(x < -tol, axis=1), faster
             st[~bad] = STATUS_EXACT
             jb = np.flatnonzero(bad)
-            # Exact vectorised active-set solve (wrench_qp.active_set_qp), Clarabel for what it leaves.
-            xa, conv = active_set_qp(
-                np.broadcast_to(pqp.hessian, (jb.size, k, k)),
-                -(rhs[idx[jb], :2] @ c),
-                -np.eye(k),
-                np.zeros((jb.size, k)),
-                tol[jb],
-                a_eq=np.ones((1, k)),
-                b_eq=fz[idx[jb], None],
-            )
+            # Exact vectorised active-set solve, Clarabel for what it leaves.
+            if pqp.force_maps is not None and pqp.multiplier_maps is not None:
+                xa, conv = _active_set_points(
+                    x[jb], rhs[idx[jb]], pqp.force_maps, pqp.multiplier_maps, tol[jb]
+                )
+            else:
+                xa, conv = active_set_qp(
+                    np.broadcast_to(pqp.hessian, (jb.size, k, k)),
+                    -(rhs[idx[jb], :2] @ c),
+                    -np.eye(k),
+                    np.zeros((jb.size, k)),
+                    tol[jb],
+                    a_eq=np.ones((1, k)),
+                    b_eq=fz[idx[jb], None],
+                )
             x[jb[conv]] = xa[conv]
             p2 = 2.0 * pqp.hessian
             for j in jb[~conv]:
@@ -176,11 +217,89 @@ def solve_point_qp(
         status[idx] = st
     out[~finite] = np.nan
     status[~finite] = STATUS_NO_DATA
-    residual = np.linalg.norm(out @ c.T - rhs[:, :2], axis=1)
+    residual = row_norms(out @ c.T - rhs[:, :2])
     residual[~on] = 0.0
     residual[~finite] = np.nan
     elapsed = time.perf_counter() - started
     return PointQpResult(pqp.foot, out, status, residual, float(n / elapsed) if elapsed > 0 else float("inf"))
+
+
+def _active_set_maps(h: F64, c: F64) -> tuple[F64, F64]:
+    """The solution of QP (20) with each active set A held at f_A = 0, as maps of r = [-M_y, M_x, F_z].
+
+    With F the other points, the equality-constrained least squares on F, [[H_FF, 1], [1^T, 0]] [f_F; nu] =
+    [C_F^T r_xy; F_z], is linear in r (the closed form of ``build_point_qp`` restricted to F), and so are the
+    multipliers of f_A >= 0, lam = H f - C^T r_xy + nu 1 on A (the KKT conditions of
+    min 1/2 f^T H f - r_xy^T C f, as ``wrench_qp.active_set_qp`` states them). Solved once per set and foot
+    with LU, as the iteration per frame did (the sum constraint holds to rounding)."""
+    k = h.shape[0]
+    forces = np.full((1 << k, k, 3), np.nan)
+    multipliers = np.full((1 << k, k, 3), np.nan)
+    ct = np.zeros((k, 3))
+    ct[:, :2] = c.T  # C^T r_xy as a map of r
+    for p in range(1 << k):
+        act = np.array([(p >> j) & 1 == 1 for j in range(k)])
+        free = np.flatnonzero(~act)
+        m = free.size
+        if m == 0:
+            continue
+        kkt = np.zeros((m + 1, m + 1))
+        kkt[:m, :m] = h[np.ix_(free, free)]
+        kkt[:m, m] = 1.0
+        kkt[m, :m] = 1.0
+        if np.linalg.cond(kkt) > 1e12:
+            continue
+        rhs = np.zeros((m + 1, 3))
+        rhs[:m] = ct[free]
+        rhs[m, 2] = 1.0
+        sol = np.linalg.solve(kkt, rhs)
+        f_map = np.zeros((k, 3))
+        f_map[free] = sol[:m]
+        lam = h @ f_map - ct + sol[m][None, :]
+        lam[free] = 0.0
+        forces[p], multipliers[p] = f_map, lam
+    return forces, multipliers
+
+
+def _active_set_points(
+    f_eq: F64, r: F64, force_maps: F64, multiplier_maps: F64, tol: F64, max_iter: int = 30
+) -> tuple[F64, np.ndarray]:
+    """``wrench_qp.active_set_qp`` for QP (20) (f >= 0, sum f = F_z) without a linear solve per frame: an
+    active set's forces and multipliers are precomputed maps of r = [-M_y, M_x, F_z] (``_active_set_maps``).
+    The same iteration from the equality-constrained optimum ``f_eq`` (m, k): start from its most negative
+    point, drop the most negative multiplier or add the most negative force until the KKT conditions hold
+    within ``tol`` (m,). Returns f (m, k) (exact zeros on the active points) and the frames that converged."""
+    m, k = f_eq.shape
+    bits = 1 << np.arange(k)
+    f_all = np.zeros((m, k))
+    done = np.zeros(m, dtype=bool)
+    active = np.zeros((m, k), dtype=bool)
+    active[np.arange(m), np.argmin(f_eq, axis=1)] = True
+    todo = np.arange(m)
+    for it in range(max_iter):
+        act = active[todo]
+        pattern = act @ bits
+        rt = r[todo]
+        f = np.einsum("mij,mj->mi", force_maps[pattern], rt)
+        lam = np.einsum("mij,mj->mi", multiplier_maps[pattern], rt)
+        viol = np.where(act, -np.inf, -f)
+        t = tol[todo][:, None]
+        finite = np.all(np.isfinite(lam), axis=1) & np.all(np.isfinite(f), axis=1)
+        dual_bad = np.any(lam < -t, axis=1)
+        primal_bad = np.any(viol > t, axis=1)
+        ok = finite & ~dual_bad & ~primal_bad
+        f_all[todo[ok]] = f[ok]
+        done[todo[ok]] = True
+        if it == max_iter - 1:
+            break
+        drop = finite & dual_bad
+        active[todo[drop], np.argmin(lam[drop], axis=1)] = False
+        add = finite & ~dual_bad & primal_bad
+        active[todo[add], np.argmax(viol[add], axis=1)] = True
+        todo = todo[drop | add]
+        if todo.size == 0:
+            break
+    return f_all, done
 
 
 def _solve_cvxpy(pqp: PointQp, rhs: F64) -> tuple[F64, int]:

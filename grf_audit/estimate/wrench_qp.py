@@ -31,17 +31,20 @@ Solving: the problem is built once per set of feet in contact (``build_wrench_qp
 Parameters C, d and W's square root, and as the matrices it stands for (P = 2 (C^T C + W), q = -2 C^T d,
 G x <= 0) in a Clarabel solver whose data are updated per frame; ``solve_wrench_qp`` then solves every frame:
 - method "auto" (default): the unconstrained minimiser of every frame at once (vectorised; with the null-space
-  W the minimum-norm fit ``C^T (C C^T)^-1 d``, ``unconstrained_optimum``); where it satisfies all
+  W the minimum-norm fit ``C^T (C C^T)^-1 d``, ``unconstrained_optimum``, which ``solve_wrench_qp`` evaluates
+  in closed form from the poses without forming C: ``_solve_closed``); where it satisfies all
   constraints it *is* the QP's optimum (a convex problem); the other frames (about 20 % while walking) go
   to a vectorised active-set iteration in the multipliers' space (``active_set_reduced``, exact: it stops
   on the KKT conditions), and what it leaves (singular or cycling active sets) to Clarabel directly. About
-  150,000 frames/s on one core, objective within 1e-11 of the CVXPY reference (benchmarks/qp_speed.py);
-  tests/test_estimate_fast_path.py checks the fast path's matrices against the CVXPY model;
+  700,000 frames/s on one core, objective within 1e-11 of the CVXPY reference (benchmarks/qp_speed.py);
+  tests/test_estimate_fast_path.py checks the fast path's matrices against the CVXPY model and the closed
+  form against the path through the matrices;
 - method "cvxpy": CVXPY + Clarabel on every frame with a foot in contact: the reference (about 2 ms a frame).
 """
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 from itertools import combinations
@@ -51,7 +54,9 @@ import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
+from ..kinematics import all_rows, cross3, finite_rows
 from ..robots.config import RobotConfig
+from ..tree_kinematics import row_norms
 from ..types import F64
 from .distribution import DEFAULT_MIN_SHARE, zmp_foot_shares
 
@@ -193,7 +198,26 @@ def build_wrench_qp(
         raise ValueError(f"min_share must be in (0, 0.5], not {min_share!r}")
     feet = tuple(config.feet)
     mu = config.friction_coefficient
-    g_sole = {f: sole_constraint_matrix(mu, config.feet[f].sole_polygon_bounds) for f in feet}
+    bounds = {f: config.feet[f].sole_polygon_bounds for f in feet}
+    key = (feet, mu, tuple(bounds.values()), regularization, regularize, split, min_share)
+    cache: dict[tuple[object, ...], WrenchQp] = thread_cache("wrench_qp")
+    found = cache.get(key)
+    if found is None:
+        found = _build_wrench_qp(feet, mu, bounds, regularization, regularize, split, min_share)
+        cache_put(cache, key, found)
+    return found
+
+
+def _build_wrench_qp(
+    feet: tuple[str, ...],
+    mu: float,
+    bounds: dict[str, tuple[float, float, float, float]],
+    regularization: float,
+    regularize: str,
+    split: str,
+    min_share: float,
+) -> WrenchQp:
+    g_sole = {f: sole_constraint_matrix(mu, bounds[f]) for f in feet}
     problems = {}
     for k in range(1, len(feet) + 1):
         for subset in combinations(feet, k):
@@ -208,8 +232,29 @@ def build_wrench_qp(
             )
             direct = DirectQp(nv, g, [clarabel.NonnegativeConeT(g.shape[0])])
             problems[subset] = _Problem(subset, prob, x, c, d, w_sqrt, g, direct)
-    bounds = {f: config.feet[f].sole_polygon_bounds for f in feet}
     return WrenchQp(feet, mu, regularization, regularize, g_sole, problems, split, min_share, bounds)
+
+
+# Built problems (CVXPY models, Clarabel solvers) per thread: building costs ~15 ms, paid once per trial
+# instead of once per streaming window. A solver's result does not depend on what it solved before (each
+# solve sets all of P and q, and b where it varies; Clarabel keeps no warm start), so reuse changes nothing;
+# per thread because a solve updates the solver's data in place.
+_THREAD_CACHES = threading.local()
+_CACHE_SIZE = 8
+
+
+def thread_cache(name: str) -> dict:
+    caches = getattr(_THREAD_CACHES, "caches", None)
+    if caches is None:
+        caches = _THREAD_CACHES.caches = {}
+    return caches.setdefault(name, {})
+
+
+def cache_put(cache: dict, key: object, value: object) -> None:
+    """Store ``value`` in a ``thread_cache``, dropping the oldest entry beyond ``_CACHE_SIZE``."""
+    while len(cache) >= _CACHE_SIZE:
+        cache.pop(next(iter(cache)))
+    cache[key] = value
 
 
 def newton_euler_matrix(com_world: F64, sole_position_world: F64, sole_rotation_world: F64) -> F64:
@@ -220,7 +265,8 @@ def newton_euler_matrix(com_world: F64, sole_position_world: F64, sole_rotation_
     out = np.zeros((n, 6, 6))
     out[:, :3, :3] = r
     out[:, 3:, 3:] = r
-    out[:, 3:, :3] = skew(f) @ r
+    for j in range(3):  # [f]x R, column by column: f x R e_j
+        out[:, 3:, j] = cross3(f, r[:, :, j])
     return out
 
 
@@ -419,10 +465,20 @@ def active_set_reduced(x_u: F64, hinv: F64, g: F64, tol: F64, max_iter: int = 30
     todo = np.arange(m)
     for it in range(max_iter):
         act = active[todo]
-        both = act[:, :, None] & act[:, None, :]
-        s = np.where(both, mm[todo], 0.0) + np.where(eye & ~act[:, None, :], 1.0, 0.0)
         rhs = np.where(act, v[todo], 0.0)
-        lam = _solve_batch(s, rhs)
+        # One active row (the first iteration's, mostly): lam_j = v_j / M_jj, no system to factorise.
+        single = np.count_nonzero(act, axis=1) == 1
+        lam = np.zeros_like(rhs)
+        if single.any():
+            rows = np.flatnonzero(single)
+            j = np.argmax(act[rows], axis=1)
+            lam[rows, j] = rhs[rows, j] / mm[todo[rows], j, j]
+        if not single.all():
+            rows = np.flatnonzero(~single)
+            a = act[rows]
+            s = np.where(a[:, :, None] & a[:, None, :], mm[todo[rows]], 0.0)
+            s += np.where(eye & ~a[:, None, :], 1.0, 0.0)
+            lam[rows] = _solve_batch(s, rhs[rows])
         slack = v[todo] - (mm[todo] @ lam[..., None])[..., 0]
         viol = np.where(act, -np.inf, slack)
         t = tol[todo][:, None]
@@ -481,6 +537,151 @@ def _solve_auto(
     return x, st, todo
 
 
+def _solve_closed(
+    prob: _Problem,
+    rot: list[F64],
+    lever: list[F64],
+    dd: F64,
+    foot_scale: F64 | None,
+    w: float,
+) -> tuple[F64, np.ndarray, np.ndarray, F64]:
+    """``_solve_auto`` for the null-space W without forming C where no constraint binds: the minimum-norm fit
+    in closed form from C_i = [[R_i, 0], [[f_i]x R_i, R_i]] with R_i a rotation (module docstring).
+
+    Per foot i with scale s_i (1 without a split), the scaled C S has (C S)(C S)^T = sum s_i^2 C_i C_i^T =
+    [[a I, -[g]x], [[g]x, a I - sum s_i^2 [f_i]x^2]] with a = sum s_i^2, g = sum s_i^2 f_i. Eliminating the
+    force rows leaves a 3x3 system in the moment part, K y_m = d_M - c x d_F with c = g / a and
+    K = a I + sum s_i^2 (|u_i|^2 I - u_i u_i^T), u_i = f_i - c (positive definite, K >= a I); then
+    y_f = d_F / a + c x y_m, and y_i = s_i C_i^T y = s_i [R_i^T (y_f - f_i x y_m); R_i^T y_m]. In single
+    support C^-1 d = [R^T d_F; R^T (d_M - f x d_F)]. The frames a constraint binds go on as in ``_solve_auto``
+    (C of those frames only). Returns x (m, 6k), status (m,), the Clarabel frames and C x (m, 6)."""
+    m = dd.shape[0]
+    k = len(rot)
+    d_f, d_m = dd[:, :3], dd[:, 3:]
+    scale = np.ones((m, k)) if foot_scale is None else np.asarray(foot_scale, np.float64)
+    y = np.empty((m, 6 * k))
+    if k == 1:
+        y[:, :3] = np.einsum("nji,nj->ni", rot[0], d_f)
+        y[:, 3:] = np.einsum("nji,nj->ni", rot[0], d_m - cross3(lever[0], d_f))
+    else:
+        s2 = scale * scale
+        a = s2[:, 0].copy()
+        for i in range(1, k):
+            a += s2[:, i]
+        g = s2[:, 0:1] * lever[0]
+        for i in range(1, k):
+            g = g + s2[:, i : i + 1] * lever[i]
+        c = g / a[:, None]
+        # K = (a + sum s^2 |u|^2) I - sum s^2 u u^T, by its six distinct entries.
+        diag = a.copy()
+        off = np.zeros((6, m))  # xx yy zz xy xz yz of sum s^2 u u^T
+        for i in range(k):
+            u = lever[i] - c
+            w_u = s2[:, i, None] * u
+            ux, uy, uz = u[:, 0], u[:, 1], u[:, 2]
+            off[0] += w_u[:, 0] * ux
+            off[1] += w_u[:, 1] * uy
+            off[2] += w_u[:, 2] * uz
+            off[3] += w_u[:, 0] * uy
+            off[4] += w_u[:, 0] * uz
+            off[5] += w_u[:, 1] * uz
+        diag += off[0] + off[1] + off[2]
+        y_m = _solve_sym3(
+            (diag - off[0], -off[3], -off[4], diag - off[1], -off[5], diag - off[2]),
+            d_m - cross3(c, d_f),
+        )
+        y_f = d_f / a[:, None] + cross3(c, y_m)
+        for i in range(k):
+            si = scale[:, i, None]
+            y[:, 6 * i : 6 * i + 3] = si * np.einsum("nji,nj->ni", rot[i], y_f - cross3(lever[i], y_m))
+            y[:, 6 * i + 3 : 6 * i + 6] = si * np.einsum("nji,nj->ni", rot[i], y_m)
+    st = np.full(m, STATUS_SOLVED, dtype=np.int8)
+    tol = _FEASIBILITY_RTOL * np.maximum(1.0, row_norms(dd))
+    fin = finite_rows(y)
+    ok = fin & _satisfied(prob.g, y, tol)
+    st[ok] = STATUS_EXACT
+    bad = np.flatnonzero(~ok & fin)
+    todo = np.flatnonzero(~fin)
+    if bad.size or todo.size:
+        rows = np.union1d(bad, todo)
+        cols = np.repeat(scale[rows], 6, axis=1)
+        cs = (
+            np.concatenate(
+                [
+                    newton_euler_matrix(np.zeros((rows.size, 3)), lever[i][rows], rot[i][rows])
+                    for i in range(k)
+                ],
+                axis=2,
+            )
+            * cols[:, None, :]
+        )
+        conv = np.zeros(bad.size, dtype=bool)
+        if bad.size:
+            sel = np.searchsorted(rows, bad)  # rows: sorted, holds bad
+            try:
+                hinv = hessian_inverse(cs[sel], w, "null_space")
+                ya, conv = active_set_reduced(y[bad], hinv, prob.g, tol[bad])
+                y[bad[conv]] = ya[conv]
+            except np.linalg.LinAlgError:
+                conv[:] = False
+        todo = np.unique(np.concatenate([bad[~conv], todo]))
+        if todo.size:
+            sel = np.searchsorted(rows, todo)
+            wmat = regularization_matrix(cs[sel], w, "null_space")
+            for jj, j in enumerate(todo):
+                cj = cs[sel[jj]]
+                hess = cj.T @ cj + wmat[jj]
+                # d scaled to order 1 for Clarabel's tolerances (homogeneous constraints: x scales with d).
+                sc = max(1.0, float(np.linalg.norm(dd[j])))
+                yj, st[j] = prob.direct.solve(2.0 * hess, -2.0 * cj.T @ (dd[j] / sc))
+                y[j] = yj * sc
+    x = y * np.repeat(scale, 6, axis=1)
+    # C x = sum_i [R_i F_i; f_i x (R_i F_i) + R_i M_i] (the wrenches in the world, moments about the CoM).
+    cx = np.zeros((m, 6))
+    for i in range(k):
+        f_w = np.einsum("nij,nj->ni", rot[i], x[:, 6 * i : 6 * i + 3])
+        m_w = np.einsum("nij,nj->ni", rot[i], x[:, 6 * i + 3 : 6 * i + 6])
+        cx[:, :3] += f_w
+        cx[:, 3:] += cross3(lever[i], f_w) + m_w
+    return x, st, todo, cx
+
+
+def _solve_sym3(k: tuple[F64, F64, F64, F64, F64, F64], b: F64) -> F64:
+    """Solve K y = b for stacked symmetric positive definite 3x3 K given by its entries (k00, k01, k02, k11,
+    k12, k22), each (m,), and b (m, 3), by the adjugate (K here is well conditioned: its eigenvalues lie in
+    [a, a + sum s_i^2 |u_i|^2])."""
+    k00, k01, k02, k11, k12, k22 = k
+    c00 = k11 * k22 - k12 * k12
+    c01 = k02 * k12 - k01 * k22
+    c02 = k01 * k12 - k02 * k11
+    c11 = k00 * k22 - k02 * k02
+    c12 = k01 * k02 - k00 * k12
+    c22 = k00 * k11 - k01 * k01
+    det = k00 * c00 + k01 * c01 + k02 * c02
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    out = np.empty_like(b)
+    out[:, 0] = (c00 * b0 + c01 * b1 + c02 * b2) / det
+    out[:, 1] = (c01 * b0 + c11 * b1 + c12 * b2) / det
+    out[:, 2] = (c02 * b0 + c12 * b1 + c22 * b2) / det
+    return out
+
+
+def _satisfied(g: F64, x: F64, tol: F64) -> np.ndarray:
+    """(m,) bool: G x <= tol row by row, each row's sum over its non-zero entries only (G is sparse: one or
+    two per row), in order (so a frame's verdict does not depend on the batch)."""
+    ok = np.ones(x.shape[0], dtype=bool)
+    for row in g:
+        nz = np.flatnonzero(row)
+        if nz.size == 0:
+            ok &= tol >= 0.0
+            continue
+        v = row[nz[0]] * x[:, nz[0]]
+        for j in nz[1:]:
+            v = v + row[j] * x[:, j]
+        ok &= v <= tol
+    return ok
+
+
 def solve_wrench_qp(
     qp: WrenchQp,
     com_world: F64,
@@ -490,28 +691,31 @@ def solve_wrench_qp(
     contact: dict[str, np.ndarray],
     method: str = "auto",
 ) -> WrenchQpResult:
-    """Solve QP (13) at every frame. ``d`` (n, 6) = [m (c_dd - g); H_dot] in the world, about the CoM."""
+    """Solve QP (13) at every frame. ``d`` (n, 6) = [m (c_dd - g); H_dot] in the world, about the CoM.
+    ``sole_rotation_world``: rotation matrices (orthonormal to rounding, as the kinematics give them: the
+    closed form of method "auto" relies on R R^T = I)."""
     if method not in ("auto", "cvxpy"):
         raise ValueError(f"method must be 'auto' or 'cvxpy', not {method!r}")
     started = time.perf_counter()
     n = d.shape[0]
     feet = qp.feet
-    c_foot = {f: newton_euler_matrix(com_world, sole_position_world[f], sole_rotation_world[f]) for f in feet}
+    lever = {f: sole_position_world[f] - com_world for f in feet}  # f_i: sole origin about the CoM
+    closed = method == "auto" and qp.regularize == "null_space"
     on = np.stack([np.asarray(contact[f], dtype=bool) for f in feet], axis=1)  # (n, feet)
-    finite = np.all(np.isfinite(d), axis=1)
-    for f in feet:
-        finite &= np.all(np.isfinite(c_foot[f]), axis=(1, 2))
+    finite = finite_rows(d)
+    for f in feet:  # C_i is finite where its rotation and lever are
+        finite &= finite_rows(sole_rotation_world[f])
+        finite &= finite_rows(lever[f])
     wrench = {f: np.zeros((n, 6)) for f in feet}
     share = {f: np.zeros(n) for f in feet}
     status = np.full(n, STATUS_NO_CONTACT, dtype=np.int8)
-    residual = np.linalg.norm(np.where(finite[:, None], d, np.nan), axis=1)
+    residual = row_norms(np.where(finite[:, None], d, np.nan))
     solver_frames = 0
     for subset, prob in qp.problems.items():
-        mask = finite & np.all(on == np.array([f in subset for f in feet]), axis=1)
+        mask = finite & all_rows(on == np.array([f in subset for f in feet]))
         idx = np.flatnonzero(mask)
         if idx.size == 0:
             continue
-        cmat = np.concatenate([c_foot[f][idx] for f in subset], axis=2)  # (m, 6, 6k)
         dd = d[idx]
         st = np.full(idx.size, STATUS_SOLVED, dtype=np.int8)
         scale = None
@@ -532,26 +736,48 @@ def solve_wrench_qp(
         else:
             for f in subset:
                 share[f][idx] = 1.0 / len(subset)
-        if method == "auto":
-            cols = column_scale(scale, cmat.shape[2])
-            if cols is None:
-                x, st, todo = _solve_auto(prob, cmat, dd, qp.regularization, qp.regularize)
-            else:
-                # Solved for y = S^-1 x with C S and the unscaled W: the same QP, since G's rows are per foot
-                # and homogeneous, so G S y <= 0 exactly when G y <= 0.
-                y, st, todo = _solve_auto(prob, cmat * cols[:, None, :], dd, qp.regularization, qp.regularize)
-                x = y * cols
+        if closed:
+            x, st, todo, cx = _solve_closed(
+                prob,
+                [sole_rotation_world[f][idx] for f in subset],
+                [lever[f][idx] for f in subset],
+                dd,
+                scale,
+                qp.regularization,
+            )
         else:
-            wmat = regularization_matrix(cmat, qp.regularization, qp.regularize, scale)
-            x = np.full((idx.size, cmat.shape[2]), np.nan)
-            todo = np.arange(idx.size)
-            for j in todo:
-                x[j], st[j] = _solve_cvxpy(prob, cmat[j], dd[j], wmat[j])
+            cmat = np.concatenate(
+                [
+                    newton_euler_matrix(
+                        com_world[idx], sole_position_world[f][idx], sole_rotation_world[f][idx]
+                    )
+                    for f in subset
+                ],
+                axis=2,
+            )  # (m, 6, 6k)
+            if method == "auto":
+                cols = column_scale(scale, cmat.shape[2])
+                if cols is None:
+                    x, st, todo = _solve_auto(prob, cmat, dd, qp.regularization, qp.regularize)
+                else:
+                    # Solved for y = S^-1 x with C S and the unscaled W: the same QP, since G's rows are per
+                    # foot and homogeneous, so G S y <= 0 exactly when G y <= 0.
+                    y, st, todo = _solve_auto(
+                        prob, cmat * cols[:, None, :], dd, qp.regularization, qp.regularize
+                    )
+                    x = y * cols
+            else:
+                wmat = regularization_matrix(cmat, qp.regularization, qp.regularize, scale)
+                x = np.full((idx.size, cmat.shape[2]), np.nan)
+                todo = np.arange(idx.size)
+                for j in todo:
+                    x[j], st[j] = _solve_cvxpy(prob, cmat[j], dd[j], wmat[j])
+            cx = (cmat @ x[..., None])[..., 0]
         solver_frames += int(todo.size)
         for i, f in enumerate(subset):
             wrench[f][idx] = x[:, 6 * i : 6 * i + 6]
         status[idx] = st
-        residual[idx] = np.linalg.norm((cmat @ x[..., None])[..., 0] - dd, axis=1)
+        residual[idx] = row_norms(cx - dd)
     for f in feet:
         wrench[f][~finite] = np.nan
         share[f][~finite] = np.nan
