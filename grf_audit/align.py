@@ -87,13 +87,23 @@ class TrialClock:
     @classmethod
     def of(cls, frame_t_ns: I64, stream_stamps: dict[str, I64]) -> TrialClock:
         """The clock of a trial from its timeline and its streams' sorted stamps."""
+        return cls.with_periods(frame_t_ns, {t: nominal_period_ns(ts) for t, ts in stream_stamps.items()})
+
+    @classmethod
+    def with_periods(cls, frame_t_ns: I64, stream_period_ns: dict[str, float]) -> TrialClock:
+        """The clock of a trial from its timeline and its streams' ``nominal_period_ns`` (a caller that reads
+        the streams one at a time computes those in turn)."""
         from .kinematics import regular_sample_times
 
         t0 = int(frame_t_ns[0])
         regular = regular_sample_times(_seconds(frame_t_ns, np.int64(t0)))
         period = float(np.median(np.diff(regular))) if regular.shape[0] > 1 else 1e-3
-        periods = {topic: _median_step(_distinct_sorted(ts)) for topic, ts in stream_stamps.items()}
-        return cls(t0, frame_t_ns, regular, period, periods)
+        return cls(t0, frame_t_ns, regular, period, dict(stream_period_ns))
+
+
+def nominal_period_ns(sorted_stamps_ns: I64) -> float:
+    """A stream's nominal period: the median spacing of its distinct sorted stamps (0 with fewer than two)."""
+    return _median_step(_distinct_sorted(sorted_stamps_ns))
 
 
 def _distinct_sorted(ts: I64) -> I64:

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from .align import TrialClock, _distinct_sorted
+from .align import TrialClock, _distinct_sorted, nominal_period_ns
 from .estimate.estimator import Estimates, StageWindows, estimate
 from .io.spill import SpilledLog
 from .kinematics import Window
@@ -87,8 +87,9 @@ def plan_windows(
 
 def spilled_clock(spilled: SpilledLog, joint_topic: str) -> TrialClock:
     """The trial's clock from a spilled log (as ``align.trial_clock`` gives it for the log in memory)."""
-    stamps = {t: spilled.usable_sorted_stamps(t) for t in spilled.streams}
-    return TrialClock.of(_distinct_sorted(stamps[joint_topic]), stamps)
+    # One stream's stamps in memory at a time (all of them at once grew with the trial: 8 B per message).
+    periods = {t: nominal_period_ns(spilled.usable_sorted_stamps(t)) for t in spilled.streams}
+    return TrialClock.with_periods(_distinct_sorted(spilled.usable_sorted_stamps(joint_topic)), periods)
 
 
 def trial_timeline(spilled: SpilledLog) -> TrialClock | None:
