@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .compare import ChannelResidual
+from .compare import FRAME_BLOCK, ChannelResidual
 from .detect import FLOOR_STANCE, FLOOR_SWING
 
 CALIBRATION_BLOCK_S = 2.0
@@ -69,7 +69,18 @@ def _fit(m: np.ndarray, e: np.ndarray, with_gain: bool) -> tuple[float, float]:
     """Least-squares offset and gain of m = o + g e (g fixed to 1 without ``with_gain``)."""
     if not with_gain:
         return float(np.mean(m - e)), 1.0
-    x = np.column_stack([np.ones_like(e), e])
+    return _fit_gain(_design(e), m)
+
+
+def _design(e: np.ndarray) -> np.ndarray:
+    """The columns [1, e] of the fit (as ``np.column_stack([np.ones_like(e), e])``)."""
+    x = np.empty((e.shape[0], 2))
+    x[:, 0] = 1.0
+    x[:, 1] = e
+    return x
+
+
+def _fit_gain(x: np.ndarray, m: np.ndarray) -> tuple[float, float]:
     (o, g), *_ = np.linalg.lstsq(x, m, rcond=None)
     return float(o), float(g)
 
@@ -77,9 +88,18 @@ def _fit(m: np.ndarray, e: np.ndarray, with_gain: bool) -> tuple[float, float]:
 def _blocks(t_ns: np.ndarray, use: np.ndarray) -> list[np.ndarray]:
     """Indices of the ``use`` frames, per CALIBRATION_BLOCK_S block of the (sorted) clock, in order."""
     idx = np.flatnonzero(use)
-    block = ((t_ns[idx] - t_ns[0]) * 1e-9 // CALIBRATION_BLOCK_S).astype(np.int64)
-    cuts = np.flatnonzero(np.diff(block)) + 1
-    return np.split(idx, cuts) if idx.size else []
+    if not idx.size:
+        return []
+    # Each frame's block and the cuts between blocks, FRAME_BLOCK frames at a time (the whole trial's block
+    # numbers were five temporaries of its length).
+    cuts, last = [], None
+    for a in range(0, idx.size, FRAME_BLOCK):
+        block = ((t_ns[idx[a : a + FRAME_BLOCK]] - t_ns[0]) * 1e-9 // CALIBRATION_BLOCK_S).astype(np.int64)
+        if last is not None and block[0] != last:
+            cuts.append(np.array([a]))
+        cuts.append(a + np.flatnonzero(np.diff(block)) + 1)
+        last = block[-1]
+    return np.split(idx, np.concatenate(cuts))
 
 
 def calibrate_channel(
@@ -96,7 +116,12 @@ def calibrate_channel(
     if use.sum() < min_frames:
         return None
     with_gain = bool(np.ptp(ch.expected[use]) > MIN_GAIN_RANGE * ch.load_scale)
-    o, g = _fit(ch.measured[use], ch.expected[use], with_gain)
+    # The whole fit's design matrix made straight from the channel (no copy of its expected values held
+    # beside it through the solve: a long trial's fit is the calibration's largest step).
+    if with_gain:
+        o, g = _fit_gain(_design(ch.expected[use]), ch.measured[use])
+    else:
+        o, g = _fit(ch.measured[use], ch.expected[use], False)
     ests = []
     for sel in _blocks(ch.t_ns, use):
         # With a gain, a block needs both a low and a loaded part for its gain to mean anything.
@@ -133,11 +158,11 @@ def calibrate(
     """
     out = []
     for ch in channels:
-        if ch.kind != "force_torque":
-            continue
-        c = calibrate_channel(ch, onsets_ns.get((ch.sensor, ch.channel)))
-        if c is not None:
-            out.append(c)
+        if ch.kind == "force_torque":
+            c = calibrate_channel(ch, onsets_ns.get((ch.sensor, ch.channel)))
+            if c is not None:
+                out.append(c)
+        del ch  # before the next channel is read (a streamed audit reads each from disk)
     return out
 
 

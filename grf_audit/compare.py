@@ -30,6 +30,7 @@ FT_CHANNELS = ("fx", "fy", "fz", "tx", "ty", "tz")
 # Frames this close to a contact change are not compared: the estimate's switch is binary and real
 # touchdowns have impulses the paper model cannot see (Figs. 6-7).
 TRANSITION_GUARD_S = 0.06
+FRAME_BLOCK = 1 << 16  # frames at a time of a whole-trial computation done blockwise (bounds its temporaries)
 
 
 @dataclass(frozen=True)
@@ -65,17 +66,31 @@ def _sensor_in_sole(model: pin.Model, sole_frame: str, sensor_frame: str, source
 
 def _guarded(mask: NDArray[np.bool_], contact: NDArray[np.bool_], t_ns: I64) -> NDArray[np.bool_]:
     """``mask`` minus every frame within TRANSITION_GUARD_S of a change of ``contact``."""
-    change = np.flatnonzero(np.diff(contact.astype(np.int8)) != 0)
+    near = _near_change(contact, t_ns)
+    return mask if near is None else mask & ~near
+
+
+def _near_change(contact: NDArray[np.bool_], t_ns: I64) -> NDArray[np.bool_] | None:
+    """Frames within TRANSITION_GUARD_S of a change of ``contact`` (``t_ns`` ascending); None: no change.
+
+    Each change marks the frames of [t - guard, t + guard] (two searches per change, not per frame): a
+    whole-trial mask costs one byte a frame, where a search per frame took five int64 arrays."""
+    c = np.asarray(contact, dtype=bool)
+    change = np.flatnonzero(c[1:] != c[:-1])
     if change.size == 0:
-        return mask
+        return None
     t_change = t_ns[change + 1]
-    idx = np.searchsorted(t_change, t_ns)
     guard = int(TRANSITION_GUARD_S * 1e9)
-    near = np.zeros(t_ns.shape, dtype=bool)
-    for k in (idx - 1, idx):
-        ok = (k >= 0) & (k < t_change.size)
-        near[ok] |= np.abs(t_ns[ok] - t_change[k[ok]]) <= guard
-    return mask & ~near
+    lo = np.searchsorted(t_ns, t_change - guard, side="left")
+    hi = np.searchsorted(t_ns, t_change + guard, side="right")
+    # Both bounds ascend with the changes: merge overlapping or touching intervals, then mark their edges.
+    new = np.concatenate([[True], lo[1:] > hi[:-1]])
+    starts = lo[new]
+    ends = hi[np.concatenate([new[1:], [True]])]
+    edges = np.zeros(t_ns.shape[0] + 1, dtype=np.int8)
+    edges[starts] = 1
+    edges[ends] -= 1
+    return np.cumsum(edges[:-1], dtype=np.int8) > 0
 
 
 def _masks(est, foot: str) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
@@ -84,12 +99,62 @@ def _masks(est, foot: str) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     others_down = np.zeros_like(contact)
     for f in other:
         others_down |= np.asarray(est.feet[f].contact, dtype=bool)
-    swing = _guarded(~contact & others_down, contact, est.t_ns)
+    near_own = _near_change(contact, est.t_ns)
+    swing = ~contact & others_down
     stance = contact & ~others_down
     for f in other:
-        stance = _guarded(stance, np.asarray(est.feet[f].contact, dtype=bool), est.t_ns)
-    stance = _guarded(stance, contact, est.t_ns)
+        near = _near_change(np.asarray(est.feet[f].contact, dtype=bool), est.t_ns)
+        if near is not None:
+            stance &= ~near
+    if near_own is not None:
+        swing &= ~near_own
+        stance &= ~near_own
     return swing, stance
+
+
+# Per-frame (n, k) arrays of the estimates, a column or a block of rows at a time. ``Estimates`` holds them in
+# memory; a streaming audit's stored view (``pipeline.EstimatesView``) reads from disk only the column and rows
+# asked for, so that a 6-column wrench costs one column's memory (or a block's), not six plus their stacking.
+# Rows [a, b); b None: to the end.
+
+
+def sole_wrench_column(est, foot: str, j: int, a: int = 0, b: int | None = None) -> F64:
+    """Column j (fx fy fz mx my mz) of foot ``foot``'s estimated ground wrench at the sole."""
+    fe = est.feet[foot]
+    read = getattr(fe, "wrench_column", None)
+    return read(j, a, b) if read is not None else np.asarray(fe.wrench_sole)[a:b, j]
+
+
+def ft_sole_column(est, sensor: str, j: int, a: int = 0, b: int | None = None) -> F64:
+    """Column j of F/T sensor ``sensor``'s measured ground wrench at the sole."""
+    read = getattr(est, "measured_ft_column", None)
+    if read is not None:
+        return read(sensor, j, a, b)
+    return np.asarray(est.measured_ft_wrench_sole[sensor])[a:b, j]
+
+
+def pressure_block(est, sensor: str, a: int, b: int) -> F64:
+    """Rows [a, b) of pressure array ``sensor``'s readings, (b - a, points), C order."""
+    read = getattr(est, "measured_pressure_block", None)
+    return read(sensor, a, b) if read is not None else np.asarray(est.measured_pressure[sensor])[a:b]
+
+
+def pressure_sum(est, sensor: str) -> F64:
+    """Per frame, the sum of pressure array ``sensor``'s points: ``np.sum(p, axis=1)`` to the bit, computed
+    over blocks of FRAME_BLOCK frames (each frame's sum is its own), so that a stored view never holds more
+    of the array than a block."""
+    n = int(np.shape(est.t_ns)[0])
+    out = np.empty(n)
+    for a in range(0, n, FRAME_BLOCK):
+        b = min(n, a + FRAME_BLOCK)
+        out[a:b] = np.sum(pressure_block(est, sensor, a, b), axis=1)
+    return out
+
+
+def total_force_column(est, j: int) -> F64:
+    """Column j of the estimated total ground force (world frame)."""
+    read = getattr(est, "total_force_column", None)
+    return read(j) if read is not None else np.asarray(est.total_force_world)[:, j]
 
 
 def ft_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[ChannelResidual]:

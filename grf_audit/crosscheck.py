@@ -11,7 +11,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from .compare import ChannelResidual, _guarded, _masks
+from .compare import (
+    FRAME_BLOCK,
+    ChannelResidual,
+    _masks,
+    _near_change,
+    ft_sole_column,
+    pressure_block,
+    pressure_sum,
+    sole_wrench_column,
+)
 from .detect import DetectionContext, Finding, OffsetDetector
 from .kinematics import GRAVITY_M_S2
 from .robots.config import RobotConfig
@@ -30,54 +39,71 @@ def cross_check(
 
     A mismatch already explained by a ``known`` finding (on the F/T sensor's Fz, or on any point or all of the
     pressure array, overlapping in time) is not reported again.
+
+    Whole-trial arrays are read one column at a time (``compare.ft_sole_column`` and the like): a foot holds
+    the pressure sum, the F/T Fz and their difference while the detector runs, and reads the estimate's Fz
+    only for a finding's blame.
     """
     out: list[Finding] = []
     weight = est.total_mass_kg * GRAVITY_M_S2
+    # Names only: a stored view's membership test would read the array.
+    ft_present, p_present = set(est.measured_ft_wrench_sole), set(est.measured_pressure)
     for p in config.pressure_sensors:
-        fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in est.measured_ft_wrench_sole]
-        if not fts or p.name not in est.measured_pressure:
-            continue
-        ft = fts[0]
-        p_sum = np.sum(est.measured_pressure[p.name], axis=1)
-        ft_fz = est.measured_ft_wrench_sole[ft.name][:, 2]
-        contact = np.asarray(est.feet[p.foot].contact, dtype=bool)
-        # Swing: both must read zero; contact (any phase): both read the same load.
-        swing = _guarded(~contact, contact, est.t_ns)
-        loaded = _guarded(contact, contact, est.t_ns)
-        ch = ChannelResidual(
-            sensor=f"{p.name}~{ft.name}",
-            kind="cross_check",
-            channel="fz",
-            unit="N",
-            t_ns=est.t_ns,
-            measured=p_sum,
-            expected=ft_fz,
-            residual=p_sum - ft_fz,
-            swing=swing,
-            stance=loaded,
-            load_scale=weight,
-        )
-        est_fz = est.feet[p.foot].wrench_sole[:, 2]
-        _, stance = _masks(est, p.foot)
-        explains = [
-            k
-            for k in (known or [])
-            if (k.sensor == ft.name and k.channel in ("fz", "all")) or k.sensor == p.name
-        ]
-        for f in OffsetDetector().detect(ch, DetectionContext(ctx.start_ns, ctx.end_ns, "cross_check")):
-            if any(_overlap(f, k) for k in explains):
-                continue
-            out.extend(_blame(f, p.name, ft.name, p_sum, ft_fz, est_fz, stance, est.t_ns, ctx))
+        fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in ft_present]
+        if fts and p.name in p_present:
+            # One foot at a time: its arrays are gone before the next foot's are read.
+            out.extend(_cross_check_foot(est, p.name, fts[0].name, p.foot, weight, ctx, known or []))
+    return out
+
+
+def _cross_check_foot(
+    est, p_name: str, ft_name: str, foot: str, weight: float, ctx: DetectionContext, known: list[Finding]
+) -> list[Finding]:
+    p_sum = pressure_sum(est, p_name)
+    ft_fz = ft_sole_column(est, ft_name, 2)
+    contact = np.asarray(est.feet[foot].contact, dtype=bool)
+    # Swing: both must read zero; contact (any phase): both read the same load.
+    near = _near_change(contact, est.t_ns)
+    swing, loaded = (~contact, contact) if near is None else (~contact & ~near, contact & ~near)
+    del near
+    ch = ChannelResidual(
+        sensor=f"{p_name}~{ft_name}",
+        kind="cross_check",
+        channel="fz",
+        unit="N",
+        t_ns=est.t_ns,
+        measured=p_sum,
+        expected=ft_fz,
+        residual=p_sum - ft_fz,
+        swing=swing,
+        stance=loaded,
+        load_scale=weight,
+    )
+    explains = [
+        k for k in known if (k.sensor == ft_name and k.channel in ("fz", "all")) or k.sensor == p_name
+    ]
+    found = [
+        f
+        for f in OffsetDetector().detect(ch, DetectionContext(ctx.start_ns, ctx.end_ns, "cross_check"))
+        if not any(_overlap(f, k) for k in explains)
+    ]
+    del ch, swing, loaded
+    out: list[Finding] = []
+    if found:
+        _, stance = _masks(est, foot)
+        est_fz = sole_wrench_column(est, foot, 2)
+        for f in found:
+            out.extend(_blame(f, p_name, ft_name, p_sum, ft_fz, est_fz, stance, est.t_ns, ctx))
     return out
 
 
 def _blame(f: Finding, p_name: str, ft_name: str, p_sum, ft_fz, est_fz, stance, t_ns, ctx) -> list[Finding]:
     t0 = ctx.start_ns + int(f.start_s * 1e9)
     t1 = ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
-    sel = stance & (t_ns >= t0) & (t_ns <= t1)
-    sel &= np.isfinite(p_sum) & np.isfinite(ft_fz)
+    sel = _frames_during(stance, t_ns, t0, t1)
+    sel = sel[np.isfinite(p_sum[sel]) & np.isfinite(ft_fz[sel])]
     what = {"bias": "offset", "drift": "drift", "gain": "scale"}.get(f.type, f.type)
-    if sel.sum() >= 50:
+    if sel.size >= 50:
         dev_p = float(np.median(np.abs(p_sum[sel] - est_fz[sel])))
         dev_ft = float(np.median(np.abs(ft_fz[sel] - est_fz[sel])))
     else:
@@ -100,6 +126,13 @@ def _blame(f: Finding, p_name: str, ft_name: str, p_sum, ft_fz, est_fz, stance, 
         return [finding(p_name, "sum", f.magnitude, f.confidence, text)]
     text = f"{p_name} sum and {ft_name}.fz disagree by {f.magnitude:+.3g} {f.unit}; the estimate cannot tell which"
     return [finding(ft_name, "fz", f.magnitude, 0.5, text), finding(p_name, "sum", f.magnitude, 0.5, text)]
+
+
+def _frames_during(mask: np.ndarray, t_ns: np.ndarray, t0: int, t1: int) -> np.ndarray:
+    """Frames of ``mask`` with t0 <= t <= t1 (``t_ns`` ascending), found within that span only."""
+    a = int(np.searchsorted(t_ns, np.array(t0, dtype=t_ns.dtype), side="left"))
+    b = int(np.searchsorted(t_ns, np.array(t1, dtype=t_ns.dtype), side="right"))
+    return a + np.flatnonzero(mask[a:b])
 
 
 def _overlap(a: Finding, b: Finding) -> bool:
@@ -139,15 +172,18 @@ def drop_estimate_errors(
     """
     weight = est.total_mass_kg * GRAVITY_M_S2
     pairs = {}
+    # Names only: a stored view's membership test would read the array.
+    ft_present, p_present = set(est.measured_ft_wrench_sole), set(est.measured_pressure)
     for p in config.pressure_sensors:
-        fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in est.measured_ft_wrench_sole]
-        if fts and p.name in est.measured_pressure:
+        fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in ft_present]
+        if fts and p.name in p_present:
             pairs[p.foot] = (p.name, fts[0].name)
     if not pairs:
         return findings
     ft_names = {s.name for s in config.ft_sensors}
     foot_of = {s.name: s.foot for s in config.ft_sensors}
     foot_of.update({s.name: s.foot for s in config.pressure_sensors})
+    stances: dict[str, np.ndarray] = {}
     keep = []
     for f in findings:
         foot = foot_of.get(f.sensor)
@@ -156,29 +192,71 @@ def drop_estimate_errors(
         if f.type not in ("bias", "drift", "gain") or foot not in pairs or unjudged:
             keep.append(f)
             continue
+        if foot not in stances:
+            stances[foot] = _masks(est, foot)[1]
         p_name, ft_name = pairs[foot]
-        if not _sensors_agree_estimate_off(f, est, config, foot, p_name, ft_name, weight, ctx):
+        if not _sensors_agree_estimate_off(f, est, config, foot, p_name, ft_name, weight, ctx, stances[foot]):
             keep.append(f)
     return keep
 
 
-def _sensors_agree_estimate_off(f, est, config, foot, p_name, ft_name, weight, ctx) -> bool:
+def _sensors_agree_estimate_off(f, est, config, foot, p_name, ft_name, weight, ctx, stance) -> bool:
+    """Over the single-support stance frames of ``f``'s interval: the pressure array's wrench (Fz, Mx, My)
+    against the F/T sensor's, and the F/T sensor's against the estimate's (see ``drop_estimate_errors``).
+
+    Only the interval's stance frames are gathered, a block of rows at a time: a finding that lasts the
+    whole trial holds three columns of its stance frames per side, not the trial's (n, 6) wrenches."""
     pts = config.feet[foot].contact_points_sole
-    p = est.measured_pressure[p_name]
-    # The array's wrench about the sole origin: Fz = sum p, Mx = sum y p, My = -sum x p.
-    from_p = np.column_stack([p.sum(axis=1), p @ pts[:, 1], -(p @ pts[:, 0])])
-    ft = est.measured_ft_wrench_sole[ft_name][:, [2, 3, 4]]
-    e = est.feet[foot].wrench_sole[:, [2, 3, 4]]
+    t0 = ctx.start_ns + int(f.start_s * 1e9)
+    t1 = ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
+    rows = _frames_during(stance, est.t_ns, t0, t1)
+    if rows.size < 50:
+        return False  # finiteness below only removes frames
+
+    def from_pressure(a: int, b: int, at: np.ndarray) -> np.ndarray:
+        # The array's wrench about the sole origin: Fz = sum p, Mx = sum y p, My = -sum x p (each frame's
+        # row alone: the same numbers as over the whole trial).
+        p = pressure_block(est, p_name, a, b)[at]
+        return np.column_stack([p.sum(axis=1), p @ pts[:, 1], -(p @ pts[:, 0])])
+
+    from_p = _gather(rows, from_pressure)
+    ft = _gather(rows, lambda a, b, at: _columns(est, ft_sole_column, ft_name, a, b, at))
+    sel = np.all(np.isfinite(from_p), axis=1) & np.all(np.isfinite(ft), axis=1)
+    if sel.sum() < 50:
+        return False
+    if not sel.all():
+        rows, from_p, ft = rows[sel], from_p[sel], ft[sel]
     half_x = float(np.ptp(pts[:, 0])) / 2
     half_y = float(np.ptp(pts[:, 1])) / 2
     norm = np.array([weight, weight * half_y, weight * half_x])
-    t0 = ctx.start_ns + int(f.start_s * 1e9)
-    t1 = ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
-    _, stance = _masks(est, foot)
-    sel = stance & (est.t_ns >= t0) & (est.t_ns <= t1)
-    sel &= np.all(np.isfinite(from_p), axis=1) & np.all(np.isfinite(ft), axis=1)
-    if sel.sum() < 50:
-        return False
-    d_pair = float(np.median(np.linalg.norm((from_p[sel] - ft[sel]) / norm, axis=1)))
-    d_est = float(np.median(np.linalg.norm((ft[sel] - e[sel]) / norm, axis=1)))
+    np.subtract(from_p, ft, out=from_p)  # (from_p - ft) / norm, in place
+    from_p /= norm
+    d_pair = float(np.median(np.linalg.norm(from_p, axis=1)))
+    del from_p
+    e = _gather(rows, lambda a, b, at: _columns(est, sole_wrench_column, foot, a, b, at))
+    np.subtract(ft, e, out=e)
+    e /= norm
+    del ft
+    d_est = float(np.median(np.linalg.norm(e, axis=1)))
     return d_pair < SENSORS_AGREE_RATIO * d_est
+
+
+def _columns(est, column, name: str, a: int, b: int, at: np.ndarray) -> np.ndarray:
+    """Frames ``at`` (of rows [a, b)) of a wrench's Fz, Mx, My, (len(at), 3)."""
+    out = np.empty((at.size, 3))
+    for c, j in enumerate((2, 3, 4)):
+        out[:, c] = column(est, name, j, a, b)[at]
+    return out
+
+
+def _gather(rows: np.ndarray, part) -> np.ndarray:
+    """``part(a, b, at)`` over blocks [a, b) of FRAME_BLOCK frames spanning ``rows`` (ascending), ``at`` the
+    block's rows from a, concatenated: the rows' values without the whole trial's columns."""
+    out = []
+    lo, hi = int(rows[0]), int(rows[-1]) + 1
+    for a in range(lo, hi, FRAME_BLOCK):
+        b = min(hi, a + FRAME_BLOCK)
+        i0, i1 = np.searchsorted(rows, [a, b])
+        if i1 > i0:
+            out.append(part(a, b, rows[i0:i1] - a))
+    return np.concatenate(out)

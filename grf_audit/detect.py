@@ -16,16 +16,18 @@ findings, placed frame by frame at their ends.
 
 from __future__ import annotations
 
+import functools
+import weakref
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.ndimage import median_filter
 
-from .compare import ChannelResidual
+from .compare import FRAME_BLOCK, ChannelResidual
 
 WINDOW_S = 0.5
 K_SIGMA = 6.0  # window medians beyond this many robust deviations of the trial's own spread
@@ -52,7 +54,8 @@ FAST_MEDIAN_SIZE = 9  # samples of the running median that separates the fast pa
 # estimate (MAD of 100 samples: about 10 %), not of every window (a short one can be quiet by chance).
 TYPICAL_MIN_FRAMES = 100
 TYPICAL_PERCENTILE = 2.0
-LAG_CHUNK = 1 << 15  # frames of the lag search at once (bounds its (frames, lags) temporaries)
+LAG_CHUNK = 1 << 15  # frames of the lag search that share one way of computing it (see _segment_lagged_mse)
+LAG_BLOCK = 1 << 13  # frames of the lag search computed at once: its (lags, frames) temporaries fit a cache
 # Lag segments: one gait cycle or so, so that a delay of a few seconds spans two whole ones and a segment
 # holds a single-support stance (100 frames at least).
 DELAY_SEGMENT_S = 1.0
@@ -112,15 +115,52 @@ class Detector(Protocol):
     def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]: ...
 
 
-def _windows(t_ns: NDArray[np.int64]) -> NDArray[np.int64]:
+def _windows(t_ns: NDArray[np.int64]) -> NDArray[np.int32]:
     """Window index of every frame (fixed WINDOW_S windows from the first frame)."""
-    return ((t_ns - t_ns[0]) // int(WINDOW_S * 1e9)).astype(np.int64)
+    return _bins(t_ns, int(WINDOW_S * 1e9))
+
+
+def _median_step(t_ns: NDArray[np.int64]) -> np.float64:
+    """``np.median(np.diff(t_ns))``, computed once per timeline: every channel of a trial shares its stamps,
+    and two detectors per channel ask (the last timeline is remembered by reference, with its ends and length
+    as a guard against one changed in place)."""
+    key = (t_ns.shape, int(t_ns[0]), int(t_ns[-1])) if t_ns.size else None
+    ref, known, step = _STEP
+    if ref is not None and ref() is t_ns and known == key:
+        return step
+    step = np.median(np.diff(t_ns))
+    _STEP[:] = [weakref.ref(t_ns), key, step]
+    return step
+
+
+_STEP: list = [None, None, None]  # weakref to the last timeline, its guard, its median step
+
+
+def _bins(t_ns: NDArray[np.int64], width_ns: int) -> NDArray[np.int32]:
+    """Index of every frame's bin of ``width_ns`` from the first frame: int32 (a trial of 0.5 s windows would
+    need 34 years to overflow it), computed FRAME_BLOCK frames at a time (no int64 temporaries of the trial's
+    length)."""
+    out = np.empty(t_ns.shape, dtype=np.int32)
+    t0 = t_ns[0] if t_ns.size else 0
+    for a in range(0, t_ns.size, FRAME_BLOCK):
+        out[a : a + FRAME_BLOCK] = (t_ns[a : a + FRAME_BLOCK] - t0) // width_ns
+    return out
 
 
 def _runs(flags: NDArray[np.bool_]) -> list[tuple[int, int]]:
     """[start, end) index pairs of the True runs of ``flags``."""
-    d = np.diff(np.concatenate([[0], flags.astype(np.int8), [0]]))
-    return list(zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True))
+    f = np.asarray(flags, dtype=bool)
+    if f.size == 0:
+        return []
+    # Edges from neighbouring flags (one byte a frame; a difference of int8 flags padded with ints was two
+    # int64 arrays of the trial's length).
+    starts = np.flatnonzero(f[1:] & ~f[:-1]) + 1
+    ends = np.flatnonzero(f[:-1] & ~f[1:]) + 1
+    if f[0]:
+        starts = np.concatenate([np.zeros(1, dtype=starts.dtype), starts])
+    if f[-1]:
+        ends = np.concatenate([ends, np.full(1, f.size, dtype=ends.dtype)])
+    return list(zip(starts, ends, strict=True))
 
 
 def _to_s(t_ns: int, ctx: DetectionContext) -> float:
@@ -152,15 +192,19 @@ def _window_stat(view: _View, r, e, win, n_win) -> NDArray[np.float64]:
     """
     if view.kind == "projection":
         ok = view.cond & np.isfinite(r) & np.isfinite(e)
-        n = np.bincount(win[ok], minlength=n_win).astype(np.float64)
-        re = np.bincount(win[ok], weights=r[ok] * e[ok], minlength=n_win)
-        ee = np.bincount(win[ok], weights=e[ok] ** 2, minlength=n_win)
+        w, r_ok, e_ok = win[ok], r[ok], e[ok]
+        n = np.bincount(w, minlength=n_win).astype(np.float64)
+        re = np.bincount(w, weights=r_ok * e_ok, minlength=n_win)
+        ee = np.bincount(w, weights=e_ok**2, minlength=n_win)
         with np.errstate(divide="ignore", invalid="ignore"):
             out = re / np.sqrt(n * ee)
         return np.where((n >= 10) & (ee > 0), out, np.nan)
     if view.kind == "relative":
+        # Divided on the view's frames only (a whole-trial quotient is one more array of the trial's length).
         with np.errstate(divide="ignore", invalid="ignore"):
-            r = r / e
+            q = r[view.cond] / e[view.cond]
+        fin = np.isfinite(q)
+        return _grouped_median(q[fin], win[view.cond][fin], n_win, 10)
     return _window_medians(r, win, view.cond & np.isfinite(r), n_win)
 
 
@@ -274,11 +318,12 @@ class OffsetDetector:
         for w0, w1 in _runs(flagged):
             if (w1 - w0) * WINDOW_S < MIN_FINDING_S:
                 continue
-            sel = (win >= w0) & (win < w1) & (ch.swing | ch.stance) & np.isfinite(ch.residual)
-            if sel.sum() < 10:
+            # The run's observable frames, found within its own span of frames (a long faulty trial has many
+            # runs: per-run work over the whole trial was most of its verdict's time).
+            i0, i1 = _window_span(win, w0, w1)
+            rows = _observable(ch, i0, i1 + 1)
+            if rows.size < 10:
                 continue
-            i0 = int(np.flatnonzero(win >= w0)[0])
-            i1 = int(np.flatnonzero(win < w1)[-1])
             conf = float(
                 np.clip(np.median(ratio[w0:w1][flagged[w0:w1] & (ratio[w0:w1] > 0)]) / 2.0, 0.0, 1.0)
             )
@@ -286,17 +331,17 @@ class OffsetDetector:
             # seen to end, so it is reported as lasting to the end of the log.
             end_t = last_t
             if judged[w1:].any():
-                sel, i1 = _trim_end(ch, win, sel, w1)
+                rows, i1 = _trim_end(ch, win, rows, w1)
                 end_t = int(ch.t_ns[i1])
-            out.append(self._classify(ch, sel, int(ch.t_ns[i0]), end_t, last_t, conf, ctx))
+            out.append(self._classify(ch, rows, int(ch.t_ns[i0]), end_t, last_t, conf, ctx))
         return out
 
-    def _classify(self, ch: ChannelResidual, sel, t0: int, t1: int, last_t: int, conf: float, ctx) -> Finding:
-        r = ch.residual[sel]
-        e = ch.expected[sel]
-        t = (ch.t_ns[sel] - t0) * 1e-9
+    def _classify(
+        self, ch: ChannelResidual, rows, t0: int, t1: int, last_t: int, conf: float, ctx
+    ) -> Finding:
+        r = ch.residual[rows]
         a = float(np.median(r))
-        ss_bias, ss_drift, ss_gain, b_gain, c_drift = _fits(r, e, t)
+        ss_bias, ss_drift, ss_gain, b_gain, c_drift = _fits(ch, rows, t0, r)
         start_ns = t0
         if ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift:
             ftype, mag, unit = "gain", 1.0 + b_gain, "1"
@@ -326,6 +371,22 @@ class OffsetDetector:
         )
 
 
+def _window_span(win: NDArray[np.int32], w0: int, w1: int) -> tuple[int, int]:
+    """First and last frame of windows [w0, w1) (``win`` ascending; the trial has frames past w0 and before
+    w1)."""
+    # Bounds of win's own type: a Python int would have the search cast all of win to int64 first.
+    bounds = np.array([w0, w1], dtype=win.dtype)
+    a, b = np.searchsorted(win, bounds, side="left")
+    return int(a), int(b) - 1
+
+
+def _observable(ch: ChannelResidual, a: int, b: int) -> NDArray[np.intp]:
+    """Frames in [a, b) where the channel is observable (swing or single-support stance) and its residual
+    finite, ascending."""
+    part = slice(a, b)
+    return a + np.flatnonzero((ch.swing[part] | ch.stance[part]) & np.isfinite(ch.residual[part]))
+
+
 def _refine_onset(ch: ChannelResidual, t0: int, bias: float | None, gain_b: float) -> int:
     """Least-squares change point of an offset near the first flagged window's start ``t0``.
 
@@ -334,7 +395,8 @@ def _refine_onset(ch: ChannelResidual, t0: int, bias: float | None, gain_b: floa
     sum_{t < t*} r^2 + sum_{t >= t*} (r - model)^2, the model being the fitted offset or ``gain_b * expected``.
     """
     lo, hi = t0 - int(ONSET_SEARCH_S * 1e9), t0 + int(WINDOW_S * 1e9)
-    idx = np.flatnonzero((ch.t_ns >= lo) & (ch.t_ns < hi) & (ch.swing | ch.stance) & np.isfinite(ch.residual))
+    a, b = np.searchsorted(ch.t_ns, np.array([lo, hi], dtype=ch.t_ns.dtype), side="left")  # t in [lo, hi)
+    idx = _observable(ch, int(a), int(b))
     if idx.size < 20:
         return t0
     r = ch.residual[idx]
@@ -345,28 +407,48 @@ def _refine_onset(ch: ChannelResidual, t0: int, bias: float | None, gain_b: floa
     return int(ch.t_ns[idx[k]]) if suffix[k] < 0 else t0
 
 
-def _trim_end(ch: ChannelResidual, win, sel, w1: int) -> tuple[NDArray[np.bool_], int]:
+def _trim_end(ch: ChannelResidual, win, rows, w1: int) -> tuple[NDArray[np.intp], int]:
     """The end of an offset that ends in its last flagged window (or the one after), frame by frame.
 
     The windows only say in which half second the fault was last visible; a window where it ended still
     carries part of it, and the frames after its end (zero residual) would pass for part of a drift or a bias
     that is not one. Among the observable frames of the run and of the next window, the end t* minimises
-    sum_{t < t*} (r - mean)^2 + sum_{t >= t*} r^2, t* at or after the last window's start. Returns the run's
-    frames up to t* and the index of its last frame.
+    sum_{t < t*} (r - mean)^2 + sum_{t >= t*} r^2, t* at or after the last window's start. ``rows``: the
+    run's observable frames (ascending); returns those up to t* and the index of its last frame.
     """
-    nxt = (win == w1) & (ch.swing | ch.stance) & np.isfinite(ch.residual)
-    idx = np.flatnonzero(sel | nxt)
-    r = ch.residual[idx]
-    n = np.arange(1, idx.size + 1)
-    s1, s2 = np.cumsum(r), np.cumsum(r**2)
-    inside = s2 - s1**2 / n  # sum of squares about the mean of the first k+1 frames
-    after = s2[-1] - s2  # sum of squares of the frames after k
-    cost = inside + after
-    ok = win[idx] >= w1 - 1
-    k = int(np.flatnonzero(ok)[np.argmin(cost[ok])]) if ok.any() else idx.size - 1
-    keep = np.zeros_like(sel)
-    keep[idx[: k + 1]] = True
-    return keep & sel, int(idx[k])
+    n0, n1 = _window_span(win, w1, w1 + 1)
+    idx = np.concatenate([rows, _observable(ch, n0, n1 + 1)])  # the next window's frames come after the run's
+    # The end is searched among the frames of the last two windows (a suffix of idx: windows ascend); the
+    # running sums (np.cumsum's, in order) are carried to them block by block, not held for the whole run.
+    p = int(np.searchsorted(idx, _window_span(win, w1 - 1, w1)[0], side="left"))
+    if p == idx.size:
+        k = idx.size - 1
+    else:
+        s1, s2 = _running_sums(ch.residual, idx, p)
+        n = np.arange(p + 1, idx.size + 1)
+        inside = s2 - s1**2 / n  # sum of squares about the mean of the first k+1 frames
+        after = s2[-1] - s2  # sum of squares of the frames after k
+        k = p + int(np.argmin(inside + after))
+    return rows[: min(k + 1, rows.size)], int(idx[k])
+
+
+def _running_sums(x: NDArray[np.float64], idx: NDArray[np.int64], p: int):
+    """``np.cumsum(x[idx])`` and ``np.cumsum(x[idx] ** 2)`` from position p on, to the bit: the sums up to p
+    are carried over blocks of FRAME_BLOCK positions (a cumulative sum adds in order, so a block continued
+    from its carry gives the same numbers)."""
+    c1 = c2 = None
+    for a in range(0, p, FRAME_BLOCK):
+        xb = x[idx[a : min(p, a + FRAME_BLOCK)]]
+        c1, c2 = _cumsum_from(c1, xb)[-1], _cumsum_from(c2, xb**2)[-1]
+    xb = x[idx[p:]]
+    return _cumsum_from(c1, xb), _cumsum_from(c2, xb**2)
+
+
+def _cumsum_from(carry: np.float64 | None, x: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The running sum of ``x`` continued from ``carry`` (None: from the start)."""
+    if carry is None:
+        return np.cumsum(x)
+    return np.cumsum(np.concatenate([[carry], x]))[1:]
 
 
 def _ratio(stats: list[NDArray[np.float64]], thrs: list[float], n_win: int) -> NDArray[np.float64]:
@@ -377,39 +459,53 @@ def _ratio(stats: list[NDArray[np.float64]], thrs: list[float], n_win: int) -> N
     return ratio
 
 
-def _fits(r, e, t) -> tuple[float, float, float, float, NDArray[np.float64]]:
-    """Squared errors of the bias, drift and gain models of residual ``r`` (expected ``e``, time ``t`` in s),
-    the gain model's scale error b (r = b e) and the drift model's coefficients."""
-    ss_bias = float(np.sum((r - np.mean(r)) ** 2)) + 1e-12
-    x_drift = np.column_stack([np.ones_like(t), t])
-    c_drift, *_ = np.linalg.lstsq(x_drift, r, rcond=None)
-    ss_drift = float(np.sum((r - x_drift @ c_drift) ** 2))
+def _fits(
+    ch: ChannelResidual, rows, t0: int, r=None
+) -> tuple[float, float, float, float, NDArray[np.float64]]:
+    """Squared errors of the bias, drift and gain models of the residual r at frames ``rows`` (``r`` if given:
+    ``ch.residual[rows]``; time in s from ``t0``), the gain model's scale error b (r = b e, e the expected
+    value) and the drift model's coefficients.
+
+    One model at a time, each reading what it needs of the frames and dropping it (an offset over most of a
+    long trial has its frames' residual, and the drift's design matrix and solve, held at once; nothing
+    more)."""
+    if r is None:
+        r = ch.residual[rows]
+    tmp = r - np.mean(r)
+    ss_bias = float(np.sum(np.square(tmp, out=tmp))) + 1e-12
+    e = ch.expected[rows]
     b_gain = float(e @ r / (e @ e)) if e @ e > 0 else 0.0
-    ss_gain = float(np.sum((r - b_gain * e) ** 2))
+    np.subtract(r, np.multiply(b_gain, e, out=tmp), out=tmp)
+    ss_gain = float(np.sum(np.square(tmp, out=tmp)))
+    del e, tmp
+    x_drift = np.empty((r.shape[0], 2))  # np.column_stack([ones, t]), made in place
+    x_drift[:, 0] = 1.0
+    x_drift[:, 1] = (ch.t_ns[rows] - t0) * 1e-9
+    c_drift, *_ = np.linalg.lstsq(x_drift, r, rcond=None)
+    tmp = x_drift @ c_drift
+    del x_drift
+    ss_drift = float(np.sum(np.square(np.subtract(r, tmp, out=tmp), out=tmp)))
     return ss_bias, ss_drift, ss_gain, b_gain, c_drift
 
 
 def _gain_explains(ch: ChannelResidual, win, w0: int, w1: int, views: list[_View], thrs: list[float]) -> bool:
     """Whether one scale error explains windows [w0, w1): it is the best model of their residual, and with it
     removed no window of any view is beyond that view's threshold (the gaps between flagged runs included)."""
-    sel = (
-        (win >= w0)
-        & (win < w1)
-        & (ch.swing | ch.stance)
-        & np.isfinite(ch.residual)
-        & np.isfinite(ch.expected)
-    )
-    if sel.sum() < 20:
+    # Only windows [w0, w1) are judged: their frames alone, with the windows counted from w0.
+    i0, i1 = _window_span(win, w0, w1)
+    i1 += 1
+    rows = _observable(ch, i0, i1)
+    rows = rows[np.isfinite(ch.expected[rows])]
+    if rows.size < 20:
         return False
-    t = (ch.t_ns[sel] - ch.t_ns[sel][0]) * 1e-9
-    ss_bias, ss_drift, ss_gain, b, _ = _fits(ch.residual[sel], ch.expected[sel], t)
+    ss_bias, ss_drift, ss_gain, b, _ = _fits(ch, rows, int(ch.t_ns[rows[0]]))
     if not (ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift):
         return False
-    part = (win >= w0) & (win < w1)
-    rest = np.where(part, ch.residual - b * ch.expected, np.nan)
-    n_win = int(win[-1]) + 1
+    rest = ch.residual[i0:i1] - b * ch.expected[i0:i1]
+    win_part = win[i0:i1] - w0
     for v, thr in zip(views, thrs, strict=True):
-        st = _window_stat(v, rest, ch.expected, win, n_win)[w0:w1]
+        part = _View(v.cond[i0:i1], v.floor, v.kind)
+        st = _window_stat(part, rest, ch.expected[i0:i1], win_part, w1 - w0)
         if (np.abs(np.nan_to_num(st)) > thr).any():
             return False
     return True
@@ -429,7 +525,7 @@ class DropoutDetector:
         bad = ~np.isfinite(ch.measured)
         out = []
         last_t = int(ch.t_ns[-1])
-        dt_ns = int(np.median(np.diff(ch.t_ns))) if ch.t_ns.size > 1 else 0
+        dt_ns = int(_median_step(ch.t_ns)) if ch.t_ns.size > 1 else 0
         for i0, i1 in _runs(bad):
             # From the first missing frame to the next valid one: n missing frames last n frame periods.
             dur = ((ch.t_ns[i1] if i1 < ch.t_ns.size else ch.t_ns[i1 - 1] + dt_ns) - ch.t_ns[i0]) * 1e-9
@@ -472,15 +568,14 @@ class StuckDetector:
         for w0, w1 in _runs(stuck):
             if (w1 - w0) * WINDOW_S < MIN_FINDING_S:
                 continue
-            i0 = int(np.flatnonzero(win >= w0)[0])
-            i1 = int(np.flatnonzero(win < w1)[-1])
+            i0, i1 = _window_span(win, w0, w1)
             value = float(m[i0])
             # The windows only say which half seconds were constant: the fault holds its value from the
             # first frame of that unbroken run to its last.
-            before = np.flatnonzero(m[:i0] != value)
-            after = np.flatnonzero(m[i1 + 1 :] != value)
-            i0 = int(before[-1]) + 1 if before.size else 0
-            i1 = i1 + int(after[0]) if after.size else m.size - 1
+            before = m[:i0] != value
+            after = m[i1 + 1 :] != value
+            i0 = i0 - int(np.argmax(before[::-1])) if before.any() else 0
+            i1 = i1 + int(np.argmax(after)) if after.any() else m.size - 1
             out.append(
                 Finding(
                     ch.sensor,
@@ -528,25 +623,31 @@ class NoiseDetector:
         fast_all = np.full(ch.t_ns.shape, np.nan)
         typicals = []
         for cond in (ch.swing, ch.stance):
-            fast = _fast_part(np.where(cond, ch.residual, np.nan))
+            # The fast part on the condition's frames only (``_fast_part`` of the residual masked to them,
+            # without the masked copy and its whole-trial output).
+            idx = np.flatnonzero(cond & np.isfinite(ch.residual))
+            fast = _fast_values(ch.residual[idx], idx)
             ok = np.isfinite(fast)
-            level = 1.4826 * _grouped_median(np.abs(fast[ok]), win[ok], n_win, 10)
+            at, fast_ok = (idx, fast) if ok.all() else (idx[ok], fast[ok])
+            level = 1.4826 * _grouped_median(np.abs(fast_ok), win[at], n_win, 10)
             have = np.isfinite(level)
             if have.sum() < 3:
                 continue
             # The typical level: the quietest well-sampled windows (a low percentile of those with at least
             # TYPICAL_MIN_FRAMES usable frames: a noise increase may cover most of a short trial).
-            count = np.bincount(win[ok], minlength=n_win)
+            count = np.bincount(win[at], minlength=n_win)
             sampled = have & (count >= TYPICAL_MIN_FRAMES)
             typical = float(np.percentile(level[sampled if sampled.any() else have], TYPICAL_PERCENTILE))
             typicals.append(typical)
             noisy |= have & (np.nan_to_num(level) > max(4.0 * typical, floor))
             quiet |= have & (np.nan_to_num(level) < 2.0 * typical)
-            big = np.abs(np.nan_to_num(fast)) > max(12.0 * typical, 5 * floor)
+            big = np.zeros(ch.t_ns.shape, dtype=bool)
+            big[idx] = np.abs(np.nan_to_num(fast)) > max(12.0 * typical, 5 * floor)
             for i0, i1 in _runs(big):
                 if i1 - i0 <= self.MAX_SPIKE_SAMPLES:
                     spike_flags[i0:i1] = True
-            fast_all = np.where(np.isfinite(fast), fast, fast_all)
+            fast_all[at] = fast_ok
+            del idx, fast, ok, at, fast_ok, big
         # One noise episode split by windows that say nothing (no usable frames, or in between levels).
         runs = _runs(noisy)
         for (_, a1), (b0, _) in zip(runs[:-1], runs[1:], strict=True):
@@ -557,8 +658,7 @@ class NoiseDetector:
         for w0, w1 in _runs(noisy):
             if (w1 - w0) * WINDOW_S < MIN_FINDING_S:
                 continue
-            i0 = int(np.flatnonzero(win >= w0)[0])
-            i1 = int(np.flatnonzero(win < w1)[-1])
+            i0, i1 = _window_span(win, w0, w1)
             std = float(np.nanstd(fast_all[i0 : i1 + 1]))
             out.append(
                 Finding(
@@ -602,11 +702,15 @@ def _fast_part(r: NDArray[np.float64]) -> NDArray[np.float64]:
     half a filter of a run's edge (whose windows reached into the next run) are filtered again on their own.
     """
     out = np.full(r.shape, np.nan)
-    ok = np.isfinite(r)
-    idx = np.flatnonzero(ok)
+    idx = np.flatnonzero(np.isfinite(r))
+    out[idx] = _fast_values(r[idx], idx)
+    return out
+
+
+def _fast_values(x: NDArray[np.float64], idx: NDArray[np.int64]) -> NDArray[np.float64]:
+    """``_fast_part`` at the frames ``idx`` (ascending) of the finite samples ``x``, from those alone."""
     if idx.size == 0:
-        return out
-    x = r[idx]
+        return np.zeros(0)
     med = median_filter(x, size=FAST_MEDIAN_SIZE, mode="nearest")
     half = FAST_MEDIAN_SIZE // 2
     breaks = np.flatnonzero(np.diff(idx) > 1) + 1
@@ -623,30 +727,39 @@ def _fast_part(r: NDArray[np.float64]) -> NDArray[np.float64]:
         k[:, None] + np.arange(-half, half + 1)[None, :], starts[run][:, None], ends[run][:, None] - 1
     )
     med[k] = np.median(x[nb], axis=1)
-    out[idx] = x - med
-    return out
+    return np.subtract(x, med, out=med)
 
 
-def _grouped_median(x: NDArray[np.float64], groups: NDArray[np.int64], n_groups: int, min_count: int):
+def _grouped_median(x: NDArray[np.float64], groups: NDArray[np.integer], n_groups: int, min_count: int):
     """Median of ``x`` (finite) per group index in [0, n_groups) (``groups`` ascending, as windows of frames in
     time order are), NaN where fewer than ``min_count``; the same numbers as ``np.median`` group by group.
 
-    All groups at once: one row per group (padded with +inf, which sorts last), sorted along the rows.
+    Many groups at once: one row per group (padded with +inf, which sorts last), sorted along the rows; whole
+    groups of about FRAME_BLOCK values at a time, so that the padded rows stay that small.
     """
     out = np.full(n_groups, np.nan)
     if x.size == 0:
         return out
     counts = np.bincount(groups, minlength=n_groups)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    rows = np.full((n_groups, int(counts.max())), np.inf)
-    rows[groups, np.arange(x.size) - starts[groups]] = x
-    rows.sort(axis=1)
-    ok = np.flatnonzero(counts >= max(min_count, 1))
-    out[ok] = 0.5 * (rows[ok, (counts[ok] - 1) // 2] + rows[ok, counts[ok] // 2])
+    ends = np.cumsum(counts)
+    starts = ends - counts
+    g0 = 0
+    while g0 < n_groups:
+        g1 = min(n_groups, max(g0 + 1, int(np.searchsorted(ends, starts[g0] + FRAME_BLOCK, side="right"))))
+        c = counts[g0:g1]
+        f0, f1 = int(starts[g0]), int(ends[g1 - 1])
+        ok = np.flatnonzero(c >= max(min_count, 1))
+        if ok.size:
+            g = groups[f0:f1] - g0
+            rows = np.full((g1 - g0, int(c.max())), np.inf)
+            rows[g, np.arange(f1 - f0) - (starts[g0:g1] - f0)[g]] = x[f0:f1]
+            rows.sort(axis=1)
+            out[g0 + ok] = 0.5 * (rows[ok, (c[ok] - 1) // 2] + rows[ok, c[ok] // 2])
+        g0 = g1
     return out
 
 
-def _segments(win: NDArray[np.int64]) -> list[tuple[int, int]]:
+def _segments(win: NDArray[np.int32]) -> list[tuple[int, int]]:
     """[start, end) index ranges of each window (frames are in time order)."""
     bounds = np.flatnonzero(np.diff(win)) + 1
     starts = np.concatenate([[0], bounds])
@@ -674,21 +787,23 @@ class SaturationDetector:
         swing_floor = FLOOR_SWING * ch.load_scale
         stance_floor = FLOOR_STANCE.get(ctx.model, 0.1) * ch.load_scale
         for sign in (1.0, -1.0):
-            v = sign * m
-            loaded = ok & (v > 0.01 * ch.load_scale)
+            # sign * m and its comparisons, one sign at a time (-x is exact: v == level is m == -level).
+            loaded = ok & (sign * m > 0.01 * ch.load_scale)
             if loaded.sum() < 20:
                 continue
-            vals, counts = np.unique(v[loaded], return_counts=True)
-            level = float(vals[np.argmax(counts)])
-            at = loaded & (v == level)
-            beyond = at & (sign * ch.expected > level + margin)
+            level, repeats = _most_repeated(sign * m[loaded])
+            if repeats < max(20, 0.01 * ok.sum()):
+                continue  # at.sum() below is ``repeats``: no pile-up, no clip
+            at = loaded & (m == sign * level)
+            v_e = sign * ch.expected
+            beyond = at & (v_e > level + margin)
             # A clipped sensor reads the truth below its ceiling: readings at the level where the load is
             # observed (swing, single-support stance) to be below it by more than the estimate's trust floor
             # there contradict a clip (a biased pressure point repeats its offset in the air).
             below = at & (
-                (ch.swing & (sign * ch.expected < level - swing_floor))
-                | (ch.stance & (sign * ch.expected < level - stance_floor))
+                (ch.swing & (v_e < level - swing_floor)) | (ch.stance & (v_e < level - stance_floor))
             )
+            del v_e
             if (
                 at.sum() >= max(20, 0.01 * ok.sum())
                 and beyond.sum() >= 0.3 * at.sum()
@@ -711,6 +826,16 @@ class SaturationDetector:
         return out
 
 
+def _most_repeated(v: NDArray[np.float64]) -> tuple[float, int]:
+    """The value of ``v`` (finite) repeated most often and its count; of equally repeated ones the smallest,
+    as ``np.unique(v, return_counts=True)`` and ``argmax`` give it, without their value and count arrays."""
+    v.sort()
+    first = np.flatnonzero(np.concatenate([[True], v[1:] != v[:-1]]))
+    counts = np.diff(np.append(first, v.size))
+    k = int(np.argmax(counts))
+    return float(v[first[k]]), int(counts[k])
+
+
 class DelayDetector:
     """A time offset: the sensor reads what the estimate said a little earlier.
 
@@ -729,13 +854,13 @@ class DelayDetector:
     def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
         if ch.t_ns.size < 200:
             return []
-        dt = float(np.median(np.diff(ch.t_ns))) * 1e-9
+        dt = float(_median_step(ch.t_ns)) * 1e-9
         max_lag = max(2, int(round(DELAY_MAX_S / dt)))
-        seg = ((ch.t_ns - ch.t_ns[0]) // int(DELAY_SEGMENT_S * 1e9)).astype(np.int64)
+        seg = _bins(ch.t_ns, int(DELAY_SEGMENT_S * 1e9))
         n_seg = int(seg[-1]) + 1
         use = ch.stance & np.isfinite(ch.measured)
         count = np.bincount(seg[use], minlength=n_seg)
-        idx = np.flatnonzero(use & (count[seg] >= 100))
+        idx = np.flatnonzero(use & (count >= 100)[seg])
         # Coarse search over non-negative lags, then refined around the best one; every segment at once.
         step = max(1, max_lag // 20)
         coarse = np.arange(0, max_lag + 1, step)
@@ -771,8 +896,8 @@ class DelayDetector:
                 continue  # a lag persists; one segment can be a step (a bias's onset) that a shift mimics
             s0, s1 = int(have[r0]), int(have[r1 - 1]) + 1
             lag = int(np.median(lag_n[have[r0:r1]]))
-            i0 = int(np.flatnonzero(seg >= s0)[0])
-            i1 = int(np.flatnonzero(seg < s1)[-1]) + 1
+            i0, i1 = _window_span(seg, s0, s1)
+            i1 += 1
             t0, t1 = _lag_change_points(ch, i0, i1, lag, int(DELAY_SEGMENT_S / dt))
             if not judged[s1:].any():
                 t1 = last_t  # nothing judged after it: not seen to end
@@ -799,7 +924,9 @@ def _segment_lagged_mse(expected, measured, idx, seg, n_seg: int, lags) -> NDArr
     than 100 frames count, or where the lag reaches before the first frame of the segment's frames.
 
     The offset is removed: a constant bias must not pass for a lag (a shifted gait-shaped signal can mimic a
-    constant over a segment), and a biased sensor's lag is still found. Computed in chunks of whole segments.
+    constant over a segment), and a biased sensor's lag is still found. Chunks of whole segments up to about
+    LAG_CHUNK frames choose how (every shifted value finite: sums about the segment's mean reading; else the
+    NaN-aware sums), and are computed LAG_BLOCK frames at a time (each segment's numbers are its own).
     """
     k = lags.shape[1]
     out = np.full((n_seg, k), np.inf)
@@ -809,42 +936,68 @@ def _segment_lagged_mse(expected, measured, idx, seg, n_seg: int, lags) -> NDArr
     bounds = np.flatnonzero(np.diff(s_of)) + 1
     starts = np.concatenate([[0], bounds])
     ends = np.concatenate([bounds, [idx.size]])
+    lag_max = int(lags.max())
     c0 = 0
     while c0 < starts.size:
-        # Whole segments up to about LAG_CHUNK frames (bounds the (frames, lags) temporaries).
-        c1 = int(np.searchsorted(ends, ends[c0 - 1] + LAG_CHUNK if c0 else LAG_CHUNK, side="right"))
-        c1 = max(c1, c0 + 1)
-        f0, f1 = int(starts[c0]), int(ends[c1 - 1])
-        i = idx[f0:f1]
-        g = s_of[f0:f1]
-        lag = lags if lags.shape[0] == 1 else lags[g]
-        j = i[:, None] - lag
-        rel = starts[c0:c1] - f0  # each segment's first row in the chunk
-        segs = g[rel]
-        lo_j = int(i[0]) - int(lags.max())
-        if lo_j >= 0 and np.isfinite(expected[lo_j : int(i[-1]) + 1]).all():
-            # Every shifted value exists: sums of d and d^2 about the segment's mean reading (the variance does
-            # not change with a common shift, and the two sums cancel less).
-            n = np.diff(np.concatenate([rel, [i.size]])).astype(np.float64)[:, None]
-            ref = np.add.reduceat(measured[i], rel) / n[:, 0]
-            rows = np.repeat(np.arange(rel.size), n[:, 0].astype(np.int64))
-            d = (measured[i] - ref[rows])[:, None] - (expected[j] - ref[rows][:, None])
-            mean = np.add.reduceat(d, rel, axis=0) / n
-            var = np.maximum(np.add.reduceat(d * d, rel, axis=0) / n - mean**2, 0.0)
-            n = np.broadcast_to(n, var.shape)
-        else:
-            d = measured[i][:, None] - np.where(j >= 0, expected[np.clip(j, 0, None)], np.nan)
-            ok = np.isfinite(d)
-            rows = np.repeat(np.arange(rel.size), np.diff(np.concatenate([rel, [i.size]])))
-            n = np.add.reduceat(ok.astype(np.float64), rel, axis=0)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                mean = np.add.reduceat(np.where(ok, d, 0.0), rel, axis=0) / n
-                var = np.add.reduceat(np.where(ok, d - mean[rows], 0.0) ** 2, rel, axis=0) / n
-        first = i[rel]
-        reach = (first[:, None] - (lags if lags.shape[0] == 1 else lags[segs])) >= 0
-        out[segs] = np.where((n >= 100) & reach, var, np.inf)
+        c1 = _whole_segments(ends, c0, LAG_CHUNK, starts.size)
+        lo_j = int(idx[starts[c0]]) - lag_max
+        # Every shifted value exists: sums of d and d^2 about the segment's mean reading (the variance does not
+        # change with a common shift, and the two sums cancel less).
+        shifted = lo_j >= 0 and bool(np.isfinite(expected[lo_j : int(idx[ends[c1 - 1] - 1]) + 1]).all())
+        b0 = c0
+        while b0 < c1:
+            b1 = min(c1, _whole_segments(ends, b0, LAG_BLOCK, starts.size))
+            _lagged_mse_block(expected, measured, idx, s_of, starts, ends, b0, b1, lags, shifted, out)
+            b0 = b1
         c0 = c1
     return out
+
+
+def _whole_segments(ends: NDArray[np.int64], c0: int, frames: int, n: int) -> int:
+    """End (exclusive) of the run of whole segments from c0 that holds about ``frames`` frames (one at
+    least)."""
+    c1 = int(np.searchsorted(ends, ends[c0 - 1] + frames if c0 else frames, side="right"))
+    return min(n, max(c1, c0 + 1))
+
+
+def _lagged_mse_block(expected, measured, idx, s_of, starts, ends, c0, c1, lags, shifted, out) -> None:
+    """``_segment_lagged_mse`` of segments [c0, c1), into ``out``."""
+    f0, f1 = int(starts[c0]), int(ends[c1 - 1])
+    i = idx[f0:f1]
+    g = s_of[f0:f1]
+    rel = starts[c0:c1] - f0  # each segment's first row in the block
+    segs = g[rel]
+    if shifted:
+        # Laid out (lags, frames): the elementwise steps run along the frames (a row of a few dozen lags per
+        # frame made them loop overhead); a segment's sums over its frames are the same numbers in either
+        # layout (reduceat adds a segment's values in one order whatever their strides).
+        lag_t = lags.T if lags.shape[0] == 1 else np.take(lags.T, g, axis=1)
+        n = np.diff(np.concatenate([rel, [i.size]])).astype(np.float64)[:, None]
+        m = measured[i]
+        ref = np.add.reduceat(m, rel) / n[:, 0]
+        ref_at = ref[np.repeat(np.arange(rel.size), n[:, 0].astype(np.int64))]
+        # d = (m - ref) - (expected(t - lag) - ref), in place.
+        d = np.take(expected, i[None, :] - lag_t)
+        d -= ref_at[None, :]
+        m -= ref_at
+        np.subtract(m[None, :], d, out=d)
+        mean = np.add.reduceat(d, rel, axis=1).T / n
+        np.multiply(d, d, out=d)
+        var = np.maximum(np.add.reduceat(d, rel, axis=1).T / n - mean**2, 0.0)
+        n = np.broadcast_to(n, var.shape)
+    else:
+        lag = lags if lags.shape[0] == 1 else lags[g]
+        j = i[:, None] - lag
+        d = measured[i][:, None] - np.where(j >= 0, expected[np.clip(j, 0, None)], np.nan)
+        ok = np.isfinite(d)
+        rows = np.repeat(np.arange(rel.size), np.diff(np.concatenate([rel, [i.size]])))
+        n = np.add.reduceat(ok.astype(np.float64), rel, axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mean = np.add.reduceat(np.where(ok, d, 0.0), rel, axis=0) / n
+            var = np.add.reduceat(np.where(ok, d - mean[rows], 0.0) ** 2, rel, axis=0) / n
+    first = i[rel]
+    reach = (first[:, None] - (lags if lags.shape[0] == 1 else lags[segs])) >= 0
+    out[segs] = np.where((n >= 100) & reach, var, np.inf)
 
 
 def _lag_change_points(ch: ChannelResidual, i0: int, i1: int, lag: int, reach: int) -> tuple[int, int]:
@@ -896,14 +1049,25 @@ DETECTORS: dict[str, Detector] = {
 }
 
 
+@runtime_checkable
+class ChannelSequence(Protocol):
+    """Channels that can be read again by position (a list, or a streaming audit's stored channels)."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, i: int) -> ChannelResidual: ...
+
+
 def detect_all(channels: Iterable[ChannelResidual], ctx: DetectionContext) -> list[Finding]:
     """Every detector on every channel, then the verdict-level clean-ups (see ``_consolidate``). Channels
-    are visited once, in order (a streaming audit reads each from disk when it is reached)."""
+    are visited once, in order (a streaming audit reads each from disk when it is reached); a
+    ``ChannelSequence`` is read again where the leak test needs a residual, instead of holding it."""
     findings: list[Finding] = []
     kinds: dict[str, str] = {}
     n_channels: Counter[str] = Counter()
-    residuals: dict[tuple[str, str], _Kept] = {}
-    for ch in channels:
+    residuals = _Residuals()
+    again = channels if isinstance(channels, ChannelSequence) else None
+    for i, ch in enumerate(channels):
         kinds[ch.sensor] = ch.kind
         n_channels[ch.sensor] += 1
         found = found0 = [f for d in DETECTORS.values() for f in d.detect(ch, ctx)]
@@ -915,17 +1079,62 @@ def detect_all(channels: Iterable[ChannelResidual], ctx: DetectionContext) -> li
             ]
         findings.extend(found)
         if ch.kind == "pressure" and any(f.type in OFFSET_TYPES + LEAKING_CAUSES for f in found0):
-            # Kept for the leak test between the array's points (_keep_dominant); only channels with an offset
-            # finding, so that a streamed audit holds at most a few.
-            residuals[(ch.sensor, ch.channel)] = _Kept(
-                ch.t_ns,
-                ch.residual,
-                ch.stance,
-                ch.swing,
-                FLOOR_SWING * ch.load_scale,
-                FLOOR_STANCE.get(ctx.model, 0.1) * ch.load_scale,
-            )
+            # For the leak test between the array's points (_keep_dominant); only channels with an offset
+            # finding.
+            key = (ch.sensor, ch.channel)
+            if again is None:
+                residuals.keep(key, _kept(ch, ctx.model))
+            else:
+                residuals.read_again(key, functools.partial(_kept_at, again, i, ctx.model))
+        del ch  # before the next channel is read
     return _consolidate(findings, kinds, n_channels, residuals, ctx.start_ns)
+
+
+def _kept(ch: ChannelResidual, model: str) -> _Kept:
+    return _Kept(
+        ch.t_ns,
+        ch.residual,
+        ch.stance,
+        ch.swing,
+        FLOOR_SWING * ch.load_scale,
+        FLOOR_STANCE.get(model, 0.1) * ch.load_scale,
+    )
+
+
+def _kept_at(channels: ChannelSequence, i: int, model: str) -> _Kept:
+    return _kept(channels[i], model)
+
+
+class _Residuals:
+    """What the leak test needs of the channels with an offset finding, by (sensor, channel): held, or read
+    again when asked and only the last two so read kept (a streamed audit of a long trial then holds two
+    residuals, not one per such channel)."""
+
+    RECENT = 2  # the leak test compares two channels at a time
+
+    def __init__(self) -> None:
+        self._held: dict[tuple[str, str], _Kept] = {}
+        self._loaders: dict[tuple[str, str], Callable[[], _Kept]] = {}
+        self._recent: dict[tuple[str, str], _Kept] = {}  # least recently used first
+
+    def keep(self, key: tuple[str, str], kept: _Kept) -> None:
+        self._held[key] = kept
+
+    def read_again(self, key: tuple[str, str], loader: Callable[[], _Kept]) -> None:
+        self._loaders[key] = loader
+
+    def get(self, key: tuple[str, str]) -> _Kept | None:
+        if key in self._held:
+            return self._held[key]
+        if key not in self._loaders:
+            return None
+        kept = self._recent.pop(key, None)
+        if kept is None:
+            while len(self._recent) >= self.RECENT:
+                self._recent.pop(next(iter(self._recent)))
+            kept = self._loaders[key]()
+        self._recent[key] = kept
+        return kept
 
 
 def _overlaps_any(f: Finding, others: list[Finding]) -> bool:
@@ -940,7 +1149,7 @@ def _consolidate(
     findings: list[Finding],
     kinds: dict[str, str],
     n_channels: dict[str, int],
-    residuals: dict[tuple[str, str], _Kept] | None = None,
+    residuals: _Residuals | None = None,
     start_ns: int = 0,
 ) -> list[Finding]:
     """Merge what is one fault seen several times.
@@ -973,7 +1182,7 @@ def _consolidate(
                 merged.extend(same)
         merged = _merge_split(merged)
         if kinds.get(sensor) == "pressure":
-            merged = _keep_dominant(merged, residuals or {}, start_ns)
+            merged = _keep_dominant(merged, residuals or _Residuals(), start_ns)
         out.extend(merged)
     out.sort(key=lambda f: (f.sensor, f.start_s, f.channel, f.type))
     return out
@@ -1004,9 +1213,7 @@ def _merge_split(fs: list[Finding]) -> list[Finding]:
     return out
 
 
-def _keep_dominant(
-    fs: list[Finding], residuals: dict[tuple[str, str], _Kept], start_ns: int
-) -> list[Finding]:
+def _keep_dominant(fs: list[Finding], residuals: _Residuals, start_ns: int) -> list[Finding]:
     """Drop the leaks of a single-point pressure fault onto the other points (see ``_consolidate``)."""
     keep = []
     for f in fs:
@@ -1029,7 +1236,7 @@ def _keep_dominant(
     return keep
 
 
-def _is_leak(f: Finding, g: Finding, residuals: dict[tuple[str, str], _Kept], start_ns: int) -> bool:
+def _is_leak(f: Finding, g: Finding, residuals: _Residuals, start_ns: int) -> bool:
     """Whether offset finding ``f`` is the leak of ``g`` (an offset, or a stuck, clipped or late point) onto
     another point of the same array.
 

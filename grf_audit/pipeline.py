@@ -163,11 +163,14 @@ def run_audit(
                 task.update(completed=done_ns * 1e-9)
                 del est, wlog, scene
                 release_memory()
-        log = spilled.summary()
-        spilled.close()
-        est_view, channels = acc.finish()
-        writer.send("end", channels.masks, est_view.phase)
-        result = _conclude(log_path, log, config, model, est_view, channels)
+            log = spilled.summary()
+            spilled.close()
+            est_view, channels = acc.finish()
+            writer.send("end", channels.masks, est_view.phase)
+            # The verdict here while the writer sends the sensor plots: a bar of its own (no rate to show).
+            verdict_task = bars.add_task("verdict and report", total=None)
+            result = _conclude(log_path, log, config, model, est_view, channels)
+            verdict_task.update(total=1, completed=1)
         findings_json = [
             {
                 "sensor": f.sensor,
@@ -247,9 +250,16 @@ def _verdict(
     """Findings (detectors, estimate errors dropped, cross-checks), calibration, mass consistency, and the
     accuracy the estimate claims per channel (``compare.claimed_accuracy``)."""
     ctx = DetectionContext(start_ns=log.start_ns, end_ns=log.end_ns, model=model)
-    findings = drop_estimate_errors(detect_all(channels, ctx), est, config, ctx)
+    # Each stage reads what it needs of the whole trial one column at a time and drops it; the heap's freed
+    # pages go back between stages, so that one stage's high-water mark is not the next one's floor.
+    findings = detect_all(channels, ctx)
+    release_memory()
+    findings = drop_estimate_errors(findings, est, config, ctx)
+    release_memory()
     findings = add_cross_check(findings, cross_check(est, config, ctx, findings))
+    release_memory()
     calibration, mass_check = _calibration(log, config, est, channels, findings)
+    release_memory()
     spans: dict[tuple[str, str], list[tuple[int, int]]] = {}
     for f in findings:
         a = log.start_ns + int(round(f.start_s * 1e9))
@@ -258,10 +268,11 @@ def _verdict(
             spans.setdefault((f.sensor, ch), []).append((a, b))
         if f.channel == "all":
             spans.setdefault((f.sensor, "*"), []).append((a, b))
-    accuracy = [
-        claimed_accuracy(ch, model, spans.get((ch.sensor, ch.channel), []) + spans.get((ch.sensor, "*"), []))
-        for ch in channels
-    ]
+    accuracy = []
+    for chan in channels:
+        flagged = spans.get((chan.sensor, chan.channel), []) + spans.get((chan.sensor, "*"), [])
+        accuracy.append(claimed_accuracy(chan, model, flagged))
+        del chan  # before the next channel is read
     return findings, calibration, mass_check, accuracy
 
 
@@ -319,7 +330,8 @@ class _Accumulator:
         store.append("total_force_world", kept.total_force_world)
         table = pa.Table.from_pandas(to_dataframe(kept, config), preserve_index=False)
         if self._parquet is None:
-            self._parquet = pq.ParquetWriter(self.parquet_path, table.schema)
+            # No dictionary encoding: float columns never repeat, and trying it was 3/4 of the write time.
+            self._parquet = pq.ParquetWriter(self.parquet_path, table.schema, use_dictionary=False)
         self._parquet.write_table(table)
         # The 3-D scene at its rate, on the whole trial's tick grid (as ``viz.decimate`` picks frames: the
         # first frame at or after each tick), so that it does not depend on the windows.
@@ -385,6 +397,7 @@ class StoredChannels:
 
     def __iter__(self) -> Iterator[ChannelResidual]:
         for m in self.meta:
+            release_memory()  # the previous channel's pages (its arrays are freed by now if the caller let go)
             yield self._load(m)
 
     def __getitem__(self, i: int) -> ChannelResidual:
@@ -393,6 +406,7 @@ class StoredChannels:
     def select(self, keys: set[tuple[str, str]]) -> Iterator[ChannelResidual]:
         for m in self.meta:
             if (m.sensor, m.channel) in keys:
+                release_memory()
                 yield self._load(m)
 
     def _load(self, m: _ChannelMeta) -> ChannelResidual:
@@ -425,6 +439,14 @@ class _FootView:
     @property
     def point_normal_force(self) -> np.ndarray:
         return self._store.load(f"feet/{self.name}/points")
+
+    def wrench_column(self, j: int, a: int = 0, b: int | None = None) -> np.ndarray:
+        """Rows [a, b) (b None: to the end) of column j of ``wrench_sole`` alone
+        (``compare.sole_wrench_column``)."""
+        name = f"feet/{self.name}/wrench"
+        if a == 0 and b is None:
+            return self._store.load(name, j)
+        return self._store.read(name, a, self.contact.shape[0] if b is None else b, j)
 
 
 class EstimatesView:
@@ -460,6 +482,7 @@ class EstimatesView:
             {s: functools.partial(_stack, store, keys) for s, keys in by_sensor.items()}
         )
         self.measured_pressure_foot = {p.name: p.foot for p in config.pressure_sensors}
+        self._pressure_keys = by_sensor
 
     @property
     def n(self) -> int:
@@ -468,6 +491,20 @@ class EstimatesView:
     @property
     def total_force_world(self) -> np.ndarray:
         return self.store.load("total_force_world")
+
+    # A column, or a block of rows, of an (n, k) array at a time (``compare.ft_sole_column`` and the like):
+    # the verdict reads a wrench's Fz without its five other columns and their stacking.
+
+    def measured_ft_column(self, sensor: str, j: int, a: int = 0, b: int | None = None) -> np.ndarray:
+        if a == 0 and b is None:
+            return self.store.load(f"ft/{sensor}/sole", j)
+        return self.store.read(f"ft/{sensor}/sole", a, self.n if b is None else b, j)
+
+    def measured_pressure_block(self, sensor: str, a: int, b: int) -> np.ndarray:
+        return np.column_stack([self.store.read(k, a, b) for k in self._pressure_keys[sensor]])
+
+    def total_force_column(self, j: int) -> np.ndarray:
+        return self.store.load("total_force_world", j)
 
 
 def _stack(store: ColumnStore, keys: list[str]) -> np.ndarray:
@@ -493,18 +530,28 @@ def _calibration(
         if f.sensor in ft_names:
             end_ns = log.end_ns if f.end_s is None else log.start_ns + int(round(f.end_s * 1e9))
             suspicious |= (est.t_ns >= start_ns) & (est.t_ns <= end_ns)
+    from .compare import ft_sole_column, total_force_column
+
+    if isinstance(channels, StoredChannels):  # only the F/T channels are calibrated: read only those
+        channels = channels.select({(m.sensor, m.channel) for m in channels.meta if m.kind == "force_torque"})
     calibration = calibrate(channels, onsets)
-    feet_with_ft = {s.foot for s in config.ft_sensors if s.name in est.measured_ft_wrench_sole}
+    # Names only (a stored view's membership test would read the array); each Fz read alone, in turn.
+    ft_present = set(est.measured_ft_wrench_sole)
+    feet_with_ft = {s.foot for s in config.ft_sensors if s.name in ft_present}
     if feet_with_ft != set(config.feet):
         return calibration, None  # the sum over all feet needs a sensor on every foot
-    measured = sum(
-        est.measured_ft_wrench_sole[s.name][:, 2]
-        for s in config.ft_sensors
-        if s.name in est.measured_ft_wrench_sole
-    )
+    measured = None  # the sensors' Fz summed as sum() adds them (0 + the first, then each), in place
+    for s in config.ft_sensors:
+        if s.name in ft_present:
+            fz = ft_sole_column(est, s.name, 2)
+            if measured is None:
+                measured = np.add(0, fz)  # a new array: fz may be the estimates' own (in memory)
+            else:
+                measured += fz
+            del fz
     settled = est.t_ns >= est.t_ns[0] + int(START_UP_S * 1e9)
     mass_check = mass_consistency(
-        est.t_ns, np.asarray(measured), est.total_force_world[:, 2], settled & ~suspicious
+        est.t_ns, np.asarray(measured), total_force_column(est, 2), settled & ~suspicious
     )
     return calibration, mass_check
 

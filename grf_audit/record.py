@@ -228,6 +228,9 @@ class LazyMapping(Mapping[str, Any]):
     def __getitem__(self, key: str) -> np.ndarray:
         return self._loaders[key]()
 
+    def __contains__(self, key: object) -> bool:
+        return key in self._loaders  # a name, not a read of the array (Mapping's default looks it up)
+
     def __iter__(self) -> Iterator[str]:
         return iter(self._loaders)
 
