@@ -39,7 +39,6 @@ from .stream import (
     WindowPlan,
     estimate_windows,
     slice_frames,
-    take_frames,
     trial_timeline,
 )
 from .types import TrialLog
@@ -164,7 +163,7 @@ def run_audit(
                 del est, wlog, scene
                 release_memory()
             log = spilled.summary()
-            spilled.close()
+            deleting = spilled.close_in_background()  # while the verdict runs
             est_view, channels = acc.finish()
             writer.send("end", channels.masks, est_view.phase)
             # The verdict here while the writer sends the sensor plots: a bar of its own (no rate to show).
@@ -192,6 +191,7 @@ def run_audit(
         # The scratch directory may be on another file system (a tmpfs /tmp): move, not rename.
         shutil.move(acc.parquet_path, staging / "estimates.parquet")
         writer.wait()
+        deleting.join()
         files = []
         for f in sorted(staging.iterdir()):
             dest = out_dir / f.name
@@ -344,7 +344,7 @@ class _Accumulator:
         if plan.keep[0] == 0:
             rows = np.concatenate([[0], rows]).astype(np.intp)
         # Only the scene's frames (kinematics, wrenches and sensors picked first: 1/20 of the work).
-        return _robot_scene(wlog, config, take_frames(est, rows, est.n)), est.t_ns[rows]
+        return _robot_scene(wlog, config, est, rows), est.t_ns[rows]
 
     def finish(self) -> tuple[EstimatesView, StoredChannels]:
         if self._parquet is not None:
@@ -566,16 +566,18 @@ def _truth_beside(log_path: Path) -> Path | None:
 _MEASURED_COP_MIN_LOAD = 0.02
 
 
-def _robot_scene(log: TrialLog, config: RobotConfig, est: Estimates) -> Any:
-    """The 3-D scene: robot posed by the floating base and the encoders, soles, point forces (estimated and the
-    pressure sensors'), CoPs (estimated; measured from the F/T sensor, else the pressure array), CoM, and the
-    friction pyramid where one of the foot's QP (13) constraints binds."""
+def _robot_scene(log: TrialLog, config: RobotConfig, est: Estimates, rows: np.ndarray) -> Any:
+    """The 3-D scene at the frames ``rows`` of the window's estimates: robot posed by the floating base and the
+    encoders, soles, point forces (estimated and the pressure sensors'), CoPs (estimated; measured from the
+    F/T sensor, else the pressure array), CoM, and the friction pyramid where one of the foot's QP (13)
+    constraints binds. Only the arrays the scene shows are indexed (1/20 of the frames at 50 Hz)."""
     from .estimate.estimator import cop_from_wrench
     from .estimate.wrench_qp import sole_constraint_matrix
     from .viz import RobotScene
 
     kin = est.kinematics
-    n = est.n
+    t_ns = est.t_ns[rows]
+    n = t_ns.shape[0]
     weight = est.total_mass_kg * GRAVITY_M_S2
     joints: dict[str, np.ndarray] = {}
     if log.joints is not None and log.joints.t_ns.size:
@@ -584,18 +586,19 @@ def _robot_scene(log: TrialLog, config: RobotConfig, est: Estimates) -> Any:
             q = log.joints.position[:, c]
             ok = np.isfinite(q)
             if ok.any():
-                joints[config.joint_map.get(name, name)] = np.interp(est.t_ns, jt[ok], q[ok])
+                joints[config.joint_map.get(name, name)] = np.interp(t_ns, jt[ok], q[ok])
     measured_points: dict[str, np.ndarray] = {}
     cop_measured: dict[str, np.ndarray] = {}
     active: dict[str, np.ndarray] = {}
+    wrench = {f: est.feet[f].wrench_sole[rows] for f in config.feet}
     for foot, fc in config.feet.items():
         fe = est.feet[foot]
         for s, f in est.measured_pressure_foot.items():
             if f == foot and s in est.measured_pressure and foot not in measured_points:
-                measured_points[foot] = est.measured_pressure[s]
+                measured_points[foot] = est.measured_pressure[s][rows]
         ft = [s.name for s in config.ft_sensors if s.foot == foot and s.name in est.measured_ft_wrench_sole]
         if ft:
-            w = est.measured_ft_wrench_sole[ft[0]]
+            w = est.measured_ft_wrench_sole[ft[0]][rows]
             cop_measured[foot] = cop_from_wrench(w, np.ones(n, dtype=bool), _MEASURED_COP_MIN_LOAD * weight)
         elif foot in measured_points:
             p = measured_points[foot]
@@ -606,25 +609,30 @@ def _robot_scene(log: TrialLog, config: RobotConfig, est: Estimates) -> Any:
             cop_measured[foot] = cop
         # A constraint binds where G w reaches 0 (to a relative 1e-4 of the wrench: the solvers are exact).
         g = sole_constraint_matrix(config.friction_coefficient, fc.sole_polygon_bounds)
-        w = np.nan_to_num(fe.wrench_sole)
+        w = np.nan_to_num(wrench[foot])
         slack = w @ g.T  # (n, 9) <= 0
         tol = 1e-4 * np.linalg.norm(g, axis=1)[None, :] * np.linalg.norm(w, axis=1)[:, None]
-        active[foot] = np.asarray(fe.contact, dtype=bool) & (w[:, 2] > 0) & np.any(slack > -tol, axis=1)
+        contact = np.asarray(fe.contact, dtype=bool)[rows]
+        active[foot] = contact & (w[:, 2] > 0) & np.any(slack > -tol, axis=1)
+
+    def at(a: np.ndarray | None) -> np.ndarray | None:
+        return None if a is None else a[rows]
+
     return RobotScene(
         rate_hz=SCENE_RATE_HZ,
-        sole_position_world={f: kin.sole[f].position_world for f in config.feet},
-        sole_rotation_world={f: kin.sole[f].rotation_world for f in config.feet},
+        sole_position_world={f: kin.sole[f].position_world[rows] for f in config.feet},
+        sole_rotation_world={f: kin.sole[f].rotation_world[rows] for f in config.feet},
         contact_points_sole={f: fc.contact_points_sole for f, fc in config.feet.items()},
-        com_world=est.com_world,
-        point_force_estimated={f: est.feet[f].point_normal_force for f in config.feet},
+        com_world=est.com_world[rows],
+        point_force_estimated={f: est.feet[f].point_normal_force[rows] for f in config.feet},
         point_force_measured=measured_points,
-        cop_estimated_sole={f: est.feet[f].cop_sole for f in config.feet},
+        cop_estimated_sole={f: est.feet[f].cop_sole[rows] for f in config.feet},
         cop_measured_sole=cop_measured,
         urdf_xml=config.urdf_xml,
-        base_position_world=kin.base_position_world,
-        base_rotation_world=kin.base_rotation_world,
+        base_position_world=at(kin.base_position_world),
+        base_rotation_world=at(kin.base_rotation_world),
         joint_positions=joints,
         friction_coefficient=config.friction_coefficient,
         friction_active=active,
-        force_estimated_sole={f: est.feet[f].wrench_sole[:, :3] for f in config.feet},
+        force_estimated_sole={f: wrench[f][:, :3] for f in config.feet},
     )

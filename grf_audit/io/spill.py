@@ -16,6 +16,7 @@ long it is; a stream whose stamps go backwards is sorted whole in memory, one st
 from __future__ import annotations
 
 import shutil
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -456,3 +457,10 @@ class SpilledLog:
     def close(self) -> None:
         self.streams, self.index = {}, {}
         shutil.rmtree(self.directory, ignore_errors=True)
+
+    def close_in_background(self) -> threading.Thread:
+        """``close`` in a thread (hundreds of MB take a second to unlink), returned for the caller to join."""
+        self.streams, self.index = {}, {}
+        thread = threading.Thread(target=shutil.rmtree, args=(self.directory, True), daemon=True)
+        thread.start()
+        return thread
