@@ -342,7 +342,10 @@ class RecordingProcess:
         self._job: _Job | None = _Job(target, stem, start_ns, truth_path, scratch)
         self._proc: Any = None
         self._conn: Any = None
-        if parallel_allowed():
+        # A file is written by the forked writer. A viewer (spawned, or at a URL) is fed from this process:
+        # Rerun's network client does not survive a fork of a process that imported it (it hangs), and a
+        # live viewer is watched, not waited for.
+        if parallel_allowed() and target.save_path is not None:
             ctx = mp.get_context("fork")
             self._conn, child_conn = ctx.Pipe(duplex=True)
             self._proc = ctx.Process(target=_writer_main, args=(self._job, child_conn), daemon=True)

@@ -405,7 +405,9 @@ def _sink(target: RerunTarget, rec: rr.RecordingStream, blueprint: rrb.Blueprint
         url = str(target.connect_url)
         if not url.startswith(("rerun://", "rerun+http://", "rerun+https://")):
             raise InputError(None, f"Rerun URL {url!r} must look like {DEFAULT_CONNECT_URL}")
-        rec.connect_grpc(url, default_blueprint=blueprint)
+        # The blueprint goes below, once connected: handed to connect_grpc, a large one blocks forever when
+        # nobody listens (rerun 0.41).
+        rec.connect_grpc(url)
     # A live viewer may hold a layout from an earlier run of the app: show this one.
     rec.send_blueprint(blueprint, make_active=True, make_default=True)
     try:

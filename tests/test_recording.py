@@ -152,3 +152,22 @@ def test_rerun_switched_off_is_a_clear_error(tmp_path: Path, monkeypatch: pytest
     with pytest.raises(GrfAuditError, match=r"RERUN=off"):
         write_recording(RerunTarget(save_path=tmp_path / "a.rrd"), **trial)
     assert not list(tmp_path.iterdir())
+
+
+def test_a_viewer_that_is_not_there_is_a_clear_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A live viewer is fed from the audit's own process (Rerun's network client hangs in a forked child):
+    nobody listening gives Rerun's give-up after a few seconds as one line, and no outputs."""
+    import socket
+
+    from grf_audit.errors import GrfAuditError
+    from grf_audit.pipeline import run_audit
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    monkeypatch.setattr(viz, "_FLUSH_TIMEOUT_S", 5.0)  # how long the audit waits for an absent viewer
+    out = tmp_path / "out"
+    target = RerunTarget(connect_url=f"rerun+http://127.0.0.1:{port}/proxy")
+    with pytest.raises(GrfAuditError, match="could not send the recording to the Rerun viewer at"):
+        run_audit(SAMPLES / "walk_healthy.mcap", out, rerun=target, show_progress=False)
+    assert not out.exists()
