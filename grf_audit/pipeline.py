@@ -133,7 +133,7 @@ def run_audit(
 
         target = rerun or RerunTarget(save_path=staging / f"{stem}.rrd", series_rate_hz=rerun_rate_hz)
         release_memory()
-        # Forked now, while this process is small: the writer's resident size starts from this one's.
+        # A file's writer is forked now, while this process is small (its resident size starts from this one's).
         writer = RecordingProcess(target, stem, spilled.start_ns, _truth_beside(log_path), scratch / "writer")
         acc = _Accumulator(config, ColumnStore(scratch / "record"), scratch / "estimates.parquet")
         span_s = (spilled.end_ns - spilled.start_ns) * 1e-9

@@ -1,11 +1,11 @@
 """The Rerun recording of an audit: every Rerun call of grf_audit lives in this module.
 
 One call, :func:`write_recording`, sends a whole trial to a ``.rrd`` file (written atomically), a newly
-spawned viewer or a running one. Time series go out as whole columns (``send_columns``, one Arrow chunk
-per block of rows, never one ``log`` per sample) on the timeline ``log_time``, whose values are the log's
-own clock (``t_ns``): a timestamp timeline when that clock is Unix time, a duration timeline when it counts
-from zero as a simulation's does. Rerun's own wall-clock ``log_time`` and ``log_tick`` are switched off so
-they never mix with it.
+spawned viewer or a running one; :class:`RecordingWriter` sends it in pieces (a streaming audit's windows).
+Time series go out as whole columns (``send_columns``, one Arrow chunk per block of rows, never one ``log``
+per sample) on the timeline ``log_time``, whose values are the log's own clock (``t_ns``): a timestamp
+timeline when that clock is Unix time, a duration timeline when it counts from zero as a simulation's does.
+Rerun's own wall-clock ``log_time`` and ``log_tick`` are switched off so they never mix with it.
 
 Entity tree::
 
