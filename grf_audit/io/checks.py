@@ -178,29 +178,7 @@ def check_stream(
         )
 
     # Coverage of the log, on the common clock (log times).
-    first, last = int(log_ns.min()), int(log_ns.max())
-    edge = max(EDGE_PERIODS * period, EDGE_MIN_NS)
-    if first - log_span_ns[0] > edge:
-        issues.append(
-            StreamIssue(
-                topic,
-                "started_late",
-                log_span_ns[0],
-                first,
-                f"first message {(first - log_span_ns[0]) * 1e-9:.3f} s after the log starts",
-            )
-        )
-    if log_span_ns[1] - last > edge:
-        issues.append(
-            StreamIssue(
-                topic,
-                "stopped_early",
-                last,
-                log_span_ns[1],
-                f"last message {(log_span_ns[1] - last) * 1e-9:.3f} s before the log ends",
-            )
-        )
-    return issues
+    return issues + _coverage(topic, int(log_ns.min()), int(log_ns.max()), period, log_span_ns)
 
 
 # --- the same checks over a stream read a chunk at a time ---------------------------------------------------
