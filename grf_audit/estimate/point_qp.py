@@ -47,6 +47,7 @@ from .wrench_qp import (
     DirectQp,
     active_set_qp,
     cache_put,
+    kkt_step,
     thread_cache,
 )
 
@@ -285,18 +286,10 @@ def _active_set_points(
         viol = np.where(act, -np.inf, -f)
         t = tol[todo][:, None]
         finite = np.all(np.isfinite(lam), axis=1) & np.all(np.isfinite(f), axis=1)
-        dual_bad = np.any(lam < -t, axis=1)
-        primal_bad = np.any(viol > t, axis=1)
-        ok = finite & ~dual_bad & ~primal_bad
+        ok, after = kkt_step(active, todo, lam, viol, finite, t, last=it == max_iter - 1)
         f_all[todo[ok]] = f[ok]
         done[todo[ok]] = True
-        if it == max_iter - 1:
-            break
-        drop = finite & dual_bad
-        active[todo[drop], np.argmin(lam[drop], axis=1)] = False
-        add = finite & ~dual_bad & primal_bad
-        active[todo[add], np.argmax(viol[add], axis=1)] = True
-        todo = todo[drop | add]
+        todo = after
         if todo.size == 0:
             break
     return f_all, done

@@ -323,6 +323,26 @@ def _regularization_matrix(c: F64, w: float, regularize: str) -> F64:
     return w * 0.5 * (proj + np.transpose(proj, (0, 2, 1)))
 
 
+def kkt_step(
+    active: np.ndarray, todo: np.ndarray, lam: F64, viol: F64, finite: np.ndarray, t: F64, last: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """One step of the active-set rule shared by ``active_set_qp``, ``active_set_reduced`` and QP (20)'s
+    ``point_qp._active_set_points``, for the frames ``todo`` with multipliers ``lam`` and inactive-row
+    violations ``viol`` (-inf on active rows), within ``t`` (len(todo), 1): the frames whose KKT conditions
+    hold (``ok``); elsewhere, unless ``last``, the most negative multiplier leaves ``active`` or else the most
+    violated row joins it. Returns ``ok`` and the frames still to solve."""
+    dual_bad = np.any(lam < -t, axis=1)
+    primal_bad = np.any(viol > t, axis=1)
+    ok = finite & ~dual_bad & ~primal_bad
+    if last:
+        return ok, todo[:0]
+    drop = finite & dual_bad
+    active[todo[drop], np.argmin(lam[drop], axis=1)] = False
+    add = finite & ~dual_bad & primal_bad
+    active[todo[add], np.argmax(viol[add], axis=1)] = True
+    return ok, todo[drop | add]
+
+
 def active_set_qp(
     p: F64,
     q: F64,
@@ -374,19 +394,10 @@ def active_set_qp(
         viol = np.where(act, -np.inf, xs @ g.T - h[todo])
         t = tol[todo][:, None]
         finite = np.all(np.isfinite(sol), axis=1)
-        dual_bad = np.any(lam < -t, axis=1)
-        primal_bad = np.any(viol > t, axis=1)
-        ok = finite & ~dual_bad & ~primal_bad
+        ok, after = kkt_step(active, todo, lam, viol, finite, t, last=it == max_iter)
         x[todo[ok]] = xs[ok]
         done[todo[ok]] = True
-        if it == max_iter:
-            break
-        rows = np.arange(todo.size)
-        drop = finite & dual_bad
-        active[todo[drop], np.argmin(lam[drop], axis=1)] = False
-        add = finite & ~dual_bad & primal_bad
-        active[todo[add], np.argmax(viol[add], axis=1)] = True
-        todo = todo[(drop | add)[rows]]
+        todo = after
         if todo.size == 0:
             break
     return x, done
@@ -483,18 +494,10 @@ def active_set_reduced(x_u: F64, hinv: F64, g: F64, tol: F64, max_iter: int = 30
         viol = np.where(act, -np.inf, slack)
         t = tol[todo][:, None]
         finite = np.all(np.isfinite(lam), axis=1)
-        dual_bad = np.any(lam < -t, axis=1)
-        primal_bad = np.any(viol > t, axis=1)
-        ok = finite & ~dual_bad & ~primal_bad
+        ok, after = kkt_step(active, todo, lam, viol, finite, t, last=it == max_iter - 1)
         lam_all[todo[ok]] = lam[ok]
         done[todo[ok]] = True
-        if it == max_iter - 1:
-            break
-        drop = finite & dual_bad
-        active[todo[drop], np.argmin(lam[drop], axis=1)] = False
-        add = finite & ~dual_bad & primal_bad
-        active[todo[add], np.argmax(viol[add], axis=1)] = True
-        todo = todo[drop | add]
+        todo = after
         if todo.size == 0:
             break
     x = x_u - (hg @ lam_all[..., None])[..., 0]
