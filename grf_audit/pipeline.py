@@ -132,12 +132,13 @@ def run_audit(
         from .viz import RerunTarget  # Rerun is imported only when a recording is written
 
         target = rerun or RerunTarget(save_path=staging / f"{stem}.rrd", series_rate_hz=rerun_rate_hz)
+        clock = trial_timeline(spilled)
         release_memory()
         # A file's writer is forked now, while this process is small (its resident size starts from this one's).
         writer = RecordingProcess(target, stem, spilled.start_ns, _truth_beside(log_path), scratch / "writer")
-        acc = _Accumulator(config, ColumnStore(scratch / "record"), scratch / "estimates.parquet")
+        n_frames = 0 if clock is None else clock.frame_t_ns.size
+        acc = _Accumulator(config, ColumnStore(scratch / "record"), scratch / "estimates.parquet", n_frames)
         span_s = (spilled.end_ns - spilled.start_ns) * 1e-9
-        clock = trial_timeline(spilled)
         with Progress(enabled=show_progress) as bars:
             task = bars.add_task(f"audit {log_path.name}", total=span_s, unit="s")
             for i, (plan, est, wlog) in enumerate(
@@ -160,8 +161,9 @@ def run_audit(
                 writer.send("window", plan.keep[1], scene_file)
                 done_ns = int(est.t_ns[plan.keep[1] - plan.first - 1]) - spilled.start_ns
                 task.update(completed=done_ns * 1e-9)
+                # No malloc_trim here: the next window reuses these pages (trimming them cost ~800k page faults
+                # per 10-minute trial, 2 s of kernel time; the peak is one window's either way).
                 del est, wlog, scene
-                release_memory()
             log = spilled.summary()
             deleting = spilled.close_in_background()  # while the verdict runs
             est_view, channels = acc.finish()
@@ -280,24 +282,33 @@ class _Accumulator:
     """Collects each window's kept frames: small per-frame arrays in memory, the rest in the column store,
     the estimates table in a Parquet file, the 3-D scene at its own rate."""
 
-    def __init__(self, config: RobotConfig, store: ColumnStore, parquet_path: Path) -> None:
+    def __init__(self, config: RobotConfig, store: ColumnStore, parquet_path: Path, n_frames: int) -> None:
         self.config = config
+        self.n_frames = n_frames
         self.store = store
         self.parquet_path = parquet_path
         self._parquet: Any = None
-        self.small: dict[str, list[np.ndarray]] = {}
+        self.small: dict[str, np.ndarray] = {}
         self.channels: list[_ChannelMeta] = []
         self.mass = float("nan")
         self.model = ""
         self.measured_ft: tuple[str, ...] = ()
         self._t0_ns = 0
 
-    def _small(self, name: str, values: np.ndarray) -> None:
-        self.small.setdefault(name, []).append(np.asarray(values))
+    def _small(self, name: str, a: int, values: np.ndarray) -> None:
+        """Frames [a, a + len(values)) of a per-frame array kept in memory. Each is allocated once for the whole
+        trial: pieces appended per window would sit between the windows' freed working memory, which then
+        could not be reused and stayed resident (peak RSS +50 MiB at 30 minutes)."""
+        values = np.asarray(values)
+        whole = self.small.get(name)
+        if whole is None:
+            whole = self.small[name] = np.zeros(self.n_frames, dtype=values.dtype)
+        whole[a : a + values.shape[0]] = values
 
     def add(self, plan: WindowPlan, est: Estimates, wlog: TrialLog) -> tuple[Any, np.ndarray]:
         """Keeps the window's frames; returns its 3-D scene and the scene's times."""
         k0, k1 = plan.keep[0] - plan.first, plan.keep[1] - plan.first
+        a = plan.keep[0]
         config, store = self.config, self.store
         self.mass, self.model = float(est.total_mass_kg), est.model
         self.measured_ft = tuple(est.measured_ft_wrench_sole)
@@ -314,17 +325,17 @@ class _Accumulator:
             for part in ("measured", "expected", "residual"):
                 store.append(f"{key}/{part}", getattr(ch, part)[k0:k1])
         kept = slice_frames(est, k0, k1, est.n)
-        self._small("t_ns", kept.t_ns)
-        self._small("phase", kept.phase)
-        self._small("qp_failed", kept.qp_failed)
+        self._small("t_ns", a, kept.t_ns)
+        self._small("phase", a, kept.phase)
+        self._small("qp_failed", a, kept.qp_failed)
         for foot, fe in kept.feet.items():
-            self._small(f"contact/{foot}", fe.contact)
+            self._small(f"contact/{foot}", a, fe.contact)
             store.append(f"feet/{foot}/wrench", fe.wrench_sole)
             store.append(f"feet/{foot}/points", fe.point_normal_force)
         for foot in config.feet:
             swing, stance = _masks(est, foot)
-            self._small(f"swing/{foot}", swing[k0:k1])
-            self._small(f"stance/{foot}", stance[k0:k1])
+            self._small(f"swing/{foot}", a, swing[k0:k1])
+            self._small(f"stance/{foot}", a, stance[k0:k1])
         for s, w in kept.measured_ft_wrench_sole.items():
             store.append(f"ft/{s}/sole", w)
         store.append("total_force_world", kept.total_force_world)
@@ -349,7 +360,7 @@ class _Accumulator:
     def finish(self) -> tuple[EstimatesView, StoredChannels]:
         if self._parquet is not None:
             self._parquet.close()
-        small = {k: np.concatenate(v) for k, v in self.small.items()}
+        small = self.small
         masks = {f: (small[f"swing/{f}"], small[f"stance/{f}"]) for f in self.config.feet}
         channels = StoredChannels(self.store, self.channels, small["t_ns"], masks)
         view = EstimatesView(
@@ -396,8 +407,7 @@ class StoredChannels:
         return len(self.meta)
 
     def __iter__(self) -> Iterator[ChannelResidual]:
-        for m in self.meta:
-            release_memory()  # the previous channel's pages (its arrays are freed by now if the caller let go)
+        for m in self.meta:  # one channel at a time: the next reuses the previous one's freed pages
             yield self._load(m)
 
     def __getitem__(self, i: int) -> ChannelResidual:
@@ -406,7 +416,6 @@ class StoredChannels:
     def select(self, keys: set[tuple[str, str]]) -> Iterator[ChannelResidual]:
         for m in self.meta:
             if (m.sensor, m.channel) in keys:
-                release_memory()
                 yield self._load(m)
 
     def _load(self, m: _ChannelMeta) -> ChannelResidual:

@@ -423,7 +423,6 @@ def _flush(rec: rr.RecordingStream | _Recording, target: RerunTarget) -> None:
         rec.flush(timeout_sec=_FLUSH_TIMEOUT_S)
     except RuntimeError as err:
         raise GrfAuditError(f"could not send the recording to {target.describe()}: {err}") from err
-    release_memory()  # the entity's columns are written: their pages go back to the system
 
 
 @contextmanager
