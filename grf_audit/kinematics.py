@@ -31,6 +31,7 @@ from scipy.spatial.transform import Rotation
 from .align import AlignedTrial
 from .errors import ConfigError
 from .robots.config import RobotConfig
+from .savgol import savgol_coeffs, savgol_filter
 from .tree_kinematics import TreeKinematics, matmul_stacked, matvec_stacked
 from .types import F64, I64
 
@@ -588,9 +589,7 @@ def regular_sample_times(t: F64, window_s: float = 1.0) -> F64:
     for a, b in zip(cuts[:-1], cuts[1:], strict=True):
         w = min(win, b - a if (b - a) % 2 else b - a - 1)  # odd, at most the run's length
         if w >= 3:
-            from scipy.signal import savgol_filter  # here: scipy.signal takes 0.5 s to import
-
-            out[a:b] = savgol_filter(t[a:b], w, 1, mode="interp")
+            out[a:b] = savgol_filter(t[a:b], w, 1)
     # Keep it strictly increasing (a fit never reorders a steady clock; this guards degenerate input).
     if np.any(np.diff(out) <= 0):
         return t.copy()
@@ -746,8 +745,6 @@ def _savgol_operators(win: int, order: int, delta: float) -> tuple[F64, F64, F64
     """Savitzky-Golay (cubic) convolution coefficients (scipy's) and the edge maps (half, win): row i gives
     the order-th derivative at sample i (left) or win - half + i (right) of the least-squares cubic through
     the window's samples. The fit is done on positions centred and scaled to [-1, 1] (well conditioned)."""
-    from scipy.signal import savgol_coeffs  # here: scipy.signal takes 0.5 s to import
-
     coeffs = savgol_coeffs(win, 3, deriv=order, delta=delta)
     half = win // 2
     pos = np.arange(win, dtype=np.float64)

@@ -61,14 +61,15 @@ def test_fast_path_matrices_are_the_cvxpy_models(cfg, regularize, scaled) -> Non
             h = np.linalg.inv(hinv[j])
             np.testing.assert_allclose(h, c[j].T @ c[j] + w[j], rtol=1e-6, atol=1e-6 * np.abs(h).max())
             lam, vec = np.linalg.eigh(w[j])
-            prob.w_sqrt.value = (vec * np.sqrt(np.clip(lam, 0, None))) @ vec.T
-            prob.c.value, prob.d.value = c[j], d[j]
+            model = prob.cvxpy()
+            model.w_sqrt.value = (vec * np.sqrt(np.clip(lam, 0, None))) @ vec.T
+            model.c.value, model.d.value = c[j], d[j]
             for _ in range(3):
                 x = rng.normal(0, 100, c.shape[2])
-                prob.x.value = x
+                model.x.value = x
                 fast = x @ h @ x - 2 * d[j] @ c[j] @ x + d[j] @ d[j]
-                assert prob.problem.objective.value == pytest.approx(fast, rel=1e-8)
-                (con,) = prob.problem.constraints
+                assert model.problem.objective.value == pytest.approx(fast, rel=1e-8)
+                (con,) = model.problem.constraints
                 np.testing.assert_allclose(con.expr.value, prob.g @ x, rtol=1e-12, atol=1e-9)
             grad = 2 * h @ x_u[j] - 2 * c[j].T @ d[j]
             assert np.max(np.abs(grad)) < 1e-7 * MG

@@ -24,10 +24,10 @@ twist gives way; an active f_k = 0 pins the twist, so a small w leaves nothing i
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import clarabel
-import cvxpy as cp
 import numpy as np
 from scipy.linalg import null_space
 
@@ -66,15 +66,41 @@ class PointQp:
     hessian: F64  # (k, k) C^T C + W
     closed_form: F64  # (k, 3): f = closed_form @ [-My, Mx, Fz] solves the equality-constrained problem
     null_space: F64  # (k, k - rank) orthonormal basis of the unobservable point-force patterns
-    problem: cp.Problem
-    f: cp.Variable
-    d: cp.Parameter
-    fz: cp.Parameter
+    w_sqrt: F64  # (k, k): W = w_sqrt^T w_sqrt
     direct: DirectQp
     # Per active set (index: bit j set when f_j = 0 is active), the forces and the multipliers of f >= 0 as
     # linear maps (2^k, k, 3) of [-M_y, M_x, F_z]; NaN where the set leaves no solution; None: many points.
     force_maps: F64 | None = None
     multiplier_maps: F64 | None = None
+    _built: dict[str, CvxpyPointQp] = field(default_factory=dict, compare=False, repr=False)
+
+    def cvxpy(self) -> CvxpyPointQp:
+        """The CVXPY model of QP (20), built on first use (importing CVXPY alone takes ~0.5 s)."""
+        model = self._built.get("model")
+        if model is None:
+            import cvxpy as cp
+
+            k = self.points_sole.shape[0]
+            c = np.vstack([self.points_sole[:, 0], self.points_sole[:, 1]])  # (2, k), eq. (18)
+            f = cp.Variable(k)
+            d = cp.Parameter(2)
+            fz = cp.Parameter()
+            prob = cp.Problem(
+                cp.Minimize(cp.sum_squares(c @ f - d) + cp.sum_squares(self.w_sqrt @ f)),
+                [f >= 0, cp.sum(f) == fz],
+            )
+            model = self._built["model"] = CvxpyPointQp(prob, f, d, fz)
+        return model
+
+
+@dataclass(frozen=True)
+class CvxpyPointQp:
+    """QP (20) for one foot as a parametrised CVXPY model: the reference (``method="cvxpy"``)."""
+
+    problem: Any  # cvxpy.Problem
+    f: Any  # Variable (k,)
+    d: Any  # Parameter (2,): [x, y] moments over F_z
+    fz: Any  # Parameter ()
 
 
 @dataclass(frozen=True)
@@ -129,14 +155,8 @@ def _build_point_qp(foot: FootConfig, pts: F64, regularization: float, regulariz
     closed = np.linalg.solve(kkt, rhs)[:k]
     # Every active set's solution as a linear map of [-M_y, M_x, F_z] (``_active_set_points``).
     force_maps, multiplier_maps = _active_set_maps(h, c) if k <= _MAX_PATTERN_POINTS else (None, None)
-    f = cp.Variable(k)
-    d = cp.Parameter(2)
-    fz = cp.Parameter()
     lam, vec = np.linalg.eigh(w)
     w_sqrt = (vec * np.sqrt(np.clip(lam, 0.0, None))) @ vec.T
-    prob = cp.Problem(
-        cp.Minimize(cp.sum_squares(c @ f - d) + cp.sum_squares(w_sqrt @ f)), [f >= 0, cp.sum(f) == fz]
-    )
     a = np.vstack([np.ones((1, k)), -np.eye(k)])  # [1^T f = Fz (zero cone); -f <= 0]
     direct = DirectQp(k, a, [clarabel.ZeroConeT(1), clarabel.NonnegativeConeT(k)])
     return PointQp(
@@ -148,10 +168,7 @@ def _build_point_qp(foot: FootConfig, pts: F64, regularization: float, regulariz
         h,
         closed,
         ns,
-        prob,
-        f,
-        d,
-        fz,
+        w_sqrt,
         direct,
         force_maps,
         multiplier_maps,
@@ -295,16 +312,19 @@ def _active_set_points(
     return f_all, done
 
 
-def _solve_cvxpy(pqp: PointQp, rhs: F64) -> tuple[F64, int]:
+def _solve_cvxpy(point_qp: PointQp, rhs: F64) -> tuple[F64, int]:
+    import cvxpy as cp
+
+    pqp = point_qp.cvxpy()
     scale = max(1.0, float(rhs[2]))
     pqp.d.value = rhs[:2] / scale
     pqp.fz.value = rhs[2] / scale
     try:
         pqp.problem.solve(solver=cp.CLARABEL, **CLARABEL_TOLERANCES)
     except cp.error.SolverError:
-        return np.full(pqp.points_sole.shape[0], np.nan), STATUS_FAILED
+        return np.full(point_qp.points_sole.shape[0], np.nan), STATUS_FAILED
     if pqp.problem.status == cp.OPTIMAL:
         return np.asarray(pqp.f.value, dtype=np.float64) * scale, STATUS_SOLVED
     if pqp.problem.status == cp.OPTIMAL_INACCURATE and pqp.f.value is not None:
         return np.asarray(pqp.f.value, dtype=np.float64) * scale, STATUS_INACCURATE
-    return np.full(pqp.points_sole.shape[0], np.nan), STATUS_FAILED
+    return np.full(point_qp.points_sole.shape[0], np.nan), STATUS_FAILED

@@ -14,7 +14,6 @@ Both are first-order low-pass filters with a steady gain ``K = 1 - exp(-2 pi f_c
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import lfilter
 
 from ..types import F64
 
@@ -28,6 +27,8 @@ def smoothing_gain(cutoff_hz: float, dt_s: float) -> float:
 
 def zero_lag_smooth(x: F64, on: np.ndarray, gain: float) -> F64:
     """Forward-backward exponential smoothing of x (n, m) on each run of ``on`` (others are left as they are)."""
+    from scipy.signal import lfilter  # here: scipy.signal takes 0.5 s to import, and most audits smooth nothing
+
     out = x.copy()
     edges = np.flatnonzero(np.diff(np.concatenate([[0], on.astype(np.int8), [0]])))
     b, a = [gain], [1.0, gain - 1.0]

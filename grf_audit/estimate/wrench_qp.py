@@ -46,11 +46,11 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 from itertools import combinations
 
 import clarabel
-import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
@@ -142,15 +142,40 @@ class DirectQp:
 
 
 @dataclass(frozen=True)
+class CvxpyQp:
+    """QP (13) for one set of feet as a parametrised CVXPY model: the reference (``method="cvxpy"``)."""
+
+    problem: Any  # cvxpy.Problem
+    x: Any  # Variable (6k,)
+    c: Any  # Parameter (6, 6k)
+    d: Any  # Parameter (6,)
+    w_sqrt: Any  # Parameter (6k, 6k): W = w_sqrt^T w_sqrt
+
+
+@dataclass(frozen=True)
 class _Problem:
     feet: tuple[str, ...]
-    problem: cp.Problem
-    x: cp.Variable
-    c: cp.Parameter  # (6, 6k)
-    d: cp.Parameter  # (6,)
-    w_sqrt: cp.Parameter  # (6k, 6k): W = w_sqrt^T w_sqrt
     g: F64  # block-diagonal constraint matrix of these feet
     direct: DirectQp
+    _built: dict[str, CvxpyQp] = field(default_factory=dict, compare=False, repr=False)
+
+    def cvxpy(self) -> CvxpyQp:
+        """The CVXPY model, built on first use: importing CVXPY alone takes ~0.5 s, which an audit whose
+        frames all take the closed form or the active-set solve never needs."""
+        model = self._built.get("model")
+        if model is None:
+            import cvxpy as cp
+
+            nv = self.g.shape[1]
+            x = cp.Variable(nv)
+            c = cp.Parameter((6, nv))
+            d = cp.Parameter(6)
+            w_sqrt = cp.Parameter((nv, nv))
+            prob = cp.Problem(
+                cp.Minimize(cp.sum_squares(c @ x - d) + cp.sum_squares(w_sqrt @ x)), [self.g @ x <= 0]
+            )
+            model = self._built["model"] = CvxpyQp(prob, x, c, d, w_sqrt)
+        return model
 
 
 @dataclass(frozen=True)
@@ -221,17 +246,9 @@ def _build_wrench_qp(
     problems = {}
     for k in range(1, len(feet) + 1):
         for subset in combinations(feet, k):
-            nv = 6 * len(subset)
-            x = cp.Variable(nv)
-            c = cp.Parameter((6, nv))
-            d = cp.Parameter(6)
-            w_sqrt = cp.Parameter((nv, nv))
             g = _block_diag([g_sole[f] for f in subset])
-            prob = cp.Problem(
-                cp.Minimize(cp.sum_squares(c @ x - d) + cp.sum_squares(w_sqrt @ x)), [g @ x <= 0]
-            )
-            direct = DirectQp(nv, g, [clarabel.NonnegativeConeT(g.shape[0])])
-            problems[subset] = _Problem(subset, prob, x, c, d, w_sqrt, g, direct)
+            direct = DirectQp(6 * len(subset), g, [clarabel.NonnegativeConeT(g.shape[0])])
+            problems[subset] = _Problem(subset, g, direct)
     return WrenchQp(feet, mu, regularization, regularize, g_sole, problems, split, min_share, bounds)
 
 
@@ -797,7 +814,10 @@ def solve_wrench_qp(
     )
 
 
-def _solve_cvxpy(prob: _Problem, c: F64, d: F64, w: F64) -> tuple[F64, int]:
+def _solve_cvxpy(problem: _Problem, c: F64, d: F64, w: F64) -> tuple[F64, int]:
+    import cvxpy as cp
+
+    prob = problem.cvxpy()
     # W is PSD (w I or w times a projector): its symmetric square root through an eigendecomposition.
     lam, vec = np.linalg.eigh(w)
     prob.w_sqrt.value = (vec * np.sqrt(np.clip(lam, 0.0, None))) @ vec.T
