@@ -16,20 +16,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 from .calibrate import ChannelCalibration, MassConsistency, calibrate, mass_consistency
 from .compare import ChannelResidual, _masks, claimed_accuracy, ft_residuals, pressure_residuals
 from .crosscheck import add_cross_check, cross_check, drop_estimate_errors
 from .detect import DetectionContext, Finding, detect_all
 from .errors import InputError
-from .estimate.estimator import Estimates, to_dataframe
+from .estimate.estimator import Estimates, estimate_columns
 from .io.reader import spill_log
 from .io.spill import SpilledLog
 from .kinematics import GRAVITY_M_S2
 from .progress import Progress
-from .record import ColumnStore, LazyMapping, release_memory
+from .record import ColumnStore, LazyMapping, ParquetSink, release_memory
 from .recording import RecordingProcess, save_scene
 from .report import build_report, report_json, summary_text
 from .report_html import render_html
@@ -123,13 +121,14 @@ def run_audit(
     done = False
     staging: Path | None = None
     writer: RecordingProcess | None = None
+    acc: _Accumulator | None = None
     try:
         spilled, config = open_trial(log_path, robot_config, urdf, scratch / "log")
         created = not out_dir.exists()
         out_dir.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=".grf_audit-", dir=out_dir))
         stem = log_path.name.split(".")[0] if log_path.is_file() else log_path.name
-        from .viz import RerunTarget  # Rerun is imported only when a recording is written
+        from .viz_data import RerunTarget  # Rerun itself: only in the process that writes the recording
 
         target = rerun or RerunTarget(save_path=staging / f"{stem}.rrd", series_rate_hz=rerun_rate_hz)
         clock = trial_timeline(spilled)
@@ -202,6 +201,8 @@ def run_audit(
         done = True
         return AuditResult(result.report, result.summary, out_dir, tuple(files))
     finally:
+        if acc is not None:
+            acc.parquet.close_quietly()
         if writer is not None:
             writer.close()
         if staging is not None:
@@ -287,7 +288,7 @@ class _Accumulator:
         self.n_frames = n_frames
         self.store = store
         self.parquet_path = parquet_path
-        self._parquet: Any = None
+        self.parquet = ParquetSink(parquet_path)
         self.small: dict[str, np.ndarray] = {}
         self.channels: list[_ChannelMeta] = []
         self.mass = float("nan")
@@ -339,11 +340,7 @@ class _Accumulator:
         for s, w in kept.measured_ft_wrench_sole.items():
             store.append(f"ft/{s}/sole", w)
         store.append("total_force_world", kept.total_force_world)
-        table = pa.Table.from_pandas(to_dataframe(kept, config), preserve_index=False)
-        if self._parquet is None:
-            # No dictionary encoding: float columns never repeat, and trying it was 3/4 of the write time.
-            self._parquet = pq.ParquetWriter(self.parquet_path, table.schema, use_dictionary=False)
-        self._parquet.write_table(table)
+        self.parquet.write(estimate_columns(kept, config))
         # The 3-D scene at its rate, on the whole trial's tick grid (as ``viz.decimate`` picks frames: the
         # first frame at or after each tick), so that it does not depend on the windows.
         if plan.keep[0] == 0:
@@ -358,8 +355,7 @@ class _Accumulator:
         return _robot_scene(wlog, config, est, rows), est.t_ns[rows]
 
     def finish(self) -> tuple[EstimatesView, StoredChannels]:
-        if self._parquet is not None:
-            self._parquet.close()
+        self.parquet.close()
         small = self.small
         masks = {f: (small[f"swing/{f}"], small[f"stance/{f}"]) for f in self.config.feet}
         channels = StoredChannels(self.store, self.channels, small["t_ns"], masks)
@@ -582,7 +578,7 @@ def _robot_scene(log: TrialLog, config: RobotConfig, est: Estimates, rows: np.nd
     constraints binds. Only the arrays the scene shows are indexed (1/20 of the frames at 50 Hz)."""
     from .estimate.estimator import cop_from_wrench
     from .estimate.wrench_qp import sole_constraint_matrix
-    from .viz import RobotScene
+    from .viz_data import RobotScene
 
     kin = est.kinematics
     t_ns = est.t_ns[rows]

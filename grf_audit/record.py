@@ -236,3 +236,54 @@ class LazyMapping(Mapping[str, Any]):
 
     def __len__(self) -> int:
         return len(self._loaders)
+
+
+class ParquetSink:
+    """A Parquet file written table by table in a thread of its own: Arrow encodes and compresses without
+    holding the GIL, so a window's table is written while the next window is estimated (0.6 s of a
+    10-minute audit's critical path). One table is in flight at a time, so memory stays one table's."""
+
+    def __init__(self, path: Path) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.path = path
+        self._writer: Any = None
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="grf_audit-parquet")
+        self._pending: Any = None
+
+    def write(self, columns: dict[str, np.ndarray]) -> None:
+        import pyarrow as pa
+
+        table = pa.table(columns)  # here: the copy of strided columns, before the caller reuses them
+        self._wait()
+        self._pending = self._pool.submit(self._write, table)
+
+    def _write(self, table: Any) -> None:
+        import pyarrow.parquet as pq
+
+        if self._writer is None:
+            # No dictionary encoding: float columns never repeat, and trying it was 3/4 of the write time.
+            self._writer = pq.ParquetWriter(self.path, table.schema, use_dictionary=False)
+        self._writer.write_table(table)
+
+    def _wait(self) -> None:
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending.result()  # a failed write raises here, in the caller's thread
+
+    def close(self) -> None:
+        """Waits for the last table and closes the file (raises what a write raised)."""
+        try:
+            self._wait()
+        finally:
+            self._pool.shutdown(wait=True)
+            if self._writer is not None:
+                self._writer.close()
+                self._writer = None
+
+    def close_quietly(self) -> None:
+        """``close`` on the way out of an audit that failed: its own error is the one to report."""
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - the audit's error is already propagating
+            pass

@@ -35,7 +35,8 @@ from .record import Column, ColumnStore, LazyArray
 from .robots.config import RobotConfig
 
 if TYPE_CHECKING:
-    from .viz import RecordingWriter, RerunTarget, RobotScene, Series
+    from .viz import RecordingWriter
+    from .viz_data import RerunTarget, RobotScene, Series
 
 # Half-width of an estimate's band: this many robust standard deviations of the residual (about 95 %).
 BAND_SIGMAS = 2.0
@@ -166,7 +167,7 @@ def audit_series(
     ``sensors/<sensor>/residual``; per foot the sole-frame wrench and point forces against the F/T and
     pressure sensors and the simulator's truth (``feet/<foot>/<channel>``)."""
     from .estimate.estimator import WRENCH_COLUMNS
-    from .viz import Series
+    from .viz_data import Series
 
     n = int(truth.frame_t_ns.shape[0])
     series: list[Series] = []
@@ -406,6 +407,10 @@ class RecordingProcess:
 
 def _writer_main(job: _Job, conn: Any) -> None:
     try:
+        # Rerun is imported here, while the audit estimates its first window (the audit's process never
+        # imports it for a file target: 0.4 s off its path).
+        from . import viz  # noqa: F401
+
         while True:
             try:
                 kind, args = conn.recv()

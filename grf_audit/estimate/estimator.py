@@ -411,6 +411,11 @@ def to_dataframe(est: Estimates, config: RobotConfig | None = None) -> pd.DataFr
     """The estimates as a table with exactly the simulator's truth parquet columns: t_ns; per foot (left,
     right) contact, fx fy fz mx my mz, cop_x cop_y, <point>.fz; then com.x com.y com.z. Point names are the
     configuration's (``config``, when given, must be the one the estimates were made with)."""
+    return pd.DataFrame(estimate_columns(est, config))
+
+
+def estimate_columns(est: Estimates, config: RobotConfig | None = None) -> dict[str, np.ndarray]:
+    """``to_dataframe``'s columns, in its order, as arrays (for writing Parquet without pandas)."""
     cols: dict[str, np.ndarray] = {"t_ns": est.t_ns.astype(np.int64)}
     for foot in ("left", "right"):
         fe = est.feet[foot]
@@ -424,4 +429,4 @@ def to_dataframe(est: Estimates, config: RobotConfig | None = None) -> pd.DataFr
             cols[f"{foot}.{p}.fz"] = fe.point_normal_force[:, i]
     for i, axis in enumerate("xyz"):
         cols[f"com.{axis}"] = est.com_world[:, i]
-    return pd.DataFrame(cols)
+    return cols

@@ -27,7 +27,7 @@ def smoothing_gain(cutoff_hz: float, dt_s: float) -> float:
 
 def zero_lag_smooth(x: F64, on: np.ndarray, gain: float) -> F64:
     """Forward-backward exponential smoothing of x (n, m) on each run of ``on`` (others are left as they are)."""
-    from scipy.signal import lfilter  # here: scipy.signal takes 0.5 s to import, and most audits smooth nothing
+    from scipy.signal import lfilter  # here: importing it takes 0.5 s, and most audits smooth nothing
 
     out = x.copy()
     edges = np.flatnonzero(np.diff(np.concatenate([[0], on.astype(np.int8), [0]])))

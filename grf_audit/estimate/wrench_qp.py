@@ -47,8 +47,8 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
 from itertools import combinations
+from typing import Any
 
 import clarabel
 import numpy as np
