@@ -18,7 +18,6 @@ block of rows, so neither process holds a whole-trial plot) and one scene file p
 from __future__ import annotations
 
 import multiprocessing as mp
-import os
 import pickle
 import traceback
 from collections.abc import Sequence
@@ -31,6 +30,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from .errors import GrfAuditError, InputError
+from .parallel import parallel_allowed
 from .record import Column, ColumnStore, LazyArray
 from .robots.config import RobotConfig
 
@@ -41,16 +41,6 @@ if TYPE_CHECKING:
 # Half-width of an estimate's band: this many robust standard deviations of the residual (about 95 %).
 BAND_SIGMAS = 2.0
 BAND_MIN_FRAMES = 20
-
-
-def parallel_allowed() -> bool:
-    """Whether the audit may fork a helper process (not in a daemonic process such as a Dask worker, which
-    may not have children; not with ``GRF_AUDIT_PARALLEL=0``; not where ``fork`` does not exist)."""
-    return (
-        os.environ.get("GRF_AUDIT_PARALLEL", "1") != "0"
-        and "fork" in mp.get_all_start_methods()
-        and not mp.current_process().daemon
-    )
 
 
 # ----------------------------------------------------------------------------------------------------------

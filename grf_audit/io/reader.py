@@ -17,8 +17,10 @@ not a recording, truncated, corrupted, a topic of the wrong type — raises ``In
 from __future__ import annotations
 
 import functools
+import shutil
 import tempfile
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,6 +33,7 @@ from rosbags.typesys.base import Nodetype
 from rosbags.typesys.store import Typestore
 
 from ..errors import InputError
+from ..parallel import Forked, parallel_allowed
 from ..robots.config import RobotConfig
 from ..types import (
     TopicInfo,
@@ -177,11 +180,23 @@ def spill_log(
             infos, metadata, sel = _read_bag(p, config, writer, use_header=use_header)
     except InputError:
         raise
-    except (McapFormatError, CdrError) as err:
-        raise InputError(p, str(err)) from None
-    except (*LIBRARY_ERRORS, zstandard.ZstdError, OSError) as err:
-        raise InputError(p, f"corrupt {kind} file: {type(err).__name__}: {err}") from None
+    except BaseException as err:
+        known = _input_error(p, kind, err)
+        if known is None:
+            raise
+        raise known from None
     return SpilledLog(str(p), writer, tuple(sorted(infos, key=lambda i: i.topic)), metadata, sel.wanted())
+
+
+def _input_error(path: Path, kind: str, err: BaseException) -> InputError | None:
+    """The one-line error a reading error is reported as (None: not a problem of the file)."""
+    if isinstance(err, InputError):
+        return err
+    if isinstance(err, McapFormatError | CdrError):
+        return InputError(path, str(err))
+    if isinstance(err, (*LIBRARY_ERRORS, zstandard.ZstdError, OSError)):
+        return InputError(path, f"corrupt {kind} file: {type(err).__name__}: {err}")
+    return None
 
 
 def typestore_from_schemas(
@@ -309,9 +324,56 @@ def _read_mcap(
             return {cid: decoders[t] for t in wanted for cid in topic_channels[t]}
 
         channels = {cid for t in wanted for cid in topic_channels[t]}
-        for _ in mf.read_batches(fresh, channels):
-            _spill_batch(path, sel, decoders, writer, use_header)
+        cut = mf.halfway(channels, _TWO_PROCESS_MIN_BATCHES) if parallel_allowed() else None
+        if cut is None:
+            for _ in mf.read_batches(fresh, channels):
+                _spill_batch(path, sel, decoders, writer, use_header)
+        else:
+            _spill_in_two(path, mf, cut, fresh, channels, sel, decoders, writer, use_header)
         return infos, mf.metadata, sel
+
+
+# A log of at least this many batches (4 MB of decompressed messages each) is read by two processes.
+_TWO_PROCESS_MIN_BATCHES = 8
+
+
+def _spill_in_two(
+    path: Path,
+    mf: McapFile,
+    cut: int,
+    fresh: Callable[[], dict[int, ChannelDecoder]],
+    channels: set[int],
+    sel: Selection,
+    decoders: dict[str, ChannelDecoder],
+    writer: SpillWriter,
+    use_header: bool,
+) -> None:
+    """The chunks before ``cut`` read here, those after it by a forked child into a directory of its own,
+    appended once both are done (``SpillWriter.extend``): the spill one process writes, in half the time.
+    Errors are the ones one process meets: this half's first, else the child's (rebuilt here)."""
+
+    later_dir = writer.directory / "later"
+
+    def later_half() -> SpillWriter:
+        mf.reopen()  # the file position is shared with the parent's handle
+        part = SpillWriter(later_dir)
+        for _ in mf.read_batches(fresh, channels, slice(cut, None)):
+            _spill_batch(path, sel, decoders, part, use_header)
+        part.flush()
+        return part
+
+    def describe(err: BaseException) -> str | None:
+        known = _input_error(path, "mcap", err)
+        return None if known is None else known.problem
+
+    child = Forked(later_half, describe, lambda problem: InputError(path, problem))
+    try:
+        for _ in mf.read_batches(fresh, channels, slice(None, cut)):
+            _spill_batch(path, sel, decoders, writer, use_header)
+        writer.extend(child.result())
+    finally:
+        child.close()
+        shutil.rmtree(later_dir, ignore_errors=True)
 
 
 def _read_bag(
