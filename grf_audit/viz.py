@@ -171,6 +171,7 @@ class RecordingWriter:
         self.target = target
         self.t = _check_clock(t_ns)
         self.lines = _plot_lines(series)
+        self._styled: set[str] = set()  # plots whose (static) line styles are sent
         self.bin_frames = series_bin_frames(self.t, target.series_rate_hz)
         self._blueprint = build_blueprint(series, robot=robot)
         self._name = recording_name
@@ -219,15 +220,17 @@ class RecordingWriter:
         step = _BLOCK_ROWS if self.bin_frames == 1 else self.bin_frames * (_BLOCK_ROWS // 2)
         for path in self.lines if paths is None else paths:
             lines = self.lines[path]
-            rec.log(
-                path,
-                rr.SeriesLines(
-                    colors=[line.color for line in lines],
-                    names=[line.name for line in lines],
-                    widths=[line.width for line in lines],
-                ),
-                static=True,
-            )
+            if path not in self._styled:  # static: once, not with every piece
+                self._styled.add(path)
+                rec.log(
+                    path,
+                    rr.SeriesLines(
+                        colors=[line.color for line in lines],
+                        names=[line.name for line in lines],
+                        widths=[line.width for line in lines],
+                    ),
+                    static=True,
+                )
             for lo in range(a, b, step):
                 hi = min(lo + step, b)
                 _send_series_rows(rec, self.clock, path, self.t[lo:hi], lines, lo, self.bin_frames)
@@ -781,9 +784,16 @@ def _transform_columns(
     return rr.Transform3D.columns(
         translation=translation,
         quaternion=quat_xyzw,
-        parent_frame=[frames[0]] * m,
-        child_frame=[frames[1]] * m,
+        parent_frame=_frame_ids(frames[0], m),
+        child_frame=_frame_ids(frames[1], m),
     )
+
+
+def _frame_ids(name: str, m: int) -> pa.Array:
+    """``m`` times one transform frame name, as the Arrow array of Rerun's TransformFrameId component (which
+    Rerun takes as it is; its conversion of a list of 30,000 strings took 0.1 s, this 0.2 ms: test)."""
+    dt = rr.components.TransformFrameIdBatch._ARROW_DATATYPE
+    return pa.DictionaryArray.from_arrays(pa.array(np.zeros(m, dtype=np.int32)), pa.array([name])).cast(dt)
 
 
 def _log_robot(
@@ -880,8 +890,25 @@ def _log_com(rec: _Recording, times: list[rr.TimeColumn], com: F64, ground_z: fl
     rec.log("world/com/plumb", rr.LineStrips3D.from_fields(colors=[[0, 0, 0]], radii=[0.002]), static=True)
     strips = np.stack((com[ok], ground[ok]), axis=1)  # (frames, 2, 3)
     rec.send_columns(
-        "world/com/plumb", indexes=times, columns=rr.LineStrips3D.columns(strips=list(strips)).partition(rows)
+        "world/com/plumb",
+        indexes=times,
+        columns=rr.LineStrips3D.columns(
+            strips=_strips_array(strips.reshape(-1, 3), np.full(len(strips), 2))
+        ).partition(rows),
     )
+
+
+def _strips_array(points: F64, lengths: NDArray[np.integer]) -> pa.Array:
+    """Line strips (their points (N, 3) one strip after the other, ``lengths`` points each) as the Arrow
+    array of Rerun's LineStrip3D component, which Rerun takes as it is: its own conversion of a list of
+    30,000 small arrays (a 10-minute scene's CoM line) took 0.7 s, this 1 ms (the same array: test)."""
+    dt = rr.components.LineStrip3DBatch._ARROW_DATATYPE
+    offsets = np.concatenate(([0], np.cumsum(lengths))).astype(np.int32)
+    vec = dt.value_type
+    flat = pa.FixedSizeListArray.from_arrays(
+        pa.array(np.ascontiguousarray(points, dtype=np.float32).reshape(-1), type=vec.value_type), type=vec
+    )
+    return pa.ListArray.from_arrays(pa.array(offsets), flat, type=dt)
 
 
 def friction_pyramid(mu: float, apex_sole: F64, height_m: float = _FRICTION_CONE_HEIGHT_M) -> list[F64]:
@@ -904,15 +931,19 @@ def _log_friction_cone(
     if foot in robot.cop_estimated_sole:
         c = np.asarray(robot.cop_estimated_sole[foot], dtype=np.float64)[idx]
         cop[:, : c.shape[1]] = np.nan_to_num(c, nan=0.0)
-    strips: list[F64] = []
-    for i in np.flatnonzero(active):
-        strips.extend(friction_pyramid(mu, cop[i]))
+    # friction_pyramid's strips at every active frame at once: its points less the apex are the same each time.
+    shape = friction_pyramid(mu, np.zeros(3))
+    pattern = np.concatenate(shape)  # (points, 3)
+    points = (cop[active][:, None, :] + pattern[None, :, :]).reshape(-1, 3)
+    lengths = np.tile([len(p) for p in shape], int(active.sum()))
     path = f"world/{foot}/sole/friction_cone"
     rec.log(path, rr.LineStrips3D.from_fields(colors=[[214, 39, 40]], radii=[0.002]), static=True)
     rec.send_columns(
         path,
         indexes=times,
-        columns=rr.LineStrips3D.columns(strips=strips).partition(active.astype(np.int32) * 5),
+        columns=rr.LineStrips3D.columns(strips=_strips_array(points, lengths)).partition(
+            active.astype(np.int32) * len(shape)
+        ),
     )
     if foot in robot.force_estimated_sole:
         f = np.asarray(robot.force_estimated_sole[foot], dtype=np.float64)[idx][active]
@@ -936,7 +967,15 @@ def _joint_motion(joint: Any, q: F64) -> tuple[F64, F64]:
     axis = axis / (np.linalg.norm(axis) or 1.0)
     m = q.shape[0]
     if joint.joint_type in ("revolute", "continuous"):
-        quat = (r_origin * Rotation.from_rotvec(q[:, None] * axis)).as_quat()
+        # origin * rotation(q about axis), as the Hamilton product of their quaternions (scipy's Rotation
+        # product and conversions were 0.7 s of a 10-minute scene).
+        o = r_origin.as_quat()
+        v1, w1 = o[:3], o[3]
+        v2 = np.sin(0.5 * q)[:, None] * axis
+        w2 = np.cos(0.5 * q)
+        quat = np.empty((m, 4))
+        quat[:, :3] = w1 * v2 + w2[:, None] * v1 + np.cross(v1, v2)
+        quat[:, 3] = w1 * w2 - v2 @ v1
         return np.tile(xyz, (m, 1)), quat
     if joint.joint_type == "prismatic":
         return xyz + q[:, None] * r_origin.apply(axis), np.tile(r_origin.as_quat(), (m, 1))

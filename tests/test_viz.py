@@ -510,3 +510,48 @@ def test_pipeline_recording(tmp_path: Path) -> None:
     assert tables["/world/left/sole"].num_rows == pytest.approx(n / 20, abs=2)  # 1 kHz -> 50 Hz
     assert len([e for e in tables if e.startswith("/world/body/joints/")]) == 12
     assert "/summary" in static
+
+
+def test_strips_array_is_rerun_own_conversion() -> None:
+    """viz._strips_array (the fast path for long scenes) gives the LineStrip3D array Rerun builds from a list
+    of strips, for strips of one length and of mixed lengths."""
+    from rerun.components import LineStrip3DBatch
+
+    rng = np.random.default_rng(3)
+    for lengths in (np.full(40, 2), rng.integers(2, 6, 25)):
+        points = rng.normal(size=(int(lengths.sum()), 3))
+        strips = np.split(points, np.cumsum(lengths)[:-1])
+        ref = LineStrip3DBatch(strips).as_arrow_array()
+        assert viz._strips_array(points, lengths).equals(ref)
+
+
+def test_joint_motion_is_origin_then_axis_rotation() -> None:
+    """A revolute joint's child frame: URDF origin rotation, then the rotation about the axis (as scipy's
+    Rotation product gives it), for random origins, axes and angles."""
+    from types import SimpleNamespace
+
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(8)
+    for _ in range(10):
+        joint = SimpleNamespace(
+            origin_rpy=rng.normal(size=3),
+            origin_xyz=rng.normal(size=3),
+            axis=rng.normal(size=3),
+            joint_type="revolute",
+        )
+        q = rng.normal(size=30) * 3
+        xyz, quat = viz._joint_motion(joint, q)
+        axis = joint.axis / np.linalg.norm(joint.axis)
+        ref = Rotation.from_euler("xyz", joint.origin_rpy) * Rotation.from_rotvec(q[:, None] * axis)
+        np.testing.assert_allclose(Rotation.from_quat(quat).as_matrix(), ref.as_matrix(), atol=1e-12)
+        np.testing.assert_allclose(np.linalg.norm(quat, axis=1), 1.0, atol=1e-12)
+        np.testing.assert_array_equal(xyz, np.tile(joint.origin_xyz, (30, 1)))
+
+
+def test_frame_ids_are_rerun_own_conversion() -> None:
+    from rerun.components import TransformFrameIdBatch
+
+    for m in (0, 1, 1000):
+        ref = TransformFrameIdBatch(["tf#/world"] * m).as_arrow_array()
+        assert viz._frame_ids("tf#/world", m).equals(ref)
