@@ -19,7 +19,7 @@ from __future__ import annotations
 import functools
 import weakref
 from collections import Counter
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, replace
 from typing import Protocol, runtime_checkable
 
@@ -1058,31 +1058,66 @@ class ChannelSequence(Protocol):
     def __getitem__(self, i: int) -> ChannelResidual: ...
 
 
-def detect_all(channels: Iterable[ChannelResidual], ctx: DetectionContext) -> list[Finding]:
+@dataclass(frozen=True)
+class ChannelFindings:
+    """What the detectors found on one channel (before the verdict-level clean-ups of ``detect_all``)."""
+
+    sensor: str
+    channel: str
+    kind: str
+    findings: list[Finding]
+    leak_candidate: bool  # a pressure channel with an offset finding: its residual joins the leak test
+
+
+def channel_findings(ch: ChannelResidual, ctx: DetectionContext) -> ChannelFindings:
+    """Every detector on one channel. Channels are independent here, so they may be run anywhere, in any
+    order (``detect_all``'s ``done``)."""
+    found = found0 = [f for d in DETECTORS.values() for f in d.detect(ch, ctx)]
+    # A stuck or saturated channel also disagrees with the estimate: report the cause, not the symptom.
+    causes = [f for f in found if f.type in ("stuck", "saturation", "dropout", "delay")]
+    if causes:
+        found = [f for f in found if f.type not in ("bias", "drift", "gain") or not _overlaps_any(f, causes)]
+    # For the leak test between the array's points (_keep_dominant): channels with an offset finding.
+    leak = ch.kind == "pressure" and any(f.type in OFFSET_TYPES + LEAKING_CAUSES for f in found0)
+    return ChannelFindings(ch.sensor, ch.channel, ch.kind, found, leak)
+
+
+def detect_all(
+    channels: Iterable[ChannelResidual],
+    ctx: DetectionContext,
+    done: Mapping[int, ChannelFindings] | None = None,
+) -> list[Finding]:
     """Every detector on every channel, then the verdict-level clean-ups (see ``_consolidate``). Channels
     are visited once, in order (a streaming audit reads each from disk when it is reached); a
-    ``ChannelSequence`` is read again where the leak test needs a residual, instead of holding it."""
+    ``ChannelSequence`` is read again where the leak test needs a residual, instead of holding it.
+    ``done``: ``channel_findings`` of some channels (by position) computed elsewhere, e.g. by another process
+    (channels must then be a ``ChannelSequence``; those channels are not read here)."""
     findings: list[Finding] = []
     kinds: dict[str, str] = {}
     n_channels: Counter[str] = Counter()
     residuals = _Residuals()
     again = channels if isinstance(channels, ChannelSequence) else None
-    for i, ch in enumerate(channels):
-        kinds[ch.sensor] = ch.kind
-        n_channels[ch.sensor] += 1
-        found = found0 = [f for d in DETECTORS.values() for f in d.detect(ch, ctx)]
-        # A stuck or saturated channel also disagrees with the estimate: report the cause, not the symptom.
-        causes = [f for f in found if f.type in ("stuck", "saturation", "dropout", "delay")]
-        if causes:
-            found = [
-                f for f in found if f.type not in ("bias", "drift", "gain") or not _overlaps_any(f, causes)
-            ]
-        findings.extend(found)
-        if ch.kind == "pressure" and any(f.type in OFFSET_TYPES + LEAKING_CAUSES for f in found0):
-            # For the leak test between the array's points (_keep_dominant); only channels with an offset
-            # finding.
-            key = (ch.sensor, ch.channel)
+    if done and again is None:
+        raise ValueError("detect_all: results computed elsewhere need channels readable by position")
+    if again is not None:
+        visits: Iterable[tuple[int, ChannelResidual | None]] = (
+            (i, None if done and i in done else again[i]) for i in range(len(again))
+        )
+    else:
+        visits = enumerate(channels)
+    for i, ch in visits:
+        if ch is None:  # found elsewhere
+            assert done is not None
+            res = done[i]
+        else:
+            res = channel_findings(ch, ctx)
+        kinds[res.sensor] = res.kind
+        n_channels[res.sensor] += 1
+        findings.extend(res.findings)
+        if res.leak_candidate:
+            key = (res.sensor, res.channel)
             if again is None:
+                assert ch is not None
                 residuals.keep(key, _kept(ch, ctx.model))
             else:
                 residuals.read_again(key, functools.partial(_kept_at, again, i, ctx.model))

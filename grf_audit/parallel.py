@@ -80,3 +80,6 @@ def _child(fn: Callable[[], Any], describe: Callable[[BaseException], Any], conn
         conn.send(("crash", traceback.format_exc()))
     finally:
         conn.close()
+        # Out now, without the interpreter's clean-up: it would flush streams whose locks another thread of the
+        # parent (a progress bar) may have held at the fork, and the parent owns every file and directory.
+        os._exit(0)

@@ -20,12 +20,13 @@ import numpy as np
 from .calibrate import ChannelCalibration, MassConsistency, calibrate, mass_consistency
 from .compare import ChannelResidual, _masks, claimed_accuracy, ft_residuals, pressure_residuals
 from .crosscheck import add_cross_check, cross_check, drop_estimate_errors
-from .detect import DetectionContext, Finding, detect_all
+from .detect import ChannelFindings, DetectionContext, Finding, channel_findings, detect_all
 from .errors import InputError
 from .estimate.estimator import Estimates, estimate_columns
 from .io.reader import spill_log
 from .io.spill import SpilledLog
 from .kinematics import GRAVITY_M_S2
+from .parallel import Forked, parallel_allowed
 from .progress import Progress
 from .record import ColumnStore, LazyMapping, ParquetSink, release_memory
 from .recording import RecordingProcess, save_scene
@@ -255,7 +256,7 @@ def _verdict(
     ctx = DetectionContext(start_ns=log.start_ns, end_ns=log.end_ns, model=model)
     # Each stage reads what it needs of the whole trial one column at a time and drops it; the heap's freed
     # pages go back between stages, so that one stage's high-water mark is not the next one's floor.
-    findings = detect_all(channels, ctx)
+    findings = detect_all(channels, ctx, _findings_in_two(channels, ctx))
     release_memory()
     findings = drop_estimate_errors(findings, est, config, ctx)
     release_memory()
@@ -277,6 +278,26 @@ def _verdict(
         accuracy.append(claimed_accuracy(chan, model, flagged))
         del chan  # before the next channel is read
     return findings, calibration, mass_check, accuracy
+
+
+def _findings_in_two(channels: StoredChannels, ctx: DetectionContext) -> dict[int, ChannelFindings]:
+    """The detectors on every other channel in a forked child, on the rest here (channels are independent
+    until ``detect_all``'s clean-ups: the findings are the same, in the same order). Empty where no child may
+    be forked, or for one channel: ``detect_all`` then runs them all itself."""
+    n = len(channels)
+    if n < 2 or not parallel_allowed():
+        return {}
+
+    def odd() -> dict[int, ChannelFindings]:
+        return {i: channel_findings(channels[i], ctx) for i in range(1, n, 2)}
+
+    child = Forked(odd, lambda err: None, RuntimeError)
+    try:
+        done = {i: channel_findings(channels[i], ctx) for i in range(0, n, 2)}
+        done.update(child.result())
+    finally:
+        child.close()
+    return done
 
 
 class _Accumulator:
