@@ -126,17 +126,30 @@ def test_writer_errors_are_one_line_and_leave_nothing(
 def test_parallel_and_inline_writers_give_the_same_recording(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    """Every helper process (the log's later half, the writer, half the channels' detectors) or none: the same
+    recording, report and estimates."""
+    import pyarrow.parquet as pq
+
+    from grf_audit.io import mcap_reader, reader
     from grf_audit.pipeline import run_audit
 
+    monkeypatch.setattr(mcap_reader, "_BATCH_BYTES", 64 * 1024)  # a short log in enough batches to split
+    monkeypatch.setattr(reader, "_TWO_PROCESS_MIN_BATCHES", 2)
     results = {}
     for parallel in ("1", "0"):
         monkeypatch.setenv("GRF_AUDIT_PARALLEL", parallel)
         out = tmp_path / parallel
         run_audit(SAMPLES / "walk_ft_right_bias.mcap", out, show_progress=False, window_s=3.0)
-        results[parallel] = (_rows(out / "walk_ft_right_bias.rrd"), (out / "report.json").read_bytes())
-    (a, a_static), report_a = results["1"]
-    (b, b_static), report_b = results["0"]
+        estimates = pq.read_table(out / "estimates.parquet")
+        results[parallel] = (
+            _rows(out / "walk_ft_right_bias.rrd"),
+            (out / "report.json").read_bytes(),
+            estimates,
+        )
+    (a, a_static), report_a, est_a = results["1"]
+    (b, b_static), report_b, est_b = results["0"]
     assert report_a == report_b
+    assert est_a.schema.equals(est_b.schema) and est_a.to_pandas().equals(est_b.to_pandas())  # NaN == NaN
     assert a.keys() == b.keys() and a_static.keys() == b_static.keys()
     for entity in a:
         for name in a[entity]:
