@@ -334,6 +334,8 @@ class RecordingProcess:
 
     def __init__(self, target: RerunTarget, stem: str, start_ns: int, truth_path: Path | None, scratch: Path):
         self._job: _Job | None = _Job(target, stem, start_ns, truth_path, scratch)
+        self._job_scratch = scratch
+        self._sent = 0
         self._proc: Any = None
         self._conn: Any = None
         # A file is written by the forked writer. A viewer (spawned, or at a URL) is fed from this process:
@@ -357,6 +359,8 @@ class RecordingProcess:
                 raise
             return
         self._raise_if_failed(block=False)
+        self._sent += 1
+        args = _arrays_to_files(args, self._job_scratch / f"message{self._sent}")
         try:
             self._conn.send((kind, args))
         except (BrokenPipeError, OSError):
@@ -398,6 +402,53 @@ class RecordingProcess:
             self._job.abort(GrfAuditError("the audit stopped"))
 
 
+# An array this large goes to the writer as a file, not through the pipe: a pipe holds 64 kB, so sending it
+# would stop the audit until the writer, busy with the previous window, reads it (0.4 s per 10 minutes).
+_PIPE_MAX_BYTES = 1 << 16
+
+
+@dataclass(frozen=True)
+class _ArrayFile:
+    path: Path
+
+
+def _arrays_to_files(obj: Any, stem: Path) -> Any:
+    """``obj`` (arrays in tuples, lists and dicts) with each large array saved to a file next to ``stem``."""
+    count = [0]
+
+    def walk(x: Any) -> Any:
+        if isinstance(x, np.ndarray) and x.nbytes > _PIPE_MAX_BYTES and x.dtype != object:
+            count[0] += 1
+            path = stem.with_name(f"{stem.name}_{count[0]}.npy")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            np.save(path, x, allow_pickle=False)
+            return _ArrayFile(path)
+        if isinstance(x, tuple):
+            return tuple(walk(v) for v in x)
+        if isinstance(x, list):
+            return [walk(v) for v in x]
+        if isinstance(x, dict):
+            return {k: walk(v) for k, v in x.items()}
+        return x
+
+    return walk(obj)
+
+
+def _files_to_arrays(obj: Any) -> Any:
+    """The inverse of ``_arrays_to_files`` (each file read once, then removed)."""
+    if isinstance(obj, _ArrayFile):
+        x = np.load(obj.path, allow_pickle=False)
+        obj.path.unlink(missing_ok=True)
+        return x
+    if isinstance(obj, tuple):
+        return tuple(_files_to_arrays(v) for v in obj)
+    if isinstance(obj, list):
+        return [_files_to_arrays(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: _files_to_arrays(v) for k, v in obj.items()}
+    return obj
+
+
 def _writer_main(job: _Job, conn: Any) -> None:
     try:
         # Rerun is imported here, while the audit estimates its first window (the audit's process never
@@ -410,7 +461,7 @@ def _writer_main(job: _Job, conn: Any) -> None:
             except EOFError:  # the audit stopped (an error of its own): no recording
                 job.abort(GrfAuditError("the audit stopped"))
                 return
-            job.handle(kind, *args)
+            job.handle(kind, *_files_to_arrays(args))
             if kind == "conclude":
                 conn.send(("done", None))
                 return
