@@ -220,6 +220,11 @@ class RecordingWriter:
             raise ValueError(f"series range [{a}, {b}) does not fall on bins of {self.bin_frames} frames")
         rec = self._open()
         step = _BLOCK_ROWS if self.bin_frames == 1 else self.bin_frames * (_BLOCK_ROWS // 2)
+        # Each block's rows and time column, made once for every plot (0.3 s per 10 minutes made per plot).
+        blocks = [
+            (lo, min(lo + step, b), *_block_rows(self.clock, self.t[lo : min(lo + step, b)], self.bin_frames))
+            for lo in range(a, b, step)
+        ]
         for path in self.lines if paths is None else paths:
             lines = self.lines[path]
             if path not in self._styled:  # static: once, not with every piece
@@ -233,9 +238,8 @@ class RecordingWriter:
                     ),
                     static=True,
                 )
-            for lo in range(a, b, step):
-                hi = min(lo + step, b)
-                _send_series_rows(rec, self.clock, path, self.t[lo:hi], lines, lo, self.bin_frames)
+            for lo, hi, times, keep in blocks:
+                _send_series_rows(rec, path, times, keep, lines, lo, hi, self.bin_frames)
             if b - a > _BLOCK_ROWS:
                 # The encoder is slower than send_columns: waiting for it after each long entity bounds the
                 # queue to one entity (an hour of 40 series at 1 kHz: peak RSS 3.5 -> 1.5 GB, 25 -> 16 s).
@@ -644,22 +648,33 @@ def _read_range(values: Any, a: int, b: int) -> np.ndarray:
     return np.asarray(read(a, b) if read is not None else np.asarray(values)[a:b])
 
 
-def _send_series_rows(
-    rec: _Recording, clock: _Clock, path: str, t: I64, lines: Sequence[_Line], a: int, bin_frames: int
-) -> None:
-    """Frames [a, a + len(t)) of the entity at ``path`` (whole envelope bins when ``bin_frames`` > 1) as one
-    chunk."""
-    b = a + t.size
+def _block_rows(clock: _Clock, t: I64, bin_frames: int) -> tuple[rr.TimeColumn, NDArray[np.bool_] | None]:
+    """The time column of a block of frames ``t`` (whole envelope bins when ``bin_frames`` > 1), and which of
+    the envelope's rows are kept (None: every frame is a row)."""
     if bin_frames > 1:
         row_t, keep = _envelope_rows(t, bin_frames)
-    else:
-        row_t, keep = t, None
+        return clock.column(row_t), keep
+    return clock.column(t), None
+
+
+def _send_series_rows(
+    rec: _Recording,
+    path: str,
+    times: rr.TimeColumn,
+    keep: NDArray[np.bool_] | None,
+    lines: Sequence[_Line],
+    a: int,
+    b: int,
+    bin_frames: int,
+) -> None:
+    """Frames [a, b) of the entity at ``path`` (whole envelope bins when ``bin_frames`` > 1) as one chunk,
+    at ``times`` (``_block_rows``)."""
     # float32 first: half the memory traffic, and the envelope's extremes are the same values.
     columns = []
     for line in lines:
         c = _read_range(line.series.values, a, b).astype(np.float32)
         columns.append(c if keep is None else min_max_envelope(c, bin_frames)[keep])
-    rec.send_columns(path, indexes=[clock.column(row_t)], columns=[_scalar_column(np.column_stack(columns))])
+    rec.send_columns(path, indexes=[times], columns=[_scalar_column(np.column_stack(columns))])
 
 
 # ----------------------------------------------------------------------------------------------------------
