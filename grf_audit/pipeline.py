@@ -10,17 +10,17 @@ from __future__ import annotations
 import functools
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
-from .calibrate import ChannelCalibration, MassConsistency, calibrate, mass_consistency
+from .calibrate import ChannelCalibration, MassConsistency, calibrate, calibrate_channel, mass_consistency
 from .compare import ChannelResidual, _masks, claimed_accuracy, ft_residuals, pressure_residuals
 from .crosscheck import add_cross_check, cross_check, drop_estimate_errors
-from .detect import ChannelFindings, DetectionContext, Finding, channel_findings, detect_all
+from .detect import DetectionContext, Finding, channel_findings, detect_all
 from .errors import InputError
 from .estimate.estimator import Estimates, estimate_columns
 from .io.reader import spill_log
@@ -41,6 +41,8 @@ from .stream import (
     trial_timeline,
 )
 from .types import TrialLog
+
+_T = TypeVar("_T")
 
 START_UP_S = 0.3  # the first frames carry the smoothers' start-up; not used for model checks
 SCENE_RATE_HZ = 50.0  # frames per second of the 3-D scene (viz.RobotScene.rate_hz)
@@ -256,7 +258,8 @@ def _verdict(
     ctx = DetectionContext(start_ns=log.start_ns, end_ns=log.end_ns, model=model)
     # Each stage reads what it needs of the whole trial one column at a time and drops it; the heap's freed
     # pages go back between stages, so that one stage's high-water mark is not the next one's floor.
-    findings = detect_all(channels, ctx, _findings_in_two(channels, ctx))
+    found = _each_channel(len(channels), lambda i: channel_findings(channels[i], ctx))
+    findings = detect_all(channels, ctx, dict(enumerate(found)))
     release_memory()
     findings = drop_estimate_errors(findings, est, config, ctx)
     release_memory()
@@ -272,32 +275,34 @@ def _verdict(
             spans.setdefault((f.sensor, ch), []).append((a, b))
         if f.channel == "all":
             spans.setdefault((f.sensor, "*"), []).append((a, b))
-    accuracy = []
-    for chan in channels:
-        flagged = spans.get((chan.sensor, chan.channel), []) + spans.get((chan.sensor, "*"), [])
-        accuracy.append(claimed_accuracy(chan, model, flagged))
-        del chan  # before the next channel is read
-    return findings, calibration, mass_check, accuracy
+
+    def accuracy_of(i: int) -> dict[str, Any]:
+        # A stored channel's names without reading it; a channel in memory is its own.
+        m = channels.meta[i] if isinstance(channels, StoredChannels) else channels[i]
+        flagged = spans.get((m.sensor, m.channel), []) + spans.get((m.sensor, "*"), [])
+        return claimed_accuracy(channels[i], model, flagged)
+
+    return findings, calibration, mass_check, _each_channel(len(channels), accuracy_of)
 
 
-def _findings_in_two(channels: StoredChannels, ctx: DetectionContext) -> dict[int, ChannelFindings]:
-    """The detectors on every other channel in a forked child, on the rest here (channels are independent
-    until ``detect_all``'s clean-ups: the findings are the same, in the same order). Empty where no child may
-    be forked, or for one channel: ``detect_all`` then runs them all itself."""
-    n = len(channels)
+def _each_channel(n: int, fn: Callable[[int], _T]) -> list[_T]:
+    """``[fn(i) for i in range(n)]``, each channel read by ``fn`` from the store: the odd ones in a forked
+    child, the even ones here, when a child may be forked (the channels are independent at each stage that
+    uses this, so the results are the same, in the same order)."""
     if n < 2 or not parallel_allowed():
-        return {}
-
-    def odd() -> dict[int, ChannelFindings]:
-        return {i: channel_findings(channels[i], ctx) for i in range(1, n, 2)}
-
-    child = Forked(odd, lambda err: None, RuntimeError)
+        return [fn(i) for i in range(n)]
+    child = Forked(lambda: [fn(i) for i in range(1, n, 2)], lambda err: None, RuntimeError)
     try:
-        done = {i: channel_findings(channels[i], ctx) for i in range(0, n, 2)}
-        done.update(child.result())
+        even = [fn(i) for i in range(0, n, 2)]
+        odd = child.result()
     finally:
         child.close()
-    return done
+    out: list[_T] = []
+    for k, value in enumerate(even):
+        out.append(value)
+        if k < len(odd):
+            out.append(odd[k])
+    return out
 
 
 class _Accumulator:
@@ -559,8 +564,15 @@ def _calibration(
     from .compare import ft_sole_column, total_force_column
 
     if isinstance(channels, StoredChannels):  # only the F/T channels are calibrated: read only those
-        channels = channels.select({(m.sensor, m.channel) for m in channels.meta if m.kind == "force_torque"})
-    calibration = calibrate(channels, onsets)
+        ft = [i for i, m in enumerate(channels.meta) if m.kind == "force_torque"]
+
+        def calibrated(k: int) -> ChannelCalibration | None:
+            ch = channels[ft[k]]
+            return calibrate_channel(ch, onsets.get((ch.sensor, ch.channel)))
+
+        calibration = [c for c in _each_channel(len(ft), calibrated) if c is not None]
+    else:
+        calibration = calibrate(channels, onsets)
     # Names only (a stored view's membership test would read the array); each Fz read alone, in turn.
     ft_present = set(est.measured_ft_wrench_sole)
     feet_with_ft = {s.foot for s in config.ft_sensors if s.name in ft_present}

@@ -58,6 +58,8 @@ def test_verdict_reads_columns_only(tmp_path, monkeypatch):
     est = estimate(mem_log, config, model=model)
     chans = ft_residuals(est, config, est.total_mass_kg) + pressure_residuals(est, config, est.total_mass_kg)
     before = pickle.dumps(est)
+    monkeypatch.setenv("GRF_AUDIT_PARALLEL", "0")  # like with like (helpers' results are equal values, but
+    # unpickled strings are distinct objects, which pickling the results again would show as other bytes)
     in_memory = real_verdict(log, config, model, est, chans)
     assert [pickle.dumps(part) for part in in_memory] == [pickle.dumps(part) for part in streamed]
     assert pickle.dumps(est) == before  # the verdict computes on columns of the estimates, never into them
