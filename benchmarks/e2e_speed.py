@@ -30,6 +30,7 @@ import os
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -81,7 +82,8 @@ def main() -> None:
         rows.append((dur, log, ours))
         print(
             f"ours, {dur:.0f} s trial: {ours['wall_s']:.2f} s wall ({ours['audit_s']:.2f} s audit, "
-            f"{ours['import_s']:.2f} s imports), peak RSS {ours['rss_mib']:.0f} MiB",
+            f"{ours['import_s']:.2f} s imports), peak RSS {ours['rss_mib']:.0f} MiB, all processes "
+            f"together {ours['tree_pss_mib']:.0f} MiB (PSS)",
             flush=True,
         )
         if i == 0 and args.profile is not None:
@@ -95,24 +97,27 @@ def main() -> None:
 
     cpu = _cpu_name()
     print(f"\nmachine: {cpu}, {os.cpu_count()} cores; Python {sys.version.split()[0]}")
-    print("| pipeline | trial | wall time (s) | CPU time (s) | x real time (wall) | peak RSS (MiB) |")
-    print("|---|---:|---:|---:|---:|---:|")
+    print(
+        "| pipeline | trial | wall time (s) | CPU time (s) | x real time (wall) | peak RSS (MiB) "
+        "| all processes, peak PSS (MiB) |"
+    )
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for dur, _, ours in rows:
         print(
             f"| grf_audit (process, imports included) | {dur:.0f} s | {ours['wall_s']:.2f} | "
             f"{ours['cpu_s']:.2f} | "
-            f"{dur / ours['wall_s']:.0f} | {ours['rss_mib']:.0f} |"
+            f"{dur / ours['wall_s']:.0f} | {ours['rss_mib']:.0f} | {ours['tree_pss_mib']:.0f} |"
         )
         print(
             f"| grf_audit (run_audit only) | {dur:.0f} s | {ours['audit_s']:.2f} | | "
-            f"{dur / ours['audit_s']:.0f} | |"
+            f"{dur / ours['audit_s']:.0f} | | |"
         )
     if naive is not None:
         dur, _, ours = rows[0]
         print(
             f"| straightforward (extrapolated) | {dur:.0f} s | {naive['total_s']:.1f} | "
             f"{naive['total_cpu_s']:.1f} | "
-            f"{dur / naive['total_s']:.2f} | |"
+            f"{dur / naive['total_s']:.2f} | | |"
         )
         print(
             f"\nstraightforward, measured parts: reading {naive['read_msgs']:,} of {naive['total_msgs']:,} messages "
@@ -127,7 +132,10 @@ def main() -> None:
             f"{naive['total_cpu_s'] / ours['cpu_s']:.0f}x (CPU time)"
         )
     if len(rows) > 1:
-        print(f"peak RSS 30 min / 10 min: {rows[1][2]['rss_mib'] / rows[0][2]['rss_mib']:.2f}")
+        print(
+            f"peak RSS 30 min / 10 min: {rows[1][2]['rss_mib'] / rows[0][2]['rss_mib']:.2f}; all processes "
+            f"(PSS): {rows[1][2]['tree_pss_mib'] / rows[0][2]['tree_pss_mib']:.2f}"
+        )
 
 
 def trial(cache: Path, duration_s: float) -> Path:
@@ -152,8 +160,31 @@ def trial(cache: Path, duration_s: float) -> Path:
     return log
 
 
+def _tree_pss_mib(pid: int) -> float:
+    """Proportional set size (MiB) of a process and its descendants: each shared page counted once across
+    them, so that an audit's helper processes (forked, sharing pages with it) add what they really use."""
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            with open(f"/proc/{p}/smaps_rollup") as fh:
+                total += next(int(ln.split()[1]) for ln in fh if ln.startswith("Pss:")) / 1024
+            with open(f"/proc/{p}/task/{p}/children") as fh:
+                todo += [int(c) for c in fh.read().split()]
+        except (OSError, StopIteration, ValueError):
+            continue  # a helper that just ended
+    return total
+
+
+def _sample_tree_pss(pid: int, peak: list[float], stop: threading.Event) -> None:
+    while not stop.wait(0.1):
+        peak[0] = max(peak[0], _tree_pss_mib(pid))
+
+
 def audit_in_child(log: Path, profile: Path | None) -> dict:
-    """Audit ``log`` in a fresh process; its wall time, its own timings and its peak RSS."""
+    """Audit ``log`` in a fresh process; its wall time, its own timings, its peak RSS (the largest of its
+    process and its helpers, as the kernel counts it) and the peak memory of all of them together (the sum
+    of their proportional set sizes, sampled every 0.1 s)."""
     with tempfile.TemporaryDirectory(prefix="grf_e2e_") as out:
         env = dict(os.environ, RERUN_TELEMETRY_ENABLED="no", GRF_AUDIT_PROGRESS="0")
         t0 = time.perf_counter()
@@ -163,7 +194,12 @@ def audit_in_child(log: Path, profile: Path | None) -> dict:
             env=env,
         )
         assert proc.stdout is not None
+        peak, stop = [0.0], threading.Event()
+        sampler = threading.Thread(target=_sample_tree_pss, args=(proc.pid, peak, stop), daemon=True)
+        sampler.start()
         stdout = proc.stdout.read()
+        stop.set()
+        sampler.join()
         _, status, usage = os.wait4(proc.pid, 0)
         wall = time.perf_counter() - t0
         proc.returncode = os.waitstatus_to_exitcode(status)
@@ -172,6 +208,7 @@ def audit_in_child(log: Path, profile: Path | None) -> dict:
     res = json.loads(stdout.decode().strip().splitlines()[-1])
     res["wall_s"] = wall
     res["rss_mib"] = usage.ru_maxrss / 1024  # kilobytes on Linux
+    res["tree_pss_mib"] = peak[0]
     res["cpu_s"] = usage.ru_utime + usage.ru_stime  # the figure to trust on a busy machine
     return res
 

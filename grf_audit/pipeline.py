@@ -138,8 +138,8 @@ def run_audit(
         release_memory()
         # A file's writer is forked now, while this process is small (its resident size starts from this one's).
         writer = RecordingProcess(target, stem, spilled.start_ns, _truth_beside(log_path), scratch / "writer")
-        n_frames = 0 if clock is None else clock.frame_t_ns.size
-        acc = _Accumulator(config, ColumnStore(scratch / "record"), scratch / "estimates.parquet", n_frames)
+        frame_t_ns = np.zeros(0, dtype=np.int64) if clock is None else clock.frame_t_ns
+        acc = _Accumulator(config, ColumnStore(scratch / "record"), scratch / "estimates.parquet", frame_t_ns)
         span_s = (spilled.end_ns - spilled.start_ns) * 1e-9
         with Progress(enabled=show_progress) as bars:
             task = bars.add_task(f"audit {log_path.name}", total=span_s, unit="s")
@@ -166,11 +166,14 @@ def run_audit(
                 # No malloc_trim here: the next window reuses these pages (trimming them cost ~800k page faults
                 # per 10-minute trial, 2 s of kernel time; the peak is one window's either way).
                 del est, wlog, scene
+            clock = (
+                None  # its regularised times were the estimation's (8 B a frame); the timeline stays in acc
+            )
             log = spilled.summary()
             deleting = spilled.close_in_background()  # while the verdict runs
             est_view, channels = acc.finish()
             writer.send("end", channels.masks, est_view.phase)
-            # The verdict here while the writer sends the sensor plots: a bar of its own (no rate to show).
+            # The verdict here while the writer sends the bands: a bar of its own (no rate to show).
             verdict_task = bars.add_task("verdict and report", total=None)
             result = _conclude(log_path, log, config, model, est_view, channels)
             verdict_task.update(total=1, completed=1)
@@ -309,9 +312,12 @@ class _Accumulator:
     """Collects each window's kept frames: small per-frame arrays in memory, the rest in the column store,
     the estimates table in a Parquet file, the 3-D scene at its own rate."""
 
-    def __init__(self, config: RobotConfig, store: ColumnStore, parquet_path: Path, n_frames: int) -> None:
+    def __init__(
+        self, config: RobotConfig, store: ColumnStore, parquet_path: Path, frame_t_ns: np.ndarray
+    ) -> None:
         self.config = config
-        self.n_frames = n_frames
+        self.frame_t_ns = frame_t_ns  # the trial's timeline: the kept frames' stamps, window after window
+        self.n_frames = frame_t_ns.size
         self.store = store
         self.parquet_path = parquet_path
         self.parquet = ParquetSink(parquet_path)
@@ -352,7 +358,10 @@ class _Accumulator:
             for part in ("measured", "expected", "residual"):
                 store.append(f"{key}/{part}", getattr(ch, part)[k0:k1])
         kept = slice_frames(est, k0, k1, est.n)
-        self._small("t_ns", a, kept.t_ns)
+        if not np.array_equal(kept.t_ns, self.frame_t_ns[a : a + kept.t_ns.size]):
+            raise RuntimeError(
+                f"window of frames [{a}, {a + kept.t_ns.size}) is not the trial's timeline there"
+            )
         self._small("phase", a, kept.phase)
         self._small("qp_failed", a, kept.qp_failed)
         for foot, fe in kept.feet.items():
@@ -382,7 +391,7 @@ class _Accumulator:
 
     def finish(self) -> tuple[EstimatesView, StoredChannels]:
         self.parquet.close()
-        small = self.small
+        small = {"t_ns": self.frame_t_ns, **self.small}  # the timeline itself, not a copy of it
         masks = {f: (small[f"swing/{f}"], small[f"stance/{f}"]) for f in self.config.feet}
         channels = StoredChannels(self.store, self.channels, small["t_ns"], masks)
         view = EstimatesView(
