@@ -56,8 +56,10 @@ def residual_band_widths(residual: np.ndarray, swing: np.ndarray, stance: np.nda
         sel = np.asarray(mask, dtype=bool) & np.isfinite(residual)
         width = np.nan
         if sel.sum() >= BAND_MIN_FRAMES:
-            r = residual[sel]
-            width = BAND_SIGMAS * 1.4826 * float(np.median(np.abs(r - np.median(r))))
+            r = residual[sel]  # a copy, worked on in place: a median's value does not depend on the order
+            med = np.median(r, overwrite_input=True)
+            np.abs(np.subtract(r, med, out=r), out=r)
+            width = BAND_SIGMAS * 1.4826 * float(np.median(r, overwrite_input=True))
         out.append(width)
     return out[0], out[1]
 
