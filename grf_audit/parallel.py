@@ -14,6 +14,8 @@ import traceback
 from collections.abc import Callable
 from typing import Any
 
+from .errors import GrfAuditError
+
 
 def parallel_allowed() -> bool:
     """Whether the audit may fork a helper process (not in a daemonic process such as a Dask worker, which
@@ -49,7 +51,8 @@ class Forked:
         try:
             status, payload = self._conn.recv()
         except (EOFError, OSError):
-            status, payload = "crash", "the helper process ended without a result"
+            # Killed from outside (out of memory, a signal): nothing of ours to show but that.
+            raise GrfAuditError("a helper process of the audit ended without a result (killed?)") from None
         finally:
             self.close()
         if status == "ok":

@@ -4,6 +4,7 @@ issues; errors are the ones one process meets, in file order."""
 
 from __future__ import annotations
 
+import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -177,3 +178,28 @@ def test_extend_fills_columns_and_streams_one_side_lacks(tmp_path: Path) -> None
             assert t.columns[name].path.name == col.path.name
             np.testing.assert_array_equal(t.columns[name].load(), col.load())
     assert _files(tmp_path / "whole") == _files(tmp_path / "split")
+
+
+def test_a_helper_killed_from_outside_is_a_one_line_error() -> None:
+    """A helper that dies without a word (out of memory, a signal) is reported as such, not as a traceback."""
+    import signal
+
+    from grf_audit.errors import GrfAuditError
+    from grf_audit.parallel import Forked
+
+    def die() -> None:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+    child = Forked(die, lambda err: None, RuntimeError)
+    with pytest.raises(GrfAuditError, match="ended without a result"):
+        child.result()
+
+
+def test_a_helper_bug_comes_back_with_its_traceback() -> None:
+    from grf_audit.parallel import Forked
+
+    def bug() -> None:
+        raise ZeroDivisionError("in the helper")
+
+    with pytest.raises(RuntimeError, match="ZeroDivisionError: in the helper"):
+        Forked(bug, lambda err: None, RuntimeError).result()
