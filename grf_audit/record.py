@@ -274,7 +274,8 @@ class ParquetSink:
     def write(self, columns: dict[str, np.ndarray]) -> None:
         import pyarrow as pa
 
-        table = pa.table(columns)  # here: the copy of strided columns, before the caller reuses them
+        # Here: the copy of strided columns, before the caller reuses them.
+        table = pa.Table.from_arrays([arrow_array(v) for v in columns.values()], names=list(columns))
         self._wait()
         self._pending = self._pool.submit(self._write, table)
 
@@ -307,3 +308,18 @@ class ParquetSink:
             self.close()
         except Exception:  # noqa: BLE001 - the audit's error is already propagating
             pass
+
+
+def arrow_array(values: np.ndarray) -> Any:
+    """A 1-D float64, int64 or bool array as an Arrow array, built from its buffers: ``pyarrow.array`` would
+    import pandas (0.3 s) to check whether it was handed a pandas object. Other dtypes: ``pyarrow.array``."""
+    import pyarrow as pa
+
+    v = np.asarray(values)
+    types = {np.dtype(np.float64): pa.float64(), np.dtype(np.int64): pa.int64()}
+    if v.ndim != 1 or (v.dtype not in types and v.dtype != np.bool_):
+        return pa.array(v)
+    if v.dtype == np.bool_:  # Arrow's booleans are bits, least significant first
+        bits = np.packbits(v, bitorder="little")
+        return pa.Array.from_buffers(pa.bool_(), v.size, [None, pa.py_buffer(bits)])
+    return pa.Array.from_buffers(types[v.dtype], v.size, [None, pa.py_buffer(np.ascontiguousarray(v))])

@@ -17,10 +17,9 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from ..align import AlignedTrial, TrialClock, align
 from ..errors import ConfigError
@@ -52,6 +51,9 @@ from .wrench_qp import (
     build_wrench_qp,
     solve_wrench_qp,
 )
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 MODELS = ("paper", "centroidal")
 WRENCH_COLUMNS = ("fx", "fy", "fz", "mx", "my", "mz")
@@ -411,6 +413,8 @@ def to_dataframe(est: Estimates, config: RobotConfig | None = None) -> pd.DataFr
     """The estimates as a table with exactly the simulator's truth parquet columns: t_ns; per foot (left,
     right) contact, fx fy fz mx my mz, cop_x cop_y, <point>.fz; then com.x com.y com.z. Point names are the
     configuration's (``config``, when given, must be the one the estimates were made with)."""
+    import pandas as pd  # here: 0.3 s to import, and an audit writes its table without it
+
     return pd.DataFrame(estimate_columns(est, config))
 
 
