@@ -134,10 +134,10 @@ def run_audit(
         from .viz_data import RerunTarget  # Rerun itself: only in the process that writes the recording
 
         target = rerun or RerunTarget(save_path=staging / f"{stem}.rrd", series_rate_hz=rerun_rate_hz)
-        clock = trial_timeline(spilled)
         release_memory()
         # A file's writer is forked now, while this process is small (its resident size starts from this one's).
         writer = RecordingProcess(target, stem, spilled.start_ns, _truth_beside(log_path), scratch / "writer")
+        clock = trial_timeline(spilled)
         frame_t_ns = np.zeros(0, dtype=np.int64) if clock is None else clock.frame_t_ns
         acc = _Accumulator(config, ColumnStore(scratch / "record"), scratch / "estimates.parquet", frame_t_ns)
         span_s = (spilled.end_ns - spilled.start_ns) * 1e-9
@@ -166,9 +166,8 @@ def run_audit(
                 # No malloc_trim here: the next window reuses these pages (trimming them cost ~800k page faults
                 # per 10-minute trial, 2 s of kernel time; the peak is one window's either way).
                 del est, wlog, scene
-            clock = (
-                None  # its regularised times were the estimation's (8 B a frame); the timeline stays in acc
-            )
+            # The clock's regularised times were the estimation's (8 B a frame); its timeline stays in acc.
+            del clock
             log = spilled.summary()
             deleting = spilled.close_in_background()  # while the verdict runs
             est_view, channels = acc.finish()
