@@ -5,10 +5,9 @@ process, between windows, where a process may not have children or with ``GRF_AU
 recording is the same). The audit hands it, over a pipe, what it needs in this order:
 
     open        the plots' layout (sensor channels, feet, the first window's 3-D scene), the column store
-    window      after each window: that window's frames of every plot but the estimates' bands (per foot
-                ``feet/...``, per sensor channel ``sensors/...``) and its 3-D scene
-    end         once the whole trial is estimated: the bands (``sensors/<sensor>/<channel>/band``: their width
-                needs the whole trial's residual spread), the gait phases
+    window      after each window: that window's frames of the per-foot plots (``feet/...``) and its 3-D scene
+    end         once the whole trial is estimated: the sensor channels' plots (``sensors/...``; their estimate
+                band needs the whole trial's residual spread), the gait phases
     conclude    the findings and the summary; the writer finishes the recording and answers
 
 so that the estimation and then the verdict (in the audit's process) overlap the Rerun encoder (in the
@@ -231,9 +230,9 @@ class _Job:
         self.store: ColumnStore | None = None
         self.meta: Sequence[Any] = ()
         self.bands = _Bands({}, {})
-        self.window_paths: list[str] = []
-        self.band_paths: list[str] = []
-        self.sent = 0  # frames of the plots but the bands sent so far
+        self.feet_paths: list[str] = []
+        self.sensor_paths: list[str] = []
+        self.sent = 0  # frames of the per-foot plots sent so far
 
     def handle(self, kind: str, *args: Any) -> None:
         getattr(self, f"_{kind}")(*args)
@@ -247,7 +246,7 @@ class _Job:
         measured_ft: Sequence[str],
         first_scene: Path | None,
     ) -> None:
-        from .viz import BAND_LABELS, RecordingWriter, band_entity
+        from .viz import RecordingWriter
 
         self.scratch.mkdir(parents=True, exist_ok=True)
         self.store, self.meta = store, meta
@@ -263,16 +262,17 @@ class _Job:
             robot=scene,
         )
         self.writer.__enter__()
-        # Every plot is sent window by window, but the bands: their width needs the whole trial's residuals.
-        bands = {band_entity(s.channel_path) for s in series if s.label in BAND_LABELS}
-        self.window_paths = [p for p in self.writer.lines if p not in bands]
-        self.band_paths = [p for p in self.writer.lines if p in bands]
+        # The sensor channels' plots wait for the whole trial: the band of their estimate (instances of the
+        # same entity: one time column) needs the whole trial's residual spread. (A band entity of its own,
+        # sent apart, made the file 25 % larger: a time and a row-id column more per channel.)
+        self.feet_paths = [p for p in self.writer.lines if p.startswith("feet/")]
+        self.sensor_paths = [p for p in self.writer.lines if not p.startswith("feet/")]
 
     def _window(self, b: int, scene_file: Path | None) -> None:
         w = self._writer()
         end = w.series_end(b)
         if end > self.sent:
-            w.send_series(self.sent, end, self.window_paths)
+            w.send_series(self.sent, end, self.feet_paths)
             self.sent = end
         if scene_file is not None:
             scene, t_scene = _load_scene(scene_file)
@@ -284,14 +284,14 @@ class _Job:
         assert store is not None
         n = w.t.size
         if self.sent < n:
-            w.send_series(self.sent, n, self.window_paths)
+            w.send_series(self.sent, n, self.feet_paths)
             self.sent = n
         self.bands.masks.update(masks)
         for m in self.meta:
             swing, stance = masks[m.foot]
             residual = store.load(f"{m.key}/residual")
             self.bands.widths[m.key] = residual_band_widths(residual, swing, stance)
-        w.send_series(0, n, self.band_paths)
+        w.send_series(0, n, self.sensor_paths)
         w.send_phases(phases)
 
     def _conclude(self, findings: list[dict[str, Any]], summary_markdown: str) -> None:

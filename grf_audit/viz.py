@@ -10,9 +10,7 @@ Rerun's own wall-clock ``log_time`` and ``log_tick`` are switched off so they ne
 Entity tree::
 
     forces/left/fz                                       Scalars, one instance per Series of the channel
-                                                         (estimated, measured, truth, ...)
-    forces/left/fz/band                                  Scalars: the estimate's band (lower, upper bound),
-                                                         drawn in the channel's plot
+                                                         (estimated, measured, truth, band, ...)
     forces/left/residual                                 Scalars, one instance per channel of the group
     gait/phase                                           StateChange band: double / left / right / no support
     findings/log                                         TextLog, one entry per finding at its start
@@ -393,9 +391,6 @@ def _check_inputs(
     clash = sorted(channels & {residual_entity(s.channel_path) for s in series if s.label == "residual"})
     if clash:
         raise ValueError(f"Series entity {clash[0]!r} is also the residual plot of its group: rename it")
-    clash = sorted(channels & {band_entity(s.channel_path) for s in series if s.label in BAND_LABELS})
-    if clash:
-        raise ValueError(f"Series entity {clash[0]!r} is also the band of its parent's plot: rename it")
     if phases is not None:
         p = np.asarray(phases)
         if p.shape != (n,):
@@ -503,13 +498,6 @@ def _rgb(c: tuple[int, int, int]) -> list[int]:
 BAND_LABELS = ("estimated_lo", "estimated_hi")
 
 
-def band_entity(channel_path: str) -> str:
-    """Where a channel's band goes: an entity below the channel's, drawn in the channel's plot. Its own entity
-    (not instances of the channel's) because the band's width needs the whole trial's residuals, while the
-    channel's lines can be sent as soon as each window is estimated."""
-    return f"{channel_path}/band"
-
-
 def residual_entity(channel_path: str) -> str:
     """Where a channel's residual goes: its group's residual entity, one instance per channel (a channel at the
     top level has a group of its own)."""
@@ -551,11 +539,7 @@ def _plot_lines(series: Sequence[Series]) -> dict[str, list[_Line]]:
     channel_index = {ch: i for i, ch in enumerate(dict.fromkeys(s.channel_path for s in series))}
     entities: dict[str, list[_Line]] = {}
     for s in series:
-        path = s.channel_path
-        if s.label == "residual":
-            path = residual_entity(s.channel_path)
-        elif s.label in BAND_LABELS:
-            path = band_entity(s.channel_path)
+        path = residual_entity(s.channel_path) if s.label == "residual" else s.channel_path
         entities.setdefault(path, []).append(_line(s, channel_index[s.channel_path]))
     return entities
 
@@ -1090,12 +1074,10 @@ def build_blueprint(series: Sequence[Series], *, robot: RobotScene | None = None
         views: list[rrb.View] = []
         for channel, labels in channels.items():
             if any(lab != "residual" for lab in labels):
-                # The channel's lines and its band (an entity below), not the other entities below it.
-                contents = ["+ $origin"] + (["+ $origin/band"] if set(labels) & set(BAND_LABELS) else [])
                 views.append(
                     rrb.TimeSeriesView(
                         origin=channel,
-                        contents=contents,
+                        contents=["+ $origin"],  # the channel's lines, not the entities below it
                         name=" ".join(channel.split("/")[-2:]),  # e.g. "ft_left fz": the tab names the rest
                         axis_x=linked,
                         plot_legend=legend,

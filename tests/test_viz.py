@@ -475,14 +475,16 @@ def test_pipeline_recording(tmp_path: Path) -> None:
     n = len(est)
     tables, static = _read(rrd)
 
+    labels = ["measured", "estimated", "estimated_lo", "estimated_hi"]
     names = static["/sensors/ft_right/fz"]["SeriesLines:names"][0]
-    assert [n.split(" [")[0] for n in names] == ["measured", "estimated"]
-    band_names = static["/sensors/ft_right/fz/band"]["SeriesLines:names"][0]
-    assert [n.split(" [")[0] for n in band_names] == ["estimated, lower bound", "estimated, upper bound"]
-    sensor, band = tables["/sensors/ft_right/fz"], tables["/sensors/ft_right/fz/band"]
-    assert sensor.num_rows == n and _scalars(sensor).shape == (n, 2)
-    assert band.num_rows == n and _scalars(band).shape == (n, 2)
-    np.testing.assert_array_equal(_times_ns(band), _times_ns(sensor))
+    assert [n.split(",")[0].split(" [")[0] for n in names] == [
+        "measured",
+        "estimated",
+        "estimated",
+        "estimated",
+    ]
+    sensor = tables["/sensors/ft_right/fz"]
+    assert sensor.num_rows == n and _scalars(sensor).shape == (n, len(labels))
     residuals = tables["/sensors/ft_right/residual"]  # the sensor's six channels in one entity
     assert _scalars(residuals).shape == (n, 6)
     assert static["/sensors/ft_right/residual"]["SeriesLines:names"][0][2] == "fz residual [N]"
@@ -495,8 +497,7 @@ def test_pipeline_recording(tmp_path: Path) -> None:
     )
 
     # The band: symmetric about the estimate, where the channel is observable (swing or single stance).
-    mid = _scalars(sensor)[:, 1]
-    lo, hi = _scalars(band).T
+    mid, lo, hi = _scalars(sensor)[:, 1:4].T
     has = np.isfinite(lo)
     assert 0.3 * n < has.sum() < n
     np.testing.assert_allclose(
@@ -554,38 +555,3 @@ def test_frame_ids_are_rerun_own_conversion() -> None:
     for m in (0, 1, 1000):
         ref = TransformFrameIdBatch(["tf#/world"] * m).as_arrow_array()
         assert viz._frame_ids("tf#/world", m).equals(ref)
-
-
-def test_band_is_an_entity_drawn_in_its_channel_plot() -> None:
-    """An estimate's band goes to ``<channel>/band`` (sent once the trial's residuals are known, apart from
-    the channel's lines), and the channel's plot shows it; no other view does."""
-    z = np.zeros(3)
-    series = [
-        Series("sensors/a/fz", "measured", z, "N"),
-        Series("sensors/a/fz", "estimated", z, "N"),
-        Series("sensors/a/fz", "estimated_lo", z, "N"),
-        Series("sensors/a/fz", "estimated_hi", z, "N"),
-        Series("sensors/a/fz", "residual", z, "N"),
-        Series("sensors/a/fx", "measured", z, "N"),
-    ]
-    assert list(viz.plot_entities(series)) == [
-        "sensors/a/fz",
-        "sensors/a/fz/band",
-        "sensors/a/residual",
-        "sensors/a/fx",
-    ]
-
-    def views(x: object) -> list[object]:
-        inner = getattr(x, "contents", None)
-        if isinstance(inner, (list, tuple)) and inner and not isinstance(inner[0], str):
-            return [v for c in inner for v in views(c)]
-        return [x]
-
-    shown = {
-        getattr(v, "origin", None): list(getattr(v, "contents", []))
-        for v in views(viz.build_blueprint(series).root_container)
-    }
-    assert shown["sensors/a/fz"] == ["+ $origin", "+ $origin/band"]
-    assert shown["sensors/a/fx"] == ["+ $origin"]
-    with pytest.raises(ValueError, match="band of its parent"):
-        viz._check_inputs(np.arange(3), [*series, Series("sensors/a/fz/band", "x", z, "N")], None, None)
