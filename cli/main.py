@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -155,9 +156,15 @@ def _inspect(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _terminated(signum: int, frame: object) -> None:
+    # As Ctrl-C: the audit's clean-up runs (no scratch files, helper processes or half-written outputs left).
+    raise KeyboardInterrupt
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")  # Rerun collects usage data unless told not to
     args = _parser().parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, _terminated)
     try:
         commands = {"audit": _audit, "simulate": _simulate, "batch": _batch, "inspect": _inspect}
         return commands[args.command](args)
@@ -177,6 +184,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return EXIT_ERROR
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 from conftest import shared_path
@@ -111,3 +113,44 @@ def test_console_script_and_no_bare_cli_module():
     assert r.returncode == 0 and "grf-audit" in r.stdout
     r = subprocess.run([sys.executable, "-c", "import cli"], capture_output=True, text=True, cwd="/")
     assert r.returncode != 0
+
+
+def test_terminated_audit_leaves_nothing(tmp_path):
+    """SIGTERM (a ``kill``, a batch system's time limit) stops an audit as Ctrl-C does: exit 2 with one line,
+    and no scratch files, helper processes or outputs left behind."""
+    import signal
+    import time
+
+    scratch, out = tmp_path / "tmp", tmp_path / "out"
+    scratch.mkdir()
+    # The audit, made slow in its window loop so that the signal surely lands mid-way.
+    code = (
+        "import sys, time\n"
+        "import grf_audit.pipeline as p\n"
+        "real = p.estimate_windows\n"
+        "def slow(*a, **k):\n"
+        "    for w in real(*a, **k):\n"
+        "        time.sleep(0.5)\n"
+        "        yield w\n"
+        "p.estimate_windows = slow\n"
+        "from grf_audit_cli.main import main\n"
+        "sys.exit(main(sys.argv[1:]))\n"
+    )
+    env = dict(os.environ, TMPDIR=str(scratch), GRF_AUDIT_PROGRESS="0")
+    sample = Path(__file__).resolve().parents[1] / "sample_logs" / "walk_healthy.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, "audit", str(sample), "--out", str(out)],
+        env=env,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 60
+    while not any(scratch.glob("grf_audit-*/record")) and time.monotonic() < deadline:
+        time.sleep(0.05)  # until the audit has read the log and started its windows
+    assert any(scratch.glob("grf_audit-*")), "the audit never started"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2
+    assert err.strip().splitlines() == ["grf-audit: interrupted"]
+    assert list(scratch.iterdir()) == []  # scratch removed
+    assert not out.exists()  # the output directory it created is gone too
