@@ -36,17 +36,15 @@ from ..robots.config import FootConfig
 from ..tree_kinematics import row_norms
 from ..types import F64
 from .wrench_qp import (
-    CLARABEL_TOLERANCES,
     REGULARIZE_MODES,
     STATUS_EXACT,
-    STATUS_FAILED,
-    STATUS_INACCURATE,
     STATUS_NO_CONTACT,
     STATUS_NO_DATA,
     STATUS_SOLVED,
     DirectQp,
     active_set_qp,
     cache_put,
+    clarabel_solve,
     kkt_step,
     thread_cache,
 )
@@ -313,18 +311,8 @@ def _active_set_points(
 
 
 def _solve_cvxpy(point_qp: PointQp, rhs: F64) -> tuple[F64, int]:
-    import cvxpy as cp
-
     pqp = point_qp.cvxpy()
     scale = max(1.0, float(rhs[2]))
     pqp.d.value = rhs[:2] / scale
     pqp.fz.value = rhs[2] / scale
-    try:
-        pqp.problem.solve(solver=cp.CLARABEL, **CLARABEL_TOLERANCES)
-    except cp.error.SolverError:
-        return np.full(point_qp.points_sole.shape[0], np.nan), STATUS_FAILED
-    if pqp.problem.status == cp.OPTIMAL:
-        return np.asarray(pqp.f.value, dtype=np.float64) * scale, STATUS_SOLVED
-    if pqp.problem.status == cp.OPTIMAL_INACCURATE and pqp.f.value is not None:
-        return np.asarray(pqp.f.value, dtype=np.float64) * scale, STATUS_INACCURATE
-    return np.full(point_qp.points_sole.shape[0], np.nan), STATUS_FAILED
+    return clarabel_solve(pqp.problem, pqp.f, scale, point_qp.points_sole.shape[0])

@@ -815,8 +815,6 @@ def solve_wrench_qp(
 
 
 def _solve_cvxpy(problem: _Problem, c: F64, d: F64, w: F64) -> tuple[F64, int]:
-    import cvxpy as cp
-
     prob = problem.cvxpy()
     # W is PSD (w I or w times a projector): its symmetric square root through an eigendecomposition.
     lam, vec = np.linalg.eigh(w)
@@ -824,15 +822,23 @@ def _solve_cvxpy(problem: _Problem, c: F64, d: F64, w: F64) -> tuple[F64, int]:
     scale = max(1.0, float(np.linalg.norm(d)))
     prob.c.value = c
     prob.d.value = d / scale
+    return clarabel_solve(prob.problem, prob.x, scale, c.shape[1])
+
+
+def clarabel_solve(problem: Any, x: Any, scale: float, n: int) -> tuple[F64, int]:
+    """Solve a parametrised CVXPY problem whose data were divided by ``scale`` with Clarabel: its variable
+    ``x`` (n values) times ``scale`` and the STATUS_* of the solve (NaN where it failed)."""
+    import cvxpy as cp
+
     try:
-        prob.problem.solve(solver=cp.CLARABEL, **CLARABEL_TOLERANCES)
+        problem.solve(solver=cp.CLARABEL, **CLARABEL_TOLERANCES)
     except cp.error.SolverError:
-        return np.full(c.shape[1], np.nan), STATUS_FAILED
-    if prob.problem.status == cp.OPTIMAL:
-        return np.asarray(prob.x.value, dtype=np.float64) * scale, STATUS_SOLVED
-    if prob.problem.status == cp.OPTIMAL_INACCURATE and prob.x.value is not None:
-        return np.asarray(prob.x.value, dtype=np.float64) * scale, STATUS_INACCURATE
-    return np.full(c.shape[1], np.nan), STATUS_FAILED
+        return np.full(n, np.nan), STATUS_FAILED
+    if problem.status == cp.OPTIMAL:
+        return np.asarray(x.value, dtype=np.float64) * scale, STATUS_SOLVED
+    if problem.status == cp.OPTIMAL_INACCURATE and x.value is not None:
+        return np.asarray(x.value, dtype=np.float64) * scale, STATUS_INACCURATE
+    return np.full(n, np.nan), STATUS_FAILED
 
 
 def skew(v: F64) -> F64:
