@@ -20,7 +20,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import pickle
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -414,41 +414,44 @@ class _ArrayFile:
     path: Path
 
 
+def _map_leaves(obj: Any, leaf: Callable[[Any], Any]) -> Any:
+    """``obj`` (tuples, lists and dicts of values) with ``leaf`` applied to every value in it."""
+    if isinstance(obj, tuple):
+        return tuple(_map_leaves(v, leaf) for v in obj)
+    if isinstance(obj, list):
+        return [_map_leaves(v, leaf) for v in obj]
+    if isinstance(obj, dict):
+        return {k: _map_leaves(v, leaf) for k, v in obj.items()}
+    return leaf(obj)
+
+
 def _arrays_to_files(obj: Any, stem: Path) -> Any:
-    """``obj`` (arrays in tuples, lists and dicts) with each large array saved to a file next to ``stem``."""
+    """``obj`` with each large array in it saved to a file next to ``stem``."""
     count = [0]
 
-    def walk(x: Any) -> Any:
-        if isinstance(x, np.ndarray) and x.nbytes > _PIPE_MAX_BYTES and x.dtype != object:
-            count[0] += 1
-            path = stem.with_name(f"{stem.name}_{count[0]}.npy")
-            path.parent.mkdir(parents=True, exist_ok=True)
-            np.save(path, x, allow_pickle=False)
-            return _ArrayFile(path)
-        if isinstance(x, tuple):
-            return tuple(walk(v) for v in x)
-        if isinstance(x, list):
-            return [walk(v) for v in x]
-        if isinstance(x, dict):
-            return {k: walk(v) for k, v in x.items()}
-        return x
+    def to_file(x: Any) -> Any:
+        if not (isinstance(x, np.ndarray) and x.nbytes > _PIPE_MAX_BYTES and x.dtype != object):
+            return x
+        count[0] += 1
+        path = stem.with_name(f"{stem.name}_{count[0]}.npy")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, x, allow_pickle=False)
+        return _ArrayFile(path)
 
-    return walk(obj)
+    return _map_leaves(obj, to_file)
 
 
 def _files_to_arrays(obj: Any) -> Any:
     """The inverse of ``_arrays_to_files`` (each file read once, then removed)."""
-    if isinstance(obj, _ArrayFile):
-        x = np.load(obj.path, allow_pickle=False)
-        obj.path.unlink(missing_ok=True)
-        return x
-    if isinstance(obj, tuple):
-        return tuple(_files_to_arrays(v) for v in obj)
-    if isinstance(obj, list):
-        return [_files_to_arrays(v) for v in obj]
-    if isinstance(obj, dict):
-        return {k: _files_to_arrays(v) for k, v in obj.items()}
-    return obj
+
+    def from_file(x: Any) -> Any:
+        if not isinstance(x, _ArrayFile):
+            return x
+        array = np.load(x.path, allow_pickle=False)
+        x.path.unlink(missing_ok=True)
+        return array
+
+    return _map_leaves(obj, from_file)
 
 
 def _writer_main(job: _Job, conn: Any) -> None:
