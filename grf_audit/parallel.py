@@ -31,8 +31,10 @@ class Forked:
     """``fn()`` run in a forked child. ``result()`` is its return value; an exception it raised is turned by
     ``describe`` (in the child) into a picklable value that ``result`` hands to ``rebuild`` (in this process),
     so that the error raised here is the one the same call raises in this process (``describe`` returns None
-    for an error it does not know: a RuntimeError with the child's traceback). Call only when no other
-    thread of this process is running (a fork copies one thread, not the locks the others hold)."""
+    for an error it does not know: a RuntimeError with the child's traceback). A fork copies only the calling
+    thread, not the locks other threads hold: ``fn`` must need none that they use (the audit's helpers read
+    files and compute; a progress bar's or a file-deleting thread may run), and the child leaves with
+    ``os._exit``, never flushing a stream such a thread may have locked."""
 
     def __init__(
         self,

@@ -17,7 +17,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from .calibrate import ChannelCalibration, MassConsistency, calibrate, calibrate_channel, mass_consistency
+from .calibrate import ChannelCalibration, MassConsistency, calibrate_channel, mass_consistency
 from .compare import ChannelResidual, _masks, claimed_accuracy, ft_residuals, pressure_residuals
 from .crosscheck import add_cross_check, cross_check, drop_estimate_errors
 from .detect import DetectionContext, Finding, channel_findings, detect_all
@@ -279,12 +279,17 @@ def _verdict(
             spans.setdefault((f.sensor, "*"), []).append((a, b))
 
     def accuracy_of(i: int) -> dict[str, Any]:
-        # A stored channel's names without reading it; a channel in memory is its own.
-        m = channels.meta[i] if isinstance(channels, StoredChannels) else channels[i]
+        m = _about(channels, i)
         flagged = spans.get((m.sensor, m.channel), []) + spans.get((m.sensor, "*"), [])
         return claimed_accuracy(channels[i], model, flagged)
 
     return findings, calibration, mass_check, _each_channel(len(channels), accuracy_of)
+
+
+def _about(channels: Any, i: int) -> Any:
+    """Channel ``i``'s sensor, channel and kind: a stored channel's without reading its arrays, a channel in
+    memory itself."""
+    return channels.meta[i] if isinstance(channels, StoredChannels) else channels[i]
 
 
 def _each_channel(n: int, fn: Callable[[int], _T]) -> list[_T]:
@@ -571,16 +576,14 @@ def _calibration(
             suspicious |= (est.t_ns >= start_ns) & (est.t_ns <= end_ns)
     from .compare import ft_sole_column, total_force_column
 
-    if isinstance(channels, StoredChannels):  # only the F/T channels are calibrated: read only those
-        ft = [i for i, m in enumerate(channels.meta) if m.kind == "force_torque"]
+    # Only the F/T channels are calibrated (as ``calibrate`` does): read only those.
+    ft = [i for i in range(len(channels)) if _about(channels, i).kind == "force_torque"]
 
-        def calibrated(k: int) -> ChannelCalibration | None:
-            ch = channels[ft[k]]
-            return calibrate_channel(ch, onsets.get((ch.sensor, ch.channel)))
+    def calibrated(k: int) -> ChannelCalibration | None:
+        ch = channels[ft[k]]
+        return calibrate_channel(ch, onsets.get((ch.sensor, ch.channel)))
 
-        calibration = [c for c in _each_channel(len(ft), calibrated) if c is not None]
-    else:
-        calibration = calibrate(channels, onsets)
+    calibration = [c for c in _each_channel(len(ft), calibrated) if c is not None]
     # Names only (a stored view's membership test would read the array); each Fz read alone, in turn.
     ft_present = set(est.measured_ft_wrench_sole)
     feet_with_ft = {s.foot for s in config.ft_sensors if s.name in ft_present}
