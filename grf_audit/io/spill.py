@@ -110,8 +110,6 @@ class SpillWriter:
         """Append what ``later`` read (the batches that follow this writer's, read apart) as if this writer had
         read them itself: the same columns in the same order, NaN (not bad) where one side lacks a column, a
         stream's names in order of first appearance, streams first seen later after this writer's."""
-        self.flush()
-        later.flush()
         for topic, ls in later.streams.items():
             s = self._stream(ls.kind, topic)
             s.frame_id = s.frame_id or ls.frame_id
@@ -127,12 +125,9 @@ class SpillWriter:
                     mine = s.columns[name] = Column(s.directory / f"{len(s.columns)}.bin", col.dtype)
                     if s.rows:
                         mine.write(_filler(col.dtype, s.rows))
-                    mine.flush()
-                mine.append_file(col)
+                mine.append_file(col)  # (it writes out what either column still holds first)
             s.rows += ls.rows
             s.finish_batch(0)  # this writer's columns that ``later`` never carried
-            for col in s.columns.values():
-                col.flush()
 
     def _stream(self, kind: str, topic: str) -> _SpilledStream:
         s = self.streams.get(topic)
