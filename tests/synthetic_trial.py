@@ -7,6 +7,8 @@ and reader; not a dynamics test.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from grf_audit.robots import suralp
@@ -59,3 +61,30 @@ def standing_recording(duration_s: float = 2.0, seed: int = 0) -> SimRecording:
         com_world=np.column_stack([np.zeros(n), 0.01 * sway, np.full(n, 0.67)]),
         planned_phase=np.zeros(n, dtype=np.int8),
     )
+
+
+def write_two_shape_mcap(path: Path, duration_s: float, seed: int) -> Path:
+    """A standing trial written in small chunks (16 kB) whose IMU frame id changes length half-way, so that
+    its IMU messages come in two shapes: for the readers' batch and split paths."""
+    from dataclasses import replace
+
+    from grf_audit.io.mcap_writer import sensor_channels, write_mcap
+    from grf_audit.sim.sensors import apply_sensor_models
+
+    streams = apply_sensor_models(standing_recording(duration_s), np.random.default_rng(seed))
+    chans = sensor_channels(streams)
+    imu = next(c for c in chans if c.topic == "/imu")
+    half = imu.t_ns.size // 2
+    second = sensor_channels(
+        replace(streams, imu=replace(streams.imu, frame_id="imu_link_with_a_longer_name"))
+    )[0]
+    assert second.topic == "/imu"
+    first = replace(imu, t_ns=imu.t_ns[:half], values={k: v[:half] for k, v in imu.values.items()})
+    later = replace(second, t_ns=second.t_ns[half:], values={k: v[half:] for k, v in second.values.items()})
+    write_mcap(path, [first, later, *[c for c in chans if c.topic != "/imu"]], {}, chunk_size=16 * 1024)
+    return path
+
+
+def spill_files(directory: Path) -> dict[str, bytes]:
+    """Every raw column file under a spill directory, by its path there."""
+    return {str(p.relative_to(directory)): p.read_bytes() for p in sorted(directory.rglob("*.bin"))}

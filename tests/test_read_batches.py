@@ -5,19 +5,18 @@ after the last message; errors stop the read-ahead thread and surface in file or
 from __future__ import annotations
 
 import threading
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-from synthetic_trial import standing_recording
+from synthetic_trial import spill_files, standing_recording, write_two_shape_mcap
 
 from grf_audit.errors import InputError
 from grf_audit.io import mcap_reader
 from grf_audit.io.cdr import layout_of
 from grf_audit.io.decode import ChannelDecoder
 from grf_audit.io.mcap_reader import McapFile, McapFormatError, _Prefetch
-from grf_audit.io.mcap_writer import sensor_channels, write_mcap
+from grf_audit.io.mcap_writer import sensor_channels
 from grf_audit.io.reader import spill_log, typestore_from_schemas
 from grf_audit.io.spill import bad_rows
 from grf_audit.io.typestore import IMU, default_typestore, ros2msg_schema
@@ -27,22 +26,7 @@ from grf_audit.sim.sensors import apply_sensor_models
 @pytest.fixture(scope="module")
 def many_chunks(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A trial in small chunks whose IMU frame id changes length half-way (two message shapes)."""
-    streams = apply_sensor_models(standing_recording(1.2), np.random.default_rng(4))
-    chans = sensor_channels(streams)
-    imu = next(c for c in chans if c.topic == "/imu")
-    half = imu.t_ns.size // 2
-    other = replace(streams.imu, frame_id="imu_link_with_a_longer_name")
-    second = sensor_channels(replace(streams, imu=other))[0]
-    assert second.topic == "/imu"
-    first = replace(imu, t_ns=imu.t_ns[:half], values={k: v[:half] for k, v in imu.values.items()})
-    later = replace(second, t_ns=second.t_ns[half:], values={k: v[half:] for k, v in second.values.items()})
-    path = tmp_path_factory.mktemp("chunks") / "t.mcap"
-    write_mcap(path, [first, later, *[c for c in chans if c.topic != "/imu"]], {}, chunk_size=16 * 1024)
-    return path
-
-
-def _files(directory: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(directory)): p.read_bytes() for p in sorted(directory.rglob("*.bin"))}
+    return write_two_shape_mcap(tmp_path_factory.mktemp("chunks") / "t.mcap", 1.2, 4)
 
 
 @pytest.mark.parametrize("batch_bytes", [1, 50_000, 4 << 20])
@@ -54,7 +38,7 @@ def test_threaded_and_inline_reads_are_identical(
     threaded = spill_log(many_chunks, tmp_path / "threaded")
     monkeypatch.setattr(mcap_reader, "_THREADED", False)
     inline = spill_log(many_chunks, tmp_path / "inline")
-    assert _files(tmp_path / "threaded") == _files(tmp_path / "inline")
+    assert spill_files(tmp_path / "threaded") == spill_files(tmp_path / "inline")
     assert threaded.issues == inline.issues and threaded.topics == inline.topics
     imu = threaded.window().imu
     assert imu is not None and imu.frame_id == "imu"  # the first batch's shape names the stream's frame

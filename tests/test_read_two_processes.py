@@ -5,21 +5,18 @@ issues; errors are the ones one process meets, in file order."""
 from __future__ import annotations
 
 import os
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-from synthetic_trial import standing_recording
+from synthetic_trial import spill_files, write_two_shape_mcap
 
 from grf_audit.errors import InputError
 from grf_audit.io import mcap_reader, reader
 from grf_audit.io.decode import JointBatch, WrenchBatch
 from grf_audit.io.mcap_reader import McapFile
-from grf_audit.io.mcap_writer import sensor_channels, write_mcap
 from grf_audit.io.reader import spill_log
 from grf_audit.io.spill import SpilledLog, SpillWriter
-from grf_audit.sim.sensors import apply_sensor_models
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
 ICUB = Path(__file__).resolve().parents[2] / "shared" / "real_logs" / "icub" / "icub_walk_12s.mcap"
@@ -28,20 +25,7 @@ ICUB = Path(__file__).resolve().parents[2] / "shared" / "real_logs" / "icub" / "
 @pytest.fixture(scope="module")
 def two_shapes(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A trial in small chunks whose IMU frame id changes length half-way (two message shapes)."""
-    streams = apply_sensor_models(standing_recording(1.5), np.random.default_rng(7))
-    chans = sensor_channels(streams)
-    imu = next(c for c in chans if c.topic == "/imu")
-    half = imu.t_ns.size // 2
-    second = sensor_channels(replace(streams, imu=replace(streams.imu, frame_id="imu_longer_name")))[0]
-    first = replace(imu, t_ns=imu.t_ns[:half], values={k: v[:half] for k, v in imu.values.items()})
-    later = replace(second, t_ns=second.t_ns[half:], values={k: v[half:] for k, v in second.values.items()})
-    path = tmp_path_factory.mktemp("two") / "t.mcap"
-    write_mcap(path, [first, later, *[c for c in chans if c.topic != "/imu"]], {}, chunk_size=16 * 1024)
-    return path
-
-
-def _files(directory: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(directory)): p.read_bytes() for p in sorted(directory.rglob("*.bin"))}
+    return write_two_shape_mcap(tmp_path_factory.mktemp("two") / "t.mcap", 1.5, 7)
 
 
 def _spill(path: Path, out: Path, two: bool, monkeypatch: pytest.MonkeyPatch) -> SpilledLog:
@@ -68,7 +52,7 @@ def test_two_processes_spill_what_one_does(
         assert mf.halfway(channels, 2) is not None  # it is read in two
     one = _spill(path, tmp_path / "one", False, monkeypatch)
     two = _spill(path, tmp_path / "two", True, monkeypatch)
-    assert _files(tmp_path / "one") == _files(tmp_path / "two")
+    assert spill_files(tmp_path / "one") == spill_files(tmp_path / "two")
     assert not (tmp_path / "two" / "later").exists()  # the child's directory is gone
     assert one.issues == two.issues and one.topics == two.topics and list(one.streams) == list(two.streams)
     for topic, s in one.streams.items():
@@ -177,7 +161,7 @@ def test_extend_fills_columns_and_streams_one_side_lacks(tmp_path: Path) -> None
         for name, col in s.columns.items():
             assert t.columns[name].path.name == col.path.name
             np.testing.assert_array_equal(t.columns[name].load(), col.load())
-    assert _files(tmp_path / "whole") == _files(tmp_path / "split")
+    assert spill_files(tmp_path / "whole") == spill_files(tmp_path / "split")
 
 
 def test_a_helper_killed_from_outside_is_a_one_line_error() -> None:
