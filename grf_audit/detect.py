@@ -565,6 +565,7 @@ class StuckDetector:
         out = []
         last_t = int(ch.t_ns[-1])
         m = ch.measured
+        last_i1 = -1
         for w0, w1 in _runs(stuck):
             if (w1 - w0) * WINDOW_S < MIN_FINDING_S:
                 continue
@@ -576,6 +577,11 @@ class StuckDetector:
             after = m[i1 + 1 :] != value
             i0 = i0 - int(np.argmax(before[::-1])) if before.any() else 0
             i1 = i1 + int(np.argmax(after)) if after.any() else m.size - 1
+            if i0 <= last_i1:
+                # The previous finding's unbroken run (one value throughout): windows where the estimate
+                # itself stood still (a pressure point in swing) split its windows in two runs.
+                continue
+            last_i1 = i1
             out.append(
                 Finding(
                     ch.sensor,
@@ -1072,7 +1078,7 @@ class ChannelFindings:
 def channel_findings(ch: ChannelResidual, ctx: DetectionContext) -> ChannelFindings:
     """Every detector on one channel. Channels are independent here, so they may be run anywhere, in any
     order (``detect_all``'s ``done``)."""
-    found = found0 = [f for d in DETECTORS.values() for f in d.detect(ch, ctx)]
+    found = found0 = _stuck_or_clipped([f for d in DETECTORS.values() for f in d.detect(ch, ctx)], ch, ctx)
     # A stuck or saturated channel also disagrees with the estimate: report the cause, not the symptom.
     causes = [f for f in found if f.type in ("stuck", "saturation", "dropout", "delay")]
     if causes:
@@ -1080,6 +1086,34 @@ def channel_findings(ch: ChannelResidual, ctx: DetectionContext) -> ChannelFindi
     # For the leak test between the array's points (_keep_dominant): channels with an offset finding.
     leak = ch.kind == "pressure" and any(f.type in OFFSET_TYPES + LEAKING_CAUSES for f in found0)
     return ChannelFindings(ch.sensor, ch.channel, ch.kind, found, leak)
+
+
+def _stuck_or_clipped(found: list[Finding], ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
+    """One explanation where a stuck finding and a saturation finding of the channel share their value.
+
+    A reading stuck at v makes v its most repeated value, and the estimate soon goes beyond it: the
+    saturation detector's evidence. A clip held through a long, steady load (standing on the foot) reads
+    one value for seconds: the stuck detector's. Which it is shows outside the stuck runs: a clip also piles
+    up at v there (each time the load passes it), a stuck reading does not. So the saturation finding is kept,
+    and the stuck ones at its value dropped, when the readings at v outside those stuck runs alone are a
+    pile-up (the saturation detector's count); else the saturation finding is dropped."""
+    clips = [f for f in found if f.type == "saturation"]
+    if not clips:
+        return found
+    drop: set[int] = set()
+    for c in clips:
+        stucks = [f for f in found if f.type == "stuck" and f.magnitude == c.magnitude]
+        if not stucks:
+            continue
+        at = np.flatnonzero(ch.measured == c.magnitude)
+        t_s = np.round((ch.t_ns[at] - ctx.start_ns) * 1e-9, 3)  # as findings place their ends (_to_s)
+        inside = np.zeros(at.size, dtype=bool)
+        for k in stucks:
+            inside |= (t_s >= k.start_s) & (t_s <= (np.inf if k.end_s is None else k.end_s))
+        pile_up = max(20, 0.01 * int(np.isfinite(ch.measured).sum()))
+        explained = stucks if (~inside).sum() >= pile_up else [c]
+        drop.update(id(f) for f in explained)
+    return [f for f in found if id(f) not in drop]
 
 
 def detect_all(

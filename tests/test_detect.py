@@ -122,3 +122,46 @@ def test_dropout_of_a_whole_sensor_is_one_finding():
     found = detect_all(chans, _ctx(t_ns))
     assert [(f.channel, f.type) for f in found] == [("all", "dropout")]
     assert found[0].start_s == pytest.approx(4.0, abs=0.01) and found[0].end_s == pytest.approx(5.0, abs=0.01)
+
+
+def test_a_stuck_reading_is_not_also_taken_for_a_clip():
+    # Stuck from about 4 s at a reading below most of the stance load (the estimate goes beyond it, as it
+    # would beyond a clip); a quantised sensor had read that exact value a few times before.
+    t_ns, t, stance, swing, expected, measured = _gait(11)
+    i_on = np.flatnonzero((t >= 4.0) & (np.abs(measured - 0.9 * WEIGHT) < 0.02 * WEIGHT))[0]
+    on = np.arange(t.size) >= i_on
+    m = measured.copy()
+    value = m[i_on]
+    m[on] = value
+    near = np.flatnonzero(~on & (np.abs(m - value) < 2.0))
+    assert near.size >= 3
+    m[near[:: max(1, near.size // 3)][:3]] = value  # earlier readings within 2 N of it, spread out
+    found = detect_all([_channel(t_ns, stance, swing, expected, m)], _ctx(t_ns))
+    assert [f.type for f in found] == ["stuck"], [(f.type, f.start_s) for f in found]
+    assert found[0].start_s == pytest.approx(t[i_on], abs=0.001)
+
+
+def test_a_clip_held_through_a_long_steady_load_is_one_saturation():
+    # The robot stands on the foot for the last 4 s (a steady load above the clip): the clipped reading is
+    # constant there, which alone would read as stuck.
+    t_ns, t, stance, swing, expected, measured = _gait(12)
+    standing = t >= 8.0
+    e = np.where(standing, 1.05 * WEIGHT + 20.0 * np.sin(2 * np.pi * 0.5 * t), expected)
+    m = np.where(standing, e + np.random.default_rng(1).normal(0, 0.5, t.size), measured)
+    stance, swing = stance | standing, swing & ~standing
+    m = np.minimum(m, 900.0)
+    found = detect_all([_channel(t_ns, stance, swing, e, m)], _ctx(t_ns))
+    assert [f.type for f in found] == ["saturation"], [(f.type, f.start_s) for f in found]
+    assert found[0].magnitude == 900.0
+
+
+def test_a_stuck_run_split_by_a_still_estimate_is_one_finding():
+    # Stuck from 3 s; from 7 to 8.2 s the estimate itself stands still (those windows say nothing), which
+    # splits the stuck windows in two runs of one unbroken constant reading.
+    t_ns, t, stance, swing, expected, measured = _gait(13)
+    e = np.where((t >= 7.0) & (t < 8.2), expected[np.searchsorted(t, 7.0)], expected)
+    m = np.where(t >= 3.0, measured[np.searchsorted(t, 3.0)], measured)
+    found = detect_all([_channel(t_ns, stance, swing, e, m)], _ctx(t_ns))
+    stuck = [f for f in found if f.type == "stuck"]
+    assert len(stuck) == 1, [(f.type, f.start_s, f.end_s) for f in found]
+    assert stuck[0].start_s == pytest.approx(3.0, abs=0.01) and stuck[0].end_s is None
