@@ -324,25 +324,30 @@ class OffsetDetector:
             rows = _observable(ch, i0, i1 + 1)
             if rows.size < 10:
                 continue
-            conf = float(
-                np.clip(np.median(ratio[w0:w1][flagged[w0:w1] & (ratio[w0:w1] > 0)]) / 2.0, 0.0, 1.0)
-            )
+            beyond = ratio[w0:w1][flagged[w0:w1] & (ratio[w0:w1] > 0)]
+            conf = float(np.clip(np.median(beyond) / 2.0, 0.0, 1.0))
+            # A drift grows: how far it has gone shows in its last windows, which the run's median
+            # understates (a drift flagged from where it crossed the threshold is at half its size there).
+            conf_grown = float(np.clip(np.median(beyond[-2:]) / 2.0, 0.0, 1.0))
             # Nothing observable after the interval (the robot stands at the end): the fault has not been
             # seen to end, so it is reported as lasting to the end of the log.
             end_t = last_t
             if judged[w1:].any():
                 rows, i1 = _trim_end(ch, win, rows, w1)
                 end_t = int(ch.t_ns[i1])
-            out.append(self._classify(ch, rows, int(ch.t_ns[i0]), end_t, last_t, conf, ctx))
+            out.append(self._classify(ch, rows, int(ch.t_ns[i0]), end_t, last_t, (conf, conf_grown), ctx))
         return out
 
     def _classify(
-        self, ch: ChannelResidual, rows, t0: int, t1: int, last_t: int, conf: float, ctx
+        self, ch: ChannelResidual, rows, t0: int, t1: int, last_t: int, confs: tuple[float, float], ctx
     ) -> Finding:
+        """The run's type (bias, drift or gain), onset and size; ``confs``: its confidence as an offset, and
+        as a drift (from its last windows)."""
         r = ch.residual[rows]
         a = float(np.median(r))
         ss_bias, ss_drift, ss_gain, b_gain, c_drift = _fits(ch, rows, t0, r)
         start_ns = t0
+        conf = confs[0]
         if ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift:
             ftype, mag, unit = "gain", 1.0 + b_gain, "1"
             text = f"{ch.sensor}.{ch.channel} reads {mag:.3f} x the estimate"
@@ -352,6 +357,7 @@ class OffsetDetector:
             back = -float(c_drift[0]) / float(c_drift[1]) if c_drift[1] != 0 else 0.0
             start_ns = max(int(ch.t_ns[0]), t0 + int(min(back, 0.0) * 1e9))
             text = f"{ch.sensor}.{ch.channel} drifts {mag:+.3g} {unit}"
+            conf = max(conf, confs[1])
         else:
             ftype, mag, unit = "bias", a, ch.unit
             text = f"{ch.sensor}.{ch.channel} offset {a:+.3g} {ch.unit}"
