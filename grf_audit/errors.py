@@ -29,5 +29,9 @@ class MissingExtraError(GrfAuditError):
         super().__init__(f"{module} is not installed: pip install 'grf-audit[{extra}]'")
 
 
+class SimulationError(GrfAuditError):
+    """The simulated robot could not walk the plan (it fell, or the physics diverged): no trial is written."""
+
+
 class SolverError(GrfAuditError):
     """A QP could not be solved; carries the solver status."""

@@ -279,3 +279,33 @@ def test_non_positive_duration_is_an_input_error() -> None:
         physics.simulate_walk(0.0)
     with pytest.raises(InputError, match="positive"):
         gait.plan_gait(-1.0, np.random.default_rng(0))
+
+
+def test_a_fall_is_an_error_not_a_trial(rec: SimRecording) -> None:
+    from dataclasses import replace
+
+    from grf_audit.errors import SimulationError
+
+    z0 = float(rec.com_world[0, 2])
+    physics._check_upright(rec, 0, z0, DT)  # walking: the CoM stays within a centimetre of standing
+    fallen = rec.com_world.copy()
+    fallen[2500:, 2] = z0 - 0.3
+    with pytest.raises(SimulationError, match=r"stopped walking at 2\.50 s"):
+        physics._check_upright(replace(rec, com_world=fallen), 0, z0, DT)
+    diverged = rec.com_world.copy()
+    diverged[1200, 2] = np.nan
+    with pytest.raises(SimulationError, match=r"at 3\.20 s"):  # a later chunk: its first step counts
+        physics._check_upright(replace(rec, com_world=diverged), 2000, z0, DT)
+
+
+def test_a_gait_the_walker_cannot_hold_writes_no_trial(tmp_path) -> None:
+    # A fast gait over this 12 s plan (its turn) makes the simulated robot fall at about 9 s.
+    from grf_audit.errors import SimulationError
+    from grf_audit.sim.simulate import simulate_trial
+
+    out = tmp_path / "fast.mcap"
+    with pytest.raises(SimulationError, match="stopped walking"):
+        simulate_trial(
+            out, duration_s=12.0, seed=8000, gait={"single_support_s": 0.45, "double_support_s": 0.15}
+        )
+    assert list(tmp_path.iterdir()) == []

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import InputError
+from ..errors import InputError, SimulationError
 from ..robots import suralp
 from ..types import F64
 from .gait import GaitParams, plan_gait
@@ -136,6 +136,7 @@ def simulate_walk_chunks(
         mj.mj_step(model, data)
 
     log = _StepLog(model, ix)
+    com_height_m = float(data.subtree_com[ix.trunk_body][2])  # standing, after the settling
     k = 0
     while k < n_total:
         n = min(ref.n, n_total - k)
@@ -147,12 +148,34 @@ def simulate_walk_chunks(
             # Everything from here on describes the state logged by log.state (see the module docstring).
             _actual_acceleration_sensors(mj, model, data, log.qvel[i])
             log.readouts(i, data)
-        yield log.recording(k, ref.phase[:n])
+        chunk = log.recording(k, ref.phase[:n])
+        _check_upright(chunk, k, com_height_m, model.opt.timestep)
+        yield chunk
         k += n
         if k < n_total:
             ref = walker.next_window()
     if stats is not None:
         stats["last"] = SimStats(wall_s=time.perf_counter() - wall0, simulated_s=n_total * model.opt.timestep)
+
+
+# The walker keeps its centre of mass at its standing height within a centimetre or two; a tenth of a metre off
+# means the robot is falling or the physics has diverged, and what follows is no walking trial.
+FALL_HEIGHT_M = 0.10
+
+
+def _check_upright(chunk: SimRecording, first_step: int, com_height_m: float, dt: float) -> None:
+    """SimulationError at the first step of ``chunk`` whose centre of mass is not finite or is FALL_HEIGHT_M
+    or more off its standing height: the trial would be a fall's (or a blow-up's), wrong ground truth for an
+    audit that models a robot standing on its feet."""
+    z = chunk.com_world[:, 2]
+    bad = np.flatnonzero(~(np.abs(z - com_height_m) < FALL_HEIGHT_M))
+    if bad.size:
+        i = int(bad[0])
+        raise SimulationError(
+            f"the simulated robot stopped walking at {(first_step + i) * dt:.2f} s (its centre of mass "
+            f"{z[i]:.3f} m high, {com_height_m:.3f} m standing: it fell or the physics diverged); the walker "
+            "cannot follow this gait plan that long: try a shorter trial, another seed or a slower gait"
+        )
 
 
 def _actual_acceleration_sensors(mj: Any, model: Any, data: Any, v_old: F64) -> None:
