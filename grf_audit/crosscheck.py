@@ -159,17 +159,26 @@ def add_cross_check(findings: list[Finding], extra: list[Finding]) -> list[Findi
 _PAIR_CHANNELS = ("fz", "tx", "ty")
 
 
+# Two sensors' spikes this close in time are one event (the frames of both are on the trial's timeline).
+IMPACT_COINCIDENCE_NS = 5_000_000
+MIN_SPIKES = 3  # as the noise detector: fewer spike frames are no spikes finding
+
+
 def drop_estimate_errors(
     findings: list[Finding], est, config: RobotConfig, ctx: DetectionContext
 ) -> list[Finding]:
-    """Drop offset-type findings that the foot's two redundant sensors contradict.
+    """Drop the findings that the foot's two redundant sensors contradict.
 
     Where a foot has both a pressure array and an F/T sensor, the array gives the same three observable
     combinations as the F/T sensor (Fz, Mx, My about the sole origin). When, over a finding's interval, the two
     sensors agree with each other far better than either agrees with the estimate, it is the estimate that is
     off there (a misjudged contact, a slip), not a sensor: its bias/drift/gain findings on that foot are
-    dropped. Sensor-level findings (stuck, dropout, noise, spikes, saturation, delay) are kept.
+    dropped. Spikes that both sensors of a foot show at the same instants are an impact (a hard touchdown, a
+    stumble) that the estimate, differentiated over 31 ms, cannot follow: two sensors do not glitch together,
+    so a spikes finding left with fewer than MIN_SPIKES spike frames of its own is dropped. The other
+    sensor-level findings (stuck, dropout, noise, saturation, delay) are kept.
     """
+    findings = _drop_impacts(findings, config)
     weight = est.total_mass_kg * GRAVITY_M_S2
     pairs = {}
     # Names only: a stored view's membership test would read the array.
@@ -196,6 +205,33 @@ def drop_estimate_errors(
             stances[foot] = _masks(est, foot)[1]
         p_name, ft_name = pairs[foot]
         if not _sensors_agree_estimate_off(f, est, config, foot, p_name, ft_name, weight, ctx, stances[foot]):
+            keep.append(f)
+    return keep
+
+
+def _drop_impacts(findings: list[Finding], config: RobotConfig) -> list[Finding]:
+    """The spikes findings of feet with both sensors, less the spikes the foot's other sensor shares (see
+    ``drop_estimate_errors``)."""
+    foot_of = {s.name: s.foot for s in config.ft_sensors}
+    foot_of.update({s.name: s.foot for s in config.pressure_sensors})
+    spikes: dict[str, list[int]] = {}  # sensor -> stamps of its spike frames, over its channels
+    for f in findings:
+        if f.type == "spikes":
+            spikes.setdefault(f.sensor, []).extend(f.spike_ns)
+    keep = []
+    for f in findings:
+        foot = foot_of.get(f.sensor)
+        others = [s for s in spikes if s != f.sensor and foot is not None and foot_of.get(s) == foot]
+        if f.type != "spikes" or not others:
+            keep.append(f)
+            continue
+        theirs = np.unique(np.concatenate([np.asarray(spikes[s], dtype=np.int64) for s in others]))
+        own = np.asarray(f.spike_ns, dtype=np.int64)
+        i = np.searchsorted(theirs, own)
+        before = theirs[np.clip(i - 1, 0, theirs.size - 1)]
+        after = theirs[np.clip(i, 0, theirs.size - 1)]
+        shared = np.minimum(np.abs(own - before), np.abs(own - after)) <= IMPACT_COINCIDENCE_NS
+        if int((~shared).sum()) >= MIN_SPIKES:
             keep.append(f)
     return keep
 

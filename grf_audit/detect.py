@@ -100,6 +100,9 @@ class Finding:
     # Median |residual| over the finding's observable frames, in the channel's unit: how much of the mismatch
     # this channel carries (compares findings of different types on one sensor). 0 where not applicable.
     evidence: float = 0.0
+    # Spikes only: the stamps of the spike frames (not in the report: for the cross-check of a foot's two
+    # sensors, which tells an impact both see from a sensor's own glitches; crosscheck.drop_estimate_errors).
+    spike_ns: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -700,6 +703,7 @@ class NoiseDetector:
                     ch.unit,
                     0.7,
                     f"{ch.sensor}.{ch.channel}: {spikes.size} spikes of about {amp:.3g} {ch.unit}",
+                    spike_ns=tuple(ch.t_ns[spikes].tolist()),
                 )
             )
         return out

@@ -62,3 +62,30 @@ def test_estimate_error_seen_by_both_sensors_is_not_a_sensor_fault(tmp_path):
     simulate_trial(log, duration_s=10.6, seed=1120, gait=gait, faults=[parse_fault("ft_right.tx:bias:-8@3")])
     report = run_audit(log, tmp_path / "o2").report
     assert report["verdict"]["faulty"] == ["ft_right"]
+
+
+def test_spikes_both_sensors_of_a_foot_see_are_an_impact_not_a_fault():
+    from conftest import SAMPLES
+
+    from grf_audit.crosscheck import _drop_impacts
+    from grf_audit.detect import Finding
+
+    _, cfg = load_trial(SAMPLES / "walk_healthy.mcap", None)
+    ms = 1_000_000
+
+    def spikes(sensor, channel, at_ms):
+        return Finding(
+            sensor, channel, "spikes", 7.0, 9.0, 100.0, "N", 0.7, "", spike_ns=tuple(a * ms for a in at_ms)
+        )
+
+    impact = [7000, 7001, 7002, 8500]  # a touchdown's burst and one more, on both sensors of the left foot
+    glitches = [7100 + 250 * k for k in range(8)]  # the right F/T's own spikes; one falls on a right impact
+    found = [
+        spikes("ft_left", "fz", impact),
+        spikes("pressure_left", "p2", [a + 2 for a in impact]),  # 2 ms apart: the same event
+        spikes("ft_right", "fx", glitches),
+        spikes("pressure_right", "p1", [7100, 7101, 7102, 9900]),  # three of its four frames are shared
+        Finding("ft_left", "fx", "bias", 1.0, None, 30.0, "N", 1.0, ""),  # not spikes: untouched
+    ]
+    kept = _drop_impacts(found, cfg)
+    assert [(f.sensor, f.channel) for f in kept] == [("ft_right", "fx"), ("ft_left", "fx")]

@@ -1,32 +1,35 @@
 """Whole audits of simulated trials whose faults were not among those the detectors were tuned on: one
 explanation per fault, and the verdict a robotics engineer would give.
 
-Each case came from a sweep over new seeds, channels, sizes and onsets (session notes): a pressure point
-stuck at a reading it had also given before, a clip held through the standing at the end of a walk, and a
-slow drift that grew well past the stance trust floor."""
+Each case came from a sweep over new seeds, gaits, channels, sizes and onsets (session notes): a pressure
+point stuck at a reading it had also given before, a clip held through the standing at the end of a walk, a
+slow drift that grew well past the stance trust floor, and a fast walk whose hard touchdown both sensors of
+the foot see as spikes (an impact, not a fault) beside a real pressure-point bias."""
 
 import pytest
 
 from grf_audit.pipeline import run_audit
 
+FAST = {"single_support_s": 0.45, "double_support_s": 0.15}
 CASES = [
-    # (seed, duration s, fault, sensor, channel, the one finding's type, its onset (s) +- 0.15)
-    (7016, 12.0, "pressure_left.p2:stuck@5.4", "pressure_left", "p2", "stuck", 5.4),
-    (7118, 12.0, "ft_left.fz:saturation:400@3.3", "ft_left", "fz", "saturation", 3.5),
-    (7209, 12.0, "ft_right.fz:drift:-10@3.0", "ft_right", "fz", "drift", 3.3),
+    # (seed, gait, fault, sensor, channel, the one finding's type, its onset (s) +- 0.15); 12 s trials
+    (7016, None, "pressure_left.p2:stuck@5.4", "pressure_left", "p2", "stuck", 5.4),
+    (7118, None, "ft_left.fz:saturation:400@3.3", "ft_left", "fz", "saturation", 3.5),
+    (7209, None, "ft_right.fz:drift:-10@3.0", "ft_right", "fz", "drift", 3.3),
+    (8003, FAST, "pressure_left.p3:bias:-35@4.0", "pressure_left", "p3", "bias", 4.15),
 ]
 
 
-@pytest.mark.parametrize(("seed", "duration", "fault", "sensor", "channel", "ftype", "onset"), CASES)
+@pytest.mark.parametrize(("seed", "gait", "fault", "sensor", "channel", "ftype", "onset"), CASES)
 def test_one_fault_one_finding_and_a_faulty_sensor(
-    tmp_path, seed, duration, fault, sensor, channel, ftype, onset
+    tmp_path, seed, gait, fault, sensor, channel, ftype, onset
 ):
     pytest.importorskip("mujoco")
     from grf_audit.sim.faults import parse_fault
     from grf_audit.sim.simulate import simulate_trial
 
     log = tmp_path / "trial.mcap"
-    simulate_trial(log, duration_s=duration, seed=seed, faults=[parse_fault(fault)])
+    simulate_trial(log, duration_s=12.0, seed=seed, faults=[parse_fault(fault)], gait=gait)
     res = run_audit(log, tmp_path / "out", show_progress=False)
     findings = [
         (s["sensor"], f["channel"], f["type"], f["start_s"])
