@@ -688,7 +688,12 @@ class NoiseDetector:
                     f"{ch.sensor}.{ch.channel} noise {std:.3g} {ch.unit} (typical {min(typicals):.3g})",
                 )
             )
-        spikes = np.flatnonzero(spike_flags & ~noisy[win])
+        # Not spikes: the big excursions of a noise episode, in its windows or the ones beside them (noise that
+        # starts or ends inside a window leaves that window below the noisy level, its excursions as large).
+        near_noisy = noisy.copy()
+        near_noisy[1:] |= noisy[:-1]
+        near_noisy[:-1] |= noisy[1:]
+        spikes = np.flatnonzero(spike_flags & ~near_noisy[win])
         if spikes.size >= 3:
             amp = float(np.median(np.abs(fast_all[spikes])))
             t0, t1 = int(ch.t_ns[spikes[0]]), int(ch.t_ns[spikes[-1]])

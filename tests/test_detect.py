@@ -165,3 +165,12 @@ def test_a_stuck_run_split_by_a_still_estimate_is_one_finding():
     stuck = [f for f in found if f.type == "stuck"]
     assert len(stuck) == 1, [(f.type, f.start_s, f.end_s) for f in found]
     assert stuck[0].start_s == pytest.approx(3.0, abs=0.01) and stuck[0].end_s is None
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_noise_that_starts_inside_a_window_is_not_also_spikes(seed):
+    # The window it starts in is mostly quiet, so not flagged noisy; its large excursions are the noise's.
+    t_ns, t, stance, swing, expected, measured = _gait(30 + seed)
+    m = measured + np.where(t >= 4.33, np.random.default_rng(seed).normal(0, 40.0, t.size), 0.0)
+    found = detect_all([_channel(t_ns, stance, swing, expected, m)], _ctx(t_ns))
+    assert [f.type for f in found] == ["noise"], [(f.type, f.start_s, f.end_s) for f in found]
