@@ -1104,19 +1104,24 @@ def channel_findings(ch: ChannelResidual, ctx: DetectionContext) -> ChannelFindi
 
 
 def _stuck_or_clipped(found: list[Finding], ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
-    """One explanation where a stuck finding and a saturation finding of the channel share their value.
+    """One explanation where a stuck finding and a saturation finding of the channel share their value, and
+    one finding for a clip seen at both ends of the channel's range.
 
     A reading stuck at v makes v its most repeated value, and the estimate soon goes beyond it: the
     saturation detector's evidence. A clip held through a long, steady load (standing on the foot) reads
     one value for seconds: the stuck detector's. Which it is shows outside the stuck runs: a clip also piles
     up at v there (each time the load passes it), a stuck reading does not. So the saturation finding is kept,
     and the stuck ones at its value dropped, when the readings at v outside those stuck runs alone are a
-    pile-up (the saturation detector's count); else the saturation finding is dropped."""
+    pile-up (the saturation detector's count); else the saturation finding is dropped. A reading stuck at
+    exactly -v beside a clip at v is the clip's other end (a range symmetric about zero), not a stuck
+    sensor."""
     clips = [f for f in found if f.type == "saturation"]
     if not clips:
         return found
     drop: set[int] = set()
     for c in clips:
+        if c.magnitude != 0:
+            drop.update(id(f) for f in found if f.type == "stuck" and f.magnitude == -c.magnitude)
         stucks = [f for f in found if f.type == "stuck" and f.magnitude == c.magnitude]
         if not stucks:
             continue
@@ -1128,7 +1133,28 @@ def _stuck_or_clipped(found: list[Finding], ch: ChannelResidual, ctx: DetectionC
         pile_up = max(20, 0.01 * int(np.isfinite(ch.measured).sum()))
         explained = stucks if (~inside).sum() >= pile_up else [c]
         drop.update(id(f) for f in explained)
-    return [f for f in found if id(f) not in drop]
+    kept = [f for f in found if id(f) not in drop]
+    return _one_clip(kept)
+
+
+def _one_clip(found: list[Finding]) -> list[Finding]:
+    """A channel clipped at both ends of its range (one per sign, from ``SaturationDetector``) is one fault:
+    one finding over both intervals, its magnitude the larger level."""
+    clips = [f for f in found if f.type == "saturation"]
+    if len(clips) < 2:
+        return found
+    lo, hi = sorted(clips, key=lambda f: f.magnitude)[:: len(clips) - 1]
+    end = None if lo.end_s is None or hi.end_s is None else max(lo.end_s, hi.end_s)
+    both = replace(
+        hi if abs(hi.magnitude) >= abs(lo.magnitude) else lo,
+        start_s=min(lo.start_s, hi.start_s),
+        end_s=end,
+        magnitude=max(abs(lo.magnitude), abs(hi.magnitude)),
+        text=f"{hi.sensor}.{hi.channel} clips at {lo.magnitude:.4g} and {hi.magnitude:+.4g} {hi.unit}",
+    )
+    first = found.index(clips[0])
+    rest = [f for f in found if f.type != "saturation"]
+    return rest[:first] + [both] + rest[first:]
 
 
 def detect_all(

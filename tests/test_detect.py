@@ -174,3 +174,15 @@ def test_noise_that_starts_inside_a_window_is_not_also_spikes(seed):
     m = measured + np.where(t >= 4.33, np.random.default_rng(seed).normal(0, 40.0, t.size), 0.0)
     found = detect_all([_channel(t_ns, stance, swing, expected, m)], _ctx(t_ns))
     assert [f.type for f in found] == ["noise"], [(f.type, f.start_s, f.end_s) for f in found]
+
+
+def test_a_clip_at_both_ends_of_the_range_is_one_finding():
+    # A tipping torque's load changes sign; the sensor clips it at +-L from 4 s (one fault, its range).
+    t_ns, t, stance, swing, _, _ = _gait(14)
+    e = 0.3 * WEIGHT * np.sin(2 * np.pi * t / 0.8)
+    m = e + np.random.default_rng(2).normal(0, 0.5, t.size)
+    level = 0.2 * WEIGHT
+    m = np.where(t >= 4.0, np.clip(m, -level, level), m)
+    found = detect_all([_channel(t_ns, stance | swing, np.zeros_like(swing), e, m)], _ctx(t_ns))
+    assert [f.type for f in found] == ["saturation"], [(f.type, f.start_s, f.magnitude) for f in found]
+    assert found[0].magnitude == pytest.approx(level) and 4.0 <= found[0].start_s <= 4.3
