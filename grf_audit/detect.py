@@ -1268,6 +1268,7 @@ def _consolidate(
     - One fault split in two by a stretch without evidence (windows with nothing observable, or stance windows
       under the looser stance floor; a segment whose lag is not significant) is one finding when the pieces
       agree in type, sign and size (offsets, delays).
+    - Offset findings of one channel that overlap in time are one offset: the longest is kept.
     - Pressure arrays: a single-point fault leaks a share of its size (a third, four corners) into the other
       points' observable estimates: an offset finding whose stance residual is mostly a fraction of an
       overlapping finding's residual is that finding's leak (``_is_leak``); for the other types, keep per
@@ -1290,12 +1291,30 @@ def _consolidate(
                 merged.append(replace(same[0], channel="all", text=text))
             else:
                 merged.extend(same)
-        merged = _merge_split(merged)
+        merged = _one_offset_at_a_time(_merge_split(merged))
         if kinds.get(sensor) == "pressure":
             merged = _keep_dominant(merged, residuals or _Residuals(), start_ns)
         out.extend(merged)
     out.sort(key=lambda f: (f.sensor, f.start_s, f.channel, f.type))
     return out
+
+
+def _one_offset_at_a_time(fs: list[Finding]) -> list[Finding]:
+    """Of the offset findings (bias, drift, gain) of one channel that overlap in time, the longest: one channel
+    reads one offset at a time, and a fault's onset inside a window can leave a short piece of it that fits
+    another model (a gain on a rising load looks like a steep drift over half a second)."""
+    inf = float("inf")
+
+    def span(f: Finding) -> float:
+        return (inf if f.end_s is None else f.end_s) - f.start_s
+
+    drop: set[int] = set()
+    offsets = [f for f in fs if f.type in OFFSET_TYPES]
+    for f in offsets:
+        for g in offsets:
+            if g is not f and g.channel == f.channel and _overlaps_any(f, [g]) and span(g) > span(f):
+                drop.add(id(f))
+    return [f for f in fs if id(f) not in drop]
 
 
 def _merge_split(fs: list[Finding]) -> list[Finding]:

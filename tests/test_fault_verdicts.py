@@ -4,7 +4,8 @@ explanation per fault, and the verdict a robotics engineer would give.
 Each case came from a sweep over new seeds, gaits, channels, sizes and onsets (session notes): a pressure
 point stuck at a reading it had also given before, a clip held through the standing at the end of a walk, a
 slow drift that grew well past the stance trust floor, and a fast walk whose hard touchdown both sensors of
-the foot see as spikes (an impact, not a fault) beside a real pressure-point bias."""
+the foot see as spikes (an impact, not a fault) beside a real pressure-point bias, and a gain whose onset
+inside a window left a short piece that fitted a steep drift."""
 
 import pytest
 
@@ -17,6 +18,7 @@ CASES = [
     (7118, None, "ft_left.fz:saturation:400@3.3", "ft_left", "fz", "saturation", 3.5),
     (7209, None, "ft_right.fz:drift:-10@3.0", "ft_right", "fz", "drift", 3.3),
     (8003, FAST, "pressure_left.p3:bias:-35@4.0", "pressure_left", "p3", "bias", 4.15),
+    (9008, None, "ft_right.fz:gain:1.35@6.38", "ft_right", "fz", "gain", 6.38),
 ]
 
 
