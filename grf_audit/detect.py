@@ -633,7 +633,6 @@ class NoiseDetector:
         n_win = int(win[-1]) + 1
         floor = NOISE_FLOOR * ch.load_scale
         noisy = np.zeros(n_win, dtype=bool)
-        quiet = np.zeros(n_win, dtype=bool)  # windows clearly at the typical level: evidence of no noise
         spike_flags = np.zeros(ch.t_ns.shape, dtype=bool)
         fast_all = np.full(ch.t_ns.shape, np.nan)
         typicals = []
@@ -654,8 +653,17 @@ class NoiseDetector:
             sampled = have & (count >= TYPICAL_MIN_FRAMES)
             typical = float(np.percentile(level[sampled if sampled.any() else have], TYPICAL_PERCENTILE))
             typicals.append(typical)
-            noisy |= have & (np.nan_to_num(level) > max(4.0 * typical, floor))
-            quiet |= have & (np.nan_to_num(level) < 2.0 * typical)
+            noisy_here = have & (np.nan_to_num(level) > max(4.0 * typical, floor))
+            # One noise episode split by windows that say nothing (no usable frames, or in between levels):
+            # bridged unless a window between is clearly at this condition's typical level. Only this
+            # condition's quiet windows count: the other's typical level may hide the noise (in stance the
+            # estimate's own fast error is larger), which is no evidence that it stopped.
+            quiet = have & (np.nan_to_num(level) < 2.0 * typical)
+            runs = _runs(noisy_here)
+            for (_, a1), (b0, _) in zip(runs[:-1], runs[1:], strict=True):
+                if (b0 - a1) * WINDOW_S <= MAX_BRIDGE_S and not quiet[a1:b0].any():
+                    noisy_here[a1:b0] = True
+            noisy |= noisy_here
             big = np.zeros(ch.t_ns.shape, dtype=bool)
             big[idx] = np.abs(np.nan_to_num(fast)) > max(12.0 * typical, 5 * floor)
             for i0, i1 in _runs(big):
@@ -663,11 +671,6 @@ class NoiseDetector:
                     spike_flags[i0:i1] = True
             fast_all[at] = fast_ok
             del idx, fast, ok, at, fast_ok, big
-        # One noise episode split by windows that say nothing (no usable frames, or in between levels).
-        runs = _runs(noisy)
-        for (_, a1), (b0, _) in zip(runs[:-1], runs[1:], strict=True):
-            if (b0 - a1) * WINDOW_S <= MAX_BRIDGE_S and not quiet[a1:b0].any():
-                noisy[a1:b0] = True
         out: list[Finding] = []
         last_t = int(ch.t_ns[-1])
         for w0, w1 in _runs(noisy):
@@ -1273,7 +1276,7 @@ def _consolidate(
       points' observable estimates: an offset finding whose stance residual is mostly a fraction of an
       overlapping finding's residual is that finding's leak (``_is_leak``); for the other types, keep per
       overlapping group of one type the channel with the largest magnitude when the others are at most half
-      of it.
+      of it, and drop a delay inside another point's clearly longer one (``_is_delay_leak``).
     """
     out: list[Finding] = []
     by_sensor: dict[str, list[Finding]] = {}
@@ -1361,8 +1364,25 @@ def _keep_dominant(fs: list[Finding], residuals: _Residuals, start_ns: int) -> l
             rivals = [g for g in fs if g is not f and g.type == f.type and _overlaps_any(g, [f])]
             if any(abs(g.magnitude) > 2.0 * abs(f.magnitude) for g in rivals):
                 continue
+            if f.type == "delay" and any(_is_delay_leak(f, g) for g in rivals):
+                continue
         keep.append(f)
     return keep
+
+
+# A leaked lag is a blend of the late point's and the other point's own zero lag: this much shorter at least.
+DELAY_LEAK_RATIO = 1.25
+
+
+def _is_delay_leak(f: Finding, g: Finding) -> bool:
+    """Whether delay finding ``f`` is the leak of another point's delay ``g``: a late point's reading mixes into
+    the other points' observable estimates in stance, where their lag search finds a shorter lag, only within
+    the late point's own interval (a whole array that lags shows one lag on every point, and is kept)."""
+    inf = float("inf")
+    inside = g.start_s <= f.start_s and (inf if g.end_s is None else g.end_s) >= (
+        inf if f.end_s is None else f.end_s
+    )
+    return inside and abs(g.magnitude) >= DELAY_LEAK_RATIO * abs(f.magnitude)
 
 
 def _is_leak(f: Finding, g: Finding, residuals: _Residuals, start_ns: int) -> bool:

@@ -5,7 +5,8 @@ Each case came from a sweep over new seeds, gaits, channels, sizes and onsets (s
 point stuck at a reading it had also given before, a clip held through the standing at the end of a walk, a
 slow drift that grew well past the stance trust floor, and a fast walk whose hard touchdown both sensors of
 the foot see as spikes (an impact, not a fault) beside a real pressure-point bias, and a gain whose onset
-inside a window left a short piece that fitted a steep drift."""
+inside a window left a short piece that fitted a steep drift; on longer walks, a pressure point's lag that
+leaked onto another point, and a pressure point's noise split around a pause."""
 
 import pytest
 
@@ -13,25 +14,28 @@ from grf_audit.pipeline import run_audit
 
 FAST = {"single_support_s": 0.45, "double_support_s": 0.15}
 CASES = [
-    # (seed, gait, fault, sensor, channel, the one finding's type, its onset (s) +- 0.15); 12 s trials
+    # (seed, gait, fault, sensor, channel, the one finding's type, its onset (s) +- 0.15[, duration s: 12])
     (7016, None, "pressure_left.p2:stuck@5.4", "pressure_left", "p2", "stuck", 5.4),
     (7118, None, "ft_left.fz:saturation:400@3.3", "ft_left", "fz", "saturation", 3.5),
     (7209, None, "ft_right.fz:drift:-10@3.0", "ft_right", "fz", "drift", 3.3),
     (8003, FAST, "pressure_left.p3:bias:-35@4.0", "pressure_left", "p3", "bias", 4.15),
     (9008, None, "ft_right.fz:gain:1.35@6.38", "ft_right", "fz", "gain", 6.38),
+    # 20 s walks with a turn and a pause: a late point's lag leaked, shorter, onto another point; a pressure
+    # point's noise was split in two around a pause, with "spikes" between
+    (9001, None, "pressure_left.p2:delay:0.03@4.7", "pressure_left", "p2", "delay", 5.0, 20.0),
+    (9018, None, "pressure_left.p1:noise:25.0@2.1", "pressure_left", "p1", "noise", 2.5, 20.0),
 ]
 
 
-@pytest.mark.parametrize(("seed", "gait", "fault", "sensor", "channel", "ftype", "onset"), CASES)
-def test_one_fault_one_finding_and_a_faulty_sensor(
-    tmp_path, seed, gait, fault, sensor, channel, ftype, onset
-):
+@pytest.mark.parametrize("case", CASES, ids=[c[2] for c in CASES])
+def test_one_fault_one_finding_and_a_faulty_sensor(tmp_path, case):
+    seed, gait, fault, sensor, channel, ftype, onset, *duration = case
     pytest.importorskip("mujoco")
     from grf_audit.sim.faults import parse_fault
     from grf_audit.sim.simulate import simulate_trial
 
     log = tmp_path / "trial.mcap"
-    simulate_trial(log, duration_s=12.0, seed=seed, faults=[parse_fault(fault)], gait=gait)
+    simulate_trial(log, duration_s=(duration or [12.0])[0], seed=seed, faults=[parse_fault(fault)], gait=gait)
     res = run_audit(log, tmp_path / "out", show_progress=False)
     findings = [
         (s["sensor"], f["channel"], f["type"], f["start_s"])
@@ -39,5 +43,6 @@ def test_one_fault_one_finding_and_a_faulty_sensor(
         for f in s["findings"]
     ]
     assert [(s, c, t) for s, c, t, _ in findings] == [(sensor, channel, ftype)], findings
-    assert findings[0][3] == pytest.approx(onset, abs=0.15)
+    # A noise onset is placed at its window (0.5 s), within a second where the first windows are stance only.
+    assert findings[0][3] == pytest.approx(onset, abs=0.15 if ftype != "noise" else 1.0)
     assert res.report["verdict"]["faulty"] == [sensor] and res.exit_code == 1
