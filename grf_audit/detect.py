@@ -329,6 +329,13 @@ class OffsetDetector:
                 continue
             beyond = ratio[w0:w1][flagged[w0:w1] & (ratio[w0:w1] > 0)]
             conf = float(np.clip(np.median(beyond) / 2.0, 0.0, 1.0))
+            # Or as the view that sees the run most clearly does, over the run's windows it judged (two at
+            # least): an offset as plain in swing (the exact view) is no less certain for the stance windows,
+            # under their looser floor, that make up most of a walk.
+            for st, thr in zip(stats, thrs, strict=True):
+                seen = st[w0:w1][np.isfinite(st[w0:w1])]
+                if seen.size >= 2:
+                    conf = max(conf, float(np.clip(np.median(np.abs(seen)) / thr / 2.0, 0.0, 1.0)))
             # A drift grows: how far it has gone shows in its last windows, which the run's median
             # understates (a drift flagged from where it crossed the threshold is at half its size there).
             conf_grown = float(np.clip(np.median(beyond[-2:]) / 2.0, 0.0, 1.0))

@@ -20,6 +20,8 @@ CASES = [
     (7209, None, "ft_right.fz:drift:-10@3.0", "ft_right", "fz", "drift", 3.3),
     (8003, FAST, "pressure_left.p3:bias:-35@4.0", "pressure_left", "p3", "bias", 4.15),
     (9008, None, "ft_right.fz:gain:1.35@6.38", "ft_right", "fz", "gain", 6.38),
+    # a bias from the first frame: plain in swing, only "suspect" while stance windows set its confidence
+    (9710, None, "ft_left.fz:bias:60", "ft_left", "fz", "bias", 0.6),
     # 20 s walks with a turn and a pause: a late point's lag leaked, shorter, onto another point; a pressure
     # point's noise was split in two around a pause, with "spikes" between
     (9001, None, "pressure_left.p2:delay:0.03@4.7", "pressure_left", "p2", "delay", 5.0, 20.0),
