@@ -21,7 +21,7 @@ from .compare import (
     pressure_sum,
     sole_wrench_column,
 )
-from .detect import DetectionContext, Finding, OffsetDetector
+from .detect import DetectionContext, Finding, OffsetDetector, _overlaps_any
 from .kinematics import GRAVITY_M_S2
 from .robots.config import RobotConfig
 
@@ -85,7 +85,7 @@ def _cross_check_foot(
     found = [
         f
         for f in OffsetDetector().detect(ch, DetectionContext(ctx.start_ns, ctx.end_ns, "cross_check"))
-        if not any(_overlap(f, k) for k in explains)
+        if not _overlaps_any(f, explains)
     ]
     del ch, swing, loaded
     out: list[Finding] = []
@@ -135,20 +135,13 @@ def _frames_during(mask: np.ndarray, t_ns: np.ndarray, t0: int, t1: int) -> np.n
     return a + np.flatnonzero(mask[a:b])
 
 
-def _overlap(a: Finding, b: Finding) -> bool:
-    inf = float("inf")
-    return a.start_s <= (b.end_s if b.end_s is not None else inf) and b.start_s <= (
-        a.end_s if a.end_s is not None else inf
-    )
-
-
 def add_cross_check(findings: list[Finding], extra: list[Finding]) -> list[Finding]:
     """``findings`` plus the cross-check's, minus those that repeat a finding already on that sensor/channel."""
     new = [
         x
         for x in extra
         if not any(
-            (f.sensor, f.channel) in ((x.sensor, x.channel), (x.sensor, "all")) and _overlap(f, x)
+            (f.sensor, f.channel) in ((x.sensor, x.channel), (x.sensor, "all")) and _overlaps_any(f, [x])
             for f in findings
         )
     ]
@@ -178,7 +171,7 @@ def drop_estimate_errors(
     so a spikes finding left with fewer than MIN_SPIKES spike frames of its own is dropped. The other
     sensor-level findings (stuck, dropout, noise, saturation, delay) are kept.
     """
-    findings = _drop_impacts(findings, config)
+    findings = _drop_impacts(findings, _sensor_feet(config))
     weight = est.total_mass_kg * GRAVITY_M_S2
     pairs = {}
     # Names only: a stored view's membership test would read the array.
@@ -190,8 +183,7 @@ def drop_estimate_errors(
     if not pairs:
         return findings
     ft_names = {s.name for s in config.ft_sensors}
-    foot_of = {s.name: s.foot for s in config.ft_sensors}
-    foot_of.update({s.name: s.foot for s in config.pressure_sensors})
+    foot_of = _sensor_feet(config)
     stances: dict[str, np.ndarray] = {}
     keep = []
     for f in findings:
@@ -209,11 +201,16 @@ def drop_estimate_errors(
     return keep
 
 
-def _drop_impacts(findings: list[Finding], config: RobotConfig) -> list[Finding]:
+def _sensor_feet(config: RobotConfig) -> dict[str, str]:
+    """Each F/T and pressure sensor's foot, by sensor name."""
+    feet = {s.name: s.foot for s in config.ft_sensors}
+    feet.update({p.name: p.foot for p in config.pressure_sensors})
+    return feet
+
+
+def _drop_impacts(findings: list[Finding], foot_of: dict[str, str]) -> list[Finding]:
     """The spikes findings of feet with both sensors, less the spikes the foot's other sensor shares (see
-    ``drop_estimate_errors``)."""
-    foot_of = {s.name: s.foot for s in config.ft_sensors}
-    foot_of.update({s.name: s.foot for s in config.pressure_sensors})
+    ``drop_estimate_errors``); ``foot_of``: each sensor's foot (``_sensor_feet``)."""
     spikes: dict[str, list[int]] = {}  # sensor -> stamps of its spike frames, over its channels
     for f in findings:
         if f.type == "spikes":

@@ -1139,7 +1139,7 @@ def _stuck_or_clipped(found: list[Finding], ch: ChannelResidual, ctx: DetectionC
         t_s = np.round((ch.t_ns[at] - ctx.start_ns) * 1e-9, 3)  # as findings place their ends (_to_s)
         inside = np.zeros(at.size, dtype=bool)
         for k in stucks:
-            inside |= (t_s >= k.start_s) & (t_s <= (np.inf if k.end_s is None else k.end_s))
+            inside |= (t_s >= k.start_s) & (t_s <= until_s(k))
         pile_up = max(20, 0.01 * int(np.isfinite(ch.measured).sum()))
         explained = stucks if (~inside).sum() >= pile_up else [c]
         drop.update(id(f) for f in explained)
@@ -1153,7 +1153,7 @@ def _one_clip(found: list[Finding]) -> list[Finding]:
     clips = [f for f in found if f.type == "saturation"]
     if len(clips) < 2:
         return found
-    lo, hi = sorted(clips, key=lambda f: f.magnitude)[:: len(clips) - 1]
+    lo, hi = sorted(clips, key=lambda f: f.magnitude)  # one per sign
     end = None if lo.end_s is None or hi.end_s is None else max(lo.end_s, hi.end_s)
     both = replace(
         hi if abs(hi.magnitude) >= abs(lo.magnitude) else lo,
@@ -1257,12 +1257,13 @@ class _Residuals:
         return kept
 
 
+def until_s(f: Finding) -> float:
+    """The finding's end, s: ``end_s``, or infinity while it lasts to the end of the log (None)."""
+    return float("inf") if f.end_s is None else f.end_s
+
+
 def _overlaps_any(f: Finding, others: list[Finding]) -> bool:
-    inf = float("inf")
-    return any(
-        f.start_s <= (o.end_s if o.end_s is not None else inf) and o.start_s <= (f.end_s or inf)
-        for o in others
-    )
+    return any(f.start_s <= until_s(o) and o.start_s <= until_s(f) for o in others)
 
 
 def _consolidate(
@@ -1313,16 +1314,12 @@ def _one_offset_at_a_time(fs: list[Finding]) -> list[Finding]:
     """Of the offset findings (bias, drift, gain) of one channel that overlap in time, the longest: one channel
     reads one offset at a time, and a fault's onset inside a window can leave a short piece of it that fits
     another model (a gain on a rising load looks like a steep drift over half a second)."""
-    inf = float("inf")
-
-    def span(f: Finding) -> float:
-        return (inf if f.end_s is None else f.end_s) - f.start_s
-
     drop: set[int] = set()
     offsets = [f for f in fs if f.type in OFFSET_TYPES]
     for f in offsets:
         for g in offsets:
-            if g is not f and g.channel == f.channel and _overlaps_any(f, [g]) and span(g) > span(f):
+            longer = until_s(g) - g.start_s > until_s(f) - f.start_s
+            if g is not f and g.channel == f.channel and _overlaps_any(f, [g]) and longer:
                 drop.add(id(f))
     return [f for f in fs if id(f) not in drop]
 
@@ -1385,10 +1382,7 @@ def _is_delay_leak(f: Finding, g: Finding) -> bool:
     """Whether delay finding ``f`` is the leak of another point's delay ``g``: a late point's reading mixes into
     the other points' observable estimates in stance, where their lag search finds a shorter lag, only within
     the late point's own interval (a whole array that lags shows one lag on every point, and is kept)."""
-    inf = float("inf")
-    inside = g.start_s <= f.start_s and (inf if g.end_s is None else g.end_s) >= (
-        inf if f.end_s is None else f.end_s
-    )
+    inside = g.start_s <= f.start_s and until_s(g) >= until_s(f)
     return inside and abs(g.magnitude) >= DELAY_LEAK_RATIO * abs(f.magnitude)
 
 
@@ -1408,9 +1402,8 @@ def _is_leak(f: Finding, g: Finding, residuals: _Residuals, start_ns: int) -> bo
     b = residuals.get((g.sensor, g.channel))
     if a is None or b is None:
         return g.evidence > 2.0 * f.evidence
-    inf = float("inf")
     lo = max(f.start_s, g.start_s)
-    hi = min(f.end_s if f.end_s is not None else inf, g.end_s if g.end_s is not None else inf)
+    hi = min(until_s(f), until_s(g))
     t = (a.t_ns - start_ns) * 1e-9
     during = (t >= lo) & (t <= hi) & np.isfinite(a.residual) & np.isfinite(b.residual)
     sel = during & a.stance
