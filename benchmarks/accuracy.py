@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from grf_audit.audit import load_trial
 from grf_audit.estimate import estimate, to_dataframe
-from grf_audit.pipeline import load_trial
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

@@ -39,8 +39,8 @@ from e2e_speed import DEFAULT_CACHE, _cpu_name, trial  # noqa: E402
 _CHILD = r"""
 import json, os, sys, time
 t0 = time.perf_counter()
-import grf_audit.pipeline as P
-import grf_audit.viz as V
+import grf_audit.audit as P
+import grf_audit.viz.rerun as V
 t_import = time.perf_counter() - t0
 log, out, mode, counts = sys.argv[1:5]
 marks = {}
@@ -87,7 +87,7 @@ _RERUN_ROWS = r"""
 import os, sys, time
 import numpy as np
 import rerun as rr
-from grf_audit import viz
+from grf_audit.viz import rerun as viz
 rows, lines, entities, path = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
 rec = rr.RecordingStream("grf_audit_floor")
 rec.save(path)

@@ -6,7 +6,7 @@ The trial: a simulated 1 kHz walking trial of ``--duration`` seconds, simulated 
 ``grf-audit simulate`` and cached in ``--cache`` (a 10-minute trial takes about 80 s to simulate, 30 minutes
 about 4 min). ``--long`` adds a 30-minute trial (peak memory against trial length).
 
-Ours: ``grf_audit.pipeline.run_audit`` (read, estimate, compare, detect, report, ``.rrd``) in a fresh Python
+Ours: ``grf_audit.audit.run_audit`` (read, estimate, compare, detect, report, ``.rrd``) in a fresh Python
 process; we report the process's wall time (interpreter start and imports included), the audit's own time,
 and the process's peak RSS (``os.wait4``: that child's own figure, not the largest child's so far).
 
@@ -43,7 +43,7 @@ DEFAULT_CACHE = Path(tempfile.gettempdir()) / "grf_audit_bench"
 _CHILD = r"""
 import json, os, sys, time
 t0 = time.perf_counter()
-from grf_audit.pipeline import run_audit
+from grf_audit.audit import run_audit
 t_import = time.perf_counter() - t0
 log, out, profile = sys.argv[1], sys.argv[2], sys.argv[3]
 if profile:
@@ -228,7 +228,7 @@ def naive_pipeline(log: Path, n_loop: int, read_s: float) -> dict:
     from rosbags.highlevel import AnyReader
 
     from grf_audit.estimate.wrench_qp import sole_constraint_matrix
-    from grf_audit.robots.config import METADATA_NAME, config_from_metadata
+    from grf_audit.robot.config import METADATA_NAME, config_from_metadata
 
     with open(log, "rb") as f:
         meta = {m.name: m.metadata for m in make_reader(f).iter_metadata() if m.name == METADATA_NAME}

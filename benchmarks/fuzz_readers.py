@@ -38,8 +38,8 @@ from grf_audit.io.mcap_writer import (
     write_mcap,
 )
 from grf_audit.io.reader import list_topics, read_log
-from grf_audit.robots import suralp
-from grf_audit.robots.config import RobotConfig, parse_config
+from grf_audit.robot import suralp
+from grf_audit.robot.config import RobotConfig, parse_config
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = REPO.parent / "shared"

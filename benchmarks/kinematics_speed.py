@@ -28,10 +28,10 @@ import numpy as np  # noqa: E402
 import pinocchio as pin  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from grf_audit.kinematics import build_model, frame_id  # noqa: E402
-from grf_audit.robots import suralp  # noqa: E402
-from grf_audit.robots.config import RobotConfig, load_config_file, parse_config  # noqa: E402
-from grf_audit.tree_kinematics import TreeKinematics  # noqa: E402
+from grf_audit.estimate.kinematics import build_model, frame_id  # noqa: E402
+from grf_audit.robot import suralp  # noqa: E402
+from grf_audit.robot.config import RobotConfig, load_config_file, parse_config  # noqa: E402
+from grf_audit.robot.tree_kinematics import TreeKinematics  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -33,9 +33,11 @@ from pathlib import Path  # noqa: E402
 import cvxpy as cp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from grf_audit.align import align  # noqa: E402
+from grf_audit.audit import load_trial  # noqa: E402
+from grf_audit.estimate.align import align  # noqa: E402
 from grf_audit.estimate.contact import detect_contact  # noqa: E402
 from grf_audit.estimate.estimator import newton_euler_rhs  # noqa: E402
+from grf_audit.estimate.kinematics import GRAVITY_M_S2, anchor_to_feet, compute_kinematics  # noqa: E402
 from grf_audit.estimate.point_qp import build_point_qp, solve_point_qp  # noqa: E402
 from grf_audit.estimate.wrench_qp import (  # noqa: E402
     CLARABEL_TOLERANCES,
@@ -44,8 +46,6 @@ from grf_audit.estimate.wrench_qp import (  # noqa: E402
     regularization_matrix,
     solve_wrench_qp,
 )
-from grf_audit.kinematics import GRAVITY_M_S2, anchor_to_feet, compute_kinematics  # noqa: E402
-from grf_audit.pipeline import load_trial  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -4,7 +4,7 @@
                                      [--log sample_logs/walk_ft_right_bias.mcap]
 
 The sample trial (10.6 s at 1 kHz) is audited once; the exact inputs the pipeline hands to
-``grf_audit.viz.write_recording`` (every series, gait phases, findings, the 3-D scene with the URDF robot) are
+``grf_audit.viz.rerun.write_recording`` (every series, gait phases, findings, the 3-D scene with the URDF robot) are
 captured and tiled to each ``--minutes`` of 1 kHz frames, then written to a ``.rrd`` file. Printed per trial:
 the Scalars entities the series become, the rows per entity (every frame, or the min/max envelope of a long
 trial: automatic unless ``--series-rate``), the time of the whole write, of the time series alone and of the
@@ -26,8 +26,8 @@ os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")
 
 import numpy as np  # noqa: E402
 
-from grf_audit import viz  # noqa: E402
-from grf_audit.pipeline import run_audit  # noqa: E402
+from grf_audit.audit import run_audit  # noqa: E402
+from grf_audit.viz import rerun as viz  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

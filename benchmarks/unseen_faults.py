@@ -56,7 +56,7 @@ def draw_fault(rnd: random.Random) -> tuple[str, str, str, str]:
 def run_case(case: tuple[str, int, float, list[tuple[str, str, str, str]]], tmp: str):
     name, seed, duration, faults = case
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")
-    from grf_audit.pipeline import run_audit
+    from grf_audit.audit import run_audit
     from grf_audit.sim.faults import parse_fault
     from grf_audit.sim.simulate import simulate_trial
 

@@ -83,9 +83,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _audit(args: argparse.Namespace) -> int:
-    from grf_audit.pipeline import run_audit
-    from grf_audit.report import summary_text
-    from grf_audit.viz import RerunTarget
+    from grf_audit.audit import run_audit
+    from grf_audit.report.build import summary_text
+    from grf_audit.viz.rerun import RerunTarget
 
     out = args.out if args.out is not None else Path(f"audit-{args.log.name.split('.')[0]}")
     target = None

@@ -29,9 +29,9 @@ from typing import Any
 
 import pandas as pd
 
-from . import __version__
-from .errors import GrfAuditError, InputError, MissingExtraError
-from .progress import Progress
+from grf_audit import __version__
+from grf_audit.errors import GrfAuditError, InputError, MissingExtraError
+from grf_audit.progress import Progress
 
 LOG_SUFFIXES = (".mcap", ".bag")
 STATE_NAME = "batch_state.json"
@@ -352,7 +352,7 @@ def audit_one(log: str, out: str, robot_config: str | None, model: str) -> dict[
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")
     t0 = time.perf_counter()
     try:
-        from .pipeline import run_audit
+        from grf_audit.audit import run_audit
 
         result = run_audit(log, out, robot_config=robot_config, model=model, rerun=None)
         return {"status": "audited", "report": result.report, "seconds": time.perf_counter() - t0}

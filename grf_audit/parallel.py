@@ -14,7 +14,7 @@ import traceback
 from collections.abc import Callable
 from typing import Any
 
-from .errors import GrfAuditError
+from grf_audit.errors import GrfAuditError
 
 
 def parallel_allowed() -> bool:

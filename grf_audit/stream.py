@@ -22,12 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from .align import TrialClock, _distinct_sorted, nominal_period_ns
-from .estimate.estimator import Estimates, StageWindows, estimate
-from .io.spill import SpilledLog
-from .kinematics import Window
-from .robots.config import RobotConfig
-from .types import I64, TrialLog
+from grf_audit.estimate.align import TrialClock, _distinct_sorted, nominal_period_ns
+from grf_audit.estimate.estimator import Estimates, StageWindows, estimate
+from grf_audit.estimate.kinematics import Window
+from grf_audit.io.spill import SpilledLog
+from grf_audit.robot.config import RobotConfig
+from grf_audit.types import I64, TrialLog
 
 DEFAULT_WINDOW_S = 20.0  # kept seconds per window: ~160 MB of working memory at 1 kHz (8 kB a frame)
 DEFAULT_MARGIN_S = 0.25  # E above: 4x the widest window of any stage (the 0.06 s transition guard)

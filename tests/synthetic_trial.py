@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from grf_audit.robots import suralp
-from grf_audit.sim.recording import SIDES, SimRecording
+from grf_audit.robot import suralp
+from grf_audit.sim.signals import SIDES, SimRecording
 
 G = 9.81
 

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
-from grf_audit.align import align, urdf_moving_joints
 from grf_audit.errors import ConfigError, InputError
-from grf_audit.robots import suralp
-from grf_audit.robots.config import parse_config
+from grf_audit.estimate.align import align, urdf_moving_joints
+from grf_audit.robot import suralp
+from grf_audit.robot.config import parse_config
 from grf_audit.types import ImuStream, JointStream, PressureStream, TrialLog, WrenchStream
 
 MS = 1_000_000
@@ -138,7 +138,7 @@ def test_unsorted_duplicate_stamps_and_missing_streams(cfg) -> None:
 def test_streams_stamped_on_the_timeline_are_taken_as_interpolation_gives_them() -> None:
     """A stream sampled at the timeline's own stamps is copied, not interpolated: the same values as
     np.interp (which returns the samples at their stamps), NaN samples included, and no alias of the log."""
-    from grf_audit.align import _resample
+    from grf_audit.estimate.align import _resample
 
     rng = np.random.default_rng(4)
     t = np.cumsum(rng.uniform(0.5e-3, 1.5e-3, 500))

@@ -22,10 +22,10 @@ from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 from ruamel.yaml import YAML
 
+from grf_audit.audit import run_audit
 from grf_audit.io.reader import read_log
 from grf_audit.io.typestore import default_typestore
-from grf_audit.pipeline import run_audit
-from grf_audit.robots.config import METADATA_NAME
+from grf_audit.robot.config import METADATA_NAME
 from grf_audit.types import TrialLog
 
 # name -> (storage plugin, storage files, file compression)

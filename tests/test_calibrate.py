@@ -4,8 +4,8 @@ model shows as a common-mode ratio."""
 import numpy as np
 import pytest
 
-from grf_audit.calibrate import calibrate, mass_consistency
-from grf_audit.compare import ChannelResidual
+from grf_audit.verdict.calibration import calibrate, mass_consistency
+from grf_audit.verdict.residuals import ChannelResidual
 
 W = 114 * 9.81
 

@@ -69,7 +69,7 @@ def test_foreign_mcap_without_walking_signals(capsys, tmp_path):
     assert code == 0
     assert "/tf" in out and "nav_msgs/msg/Odometry" in out
     robot = tmp_path / "robot.json"
-    from grf_audit.robots import suralp
+    from grf_audit.robot import suralp
 
     doc = suralp.config_document()
     robot.write_text(json.dumps(doc))
@@ -81,7 +81,7 @@ def test_foreign_mcap_without_walking_signals(capsys, tmp_path):
 
 def test_foreign_mcap_audit_reports_missing_signals(capsys, tmp_path):
     f = shared_path("fixtures", "formats", "evo_nav2_turtlebot.mcap")
-    from grf_audit.robots import suralp
+    from grf_audit.robot import suralp
 
     (tmp_path / "r.urdf").write_text(suralp.urdf())
     doc = dict(suralp.config_document(), urdf="r.urdf")
@@ -126,7 +126,7 @@ def test_terminated_audit_leaves_nothing(tmp_path):
     # The audit, made slow in its window loop so that the signal surely lands mid-way.
     code = (
         "import sys, time\n"
-        "import grf_audit.pipeline as p\n"
+        "import grf_audit.audit as p\n"
         "real = p.estimate_windows\n"
         "def slow(*a, **k):\n"
         "    for w in real(*a, **k):\n"

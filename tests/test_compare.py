@@ -6,7 +6,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from grf_audit.compare import (
+from grf_audit.verdict.residuals import (
     FRAME_BLOCK,
     TRANSITION_GUARD_S,
     _guarded,

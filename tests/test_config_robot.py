@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 from conftest import REPO, shared_path
 
-from grf_audit.align import align, urdf_moving_joints
 from grf_audit.errors import ConfigError, InputError
+from grf_audit.estimate.align import align, urdf_moving_joints
+from grf_audit.estimate.kinematics import build_model
 from grf_audit.io.reader import read_log
-from grf_audit.kinematics import build_model
-from grf_audit.robots import suralp
-from grf_audit.robots.config import load_config_file, parse_config
+from grf_audit.robot import suralp
+from grf_audit.robot.config import load_config_file, parse_config
 
 ICUB_CONFIG = REPO / "sample_logs" / "robots" / "icub.json"
 WRISTS = {f"{s}_wrist_{j}" for s in "lr" for j in ("prosup", "pitch", "yaw")}

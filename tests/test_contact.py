@@ -15,9 +15,9 @@ from grf_audit.estimate.contact import (
     detect_contact,
     support_phase,
 )
-from grf_audit.kinematics import FramePoses, KinematicsResult
-from grf_audit.robots import suralp
-from grf_audit.robots.config import parse_config
+from grf_audit.estimate.kinematics import FramePoses, KinematicsResult
+from grf_audit.robot import suralp
+from grf_audit.robot.config import parse_config
 
 DT = 1e-3
 
@@ -169,8 +169,8 @@ def test_support_phase_codes() -> None:
 def test_contact_parameters_from_the_configuration() -> None:
     from grf_audit.errors import ConfigError
     from grf_audit.estimate.contact import contact_params_from_config
-    from grf_audit.robots import suralp
-    from grf_audit.robots.config import parse_config
+    from grf_audit.robot import suralp
+    from grf_audit.robot.config import parse_config
 
     doc = suralp.config_document()
     assert contact_params_from_config(parse_config(doc, suralp.urdf(), "x")) is None

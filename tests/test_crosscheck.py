@@ -3,11 +3,11 @@ and the estimate says which of the two sensors is wrong."""
 
 import pytest
 
-from grf_audit.compare import ft_residuals, pressure_residuals
-from grf_audit.crosscheck import add_cross_check, cross_check
-from grf_audit.detect import DetectionContext, detect_all
+from grf_audit.audit import load_trial
 from grf_audit.estimate.estimator import estimate
-from grf_audit.pipeline import load_trial
+from grf_audit.verdict.crosscheck import add_cross_check, cross_check
+from grf_audit.verdict.detect import DetectionContext, detect_all
+from grf_audit.verdict.residuals import ft_residuals, pressure_residuals
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +51,7 @@ def test_estimate_error_seen_by_both_sensors_is_not_a_sensor_fault(tmp_path):
     disagree with it, and agree with each other): no sensor is blamed. With a real bias on the same trial,
     the sensor still is."""
     pytest.importorskip("mujoco")
-    from grf_audit.pipeline import run_audit
+    from grf_audit.audit import run_audit
     from grf_audit.sim.faults import parse_fault
     from grf_audit.sim.simulate import simulate_trial
 
@@ -67,8 +67,8 @@ def test_estimate_error_seen_by_both_sensors_is_not_a_sensor_fault(tmp_path):
 def test_spikes_both_sensors_of_a_foot_see_are_an_impact_not_a_fault():
     from conftest import SAMPLES
 
-    from grf_audit.crosscheck import _drop_impacts, _sensor_feet
-    from grf_audit.detect import Finding
+    from grf_audit.verdict.crosscheck import _drop_impacts, _sensor_feet
+    from grf_audit.verdict.detect import Finding
 
     _, cfg = load_trial(SAMPLES / "walk_healthy.mcap", None)
     ms = 1_000_000

@@ -7,10 +7,10 @@ import pickle
 import pytest
 from conftest import SAMPLES
 
-import grf_audit.pipeline as pipeline
-from grf_audit.compare import FRAME_BLOCK, ft_residuals, pressure_residuals
+import grf_audit.audit as pipeline
 from grf_audit.estimate.estimator import estimate
-from grf_audit.record import ColumnStore
+from grf_audit.io.store import ColumnStore
+from grf_audit.verdict.residuals import FRAME_BLOCK, ft_residuals, pressure_residuals
 
 WIDE = ("feet/", "ft/", "total_force_world")  # the store's (n, k) arrays
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from grf_audit.compare import ChannelResidual
-from grf_audit.detect import DetectionContext, detect_all, sensor_status
+from grf_audit.verdict.detect import DetectionContext, detect_all, sensor_status
+from grf_audit.verdict.residuals import ChannelResidual
 
 RATE = 1000
 DUR = 12.0

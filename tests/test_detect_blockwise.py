@@ -5,9 +5,8 @@ held."""
 import numpy as np
 import pytest
 
-import grf_audit.detect as detect
-from grf_audit.compare import ChannelResidual
-from grf_audit.detect import (
+import grf_audit.verdict.detect as detect
+from grf_audit.verdict.detect import (
     _grouped_median,
     _most_repeated,
     _running_sums,
@@ -15,6 +14,7 @@ from grf_audit.detect import (
     _segment_lagged_mse,
     detect_all,
 )
+from grf_audit.verdict.residuals import ChannelResidual
 
 WEIGHT = 114 * 9.81
 

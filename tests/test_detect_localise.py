@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 from scipy.ndimage import median_filter
 
-from grf_audit.compare import ChannelResidual
-from grf_audit.detect import (
+from grf_audit.verdict.detect import (
     DetectionContext,
     DropoutDetector,
     Finding,
@@ -17,6 +16,7 @@ from grf_audit.detect import (
     _runs,
     detect_all,
 )
+from grf_audit.verdict.residuals import ChannelResidual
 
 RATE = 1000
 DUR = 12.0

@@ -14,8 +14,8 @@ from grf_audit.estimate.wrench_qp import (
     regularization_matrix,
     unconstrained_optimum,
 )
-from grf_audit.robots import suralp
-from grf_audit.robots.config import parse_config
+from grf_audit.robot import suralp
+from grf_audit.robot.config import parse_config
 
 MG = suralp.TOTAL_MASS_KG * 9.81
 
@@ -104,9 +104,9 @@ def test_paper_kalman_starts_from_zero_and_lags() -> None:
 
 
 def test_smoothing_options_on_a_simulated_trial(sim_trials) -> None:
+    from grf_audit.audit import load_trial
     from grf_audit.estimate import estimate
     from grf_audit.estimate.wrench_qp import sole_constraint_matrix
-    from grf_audit.pipeline import load_trial
 
     log, cfg = load_trial(sim_trials["healthy"], None)
     base = estimate(log, cfg)

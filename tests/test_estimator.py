@@ -14,8 +14,8 @@ from scipy.spatial.transform import Rotation
 from grf_audit.estimate import PHASE_DOUBLE, estimate, to_dataframe
 from grf_audit.estimate.estimator import ft_to_ground_wrench_sole
 from grf_audit.estimate.wrench_qp import STATUS_FAILED, STATUS_NO_DATA, sole_constraint_matrix
-from grf_audit.robots import suralp
-from grf_audit.robots.config import parse_config
+from grf_audit.robot import suralp
+from grf_audit.robot.config import parse_config
 from grf_audit.types import ImuStream, JointStream, TrialLog, WrenchStream
 
 G = 9.81
@@ -196,7 +196,7 @@ def test_hanging_foot_compensated_wrench_is_zero(cfg, model) -> None:
 
 def _aligned_like(est):
     """A minimal AlignedTrial carrying the timeline, for ft_to_ground_wrench_sole (it reads only ``ft``)."""
-    from grf_audit.align import AlignedTrial
+    from grf_audit.estimate.align import AlignedTrial
 
     n = est.n
     return AlignedTrial(

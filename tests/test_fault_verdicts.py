@@ -10,7 +10,7 @@ leaked onto another point, and a pressure point's noise split around a pause."""
 
 import pytest
 
-from grf_audit.pipeline import run_audit
+from grf_audit.audit import run_audit
 
 FAST = {"single_support_s": 0.45, "double_support_s": 0.15}
 CASES = [

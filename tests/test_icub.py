@@ -11,7 +11,7 @@ import pytest
 from conftest import REPO, shared_path
 from scipy.spatial.transform import Rotation
 
-from grf_audit.kinematics import (
+from grf_audit.estimate.kinematics import (
     GRAVITY_M_S2,
     compute_kinematics,
     regular_sample_times,
@@ -117,9 +117,9 @@ def _header_frame_ids(log_path: Path, topics: list[str]) -> dict[str, set[str]]:
 def icub():
     log_path = shared_path("real_logs", "icub", "icub_walk_12s.mcap")
     shared_path("real_logs", "icub", "iCubGenova04.urdf")
-    from grf_audit.align import align
+    from grf_audit.audit import load_trial
     from grf_audit.estimate import estimate
-    from grf_audit.pipeline import load_trial
+    from grf_audit.estimate.align import align
 
     log, cfg = load_trial(log_path, ICUB_CONFIG)
     aligned = align(log, cfg)
@@ -180,7 +180,7 @@ def _frame_rotations_world(cfg, aligned, kin, rows: np.ndarray, names: list[str]
     """World orientation (k, 3, 3) of URDF frames at ``rows``: encoders and our base orientation."""
     import pinocchio as pin
 
-    from grf_audit.kinematics import build_model, frame_id
+    from grf_audit.estimate.kinematics import build_model, frame_id
 
     model = build_model(cfg)
     data = model.createData()

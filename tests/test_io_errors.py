@@ -12,8 +12,8 @@ from grf_audit.errors import InputError
 from grf_audit.io.inspect import inspect_log
 from grf_audit.io.mcap_writer import write_sensor_streams
 from grf_audit.io.reader import read_log
-from grf_audit.robots import suralp
-from grf_audit.robots.config import parse_config
+from grf_audit.robot import suralp
+from grf_audit.robot.config import parse_config
 from grf_audit.sim.sensors import apply_sensor_models
 
 

@@ -18,7 +18,7 @@ from grf_audit.errors import MissingExtraError
 from grf_audit.io import mcap_writer
 from grf_audit.io.mcap_writer import write_sensor_streams
 from grf_audit.io.reader import read_log
-from grf_audit.robots.config import config_from_metadata
+from grf_audit.robot.config import config_from_metadata
 from grf_audit.sim.faults import parse_fault
 from grf_audit.sim.sensors import apply_sensor_models
 from grf_audit.sim.simulate import output_paths, simulate_trial, truth_table, write_trial

@@ -9,11 +9,11 @@ import pinocchio as pin
 import pytest
 from scipy.spatial.transform import Rotation
 
-from grf_audit.align import AlignedTrial
 from grf_audit.errors import ConfigError
-from grf_audit.kinematics import GRAVITY_WORLD, anchor_to_feet, compute_kinematics
-from grf_audit.robots import suralp
-from grf_audit.robots.config import parse_config
+from grf_audit.estimate.align import AlignedTrial
+from grf_audit.estimate.kinematics import GRAVITY_WORLD, anchor_to_feet, compute_kinematics
+from grf_audit.robot import suralp
+from grf_audit.robot.config import parse_config
 
 DT = 1e-3
 MOUNT_RPY = (np.pi, 0.0, np.pi / 2)  # IMU upside down and turned: the mount must be undone
@@ -164,7 +164,7 @@ def test_savgol_inside_is_scipys_and_its_ends_differentiate_the_fitted_cubic() -
     on what is filtered with it)."""
     from scipy.signal import savgol_filter
 
-    from grf_audit.kinematics import _savgol
+    from grf_audit.estimate.kinematics import _savgol
 
     rng = np.random.default_rng(2)
     t = np.arange(400) * DT
@@ -183,7 +183,7 @@ def test_savgol_inside_is_scipys_and_its_ends_differentiate_the_fitted_cubic() -
 def test_smooth_derivatives_together_are_each_on_its_own() -> None:
     """Several signals differentiated in one pass get exactly their separate derivatives, also when their
     NaN rows differ (they then go through the filter apart, each run of finite rows on its own)."""
-    from grf_audit.kinematics import smooth_derivative, smooth_derivatives
+    from grf_audit.estimate.kinematics import smooth_derivative, smooth_derivatives
 
     rng = np.random.default_rng(3)
     t = np.arange(300) * DT

@@ -2,8 +2,8 @@
 
 import pytest
 
-from grf_audit.pipeline import run_audit
-from grf_audit.report import validate_report
+from grf_audit.audit import run_audit
+from grf_audit.report.build import validate_report
 
 
 def test_gap_in_a_force_sensor_is_a_stream_issue_and_a_dropout(tmp_path):

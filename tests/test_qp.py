@@ -17,8 +17,8 @@ from grf_audit.estimate.wrench_qp import (
     regularization_matrix,
     solve_wrench_qp,
 )
-from grf_audit.robots import suralp
-from grf_audit.robots.config import parse_config
+from grf_audit.robot import suralp
+from grf_audit.robot.config import parse_config
 
 MG = suralp.TOTAL_MASS_KG * 9.81
 FEET = ("left", "right")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
-from grf_audit.record import arrow_array
+from grf_audit.io.store import arrow_array
 
 
 def test_arrow_array_is_pyarrows() -> None:

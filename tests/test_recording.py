@@ -1,4 +1,4 @@
-"""The recording written in pieces while a trial is estimated (``grf_audit.recording``, ``viz.RecordingWriter``)
+"""The recording written in pieces while a trial is estimated (``grf_audit.viz.writer``, ``viz.RecordingWriter``)
 holds what one whole-trial ``write_recording`` gives; the writer process's errors come back as one line."""
 
 from __future__ import annotations
@@ -14,11 +14,11 @@ import pyarrow.parquet as pq
 import pytest
 import test_viz as tv
 
-from grf_audit import viz
 from grf_audit.errors import InputError
-from grf_audit.recording import _Truth
 from grf_audit.stream import take_frames
-from grf_audit.viz import RecordingWriter, RerunTarget, write_recording
+from grf_audit.viz import rerun as viz
+from grf_audit.viz.rerun import RecordingWriter, RerunTarget, write_recording
+from grf_audit.viz.writer import _Truth
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
 
@@ -113,7 +113,7 @@ def test_truth_by_block_is_the_whole_interpolation(tmp_path: Path) -> None:
 def test_writer_errors_are_one_line_and_leave_nothing(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, parallel: str
 ) -> None:
-    from grf_audit.pipeline import run_audit
+    from grf_audit.audit import run_audit
 
     monkeypatch.setenv("GRF_AUDIT_PARALLEL", parallel)
     out = tmp_path / "out"
@@ -130,8 +130,8 @@ def test_parallel_and_inline_writers_give_the_same_recording(
     recording, report and estimates."""
     import pyarrow.parquet as pq
 
+    from grf_audit.audit import run_audit
     from grf_audit.io import mcap_reader, reader
-    from grf_audit.pipeline import run_audit
 
     monkeypatch.setattr(mcap_reader, "_BATCH_BYTES", 64 * 1024)  # a short log in enough batches to split
     monkeypatch.setattr(reader, "_TWO_PROCESS_MIN_BATCHES", 2)
@@ -172,8 +172,8 @@ def test_a_viewer_that_is_not_there_is_a_clear_error(tmp_path: Path, monkeypatch
     nobody listening gives Rerun's give-up after a few seconds as one line, and no outputs."""
     import socket
 
+    from grf_audit.audit import run_audit
     from grf_audit.errors import GrfAuditError
-    from grf_audit.pipeline import run_audit
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

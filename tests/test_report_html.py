@@ -2,13 +2,13 @@
 
 import numpy as np
 
-from grf_audit.compare import ChannelResidual
-from grf_audit.detect import Finding
-from grf_audit.report import build_report
-from grf_audit.report_html import render_html
-from grf_audit.robots import suralp
-from grf_audit.robots.config import parse_config
+from grf_audit.report.build import build_report
+from grf_audit.report.html import render_html
+from grf_audit.robot import suralp
+from grf_audit.robot.config import parse_config
 from grf_audit.types import TrialLog
+from grf_audit.verdict.detect import Finding
+from grf_audit.verdict.residuals import ChannelResidual
 
 
 def test_html_is_self_contained_and_escaped():

@@ -16,12 +16,12 @@ import pinocchio as pin
 import pytest
 from scipy.spatial.transform import Rotation
 
-from grf_audit.align import align, urdf_moving_joints
 from grf_audit.errors import ConfigError
 from grf_audit.estimate import PHASE_DOUBLE, estimate
+from grf_audit.estimate.align import align, urdf_moving_joints
+from grf_audit.estimate.kinematics import GRAVITY_M_S2, compute_kinematics
 from grf_audit.estimate.wrench_qp import STATUS_FAILED, STATUS_NO_DATA, sole_constraint_matrix
-from grf_audit.kinematics import GRAVITY_M_S2, compute_kinematics
-from grf_audit.robots.config import RobotConfig, load_config_file
+from grf_audit.robot.config import RobotConfig, load_config_file
 from grf_audit.types import ImuStream, JointStream, TrialLog, WrenchStream
 
 CONFIG = Path(__file__).resolve().parents[1] / "sample_logs" / "robots" / "talos.json"

@@ -10,9 +10,9 @@ import pandas as pd
 import pytest
 from conftest import SAMPLES
 
-from grf_audit.pipeline import run_audit
-from grf_audit.report import validate_report
-from grf_audit.robots import suralp
+from grf_audit.audit import run_audit
+from grf_audit.report.build import validate_report
+from grf_audit.robot import suralp
 
 MG = suralp.TOTAL_MASS_KG * 9.81
 

@@ -1,4 +1,4 @@
-"""Our Savitzky-Golay coefficients and filter are scipy.signal's, bit for bit (grf_audit.savgol)."""
+"""Our Savitzky-Golay coefficients and filter are scipy.signal's, bit for bit (grf_audit.numerics)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from grf_audit import savgol
+from grf_audit import numerics as savgol
 
 
 def _cases(windows: list[int], orders: list[int], derivs: list[int]) -> list[tuple[int, int, int]]:

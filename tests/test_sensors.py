@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from synthetic_trial import standing_recording
 
-from grf_audit.robots import suralp
+from grf_audit.robot import suralp
 from grf_audit.sim.sensors import EPOCH_BASE_S, SensorNoise, apply_sensor_models
 
 REC = standing_recording(4.0, seed=1)

@@ -13,9 +13,9 @@ pytest.importorskip("mujoco")
 
 import mujoco  # noqa: E402
 
-from grf_audit.robots import suralp  # noqa: E402
+from grf_audit.robot import suralp  # noqa: E402
 from grf_audit.sim import gait, kinematics, lipm, mjcf, physics, walker  # noqa: E402
-from grf_audit.sim.recording import SIDES, SimRecording  # noqa: E402
+from grf_audit.sim.signals import SIDES, SimRecording  # noqa: E402
 
 G = 9.81
 DT = 1e-3

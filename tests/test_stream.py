@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 from conftest import shared_path
 
-from grf_audit.pipeline import run_audit
+from grf_audit.audit import run_audit
 from grf_audit.stream import PAD_MARGINS, plan_windows
 
 REPO = Path(__file__).resolve().parents[1]

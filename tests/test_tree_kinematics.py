@@ -20,11 +20,11 @@ import pytest
 from conftest import REPO, shared_path
 from scipy.spatial.transform import Rotation
 
-from grf_audit.align import AlignedTrial
-from grf_audit.kinematics import GRAVITY_WORLD, build_model, compute_kinematics
-from grf_audit.robots import suralp
-from grf_audit.robots.config import load_config_file, parse_config
-from grf_audit.tree_kinematics import TreeKinematics, _sincos, matmul_stacked, matvec_stacked
+from grf_audit.estimate.align import AlignedTrial
+from grf_audit.estimate.kinematics import GRAVITY_WORLD, build_model, compute_kinematics
+from grf_audit.robot import suralp
+from grf_audit.robot.config import load_config_file, parse_config
+from grf_audit.robot.tree_kinematics import TreeKinematics, _sincos, matmul_stacked, matvec_stacked
 
 TOL = 1e-10
 N_FRAMES = 300

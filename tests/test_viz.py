@@ -17,10 +17,10 @@ import pytest
 from rerun.chunk import RrdReader
 from scipy.spatial.transform import Rotation
 
-from grf_audit import viz
 from grf_audit.errors import GrfAuditError, InputError
-from grf_audit.robots.suralp import CONTACT_POINTS_SOLE
-from grf_audit.viz import RerunTarget, RobotScene, Series, write_recording
+from grf_audit.robot.suralp import CONTACT_POINTS_SOLE
+from grf_audit.viz import rerun as viz
+from grf_audit.viz.rerun import RerunTarget, RobotScene, Series, write_recording
 
 N = 3000  # 3 s at 1 kHz
 DT_NS = 1_000_000
@@ -385,7 +385,7 @@ def test_connect_to_a_running_server_and_fail_cleanly() -> None:
 
 
 def _robot_with_body() -> RobotScene:
-    from grf_audit.robots import suralp
+    from grf_audit.robot import suralp
 
     s = np.arange(N) * 1e-3
     base_rot = Rotation.from_euler("z", 0.2 * s[:, None]).as_matrix()
@@ -407,7 +407,7 @@ def _robot_with_body() -> RobotScene:
 def test_robot_body_from_urdf(tmp_path: Path) -> None:
     from rerun.urdf import UrdfTree
 
-    from grf_audit.robots import suralp
+    from grf_audit.robot import suralp
 
     robot = _robot_with_body()
     out = tmp_path / "trial.rrd"
@@ -465,7 +465,7 @@ def test_robot_body_from_urdf(tmp_path: Path) -> None:
 def test_pipeline_recording(tmp_path: Path) -> None:
     import pandas as pd
 
-    from grf_audit.pipeline import run_audit
+    from grf_audit.audit import run_audit
 
     samples = Path(__file__).resolve().parents[1] / "sample_logs"
     result = run_audit(samples / "walk_ft_right_bias.mcap", tmp_path)

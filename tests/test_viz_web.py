@@ -29,8 +29,8 @@ import numpy as np
 import pytest
 from test_viz import _robot_with_body, _trial
 
-from grf_audit import viz
-from grf_audit.viz import RerunTarget, write_recording
+from grf_audit.viz import rerun as viz
+from grf_audit.viz.rerun import RerunTarget, write_recording
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="needs Chromium (apt-get install -y chromium)")

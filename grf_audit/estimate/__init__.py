@@ -1,6 +1,6 @@
 """Estimation of the feet's contact forces from IMU and kinematics: contact phase, QP (13), QP (20)."""
 
-from .contact import (
+from grf_audit.estimate.contact import (
     PHASE_DOUBLE,
     PHASE_LEFT,
     PHASE_NONE,
@@ -9,7 +9,7 @@ from .contact import (
     ContactResult,
     detect_contact,
 )
-from .estimator import (
+from grf_audit.estimate.estimator import (
     DEFAULT_MODEL,
     MODELS,
     Estimates,
@@ -19,8 +19,14 @@ from .estimator import (
     ft_to_ground_wrench_sole,
     to_dataframe,
 )
-from .point_qp import PointQp, PointQpResult, build_point_qp, solve_point_qp
-from .wrench_qp import STATUS_NAMES, WrenchQp, WrenchQpResult, build_wrench_qp, solve_wrench_qp
+from grf_audit.estimate.point_qp import PointQp, PointQpResult, build_point_qp, solve_point_qp
+from grf_audit.estimate.wrench_qp import (
+    STATUS_NAMES,
+    WrenchQp,
+    WrenchQpResult,
+    build_wrench_qp,
+    solve_wrench_qp,
+)
 
 __all__ = [
     "DEFAULT_MODEL",

@@ -17,11 +17,11 @@ from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
-from ..errors import ConfigError
-from ..kinematics import GRAVITY_M_S2, KinematicsResult, Window, smooth_derivative
-from ..robots.config import RobotConfig
-from ..tree_kinematics import row_norms
-from ..types import F64, I64
+from grf_audit.errors import ConfigError
+from grf_audit.estimate.kinematics import GRAVITY_M_S2, KinematicsResult, Window, smooth_derivative
+from grf_audit.robot.config import RobotConfig
+from grf_audit.robot.tree_kinematics import row_norms
+from grf_audit.types import F64, I64
 
 PHASE_DOUBLE = 0  # both feet on the ground (or standing)
 PHASE_LEFT = 1  # left single support: only the left foot on the ground

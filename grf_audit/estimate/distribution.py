@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..types import F64
+from grf_audit.types import F64
 
 DEFAULT_MIN_SHARE = 0.02  # no foot in contact is given less than this fraction of the load
 # Below this total normal force (N) the ZMP is not defined: split evenly.

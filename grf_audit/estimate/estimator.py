@@ -21,9 +21,17 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..align import AlignedTrial, TrialClock, align
-from ..errors import ConfigError
-from ..kinematics import (
+from grf_audit.errors import ConfigError
+from grf_audit.estimate.align import AlignedTrial, TrialClock, align
+from grf_audit.estimate.contact import (
+    PHASE_LEFT,
+    PHASE_NONE,
+    PHASE_RIGHT,
+    ContactParams,
+    contact_params_from_config,
+    detect_contact,
+)
+from grf_audit.estimate.kinematics import (
     DEFAULT_DERIVATIVE_WINDOW_S,
     GRAVITY_WORLD,
     KinematicsResult,
@@ -32,25 +40,23 @@ from ..kinematics import (
     compute_kinematics,
     cross3,
 )
-from ..robots.config import FtSensorConfig, RobotConfig
-from ..types import F64, I64, TrialLog
-from .contact import (
-    PHASE_LEFT,
-    PHASE_NONE,
-    PHASE_RIGHT,
-    ContactParams,
-    contact_params_from_config,
-    detect_contact,
+from grf_audit.estimate.point_qp import DEFAULT_POINT_REGULARIZATION, build_point_qp, solve_point_qp
+from grf_audit.estimate.smoothing import (
+    DEFAULT_CUTOFF_HZ,
+    SMOOTHING_MODES,
+    kalman_smooth,
+    smoothing_gain,
+    zero_lag_smooth,
 )
-from .point_qp import DEFAULT_POINT_REGULARIZATION, build_point_qp, solve_point_qp
-from .smoothing import DEFAULT_CUTOFF_HZ, SMOOTHING_MODES, kalman_smooth, smoothing_gain, zero_lag_smooth
-from .wrench_qp import (
+from grf_audit.estimate.wrench_qp import (
     DEFAULT_REGULARIZATION,
     STATUS_FAILED,
     STATUS_NO_DATA,
     build_wrench_qp,
     solve_wrench_qp,
 )
+from grf_audit.robot.config import FtSensorConfig, RobotConfig
+from grf_audit.types import F64, I64, TrialLog
 
 if TYPE_CHECKING:
     import pandas as pd

@@ -31,11 +31,8 @@ import clarabel
 import numpy as np
 from scipy.linalg import null_space
 
-from ..kinematics import all_rows, finite_rows
-from ..robots.config import FootConfig
-from ..tree_kinematics import row_norms
-from ..types import F64
-from .wrench_qp import (
+from grf_audit.estimate.kinematics import all_rows, finite_rows
+from grf_audit.estimate.wrench_qp import (
     REGULARIZE_MODES,
     STATUS_EXACT,
     STATUS_NO_CONTACT,
@@ -48,6 +45,9 @@ from .wrench_qp import (
     kkt_step,
     thread_cache,
 )
+from grf_audit.robot.config import FootConfig
+from grf_audit.robot.tree_kinematics import row_norms
+from grf_audit.types import F64
 
 DEFAULT_POINT_REGULARIZATION = 1e-6  # w of W = w B B^T (module docstring)
 _FEASIBILITY_RTOL = 1e-9

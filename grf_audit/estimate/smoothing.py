@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..types import F64
+from grf_audit.types import F64
 
 SMOOTHING_MODES = ("none", "zero_lag", "kalman")
 DEFAULT_CUTOFF_HZ = 25.0

@@ -54,11 +54,11 @@ import clarabel
 import numpy as np
 import scipy.sparse as sp
 
-from ..kinematics import all_rows, cross3, finite_rows
-from ..robots.config import RobotConfig
-from ..tree_kinematics import row_norms
-from ..types import F64
-from .distribution import DEFAULT_MIN_SHARE, zmp_foot_shares
+from grf_audit.estimate.distribution import DEFAULT_MIN_SHARE, zmp_foot_shares
+from grf_audit.estimate.kinematics import all_rows, cross3, finite_rows
+from grf_audit.robot.config import RobotConfig
+from grf_audit.robot.tree_kinematics import row_norms
+from grf_audit.types import F64
 
 DEFAULT_REGULARIZATION = 0.01  # w of W (Section IV: W = 0.01 I)
 REGULARIZE_MODES = ("null_space", "identity")  # W = w P (default) | W = w I (the print)

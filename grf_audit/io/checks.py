@@ -24,9 +24,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..types import F64, I64, StreamIssue
+from grf_audit.types import F64, I64, StreamIssue
 
-GAP_PERIODS = 3.0  # same as grf_audit.align.MAX_GAP_PERIODS: what the aligner treats as an interruption
+GAP_PERIODS = (
+    3.0  # same as grf_audit.estimate.align.MAX_GAP_PERIODS: what the aligner treats as an interruption
+)
 CLOCK_JUMP_NS = 100_000_000  # 0.1 s step of (stamp - log time)
 EDGE_PERIODS = 10.0
 EDGE_MIN_NS = 50_000_000  # 50 ms

@@ -18,8 +18,8 @@ from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 from rosbags.typesys.store import Typestore
 
-from ..types import F64, I64, ImuStream, JointStream, PressureStream, WrenchStream
-from .cdr import CdrError, Layout, layout_of
+from grf_audit.io.cdr import CdrError, Layout, layout_of
+from grf_audit.types import F64, I64, ImuStream, JointStream, PressureStream, WrenchStream
 
 
 @dataclass

@@ -15,12 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError, InputError
-from ..robots.config import METADATA_NAME, RobotConfig, config_from_metadata
-from ..types import I64, StreamIssue, TrialLog
-from .checks import MAX_LISTED, median_period_ns
-from .reader import Selection, list_topics, read_log, select_topics
-from .typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED
+from grf_audit.errors import ConfigError, InputError
+from grf_audit.io.checks import MAX_LISTED, median_period_ns
+from grf_audit.io.reader import Selection, list_topics, read_log, select_topics
+from grf_audit.io.typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED
+from grf_audit.robot.config import METADATA_NAME, RobotConfig, config_from_metadata
+from grf_audit.types import I64, StreamIssue, TrialLog
 
 # checks._capped folds the occurrences of a kind past MAX_LISTED into one issue "N more ... events".
 _MORE = re.compile(r"^(\d+) more ")

@@ -35,8 +35,8 @@ from mcap.stream_reader import CRCValidationError, StreamReader
 from numpy.lib.stride_tricks import sliding_window_view
 from numpy.typing import NDArray
 
-from ..types import I64
-from .decode import ChannelDecoder
+from grf_audit.io.decode import ChannelDecoder
+from grf_audit.types import I64
 
 MAGIC = b"\x89MCAP0\r\n"
 _OP_CHUNK, _OP_MESSAGE, _OP_MESSAGE_INDEX = 0x06, 0x05, 0x07

@@ -43,12 +43,19 @@ from mcap.records import (
 )
 from numpy.typing import NDArray
 
-from ..robots import suralp
-from ..robots.config import METADATA_NAME
-from ..sim.sensors import SensorStreams
-from ..types import I64, ImuStream, JointStream, PressureStream, WrenchStream
-from .cdr import Layout, encode_rows, layout_of
-from .typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore, ros2msg_schema
+from grf_audit.io.cdr import Layout, encode_rows, layout_of
+from grf_audit.io.typestore import (
+    FOOT_PRESSURE,
+    IMU,
+    JOINT_STATE,
+    WRENCH_STAMPED,
+    default_typestore,
+    ros2msg_schema,
+)
+from grf_audit.robot import suralp
+from grf_audit.robot.config import METADATA_NAME
+from grf_audit.sim.sensors import SensorStreams
+from grf_audit.types import I64, ImuStream, JointStream, PressureStream, WrenchStream
 
 MAGIC = b"\x89MCAP0\r\n"
 CHUNK_SIZE = 1 << 20  # uncompressed bytes per chunk, as mcap's own writer

@@ -32,18 +32,18 @@ from rosbags.typesys import TypesysError, get_types_from_idl, get_types_from_msg
 from rosbags.typesys.base import Nodetype
 from rosbags.typesys.store import Typestore
 
-from ..errors import InputError
-from ..parallel import Forked, parallel_allowed
-from ..robots.config import RobotConfig
-from ..types import (
+from grf_audit.errors import InputError
+from grf_audit.io.cdr import CdrError
+from grf_audit.io.decode import ChannelDecoder, imu_batch, joint_batch, pressure_batch, wrench_batch
+from grf_audit.io.mcap_reader import LIBRARY_ERRORS, MAGIC, McapFile, McapFormatError
+from grf_audit.io.spill import SpilledLog, SpillWriter
+from grf_audit.io.typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore
+from grf_audit.parallel import Forked, parallel_allowed
+from grf_audit.robot.config import RobotConfig
+from grf_audit.types import (
     TopicInfo,
     TrialLog,
 )
-from .cdr import CdrError
-from .decode import ChannelDecoder, imu_batch, joint_batch, pressure_batch, wrench_batch
-from .mcap_reader import LIBRARY_ERRORS, MAGIC, McapFile, McapFormatError
-from .spill import SpilledLog, SpillWriter
-from .typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
 _BAG_BATCH_MESSAGES = 20_000  # raw bag messages decoded and spilled at a time

@@ -23,8 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..record import Column
-from ..types import (
+from grf_audit.io.checks import CHUNK_ROWS, check_stream, check_stream_chunked
+from grf_audit.io.decode import ImuBatch, JointBatch, PressureBatch, WrenchBatch
+from grf_audit.io.store import Column
+from grf_audit.types import (
     F64,
     I64,
     ImuStream,
@@ -35,8 +37,6 @@ from ..types import (
     TrialLog,
     WrenchStream,
 )
-from .checks import CHUNK_ROWS, check_stream, check_stream_chunked
-from .decode import ImuBatch, JointBatch, PressureBatch, WrenchBatch
 
 KINDS = ("imu", "joints", "wrench", "pressure")
 _FLOAT = np.dtype(np.float64)

@@ -42,8 +42,8 @@ from typing import Any
 
 import numpy as np
 
-from ..types import F64, I64, PressureStream, WrenchStream
-from .sensors import SensorStreams
+from grf_audit.sim.sensors import SensorStreams
+from grf_audit.types import F64, I64, PressureStream, WrenchStream
 
 FT_CHANNELS = ("fx", "fy", "fz", "tx", "ty", "tz")
 PRESSURE_CHANNELS = ("p1", "p2", "p3", "p4")

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import InputError
-from ..robots import suralp
-from ..types import F64
+from grf_audit.errors import InputError
+from grf_audit.robot import suralp
+from grf_audit.types import F64
 
 DOUBLE_SUPPORT = 0  # also standing
 LEFT_SUPPORT = 1  # left foot supports, right foot swings

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..robots import suralp
-from ..types import F64
+from grf_audit.robot import suralp
+from grf_audit.types import F64
 
 
 def rot_x(a: F64) -> F64:

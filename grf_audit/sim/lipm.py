@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.signal import lfilter
 
-from ..types import F64
+from grf_audit.types import F64
 
 
 def stable_root(omega: float, dt: float) -> tuple[float, float]:

@@ -1,6 +1,6 @@
 """The MuJoCo model of the SURALP-like biped, built from the same ``Body`` list as the estimator's URDF.
 
-``grf_audit.robots.suralp.bodies()`` is the one source of truth: masses, centres of mass, inertias, joint
+``grf_audit.robot.suralp.bodies()`` is the one source of truth: masses, centres of mass, inertias, joint
 axes, origins and ranges go into the MJCF unchanged, so the simulated robot and the estimator's model can only
 differ where a caller asks for it explicitly (``ModelErrors``).
 
@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..errors import MissingExtraError
-from ..robots import suralp
+from grf_audit.errors import MissingExtraError
+from grf_audit.robot import suralp
 
 if TYPE_CHECKING:  # pragma: no cover
     import mujoco

@@ -26,13 +26,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ..errors import InputError, SimulationError
-from ..robots import suralp
-from ..types import F64
-from .gait import GaitParams, plan_gait
-from .mjcf import ModelErrors, ModelIndex, build_model, import_mujoco, model_index
-from .recording import SIDES, SimRecording
-from .walker import ReferenceWindow, Walker, WalkerParams
+from grf_audit.errors import InputError, SimulationError
+from grf_audit.robot import suralp
+from grf_audit.sim.gait import GaitParams, plan_gait
+from grf_audit.sim.mjcf import ModelErrors, ModelIndex, build_model, import_mujoco, model_index
+from grf_audit.sim.signals import SIDES, SimRecording
+from grf_audit.sim.walker import ReferenceWindow, Walker, WalkerParams
+from grf_audit.types import F64
 
 CONTACT_FORCE_THRESHOLD_N = 1.0  # a foot "touches the ground" when its normal contact force exceeds this
 N_POINTS = suralp.CONTACT_POINTS_SOLE.shape[0]

@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..robots import suralp
-from ..types import F64, I64, ImuStream, JointStream, PressureStream, WrenchStream
-from .recording import SimRecording
+from grf_audit.robot import suralp
+from grf_audit.sim.signals import SimRecording
+from grf_audit.types import F64, I64, ImuStream, JointStream, PressureStream, WrenchStream
 
 EPOCH_BASE_S = 1_750_000_000
 

@@ -20,12 +20,12 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from ..errors import MissingExtraError
-from ..io.mcap_writer import WriteStats, write_sensor_streams
-from ..robots import suralp
-from .faults import FaultSpec, faults_to_json, inject_faults
-from .recording import SIDES, SimRecording
-from .sensors import SensorStreams, apply_sensor_models
+from grf_audit.errors import MissingExtraError
+from grf_audit.io.mcap_writer import WriteStats, write_sensor_streams
+from grf_audit.robot import suralp
+from grf_audit.sim.faults import FaultSpec, faults_to_json, inject_faults
+from grf_audit.sim.sensors import SensorStreams, apply_sensor_models
+from grf_audit.sim.signals import SIDES, SimRecording
 
 WRENCH_COLUMNS = ("fx", "fy", "fz", "mx", "my", "mz")
 
@@ -73,10 +73,10 @@ def simulate_trial(
         import mujoco  # noqa: F401 - the optional simulator; physics needs it
     except ImportError as err:
         raise MissingExtraError("mujoco", "sim") from err
-    from . import physics
+    from grf_audit.sim import physics
 
     t0 = time.perf_counter()
-    from .gait import GaitParams
+    from grf_audit.sim.gait import GaitParams
 
     params = GaitParams(**gait) if gait else None
     rec = physics.simulate_walk(duration_s, seed, gait_params=params)

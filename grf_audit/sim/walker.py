@@ -29,12 +29,12 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numpy.typing import NDArray
 
-from ..robots import suralp
-from ..types import F64
-from . import lipm
-from .gait import GaitPlan
-from .kinematics import ForwardKinematics, leg_geometry, leg_ik, rot_x, rot_y, rot_z
-from .mjcf import GRAVITY_M_S2, TIMESTEP_S
+from grf_audit.robot import suralp
+from grf_audit.sim import lipm
+from grf_audit.sim.gait import GaitPlan
+from grf_audit.sim.kinematics import ForwardKinematics, leg_geometry, leg_ik, rot_x, rot_y, rot_z
+from grf_audit.sim.mjcf import GRAVITY_M_S2, TIMESTEP_S
+from grf_audit.types import F64
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .compare import ChannelResidual
+from grf_audit.verdict.residuals import ChannelResidual
 
 PLOT_MARGIN_S = 2.0
 MAX_PLOT_POINTS = 4000

@@ -12,7 +12,7 @@ import numpy as np
 from scipy.linalg import lstsq
 from scipy.ndimage import convolve1d
 
-from .types import F64
+from grf_audit.types import F64
 
 
 def savgol_coeffs(window_length: int, polyorder: int, deriv: int = 0, delta: float = 1.0) -> F64:

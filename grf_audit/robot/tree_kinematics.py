@@ -39,7 +39,7 @@ from typing import Any, TypeAlias
 import numpy as np
 import pinocchio as pin
 
-from .types import F64
+from grf_audit.types import F64
 
 # A per-frame scalar: a symbolic array over the frames of a chunk, or a Python float constant (folded while
 # the program is traced).

@@ -15,10 +15,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import ConfigError, InputError
-from .robots.config import RobotConfig
-from .tree_kinematics import row_norms
-from .types import F64, I64, TrialLog
+from grf_audit.errors import ConfigError, InputError
+from grf_audit.robot.config import RobotConfig
+from grf_audit.robot.tree_kinematics import row_norms
+from grf_audit.types import F64, I64, TrialLog
 
 # A stream counts as interrupted where two consecutive samples are more than this many median periods apart.
 MAX_GAP_PERIODS = 3.0
@@ -62,8 +62,8 @@ class AlignedTrial:
 
     def sampling_clock(self) -> tuple[F64, float]:
         """The frames' regularised sampling times (s from ``t0_ns``) and the nominal step (s): what derivatives
-        are taken against (``grf_audit.kinematics.regular_sample_times``)."""
-        from .kinematics import regular_sample_times
+        are taken against (``grf_audit.estimate.kinematics.regular_sample_times``)."""
+        from grf_audit.estimate.kinematics import regular_sample_times
 
         if self.clock is None:
             t = regular_sample_times(self.t_s)
@@ -93,7 +93,7 @@ class TrialClock:
     def with_periods(cls, frame_t_ns: I64, stream_period_ns: dict[str, float]) -> TrialClock:
         """The clock of a trial from its timeline and its streams' ``nominal_period_ns`` (a caller that reads
         the streams one at a time computes those in turn)."""
-        from .kinematics import regular_sample_times
+        from grf_audit.estimate.kinematics import regular_sample_times
 
         t0 = int(frame_t_ns[0])
         regular = regular_sample_times(_seconds(frame_t_ns, np.int64(t0)))

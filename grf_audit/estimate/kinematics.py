@@ -28,12 +28,12 @@ import pinocchio as pin
 from scipy.ndimage import convolve1d
 from scipy.spatial.transform import Rotation
 
-from .align import AlignedTrial
-from .errors import ConfigError
-from .robots.config import RobotConfig
-from .savgol import savgol_coeffs, savgol_filter
-from .tree_kinematics import TreeKinematics, matmul_stacked, matvec_stacked
-from .types import F64, I64
+from grf_audit.errors import ConfigError
+from grf_audit.estimate.align import AlignedTrial
+from grf_audit.numerics import savgol_coeffs, savgol_filter
+from grf_audit.robot.config import RobotConfig
+from grf_audit.robot.tree_kinematics import TreeKinematics, matmul_stacked, matvec_stacked
+from grf_audit.types import F64, I64
 
 GRAVITY_M_S2 = 9.81  # MuJoCo's default and the simulator's
 GRAVITY_WORLD = np.array([0.0, 0.0, -GRAVITY_M_S2])

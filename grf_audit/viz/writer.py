@@ -11,7 +11,7 @@ recording is the same). The audit hands it, over a pipe, what it needs in this o
     conclude    the findings and the summary; the writer finishes the recording and answers
 
 so that the estimation and then the verdict (in the audit's process) overlap the Rerun encoder (in the
-writer's). The two share files only: the column store (``grf_audit.record``: every value is read from disk by
+writer's). The two share files only: the column store (``grf_audit.io.store``: every value is read from disk by
 block of rows, so neither process holds a whole-trial plot) and one scene file per window.
 """
 
@@ -29,14 +29,14 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from .errors import GrfAuditError, InputError
-from .parallel import parallel_allowed
-from .record import Column, ColumnStore, LazyArray
-from .robots.config import RobotConfig
+from grf_audit.errors import GrfAuditError, InputError
+from grf_audit.io.store import Column, ColumnStore, LazyArray
+from grf_audit.parallel import parallel_allowed
+from grf_audit.robot.config import RobotConfig
 
 if TYPE_CHECKING:
-    from .viz import RecordingWriter
-    from .viz_data import RerunTarget, RobotScene, Series
+    from grf_audit.viz.data import RerunTarget, RobotScene, Series
+    from grf_audit.viz.rerun import RecordingWriter
 
 # Half-width of an estimate's band: this many robust standard deviations of the residual (about 95 %).
 BAND_SIGMAS = 2.0
@@ -158,8 +158,8 @@ def audit_series(
     pressure point) as the lines of ``sensors/<sensor>/<channel>``, the sensor's residuals as the lines of
     ``sensors/<sensor>/residual``; per foot the sole-frame wrench and point forces against the F/T and
     pressure sensors and the simulator's truth (``feet/<foot>/<channel>``)."""
-    from .estimate.estimator import WRENCH_COLUMNS
-    from .viz_data import Series
+    from grf_audit.estimate.estimator import WRENCH_COLUMNS
+    from grf_audit.viz.data import Series
 
     n = int(truth.frame_t_ns.shape[0])
     series: list[Series] = []
@@ -246,7 +246,7 @@ class _Job:
         measured_ft: Sequence[str],
         first_scene: Path | None,
     ) -> None:
-        from .viz import RecordingWriter
+        from grf_audit.viz.rerun import RecordingWriter
 
         self.scratch.mkdir(parents=True, exist_ok=True)
         self.store, self.meta = store, meta
@@ -458,7 +458,7 @@ def _writer_main(job: _Job, conn: Any) -> None:
     try:
         # Rerun is imported here, while the audit estimates its first window (the audit's process never
         # imports it for a file target: 0.4 s off its path).
-        from . import viz  # noqa: F401
+        from grf_audit.viz import rerun  # noqa: F401
 
         while True:
             try:

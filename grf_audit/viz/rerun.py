@@ -58,10 +58,10 @@ import rerun.blueprint as rrb  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from .errors import GrfAuditError, InputError  # noqa: E402
-from .types import F64, I64  # noqa: E402
-from .viz_data import PATH_PART as _PATH_PART  # noqa: E402
-from .viz_data import RerunTarget, RobotScene, Series  # noqa: E402
+from grf_audit.errors import GrfAuditError, InputError  # noqa: E402
+from grf_audit.types import F64, I64  # noqa: E402
+from grf_audit.viz.data import PATH_PART as _PATH_PART  # noqa: E402
+from grf_audit.viz.data import RerunTarget, RobotScene, Series  # noqa: E402
 
 APPLICATION_ID = "grf_audit"
 TIMELINE = "log_time"
@@ -124,7 +124,7 @@ def write_recording(
     ``start_ns``; or a function returning them and the summary, called once the series and the scene are
     sent. ``robot_t_ns``: the ``robot`` scene is on this clock of its own, already decimated to its rate;
     None: on ``t_ns``. Series values may be any array-like with ``shape`` that NumPy can read
-    (``grf_audit.record.LazyArray``; with a ``read(a, b)`` method, a block of frames at a time). The series
+    (``grf_audit.io.store.LazyArray``; with a ``read(a, b)`` method, a block of frames at a time). The series
     are sent at the rate ``target.series_rate_hz`` asks for (automatic: every frame up to
     :data:`FULL_RATE_MAX_ROWS` frames, else a min/max envelope; see :func:`series_bin_frames`). A ``.rrd``
     file appears complete or not at all: it is written under a temporary name in the same directory and

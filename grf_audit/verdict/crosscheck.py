@@ -11,7 +11,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .compare import (
+from grf_audit.estimate.kinematics import GRAVITY_M_S2
+from grf_audit.robot.config import RobotConfig
+from grf_audit.verdict.detect import DetectionContext, Finding, OffsetDetector, _overlaps_any
+from grf_audit.verdict.residuals import (
     FRAME_BLOCK,
     ChannelResidual,
     _masks,
@@ -21,9 +24,6 @@ from .compare import (
     pressure_sum,
     sole_wrench_column,
 )
-from .detect import DetectionContext, Finding, OffsetDetector, _overlaps_any
-from .kinematics import GRAVITY_M_S2
-from .robots.config import RobotConfig
 
 # The estimate sides with one sensor when the other's mismatch with it is this many times larger.
 BLAME_RATIO = 2.0

@@ -10,11 +10,11 @@ import grf_audit_schemas
 import jsonschema
 import numpy as np
 
-from . import __version__
-from .calibrate import ChannelCalibration, MassConsistency
-from .detect import Finding, sensor_status
-from .robots.config import RobotConfig
-from .types import TrialLog
+from grf_audit import __version__
+from grf_audit.robot.config import RobotConfig
+from grf_audit.types import TrialLog
+from grf_audit.verdict.calibration import ChannelCalibration, MassConsistency
+from grf_audit.verdict.detect import Finding, sensor_status
 
 PHASE_NAMES = {0: "double_support", 1: "left_single_support", 2: "right_single_support", 3: "no_contact"}
 

@@ -17,30 +17,41 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from .calibrate import ChannelCalibration, MassConsistency, calibrate_channel, mass_consistency
-from .compare import ChannelResidual, _masks, claimed_accuracy, ft_residuals, pressure_residuals
-from .crosscheck import add_cross_check, cross_check, drop_estimate_errors
-from .detect import DetectionContext, Finding, channel_findings, detect_all
-from .errors import InputError
-from .estimate.estimator import Estimates, estimate_columns
-from .io.reader import spill_log
-from .io.spill import SpilledLog
-from .kinematics import GRAVITY_M_S2
-from .parallel import Forked, parallel_allowed
-from .progress import Progress
-from .record import ColumnStore, LazyMapping, ParquetSink, release_memory
-from .recording import RecordingProcess, save_scene
-from .report import build_report, report_json, summary_text
-from .report_html import render_html
-from .robots.config import RobotConfig, config_from_metadata, load_config_file
-from .stream import (
+from grf_audit.errors import InputError
+from grf_audit.estimate.estimator import Estimates, estimate_columns
+from grf_audit.estimate.kinematics import GRAVITY_M_S2
+from grf_audit.io.reader import spill_log
+from grf_audit.io.spill import SpilledLog
+from grf_audit.io.store import ColumnStore, LazyMapping, ParquetSink, release_memory
+from grf_audit.parallel import Forked, parallel_allowed
+from grf_audit.progress import Progress
+from grf_audit.report.build import build_report, report_json, summary_text
+from grf_audit.report.html import render_html
+from grf_audit.robot.config import RobotConfig, config_from_metadata, load_config_file
+from grf_audit.stream import (
     DEFAULT_WINDOW_S,
     WindowPlan,
     estimate_windows,
     slice_frames,
     trial_timeline,
 )
-from .types import TrialLog
+from grf_audit.types import TrialLog
+from grf_audit.verdict.calibration import (
+    ChannelCalibration,
+    MassConsistency,
+    calibrate_channel,
+    mass_consistency,
+)
+from grf_audit.verdict.crosscheck import add_cross_check, cross_check, drop_estimate_errors
+from grf_audit.verdict.detect import DetectionContext, Finding, channel_findings, detect_all
+from grf_audit.verdict.residuals import (
+    ChannelResidual,
+    _masks,
+    claimed_accuracy,
+    ft_residuals,
+    pressure_residuals,
+)
+from grf_audit.viz.writer import RecordingProcess, save_scene
 
 _T = TypeVar("_T")
 
@@ -110,12 +121,12 @@ def run_audit(
     window_s: float = DEFAULT_WINDOW_S,
     show_progress: bool | None = None,
 ) -> AuditResult:
-    """Audit one log. ``rerun`` is a ``grf_audit.viz.RerunTarget``; None writes ``out_dir/<log stem>.rrd``.
+    """Audit one log. ``rerun`` is a ``grf_audit.viz.rerun.RerunTarget``; None writes ``out_dir/<log stem>.rrd``.
 
     The trial is estimated ``window_s`` seconds at a time (``grf_audit.stream``: every frame as one
     whole-trial run gives it, so the report does not depend on ``window_s``); what the detectors and the
-    recording need of every frame waits on disk (``grf_audit.record``), so memory does not grow with the
-    trial's length. The recording is written meanwhile by a process of its own (``grf_audit.recording``).
+    recording need of every frame waits on disk (``grf_audit.io.store``), so memory does not grow with the
+    trial's length. The recording is written meanwhile by a process of its own (``grf_audit.viz.writer``).
     ``show_progress``: a bar with rate and time left (None: when stdout is a terminal)."""
     log_path = Path(log_path)
     out_dir = Path(out_dir)
@@ -131,7 +142,9 @@ def run_audit(
         out_dir.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=".grf_audit-", dir=out_dir))
         stem = log_path.name.split(".")[0] if log_path.is_file() else log_path.name
-        from .viz_data import RerunTarget  # Rerun itself: only in the process that writes the recording
+        from grf_audit.viz.data import (
+            RerunTarget,  # Rerun itself: only in the process that writes the recording
+        )
 
         target = rerun or RerunTarget(save_path=staging / f"{stem}.rrd", series_rate_hz=rerun_rate_hz)
         release_memory()
@@ -574,7 +587,7 @@ def _calibration(
         if f.sensor in ft_names:
             end_ns = log.end_ns if f.end_s is None else log.start_ns + int(round(f.end_s * 1e9))
             suspicious |= (est.t_ns >= start_ns) & (est.t_ns <= end_ns)
-    from .compare import ft_sole_column, total_force_column
+    from grf_audit.verdict.residuals import ft_sole_column, total_force_column
 
     # Only the F/T channels are calibrated (as ``calibrate`` does): read only those.
     ft = [i for i in range(len(channels)) if _about(channels, i).kind == "force_torque"]
@@ -620,9 +633,9 @@ def _robot_scene(log: TrialLog, config: RobotConfig, est: Estimates, rows: np.nd
     encoders, soles, point forces (estimated and the pressure sensors'), CoPs (estimated; measured from the
     F/T sensor, else the pressure array), CoM, and the friction pyramid where one of the foot's QP (13)
     constraints binds. Only the arrays the scene shows are indexed (1/20 of the frames at 50 Hz)."""
-    from .estimate.estimator import cop_from_wrench
-    from .estimate.wrench_qp import sole_constraint_matrix
-    from .viz_data import RobotScene
+    from grf_audit.estimate.estimator import cop_from_wrench
+    from grf_audit.estimate.wrench_qp import sole_constraint_matrix
+    from grf_audit.viz.data import RobotScene
 
     kin = est.kinematics
     t_ns = est.t_ns[rows]

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .compare import FRAME_BLOCK, ChannelResidual
-from .detect import FLOOR_STANCE, FLOOR_SWING
+from grf_audit.verdict.detect import FLOOR_STANCE, FLOOR_SWING
+from grf_audit.verdict.residuals import FRAME_BLOCK, ChannelResidual
 
 CALIBRATION_BLOCK_S = 2.0
 T_95 = 2.0  # two-sided 95 % for the block counts we see (a Student t with >= 5 blocks is within 15 % of it)

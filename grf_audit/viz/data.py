@@ -1,5 +1,5 @@
 """What a recording is made of, as plain data: where it goes (``RerunTarget``), its time series (``Series``)
-and its 3-D scene (``RobotScene``). Apart from ``grf_audit.viz`` so that the audit's process can describe a
+and its 3-D scene (``RobotScene``). Apart from ``grf_audit.viz.rerun`` so that the audit's process can describe a
 recording without importing Rerun (0.4 s), which only the process that writes it needs."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .types import F64
+from grf_audit.types import F64
 
 PATH_PART = re.compile(r"^[A-Za-z0-9_.\-]+$")  # one part of an entity path
 
@@ -56,7 +56,7 @@ class RerunTarget:
     """Where a recording goes: exactly one of a ``.rrd`` file, a new viewer, or a running viewer by URL.
 
     ``series_rate_hz`` is the time series' rows per second: None (automatic) keeps every frame of a trial up
-    to :data:`grf_audit.viz.FULL_RATE_MAX_ROWS` frames and makes a longer one a min/max envelope of that many
+    to :data:`grf_audit.viz.rerun.FULL_RATE_MAX_ROWS` frames and makes a longer one a min/max envelope of that many
     rows; a number asks for that many envelope rows per second (``math.inf``: every frame, however long).
     """
 

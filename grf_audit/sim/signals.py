@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from ..types import F64, I64
+from grf_audit.types import F64, I64
 
 SIDES = ("left", "right")
 

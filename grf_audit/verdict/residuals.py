@@ -21,10 +21,10 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
-from .errors import ConfigError
-from .kinematics import GRAVITY_M_S2
-from .robots.config import FtSensorConfig, RobotConfig
-from .types import F64, I64
+from grf_audit.errors import ConfigError
+from grf_audit.estimate.kinematics import GRAVITY_M_S2
+from grf_audit.robot.config import FtSensorConfig, RobotConfig
+from grf_audit.types import F64, I64
 
 FT_CHANNELS = ("fx", "fy", "fz", "tx", "ty", "tz")
 # Frames this close to a contact change are not compared: the estimate's switch is binary and real
@@ -259,7 +259,7 @@ def claimed_accuracy(ch: ChannelResidual, model: str, flagged: list[tuple[int, i
     """What the estimate vouches for on one channel of this trial: the robust spread (1.4826 MAD) of the
     residual in swing and in single-support stance, outside the intervals ``flagged`` (ns) of this channel's
     findings, next to the trust floors the detectors judge it by (NOTES.md: only these frames are observable)."""
-    from .detect import FLOOR_STANCE, FLOOR_SWING
+    from grf_audit.verdict.detect import FLOOR_STANCE, FLOOR_SWING
 
     ok = np.isfinite(ch.residual)
     for a, b in flagged:

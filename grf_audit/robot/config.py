@@ -18,8 +18,8 @@ import grf_audit_schemas
 import jsonschema
 import numpy as np
 
-from ..errors import ConfigError
-from ..types import F64
+from grf_audit.errors import ConfigError
+from grf_audit.types import F64
 
 METADATA_NAME = "grf_audit.robot"  # MCAP metadata record holding {"config": json, "urdf": xml}
 

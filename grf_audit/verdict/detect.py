@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.ndimage import median_filter
 
-from .compare import FRAME_BLOCK, ChannelResidual
+from grf_audit.verdict.residuals import FRAME_BLOCK, ChannelResidual
 
 WINDOW_S = 0.5
 K_SIGMA = 6.0  # window medians beyond this many robust deviations of the trial's own spread
