@@ -28,6 +28,7 @@ from grf_audit.progress import Progress
 from grf_audit.report.build import build_report, report_json, summary_text
 from grf_audit.report.html import render_html
 from grf_audit.robot.config import RobotConfig, config_from_metadata, load_config_file
+from grf_audit.robot.model import RobotModel
 from grf_audit.stream import (
     DEFAULT_WINDOW_S,
     WindowPlan,
@@ -152,12 +153,17 @@ def run_audit(
         writer = RecordingProcess(target, stem, spilled.start_ns, _truth_beside(log_path), scratch / "writer")
         clock = trial_timeline(spilled)
         frame_t_ns = np.zeros(0, dtype=np.int64) if clock is None else clock.frame_t_ns
-        acc = _Accumulator(config, ColumnStore(scratch / "record"), scratch / "estimates.parquet", frame_t_ns)
+        acc = _Accumulator(
+            RobotModel.from_config(config),
+            ColumnStore(scratch / "record"),
+            scratch / "estimates.parquet",
+            frame_t_ns,
+        )
         span_s = (spilled.end_ns - spilled.start_ns) * 1e-9
         with Progress(enabled=show_progress) as bars:
             task = bars.add_task(f"audit {log_path.name}", total=span_s, unit="s")
             for i, (plan, est, wlog) in enumerate(
-                estimate_windows(spilled, config, model, window_s=window_s, clock=clock)
+                estimate_windows(spilled, acc.robot, model, window_s=window_s, clock=clock)
             ):
                 scene, scene_t = acc.add(plan, est, wlog)
                 acc.store.flush()  # the writer reads the window's rows from disk
@@ -330,9 +336,9 @@ class _Accumulator:
     the estimates table in a Parquet file, the 3-D scene at its own rate."""
 
     def __init__(
-        self, config: RobotConfig, store: ColumnStore, parquet_path: Path, frame_t_ns: np.ndarray
+        self, robot: RobotModel, store: ColumnStore, parquet_path: Path, frame_t_ns: np.ndarray
     ) -> None:
-        self.config = config
+        self.robot, self.config = robot, robot.config
         self.frame_t_ns = frame_t_ns  # the trial's timeline: the kept frames' stamps, window after window
         self.n_frames = frame_t_ns.size
         self.store = store
@@ -363,7 +369,7 @@ class _Accumulator:
         self.mass, self.model = float(est.total_mass_kg), est.model
         self.measured_ft = tuple(est.measured_ft_wrench_sole)
         # Channels on the whole window (their transition guards look past the kept span), then kept.
-        chans = ft_residuals(est, config, self.mass) + pressure_residuals(est, config, self.mass)
+        chans = ft_residuals(est, self.robot, self.mass) + pressure_residuals(est, config, self.mass)
         first = not self.channels and not self.small
         for ch in chans:
             key = f"ch/{ch.sensor}/{ch.channel}"

@@ -82,3 +82,29 @@ def _fit_edge(
     for j in range(c.shape[0]):
         values = values * i + c[j]
     y[at_start:at_stop] = (values / (delta**deriv)).reshape(-1)
+
+
+def regular_sample_times(t: F64, window_s: float = 1.0) -> F64:
+    """The sampling clock behind jittered stamps: a local straight line through the stamps against the sample
+    index (a first-order Savitzky-Golay fit over ``window_s``). Stamps of a uniform clock come back unchanged
+    (a line is fitted exactly); stamps that scatter around a steady rate (a receiver's time of arrival) come
+    back evenly spaced; a slow drift of the rate is kept. A stamp step above 3 median periods is taken for a
+    real gap (dropped samples) and each side of it is regularised on its own."""
+    t = np.asarray(t, dtype=np.float64)
+    if t.shape[0] < 5:
+        return t.copy()
+    d = np.diff(t)
+    med = float(np.median(d))
+    if med <= 0:
+        return t.copy()
+    out = t.copy()
+    cuts = np.concatenate([[0], np.flatnonzero(d > 3.0 * med) + 1, [t.shape[0]]])
+    win = max(5, int(round(window_s / med)) | 1)
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        w = min(win, b - a if (b - a) % 2 else b - a - 1)  # odd, at most the run's length
+        if w >= 3:
+            out[a:b] = savgol_filter(t[a:b], w, 1)
+    # Keep it strictly increasing (a fit never reorders a steady clock; this guards degenerate input).
+    if np.any(np.diff(out) <= 0):
+        return t.copy()
+    return out

@@ -1,17 +1,15 @@
-"""A trial estimated window by window, with every frame exactly as one run over the whole trial gives it.
+"""A trial estimated window by window, with every frame as one run over the whole trial gives it.
 
 Windows cut the timeline (the joint-state stamps) into consecutive kept spans of ``window_s`` seconds. Each
 window also reads ``PAD_MARGINS * margin_s`` before and after its kept span, so that every windowed
 operation (Savitzky-Golay derivatives, the transition guards of the comparisons, the short-run clean-up of
-the contact flags) sees at each kept frame the same samples as over the whole trial. The recursive filters
-cannot be padded that way; each starts from the state the previous window handed on (``StageWindows``):
-
-    window start --E-- orientation (complementary filter) --E-- contact (hysteresis) --E-- odometry --E-- kept
-
-each a margin E after the one it depends on, so that its inputs are exact where it starts. The trial's clock
-(time origin, regularised sampling times, nominal periods: ``TrialClock``) is the whole trial's, never a
-window's, and a window's samples are chosen by stamp from the whole log's sorted index (``SpilledLog``), so
-late or out-of-order messages land where a whole-trial read puts them.
+the contact flags) sees at each kept frame the same samples as over the whole trial. The recursive stages
+(orientation filter, contact hysteresis, leg odometry) are the same objects for every window (one
+``Estimator``): each commits the frames before the end of a window's kept span, where its inputs are the
+whole trial's, and the next window goes on from there (``estimate.advance``). The trial's clock (time origin,
+regularised sampling times, nominal periods: ``TrialClock``) is the whole trial's, never a window's, and a
+window's samples are chosen by stamp from the whole log's sorted index (``SpilledLog``), so late or
+out-of-order messages land where a whole-trial read puts them.
 """
 
 from __future__ import annotations
@@ -22,16 +20,15 @@ from typing import Any
 
 import numpy as np
 
-from grf_audit.estimate.align import TrialClock, _distinct_sorted, nominal_period_ns
-from grf_audit.estimate.estimator import Estimates, StageWindows, estimate
-from grf_audit.estimate.kinematics import Window
+from grf_audit.estimate.align import TrialClock, distinct_sorted, nominal_period_ns
+from grf_audit.estimate.estimator import Estimates, Estimator
 from grf_audit.io.spill import SpilledLog
-from grf_audit.robot.config import RobotConfig
+from grf_audit.robot.model import RobotModel
 from grf_audit.types import I64, TrialLog
 
 DEFAULT_WINDOW_S = 20.0  # kept seconds per window: ~160 MB of working memory at 1 kHz (8 kB a frame)
-DEFAULT_MARGIN_S = 0.25  # E above: 4x the widest window of any stage (the 0.06 s transition guard)
-PAD_MARGINS = 4  # a window reads 4 E before and after its kept span
+DEFAULT_MARGIN_S = 0.25  # 4x the widest window of any stage (the 0.06 s transition guard)
+PAD_MARGINS = 4  # a window reads 4 margins before and after its kept span
 
 
 @dataclass(frozen=True)
@@ -43,8 +40,6 @@ class WindowPlan:
     first: int  # the window's frames: [first, end)
     end: int
     keep: tuple[int, int]  # frames kept from this window: [a, b)
-    starts: tuple[int, int, int]  # where orientation, contact and odometry start
-    captures: tuple[int, int, int] | None  # the next window's starts (None: last window)
 
 
 def plan_windows(
@@ -56,32 +51,19 @@ def plan_windows(
         return []
     t0 = int(frame_t_ns[0])
     w_ns = max(int(round(window_s * 1e9)), 1)
-    e_ns = int(round(margin_s * 1e9))
+    pad_ns = PAD_MARGINS * int(round(margin_s * 1e9))
     bounds = [0]
     while bounds[-1] < n:
         nxt = int(np.searchsorted(frame_t_ns, t0 + len(bounds) * w_ns, side="left"))
         bounds.append(max(nxt, bounds[-1] + 1))
     bounds[-1] = n
-    starts_of: list[tuple[int, int, int]] = []
-    spans: list[tuple[int, int]] = []
-    for a in bounds[:-1]:
-        if a == 0:
-            lo = int(frame_t_ns[0])
-            starts = (0, 0, 0)
-        else:
-            lo = int(frame_t_ns[a]) - PAD_MARGINS * e_ns
-            s1, s2, s3 = (int(np.searchsorted(frame_t_ns, lo + k * e_ns, side="left")) for k in (1, 2, 3))
-            starts = (s1, s2, s3)
-        starts_of.append(starts)
-        spans.append((lo, a))
     plans = []
-    for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
-        lo = spans[i][0]
-        hi = int(frame_t_ns[b - 1]) + PAD_MARGINS * e_ns
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        lo = int(frame_t_ns[a]) - (pad_ns if a else 0)
+        hi = int(frame_t_ns[b - 1]) + pad_ns
         first = int(np.searchsorted(frame_t_ns, lo, side="left"))
         end = int(np.searchsorted(frame_t_ns, hi, side="right"))
-        captures = starts_of[i + 1] if i + 1 < len(starts_of) else None
-        plans.append(WindowPlan(lo, hi, first, end, (a, b), starts_of[i], captures))
+        plans.append(WindowPlan(lo, hi, first, end, (a, b)))
     return plans
 
 
@@ -89,7 +71,7 @@ def spilled_clock(spilled: SpilledLog, joint_topic: str) -> TrialClock:
     """The trial's clock from a spilled log (as ``align.trial_clock`` gives it for the log in memory)."""
     # One stream's stamps in memory at a time (all of them at once grew with the trial: 8 B per message).
     periods = {t: nominal_period_ns(spilled.usable_sorted_stamps(t)) for t in spilled.streams}
-    return TrialClock.with_periods(_distinct_sorted(spilled.usable_sorted_stamps(joint_topic)), periods)
+    return TrialClock.with_periods(distinct_sorted(spilled.usable_sorted_stamps(joint_topic)), periods)
 
 
 def trial_timeline(spilled: SpilledLog) -> TrialClock | None:
@@ -100,7 +82,7 @@ def trial_timeline(spilled: SpilledLog) -> TrialClock | None:
 
 def estimate_windows(
     spilled: SpilledLog,
-    config: RobotConfig,
+    robot: RobotModel,
     model: str,
     *,
     window_s: float = DEFAULT_WINDOW_S,
@@ -113,30 +95,16 @@ def estimate_windows(
     clock = clock or trial_timeline(spilled)
     if clock is None:
         return
-    plans = plan_windows(clock.frame_t_ns, window_s, margin_s)
-    carry = None
-    for p in plans:
+    estimator = Estimator(robot, model)
+    t = clock.frame_t_ns
+    for p in plan_windows(t, window_s, margin_s):
         log = spilled.window(p.lo_ns, p.hi_ns + 1)
-        local = [s - p.first for s in p.starts]
-        caps: list[int | None] = (
-            [None, None, None] if p.captures is None else [c - p.first for c in p.captures]
-        )
-        windows = StageWindows(
-            Window(local[0], None if carry is None else carry.orientation, caps[0]),
-            Window(local[1], None if carry is None else carry.contact, caps[1]),
-            Window(local[2], None if carry is None else carry.odometry, caps[2]),
-        )
-        est = estimate(
-            log,
-            config,
-            model=model,
-            clock=clock,
-            windows=windows,
-            allow_missing_joints=allow_missing_joints,
+        commit_ns = int(t[p.keep[1]]) if p.keep[1] < t.shape[0] else None
+        est = estimator.advance(
+            log, clock=clock, commit_ns=commit_ns, allow_missing_joints=allow_missing_joints
         )
         if est.n != p.end - p.first:  # the window's frames are a slice of the trial's timeline
             raise RuntimeError(f"window of {est.n} frames, {p.end - p.first} planned")
-        carry = est.carry
         yield p, est, log
 
 

@@ -209,20 +209,3 @@ def test_point_qp_active_set_is_the_kkt_iteration(cfg) -> None:
     assert np.all(np.abs(res.normal_force[bound] - ref) <= 1e-9 * fz[bound, None])
     assert np.min(res.normal_force) == 0.0  # active points: exactly zero, not a rounding residue below
     np.testing.assert_allclose(res.normal_force.sum(axis=1), fz, rtol=1e-12)
-
-
-def test_built_qps_are_reused_within_a_thread(cfg) -> None:
-    """Each streaming window asks for the QPs again: within a thread they are built once (their solvers are
-    updated in place, so another thread builds its own)."""
-    import threading
-
-    from grf_audit.estimate.point_qp import build_point_qp
-
-    a, b = build_wrench_qp(cfg), build_wrench_qp(cfg)
-    assert a is b and build_wrench_qp(cfg, split="even") is not a
-    assert build_point_qp(cfg.feet["left"]) is build_point_qp(cfg.feet["left"])
-    other: list = []
-    th = threading.Thread(target=lambda: other.append(build_wrench_qp(cfg)))
-    th.start()
-    th.join()
-    assert other[0] is not a

@@ -9,14 +9,14 @@ data a sensor never sent.
 
 from __future__ import annotations
 
-import functools
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from grf_audit.errors import ConfigError, InputError
+from grf_audit.numerics import regular_sample_times
 from grf_audit.robot.config import RobotConfig
+from grf_audit.robot.model import RobotModel
 from grf_audit.robot.tree_kinematics import row_norms
 from grf_audit.types import F64, I64, TrialLog
 
@@ -62,8 +62,7 @@ class AlignedTrial:
 
     def sampling_clock(self) -> tuple[F64, float]:
         """The frames' regularised sampling times (s from ``t0_ns``) and the nominal step (s): what derivatives
-        are taken against (``grf_audit.estimate.kinematics.regular_sample_times``)."""
-        from grf_audit.estimate.kinematics import regular_sample_times
+        are taken against (``grf_audit.numerics.regular_sample_times``)."""
 
         if self.clock is None:
             t = regular_sample_times(self.t_s)
@@ -93,7 +92,6 @@ class TrialClock:
     def with_periods(cls, frame_t_ns: I64, stream_period_ns: dict[str, float]) -> TrialClock:
         """The clock of a trial from its timeline and its streams' ``nominal_period_ns`` (a caller that reads
         the streams one at a time computes those in turn)."""
-        from grf_audit.estimate.kinematics import regular_sample_times
 
         t0 = int(frame_t_ns[0])
         regular = regular_sample_times(_seconds(frame_t_ns, np.int64(t0)))
@@ -103,10 +101,10 @@ class TrialClock:
 
 def nominal_period_ns(sorted_stamps_ns: I64) -> float:
     """A stream's nominal period: the median spacing of its distinct sorted stamps (0 with fewer than two)."""
-    return _median_step(_distinct_sorted(sorted_stamps_ns))
+    return _median_step(distinct_sorted(sorted_stamps_ns))
 
 
-def _distinct_sorted(ts: I64) -> I64:
+def distinct_sorted(ts: I64) -> I64:
     """The distinct values of a sorted array (np.unique without its sort)."""
     if ts.shape[0] < 2:
         return ts
@@ -117,21 +115,6 @@ def _distinct_sorted(ts: I64) -> I64:
 
 def _median_step(ts: I64) -> float:
     return float(np.median(np.diff(ts))) if ts.shape[0] > 1 else 0.0
-
-
-@functools.lru_cache(maxsize=16)
-def urdf_moving_joints(urdf_xml: str, source: str = "URDF") -> tuple[str, ...]:
-    """Names of the URDF's non-fixed joints, in file order (parsed once per URDF: every streaming window
-    asks)."""
-    try:
-        root = ET.fromstring(urdf_xml)
-    except ET.ParseError as err:
-        raise ConfigError(source, f"URDF is not valid XML: {err}") from err
-    return tuple(
-        str(j.get("name"))
-        for j in root.findall("joint")
-        if j.get("type") not in ("fixed", "floating", "planar")
-    )
 
 
 def trial_clock(log: TrialLog) -> TrialClock:
@@ -149,7 +132,7 @@ def _streams(log: TrialLog) -> list:
 
 def align(
     log: TrialLog,
-    config: RobotConfig,
+    robot: RobotModel,
     *,
     allow_missing_joints: bool = False,
     clock: TrialClock | None = None,
@@ -160,6 +143,7 @@ def align(
     ``allow_missing_joints``: then they are held at 0 rad and listed in ``missing_joints`` (e.g. the wrists of
     a humanoid whose log only carries legs, arms and torso: they barely move the CoM).
     """
+    config = robot.config
     if log.joints is None:
         raise InputError(
             log.path, f"no joint states (topic {config.joint_topic!r}): cannot compute kinematics"
@@ -180,7 +164,9 @@ def align(
     t = _seconds(t_ns, t0)
     periods = clock.stream_period_ns
 
-    names, q, dq, vel_source, missing = _map_joints(log, config, order, t, allow_missing_joints)
+    names, q, dq, vel_source, missing = _map_joints(
+        log, config, robot.moving_joints, order, t, allow_missing_joints
+    )
 
     imu = log.imu
     it_ns, iorder = _timeline(imu.t_ns, log.path, imu.topic, allow_empty=True)
@@ -243,11 +229,15 @@ def align(
 
 
 def _map_joints(
-    log: TrialLog, config: RobotConfig, order: I64 | slice, t: F64, allow_missing: bool
+    log: TrialLog,
+    config: RobotConfig,
+    urdf_names: tuple[str, ...],
+    order: I64 | slice,
+    t: F64,
+    allow_missing: bool,
 ) -> tuple[tuple[str, ...], F64, F64, str, tuple[str, ...]]:
     js = log.joints
     assert js is not None
-    urdf_names = urdf_moving_joints(config.urdf_xml, config.source)
     mapped = [config.joint_map.get(n, n) for n in js.names]
     col: dict[str, int] = {}
     for i, n in enumerate(mapped):

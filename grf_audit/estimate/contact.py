@@ -18,7 +18,8 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from grf_audit.errors import ConfigError
-from grf_audit.estimate.kinematics import GRAVITY_M_S2, KinematicsResult, Window, smooth_derivative
+from grf_audit.estimate.advance import Committed
+from grf_audit.estimate.kinematics import GRAVITY_M_S2, KinematicsResult, smooth_derivative
 from grf_audit.robot.config import RobotConfig
 from grf_audit.robot.tree_kinematics import row_norms
 from grf_audit.types import F64, I64
@@ -54,7 +55,6 @@ class ContactResult:
     phase: np.ndarray  # (n,) int8: PHASE_DOUBLE, PHASE_LEFT, PHASE_RIGHT, PHASE_NONE
     height_m: dict[str, F64]  # foot -> (n,) lowest contact point above the ground estimate
     vertical_speed_m_s: dict[str, F64]  # foot -> (n,) d/dt height
-    state: dict[str, tuple[bool, float]] | None = None  # foot -> hysteresis state at ``Window.capture``
 
 
 def contact_params_from_config(config: RobotConfig) -> dict[str, ContactParams] | None:
@@ -75,61 +75,72 @@ def contact_params_from_config(config: RobotConfig) -> dict[str, ContactParams] 
     return {f: replace(base, **per_foot_docs.get(f, {})) for f in config.feet}
 
 
+class ContactDetector:
+    """Per-foot contact and the support phase (from the feet "left" and "right"), advanced window by window
+    (the hysteresis is recursive: its state per foot is (on, resting height)).
+
+    ``params``: one set for every foot, or one per foot name (a robot configuration's ``contact`` section, see
+    ``contact_params_from_config``); the defaults when None."""
+
+    def __init__(
+        self, config: RobotConfig, params: ContactParams | dict[str, ContactParams] | None = None
+    ) -> None:
+        self.config = config
+        self.per_foot = (
+            params if isinstance(params, dict) else {f: params or ContactParams() for f in config.feet}
+        )
+        self.committed = Committed()
+
+    def advance(self, kin: KinematicsResult, commit_ns: int | None = None) -> ContactResult:
+        config, per_foot = self.config, self.per_foot
+        p = next(iter(per_foot.values()))  # window, free-fall and duration settings are whole-robot
+        t = kin.sample_time_s if kin.sample_time_s is not None else (kin.t_ns - kin.t_ns[0]) * 1e-9
+        dt = kin.sample_period_s
+        if dt is None:
+            dt = float(np.median(np.diff(t))) if t.shape[0] > 1 else 1e-3
+        feet = list(config.feet)
+        lowest = {}
+        for f in feet:
+            pts = config.feet[f].contact_points_sole  # (k, 3)
+            sole = kin.sole[f]
+            z = sole.position_world[:, None, 2] + np.einsum("nj,kj->nk", sole.rotation_world[:, 2, :], pts)
+            lowest[f] = np.minimum.reduce([z[:, j] for j in range(z.shape[1])])  # z.min(axis=1), faster
+        ground = np.min(np.stack([lowest[f] for f in feet]), axis=0)
+        heights = {f: lowest[f] - ground for f in feet}
+        speeds = {f: smooth_derivative(heights[f], t, 1, p.speed_window_s, dt) for f in feet}
+
+        spec = row_norms(kin.specific_force_world)
+        min_len = max(1, int(round(p.min_duration_s / dt)))
+        free_fall = _remove_short(spec < p.free_fall_fraction * GRAVITY_M_S2, min_len)
+
+        raw = {f: np.zeros(kin.n, dtype=bool) for f in feet}
+        start = self.committed.resume(kin.t_ns, raw)
+        end = self.committed.end(kin.t_ns, commit_ns)
+        states = self.committed.state or {}
+        at_end = {}
+        for f in feet:
+            pf = per_foot[f]
+            rule = (pf.touchdown_height_m, pf.liftoff_height_m, pf.touchdown_speed_m_s, pf.liftoff_speed_m_s)
+            at_end[f] = _hysteresis(
+                heights[f], speeds[f], *rule, pf.max_stance_height_m, raw[f], start, states.get(f), end
+            )
+        self.committed.commit(kin.t_ns, raw, end, at_end)
+        contact = {}
+        for f in feet:
+            on = raw[f] & ~free_fall
+            on[~kin.valid] = False
+            contact[f] = _remove_short(on, min_len)
+        phase = support_phase(contact.get("left"), contact.get("right"))
+        return ContactResult(kin.t_ns, contact, phase, heights, speeds)
+
+
 def detect_contact(
     kin: KinematicsResult,
     config: RobotConfig,
     params: ContactParams | dict[str, ContactParams] | None = None,
-    window: Window | None = None,
 ) -> ContactResult:
-    """Per-foot contact and the support phase (from the feet "left" and "right").
-
-    ``params``: one set for every foot, or one per foot name (a robot configuration's ``contact`` section, see
-    ``contact_params_from_config``); the defaults when None. ``window``: where the hysteresis starts (from its
-    state, foot -> (on, resting height)) and hands on its state, in a streaming audit.
-    """
-    w = window or Window()
-    per_foot = params if isinstance(params, dict) else {f: params or ContactParams() for f in config.feet}
-    p = next(iter(per_foot.values()))  # window, free-fall and duration settings are whole-robot
-    t = kin.sample_time_s if kin.sample_time_s is not None else (kin.t_ns - kin.t_ns[0]) * 1e-9
-    dt = kin.sample_period_s
-    if dt is None:
-        dt = float(np.median(np.diff(t))) if t.shape[0] > 1 else 1e-3
-    feet = list(config.feet)
-    lowest = {}
-    for f in feet:
-        pts = config.feet[f].contact_points_sole  # (k, 3)
-        sole = kin.sole[f]
-        z = sole.position_world[:, None, 2] + np.einsum("nj,kj->nk", sole.rotation_world[:, 2, :], pts)
-        lowest[f] = np.minimum.reduce([z[:, j] for j in range(z.shape[1])])  # z.min(axis=1), faster
-    ground = np.min(np.stack([lowest[f] for f in feet]), axis=0)
-    heights = {f: lowest[f] - ground for f in feet}
-    speeds = {f: smooth_derivative(heights[f], t, 1, p.speed_window_s, dt) for f in feet}
-
-    spec = row_norms(kin.specific_force_world)
-    min_len = max(1, int(round(p.min_duration_s / dt)))
-    free_fall = _remove_short(spec < p.free_fall_fraction * GRAVITY_M_S2, min_len)
-
-    contact = {}
-    states: dict[str, tuple[bool, float]] = {}
-    for f in feet:
-        pf = per_foot[f]
-        raw, states[f] = _hysteresis(
-            heights[f],
-            speeds[f],
-            pf.touchdown_height_m,
-            pf.liftoff_height_m,
-            pf.touchdown_speed_m_s,
-            pf.liftoff_speed_m_s,
-            pf.max_stance_height_m,
-            start=w.start,
-            state=None if w.state is None else w.state[f],
-            capture=w.capture,
-        )
-        raw &= ~free_fall
-        raw[~kin.valid] = False
-        contact[f] = _remove_short(raw, min_len)
-    phase = support_phase(contact.get("left"), contact.get("right"))
-    return ContactResult(kin.t_ns, contact, phase, heights, speeds, states if w.capture is not None else None)
+    """``ContactDetector`` over one whole trial."""
+    return ContactDetector(config, params).advance(kin)
 
 
 def support_phase(left: np.ndarray | None, right: np.ndarray | None) -> np.ndarray:
@@ -151,11 +162,11 @@ def _hysteresis(
     v_on: float,
     v_off: float,
     h_max: float,
-    *,
+    out: np.ndarray,
     start: int = 0,
     state: tuple[bool, float] | None = None,
-    capture: int | None = None,
-) -> tuple[np.ndarray, tuple[bool, float]]:
+    end: int | None = None,
+) -> tuple[bool, float]:
     """Touch down when low and slow; lift off when ``h_off`` above the height the foot rested at and rising,
     or above ``h_max``.
 
@@ -166,11 +177,10 @@ def _hysteresis(
     the height by hundredths of a millimetre) and the lift-off is seen within a few milliseconds of the foot
     leaving, not after it has climbed the ground estimate's uncertainty.
 
-    Runs from frame ``start`` on (False before), from ``state`` (on, resting height) or the first frame's;
-    returns the contact and the state before frame ``capture``.
+    Writes ``out`` from frame ``start`` on, from ``state`` (on, resting height) or the first frame's;
+    returns the state before frame ``end``.
     """
     n = h.shape[0]
-    out = np.zeros(n, dtype=bool)
     start = min(max(start, 0), n)
     if state is None:
         h0 = float(h[start]) if start < n else np.nan
@@ -185,11 +195,10 @@ def _hysteresis(
     # exactly, at about a hundredth of the loop's cost.
     land = np.flatnonzero(finite & (h < h_on) & (-v_on < v) & (v <= v_off))
     rule = (h_off, v_off, h_max)
-    c = n if capture is None else min(max(capture, start), n)
-    on, rest = _hysteresis_span(h, v, finite, land, rule, on, rest, start, c, out)
-    captured = (on, rest)
-    on, rest = _hysteresis_span(h, v, finite, land, rule, on, rest, c, n, out)
-    return out, captured if capture is not None else (on, rest)
+    c = n if end is None else min(max(end, start), n)
+    at_end = _hysteresis_span(h, v, finite, land, rule, on, rest, start, c, out)
+    _hysteresis_span(h, v, finite, land, rule, *at_end, c, n, out)
+    return at_end
 
 
 def _hysteresis_span(

@@ -16,6 +16,7 @@ is the default.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -27,19 +28,20 @@ from grf_audit.estimate.contact import (
     PHASE_LEFT,
     PHASE_NONE,
     PHASE_RIGHT,
+    ContactDetector,
     ContactParams,
+    ContactResult,
     contact_params_from_config,
-    detect_contact,
 )
 from grf_audit.estimate.kinematics import (
     DEFAULT_DERIVATIVE_WINDOW_S,
     GRAVITY_WORLD,
     KinematicsResult,
-    Window,
-    anchor_to_feet,
     compute_kinematics,
     cross3,
 )
+from grf_audit.estimate.odometry import LegOdometry
+from grf_audit.estimate.orientation import OrientationFilter
 from grf_audit.estimate.point_qp import DEFAULT_POINT_REGULARIZATION, build_point_qp, solve_point_qp
 from grf_audit.estimate.smoothing import (
     DEFAULT_CUTOFF_HZ,
@@ -56,6 +58,7 @@ from grf_audit.estimate.wrench_qp import (
     solve_wrench_qp,
 )
 from grf_audit.robot.config import FtSensorConfig, RobotConfig
+from grf_audit.robot.model import RobotModel
 from grf_audit.types import F64, I64, TrialLog
 
 if TYPE_CHECKING:
@@ -110,7 +113,6 @@ class Estimates:
     measured_pressure_point_names: dict[str, tuple[str, ...]]
     kinematics: KinematicsResult
     frames_per_s: dict[str, float]  # stage -> speed
-    carry: Carry | None = None  # the recursive filters' states for a streaming audit's next window
 
     @property
     def n(self) -> int:
@@ -141,23 +143,197 @@ class Estimates:
         return bad
 
 
-@dataclass(frozen=True)
-class Carry:
-    """What the next window of a streaming audit starts its recursive filters from (``StageWindows``)."""
+class Estimator:
+    """The pipeline over one trial, advanced window by window: the recursive stages (orientation filter,
+    contact hysteresis, leg odometry) are its members and carry their state from one window to the next
+    (``estimate.advance``); the QPs are built once.
 
-    orientation: Any  # kinematics.OrientationState | None
-    contact: dict[str, tuple[bool, float]] | None
-    odometry: Any  # kinematics.OdometryState | None
+    model: "paper" | "centroidal" (module docstring); regularization, point_regularization: w of W in QP (13)
+    and QP (20); regularize: "null_space" (W acts on the unobservable directions only) | "identity" (W = w I,
+    the print; wrench_qp and point_qp docstrings); split: "zmp" (double-support weights of W from the
+    whole-body ZMP, distribution module) | "even" (the print's equal weights); method: "auto" (closed form
+    where no constraint binds, an exact vectorised active-set solve where one does, Clarabel for what that
+    leaves) | "cvxpy" (CVXPY + Clarabel on every frame: the reference); smoothing: "none" | "zero_lag"
+    (offline, of the total wrench d over each interval with a foot on the ground, before QP (13)) | "kalman"
+    (the paper's causal filter, of QP (13)'s wrenches before QP (20) and the CoP), with cut-off
+    ``smoothing_cutoff_hz`` (smoothing module; both smoothers run over a whole trial, not window by window).
+    """
 
+    def __init__(
+        self,
+        robot: RobotModel,
+        model: str = DEFAULT_MODEL,
+        *,
+        regularization: float = DEFAULT_REGULARIZATION,
+        point_regularization: float = DEFAULT_POINT_REGULARIZATION,
+        regularize: str = "null_space",
+        split: str = "zmp",
+        method: str = "auto",
+        contact_params: ContactParams | dict[str, ContactParams] | None = None,
+        derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
+        smoothing: str = "none",
+        smoothing_cutoff_hz: float = DEFAULT_CUTOFF_HZ,
+    ) -> None:
+        config = robot.config
+        if model not in MODELS:
+            raise ValueError(f"model must be one of {MODELS}, not {model!r}")
+        if smoothing not in SMOOTHING_MODES:
+            raise ValueError(f"smoothing must be one of {SMOOTHING_MODES}, not {smoothing!r}")
+        if set(config.feet) != {"left", "right"}:
+            raise ConfigError(
+                config.source,
+                f"the estimator handles bipeds with feet 'left' and 'right', not {sorted(config.feet)}",
+            )
+        self.robot, self.model, self.method, self.derivative_window_s = (
+            robot,
+            model,
+            method,
+            derivative_window_s,
+        )
+        self.smoothing, self.smoothing_cutoff_hz = smoothing, smoothing_cutoff_hz
+        self.orientation = OrientationFilter()
+        params = contact_params if contact_params is not None else contact_params_from_config(config)
+        self.contact = ContactDetector(config, params)
+        self.odometry = LegOdometry(derivative_window_s)
+        self.wrench_qp = build_wrench_qp(config, regularization, regularize, split)
+        self.point_qps = {
+            f: build_point_qp(fc, point_regularization, regularize) for f, fc in config.feet.items()
+        }
 
-@dataclass(frozen=True)
-class StageWindows:
-    """A streaming window's three recursive stages, each started a margin after the one it depends on:
-    orientation (complementary filter) -> contact (hysteresis) -> leg odometry."""
+    def advance(
+        self,
+        log: TrialLog,
+        *,
+        clock: TrialClock | None = None,
+        commit_ns: int | None = None,
+        allow_missing_joints: bool = False,
+    ) -> Estimates:
+        """Estimate every frame of a trial or of a window of it (``clock``: the whole trial's); the recursive
+        stages commit the frames before ``commit_ns`` (None: the trial's last or only window)."""
+        started = time.perf_counter()
+        aligned = align(log, self.robot, allow_missing_joints=allow_missing_joints, clock=clock)
+        align_s = time.perf_counter() - started
+        est = self.advance_aligned(aligned, commit_ns)
+        est.frames_per_s["align"] = aligned.n / align_s if align_s > 0 else float("inf")
+        return est
 
-    orientation: Window
-    contact: Window
-    odometry: Window
+    def advance_aligned(self, aligned: AlignedTrial, commit_ns: int | None = None) -> Estimates:
+        """The pipeline after alignment."""
+        if commit_ns is not None and self.smoothing != "none":
+            raise ValueError(
+                "a streaming window needs smoothing 'none' (the smoothers run over whole intervals)"
+            )
+        fps: dict[str, float] = {}
+        n = aligned.n
+
+        def timed(stage: str, t0: float) -> None:
+            dt = time.perf_counter() - t0
+            fps[stage] = n / dt if dt > 0 else float("inf")
+
+        t0 = time.perf_counter()
+        kin_rel = compute_kinematics(
+            aligned,
+            self.robot,
+            derivative_window_s=self.derivative_window_s,
+            orientation=self.orientation,
+            commit_ns=commit_ns,
+        )
+        timed("kinematics", t0)
+        t0 = time.perf_counter()
+        contact = self.contact.advance(kin_rel, commit_ns)
+        kin = self.odometry.advance(kin_rel, contact.contact, commit_ns)
+        timed("contact", t0)
+        return self._solve(aligned, kin, contact, fps, timed)
+
+    def _solve(
+        self,
+        aligned: AlignedTrial,
+        kin: KinematicsResult,
+        contact: ContactResult,
+        fps: dict[str, float],
+        timed: Callable[[str, float], None],
+    ) -> Estimates:
+        """Newton-Euler, QP (13), QP (20) and the sensors' side, once kinematics and contact are known."""
+        config, model, method, smoothing = self.robot.config, self.model, self.method, self.smoothing
+        n = aligned.n
+        d = newton_euler_rhs(kin, model)
+        gain = smoothing_gain(self.smoothing_cutoff_hz, aligned.sampling_clock()[1]) if n > 1 else 1.0
+        if smoothing == "zero_lag":
+            # Smooth what the data say (the total wrench), not each foot's share: the double-support split jumps
+            # at every touchdown by construction, and smoothing the feet apart would break their sum.
+            loaded = np.any(np.stack(list(contact.contact.values())), axis=0) & np.all(np.isfinite(d), axis=1)
+            d = zero_lag_smooth(d, loaded, gain)
+        t0 = time.perf_counter()
+        res = solve_wrench_qp(
+            self.wrench_qp,
+            kin.com_world,
+            {f: kin.sole[f].position_world for f in config.feet},
+            {f: kin.sole[f].rotation_world for f in config.feet},
+            d,
+            contact.contact,
+            method=method,
+        )
+        timed("wrench_qp", t0)
+        wrench_sole = dict(res.wrench_sole)
+        if smoothing == "kalman":  # the paper's: on the estimated forces, through the contact switches
+            for f in config.feet:
+                wrench_sole[f] = kalman_smooth(wrench_sole[f], gain)
+
+        t0 = time.perf_counter()
+        points: dict[str, F64] = {}
+        point_status: dict[str, np.ndarray] = {}
+        null: dict[str, F64] = {}
+        for f, pqp in self.point_qps.items():
+            pr = solve_point_qp(pqp, wrench_sole[f], contact.contact[f], method=method)
+            points[f], point_status[f], null[f] = pr.normal_force, pr.status, pqp.null_space
+        timed("point_qp", t0)
+
+        min_fz = _COP_MIN_FZ_FRACTION * kin.total_mass_kg * abs(GRAVITY_WORLD[2])
+        cop = {f: cop_from_wrench(wrench_sole[f], contact.contact[f], min_fz) for f in config.feet}
+
+        ft = {s.name: ft_to_ground_wrench_sole(aligned, kin, s) for s in config.ft_sensors}
+        valid = res.status != STATUS_NO_DATA
+        phase = contact.phase
+        left_obs = valid & ((phase == PHASE_LEFT) | (phase == PHASE_RIGHT) | (phase == PHASE_NONE))
+        # Single support: the stance foot's wrench is determined and the swing foot's is known zero; in double
+        # support (PHASE_DOUBLE) only the sum is observable, the split being set by W (NOTES.md).
+        observable = {"left": left_obs, "right": left_obs.copy(), "sum": valid.copy()}
+
+        feet = {
+            f: FootEstimate(
+                name=f,
+                contact=contact.contact[f],
+                wrench_sole=wrench_sole[f],
+                cop_sole=cop[f],
+                point_names=fc.point_names,
+                point_normal_force=points[f],
+                point_null_space=null[f],
+                point_qp_status=point_status[f],
+                observable=observable[f],
+            )
+            for f, fc in config.feet.items()
+        }
+        return Estimates(
+            t_ns=aligned.t_ns,
+            model=model,
+            total_mass_kg=kin.total_mass_kg,
+            phase=phase,
+            feet=feet,
+            com_world=kin.com_world,
+            total_force_world=d[:, :3],
+            total_moment_com_world=d[:, 3:],
+            wrench_qp_status=res.status,
+            wrench_qp_residual=res.residual,
+            observable=observable,
+            measured_ft_wrench_sole=ft,
+            measured_ft_foot={s.name: s.foot for s in config.ft_sensors},
+            measured_ft_raw={s.name: aligned.ft[s.name] for s in config.ft_sensors if s.name in ft},
+            measured_pressure=dict(aligned.pressure),
+            measured_pressure_foot={p.name: p.foot for p in config.pressure_sensors},
+            measured_pressure_point_names=dict(aligned.pressure_point_names),
+            kinematics=kin,
+            frames_per_s=fps,
+        )
 
 
 def estimate(
@@ -165,192 +341,19 @@ def estimate(
     config: RobotConfig,
     model: str = DEFAULT_MODEL,
     *,
-    regularization: float = DEFAULT_REGULARIZATION,
-    point_regularization: float = DEFAULT_POINT_REGULARIZATION,
-    regularize: str = "null_space",
-    split: str = "zmp",
-    method: str = "auto",
-    contact_params: ContactParams | None = None,
-    derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
-    smoothing: str = "none",
-    smoothing_cutoff_hz: float = DEFAULT_CUTOFF_HZ,
     allow_missing_joints: bool = False,
-    clock: TrialClock | None = None,
-    windows: StageWindows | None = None,
+    **options: Any,
 ) -> Estimates:
-    """Estimate every frame of a trial (see ``estimate_aligned`` for the parameters); ``clock`` and ``windows``
-    for one window of a streaming audit (``grf_audit.stream``)."""
-    started = time.perf_counter()
-    aligned = align(log, config, allow_missing_joints=allow_missing_joints, clock=clock)
-    align_s = time.perf_counter() - started
-    est = estimate_aligned(
-        aligned,
-        config,
-        model,
-        regularization=regularization,
-        point_regularization=point_regularization,
-        regularize=regularize,
-        split=split,
-        method=method,
-        contact_params=contact_params,
-        derivative_window_s=derivative_window_s,
-        smoothing=smoothing,
-        smoothing_cutoff_hz=smoothing_cutoff_hz,
-        windows=windows,
-    )
-    est.frames_per_s["align"] = aligned.n / align_s if align_s > 0 else float("inf")
-    return est
+    """Estimate every frame of a whole trial (``options``: ``Estimator``'s)."""
+    estimator = Estimator(RobotModel.from_config(config), model, **options)
+    return estimator.advance(log, allow_missing_joints=allow_missing_joints)
 
 
 def estimate_aligned(
-    aligned: AlignedTrial,
-    config: RobotConfig,
-    model: str = DEFAULT_MODEL,
-    *,
-    regularization: float = DEFAULT_REGULARIZATION,
-    point_regularization: float = DEFAULT_POINT_REGULARIZATION,
-    regularize: str = "null_space",
-    split: str = "zmp",
-    method: str = "auto",
-    contact_params: ContactParams | None = None,
-    derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
-    smoothing: str = "none",
-    smoothing_cutoff_hz: float = DEFAULT_CUTOFF_HZ,
-    windows: StageWindows | None = None,
+    aligned: AlignedTrial, config: RobotConfig, model: str = DEFAULT_MODEL, **options: Any
 ) -> Estimates:
-    """The pipeline after alignment.
-
-    model: "paper" | "centroidal" (module docstring); regularization, point_regularization: w of W in QP (13)
-    and QP (20); regularize: "null_space" (W acts on the unobservable directions only) | "identity" (W = w I,
-    the print; wrench_qp and point_qp docstrings); split: "zmp" (double-support weights of W from the
-    whole-body ZMP, distribution module) | "even" (the print's equal weights); method: "auto" (closed form
-    where no constraint binds, an
-    exact vectorised active-set solve where one does, Clarabel for what that leaves) | "cvxpy" (CVXPY +
-    Clarabel on every frame: the reference); smoothing: "none" | "zero_lag" (offline, of the total wrench d over each
-    interval with a foot on the ground, before QP (13)) | "kalman" (the paper's causal filter, of QP (13)'s
-    wrenches before QP (20) and the CoP), with cut-off
-    ``smoothing_cutoff_hz`` (smoothing module). windows: where a streaming window starts its recursive
-    filters and hands on their states (``Estimates.carry``); None: the whole trial at once.
-    """
-    if model not in MODELS:
-        raise ValueError(f"model must be one of {MODELS}, not {model!r}")
-    if smoothing not in SMOOTHING_MODES:
-        raise ValueError(f"smoothing must be one of {SMOOTHING_MODES}, not {smoothing!r}")
-    if set(config.feet) != {"left", "right"}:
-        raise ConfigError(
-            config.source,
-            f"the estimator handles bipeds with feet 'left' and 'right', not {sorted(config.feet)}",
-        )
-    fps: dict[str, float] = {}
-    n = aligned.n
-
-    def timed(stage: str, t0: float) -> None:
-        dt = time.perf_counter() - t0
-        fps[stage] = n / dt if dt > 0 else float("inf")
-
-    if windows is not None and smoothing != "none":
-        raise ValueError("a streaming window needs smoothing 'none' (the smoothers run over whole intervals)")
-    t0 = time.perf_counter()
-    kin_rel = compute_kinematics(
-        aligned,
-        config,
-        derivative_window_s=derivative_window_s,
-        orientation_window=None if windows is None else windows.orientation,
-    )
-    timed("kinematics", t0)
-    t0 = time.perf_counter()
-    params = contact_params if contact_params is not None else contact_params_from_config(config)
-    contact = detect_contact(kin_rel, config, params, None if windows is None else windows.contact)
-    kin = anchor_to_feet(
-        kin_rel,
-        contact.contact,
-        derivative_window_s=derivative_window_s,
-        window=None if windows is None else windows.odometry,
-    )
-    timed("contact", t0)
-    carry = None if windows is None else Carry(kin_rel.orientation_state, contact.state, kin.odometry_state)
-
-    d = newton_euler_rhs(kin, model)
-    gain = smoothing_gain(smoothing_cutoff_hz, aligned.sampling_clock()[1]) if n > 1 else 1.0
-    if smoothing == "zero_lag":
-        # Smooth what the data say (the total wrench), not each foot's share: the double-support split jumps
-        # at every touchdown by construction, and smoothing the feet apart would break their sum.
-        loaded = np.any(np.stack(list(contact.contact.values())), axis=0) & np.all(np.isfinite(d), axis=1)
-        d = zero_lag_smooth(d, loaded, gain)
-    t0 = time.perf_counter()
-    qp = build_wrench_qp(config, regularization, regularize, split)
-    res = solve_wrench_qp(
-        qp,
-        kin.com_world,
-        {f: kin.sole[f].position_world for f in config.feet},
-        {f: kin.sole[f].rotation_world for f in config.feet},
-        d,
-        contact.contact,
-        method=method,
-    )
-    timed("wrench_qp", t0)
-    wrench_sole = dict(res.wrench_sole)
-    if smoothing == "kalman":  # the paper's: on the estimated forces, through the contact switches
-        for f in config.feet:
-            wrench_sole[f] = kalman_smooth(wrench_sole[f], gain)
-
-    t0 = time.perf_counter()
-    points: dict[str, F64] = {}
-    point_status: dict[str, np.ndarray] = {}
-    null: dict[str, F64] = {}
-    for f, fc in config.feet.items():
-        pqp = build_point_qp(fc, point_regularization, regularize)
-        pr = solve_point_qp(pqp, wrench_sole[f], contact.contact[f], method=method)
-        points[f], point_status[f], null[f] = pr.normal_force, pr.status, pqp.null_space
-    timed("point_qp", t0)
-
-    min_fz = _COP_MIN_FZ_FRACTION * kin.total_mass_kg * abs(GRAVITY_WORLD[2])
-    cop = {f: cop_from_wrench(wrench_sole[f], contact.contact[f], min_fz) for f in config.feet}
-
-    ft = {s.name: ft_to_ground_wrench_sole(aligned, kin, s) for s in config.ft_sensors}
-    valid = res.status != STATUS_NO_DATA
-    phase = contact.phase
-    left_obs = valid & ((phase == PHASE_LEFT) | (phase == PHASE_RIGHT) | (phase == PHASE_NONE))
-    # Single support: the stance foot's wrench is determined and the swing foot's is known zero; in double
-    # support (PHASE_DOUBLE) only the sum is observable, the split being set by W (NOTES.md).
-    observable = {"left": left_obs, "right": left_obs.copy(), "sum": valid.copy()}
-
-    feet = {
-        f: FootEstimate(
-            name=f,
-            contact=contact.contact[f],
-            wrench_sole=wrench_sole[f],
-            cop_sole=cop[f],
-            point_names=fc.point_names,
-            point_normal_force=points[f],
-            point_null_space=null[f],
-            point_qp_status=point_status[f],
-            observable=observable[f],
-        )
-        for f, fc in config.feet.items()
-    }
-    return Estimates(
-        t_ns=aligned.t_ns,
-        model=model,
-        total_mass_kg=kin.total_mass_kg,
-        phase=phase,
-        feet=feet,
-        com_world=kin.com_world,
-        total_force_world=d[:, :3],
-        total_moment_com_world=d[:, 3:],
-        wrench_qp_status=res.status,
-        wrench_qp_residual=res.residual,
-        observable=observable,
-        measured_ft_wrench_sole=ft,
-        measured_ft_foot={s.name: s.foot for s in config.ft_sensors},
-        measured_ft_raw={s.name: aligned.ft[s.name] for s in config.ft_sensors if s.name in ft},
-        measured_pressure=dict(aligned.pressure),
-        measured_pressure_foot={p.name: p.foot for p in config.pressure_sensors},
-        measured_pressure_point_names=dict(aligned.pressure_point_names),
-        kinematics=kin,
-        frames_per_s=fps,
-        carry=carry,
-    )
+    """``estimate`` of a trial already aligned."""
+    return Estimator(RobotModel.from_config(config), model, **options).advance_aligned(aligned)
 
 
 def newton_euler_rhs(kin: KinematicsResult, model: str) -> F64:

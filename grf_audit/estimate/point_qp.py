@@ -40,10 +40,8 @@ from grf_audit.estimate.wrench_qp import (
     STATUS_SOLVED,
     DirectQp,
     active_set_qp,
-    cache_put,
     clarabel_solve,
     kkt_step,
-    thread_cache,
 )
 from grf_audit.robot.config import FootConfig
 from grf_audit.robot.tree_kinematics import row_norms
@@ -121,15 +119,8 @@ def build_point_qp(
 ) -> PointQp:
     if regularize not in REGULARIZE_MODES:
         raise ValueError(f"regularize must be one of {REGULARIZE_MODES}, not {regularize!r}")
-    pts = np.asarray(foot.contact_points_sole, dtype=np.float64)
-    # Built once per thread and foot (wrench_qp.thread_cache: reusing the solver changes no result).
-    key = (foot.name, tuple(foot.point_names), pts.shape, pts.tobytes(), regularization, regularize)
-    cache = thread_cache("point_qp")
-    found = cache.get(key)
-    if found is None:
-        found = _build_point_qp(foot, pts.copy(), regularization, regularize)
-        cache_put(cache, key, found)
-    return found
+    pts = np.array(foot.contact_points_sole, dtype=np.float64)
+    return _build_point_qp(foot, pts, regularization, regularize)
 
 
 def _build_point_qp(foot: FootConfig, pts: F64, regularization: float, regularize: str) -> PointQp:

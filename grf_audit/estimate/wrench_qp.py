@@ -44,7 +44,6 @@ G x <= 0) in a Clarabel solver whose data are updated per frame; ``solve_wrench_
 
 from __future__ import annotations
 
-import threading
 import time
 from dataclasses import dataclass, field
 from itertools import combinations
@@ -224,13 +223,7 @@ def build_wrench_qp(
     feet = tuple(config.feet)
     mu = config.friction_coefficient
     bounds = {f: config.feet[f].sole_polygon_bounds for f in feet}
-    key = (feet, mu, tuple(bounds.values()), regularization, regularize, split, min_share)
-    cache: dict[tuple[object, ...], WrenchQp] = thread_cache("wrench_qp")
-    found = cache.get(key)
-    if found is None:
-        found = _build_wrench_qp(feet, mu, bounds, regularization, regularize, split, min_share)
-        cache_put(cache, key, found)
-    return found
+    return _build_wrench_qp(feet, mu, bounds, regularization, regularize, split, min_share)
 
 
 def _build_wrench_qp(
@@ -250,28 +243,6 @@ def _build_wrench_qp(
             direct = DirectQp(6 * len(subset), g, [clarabel.NonnegativeConeT(g.shape[0])])
             problems[subset] = _Problem(subset, g, direct)
     return WrenchQp(feet, mu, regularization, regularize, g_sole, problems, split, min_share, bounds)
-
-
-# Built problems (CVXPY models, Clarabel solvers) per thread: building costs ~15 ms, paid once per trial
-# instead of once per streaming window. A solver's result does not depend on what it solved before (each
-# solve sets all of P and q, and b where it varies; Clarabel keeps no warm start), so reuse changes nothing;
-# per thread because a solve updates the solver's data in place.
-_THREAD_CACHES = threading.local()
-_CACHE_SIZE = 8
-
-
-def thread_cache(name: str) -> dict:
-    caches = getattr(_THREAD_CACHES, "caches", None)
-    if caches is None:
-        caches = _THREAD_CACHES.caches = {}
-    return caches.setdefault(name, {})
-
-
-def cache_put(cache: dict, key: object, value: object) -> None:
-    """Store ``value`` in a ``thread_cache``, dropping the oldest entry beyond ``_CACHE_SIZE``."""
-    while len(cache) >= _CACHE_SIZE:
-        cache.pop(next(iter(cache)))
-    cache[key] = value
 
 
 def newton_euler_matrix(com_world: F64, sole_position_world: F64, sole_rotation_world: F64) -> F64:

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from grf_audit.errors import ConfigError
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import FtSensorConfig, RobotConfig
+from grf_audit.robot.model import RobotModel
 from grf_audit.types import F64, I64
 
 FT_CHANNELS = ("fx", "fy", "fz", "tx", "ty", "tz")
@@ -48,20 +49,6 @@ class ChannelResidual:
     swing: NDArray[np.bool_]  # (n,) foot in the air, far from a transition: expected is exact
     stance: NDArray[np.bool_]  # (n,) single-support stance foot, far from a transition
     load_scale: float  # typical magnitude of the channel under load (for relative thresholds), unit as above
-
-
-def _sensor_in_sole(model: pin.Model, sole_frame: str, sensor_frame: str, source: str) -> pin.SE3:
-    """Constant placement of the sensor frame in the sole frame (both must ride on the same rigid foot)."""
-    names = [f.name for f in model.frames]
-    for name in (sole_frame, sensor_frame):
-        if not model.existFrame(name):
-            raise ConfigError(source, f"frame {name!r} is not in the URDF; frames are {sorted(names)[:40]}")
-    fs, ft = model.frames[model.getFrameId(sole_frame)], model.frames[model.getFrameId(sensor_frame)]
-    if fs.parentJoint != ft.parentJoint:
-        raise ConfigError(
-            source, f"F/T frame {sensor_frame!r} and sole frame {sole_frame!r} are not on one rigid body"
-        )
-    return fs.placement.inverse() * ft.placement
 
 
 def _guarded(mask: NDArray[np.bool_], contact: NDArray[np.bool_], t_ns: I64) -> NDArray[np.bool_]:
@@ -157,16 +144,16 @@ def total_force_column(est, j: int) -> F64:
     return read(j) if read is not None else np.asarray(est.total_force_world)[:, j]
 
 
-def ft_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[ChannelResidual]:
+def ft_residuals(est, robot: RobotModel, total_mass_kg: float) -> list[ChannelResidual]:
     """Residuals of every F/T sensor, per channel of the sensor's own frame."""
-    model = pin.buildModelFromXML(config.urdf_xml, pin.JointModelFreeFlyer())
+    config = robot.config
     out: list[ChannelResidual] = []
     weight = total_mass_kg * GRAVITY_M_S2
     for s in config.ft_sensors:
         if s.name not in est.measured_ft_wrench_sole:
             continue
         foot = config.feet[s.foot]
-        x_sole_sensor = _sensor_in_sole(model, foot.sole_frame, s.frame, config.source)
+        x_sole_sensor = robot.sensor_in_sole[s.name]
         meas_sole = np.asarray(est.measured_ft_wrench_sole[s.name], dtype=np.float64)
         est_sole = np.asarray(est.feet[s.foot].wrench_sole, dtype=np.float64)
         # residual = T (measured - estimated) at the sole, T the linear map into sensor channels, so the
