@@ -91,13 +91,16 @@ def audit_log(log_path: Path, model: str) -> tuple[list[tuple], list[tuple], lis
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")
     from grf_audit.audit import load_trial
     from grf_audit.estimate.estimator import estimate
+    from grf_audit.robot.model import RobotModel
     from grf_audit.verdict.crosscheck import add_cross_check, cross_check, drop_estimate_errors
     from grf_audit.verdict.detect import DetectionContext, detect_all
     from grf_audit.verdict.residuals import ft_residuals, pressure_residuals
 
     log, cfg = load_trial(log_path, None)
     est = estimate(log, cfg, model=model)
-    chans = ft_residuals(est, cfg, est.total_mass_kg) + pressure_residuals(est, cfg, est.total_mass_kg)
+    chans = ft_residuals(est, RobotModel.from_config(cfg), est.total_mass_kg) + pressure_residuals(
+        est, cfg, est.total_mass_kg
+    )
     ctx = DetectionContext(log.start_ns, log.end_ns, model)
     findings = drop_estimate_errors(detect_all(chans, ctx), est, cfg, ctx)
     findings = add_cross_check(findings, cross_check(est, cfg, ctx, findings))

@@ -9,9 +9,10 @@ import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from grf_audit.errors import ConfigError, InputError
-from grf_audit.estimate.align import align, urdf_moving_joints
+from grf_audit.estimate.align import align
 from grf_audit.robot import suralp
 from grf_audit.robot.config import parse_config
+from grf_audit.robot.model import RobotModel
 from grf_audit.types import ImuStream, JointStream, PressureStream, TrialLog, WrenchStream
 
 MS = 1_000_000
@@ -57,7 +58,7 @@ def test_imu_is_interpolated_onto_the_joint_stamps(cfg) -> None:
     axis = np.array([0.3, -0.2, 0.93]) / np.linalg.norm([0.3, -0.2, 0.93])
     rot = Rotation.from_rotvec(np.outer(it * 1e-9, axis))
     quat = rot.as_quat() * np.where(np.arange(it.size) % 2 == 0, 1.0, -1.0)[:, None]
-    al = align(_log(jt, imu_t=it, quat=quat), cfg)
+    al = align(_log(jt, imu_t=it, quat=quat), RobotModel.from_config(cfg))
     t = jt * 1e-9
     np.testing.assert_allclose(al.imu_angular_velocity_imu, np.column_stack([t, 2 * t, -t]), atol=1e-12)
     np.testing.assert_allclose(al.imu_specific_force_imu[:, 2], 9.81 + t, atol=1e-12)
@@ -80,7 +81,10 @@ def test_sensor_gaps_and_outside_span_are_nan(cfg) -> None:
     ps = PressureStream(
         "/foot_pressure/left", "l_sole", cells, pt, np.tile([4.0, 3.0, 2.0, 1.0], (pt.size, 1))
     )
-    al = align(_log(jt, wrenches={"/ft/left": ws}, pressures={"/foot_pressure/left": ps}), cfg)
+    al = align(
+        _log(jt, wrenches={"/ft/left": ws}, pressures={"/foot_pressure/left": ps}),
+        RobotModel.from_config(cfg),
+    )
     f = al.ft["ft_left"]
     assert f.shape == (300, 6)
     assert np.all(np.isnan(f[:20])) and np.all(np.isnan(f[100:131]))
@@ -98,10 +102,10 @@ def test_missing_joint_names_it_and_the_valid_names(cfg) -> None:
     names = tuple(n for n in suralp.joint_names() if n != "r_knee")
     log = _log(np.arange(50, dtype=np.int64) * MS, names=names)
     with pytest.raises(ConfigError) as err:
-        align(log, cfg)
+        align(log, RobotModel.from_config(cfg))
     msg = str(err.value)
     assert "r_knee" in msg.split("are not in")[0] and "l_hip_yaw" in msg
-    al = align(log, cfg, allow_missing_joints=True)
+    al = align(log, RobotModel.from_config(cfg), allow_missing_joints=True)
     assert al.missing_joints == ("r_knee",)
     assert np.all(al.q_joints[:, al.joint_names.index("r_knee")] == 0.0)
 
@@ -111,28 +115,30 @@ def test_joint_map_and_finite_difference_velocity(cfg) -> None:
     log_names = tuple(f"J{i}" for i in range(len(urdf_names)))
     cfg_mapped = dataclasses.replace(cfg, joint_map=dict(zip(log_names, urdf_names, strict=True)))
     jt = np.arange(2000, dtype=np.int64) * MS
-    al = align(_log(jt, names=log_names[::-1]), cfg_mapped)  # columns in another order too
-    assert al.joint_names == urdf_moving_joints(cfg.urdf_xml)
+    al = align(
+        _log(jt, names=log_names[::-1]), RobotModel.from_config(cfg_mapped)
+    )  # columns in another order too
+    assert al.joint_names == RobotModel.from_config(cfg).moving_joints
     assert al.joint_velocity_source == "finite_difference"
     t = jt * 1e-9
     # The log's column i (reversed names) holds sin((i+1) t) and is URDF joint 11 - i.
     j = al.joint_names.index(urdf_names[11])
     np.testing.assert_allclose(al.q_joints[:, j], np.sin(t), atol=1e-12)
     np.testing.assert_allclose(al.dq_joints[1:-1, j], np.cos(t[1:-1]), atol=1e-6)
-    al_v = align(_log(jt, velocity=True), cfg)
+    al_v = align(_log(jt, velocity=True), RobotModel.from_config(cfg))
     assert al_v.joint_velocity_source == "log"
     np.testing.assert_allclose(al_v.dq_joints[:, 0], np.cos(t), atol=1e-12)
 
 
 def test_unsorted_duplicate_stamps_and_missing_streams(cfg) -> None:
     jt = np.array([0, 2, 1, 3, 3, 4, 5], dtype=np.int64) * MS
-    al = align(_log(jt), cfg)
+    al = align(_log(jt), RobotModel.from_config(cfg))
     np.testing.assert_array_equal(al.t_ns, np.arange(6) * MS)
     log = _log(np.arange(10, dtype=np.int64) * MS)
     with pytest.raises(InputError, match="no IMU"):
-        align(dataclasses.replace(log, imu=None), cfg)
+        align(dataclasses.replace(log, imu=None), RobotModel.from_config(cfg))
     with pytest.raises(InputError, match="no joint states"):
-        align(dataclasses.replace(log, joints=None), cfg)
+        align(dataclasses.replace(log, joints=None), RobotModel.from_config(cfg))
 
 
 def test_streams_stamped_on_the_timeline_are_taken_as_interpolation_gives_them() -> None:

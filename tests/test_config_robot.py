@@ -12,11 +12,11 @@ import pytest
 from conftest import REPO, shared_path
 
 from grf_audit.errors import ConfigError, InputError
-from grf_audit.estimate.align import align, urdf_moving_joints
-from grf_audit.estimate.kinematics import build_model
+from grf_audit.estimate.align import align
 from grf_audit.io.reader import read_log
 from grf_audit.robot import suralp
 from grf_audit.robot.config import load_config_file, parse_config
+from grf_audit.robot.model import RobotModel
 
 ICUB_CONFIG = REPO / "sample_logs" / "robots" / "icub.json"
 WRISTS = {f"{s}_wrist_{j}" for s in "lr" for j in ("prosup", "pitch", "yaw")}
@@ -39,9 +39,9 @@ def test_icub_config_reads_its_urdf_and_sensor(tmp_path: Path) -> None:
     assert c.imu.rpy_link == pytest.approx((-2.09439521059, 0.0, -1.57079632679))
     assert not c.imu.use_orientation
     assert {s.kind for s in c.ft_sensors} == {"sole_wrench"}
-    moving = set(urdf_moving_joints(c.urdf_xml))
+    moving = set(RobotModel.from_config(c).moving_joints)
     assert len(moving) == 26 and not moving & WRISTS
-    build_model(c)  # Pinocchio loads the URDF with the wrists fixed
+    RobotModel.from_config(c)  # Pinocchio loads the URDF with the wrists fixed
     # Copied elsewhere with an absolute URDF path, or given the URDF explicitly, it is the same robot.
     doc = _icub_doc()
     doc["urdf"] = str(urdf)
@@ -116,7 +116,7 @@ def test_urdf_that_does_not_load() -> None:
     assert broken != suralp.urdf()
     c = parse_config(suralp.config_document(), broken, "cfg.json")
     with pytest.raises(ConfigError, match="cfg.json"):
-        build_model(c)
+        RobotModel.from_config(c)
 
 
 def test_icub_log_reads_with_its_config_and_joint_names_are_checked() -> None:
@@ -126,7 +126,7 @@ def test_icub_log_reads_with_its_config_and_joint_names_are_checked() -> None:
     log = read_log(log_path, c)
     assert log.issues == ()
     assert log.imu is not None and log.imu.orientation_xyzw is None
-    a = align(log, c)
+    a = align(log, RobotModel.from_config(c))
     assert a.n == 1188 and not set(a.joint_names) & WRISTS and a.missing_joints == ()
     # This recorder stamped each message's log time with its header stamp: both clocks read the same.
     lt = read_log(log_path, c, stamps="log_time")
@@ -136,9 +136,12 @@ def test_icub_log_reads_with_its_config_and_joint_names_are_checked() -> None:
     doc["joint_states"]["joint_map"] = {"l_knee": "left_knee"}
     bad = parse_config(doc, None, "icub_renamed.json")
     with pytest.raises(ConfigError, match=r"joints \['l_knee'\] of the URDF are not in /joint_states") as err:
-        align(read_log(log_path, bad), bad)
+        align(read_log(log_path, bad), RobotModel.from_config(bad))
     assert isinstance(err.value, InputError) and "icub_renamed.json" in str(err.value)
     doc["joint_states"]["joint_map"] = {}
     doc["fixed_joints"] = []
     with pytest.raises(ConfigError, match="wrist"):
-        align(read_log(log_path, parse_config(doc, None, "x.json")), parse_config(doc, None, "x.json"))
+        align(
+            read_log(log_path, parse_config(doc, None, "x.json")),
+            RobotModel.from_config(parse_config(doc, None, "x.json")),
+        )

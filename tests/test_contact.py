@@ -11,6 +11,7 @@ from grf_audit.estimate.contact import (
     PHASE_LEFT,
     PHASE_NONE,
     PHASE_RIGHT,
+    ContactDetector,
     ContactParams,
     detect_contact,
     support_phase,
@@ -18,6 +19,7 @@ from grf_audit.estimate.contact import (
 from grf_audit.estimate.kinematics import FramePoses, KinematicsResult
 from grf_audit.robot import suralp
 from grf_audit.robot.config import parse_config
+from grf_audit.stream import take_frames
 
 DT = 1e-3
 
@@ -231,8 +233,29 @@ def test_hysteresis_event_loop_equals_the_frame_by_frame_rule() -> None:
         capture = int(rng.integers(start, n)) if rng.random() < 0.7 else None
         state = None if rng.random() < 0.5 else (bool(rng.random() < 0.5), float(rng.uniform(0, 0.01)))
         args = (h, v, 0.004, 0.0001, 0.1, 0.02, 0.01)
-        got, got_state = _hysteresis(*args, start=start, state=state, capture=capture)
+        got = np.zeros(n, dtype=bool)
+        got_state = _hysteresis(*args, got, start, state, capture)
         want, want_state = _hysteresis_frame_by_frame(*args, start=start, state=state, capture=capture)
         np.testing.assert_array_equal(got, want)
         assert got_state == want_state
     assert want.any() and not want.all()  # the last case has both contact and flight
+
+
+def test_advanced_window_by_window_is_one_run(cfg) -> None:
+    """Overlapping windows, each committing up to where the next one's kept span starts: every kept frame's
+    contact as one run over the whole trial gives it."""
+    n = 3000
+    z = sum(_step(n, s, 250) for s in range(100, n - 300, 600))
+    kin = _kin({"left": np.roll(z, 300), "right": z})
+    whole = ContactDetector(cfg).advance(kin)
+    detector = ContactDetector(cfg)
+    cuts = [0, 180, 1100, 1900, n]
+    for lo, hi in zip(cuts[:-1], cuts[1:], strict=True):
+        rows = slice(max(lo - 150, 0), min(hi + 150, n))
+        commit = int(kin.t_ns[hi]) if hi < n else None
+        got = detector.advance(take_frames(kin, rows, n), commit)
+        for f in ("left", "right"):
+            np.testing.assert_array_equal(
+                got.contact[f][lo - rows.start : hi - rows.start], whole.contact[f][lo:hi]
+            )
+    assert whole.contact["right"].any() and not whole.contact["right"].all()

@@ -5,6 +5,7 @@ import pytest
 
 from grf_audit.audit import load_trial
 from grf_audit.estimate.estimator import estimate
+from grf_audit.robot.model import RobotModel
 from grf_audit.verdict.crosscheck import add_cross_check, cross_check
 from grf_audit.verdict.detect import DetectionContext, detect_all
 from grf_audit.verdict.residuals import ft_residuals, pressure_residuals
@@ -33,7 +34,9 @@ def test_cross_check_blames_the_right_sensor(small_faults):
     p = next(f for f in extra if f.sensor == "pressure_right")
     assert p.magnitude == pytest.approx(14.0, rel=0.3)
     # Merged with the per-sensor findings without repeating what they already say.
-    chans = ft_residuals(est, cfg, est.total_mass_kg) + pressure_residuals(est, cfg, est.total_mass_kg)
+    chans = ft_residuals(est, RobotModel.from_config(cfg), est.total_mass_kg) + pressure_residuals(
+        est, cfg, est.total_mass_kg
+    )
     merged = add_cross_check(detect_all(chans, ctx), extra)
     assert len([f for f in merged if f.sensor == "ft_left" and f.channel == "fz"]) == 1
 

@@ -10,6 +10,7 @@ from conftest import SAMPLES
 import grf_audit.audit as pipeline
 from grf_audit.estimate.estimator import estimate
 from grf_audit.io.store import ColumnStore
+from grf_audit.robot.model import RobotModel
 from grf_audit.verdict.residuals import FRAME_BLOCK, ft_residuals, pressure_residuals
 
 WIDE = ("feet/", "ft/", "total_force_world")  # the store's (n, k) arrays
@@ -56,7 +57,9 @@ def test_verdict_reads_columns_only(tmp_path, monkeypatch):
     (((log, config, model, _, _), streamed),) = calls
     mem_log, _ = pipeline.load_trial(SAMPLES / "walk_ft_right_bias.mcap", None)
     est = estimate(mem_log, config, model=model)
-    chans = ft_residuals(est, config, est.total_mass_kg) + pressure_residuals(est, config, est.total_mass_kg)
+    chans = ft_residuals(est, RobotModel.from_config(config), est.total_mass_kg) + pressure_residuals(
+        est, config, est.total_mass_kg
+    )
     before = pickle.dumps(est)
     monkeypatch.setenv("GRF_AUDIT_PARALLEL", "0")  # like with like (helpers' results are equal values, but
     # unpickled strings are distinct objects, which pickling the results again would show as other bytes)

@@ -14,10 +14,11 @@ from scipy.spatial.transform import Rotation
 from grf_audit.estimate.kinematics import (
     GRAVITY_M_S2,
     compute_kinematics,
-    regular_sample_times,
     relative_acceleration,
     rotating_rate,
 )
+from grf_audit.numerics import regular_sample_times
+from grf_audit.robot.model import RobotModel
 
 ICUB_CONFIG = REPO / "sample_logs" / "robots" / "icub.json"
 
@@ -122,8 +123,9 @@ def icub():
     from grf_audit.estimate.align import align
 
     log, cfg = load_trial(log_path, ICUB_CONFIG)
-    aligned = align(log, cfg)
-    return log_path, log, cfg, aligned, compute_kinematics(aligned, cfg), estimate(log, cfg)
+    robot = RobotModel.from_config(cfg)
+    aligned = align(log, robot)
+    return log_path, log, cfg, aligned, compute_kinematics(aligned, robot), estimate(log, cfg)
 
 
 def test_icub_tilt_from_gyro_accelerometer_matches_motion_capture(icub) -> None:
@@ -180,9 +182,9 @@ def _frame_rotations_world(cfg, aligned, kin, rows: np.ndarray, names: list[str]
     """World orientation (k, 3, 3) of URDF frames at ``rows``: encoders and our base orientation."""
     import pinocchio as pin
 
-    from grf_audit.estimate.kinematics import build_model, frame_id
+    from grf_audit.robot.model import frame_id
 
-    model = build_model(cfg)
+    model = RobotModel.from_config(cfg).model
     data = model.createData()
     cols = [aligned.joint_names.index(model.names[j]) for j in range(2, model.njoints)]
     fids = {n: frame_id(model, n, "candidate frame", "test") for n in names}

@@ -18,10 +18,11 @@ from scipy.spatial.transform import Rotation
 
 from grf_audit.errors import ConfigError
 from grf_audit.estimate import PHASE_DOUBLE, estimate
-from grf_audit.estimate.align import align, urdf_moving_joints
+from grf_audit.estimate.align import align
 from grf_audit.estimate.kinematics import GRAVITY_M_S2, compute_kinematics
 from grf_audit.estimate.wrench_qp import STATUS_FAILED, STATUS_NO_DATA, sole_constraint_matrix
 from grf_audit.robot.config import RobotConfig, load_config_file
+from grf_audit.robot.model import RobotModel
 from grf_audit.types import ImuStream, JointStream, TrialLog, WrenchStream
 
 CONFIG = Path(__file__).resolve().parents[1] / "sample_logs" / "robots" / "talos.json"
@@ -72,7 +73,7 @@ def _log(
     them), an IMU whose orientation and specific force (+g up) are those of imu_link, optional F/T readings."""
     n = qs.shape[0]
     t_ns = np.arange(n, dtype=np.int64) * 1_000_000
-    names = list(urdf_moving_joints(cfg.urdf_xml))
+    names = list(RobotModel.from_config(cfg).moving_joints)
     np.random.default_rng(seed).shuffle(names)
     pos = np.array([[_joint_values(model, q)[nm] for nm in names] for q in qs])
     data = model.createData()
@@ -146,7 +147,8 @@ def test_config_needs_the_urdf_override() -> None:
 def test_half_sitting_kinematics_match_pinocchio(talos) -> None:
     cfg, model, q0 = talos
     n = 50
-    kin = compute_kinematics(align(_log(cfg, model, np.tile(q0, (n, 1))), cfg), cfg)
+    robot = RobotModel.from_config(cfg)
+    kin = compute_kinematics(align(_log(cfg, model, np.tile(q0, (n, 1))), robot), robot)
     assert kin.valid.all()
     assert kin.total_mass_kg == pytest.approx(pin.computeTotalMass(model), rel=1e-12)
     c, frames = _pin_frames(model, q0)
@@ -217,7 +219,8 @@ def test_random_leg_configurations_match_pinocchio(talos, seed: int) -> None:
         i = model.joints[jid].idx_q
         lo, hi = model.lowerPositionLimit[i], model.upperPositionLimit[i]
         qs[:, i] = rng.uniform(lo, hi, n)
-    kin = compute_kinematics(align(_log(cfg, model, qs, seed=seed), cfg), cfg)
+    robot = RobotModel.from_config(cfg)
+    kin = compute_kinematics(align(_log(cfg, model, qs, seed=seed), robot), robot)
     assert kin.valid.all()
     for k in range(n):
         c, frames = _pin_frames(model, qs[k])

@@ -21,9 +21,10 @@ from conftest import REPO, shared_path
 from scipy.spatial.transform import Rotation
 
 from grf_audit.estimate.align import AlignedTrial
-from grf_audit.estimate.kinematics import GRAVITY_WORLD, build_model, compute_kinematics
+from grf_audit.estimate.kinematics import GRAVITY_WORLD, compute_kinematics
 from grf_audit.robot import suralp
 from grf_audit.robot.config import load_config_file, parse_config
+from grf_audit.robot.model import RobotModel
 from grf_audit.robot.tree_kinematics import TreeKinematics, _sincos, matmul_stacked, matvec_stacked
 
 TOL = 1e-10
@@ -44,7 +45,9 @@ def _talos_model() -> pin.Model:
 
 def _icub_model() -> pin.Model:
     urdf = shared_path("real_logs", "icub", "iCubGenova04.urdf")
-    return build_model(load_config_file(REPO / "sample_logs" / "robots" / "icub.json", urdf=urdf))
+    return RobotModel.from_config(
+        load_config_file(REPO / "sample_logs" / "robots" / "icub.json", urdf=urdf)
+    ).model
 
 
 def _synthetic_model(seed: int = 3) -> pin.Model:
@@ -328,7 +331,7 @@ def test_imu_on_a_moving_link_recovers_the_base() -> None:
         pressure={},
         pressure_point_names={},
     )
-    kin = compute_kinematics(aligned, cfg)
+    kin = compute_kinematics(aligned, RobotModel.from_config(cfg))
     ok = np.arange(n) != 50
     assert not kin.valid[50] and kin.valid[ok].all()
     assert np.isnan(kin.com_world[50]).all() and np.isnan(kin.sole["left"].rotation_world[50]).all()
