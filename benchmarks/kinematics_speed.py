@@ -28,9 +28,9 @@ import numpy as np  # noqa: E402
 import pinocchio as pin  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from grf_audit.estimate.kinematics import build_model, frame_id  # noqa: E402
 from grf_audit.robot import suralp  # noqa: E402
 from grf_audit.robot.config import RobotConfig, load_config_file, parse_config  # noqa: E402
+from grf_audit.robot.model import RobotModel, frame_id  # noqa: E402
 from grf_audit.robot.tree_kinematics import TreeKinematics  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -116,7 +116,7 @@ def main() -> None:
     args = ap.parse_args()
 
     cfg = _config(args.robot)
-    model = build_model(cfg)
+    model = RobotModel.from_config(cfg).model
     frames, mount = _frames(model, cfg)
     q, dq, w, r = _motion(model, args.frames)
     n_loop = min(args.loop_frames or args.frames, args.frames)

@@ -37,7 +37,8 @@ from grf_audit.audit import load_trial  # noqa: E402
 from grf_audit.estimate.align import align  # noqa: E402
 from grf_audit.estimate.contact import detect_contact  # noqa: E402
 from grf_audit.estimate.estimator import newton_euler_rhs  # noqa: E402
-from grf_audit.estimate.kinematics import GRAVITY_M_S2, anchor_to_feet, compute_kinematics  # noqa: E402
+from grf_audit.estimate.kinematics import GRAVITY_M_S2, compute_kinematics  # noqa: E402
+from grf_audit.estimate.odometry import LegOdometry  # noqa: E402
 from grf_audit.estimate.point_qp import build_point_qp, solve_point_qp  # noqa: E402
 from grf_audit.estimate.wrench_qp import (  # noqa: E402
     CLARABEL_TOLERANCES,
@@ -46,6 +47,7 @@ from grf_audit.estimate.wrench_qp import (  # noqa: E402
     regularization_matrix,
     solve_wrench_qp,
 )
+from grf_audit.robot.model import RobotModel  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -59,10 +61,11 @@ def main() -> None:
     args = ap.parse_args()
 
     log, cfg = load_trial(args.log, None)
-    aligned = align(log, cfg)
-    kin = compute_kinematics(aligned, cfg)
+    robot = RobotModel.from_config(cfg)
+    aligned = align(log, robot)
+    kin = compute_kinematics(aligned, robot)
     contact = detect_contact(kin, cfg)
-    kin = anchor_to_feet(kin, contact.contact)
+    kin = LegOdometry().advance(kin, contact.contact)
     d = newton_euler_rhs(kin, args.model)
     on = contact.contact
     feet = tuple(cfg.feet)

@@ -64,10 +64,10 @@ class BodyBelowSensor:
 class KinematicsResult:
     t_ns: I64
     total_mass_kg: float
-    base_position_world: F64  # (n, 3) zeros until anchor_to_feet
+    base_position_world: F64  # (n, 3) zeros until leg odometry (odometry.LegOdometry)
     base_rotation_world: F64  # (n, 3, 3)
     com_world: F64  # (n, 3) whole-body CoM
-    com_velocity_world: F64 | None  # (n, 3) after anchor_to_feet (derivative of the odometry), else None
+    com_velocity_world: F64 | None  # (n, 3) after leg odometry (its derivative), else None
     com_acceleration_world: F64  # (n, 3) absolute: IMU acceleration + relative motion (paper's Note 1)
     angular_momentum_world: F64  # (n, 3) centroidal angular momentum about the CoM, N m s
     angular_momentum_rate_world: F64  # (n, 3) its time derivative, the H_dot of eq. (1)
