@@ -1,87 +1,53 @@
-"""Savitzky-Golay coefficients and filter exactly as ``scipy.signal`` computes them, without importing it.
-
-Importing ``scipy.signal`` takes 0.5-0.7 s (it pulls in ``scipy.stats``), more than a whole 10-minute trial's
-derivatives cost. These are the same operations in the same order as scipy 1.17's ``savgol_coeffs`` and
-``savgol_filter(mode="interp")`` (the same LAPACK least-squares driver, the same polynomial fit at the edges),
-so the results are bit-identical (``tests/test_savgol.py`` checks them against scipy's).
-"""
+"""Savitzky-Golay filtering and differentiation, and the sampling clock behind jittered stamps."""
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
-from scipy.linalg import lstsq
 from scipy.ndimage import convolve1d
 
 from grf_audit.types import F64
 
 
-def savgol_coeffs(window_length: int, polyorder: int, deriv: int = 0, delta: float = 1.0) -> F64:
-    """Convolution coefficients of the least-squares polynomial of degree ``polyorder`` through
-    ``window_length`` samples, giving its ``deriv``-th derivative at the window's centre (samples ``delta``
-    apart)."""
-    if polyorder >= window_length:
-        raise ValueError("polyorder must be less than window_length")
-    if deriv > polyorder:
-        return np.zeros(window_length)
-    halflen, rem = divmod(window_length, 2)
-    pos = halflen - 0.5 if rem == 0 else halflen
-    x = np.arange(-pos, window_length - pos, dtype=np.float64)[::-1]  # reversed: for a convolution
-    order = np.arange(polyorder + 1, dtype=np.float64).reshape(-1, 1)
-    a = x**order
-    y = np.zeros(polyorder + 1)
-    y[deriv] = float(np.prod(np.arange(1, deriv + 1, dtype=np.float64))) / (delta**deriv)
-    coeffs, _, _, _ = lstsq(a, y, cond=np.finfo(np.float64).eps * max(a.shape))
-    return np.asarray(coeffs)
-
-
-def savgol_filter(x: F64, window_length: int, polyorder: int, deriv: int = 0, delta: float = 1.0) -> F64:
-    """A 1-D signal filtered (or differentiated): the convolution inside, and within ``window_length // 2``
-    of each end the polynomial fitted to the first or last ``window_length`` samples (scipy's "interp")."""
-    x = np.asarray(x, dtype=np.float64)
-    if window_length > x.shape[0]:
+def savgol_filter(
+    x: F64, window_length: int, polyorder: int, deriv: int = 0, delta: float = 1.0, axis: int = -1
+) -> F64:
+    """``x`` filtered (or differentiated) along ``axis`` by the least-squares polynomial of degree
+    ``polyorder`` through ``window_length`` samples (odd), ``delta`` apart: scipy.signal's
+    ``savgol_filter(mode="interp")`` to rounding (``tests/test_savgol.py``). Inside, the convolution; within
+    ``window_length // 2`` of each end, the derivative of the polynomial fitted to the first or last window.
+    Each end is one precomputed linear map: scipy fits the end polynomials on every call (1.2-1.7 times this
+    on the estimator's arrays), and importing ``scipy.signal`` costs ~0.5 s."""
+    x = np.moveaxis(np.asarray(x, dtype=np.float64), axis, -1)
+    m = x.shape[-1]
+    if window_length > m:
         raise ValueError("window_length must be at most the signal's length")
-    y = convolve1d(x, savgol_coeffs(window_length, polyorder, deriv, delta), mode="constant")
+    coeffs, left, right = _savgol_maps(window_length, polyorder, deriv, float(delta))
+    y = convolve1d(x, coeffs, axis=-1, mode="constant")
     half = window_length // 2
-    n = x.shape[0]
-    _fit_edge(x, 0, window_length, 0, half, polyorder, deriv, delta, y)
-    _fit_edge(x, n - window_length, n, n - half, n, polyorder, deriv, delta, y)
-    return y
+    y[..., :half] = x[..., :window_length] @ left.T
+    y[..., m - half :] = x[..., m - window_length :] @ right.T
+    return np.moveaxis(y, -1, axis)
 
 
-def _fit_edge(
-    x: F64,
-    start: int,
-    stop: int,
-    at_start: int,
-    at_stop: int,
-    polyorder: int,
-    deriv: int,
-    delta: float,
-    y: F64,
-) -> None:
-    """y[at_start:at_stop] from the polynomial through x[start:stop] (scipy's ``_fit_edge`` and ``polyfit``)."""
-    edge = x[start:stop].reshape(-1, 1)
-    k = np.arange(0, stop - start, dtype=np.float64)
-    powers = np.arange(polyorder + 1, dtype=np.float64)[::-1]
-    lhs = k[:, None] ** powers[None, :]
-    scale = np.sqrt(np.sum(lhs * lhs, axis=0))
-    lhs /= scale
-    c, _, _, _ = lstsq(lhs, edge, cond=k.shape[0] * np.finfo(np.float64).eps)
-    c = (c.T / scale).T
-    if deriv > 0:  # the derivative's coefficients, highest power first (scipy's ``_polyder``)
-        n = c.shape[0]
-        if n <= deriv:
-            c = np.zeros_like(c[:1])
-        else:
-            dc = c[:-deriv].copy()
-            for j in range(deriv):
-                dc *= np.arange(n - j - 1, deriv - j - 1, -1, dtype=np.float64).reshape(-1, 1)
-            c = dc
-    i = np.arange(at_start - start, at_stop - start, dtype=np.float64).reshape(-1, 1)
-    values = np.zeros_like(i)
-    for j in range(c.shape[0]):
-        values = values * i + c[j]
-    y[at_start:at_stop] = (values / (delta**deriv)).reshape(-1)
+@functools.lru_cache(maxsize=64)
+def _savgol_maps(window: int, polyorder: int, deriv: int, delta: float) -> tuple[F64, F64, F64]:
+    """The convolution coefficients and the two end maps (half, window): row i of the window's map gives the
+    ``deriv``-th derivative, at its sample i, of the polynomial through its samples. The fit is done on
+    positions centred and scaled to [-1, 1] (well conditioned)."""
+    if window % 2 == 0 or not 0 <= polyorder < window:
+        raise ValueError("window_length must be odd and greater than polyorder")
+    half = window // 2
+    u = (np.arange(window) - half) / max(half, 1)
+    fit = np.linalg.pinv(np.vander(u, polyorder + 1, increasing=True))  # samples -> coefficients in u
+    # d^deriv/dk^deriv of u^p at u = (k - half) / half: p!/(p-deriv)! u^(p-deriv) / half^deriv.
+    at = np.zeros((window, polyorder + 1))
+    for p in range(deriv, polyorder + 1):
+        at[:, p] = np.prod(np.arange(p - deriv + 1, p + 1)) * u ** (p - deriv) / max(half, 1) ** deriv
+    full = at @ fit / delta**deriv  # (window, window): the derivative at every sample of the window
+    # A convolution reverses its weights: the centre row, reversed.
+    return full[half, ::-1].copy(), full[:half].copy(), full[window - half :].copy()
 
 
 def regular_sample_times(t: F64, window_s: float = 1.0) -> F64:

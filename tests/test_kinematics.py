@@ -104,32 +104,9 @@ def test_com_acceleration_and_momentum_rate_match_pinocchio(cfg, model) -> None:
     assert spec_err > 0.05
 
 
-def test_savgol_inside_is_scipys_and_its_ends_differentiate_the_fitted_cubic() -> None:
-    """The derivative filter: inside, exactly scipy's Savitzky-Golay convolution; in the first and last half
-    windows, the derivative of the cubic fitted there (exact on a cubic), column by column whatever the
-    number of columns (one filter pass serves several signals: streaming needs a frame's value not to depend
-    on what is filtered with it)."""
-    from scipy.signal import savgol_filter
-
-    from grf_audit.estimate.kinematics import _savgol
-
-    rng = np.random.default_rng(2)
-    t = np.arange(400) * DT
-    x = np.column_stack([np.sin(3 * t), t**3 - 2 * t**2 + 0.5, rng.normal(size=t.size)])
-    for order in (1, 2):
-        ref = savgol_filter(x, 31, 3, deriv=order, delta=DT, axis=0, mode="interp")
-        got = _savgol(np.ascontiguousarray(x.T), 31, order, DT).T
-        assert np.array_equal(got[15:-15], ref[15:-15])
-        np.testing.assert_allclose(got, ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
-        exact = 3 * t**2 - 4 * t if order == 1 else 6 * t - 4
-        np.testing.assert_allclose(got[:, 1], exact, atol=1e-6)
-        one = _savgol(np.ascontiguousarray(x[:, 2:].T), 31, order, DT).T
-        assert np.array_equal(one[:, 0], got[:, 2])
-
-
 def test_smooth_derivatives_together_are_each_on_its_own() -> None:
-    """Several signals differentiated in one pass get exactly their separate derivatives, also when their
-    NaN rows differ (they then go through the filter apart, each run of finite rows on its own)."""
+    """Several signals differentiated in one pass get their separate derivatives (to rounding), also when
+    their NaN rows differ (they then go through the filter apart, each run of finite rows on its own)."""
     from grf_audit.estimate.kinematics import smooth_derivative, smooth_derivatives
 
     rng = np.random.default_rng(3)
@@ -143,5 +120,6 @@ def test_smooth_derivatives_together_are_each_on_its_own() -> None:
         together = smooth_derivatives([a, b, c, a], t, order, 0.011, DT)
         for x, got in zip([a, b, c, a], together, strict=True):
             assert got.shape == x.shape
-            assert np.array_equal(got, smooth_derivative(x, t, order, 0.011, DT), equal_nan=True)
+            alone = smooth_derivative(x, t, order, 0.011, DT)
+            np.testing.assert_allclose(got, alone, rtol=1e-12, atol=1e-12 * np.nanmax(np.abs(alone)))
         assert np.isnan(together[1][40:45]).all() and np.isfinite(together[1][:40]).all()

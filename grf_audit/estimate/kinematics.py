@@ -15,18 +15,16 @@ the CoM's: NOTES.md erratum 7) and the acceleration of each foot below its F/T s
 
 from __future__ import annotations
 
-import functools
 import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import convolve1d
 from scipy.spatial.transform import Rotation
 
 from grf_audit.errors import ConfigError
 from grf_audit.estimate.align import AlignedTrial
 from grf_audit.estimate.orientation import GRAVITY_M_S2, OrientationFilter
-from grf_audit.numerics import savgol_coeffs
+from grf_audit.numerics import savgol_filter
 from grf_audit.robot.model import RobotModel
 from grf_audit.robot.tree_kinematics import matmul_stacked, matvec_stacked
 from grf_audit.types import F64, I64
@@ -414,49 +412,8 @@ def _derivative_run(x: F64, t: F64, order: int, window_s: float, dt: float) -> F
     if window_s > 0:
         win = max(5, int(round(window_s / dt)) | 1)
         if m >= win:
-            return _savgol(x, win, order, dt)
+            return savgol_filter(x, win, 3, order, dt)
     out = x
     for _ in range(order):
         out = np.gradient(out, t, axis=1)
     return out
-
-
-def _savgol(x: F64, win: int, order: int, delta: float) -> F64:
-    """``savgol_filter(x, win, 3, deriv=order, delta=delta, axis=1, mode="interp")``: the same convolution
-    inside (the same values), and at each end the derivative of the cubic fitted to the first / last ``win``
-    samples, as scipy's, but as one precomputed linear map per end instead of a polynomial fit per call."""
-    coeffs, left, right = _savgol_operators(win, order, delta)
-    y = convolve1d(x, coeffs, axis=1, mode="constant")
-    half = win // 2
-    m = x.shape[1]
-    y[:, :half] = _apply_edge(left, x[:, :win])
-    y[:, m - half :] = _apply_edge(right, x[:, m - win :])
-    return y
-
-
-def _apply_edge(op: F64, x: F64) -> F64:
-    """``x @ op.T`` (columns of x: samples) summed sample by sample, so that a column's result does not
-    depend on how many columns there are (a BLAS product's blocking may)."""
-    out = x[:, 0:1] * op[:, 0]
-    for k in range(1, op.shape[1]):
-        out += x[:, k : k + 1] * op[:, k]
-    return out
-
-
-@functools.lru_cache(maxsize=64)
-def _savgol_operators(win: int, order: int, delta: float) -> tuple[F64, F64, F64]:
-    """Savitzky-Golay (cubic) convolution coefficients (scipy's) and the edge maps (half, win): row i gives
-    the order-th derivative at sample i (left) or win - half + i (right) of the least-squares cubic through
-    the window's samples. The fit is done on positions centred and scaled to [-1, 1] (well conditioned)."""
-    coeffs = savgol_coeffs(win, 3, deriv=order, delta=delta)
-    half = win // 2
-    pos = np.arange(win, dtype=np.float64)
-    u = (pos - half) / half
-    vander = np.vander(u, 4, increasing=True)  # (win, 4): 1, u, u^2, u^3
-    fit = np.linalg.pinv(vander)  # (4, win): polynomial coefficients in u from the samples
-    # d^order/dk^order of u^p at u = (k - half) / half: p!/(p-order)! u^(p-order) / half^order.
-    deriv = np.zeros((win, 4))
-    for p in range(order, 4):
-        deriv[:, p] = np.prod(np.arange(p - order + 1, p + 1)) * u ** (p - order) / half**order
-    full = deriv @ fit / delta**order  # (win, win): derivative at every sample of the window
-    return coeffs, np.ascontiguousarray(full[:half]), np.ascontiguousarray(full[win - half :])
