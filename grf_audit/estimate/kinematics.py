@@ -26,7 +26,6 @@ from grf_audit.estimate.align import AlignedTrial
 from grf_audit.estimate.orientation import GRAVITY_M_S2, OrientationFilter
 from grf_audit.numerics import savgol_filter
 from grf_audit.robot.model import RobotModel
-from grf_audit.robot.tree_kinematics import matmul_stacked, matvec_stacked
 from grf_audit.types import F64, I64
 
 GRAVITY_WORLD = np.array([0.0, 0.0, -GRAVITY_M_S2])
@@ -154,8 +153,8 @@ def compute_kinematics(
         # angular velocity relative to the base, base axes.
         rel = robot.imu_tree.compute(qj[rows], dqj[rows], momentum=False)
         r_bl = rel.rotation["imu_link"]
-        base_rot[rows] = matmul_stacked(r_world_link[rows], np.swapaxes(r_bl, 1, 2))
-        w_base[rows] = matvec_stacked(r_bl, w_link[rows]) - rel.angular_velocity["imu_link"]
+        base_rot[rows] = r_world_link[rows] @ np.swapaxes(r_bl, 1, 2)
+        w_base[rows] = np.einsum("nij,nj->ni", r_bl, w_link[rows]) - rel.angular_velocity["imu_link"]
 
     # Every frame at once (tree_kinematics: the NumPy counterpart of Pinocchio's computeCentroidalMomentum,
     # updateFramePlacements and getFrameVelocity(LOCAL_WORLD_ALIGNED), base at the origin with zero linear

@@ -23,10 +23,9 @@ costs no operation), common subexpressions merged and negations folded into thei
 reused as soon as a value is dead, so that the working set stays in cache and nothing is allocated per
 operation. Its cost is about 90 ufunc calls per joint (12-joint SURALP: ~1,060 calls per chunk).
 
-Chunk invariance: every per-frame result is built from elementwise ``+ - * rint take`` only (no reductions,
-no BLAS, no ``einsum``, no libm sine: ``_sincos`` is a table and short polynomials in NumPy arithmetic), so a
-frame's result does not depend on which other frames are in the batch, the batch size or the memory layout:
-computing frames ``[i:j]`` alone is bit-identical to computing all and slicing.
+Chunk invariance: every per-frame result is built from elementwise ``+ - * rint take`` only (no reductions
+across frames), so a frame's result does not depend on which other frames are in the batch (to rounding:
+``tests/test_tree_kinematics.py``).
 """
 
 from __future__ import annotations
@@ -194,7 +193,8 @@ _COS_TABLE = np.cos(np.arange(_TABLE_N) * _STEP)
 
 def _sincos(x: np.ndarray, sin_out: np.ndarray, cos_out: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """sin and cos of every element of ``x`` (1-D, or 2-D rows) into ``sin_out``, ``cos_out``, to ~1 ulp, in
-    elementwise NumPy arithmetic: bit-identical whatever the array's size or layout (a SIMD libm need not be).
+    elementwise NumPy arithmetic: faster than ``np.sin`` and ``np.cos`` where NumPy's float64 sine is not
+    vectorised (it is kept for speed, not for exactness).
 
     ``x = k h + d`` with ``h = 2 pi / 1024`` and ``|d| <= h / 2``; ``sin(k h), cos(k h)`` from a table,
     ``sin d, cos d - 1`` from their Taylor series (the first omitted terms, d^7/7! and d^6/6!, are < 2e-18).
@@ -816,31 +816,6 @@ def _rotation_taking_z_to(u: np.ndarray) -> np.ndarray:
 
 
 # ---- stacked 3x3 helpers (elementwise, hence chunk-invariant) ----------------------------------------------
-
-
-def matmul_stacked(a: F64, b: F64) -> F64:
-    """``a @ b`` for stacked (n, 3, 3) (or one (3, 3)) matrices, as explicit elementwise sums."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    shape = np.broadcast_shapes(a.shape, b.shape)
-    out = np.empty(shape)
-    for i in range(3):
-        for j in range(3):
-            out[..., i, j] = (
-                a[..., i, 0] * b[..., 0, j] + a[..., i, 1] * b[..., 1, j] + a[..., i, 2] * b[..., 2, j]
-            )
-    return out
-
-
-def matvec_stacked(a: F64, x: F64) -> F64:
-    """``a @ x`` for stacked (n, 3, 3) matrices and (n, 3) vectors (either may be a single one)."""
-    a = np.asarray(a, dtype=np.float64)
-    x = np.asarray(x, dtype=np.float64)
-    shape = np.broadcast_shapes(a.shape[:-1], x.shape)
-    out = np.empty(shape)
-    for i in range(3):
-        out[..., i] = a[..., i, 0] * x[..., 0] + a[..., i, 1] * x[..., 1] + a[..., i, 2] * x[..., 2]
-    return out
 
 
 def row_norms(x: F64) -> F64:
