@@ -1,7 +1,7 @@
 """A trial estimated window by window, with every frame as one run over the whole trial gives it.
 
 Windows cut the timeline (the joint-state stamps) into consecutive kept spans of ``window_s`` seconds. Each
-window also reads ``PAD_MARGINS * margin_s`` before and after its kept span, so that every windowed
+window also reads ``margin_s`` before and after its kept span, so that every windowed
 operation (Savitzky-Golay derivatives, the transition guards of the comparisons, the short-run clean-up of
 the contact flags) sees at each kept frame the same samples as over the whole trial. The recursive stages
 (orientation filter, contact hysteresis, leg odometry) are the same objects for every window (one
@@ -27,8 +27,8 @@ from grf_audit.robot.model import RobotModel
 from grf_audit.types import I64, TrialLog
 
 DEFAULT_WINDOW_S = 20.0  # kept seconds per window: ~160 MB of working memory at 1 kHz (8 kB a frame)
-DEFAULT_MARGIN_S = 0.25  # 4x the widest window of any stage (the 0.06 s transition guard)
-PAD_MARGINS = 4  # a window reads 4 margins before and after its kept span
+DEFAULT_MARGIN_S = 0.25  # read before and after a kept span: 4x the widest window of any stage (the 0.06 s
+# transition guard), and more than the 0.2 s the orientation filter averages to start
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,7 @@ def plan_windows(
         return []
     t0 = int(frame_t_ns[0])
     w_ns = max(int(round(window_s * 1e9)), 1)
-    pad_ns = PAD_MARGINS * int(round(margin_s * 1e9))
+    pad_ns = int(round(margin_s * 1e9))
     bounds = [0]
     while bounds[-1] < n:
         nxt = int(np.searchsorted(frame_t_ns, t0 + len(bounds) * w_ns, side="left"))

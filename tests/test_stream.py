@@ -9,7 +9,7 @@ import pandas as pd
 from conftest import shared_path
 
 from grf_audit.audit import run_audit
-from grf_audit.stream import PAD_MARGINS, plan_windows
+from grf_audit.stream import plan_windows
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = REPO / "sample_logs" / "walk_ft_right_bias.mcap"
@@ -23,9 +23,9 @@ def test_windows_partition_the_timeline_and_read_their_margins() -> None:
     kept = np.concatenate([np.arange(*p.keep) for p in plans])
     np.testing.assert_array_equal(kept, np.arange(t.size))  # every frame kept exactly once, in order
     for prev, p in zip(plans[:-1], plans[1:], strict=True):
-        # The window reads PAD_MARGINS margins before and after what it keeps, and starts after the previous
+        # The window reads a margin before and after what it keeps, and starts after the previous
         # one did (its stages go on from frames the previous window committed).
-        assert t[p.keep[0]] - p.lo_ns == PAD_MARGINS * 100_000_000
+        assert t[p.keep[0]] - p.lo_ns == 100_000_000
         assert p.end >= p.keep[1] and t[p.end - 1] <= p.hi_ns
         assert prev.first <= p.first <= prev.keep[1] <= p.end
     assert plans[0].first == 0 and plans[-1].end == t.size
