@@ -25,7 +25,7 @@ from grf_audit.errors import ConfigError
 from grf_audit.estimate.align import AlignedTrial
 from grf_audit.estimate.orientation import GRAVITY_M_S2, OrientationFilter
 from grf_audit.numerics import savgol_filter
-from grf_audit.robot.model import RobotModel
+from grf_audit.robot.model import RobotModel, SensorBody
 from grf_audit.types import F64, I64
 
 GRAVITY_WORLD = np.array([0.0, 0.0, -GRAVITY_M_S2])
@@ -44,14 +44,9 @@ class FramePoses:
 
 
 @dataclass(frozen=True)
-class BodyBelowSensor:
-    """The rigid body distal to an F/T sensor (the foot it weighs), for the sensor's compensation."""
+class BodyBelowSensor(SensorBody):
+    """The rigid body distal to an F/T sensor and its motion, for the sensor's compensation."""
 
-    sensor: str
-    links: tuple[str, ...]  # URDF links of the body
-    mass_kg: float
-    com_sensor: F64  # (3,) its centre of mass in the sensor frame, m
-    inertia_com_sensor: F64  # (3, 3) rotational inertia about its CoM, sensor axes, kg m²
     com_position_world: F64  # (n, 3)
     com_acceleration_world: F64  # (n, 3) absolute, m/s²
     angular_momentum_rate_world: F64  # (n, 3) about its CoM, N m
@@ -224,11 +219,11 @@ def compute_kinematics(
     below: dict[str, BodyBelowSensor] = {}
     for i, (s, b) in enumerate(bodies.items()):
         below[s] = BodyBelowSensor(
-            sensor=b.sensor,
-            links=b.links,
-            mass_kg=b.mass_kg,
-            com_sensor=b.com_sensor,
-            inertia_com_sensor=b.inertia_com_sensor,
+            b.sensor,
+            b.links,
+            b.mass_kg,
+            b.com_sensor,
+            b.inertia_com_sensor,
             com_position_world=c_world[s],
             com_acceleration_world=a_imu + rel_acc[1 + i],
             angular_momentum_rate_world=rates[1 + i],
