@@ -184,12 +184,8 @@ class Estimator:
                 config.source,
                 f"the estimator handles bipeds with feet 'left' and 'right', not {sorted(config.feet)}",
             )
-        self.robot, self.model, self.method, self.derivative_window_s = (
-            robot,
-            model,
-            method,
-            derivative_window_s,
-        )
+        self.robot, self.model, self.method = robot, model, method
+        self.derivative_window_s = derivative_window_s
         self.smoothing, self.smoothing_cutoff_hz = smoothing, smoothing_cutoff_hz
         self.orientation = OrientationFilter()
         params = contact_params if contact_params is not None else contact_params_from_config(config)

@@ -356,7 +356,7 @@ def smooth_derivative(x: F64, t: F64, order: int, window_s: float, dt: float | N
 def smooth_derivatives(
     xs: list[F64], t: F64, order: int, window_s: float, dt: float | None = None
 ) -> list[F64]:
-    """``smooth_derivative`` of each array of ``xs`` (all (n, ...)), with the same values: arrays whose rows
+    """``smooth_derivative`` of each array of ``xs`` (all (n, ...)), to rounding: arrays whose rows
     are finite at the same frames go through the filter as the columns of one array (a column's result does
     not depend on the others: the filter works column by column)."""
     n = t.shape[0]
