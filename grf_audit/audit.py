@@ -153,17 +153,13 @@ def run_audit(
         writer = RecordingProcess(target, stem, spilled.start_ns, _truth_beside(log_path), scratch / "writer")
         clock = trial_timeline(spilled)
         frame_t_ns = np.zeros(0, dtype=np.int64) if clock is None else clock.frame_t_ns
-        acc = _Accumulator(
-            RobotModel.from_config(config),
-            ColumnStore(scratch / "record"),
-            scratch / "estimates.parquet",
-            frame_t_ns,
-        )
+        robot = RobotModel.from_config(config)  # the one model of this audit, passed to who needs it
+        acc = _Accumulator(robot, ColumnStore(scratch / "record"), scratch / "estimates.parquet", frame_t_ns)
         span_s = (spilled.end_ns - spilled.start_ns) * 1e-9
         with Progress(enabled=show_progress) as bars:
             task = bars.add_task(f"audit {log_path.name}", total=span_s, unit="s")
             for i, (plan, est, wlog) in enumerate(
-                estimate_windows(spilled, acc.robot, model, window_s=window_s, clock=clock)
+                estimate_windows(spilled, robot, model, window_s=window_s, clock=clock)
             ):
                 scene, scene_t = acc.add(plan, est, wlog)
                 acc.store.flush()  # the writer reads the window's rows from disk
