@@ -91,8 +91,9 @@ def audit_log(log_path: Path, model: str) -> tuple[list[tuple], list[tuple], lis
     os.environ.setdefault("RERUN_TELEMETRY_ENABLED", "no")
     from grf_audit.audit import load_trial
     from grf_audit.estimate.estimator import estimate
+    from grf_audit.verdict.consolidate import detect_all
     from grf_audit.verdict.crosscheck import add_cross_check, cross_check, drop_estimate_errors
-    from grf_audit.verdict.detect import DetectionContext, detect_all
+    from grf_audit.verdict.findings import DetectionContext
     from grf_audit.verdict.residuals import ft_residuals, pressure_residuals
 
     log, cfg = load_trial(log_path, None)

@@ -42,8 +42,9 @@ from grf_audit.verdict.calibration import (
     calibrate_channel,
     mass_consistency,
 )
+from grf_audit.verdict.consolidate import channel_findings, detect_all
 from grf_audit.verdict.crosscheck import add_cross_check, cross_check, drop_estimate_errors
-from grf_audit.verdict.detect import DetectionContext, Finding, channel_findings, detect_all
+from grf_audit.verdict.findings import DetectionContext, Finding
 from grf_audit.verdict.residuals import (
     ChannelResidual,
     _masks,

@@ -5,8 +5,9 @@ import pytest
 
 from grf_audit.audit import load_trial
 from grf_audit.estimate.estimator import estimate
+from grf_audit.verdict.consolidate import detect_all
 from grf_audit.verdict.crosscheck import add_cross_check, cross_check
-from grf_audit.verdict.detect import DetectionContext, detect_all
+from grf_audit.verdict.findings import DetectionContext
 from grf_audit.verdict.residuals import ft_residuals, pressure_residuals
 
 
@@ -68,7 +69,7 @@ def test_spikes_both_sensors_of_a_foot_see_are_an_impact_not_a_fault():
     from conftest import SAMPLES
 
     from grf_audit.verdict.crosscheck import _drop_impacts, _sensor_feet
-    from grf_audit.verdict.detect import Finding
+    from grf_audit.verdict.findings import Finding
 
     _, cfg = load_trial(SAMPLES / "walk_healthy.mcap", None)
     ms = 1_000_000

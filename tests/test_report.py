@@ -11,7 +11,7 @@ from grf_audit.report.build import build_report, summary_text, validate_report
 from grf_audit.robot import suralp
 from grf_audit.robot.config import parse_config
 from grf_audit.types import TrialLog
-from grf_audit.verdict.detect import Finding
+from grf_audit.verdict.findings import Finding
 
 
 def _report(findings):

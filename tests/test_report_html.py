@@ -7,7 +7,7 @@ from grf_audit.report.html import render_html
 from grf_audit.robot import suralp
 from grf_audit.robot.config import parse_config
 from grf_audit.types import TrialLog
-from grf_audit.verdict.detect import Finding
+from grf_audit.verdict.findings import Finding
 from grf_audit.verdict.residuals import ChannelResidual
 
 

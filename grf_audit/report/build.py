@@ -14,7 +14,7 @@ from grf_audit import __version__
 from grf_audit.robot.config import RobotConfig
 from grf_audit.types import TrialLog
 from grf_audit.verdict.calibration import ChannelCalibration, MassConsistency
-from grf_audit.verdict.detect import Finding, sensor_status
+from grf_audit.verdict.findings import Finding, sensor_status
 
 PHASE_NAMES = {0: "double_support", 1: "left_single_support", 2: "right_single_support", 3: "no_contact"}
 

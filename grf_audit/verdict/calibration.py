@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from grf_audit.verdict.detect import FLOOR_STANCE, FLOOR_SWING
+from grf_audit.verdict.floors import FLOORS
 from grf_audit.verdict.residuals import FRAME_BLOCK, ChannelResidual
 
 CALIBRATION_BLOCK_S = 2.0
@@ -45,11 +45,11 @@ class ChannelCalibration:
         """Offset or gain off beyond its own interval and beyond what the estimate can vouch for.
 
         The intervals measure noise only; the estimate's own systematic error (about the detectors' trust floors:
-        FLOOR_SWING of the load scale for an offset, the model's stance floor for a gain) comes on top, so that
+        the swing floor of the load scale for an offset, the model's stance floor for a gain) comes on top, so that
         an estimator artefact is not sent to the workshop as a sensor calibration.
         """
-        off_bad = abs(self.offset) > 2 * self.offset_ci95 + FLOOR_SWING * self.load_scale
-        gain_trust = FLOOR_STANCE.get(model, 0.1)
+        off_bad = abs(self.offset) > 2 * self.offset_ci95 + FLOORS.swing * self.load_scale
+        gain_trust = FLOORS.stance(model)
         gain_bad = self.gain is not None and abs(self.gain - 1.0) > 2 * (self.gain_ci95 or 0.0) + gain_trust
         return off_bad or gain_bad
 

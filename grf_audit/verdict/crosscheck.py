@@ -13,7 +13,9 @@ import numpy as np
 
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import RobotConfig
-from grf_audit.verdict.detect import DetectionContext, Finding, OffsetDetector, _overlaps_any
+from grf_audit.verdict.detectors.offset import OffsetDetector
+from grf_audit.verdict.findings import DetectionContext, Finding
+from grf_audit.verdict.findings import overlaps_any as _overlaps_any
 from grf_audit.verdict.residuals import (
     FRAME_BLOCK,
     ChannelResidual,
@@ -82,11 +84,7 @@ def _cross_check_foot(
     explains = [
         k for k in known if (k.sensor == ft_name and k.channel in ("fz", "all")) or k.sensor == p_name
     ]
-    found = [
-        f
-        for f in OffsetDetector().detect(ch, DetectionContext(ctx.start_ns, ctx.end_ns, "cross_check"))
-        if not _overlaps_any(f, explains)
-    ]
+    found = [f for f in OffsetDetector().detect(ch, ctx) if not _overlaps_any(f, explains)]
     del ch, swing, loaded
     out: list[Finding] = []
     if found:

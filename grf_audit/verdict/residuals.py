@@ -25,6 +25,7 @@ from grf_audit.errors import ConfigError
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import FtSensorConfig, RobotConfig
 from grf_audit.types import F64, I64
+from grf_audit.verdict.floors import FLOORS
 
 FT_CHANNELS = ("fx", "fy", "fz", "tx", "ty", "tz")
 # Frames this close to a contact change are not compared: the estimate's switch is binary and real
@@ -259,8 +260,6 @@ def claimed_accuracy(ch: ChannelResidual, model: str, flagged: list[tuple[int, i
     """What the estimate vouches for on one channel of this trial: the robust spread (1.4826 MAD) of the
     residual in swing and in single-support stance, outside the intervals ``flagged`` (ns) of this channel's
     findings, next to the trust floors the detectors judge it by (NOTES.md: only these frames are observable)."""
-    from grf_audit.verdict.detect import FLOOR_STANCE, FLOOR_SWING
-
     ok = np.isfinite(ch.residual)
     for a, b in flagged:
         ok &= (ch.t_ns < a) | (ch.t_ns > b)
@@ -281,6 +280,6 @@ def claimed_accuracy(ch: ChannelResidual, model: str, flagged: list[tuple[int, i
         "stance_sigma": st,
         "swing_frames": n_sw,
         "stance_frames": n_st,
-        "swing_floor": round(FLOOR_SWING * ch.load_scale, 4),
-        "stance_floor": round(FLOOR_STANCE.get(model, 0.1) * ch.load_scale, 4),
+        "swing_floor": round(FLOORS.swing * ch.load_scale, 4),
+        "stance_floor": round(FLOORS.stance(model) * ch.load_scale, 4),
     }

@@ -1,9 +1,12 @@
-"""Detectors on synthetic residual channels: each fault type is found on its channel; a healthy channel is not."""
+"""Detectors on synthetic residual channels: each fault type is found on its channel by the detector
+registered for it; a healthy channel gives no detector anything."""
 
 import numpy as np
 import pytest
 
-from grf_audit.verdict.detect import DetectionContext, detect_all, sensor_status
+from grf_audit.verdict.consolidate import detect_all
+from grf_audit.verdict.detectors import REGISTRY, DropoutDetector, detector_for
+from grf_audit.verdict.findings import DetectionContext, FindingType, sensor_status
 from grf_audit.verdict.residuals import ChannelResidual
 
 RATE = 1000
@@ -73,6 +76,9 @@ def _with_fault(kind: str):
     elif kind == "delay":
         lag = 30  # samples at 1 kHz
         m[lag:] = np.where(on[lag:], measured[:-lag], m[lag:])
+    elif kind == "spikes":
+        at = np.random.default_rng(4).choice(np.flatnonzero(on), 12, replace=False)
+        m[at] += 0.3 * WEIGHT  # single samples
     return t_ns, _channel(t_ns, stance, swing, expected, m)
 
 
@@ -109,52 +115,6 @@ def test_one_offset_split_by_a_blind_stretch_is_one_finding():
     assert found[0].end_s is None and 2.5 <= found[0].start_s <= 4.0
 
 
-def test_dropout_of_a_whole_sensor_is_one_finding():
-    t_ns, t, stance, swing, expected, measured = _gait(6)
-    m = measured.copy()
-    m[(t >= 4.0) & (t < 5.0)] = np.nan
-    chans = [
-        ChannelResidual(
-            "ft_left", "force_torque", c, "N", t_ns, m, expected, m - expected, swing, stance, WEIGHT
-        )
-        for c in ("fx", "fy", "fz", "tx", "ty", "tz")
-    ]
-    found = detect_all(chans, _ctx(t_ns))
-    assert [(f.channel, f.type) for f in found] == [("all", "dropout")]
-    assert found[0].start_s == pytest.approx(4.0, abs=0.01) and found[0].end_s == pytest.approx(5.0, abs=0.01)
-
-
-def test_a_stuck_reading_is_not_also_taken_for_a_clip():
-    # Stuck from about 4 s at a reading below most of the stance load (the estimate goes beyond it, as it
-    # would beyond a clip); a quantised sensor had read that exact value a few times before.
-    t_ns, t, stance, swing, expected, measured = _gait(11)
-    i_on = np.flatnonzero((t >= 4.0) & (np.abs(measured - 0.9 * WEIGHT) < 0.02 * WEIGHT))[0]
-    on = np.arange(t.size) >= i_on
-    m = measured.copy()
-    value = m[i_on]
-    m[on] = value
-    near = np.flatnonzero(~on & (np.abs(m - value) < 2.0))
-    assert near.size >= 3
-    m[near[:: max(1, near.size // 3)][:3]] = value  # earlier readings within 2 N of it, spread out
-    found = detect_all([_channel(t_ns, stance, swing, expected, m)], _ctx(t_ns))
-    assert [f.type for f in found] == ["stuck"], [(f.type, f.start_s) for f in found]
-    assert found[0].start_s == pytest.approx(t[i_on], abs=0.001)
-
-
-def test_a_clip_held_through_a_long_steady_load_is_one_saturation():
-    # The robot stands on the foot for the last 4 s (a steady load above the clip): the clipped reading is
-    # constant there, which alone would read as stuck.
-    t_ns, t, stance, swing, expected, measured = _gait(12)
-    standing = t >= 8.0
-    e = np.where(standing, 1.05 * WEIGHT + 20.0 * np.sin(2 * np.pi * 0.5 * t), expected)
-    m = np.where(standing, e + np.random.default_rng(1).normal(0, 0.5, t.size), measured)
-    stance, swing = stance | standing, swing & ~standing
-    m = np.minimum(m, 900.0)
-    found = detect_all([_channel(t_ns, stance, swing, e, m)], _ctx(t_ns))
-    assert [f.type for f in found] == ["saturation"], [(f.type, f.start_s) for f in found]
-    assert found[0].magnitude == 900.0
-
-
 def test_a_stuck_run_split_by_a_still_estimate_is_one_finding():
     # Stuck from 3 s; from 7 to 8.2 s the estimate itself stands still (those windows say nothing), which
     # splits the stuck windows in two runs of one unbroken constant reading.
@@ -176,13 +136,40 @@ def test_noise_that_starts_inside_a_window_is_not_also_spikes(seed):
     assert [f.type for f in found] == ["noise"], [(f.type, f.start_s, f.end_s) for f in found]
 
 
-def test_a_clip_at_both_ends_of_the_range_is_one_finding():
-    # A tipping torque's load changes sign; the sensor clips it at +-L from 4 s (one fault, its range).
-    t_ns, t, stance, swing, _, _ = _gait(14)
-    e = 0.3 * WEIGHT * np.sin(2 * np.pi * t / 0.8)
-    m = e + np.random.default_rng(2).normal(0, 0.5, t.size)
-    level = 0.2 * WEIGHT
-    m = np.where(t >= 4.0, np.clip(m, -level, level), m)
-    found = detect_all([_channel(t_ns, stance | swing, np.zeros_like(swing), e, m)], _ctx(t_ns))
-    assert [f.type for f in found] == ["saturation"], [(f.type, f.start_s, f.magnitude) for f in found]
-    assert found[0].magnitude == pytest.approx(level) and 4.0 <= found[0].start_s <= 4.3
+DETECTOR_CLASSES = list(dict.fromkeys(REGISTRY.values()))
+
+
+def test_every_finding_type_has_one_registered_detector():
+    assert set(REGISTRY) == set(FindingType)
+    for ftype, cls in REGISTRY.items():
+        assert ftype in cls.emits and isinstance(detector_for(ftype.value), cls)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("cls", DETECTOR_CLASSES, ids=lambda c: c.__name__)
+def test_no_registered_detector_flags_a_healthy_channel(cls, seed):
+    t_ns, t, stance, swing, expected, measured = _gait(seed)
+    assert cls().detect(_channel(t_ns, stance, swing, expected, measured), _ctx(t_ns)) == []
+
+
+@pytest.mark.parametrize("ftype", list(FindingType), ids=str)
+def test_the_registered_detector_finds_its_injected_type(ftype):
+    t_ns, ch = _with_fault(ftype.value)
+    found = detector_for(ftype).detect(ch, _ctx(t_ns))
+    assert ftype in [f.type for f in found], [(f.type, f.start_s) for f in found]
+    assert all(f.type in REGISTRY[ftype].emits for f in found)
+    f = next(f for f in found if f.type == ftype)
+    assert f.sensor == "ft_right" and f.channel == "fz"
+    assert f.start_s >= 3.0 or ftype == FindingType.SATURATION  # the clip is there from the first frame
+
+
+def test_thresholds_are_the_detectors_arguments():
+    t_ns, t, stance, swing, expected, measured = _gait(8)
+    m = measured.copy()
+    m[(t >= 4.0) & (t < 4.08)] = np.nan  # 80 ms without a reading
+    ch = _channel(t_ns, stance, swing, expected, m)
+    assert [f.type for f in DropoutDetector().detect(ch, _ctx(t_ns))] == ["dropout"]
+    assert DropoutDetector(min_dropout_s=0.1).detect(ch, _ctx(t_ns)) == []
+    _, biased = _with_fault("bias")
+    assert detector_for("bias").detect(biased, _ctx(t_ns))
+    assert detector_for("bias", min_finding_s=DUR).detect(biased, _ctx(t_ns)) == []  # longer than the trial

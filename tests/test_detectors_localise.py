@@ -6,16 +6,11 @@ import numpy as np
 import pytest
 from scipy.ndimage import median_filter
 
-from grf_audit.verdict.detect import (
-    DetectionContext,
-    DropoutDetector,
-    Finding,
-    SaturationDetector,
-    _fast_part,
-    _grouped_median,
-    _runs,
-    detect_all,
-)
+from grf_audit.verdict.consolidate import detect_all
+from grf_audit.verdict.detectors import DropoutDetector, SaturationDetector
+from grf_audit.verdict.detectors.noise import fast_values
+from grf_audit.verdict.detectors.windows import grouped_median, runs
+from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.residuals import ChannelResidual
 
 RATE = 1000
@@ -122,28 +117,6 @@ def _array(measured, expected, t_ns, swing, stance):
     ]
 
 
-def test_a_points_leak_onto_another_point_is_not_a_finding():
-    """A third of a point's fault shows on the others' observable residuals in stance, none in swing."""
-    t_ns, t, stance, swing, expected, measured = _points(4)
-    m = [x.copy() for x in measured]
-    fault = np.where(t >= 3.0, 0.4 * expected[1], 0.0)
-    m[1] = m[1] + fault
-    m[0] = m[0] + np.where(stance, fault / 3.0, 0.0)  # the leak: measured - expected carries it in stance
-    found = detect_all(_array(m, expected, t_ns, swing, stance), _ctx(t_ns))
-    assert [(f.channel, f.type) for f in found] == [("p2", "gain")], found
-
-
-def test_two_faulty_points_are_both_reported():
-    """A bias shows in swing, where each point is compared directly: not a leak."""
-    t_ns, t, stance, swing, expected, measured = _points(5)
-    m = [x.copy() for x in measured]
-    fault = np.where(t >= 3.0, 0.4 * expected[1], 0.0)
-    m[1] = m[1] + fault
-    m[0] = m[0] + np.where(stance, fault / 3.0, 0.0) + np.where(t >= 3.0, 60.0, 0.0)
-    found = detect_all(_array(m, expected, t_ns, swing, stance), _ctx(t_ns))
-    assert {(f.channel, f.type) for f in found} == {("p1", "bias"), ("p2", "gain")}, found
-
-
 def test_a_biased_pressure_point_is_not_a_clip():
     """In the air a point reads 0 (never negative): with an offset it repeats the offset's value, where the
     load is observed to be far below it, which a clip never does."""
@@ -229,16 +202,17 @@ def test_fast_part_is_the_run_by_run_median_filter():
     r = rng.normal(0, 1, 5000)
     r[rng.random(5000) < 0.2] = np.nan  # runs of every length, single samples included
     want = np.full(r.shape, np.nan)
-    for i0, i1 in _runs(np.isfinite(r)):
+    for i0, i1 in runs(np.isfinite(r)):
         want[i0:i1] = r[i0:i1] - median_filter(r[i0:i1], size=9, mode="nearest")
-    np.testing.assert_array_equal(_fast_part(r), want)
+    idx = np.flatnonzero(np.isfinite(r))
+    np.testing.assert_array_equal(fast_values(r[idx], idx, 9), want[idx])
 
 
 def test_grouped_median_is_numpy_median_per_group():
     rng = np.random.default_rng(14)
     groups = np.sort(rng.integers(0, 40, 3000))
     x = rng.normal(0, 1, 3000)
-    got = _grouped_median(x, groups, 45, 10)
+    got = grouped_median(x, groups, 45, 10)
     for g in range(45):
         sel = groups == g
         if sel.sum() >= 10:
@@ -259,3 +233,6 @@ def test_finding_is_unchanged_by_the_interface():
         2.0,
         0.0,
     )
+    assert f.type is FindingType.BIAS  # a bare string is taken for its type
+    with pytest.raises(ValueError):
+        Finding("s", "c", "offset", 1.0, None, 2.0, "N", 0.5, "t")

@@ -1,0 +1,152 @@
+"""Noise increase and spikes: the residual's fast part, windowed, against the trial's own typical level."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import median_filter
+
+from grf_audit.types import F64, I64
+from grf_audit.verdict.detectors.base import Detector
+from grf_audit.verdict.detectors.windows import WINDOW_S, bridge, grouped_median, runs, window_span, windows
+from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
+from grf_audit.verdict.residuals import ChannelResidual
+
+
+@dataclass(frozen=True, kw_only=True)
+class NoiseDetector(Detector):
+    """Swing and stance are judged apart: in swing the residual's fast part is the sensor's own noise, in stance it
+    also carries the estimate's (differentiated encoders), so each has its own typical level. The quietest
+    well-sampled windows set that level (``typical_percentile`` of those with ``typical_min_frames`` frames),
+    so that a noise increase over most of the trial still shows.
+    """
+
+    emits = (FindingType.NOISE, FindingType.SPIKES)
+
+    # A noise level or spike must also exceed this share of the load scale: the estimate's own fast error varies
+    # with the gait (impacts, harder gaits), and the trial's quiet windows alone understate it.
+    noise_floor: float = 0.01
+    fast_median_size: int = 9  # samples of the running median that separates the fast part of a residual
+    # A noise level's typical value: a low percentile of the windows with enough frames for a steady robust
+    # estimate (MAD of 100 samples: about 10 %), not of every window (a short one can be quiet by chance).
+    typical_min_frames: int = 100
+    typical_percentile: float = 2.0
+    max_spike_samples: int = 3  # a spike is a short excursion; anything longer is an event, not a spike
+    min_spikes: int = 3  # fewer spike frames are no spikes finding
+    min_finding_s: float = 1.0  # noisy windows in a row for this long (two windows)
+    max_bridge_s: float = 4.0  # longest stretch without a quiet window bridged inside one noise finding
+
+    def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
+        win = windows(ch.t_ns)
+        n_win = int(win[-1]) + 1
+        floor = self.noise_floor * ch.load_scale
+        noisy = np.zeros(n_win, dtype=bool)
+        spike_flags = np.zeros(ch.t_ns.shape, dtype=bool)
+        fast_all = np.full(ch.t_ns.shape, np.nan)
+        typicals = []
+        for cond in (ch.swing, ch.stance):
+            # The fast part on the condition's frames only (``fast_values`` of the residual masked to them,
+            # without the masked copy and its whole-trial output).
+            idx = np.flatnonzero(cond & np.isfinite(ch.residual))
+            fast = fast_values(ch.residual[idx], idx, self.fast_median_size)
+            ok = np.isfinite(fast)
+            at, fast_ok = (idx, fast) if ok.all() else (idx[ok], fast[ok])
+            level = 1.4826 * grouped_median(np.abs(fast_ok), win[at], n_win, 10)
+            have = np.isfinite(level)
+            if have.sum() < 3:
+                continue
+            # The typical level: the quietest well-sampled windows (a noise increase may cover most of a short
+            # trial).
+            count = np.bincount(win[at], minlength=n_win)
+            sampled = have & (count >= self.typical_min_frames)
+            typical = float(np.percentile(level[sampled if sampled.any() else have], self.typical_percentile))
+            typicals.append(typical)
+            noisy_here = have & (np.nan_to_num(level) > max(4.0 * typical, floor))
+            # One noise episode split by windows that say nothing (no usable frames, or in between levels):
+            # bridged unless a window between is clearly at this condition's typical level. Only this
+            # condition's quiet windows count: the other's typical level may hide the noise (in stance the
+            # estimate's own fast error is larger), which is no evidence that it stopped.
+            bridge(noisy_here, self.max_bridge_s, have & (np.nan_to_num(level) < 2.0 * typical))
+            noisy |= noisy_here
+            big = np.zeros(ch.t_ns.shape, dtype=bool)
+            big[idx] = np.abs(np.nan_to_num(fast)) > max(12.0 * typical, 5 * floor)
+            for i0, i1 in runs(big):
+                if i1 - i0 <= self.max_spike_samples:
+                    spike_flags[i0:i1] = True
+            fast_all[at] = fast_ok
+            del idx, fast, ok, at, fast_ok, big
+        out: list[Finding] = []
+        last_t = int(ch.t_ns[-1])
+        for w0, w1 in runs(noisy):
+            if (w1 - w0) * WINDOW_S < self.min_finding_s:
+                continue
+            i0, i1 = window_span(win, w0, w1)
+            std = float(np.nanstd(fast_all[i0 : i1 + 1]))
+            out.append(
+                Finding(
+                    ch.sensor,
+                    ch.channel,
+                    FindingType.NOISE,
+                    ctx.to_s(int(ch.t_ns[i0])),
+                    ctx.end_s(int(ch.t_ns[i1]), last_t),
+                    round(std, 4),
+                    ch.unit,
+                    0.8,
+                    f"{ch.sensor}.{ch.channel} noise {std:.3g} {ch.unit} (typical {min(typicals):.3g})",
+                )
+            )
+        # Not spikes: the big excursions of a noise episode, in its windows or the ones beside them (noise that
+        # starts or ends inside a window leaves that window below the noisy level, its excursions as large).
+        near_noisy = noisy.copy()
+        near_noisy[1:] |= noisy[:-1]
+        near_noisy[:-1] |= noisy[1:]
+        spikes = np.flatnonzero(spike_flags & ~near_noisy[win])
+        if spikes.size >= self.min_spikes:
+            amp = float(np.median(np.abs(fast_all[spikes])))
+            t0, t1 = int(ch.t_ns[spikes[0]]), int(ch.t_ns[spikes[-1]])
+            out.append(
+                Finding(
+                    ch.sensor,
+                    ch.channel,
+                    FindingType.SPIKES,
+                    ctx.to_s(t0),
+                    ctx.end_s(t1, last_t),
+                    round(amp, 3),
+                    ch.unit,
+                    0.7,
+                    f"{ch.sensor}.{ch.channel}: {spikes.size} spikes of about {amp:.3g} {ch.unit}",
+                    spike_ns=tuple(ch.t_ns[spikes].tolist()),
+                )
+            )
+        return out
+
+
+def fast_values(x: F64, idx: I64, size: int) -> F64:
+    """``x`` minus its ``size``-sample running median, at the frames ``idx`` (ascending) of the finite samples
+    ``x``: removes the slow model error, keeps noise and spikes.
+
+    Filtered run by run of consecutive frames (a condition's frames come in runs of a few hundred), so that no
+    window mixes two stances and no NaN enters the median; each run's ends repeat its edge sample (the
+    "nearest" mode of a median filter). One filter over all runs placed end to end, then the frames within
+    half a filter of a run's edge (whose windows reached into the next run) are filtered again on their own.
+    """
+    if idx.size == 0:
+        return np.zeros(0)
+    med = median_filter(x, size=size, mode="nearest")
+    half = size // 2
+    breaks = np.flatnonzero(np.diff(idx) > 1) + 1
+    starts = np.concatenate([[0], breaks])
+    ends = np.concatenate([breaks, [idx.size]])
+    # Frames of the joined array within half a filter of a run's start or end.
+    near = np.zeros(idx.size, dtype=bool)
+    for off in range(half):
+        near[np.minimum(starts + off, idx.size - 1)] = True
+        near[np.maximum(ends - 1 - off, 0)] = True
+    k = np.flatnonzero(near)
+    run = np.searchsorted(starts, k, side="right") - 1
+    nb = np.clip(
+        k[:, None] + np.arange(-half, half + 1)[None, :], starts[run][:, None], ends[run][:, None] - 1
+    )
+    med[k] = np.median(x[nb], axis=1)
+    return np.subtract(x, med, out=med)

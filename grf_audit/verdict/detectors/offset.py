@@ -1,0 +1,417 @@
+"""Persistent mismatch between measured and expected: bias, drift or gain (scale) error.
+
+Thresholds come from the trial itself and from the estimate's claimed accuracy, never from one file:
+- the residual's spread across windows (robust: median absolute deviation) measures how well the estimate
+  follows a healthy channel on this trial;
+- a trust floor (floors.py) says how far the estimate can be trusted at all in that condition.
+A window is abnormal when its statistic (the median residual in swing and in stance, the relative residual
+under load, the residual's projection on the expected load) exceeds both; runs of abnormal windows become
+findings, placed frame by frame at their ends.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from grf_audit.types import F64
+from grf_audit.verdict.detectors.base import Detector
+from grf_audit.verdict.detectors.windows import WINDOW_S, bridge, grouped_median, runs, window_span, windows
+from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
+from grf_audit.verdict.floors import CROSS_CHECK_KIND, FLOORS, TrustFloors
+from grf_audit.verdict.residuals import FRAME_BLOCK, ChannelResidual
+
+Rows = NDArray[np.intp]
+
+
+@dataclass(frozen=True)
+class _View:
+    """One way of judging a channel's residual window by window."""
+
+    cond: NDArray[np.bool_]  # frames it looks at
+    floor: float  # trust floor, in the statistic's unit
+    kind: str = "median"  # "median": window median; "relative": median of residual / expected;
+    # "projection": the residual's component along the expected value (see _window_stat)
+
+
+@dataclass(frozen=True, kw_only=True)
+class OffsetDetector(Detector):
+    """Per window and per view (median residual in swing and in stance, median relative residual under load,
+    projection of the stance residual on the expected value), the statistic is compared with the trial's own
+    window-to-window spread and the trust floor. The spread is taken from successive differences, so that a step
+    (the onset of a bias) does not inflate it, and only between windows outside runs beyond the trust floor and
+    not flagged: the spread is re-estimated without the flagged windows until the set stops growing (a fault
+    that changes from window to window, a scale error under a changing load, would otherwise pass for the
+    trial's healthy spread).
+    Flagged windows are merged; the interval's residual is then explained by the best of three models: a
+    constant (bias), a constant plus a linear trend (drift), or a multiple of the expected value (gain). A
+    non-constant model must halve the squared error to be chosen.
+    """
+
+    emits = (FindingType.BIAS, FindingType.DRIFT, FindingType.GAIN)
+
+    floors: TrustFloors = FLOORS
+    k_sigma: float = 6.0  # window statistics beyond this many robust deviations of the trial's own spread
+    min_windows_for_spread: int = 6  # fewer judged windows say nothing about the spread: the floor decides
+    max_clip_passes: int = 5  # re-estimations of the spread without the flagged windows (the set only grows)
+    # Relative residuals only under at least this share of the load scale (the stance trust floor is a
+    # fraction of the load scale: at lighter loads a relative error says less than an absolute one).
+    min_relative_load: float = 0.5
+    min_finding_s: float = 1.0  # an offset must persist this long to be a finding (two windows)
+    onset_search_s: float = 1.5  # an offset's onset is searched this far before its first flagged window
+    max_bridge_s: float = 4.0  # longest stretch without clean evidence bridged inside one finding
+
+    def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
+        win = windows(ch.t_ns)
+        n_win = int(win[-1]) + 1
+        views = self._views(ch, ctx)
+        stats = [_window_stat(v, ch.residual, ch.expected, win, n_win) for v in views]
+        judged = np.zeros(n_win, dtype=bool)  # windows with anything observable in them
+        for st in stats:
+            judged |= np.isfinite(st)
+        flagged, thrs, ratio = self._flag(stats, views, n_win)
+        # Windows where the exact view (swing) clearly sees nothing: evidence that a fault is absent there.
+        # Stance windows under the looser stance floor say nothing against a small offset.
+        clean = np.isfinite(stats[0]) & (np.abs(np.nan_to_num(stats[0])) < 0.5 * views[0].floor)
+        bridge(flagged, self.max_bridge_s, clean)
+        self._join_one_gain(ch, win, flagged, views, thrs)
+        out = []
+        last_t = int(ch.t_ns[-1])
+        for w0, w1 in runs(flagged):
+            if (w1 - w0) * WINDOW_S < self.min_finding_s:
+                continue
+            # The run's observable frames, found within its own span of frames (a long faulty trial has many
+            # runs: per-run work over the whole trial was most of its verdict's time).
+            i0, i1 = window_span(win, w0, w1)
+            rows = _observable(ch, i0, i1 + 1)
+            if rows.size < 10:
+                continue
+            confs = _confidences(ratio[w0:w1], [st[w0:w1] for st in stats], thrs)
+            # Nothing observable after the interval (the robot stands at the end): the fault has not been
+            # seen to end, so it is reported as lasting to the end of the log.
+            end_t = last_t
+            if judged[w1:].any():
+                rows, i1 = _trim_end(ch, win, rows, w1)
+                end_t = int(ch.t_ns[i1])
+            out.append(self._classify(ch, rows, int(ch.t_ns[i0]), end_t, last_t, confs, ctx))
+        return out
+
+    def _views(self, ch: ChannelResidual, ctx: DetectionContext) -> list[_View]:
+        """Views of one residual: absolute in swing and in stance; relative to the load in loaded stance (a gain
+        error is a constant fraction of the load, which the absolute view blurs across windows of light and
+        heavy load); and its projection on the load's shape in stance (see _window_stat)."""
+        swing_floor, stance_floor = self.floors.of(ch.kind, ctx.model)
+        views = [
+            _View(ch.swing, swing_floor * ch.load_scale),
+            _View(ch.stance, stance_floor * ch.load_scale),
+        ]
+        if ch.kind != CROSS_CHECK_KIND:
+            # Sensor against sensor: the "expected" side is itself noisy, so selecting its loaded frames biases
+            # the ratio; a scale mismatch under these loads shows in the absolute view anyway.
+            loaded = ch.stance & (np.abs(ch.expected) > self.min_relative_load * ch.load_scale)
+            views += [
+                _View(loaded, stance_floor, "relative"),
+                _View(ch.stance, stance_floor * ch.load_scale, "projection"),
+            ]
+        return views
+
+    def _flag(
+        self, stats: list[F64], views: list[_View], n_win: int
+    ) -> tuple[NDArray[np.bool_], list[float], F64]:
+        """Windows beyond their views' thresholds, the thresholds, and each window's largest statistic over
+        threshold (``_ratio``); the spread re-estimated without the flagged windows until they stop growing."""
+        flagged = np.zeros(n_win, dtype=bool)
+        excursions = [_excursions(st, v.floor) for v, st in zip(views, stats, strict=True)]
+        thrs: list[float] = []
+        ratio = np.zeros(n_win)
+        for _ in range(self.max_clip_passes):
+            thrs = [
+                max(self.k_sigma * self._spread(st, ~flagged & ~exc), v.floor)
+                for v, st, exc in zip(views, stats, excursions, strict=True)
+            ]
+            ratio = _ratio(stats, thrs, n_win)
+            grown = flagged | (ratio > 1.0)
+            if (grown == flagged).all():
+                break
+            flagged = grown
+        return flagged, thrs, ratio
+
+    def _spread(self, stat: F64, use: NDArray[np.bool_]) -> float:
+        """Robust window-to-window spread of a view's statistic, from the successive differences of the windows
+        that have one; only differences between two ``use`` windows count (a step or a fault is not spread)."""
+        have = np.flatnonzero(np.isfinite(stat))
+        d = np.diff(stat[have])
+        d = d[use[have[:-1]] & use[have[1:]]]
+        # Too few windows say nothing about the spread (a short trial): the trust floor alone decides.
+        if d.size < self.min_windows_for_spread - 1:
+            return 0.0
+        return 1.4826 * float(np.median(np.abs(d))) / np.sqrt(2.0)
+
+    def _join_one_gain(
+        self,
+        ch: ChannelResidual,
+        win: NDArray[np.int32],
+        flagged: NDArray[np.bool_],
+        views: list[_View],
+        thrs: list[float],
+    ) -> None:
+        """A scale error is small where the load is (swing): its clean windows are what it predicts, not evidence
+        that it has ended. Runs one gain explains, gap included, are one run (set in ``flagged``); nor has a scale
+        error been seen to end while what follows the last run is what it predicts."""
+        rs = runs(flagged)
+        n_win = flagged.size
+        k = 0
+        while k + 1 < len(rs):
+            (a0, a1), (b0, b1) = rs[k], rs[k + 1]
+            if (b0 - a1) * WINDOW_S <= self.max_bridge_s and _gain_explains(ch, win, a0, b1, views, thrs):
+                rs[k : k + 2] = [(a0, b1)]
+            else:
+                k += 1
+        if rs and rs[-1][1] < n_win and _gain_explains(ch, win, rs[-1][0], n_win, views, thrs):
+            rs[-1] = (rs[-1][0], n_win)
+        for a0, a1 in rs:
+            flagged[a0:a1] = True
+
+    def _classify(
+        self,
+        ch: ChannelResidual,
+        rows: Rows,
+        t0: int,
+        t1: int,
+        last_t: int,
+        confs: tuple[float, float],
+        ctx: DetectionContext,
+    ) -> Finding:
+        """The run's type (bias, drift or gain), onset and size; ``confs``: its confidence as an offset, and
+        as a drift (from its last windows)."""
+        r = ch.residual[rows]
+        a = float(np.median(r))
+        ss_bias, ss_drift, ss_gain, b_gain, c_drift = _fits(ch, rows, t0, r)
+        start_ns = t0
+        conf = confs[0]
+        if ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift:
+            ftype, mag, unit = FindingType.GAIN, 1.0 + b_gain, "1"
+            text = f"{ch.sensor}.{ch.channel} reads {mag:.3f} x the estimate"
+        elif ss_drift < 0.5 * ss_bias:
+            ftype, mag, unit = FindingType.DRIFT, float(c_drift[1]), f"{ch.unit}/s"
+            # The drift began where its line crosses zero (it was too small to flag before).
+            back = -float(c_drift[0]) / float(c_drift[1]) if c_drift[1] != 0 else 0.0
+            start_ns = max(int(ch.t_ns[0]), t0 + int(min(back, 0.0) * 1e9))
+            text = f"{ch.sensor}.{ch.channel} drifts {mag:+.3g} {unit}"
+            conf = max(conf, confs[1])
+        else:
+            ftype, mag, unit = FindingType.BIAS, a, ch.unit
+            text = f"{ch.sensor}.{ch.channel} offset {a:+.3g} {ch.unit}"
+        if ftype != FindingType.DRIFT:
+            start_ns = self._refine_onset(ch, t0, a if ftype == FindingType.BIAS else None, b_gain)
+        return Finding(
+            ch.sensor,
+            ch.channel,
+            ftype,
+            ctx.to_s(start_ns),
+            ctx.end_s(t1, last_t),
+            float(mag),
+            unit,
+            round(conf, 3),
+            text,
+            float(np.median(np.abs(r))),
+        )
+
+    def _refine_onset(self, ch: ChannelResidual, t0: int, bias: float | None, gain_b: float) -> int:
+        """Least-squares change point of an offset near the first flagged window's start ``t0``.
+
+        The windows only say in which half second the fault became visible; among the observable frames from
+        ``onset_search_s`` before ``t0`` to one window after it, the onset t* minimises
+        sum_{t < t*} r^2 + sum_{t >= t*} (r - model)^2, the model being the fitted offset or
+        ``gain_b * expected``.
+        """
+        lo, hi = t0 - int(self.onset_search_s * 1e9), t0 + int(WINDOW_S * 1e9)
+        a, b = np.searchsorted(ch.t_ns, np.array([lo, hi], dtype=ch.t_ns.dtype), side="left")  # t in [lo, hi)
+        idx = _observable(ch, int(a), int(b))
+        if idx.size < 20:
+            return t0
+        r = ch.residual[idx]
+        model = np.full(r.shape, bias) if bias is not None else gain_b * ch.expected[idx]
+        gain_from = (
+            r - model
+        ) ** 2 - r**2  # what starting the fault at each frame changes in the squared error
+        suffix = np.cumsum(gain_from[::-1])[::-1]  # the change if the fault starts at idx[k]
+        k = int(np.argmin(suffix))
+        return int(ch.t_ns[idx[k]]) if suffix[k] < 0 else t0
+
+
+def _window_stat(view: _View, r: F64, e: F64, win: NDArray[np.int32], n_win: int) -> F64:
+    """Per window, the view's statistic of residual ``r`` against expected ``e`` (NaN: nothing to judge).
+
+    "projection" is sum(r e) / sqrt(n sum(e^2)): the least-squares scale error of the window times the RMS of
+    the expected value, i.e. the RMS of the part of the residual a gain error would explain, signed. A median
+    averages a scale error away on a channel whose load changes sign within a window (the tipping torques); the
+    projection does not, and on a channel of constant load it equals the window's mean residual.
+    """
+    if view.kind == "projection":
+        ok = view.cond & np.isfinite(r) & np.isfinite(e)
+        w, r_ok, e_ok = win[ok], r[ok], e[ok]
+        n = np.bincount(w, minlength=n_win).astype(np.float64)
+        re = np.bincount(w, weights=r_ok * e_ok, minlength=n_win)
+        ee = np.bincount(w, weights=e_ok**2, minlength=n_win)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out = re / np.sqrt(n * ee)
+        return np.where((n >= 10) & (ee > 0), out, np.nan)
+    if view.kind == "relative":
+        # Divided on the view's frames only (a whole-trial quotient is one more array of the trial's length).
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = r[view.cond] / e[view.cond]
+        fin = np.isfinite(q)
+        return grouped_median(q[fin], win[view.cond][fin], n_win, 10)
+    valid = view.cond & np.isfinite(r)
+    return grouped_median(r[valid], win[valid], n_win, 10)
+
+
+def _excursions(stat: F64, floor: float) -> NDArray[np.bool_]:
+    """Windows in a run of at least two successive judged windows beyond the trust floor, all of one sign.
+
+    Such a run is a candidate fault, not the trial's healthy spread: a scale error under a changing load
+    steps from window to window and would otherwise inflate the spread that is to reveal it. An isolated
+    window beyond the floor (an estimate's bad moment) stays in the spread.
+    """
+    have = np.flatnonzero(np.isfinite(stat))
+    side = np.sign(stat[have]) * (np.abs(stat[have]) > floor)
+    out = np.zeros(stat.shape, dtype=bool)
+    for sgn in (1.0, -1.0):
+        for i0, i1 in runs(side == sgn):
+            if i1 - i0 >= 2:
+                out[have[i0:i1]] = True
+    return out
+
+
+def _ratio(stats: list[F64], thrs: list[float], n_win: int) -> F64:
+    """Per window, the largest |statistic| / threshold over the views (0 where no view judges)."""
+    ratio = np.zeros(n_win)
+    for st, thr in zip(stats, thrs, strict=True):
+        ratio = np.maximum(ratio, np.abs(np.nan_to_num(st)) / thr)
+    return ratio
+
+
+def _confidences(ratio: F64, stats: list[F64], thrs: list[float]) -> tuple[float, float]:
+    """A flagged run's confidence as an offset and as a drift, from its windows' ``ratio`` and ``stats``.
+
+    As an offset: half the median ratio of its windows beyond a threshold, or as the view that sees the run
+    most clearly does, over the run's windows it judged (two at least): an offset as plain in swing (the exact
+    view) is no less certain for the stance windows, under their looser floor, that make up most of a walk.
+    A drift grows: how far it has gone shows in its last windows, which the run's median understates (a drift
+    flagged from where it crossed the threshold is at half its size there).
+    """
+    beyond = ratio[ratio > 0]
+    conf = float(np.clip(np.median(beyond) / 2.0, 0.0, 1.0))
+    for st, thr in zip(stats, thrs, strict=True):
+        seen = st[np.isfinite(st)]
+        if seen.size >= 2:
+            conf = max(conf, float(np.clip(np.median(np.abs(seen)) / thr / 2.0, 0.0, 1.0)))
+    return conf, float(np.clip(np.median(beyond[-2:]) / 2.0, 0.0, 1.0))
+
+
+def _observable(ch: ChannelResidual, a: int, b: int) -> Rows:
+    """Frames in [a, b) where the channel is observable (swing or single-support stance) and its residual
+    finite, ascending."""
+    part = slice(a, b)
+    return a + np.flatnonzero((ch.swing[part] | ch.stance[part]) & np.isfinite(ch.residual[part]))
+
+
+def _trim_end(ch: ChannelResidual, win: NDArray[np.int32], rows: Rows, w1: int) -> tuple[Rows, int]:
+    """The end of an offset that ends in its last flagged window (or the one after), frame by frame.
+
+    The windows only say in which half second the fault was last visible; a window where it ended still
+    carries part of it, and the frames after its end (zero residual) would pass for part of a drift or a bias
+    that is not one. Among the observable frames of the run and of the next window, the end t* minimises
+    sum_{t < t*} (r - mean)^2 + sum_{t >= t*} r^2, t* at or after the last window's start. ``rows``: the
+    run's observable frames (ascending); returns those up to t* and the index of its last frame.
+    """
+    n0, n1 = window_span(win, w1, w1 + 1)
+    idx = np.concatenate([rows, _observable(ch, n0, n1 + 1)])  # the next window's frames come after the run's
+    # The end is searched among the frames of the last two windows (a suffix of idx: windows ascend); the
+    # running sums (np.cumsum's, in order) are carried to them block by block, not held for the whole run.
+    p = int(np.searchsorted(idx, window_span(win, w1 - 1, w1)[0], side="left"))
+    if p == idx.size:
+        k = idx.size - 1
+    else:
+        s1, s2 = _running_sums(ch.residual, idx, p)
+        n = np.arange(p + 1, idx.size + 1)
+        inside = s2 - s1**2 / n  # sum of squares about the mean of the first k+1 frames
+        after = s2[-1] - s2  # sum of squares of the frames after k
+        k = p + int(np.argmin(inside + after))
+    return rows[: min(k + 1, rows.size)], int(idx[k])
+
+
+def _running_sums(x: F64, idx: Rows, p: int, block: int = FRAME_BLOCK) -> tuple[F64, F64]:
+    """``np.cumsum(x[idx])`` and ``np.cumsum(x[idx] ** 2)`` from position p on, to the bit: the sums up to p
+    are carried over blocks of ``block`` positions (a cumulative sum adds in order, so a block continued from
+    its carry gives the same numbers)."""
+    c1 = c2 = None
+    for a in range(0, p, block):
+        xb = x[idx[a : min(p, a + block)]]
+        c1, c2 = _cumsum_from(c1, xb)[-1], _cumsum_from(c2, xb**2)[-1]
+    xb = x[idx[p:]]
+    return _cumsum_from(c1, xb), _cumsum_from(c2, xb**2)
+
+
+def _cumsum_from(carry: np.float64 | None, x: F64) -> F64:
+    """The running sum of ``x`` continued from ``carry`` (None: from the start)."""
+    if carry is None:
+        return np.cumsum(x)
+    return np.cumsum(np.concatenate([[carry], x]))[1:]
+
+
+def _fits(
+    ch: ChannelResidual, rows: Rows, t0: int, r: F64 | None = None
+) -> tuple[float, float, float, float, F64]:
+    """Squared errors of the bias, drift and gain models of the residual r at frames ``rows`` (``r`` if given:
+    ``ch.residual[rows]``; time in s from ``t0``), the gain model's scale error b (r = b e, e the expected
+    value) and the drift model's coefficients.
+
+    One model at a time, each reading what it needs of the frames and dropping it (an offset over most of a
+    long trial has its frames' residual, and the drift's design matrix and solve, held at once; nothing
+    more)."""
+    if r is None:
+        r = ch.residual[rows]
+    tmp = r - np.mean(r)
+    ss_bias = float(np.sum(np.square(tmp, out=tmp))) + 1e-12
+    e = ch.expected[rows]
+    b_gain = float(e @ r / (e @ e)) if e @ e > 0 else 0.0
+    np.subtract(r, np.multiply(b_gain, e, out=tmp), out=tmp)
+    ss_gain = float(np.sum(np.square(tmp, out=tmp)))
+    del e, tmp
+    x_drift = np.empty((r.shape[0], 2))  # np.column_stack([ones, t]), made in place
+    x_drift[:, 0] = 1.0
+    x_drift[:, 1] = (ch.t_ns[rows] - t0) * 1e-9
+    c_drift, *_ = np.linalg.lstsq(x_drift, r, rcond=None)
+    tmp = x_drift @ c_drift
+    del x_drift
+    ss_drift = float(np.sum(np.square(np.subtract(r, tmp, out=tmp), out=tmp)))
+    return ss_bias, ss_drift, ss_gain, b_gain, c_drift
+
+
+def _gain_explains(
+    ch: ChannelResidual, win: NDArray[np.int32], w0: int, w1: int, views: list[_View], thrs: list[float]
+) -> bool:
+    """Whether one scale error explains windows [w0, w1): it is the best model of their residual, and with it
+    removed no window of any view is beyond that view's threshold (the gaps between flagged runs included)."""
+    # Only windows [w0, w1) are judged: their frames alone, with the windows counted from w0.
+    i0, i1 = window_span(win, w0, w1)
+    i1 += 1
+    rows = _observable(ch, i0, i1)
+    rows = rows[np.isfinite(ch.expected[rows])]
+    if rows.size < 20:
+        return False
+    ss_bias, ss_drift, ss_gain, b, _ = _fits(ch, rows, int(ch.t_ns[rows[0]]))
+    if not (ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift):
+        return False
+    rest = ch.residual[i0:i1] - b * ch.expected[i0:i1]
+    win_part = win[i0:i1] - w0
+    for v, thr in zip(views, thrs, strict=True):
+        part = _View(v.cond[i0:i1], v.floor, v.kind)
+        st = _window_stat(part, rest, ch.expected[i0:i1], win_part, w1 - w0)
+        if (np.abs(np.nan_to_num(st)) > thr).any():
+            return False
+    return True

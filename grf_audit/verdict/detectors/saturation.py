@@ -1,0 +1,87 @@
+"""Clipping: readings pile up on one exact value while the estimate goes beyond it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from grf_audit.types import F64
+from grf_audit.verdict.detectors.base import Detector
+from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
+from grf_audit.verdict.floors import FLOORS, TrustFloors
+from grf_audit.verdict.residuals import ChannelResidual
+
+
+@dataclass(frozen=True, kw_only=True)
+class SaturationDetector(Detector):
+    """A clipped sensor outputs its extreme code over and over; a live one never repeats a value that often
+    while the load it should see keeps rising past it. The candidate level is, per sign, the most repeated
+    value among readings carrying load."""
+
+    emits = (FindingType.SATURATION,)
+
+    floors: TrustFloors = FLOORS
+    min_repeats: int = 20  # readings at the level, and at least ``min_repeat_share`` of the finite ones
+    min_repeat_share: float = 0.01
+    min_load: float = 0.01  # share of the load scale a reading must carry to count
+    margin: float = 0.02  # share of the load scale the estimate must exceed the level by
+    min_beyond_share: float = 0.3  # of the readings at the level, those where the estimate is beyond it
+
+    def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
+        m = ch.measured
+        ok = np.isfinite(m)
+        if ok.sum() < 50:
+            return []
+        out = []
+        margin = self.margin * ch.load_scale
+        swing_floor, stance_floor = (f * ch.load_scale for f in self.floors.of(ch.kind, ctx.model))
+        pile_up = self.pile_up(int(ok.sum()))
+        for sign in (1.0, -1.0):
+            # sign * m and its comparisons, one sign at a time (-x is exact: v == level is m == -level).
+            loaded = ok & (sign * m > self.min_load * ch.load_scale)
+            if loaded.sum() < 20:
+                continue
+            level, repeats = _most_repeated(sign * m[loaded])
+            if repeats < pile_up:
+                continue  # no pile-up, no clip
+            at = loaded & (m == sign * level)
+            v_e = sign * ch.expected
+            beyond = at & (v_e > level + margin)
+            # A clipped sensor reads the truth below its ceiling: readings at the level where the load is
+            # observed (swing, single-support stance) to be below it by more than the estimate's trust floor
+            # there contradict a clip (a biased pressure point repeats its offset in the air).
+            below = at & (
+                (ch.swing & (v_e < level - swing_floor)) | (ch.stance & (v_e < level - stance_floor))
+            )
+            del v_e
+            if beyond.sum() >= self.min_beyond_share * repeats and below.sum() < beyond.sum():
+                idx = np.flatnonzero(at)
+                out.append(
+                    Finding(
+                        ch.sensor,
+                        ch.channel,
+                        FindingType.SATURATION,
+                        ctx.to_s(int(ch.t_ns[idx[0]])),
+                        ctx.end_s(int(ch.t_ns[idx[-1]]), int(ch.t_ns[-1])),
+                        sign * level,
+                        ch.unit,
+                        0.9,
+                        f"{ch.sensor}.{ch.channel} clips at {sign * level:.4g} {ch.unit}",
+                    )
+                )
+        return out
+
+    def pile_up(self, n_finite: int) -> float:
+        """How many readings at one value make a pile-up, among ``n_finite`` finite ones."""
+        return max(self.min_repeats, self.min_repeat_share * n_finite)
+
+
+def _most_repeated(v: F64) -> tuple[float, int]:
+    """The value of ``v`` (finite) repeated most often and its count; of equally repeated ones the smallest,
+    as ``np.unique(v, return_counts=True)`` and ``argmax`` give it, without their value and count arrays."""
+    v.sort()
+    first = np.flatnonzero(np.concatenate([[True], v[1:] != v[:-1]]))
+    counts = np.diff(np.append(first, v.size))
+    k = int(np.argmax(counts))
+    return float(v[first[k]]), int(counts[k])

@@ -1,0 +1,141 @@
+"""The verdict's clean-ups across detectors and channels: one explanation per fault (a stuck reading or a clip,
+a dropout of a whole sensor, a clip at both ends of the range) and a pressure point's fault told from its
+leaks onto the other points, whether the channels' residuals are held or read again."""
+
+import numpy as np
+import pytest
+from test_detectors import WEIGHT, _channel, _ctx, _gait
+from test_detectors_localise import _array, _points
+from test_detectors_localise import _ctx as _ctx_centroidal
+
+from grf_audit.verdict.consolidate import channel_findings, detect_all
+from grf_audit.verdict.residuals import ChannelResidual
+
+
+def test_dropout_of_a_whole_sensor_is_one_finding():
+    t_ns, t, stance, swing, expected, measured = _gait(6)
+    m = measured.copy()
+    m[(t >= 4.0) & (t < 5.0)] = np.nan
+    chans = [
+        ChannelResidual(
+            "ft_left", "force_torque", c, "N", t_ns, m, expected, m - expected, swing, stance, WEIGHT
+        )
+        for c in ("fx", "fy", "fz", "tx", "ty", "tz")
+    ]
+    found = detect_all(chans, _ctx(t_ns))
+    assert [(f.channel, f.type) for f in found] == [("all", "dropout")]
+    assert found[0].start_s == pytest.approx(4.0, abs=0.01) and found[0].end_s == pytest.approx(5.0, abs=0.01)
+
+
+def test_a_stuck_reading_is_not_also_taken_for_a_clip():
+    # Stuck from about 4 s at a reading below most of the stance load (the estimate goes beyond it, as it
+    # would beyond a clip); a quantised sensor had read that exact value a few times before.
+    t_ns, t, stance, swing, expected, measured = _gait(11)
+    i_on = np.flatnonzero((t >= 4.0) & (np.abs(measured - 0.9 * WEIGHT) < 0.02 * WEIGHT))[0]
+    on = np.arange(t.size) >= i_on
+    m = measured.copy()
+    value = m[i_on]
+    m[on] = value
+    near = np.flatnonzero(~on & (np.abs(m - value) < 2.0))
+    assert near.size >= 3
+    m[near[:: max(1, near.size // 3)][:3]] = value  # earlier readings within 2 N of it, spread out
+    found = detect_all([_channel(t_ns, stance, swing, expected, m)], _ctx(t_ns))
+    assert [f.type for f in found] == ["stuck"], [(f.type, f.start_s) for f in found]
+    assert found[0].start_s == pytest.approx(t[i_on], abs=0.001)
+
+
+def test_a_clip_held_through_a_long_steady_load_is_one_saturation():
+    # The robot stands on the foot for the last 4 s (a steady load above the clip): the clipped reading is
+    # constant there, which alone would read as stuck.
+    t_ns, t, stance, swing, expected, measured = _gait(12)
+    standing = t >= 8.0
+    e = np.where(standing, 1.05 * WEIGHT + 20.0 * np.sin(2 * np.pi * 0.5 * t), expected)
+    m = np.where(standing, e + np.random.default_rng(1).normal(0, 0.5, t.size), measured)
+    stance, swing = stance | standing, swing & ~standing
+    m = np.minimum(m, 900.0)
+    found = detect_all([_channel(t_ns, stance, swing, e, m)], _ctx(t_ns))
+    assert [f.type for f in found] == ["saturation"], [(f.type, f.start_s) for f in found]
+    assert found[0].magnitude == 900.0
+
+
+def test_a_clip_at_both_ends_of_the_range_is_one_finding():
+    # A tipping torque's load changes sign; the sensor clips it at +-L from 4 s (one fault, its range).
+    t_ns, t, stance, swing, _, _ = _gait(14)
+    e = 0.3 * WEIGHT * np.sin(2 * np.pi * t / 0.8)
+    m = e + np.random.default_rng(2).normal(0, 0.5, t.size)
+    level = 0.2 * WEIGHT
+    m = np.where(t >= 4.0, np.clip(m, -level, level), m)
+    found = detect_all([_channel(t_ns, stance | swing, np.zeros_like(swing), e, m)], _ctx(t_ns))
+    assert [f.type for f in found] == ["saturation"], [(f.type, f.start_s, f.magnitude) for f in found]
+    assert found[0].magnitude == pytest.approx(level) and 4.0 <= found[0].start_s <= 4.3
+
+
+def test_a_points_leak_onto_another_point_is_not_a_finding():
+    """A third of a point's fault shows on the others' observable residuals in stance, none in swing."""
+    t_ns, t, stance, swing, expected, measured = _points(4)
+    m = [x.copy() for x in measured]
+    fault = np.where(t >= 3.0, 0.4 * expected[1], 0.0)
+    m[1] = m[1] + fault
+    m[0] = m[0] + np.where(stance, fault / 3.0, 0.0)  # the leak: measured - expected carries it in stance
+    found = detect_all(_array(m, expected, t_ns, swing, stance), _ctx_centroidal(t_ns))
+    assert [(f.channel, f.type) for f in found] == [("p2", "gain")], found
+
+
+def test_two_faulty_points_are_both_reported():
+    """A bias shows in swing, where each point is compared directly: not a leak."""
+    t_ns, t, stance, swing, expected, measured = _points(5)
+    m = [x.copy() for x in measured]
+    fault = np.where(t >= 3.0, 0.4 * expected[1], 0.0)
+    m[1] = m[1] + fault
+    m[0] = m[0] + np.where(stance, fault / 3.0, 0.0) + np.where(t >= 3.0, 60.0, 0.0)
+    found = detect_all(_array(m, expected, t_ns, swing, stance), _ctx_centroidal(t_ns))
+    assert {(f.channel, f.type) for f in found} == {("p1", "bias"), ("p2", "gain")}, found
+
+
+class _Reread:
+    """Channels read by position, a fresh copy each time (as the stored channels of a streaming audit)."""
+
+    def __init__(self, chans):
+        self.chans, self.read_at = chans, []
+
+    def __len__(self):
+        return len(self.chans)
+
+    def __getitem__(self, i):
+        self.read_at.append(i)
+        c = self.chans[i]
+        return ChannelResidual(
+            c.sensor,
+            c.kind,
+            c.channel,
+            c.unit,
+            c.t_ns,
+            c.measured.copy(),
+            c.expected.copy(),
+            c.residual.copy(),
+            c.swing,
+            c.stance,
+            c.load_scale,
+        )
+
+
+def test_leak_test_reads_the_sequence_again_with_the_same_verdict():
+    """A third of one point's gain error leaks onto another point, large enough to be flagged there: the leak
+    test drops that finding on residuals read again from the channel sequence (a fresh copy each time, as a
+    streaming audit's stored channels), as on channels held in a list, and whatever was found elsewhere."""
+    t_ns, t, stance, swing, expected, measured = _points(4)
+    m = [x.copy() for x in measured]
+    fault = np.where(t >= 3.0, 1.2 * expected[1], 0.0)
+    m[1] = m[1] + fault
+    m[0] = m[0] + np.where(stance, fault / 3.0, 0.0)
+    chans = _array(m, expected, t_ns, swing, stance)
+    ctx = _ctx_centroidal(t_ns)
+    held = detect_all(chans, ctx)
+    seq = _Reread(chans)
+    assert detect_all(seq, ctx) == held
+    assert [(f.channel, f.type) for f in held] == [("p2", "gain")]
+    assert len(seq.read_at) > len(chans)  # p1's finding was judged a leak on residuals read again
+    elsewhere = _Reread(chans)
+    found = {i: channel_findings(c, ctx) for i, c in enumerate(chans)}
+    assert detect_all(elsewhere, ctx, found) == held
+    assert set(elsewhere.read_at) == {0, 1}  # only the leak test's channels, p1 and p2
