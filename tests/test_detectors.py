@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from grf_audit.verdict.consolidate import detect_all
-from grf_audit.verdict.detectors import REGISTRY, DropoutDetector, detector_for
+from grf_audit.verdict.detectors.base import REGISTRY, detector_for
+from grf_audit.verdict.detectors.dropout import DropoutDetector
 from grf_audit.verdict.findings import DetectionContext, FindingType, sensor_status
 from grf_audit.verdict.residuals import ChannelResidual
 

@@ -4,8 +4,7 @@ the bit, whatever the block size (each is an argument)."""
 import numpy as np
 import pytest
 
-from grf_audit.verdict.detectors import DelayDetector
-from grf_audit.verdict.detectors.delay import _segment_lagged_mse
+from grf_audit.verdict.detectors.delay import DelayDetector, _segment_lagged_mse
 from grf_audit.verdict.detectors.offset import _running_sums
 from grf_audit.verdict.detectors.saturation import _most_repeated
 from grf_audit.verdict.detectors.windows import grouped_median, runs

@@ -7,8 +7,9 @@ import pytest
 from scipy.ndimage import median_filter
 
 from grf_audit.verdict.consolidate import detect_all
-from grf_audit.verdict.detectors import DropoutDetector, SaturationDetector
+from grf_audit.verdict.detectors.dropout import DropoutDetector
 from grf_audit.verdict.detectors.noise import fast_values
+from grf_audit.verdict.detectors.saturation import SaturationDetector
 from grf_audit.verdict.detectors.windows import grouped_median, runs
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.residuals import ChannelResidual

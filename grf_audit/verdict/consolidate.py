@@ -12,10 +12,12 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
+from typing import Protocol
 
 import numpy as np
 
-from grf_audit.verdict.detectors import Detector, SaturationDetector, default_detectors
+from grf_audit.verdict.detectors import Detector, default_detectors
+from grf_audit.verdict.detectors.saturation import SaturationDetector
 from grf_audit.verdict.detectors.windows import grouped_median, windows
 from grf_audit.verdict.findings import (
     CAUSES,
@@ -41,6 +43,15 @@ DELAY_LEAK_RATIO = 1.25
 _DETECTORS = default_detectors()
 _MERGED_TYPES = OFFSET_TYPES | {FindingType.DELAY}
 _LEAK_RIVALS = OFFSET_TYPES | LEAKING_CAUSES
+
+
+class Channels(Protocol):
+    """Channel residuals read by position, each when asked (a list, or a streaming audit's stored channels)."""
+
+    def __len__(self) -> int: ...
+
+    def __getitem__(self, i: int, /) -> ChannelResidual: ...
+
 
 ResidualOf = Callable[[str, str], ChannelResidual | None]  # (sensor, channel) -> its residual, read again
 
@@ -72,7 +83,7 @@ def channel_findings(
 
 
 def detect_all(
-    channels: Sequence[ChannelResidual],
+    channels: Channels,
     ctx: DetectionContext,
     found: Mapping[int, ChannelFindings] | None = None,
 ) -> list[Finding]:

@@ -9,13 +9,17 @@ with the estimate is blamed. When the estimate cannot tell them apart, both are 
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import RobotConfig
+from grf_audit.types import F64, I64
 from grf_audit.verdict.detectors.offset import OffsetDetector
 from grf_audit.verdict.findings import DetectionContext, Finding
 from grf_audit.verdict.findings import overlaps_any as _overlaps_any
+from grf_audit.verdict.inputs import EstimatesInput
 from grf_audit.verdict.residuals import (
     FRAME_BLOCK,
     ChannelResidual,
@@ -35,7 +39,7 @@ SENSORS_AGREE_RATIO = 0.3
 
 
 def cross_check(
-    est, config: RobotConfig, ctx: DetectionContext, known: list[Finding] | None = None
+    est: EstimatesInput, config: RobotConfig, ctx: DetectionContext, known: list[Finding] | None = None
 ) -> list[Finding]:
     """Findings from the pressure-sum vs F/T-Fz comparison of every foot that has both sensors.
 
@@ -59,7 +63,13 @@ def cross_check(
 
 
 def _cross_check_foot(
-    est, p_name: str, ft_name: str, foot: str, weight: float, ctx: DetectionContext, known: list[Finding]
+    est: EstimatesInput,
+    p_name: str,
+    ft_name: str,
+    foot: str,
+    weight: float,
+    ctx: DetectionContext,
+    known: list[Finding],
 ) -> list[Finding]:
     p_sum = pressure_sum(est, p_name)
     ft_fz = ft_sole_column(est, ft_name, 2)
@@ -95,7 +105,17 @@ def _cross_check_foot(
     return out
 
 
-def _blame(f: Finding, p_name: str, ft_name: str, p_sum, ft_fz, est_fz, stance, t_ns, ctx) -> list[Finding]:
+def _blame(
+    f: Finding,
+    p_name: str,
+    ft_name: str,
+    p_sum: F64,
+    ft_fz: F64,
+    est_fz: F64,
+    stance: np.ndarray,
+    t_ns: I64,
+    ctx: DetectionContext,
+) -> list[Finding]:
     t0 = ctx.start_ns + int(f.start_s * 1e9)
     t1 = ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
     sel = _frames_during(stance, t_ns, t0, t1)
@@ -156,7 +176,7 @@ MIN_SPIKES = 3  # as the noise detector: fewer spike frames are no spikes findin
 
 
 def drop_estimate_errors(
-    findings: list[Finding], est, config: RobotConfig, ctx: DetectionContext
+    findings: list[Finding], est: EstimatesInput, config: RobotConfig, ctx: DetectionContext
 ) -> list[Finding]:
     """Drop the findings that the foot's two redundant sensors contradict.
 
@@ -231,7 +251,17 @@ def _drop_impacts(findings: list[Finding], foot_of: dict[str, str]) -> list[Find
     return keep
 
 
-def _sensors_agree_estimate_off(f, est, config, foot, p_name, ft_name, weight, ctx, stance) -> bool:
+def _sensors_agree_estimate_off(
+    f: Finding,
+    est: EstimatesInput,
+    config: RobotConfig,
+    foot: str,
+    p_name: str,
+    ft_name: str,
+    weight: float,
+    ctx: DetectionContext,
+    stance: np.ndarray,
+) -> bool:
     """Over the single-support stance frames of ``f``'s interval: the pressure array's wrench (Fz, Mx, My)
     against the F/T sensor's, and the F/T sensor's against the estimate's (see ``drop_estimate_errors``).
 
@@ -272,7 +302,9 @@ def _sensors_agree_estimate_off(f, est, config, foot, p_name, ft_name, weight, c
     return d_pair < SENSORS_AGREE_RATIO * d_est
 
 
-def _columns(est, column, name: str, a: int, b: int, at: np.ndarray) -> np.ndarray:
+def _columns(
+    est: EstimatesInput, column: Callable[..., F64], name: str, a: int, b: int, at: np.ndarray
+) -> np.ndarray:
     """Frames ``at`` (of rows [a, b)) of a wrench's Fz, Mx, My, (len(at), 3)."""
     out = np.empty((at.size, 3))
     for c, j in enumerate((2, 3, 4)):
@@ -280,7 +312,7 @@ def _columns(est, column, name: str, a: int, b: int, at: np.ndarray) -> np.ndarr
     return out
 
 
-def _gather(rows: np.ndarray, part) -> np.ndarray:
+def _gather(rows: np.ndarray, part: Callable[[int, int, np.ndarray], np.ndarray]) -> np.ndarray:
     """``part(a, b, at)`` over blocks [a, b) of FRAME_BLOCK frames spanning ``rows`` (ascending), ``at`` the
     block's rows from a, concatenated: the rows' values without the whole trial's columns."""
     out = []

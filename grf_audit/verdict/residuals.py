@@ -16,6 +16,7 @@ leaks into through the lever arm.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pinocchio as pin
@@ -26,6 +27,10 @@ from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import FtSensorConfig, RobotConfig
 from grf_audit.types import F64, I64
 from grf_audit.verdict.floors import FLOORS
+from grf_audit.verdict.inputs import EstimatesInput
+
+if TYPE_CHECKING:
+    from grf_audit.estimate.estimator import Estimates
 
 FT_CHANNELS = ("fx", "fy", "fz", "tx", "ty", "tz")
 # Frames this close to a contact change are not compared: the estimate's switch is binary and real
@@ -94,7 +99,7 @@ def _near_change(contact: NDArray[np.bool_], t_ns: I64) -> NDArray[np.bool_] | N
     return np.cumsum(edges[:-1], dtype=np.int8) > 0
 
 
-def _masks(est, foot: str) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+def _masks(est: EstimatesInput, foot: str) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     contact = np.asarray(est.feet[foot].contact, dtype=bool)
     other = [f for f in est.feet if f != foot]
     others_down = np.zeros_like(contact)
@@ -119,14 +124,14 @@ def _masks(est, foot: str) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
 # Rows [a, b); b None: to the end.
 
 
-def sole_wrench_column(est, foot: str, j: int, a: int = 0, b: int | None = None) -> F64:
+def sole_wrench_column(est: EstimatesInput, foot: str, j: int, a: int = 0, b: int | None = None) -> F64:
     """Column j (fx fy fz mx my mz) of foot ``foot``'s estimated ground wrench at the sole."""
     fe = est.feet[foot]
     read = getattr(fe, "wrench_column", None)
     return read(j, a, b) if read is not None else np.asarray(fe.wrench_sole)[a:b, j]
 
 
-def ft_sole_column(est, sensor: str, j: int, a: int = 0, b: int | None = None) -> F64:
+def ft_sole_column(est: EstimatesInput, sensor: str, j: int, a: int = 0, b: int | None = None) -> F64:
     """Column j of F/T sensor ``sensor``'s measured ground wrench at the sole."""
     read = getattr(est, "measured_ft_column", None)
     if read is not None:
@@ -134,13 +139,13 @@ def ft_sole_column(est, sensor: str, j: int, a: int = 0, b: int | None = None) -
     return np.asarray(est.measured_ft_wrench_sole[sensor])[a:b, j]
 
 
-def pressure_block(est, sensor: str, a: int, b: int) -> F64:
+def pressure_block(est: EstimatesInput, sensor: str, a: int, b: int) -> F64:
     """Rows [a, b) of pressure array ``sensor``'s readings, (b - a, points), C order."""
     read = getattr(est, "measured_pressure_block", None)
     return read(sensor, a, b) if read is not None else np.asarray(est.measured_pressure[sensor])[a:b]
 
 
-def pressure_sum(est, sensor: str) -> F64:
+def pressure_sum(est: EstimatesInput, sensor: str) -> F64:
     """Per frame, the sum of pressure array ``sensor``'s points: ``np.sum(p, axis=1)`` to the bit, computed
     over blocks of FRAME_BLOCK frames (each frame's sum is its own), so that a stored view never holds more
     of the array than a block."""
@@ -152,13 +157,13 @@ def pressure_sum(est, sensor: str) -> F64:
     return out
 
 
-def total_force_column(est, j: int) -> F64:
+def total_force_column(est: EstimatesInput, j: int) -> F64:
     """Column j of the estimated total ground force (world frame)."""
     read = getattr(est, "total_force_column", None)
     return read(j) if read is not None else np.asarray(est.total_force_world)[:, j]
 
 
-def ft_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[ChannelResidual]:
+def ft_residuals(est: Estimates, config: RobotConfig, total_mass_kg: float) -> list[ChannelResidual]:
     """Residuals of every F/T sensor, per channel of the sensor's own frame."""
     model = pin.buildModelFromXML(config.urdf_xml, pin.JointModelFreeFlyer())
     out: list[ChannelResidual] = []
@@ -210,7 +215,7 @@ def _sole_to_sensor_channels(w_sole: F64, x_sole_sensor: pin.SE3, s: FtSensorCon
     return s.sign * np.hstack([f_s, m_s])
 
 
-def pressure_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[ChannelResidual]:
+def pressure_residuals(est: Estimates, config: RobotConfig, total_mass_kg: float) -> list[ChannelResidual]:
     """Residuals of every pressure array: per point, the single-point fault that best explains the observable
     part of the mismatch (in stance) or the reading itself (in swing, where every point must read zero)."""
     out: list[ChannelResidual] = []

@@ -33,6 +33,15 @@ class Detector(ABC):
 REGISTRY: dict[FindingType, type[Detector]] = {}
 
 
+def finding(
+    ch: ChannelResidual, ctx: DetectionContext, ftype: FindingType, t0_ns: int, t1_ns: int, *fields: Any
+) -> Finding:
+    """A finding on ``ch`` from stamp ``t0_ns`` to ``t1_ns`` (the channel's last: lasting to the end), then
+    ``Finding``'s fields from ``magnitude`` on."""
+    end_s = ctx.end_s(t1_ns, int(ch.t_ns[-1]))
+    return Finding(ch.sensor, ch.channel, ftype, ctx.to_s(t0_ns), end_s, *fields)
+
+
 def detector_for(ftype: str, **thresholds: Any) -> Detector:
     """The detector that emits findings of type ``ftype``, with ``thresholds`` (its keyword arguments) set."""
     return REGISTRY[FindingType(ftype)](**thresholds)

@@ -8,12 +8,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grf_audit.types import F64, I64
-from grf_audit.verdict.detectors.base import Detector
+from grf_audit.verdict.detectors.base import Detector, finding
 from grf_audit.verdict.detectors.windows import bins, median_step, runs, window_span
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.residuals import ChannelResidual
 
 Lags = NDArray[np.int64]
+Seg = NDArray[np.integer]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -91,36 +92,16 @@ class DelayDetector(Detector):
             if not judged[s1:].any():
                 t1 = last_t  # nothing judged after it: not seen to end
             mag = lag * dt
-            out.append(
-                Finding(
-                    ch.sensor,
-                    ch.channel,
-                    FindingType.DELAY,
-                    ctx.to_s(t0),
-                    ctx.end_s(t1, last_t),
-                    round(mag, 4),
-                    "s",
-                    0.8,
-                    f"{ch.sensor}.{ch.channel} lags the estimate by {mag * 1e3:.0f} ms",
-                )
-            )
+            text = f"{ch.sensor}.{ch.channel} lags the estimate by {mag * 1e3:.0f} ms"
+            out.append(finding(ch, ctx, FindingType.DELAY, t0, t1, round(mag, 4), "s", 0.8, text))
         return out
 
-    def _lagged_mse(
-        self, ch: ChannelResidual, idx: I64, seg: NDArray[np.int32], n_seg: int, lags: Lags
-    ) -> F64:
+    def _lagged_mse(self, ch: ChannelResidual, idx: I64, seg: Seg, n_seg: int, lags: Lags) -> F64:
         return _segment_lagged_mse(ch.expected, ch.measured, idx, seg, n_seg, lags, self.chunk, self.block)
 
 
 def _segment_lagged_mse(
-    expected: F64,
-    measured: F64,
-    idx: I64,
-    seg: NDArray[np.integer],
-    n_seg: int,
-    lags: Lags,
-    chunk: int,
-    block: int,
+    expected: F64, measured: F64, idx: I64, seg: Seg, n_seg: int, lags: Lags, chunk: int, block: int
 ) -> F64:
     """Per segment and lag, the variance of measured - expected(t - lag) over the frames ``idx`` of that
     segment where both are finite; ``lags`` (1, k) for all segments or (n_seg, k) per segment. inf where fewer
@@ -150,7 +131,9 @@ def _segment_lagged_mse(
         b0 = c0
         while b0 < c1:
             b1 = min(c1, _whole_segments(ends, b0, block, starts.size))
-            _lagged_mse_block(expected, measured, idx, s_of, starts, ends, (b0, b1), lags, shifted, out)
+            f0, f1 = int(starts[b0]), int(ends[b1 - 1])
+            rel = starts[b0:b1] - f0  # each segment's first row in the block
+            out[s_of[f0 + rel]] = _block_mse(expected, measured, idx[f0:f1], s_of[f0:f1], rel, lags, shifted)
             b0 = b1
         c0 = c1
     return out
@@ -163,24 +146,9 @@ def _whole_segments(ends: I64, c0: int, frames: int, n: int) -> int:
     return min(n, max(c1, c0 + 1))
 
 
-def _lagged_mse_block(
-    expected: F64,
-    measured: F64,
-    idx: I64,
-    s_of: NDArray[np.integer],
-    starts: I64,
-    ends: I64,
-    segments: tuple[int, int],
-    lags: Lags,
-    shifted: bool,
-    out: F64,
-) -> None:
-    """``_segment_lagged_mse`` of segments [c0, c1) = ``segments``, into ``out``."""
-    c0, c1 = segments
-    f0, f1 = int(starts[c0]), int(ends[c1 - 1])
-    i = idx[f0:f1]
-    g = s_of[f0:f1]
-    rel = starts[c0:c1] - f0  # each segment's first row in the block
+def _block_mse(expected: F64, measured: F64, i: I64, g: Seg, rel: I64, lags: Lags, shifted: bool) -> F64:
+    """``_segment_lagged_mse`` of the segments of one block: frames ``i``, their segments ``g``, each segment's
+    first row ``rel``."""
     segs = g[rel]
     if shifted:
         # Laid out (lags, frames): the elementwise steps run along the frames (a row of a few dozen lags per
@@ -210,9 +178,8 @@ def _lagged_mse_block(
         with np.errstate(invalid="ignore", divide="ignore"):
             mean = np.add.reduceat(np.where(ok, d, 0.0), rel, axis=0) / n
             var = np.add.reduceat(np.where(ok, d - mean[rows], 0.0) ** 2, rel, axis=0) / n
-    first = i[rel]
-    reach = (first[:, None] - (lags if lags.shape[0] == 1 else lags[segs])) >= 0
-    out[segs] = np.where((n >= 100) & reach, var, np.inf)
+    reach = (i[rel][:, None] - (lags if lags.shape[0] == 1 else lags[segs])) >= 0
+    return np.where((n >= 100) & reach, var, np.inf)
 
 
 def _lag_change_points(ch: ChannelResidual, i0: int, i1: int, lag: int, reach: int) -> tuple[int, int]:

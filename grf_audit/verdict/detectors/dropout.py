@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from grf_audit.verdict.detectors.base import Detector
+from grf_audit.verdict.detectors.base import Detector, finding
 from grf_audit.verdict.detectors.windows import median_step, runs
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.residuals import ChannelResidual
@@ -22,7 +22,6 @@ class DropoutDetector(Detector):
         bad = ~np.isfinite(ch.measured)
         out = []
         n = ch.t_ns.size
-        last_t = int(ch.t_ns[-1])
         for i0, i1 in runs(bad):
             # From the first missing frame to the next valid one: n missing frames last n frame periods (at
             # the end of the channel, the last one's period is the timeline's median).
@@ -33,17 +32,7 @@ class DropoutDetector(Detector):
             dur = (after - int(ch.t_ns[i0])) * 1e-9
             if dur < self.min_dropout_s:
                 continue
-            out.append(
-                Finding(
-                    ch.sensor,
-                    ch.channel,
-                    FindingType.DROPOUT,
-                    ctx.to_s(int(ch.t_ns[i0])),
-                    ctx.end_s(int(ch.t_ns[i1 - 1]), last_t),
-                    round(float(dur), 3),
-                    "s",
-                    1.0,
-                    f"{ch.sensor}.{ch.channel} gave no valid reading for {dur:.2f} s",
-                )
-            )
+            text = f"{ch.sensor}.{ch.channel} gave no valid reading for {dur:.2f} s"
+            t0, t1 = int(ch.t_ns[i0]), int(ch.t_ns[i1 - 1])
+            out.append(finding(ch, ctx, FindingType.DROPOUT, t0, t1, round(float(dur), 3), "s", 1.0, text))
         return out

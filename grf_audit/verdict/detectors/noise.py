@@ -8,7 +8,7 @@ import numpy as np
 from scipy.ndimage import median_filter
 
 from grf_audit.types import F64, I64
-from grf_audit.verdict.detectors.base import Detector
+from grf_audit.verdict.detectors.base import Detector, finding
 from grf_audit.verdict.detectors.windows import WINDOW_S, bridge, grouped_median, runs, window_span, windows
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.residuals import ChannelResidual
@@ -77,25 +77,14 @@ class NoiseDetector(Detector):
             fast_all[at] = fast_ok
             del idx, fast, ok, at, fast_ok, big
         out: list[Finding] = []
-        last_t = int(ch.t_ns[-1])
         for w0, w1 in runs(noisy):
             if (w1 - w0) * WINDOW_S < self.min_finding_s:
                 continue
             i0, i1 = window_span(win, w0, w1)
             std = float(np.nanstd(fast_all[i0 : i1 + 1]))
-            out.append(
-                Finding(
-                    ch.sensor,
-                    ch.channel,
-                    FindingType.NOISE,
-                    ctx.to_s(int(ch.t_ns[i0])),
-                    ctx.end_s(int(ch.t_ns[i1]), last_t),
-                    round(std, 4),
-                    ch.unit,
-                    0.8,
-                    f"{ch.sensor}.{ch.channel} noise {std:.3g} {ch.unit} (typical {min(typicals):.3g})",
-                )
-            )
+            text = f"{ch.sensor}.{ch.channel} noise {std:.3g} {ch.unit} (typical {min(typicals):.3g})"
+            t0, t1 = int(ch.t_ns[i0]), int(ch.t_ns[i1])
+            out.append(finding(ch, ctx, FindingType.NOISE, t0, t1, round(std, 4), ch.unit, 0.8, text))
         # Not spikes: the big excursions of a noise episode, in its windows or the ones beside them (noise that
         # starts or ends inside a window leaves that window below the noisy level, its excursions as large).
         near_noisy = noisy.copy()
@@ -105,19 +94,10 @@ class NoiseDetector(Detector):
         if spikes.size >= self.min_spikes:
             amp = float(np.median(np.abs(fast_all[spikes])))
             t0, t1 = int(ch.t_ns[spikes[0]]), int(ch.t_ns[spikes[-1]])
+            text = f"{ch.sensor}.{ch.channel}: {spikes.size} spikes of about {amp:.3g} {ch.unit}"
+            stamps = tuple(ch.t_ns[spikes].tolist())
             out.append(
-                Finding(
-                    ch.sensor,
-                    ch.channel,
-                    FindingType.SPIKES,
-                    ctx.to_s(t0),
-                    ctx.end_s(t1, last_t),
-                    round(amp, 3),
-                    ch.unit,
-                    0.7,
-                    f"{ch.sensor}.{ch.channel}: {spikes.size} spikes of about {amp:.3g} {ch.unit}",
-                    spike_ns=tuple(ch.t_ns[spikes].tolist()),
-                )
+                finding(ch, ctx, FindingType.SPIKES, t0, t1, round(amp, 3), ch.unit, 0.7, text, 0.0, stamps)
             )
         return out
 

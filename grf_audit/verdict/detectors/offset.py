@@ -12,25 +12,28 @@ findings, placed frame by frame at their ends.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from grf_audit.types import F64
-from grf_audit.verdict.detectors.base import Detector
+from grf_audit.verdict.detectors.base import Detector, finding
 from grf_audit.verdict.detectors.windows import WINDOW_S, bridge, grouped_median, runs, window_span, windows
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.floors import CROSS_CHECK_KIND, FLOORS, TrustFloors
 from grf_audit.verdict.residuals import FRAME_BLOCK, ChannelResidual
 
 Rows = NDArray[np.intp]
+Mask = NDArray[np.bool_]
+WinIndex = NDArray[np.int32]  # each frame's window
 
 
 @dataclass(frozen=True)
 class _View:
     """One way of judging a channel's residual window by window."""
 
-    cond: NDArray[np.bool_]  # frames it looks at
+    cond: Mask  # frames it looks at
     floor: float  # trust floor, in the statistic's unit
     kind: str = "median"  # "median": window median; "relative": median of residual / expected;
     # "projection": the residual's component along the expected value (see _window_stat)
@@ -95,7 +98,7 @@ class OffsetDetector(Detector):
             if judged[w1:].any():
                 rows, i1 = _trim_end(ch, win, rows, w1)
                 end_t = int(ch.t_ns[i1])
-            out.append(self._classify(ch, rows, int(ch.t_ns[i0]), end_t, last_t, confs, ctx))
+            out.append(self._classify(ch, rows, int(ch.t_ns[i0]), end_t, confs, ctx))
         return out
 
     def _views(self, ch: ChannelResidual, ctx: DetectionContext) -> list[_View]:
@@ -117,10 +120,8 @@ class OffsetDetector(Detector):
             ]
         return views
 
-    def _flag(
-        self, stats: list[F64], views: list[_View], n_win: int
-    ) -> tuple[NDArray[np.bool_], list[float], F64]:
-        """Windows beyond their views' thresholds, the thresholds, and each window's largest statistic over
+    def _flag(self, stats: list[F64], views: list[_View], n_win: int) -> tuple[Mask, list[float], F64]:
+        """WinIndex beyond their views' thresholds, the thresholds, and each window's largest statistic over
         threshold (``_ratio``); the spread re-estimated without the flagged windows until they stop growing."""
         flagged = np.zeros(n_win, dtype=bool)
         excursions = [_excursions(st, v.floor) for v, st in zip(views, stats, strict=True)]
@@ -138,7 +139,7 @@ class OffsetDetector(Detector):
             flagged = grown
         return flagged, thrs, ratio
 
-    def _spread(self, stat: F64, use: NDArray[np.bool_]) -> float:
+    def _spread(self, stat: F64, use: Mask) -> float:
         """Robust window-to-window spread of a view's statistic, from the successive differences of the windows
         that have one; only differences between two ``use`` windows count (a step or a fault is not spread)."""
         have = np.flatnonzero(np.isfinite(stat))
@@ -150,12 +151,7 @@ class OffsetDetector(Detector):
         return 1.4826 * float(np.median(np.abs(d))) / np.sqrt(2.0)
 
     def _join_one_gain(
-        self,
-        ch: ChannelResidual,
-        win: NDArray[np.int32],
-        flagged: NDArray[np.bool_],
-        views: list[_View],
-        thrs: list[float],
+        self, ch: ChannelResidual, win: WinIndex, flagged: Mask, views: list[_View], thrs: list[float]
     ) -> None:
         """A scale error is small where the load is (swing): its clean windows are what it predicts, not evidence
         that it has ended. Runs one gain explains, gap included, are one run (set in ``flagged``); nor has a scale
@@ -180,7 +176,6 @@ class OffsetDetector(Detector):
         rows: Rows,
         t0: int,
         t1: int,
-        last_t: int,
         confs: tuple[float, float],
         ctx: DetectionContext,
     ) -> Finding:
@@ -206,18 +201,8 @@ class OffsetDetector(Detector):
             text = f"{ch.sensor}.{ch.channel} offset {a:+.3g} {ch.unit}"
         if ftype != FindingType.DRIFT:
             start_ns = self._refine_onset(ch, t0, a if ftype == FindingType.BIAS else None, b_gain)
-        return Finding(
-            ch.sensor,
-            ch.channel,
-            ftype,
-            ctx.to_s(start_ns),
-            ctx.end_s(t1, last_t),
-            float(mag),
-            unit,
-            round(conf, 3),
-            text,
-            float(np.median(np.abs(r))),
-        )
+        evidence = float(np.median(np.abs(r)))
+        return finding(ch, ctx, ftype, start_ns, t1, float(mag), unit, round(conf, 3), text, evidence)
 
     def _refine_onset(self, ch: ChannelResidual, t0: int, bias: float | None, gain_b: float) -> int:
         """Least-squares change point of an offset near the first flagged window's start ``t0``.
@@ -242,7 +227,7 @@ class OffsetDetector(Detector):
         return int(ch.t_ns[idx[k]]) if suffix[k] < 0 else t0
 
 
-def _window_stat(view: _View, r: F64, e: F64, win: NDArray[np.int32], n_win: int) -> F64:
+def _window_stat(view: _View, r: F64, e: F64, win: WinIndex, n_win: int) -> F64:
     """Per window, the view's statistic of residual ``r`` against expected ``e`` (NaN: nothing to judge).
 
     "projection" is sum(r e) / sqrt(n sum(e^2)): the least-squares scale error of the window times the RMS of
@@ -269,8 +254,8 @@ def _window_stat(view: _View, r: F64, e: F64, win: NDArray[np.int32], n_win: int
     return grouped_median(r[valid], win[valid], n_win, 10)
 
 
-def _excursions(stat: F64, floor: float) -> NDArray[np.bool_]:
-    """Windows in a run of at least two successive judged windows beyond the trust floor, all of one sign.
+def _excursions(stat: F64, floor: float) -> Mask:
+    """WinIndex in a run of at least two successive judged windows beyond the trust floor, all of one sign.
 
     Such a run is a candidate fault, not the trial's healthy spread: a scale error under a changing load
     steps from window to window and would otherwise inflate the spread that is to reveal it. An isolated
@@ -319,7 +304,7 @@ def _observable(ch: ChannelResidual, a: int, b: int) -> Rows:
     return a + np.flatnonzero((ch.swing[part] | ch.stance[part]) & np.isfinite(ch.residual[part]))
 
 
-def _trim_end(ch: ChannelResidual, win: NDArray[np.int32], rows: Rows, w1: int) -> tuple[Rows, int]:
+def _trim_end(ch: ChannelResidual, win: WinIndex, rows: Rows, w1: int) -> tuple[Rows, int]:
     """The end of an offset that ends in its last flagged window (or the one after), frame by frame.
 
     The windows only say in which half second the fault was last visible; a window where it ended still
@@ -365,7 +350,7 @@ def _cumsum_from(carry: np.float64 | None, x: F64) -> F64:
 
 def _fits(
     ch: ChannelResidual, rows: Rows, t0: int, r: F64 | None = None
-) -> tuple[float, float, float, float, F64]:
+) -> tuple[float, float, float, float, NDArray[np.floating[Any]]]:
     """Squared errors of the bias, drift and gain models of the residual r at frames ``rows`` (``r`` if given:
     ``ch.residual[rows]``; time in s from ``t0``), the gain model's scale error b (r = b e, e the expected
     value) and the drift model's coefficients.
@@ -393,7 +378,7 @@ def _fits(
 
 
 def _gain_explains(
-    ch: ChannelResidual, win: NDArray[np.int32], w0: int, w1: int, views: list[_View], thrs: list[float]
+    ch: ChannelResidual, win: WinIndex, w0: int, w1: int, views: list[_View], thrs: list[float]
 ) -> bool:
     """Whether one scale error explains windows [w0, w1): it is the best model of their residual, and with it
     removed no window of any view is beyond that view's threshold (the gaps between flagged runs included)."""

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from grf_audit.types import F64
-from grf_audit.verdict.detectors.base import Detector
+from grf_audit.verdict.detectors.base import Detector, finding
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.floors import FLOORS, TrustFloors
 from grf_audit.verdict.residuals import ChannelResidual
@@ -57,19 +57,9 @@ class SaturationDetector(Detector):
             del v_e
             if beyond.sum() >= self.min_beyond_share * repeats and below.sum() < beyond.sum():
                 idx = np.flatnonzero(at)
-                out.append(
-                    Finding(
-                        ch.sensor,
-                        ch.channel,
-                        FindingType.SATURATION,
-                        ctx.to_s(int(ch.t_ns[idx[0]])),
-                        ctx.end_s(int(ch.t_ns[idx[-1]]), int(ch.t_ns[-1])),
-                        sign * level,
-                        ch.unit,
-                        0.9,
-                        f"{ch.sensor}.{ch.channel} clips at {sign * level:.4g} {ch.unit}",
-                    )
-                )
+                text = f"{ch.sensor}.{ch.channel} clips at {sign * level:.4g} {ch.unit}"
+                t0, t1 = int(ch.t_ns[idx[0]]), int(ch.t_ns[idx[-1]])
+                out.append(finding(ch, ctx, FindingType.SATURATION, t0, t1, sign * level, ch.unit, 0.9, text))
         return out
 
     def pile_up(self, n_finite: int) -> float:

@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from grf_audit.types import F64
-from grf_audit.verdict.detectors.base import Detector
+from grf_audit.verdict.detectors.base import Detector, finding
 from grf_audit.verdict.detectors.windows import WINDOW_S, runs, window_span, windows
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.residuals import ChannelResidual
@@ -39,7 +39,6 @@ class StuckDetector(Detector):
             & (e_hi - e_lo > self.min_expected_change * ch.load_scale)
         )
         out = []
-        last_t = int(ch.t_ns[-1])
         m = ch.measured
         last_i1 = -1
         for w0, w1 in runs(stuck):
@@ -58,19 +57,9 @@ class StuckDetector(Detector):
                 # itself stood still (a pressure point in swing) split its windows in two runs.
                 continue
             last_i1 = i1
-            out.append(
-                Finding(
-                    ch.sensor,
-                    ch.channel,
-                    FindingType.STUCK,
-                    ctx.to_s(int(ch.t_ns[i0])),
-                    ctx.end_s(int(ch.t_ns[i1]), last_t),
-                    value,
-                    ch.unit,
-                    1.0,
-                    f"{ch.sensor}.{ch.channel} stuck at {value:.4g} {ch.unit}",
-                )
-            )
+            text = f"{ch.sensor}.{ch.channel} stuck at {value:.4g} {ch.unit}"
+            t0, t1 = int(ch.t_ns[i0]), int(ch.t_ns[i1])
+            out.append(finding(ch, ctx, FindingType.STUCK, t0, t1, value, ch.unit, 1.0, text))
         return out
 
 
