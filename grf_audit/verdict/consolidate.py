@@ -1,11 +1,5 @@
-"""The detectors on every channel, and what is one fault seen several times made one finding.
-
-Per channel (``channel_findings``): a stuck reading or a clip is one explanation, not both, and a clip at both
-ends of the range is one finding; where a sensor fault (stuck, clipped, missing, late) is found, the offset it
-causes is not reported beside it. Across channels (``detect_all``): a dropout of every channel of a sensor is
-one finding, pieces of one fault split by a stretch without evidence are merged, one channel reads one offset
-at a time, and a single-point fault of a pressure array is told from its leaks onto the other points.
-"""
+"""The detectors on every channel (``channel_findings``, ``detect_all``), and one finding for what is one fault
+seen several times: by several detectors on a channel, on several channels, or in pieces."""
 
 from __future__ import annotations
 
