@@ -1,4 +1,5 @@
-"""Vectorised ROS 2 CDR (XCDR1, plain CDR) decoding and encoding of many messages that share one layout.
+"""Vectorised decoding (and encoding) of many messages that share one layout: ROS 2 CDR (XCDR1, plain CDR)
+and ROS 1 serialisation.
 
 A message type's byte layout depends only on its string lengths and sequence lengths. ``layout_of`` walks one
 message (the template) with the type's field definitions and records where every numeric field lies and
@@ -14,6 +15,11 @@ their size (8 at most); a string is a uint32 length (including the NUL) aligned 
 sequence is a uint32 count aligned to 4, then its elements, and a primitive sequence's elements are aligned
 only when the sequence is not empty (rosbags and Fast-CDR agree on that). XCDR2 encapsulations lay out
 differently and are rejected.
+
+ROS 1 rules (roscpp serialisation, rosbags' ``deserialize_ros1``): no encapsulation header and no alignment,
+little endian; a string is a uint32 byte count (no NUL) then its bytes; a sequence a uint32 count then its
+elements; a fixed array its elements. Types are the bag's own definitions (its Header has ``uint32 seq``;
+``time`` and ``duration`` are two 32-bit integers, as builtin_interfaces' Time and Duration).
 """
 
 from __future__ import annotations
@@ -162,20 +168,22 @@ def encode_rows(layout: Layout, values: dict[str, NDArray], n: int) -> NDArray[n
     return rows
 
 
-def layout_of(store: Typestore, type_name: str, data: bytes | memoryview) -> Layout:
-    """Walk one serialised message and describe its layout (raises CdrError when it does not fit)."""
+def layout_of(store: Typestore, type_name: str, data: bytes | memoryview, ros1: bool = False) -> Layout:
+    """Walk one serialised message (CDR, or ROS 1 when ``ros1``) and describe its layout (raises CdrError
+    when it does not fit)."""
     data = bytes(data)
-    if len(data) < ENCAPSULATION_HEADER:
-        raise CdrError(f"message of {len(data)} bytes is shorter than the CDR encapsulation header")
-    if data[0] != 0 or data[1] not in (0, 1):
-        kind = int.from_bytes(data[:2], "big")
-        raise CdrError(
-            f"unsupported CDR encapsulation 0x{kind:04x} (only plain CDR 0x0000/0x0001; XCDR2 is not)"
-        )
-    walker = _Walker(store, data, little=data[1] == 1)
+    if not ros1:
+        if len(data) < ENCAPSULATION_HEADER:
+            raise CdrError(f"message of {len(data)} bytes is shorter than the CDR encapsulation header")
+        if data[0] != 0 or data[1] not in (0, 1):
+            kind = int.from_bytes(data[:2], "big")
+            raise CdrError(
+                f"unsupported CDR encapsulation 0x{kind:04x} (only plain CDR 0x0000/0x0001; XCDR2 is not)"
+            )
+    walker = _Walker(store, data, little=ros1 or data[1] == 1, ros1=ros1)
     walker.struct(type_name, "")
-    end = walker.pos + ENCAPSULATION_HEADER
-    if not 0 <= len(data) - end <= MAX_TRAILING_PAD:
+    end = walker.pos + walker.start
+    if not 0 <= len(data) - end <= (0 if ros1 else MAX_TRAILING_PAD):
         raise CdrError(f"{type_name} message is {len(data)} bytes but its fields end at byte {end}")
     numeric = sorted(walker.fields, key=lambda f: f.offset)
     structural: list[tuple[int, int]] = []
@@ -198,11 +206,13 @@ def layout_of(store: Typestore, type_name: str, data: bytes | memoryview) -> Lay
 
 
 class _Walker:
-    """Walks a CDR body once, recording numeric field offsets and string values."""
+    """Walks a message body once, recording numeric field offsets and string values."""
 
-    def __init__(self, store: Typestore, data: bytes, little: bool) -> None:
+    def __init__(self, store: Typestore, data: bytes, little: bool, ros1: bool = False) -> None:
         self.store = store
-        self.body = memoryview(data)[ENCAPSULATION_HEADER:]
+        self.ros1 = ros1
+        self.start = 0 if ros1 else ENCAPSULATION_HEADER  # where the body (and CDR's alignment) begins
+        self.body = memoryview(data)[self.start :]
         self.little = little
         self.bo = "<" if little else ">"
         self.pos = 0
@@ -210,13 +220,14 @@ class _Walker:
         self.strings: dict[str, str | tuple[str, ...]] = {}
 
     def _align(self, n: int) -> None:
-        self.pos = (self.pos + n - 1) & -n
+        if not self.ros1:
+            self.pos = (self.pos + n - 1) & -n
 
     def _need(self, nbytes: int, what: str) -> None:
         if self.pos + nbytes > len(self.body):
             raise CdrError(
-                f"field {what!r} needs bytes up to {self.pos + nbytes + ENCAPSULATION_HEADER}, "
-                f"message has {len(self.body) + ENCAPSULATION_HEADER}"
+                f"field {what!r} needs bytes up to {self.pos + nbytes + self.start}, "
+                f"message has {len(self.body) + self.start}"
             )
 
     def _u32(self, what: str) -> int:
@@ -228,10 +239,10 @@ class _Walker:
 
     def _string(self, what: str) -> str:
         n = self._u32(what)
-        if n == 0:
+        if n == 0 and not self.ros1:
             raise CdrError(f"string {what!r} has length 0 (CDR strings count their NUL)")
         self._need(n, what)
-        raw = bytes(self.body[self.pos : self.pos + n - 1])
+        raw = bytes(self.body[self.pos : self.pos + n - (0 if self.ros1 else 1)])
         self.pos += n
         return raw.decode("utf-8", errors="replace")
 
@@ -244,7 +255,7 @@ class _Walker:
             self._align(size)
         self._need(size * count, name)
         dtype = code if size == 1 else self.bo + code
-        self.fields.append(NumericField(name, self.pos + ENCAPSULATION_HEADER, dtype, count, is_array))
+        self.fields.append(NumericField(name, self.pos + self.start, dtype, count, is_array))
         self.pos += size * count
 
     def struct(self, type_name: str, prefix: str) -> None:

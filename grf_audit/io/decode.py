@@ -1,4 +1,5 @@
-"""Decode the raw CDR messages of one topic into arrays, and assemble the audit's streams from them.
+"""Decode the raw messages (CDR, or ROS 1's serialisation) of one topic into arrays, and assemble the audit's
+streams from them.
 
 ``ChannelDecoder`` receives batches of messages as (buffer, data offsets, data lengths, log times) — a batch
 of decompressed MCAP chunks with offsets from their message indexes, or messages joined from a bag reader —
@@ -74,11 +75,17 @@ class ChannelDecoder:
     """Accumulates one topic's messages, decoded into per-shape groups."""
 
     def __init__(
-        self, store: Typestore, type_name: str, topic: str, layouts: list[Layout] | None = None
+        self,
+        store: Typestore,
+        type_name: str,
+        topic: str,
+        layouts: list[Layout] | None = None,
+        ros1: bool = False,
     ) -> None:
-        self.store = store
+        self.store = store  # the definitions the messages were written with (a ROS 1 bag's own, for ROS 1)
         self.type_name = type_name
         self.topic = topic
+        self.ros1 = ros1
         self.groups: list[Group] = []  # the shapes seen in this decoder's messages
         # Every shape seen so far, shared with the decoders of later batches (``fresh``): one template walk
         # per shape for the whole log, not per batch.
@@ -88,7 +95,7 @@ class ChannelDecoder:
 
     def fresh(self) -> ChannelDecoder:
         """An empty decoder of the same topic that knows this one's message shapes."""
-        return ChannelDecoder(self.store, self.type_name, self.topic, self.layouts)
+        return ChannelDecoder(self.store, self.type_name, self.topic, self.layouts, self.ros1)
 
     def add(self, buf: NDArray[np.uint8], offsets: I64, lengths: I64, log_times: I64) -> None:
         """Messages whose data are ``buf[offsets[i] : offsets[i] + lengths[i]]``, logged at ``log_times``."""
@@ -105,7 +112,7 @@ class ChannelDecoder:
             by_length = [(int(k), np.flatnonzero(lengths == k)) for k in np.unique(lengths).tolist()]
         for length, sel in by_length:
             if length == 0:
-                raise CdrError(f"topic {self.topic}: empty message (no CDR header)")
+                raise CdrError(f"topic {self.topic}: empty message")
             offs = offsets if sel is None else offsets[sel]
             pos = positions if sel is None else positions[sel]
             # Rows read 8-byte wide when the buffer has room after the last one (the batch buffers have):
@@ -147,7 +154,7 @@ class ChannelDecoder:
             remaining = np.ones(n, dtype=bool)
         while remaining.any():
             first = int(np.flatnonzero(remaining)[0])
-            layout = layout_of(self.store, self.type_name, rows[first, :size].tobytes())
+            layout = layout_of(self.store, self.type_name, rows[first, :size].tobytes(), self.ros1)
             self.layouts.append(layout)
             ok = remaining & self._matches(layout, rows)
             self._group(layout).take(rows, positions, None if ok.all() else ok)

@@ -6,8 +6,9 @@ grf_audit_msgs/msg/FootPressure) — decodes them into the stream dataclasses, a
 
 - MCAP: ``grf_audit.io.mcap_reader`` (message indexes, NumPy over chunks; CDR decoded by ``grf_audit.io.cdr``
   and ``grf_audit.io.decode``).
-- ROS 1 bags and rosbag2 directories (sqlite3 or mcap storage): rosbags' AnyReader yields the raw messages;
-  ROS 1 messages are converted to CDR by rosbags, then everything goes through the same CDR decoder.
+- ROS 1 bags and rosbag2 directories (sqlite3 or mcap storage): rosbags' AnyReader yields the raw messages
+  and a typestore of the bag's own definitions (a ROS 1 bag's: Header with ``seq``, ROS 1 ``time``); the
+  same vectorised decoder reads them, with ROS 1's rules for a ROS 1 bag.
 
 Stamps: the header stamp of each message, or its log time where the stamp is zero. Streams are sorted by
 stamp. ``TopicInfo`` counts and first/last times are log times. Every problem with the file — missing, empty,
@@ -403,7 +404,8 @@ def _read_bag(
         raw: dict[str, list[bytes]] = defaultdict(list)
         raw_t: dict[str, list[int]] = defaultdict(list)
         pending = 0
-        decoders = {t: ChannelDecoder(reader.typestore, typ, t) for t, typ in wanted.items()}
+        ros1 = not reader.is2
+        decoders = {t: ChannelDecoder(reader.typestore, typ, t, ros1=ros1) for t, typ in wanted.items()}
 
         def flush() -> None:
             # One batch of raw messages decoded and spilled: memory holds a batch, not the bag.
@@ -418,7 +420,6 @@ def _read_bag(
         first: dict[str, int] = {}
         last: dict[str, int] = {}
         n: dict[str, int] = defaultdict(int)
-        ros1 = not reader.is2
         try:
             for conn, t, data in reader.messages():
                 topic = conn.topic
@@ -429,9 +430,7 @@ def _read_bag(
                 if topic in wanted:
                     if conn.msgtype != wanted[topic]:
                         raise InputError(path, f"topic {topic} has a connection of type {conn.msgtype}")
-                    raw[topic].append(
-                        bytes(reader.typestore.ros1_to_cdr(data, conn.msgtype)) if ros1 else data
-                    )
+                    raw[topic].append(data)
                     raw_t[topic].append(t)
                     pending += 1
                     if pending >= _BAG_BATCH_MESSAGES:
