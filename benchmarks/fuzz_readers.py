@@ -3,10 +3,10 @@
 Seeds: the bundled sample trials (their first 0.3 s rewritten, so that a case reads in milliseconds), the
 real iCub recording and the format fixtures of ../shared (ROS 1 bags plain/bz2/lz4, a rosbag2 sqlite3
 directory, a foreign MCAP writer's file), plus small MCAP files of the ``mcap`` library's writer (lz4, no
-compression, no index). Mutations: bit flips, random bytes, truncation, zeroed or 0xff ranges, deleted or
-duplicated ranges, huge values written over 4- or 8-byte fields (lengths, offsets, counts) and flips aimed
-inside compressed chunks. Each case runs ``read_log`` (with and without the robot configuration) and
-``list_topics``.
+compression, no index) and the short sample as rosbags' converter writes a ROS 1 bag. Mutations: bit flips,
+random bytes, truncation, zeroed or 0xff ranges, deleted or duplicated ranges, huge values written over 4-
+or 8-byte fields (lengths, offsets, counts) and flips aimed inside compressed chunks. Each case runs
+``read_log`` (with and without the robot configuration) and ``list_topics``.
 
     /work/venv/bin/python benchmarks/fuzz_readers.py --cases 5000 [--seed 0]
 
@@ -16,6 +16,8 @@ prints a table of outcomes per seed and exits 1 if any case raised anything but 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import shutil
 import sys
@@ -141,6 +143,15 @@ def _library_mcaps(src: Path, work: Path) -> list[Path]:
     return out
 
 
+def _ros1_copy(src: Path, dest: Path) -> Path:
+    """The short sample as rosbags' converter writes it as a ROS 1 bag (Noetic definitions, lz4 chunks)."""
+    from rosbags.convert.commands import command
+
+    with contextlib.redirect_stdout(io.StringIO()):  # it reports the types it copies
+        command(srcs=[src], dst=dest, dst_typestore="ros1_noetic", compress="lz4")
+    return dest
+
+
 def seeds(work: Path) -> list[Seed]:
     config = parse_config(suralp.config_document(), suralp.urdf(), "suralp (fuzz)")
     out: list[Seed] = []
@@ -150,6 +161,7 @@ def seeds(work: Path) -> list[Seed]:
             out.append(Seed(name, _short_sample(src, work / f"{name}_0.3s.mcap", 0.3), config))
     if out:
         out += [Seed(p.stem, p, config) for p in _library_mcaps(out[0].path, work)]
+        out.append(Seed("ros1_converted", _ros1_copy(out[0].path, work / "ros1_converted.bag"), config))
     icub = SHARED / "real_logs" / "icub" / "icub_walk_12s.mcap"
     if icub.exists():
         out.append(Seed("icub", icub))

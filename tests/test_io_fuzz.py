@@ -14,7 +14,15 @@ sys.modules["fuzz_readers"] = fuzz_readers  # its dataclasses look their module 
 _spec.loader.exec_module(fuzz_readers)
 
 # The seeds that read in milliseconds (the slower ROS 1 bags are left to the full run of the script).
-FAST = {"walk_healthy", "lib_lz4", "lib_noindex", "icub", "evo_tf_example_ros2", "rosbagjs_no-messages.bag"}
+FAST = {
+    "walk_healthy",
+    "lib_lz4",
+    "lib_noindex",
+    "ros1_converted",
+    "icub",
+    "evo_tf_example_ros2",
+    "rosbagjs_no-messages.bag",
+}
 
 
 def test_mutated_logs_raise_only_input_errors() -> None:

@@ -28,12 +28,14 @@ from typing import Any
 
 import numpy as np
 import zstandard
+from numpy.typing import NDArray
 from rosbags.typesys import Stores as _Stores
 from rosbags.typesys import TypesysError, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.base import Nodetype
 from rosbags.typesys.store import Typestore
 
 from grf_audit.errors import InputError
+from grf_audit.io import ros1_bag
 from grf_audit.io.cdr import CdrError
 from grf_audit.io.decode import ChannelDecoder, imu_batch, joint_batch, pressure_batch, wrench_batch
 from grf_audit.io.mcap_reader import LIBRARY_ERRORS, MAGIC, McapFile, McapFormatError
@@ -41,10 +43,7 @@ from grf_audit.io.spill import SpilledLog, SpillWriter
 from grf_audit.io.typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore
 from grf_audit.parallel import Forked, parallel_allowed
 from grf_audit.robot.config import RobotConfig
-from grf_audit.types import (
-    TopicInfo,
-    TrialLog,
-)
+from grf_audit.types import TopicInfo, TrialLog
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
 _BAG_BATCH_MESSAGES = 20_000  # raw bag messages decoded and spilled at a time
@@ -401,53 +400,82 @@ def _read_bag(
         if config is not None and decode:
             require_configured_topics(topic_types, config, path)
         wanted = sel.wanted() if decode and writer is not None else {}
-        raw: dict[str, list[bytes]] = defaultdict(list)
-        raw_t: dict[str, list[int]] = defaultdict(list)
-        pending = 0
+        for c in reader.connections:
+            if c.topic in wanted and c.msgtype != wanted[c.topic]:
+                raise InputError(path, f"topic {c.topic} has a connection of type {c.msgtype}")
         ros1 = not reader.is2
         decoders = {t: ChannelDecoder(reader.typestore, typ, t, ros1=ros1) for t, typ in wanted.items()}
 
-        def flush() -> None:
-            # One batch of raw messages decoded and spilled: memory holds a batch, not the bag.
+        def spill(fill: Callable[[str, ChannelDecoder], None]) -> None:
+            # One batch decoded and spilled: memory holds a batch, not the bag.
             assert writer is not None
             decoders.update({t: d.fresh() for t, d in decoders.items()})
             for topic, dec in decoders.items():
-                dec.add_bytes(raw[topic], np.array(raw_t[topic], dtype=np.int64))
+                fill(topic, dec)
             _spill_batch(path, sel, decoders, writer, use_header)
-            raw.clear()
-            raw_t.clear()
 
-        first: dict[str, int] = {}
-        last: dict[str, int] = {}
-        n: dict[str, int] = defaultdict(int)
         try:
-            for conn, t, data in reader.messages():
-                topic = conn.topic
-                n[topic] += 1
-                first.setdefault(topic, t)
-                first[topic] = min(first[topic], t)
-                last[topic] = max(last.get(topic, t), t)
-                if topic in wanted:
-                    if conn.msgtype != wanted[topic]:
-                        raise InputError(path, f"topic {topic} has a connection of type {conn.msgtype}")
-                    raw[topic].append(data)
-                    raw_t[topic].append(t)
-                    pending += 1
-                    if pending >= _BAG_BATCH_MESSAGES:
-                        flush()
-                        pending = 0
-            if pending:
-                flush()
+            if ros1:
+                bag = reader.readers[0]
+                entries = ros1_bag.index(bag)
+                by_topic: dict[str, list[NDArray[np.int64]]] = defaultdict(list)
+                for c in reader.connections:
+                    by_topic[c.topic].append(entries[c.id])
+                infos = [_topic_info(t, ty, by_topic[t]) for t, ty in topic_types.items()]
+                for batch in ros1_bag.batches(bag, path, {t: by_topic[t] for t in wanted}):
+                    spill(batch.add_to)
+            else:
+                infos = _rosbag2_messages(reader, topic_types, wanted, spill)
         except InputError:
             raise
         except Exception as err:
             raise InputError(path, f"corrupt ROS bag: {type(err).__name__}: {err}") from None
-        infos = [
-            TopicInfo(t, ty, n.get(t, 0), first.get(t, 0), last.get(t, 0)) for t, ty in topic_types.items()
-        ]
         return infos, {}, sel
     finally:
         reader.close()
+
+
+def _topic_info(topic: str, typ: str, entries: list[NDArray[np.int64]]) -> TopicInfo:
+    """Count and log-time span of a ROS 1 bag's topic, from the index entries of its connections."""
+    t = np.concatenate([np.zeros(0, np.int64), *(e[:, 0] for e in entries)])
+    span = (int(t.min()), int(t.max())) if t.size else (0, 0)
+    return TopicInfo(topic, typ, int(t.size), *span)
+
+
+def _rosbag2_messages(
+    reader: Any,
+    topic_types: dict[str, str],
+    wanted: dict[str, str],
+    spill: Callable[[Callable[[str, ChannelDecoder], None]], None],
+) -> list[TopicInfo]:
+    """Every message of a rosbag2 recording, those of ``wanted`` spilled a batch at a time; the topics."""
+    raw: dict[str, list[bytes]] = defaultdict(list)
+    raw_t: dict[str, list[int]] = defaultdict(list)
+    pending = 0
+
+    def flush() -> None:
+        spill(lambda t, dec: dec.add_bytes(raw[t], np.array(raw_t[t], dtype=np.int64)))
+        raw.clear()
+        raw_t.clear()
+
+    first: dict[str, int] = {}
+    last: dict[str, int] = {}
+    n: dict[str, int] = defaultdict(int)
+    for conn, t, data in reader.messages():
+        topic = conn.topic
+        n[topic] += 1
+        first[topic] = min(first.get(topic, t), t)
+        last[topic] = max(last.get(topic, t), t)
+        if topic in wanted:
+            raw[topic].append(data)
+            raw_t[topic].append(t)
+            pending += 1
+            if pending >= _BAG_BATCH_MESSAGES:
+                flush()
+                pending = 0
+    if pending:
+        flush()
+    return [TopicInfo(t, ty, n.get(t, 0), first.get(t, 0), last.get(t, 0)) for t, ty in topic_types.items()]
 
 
 def list_topics(path: str | Path) -> tuple[str, tuple[TopicInfo, ...], dict[str, dict[str, str]]]:
