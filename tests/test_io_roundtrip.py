@@ -13,6 +13,7 @@ import pytest
 from mcap.reader import make_reader
 from rosbags.highlevel import AnyReader
 from synthetic_trial import standing_recording
+from test_io_ros1 import noetic_store
 
 from grf_audit.errors import MissingExtraError
 from grf_audit.io import mcap_writer
@@ -197,8 +198,10 @@ def test_bags_read_to_the_same_arrays(tmp_path: Path, kind: str) -> None:
     channels = mcap_writer.sensor_channels(streams)
     path = tmp_path / ("trial" if kind == "rosbag2" else "trial.bag")
     writer = Writer2(path, version=9) if kind == "rosbag2" else Writer1(path)
+    # A ROS 1 bag holds ROS 1 definitions (Header with seq), which rosbags' cdr_to_ros1 bytes fit.
+    defs = store if kind == "rosbag2" else noetic_store()
     with writer:
-        conns = [writer.add_connection(ch.topic, ch.type_name, typestore=store) for ch in channels]
+        conns = [writer.add_connection(ch.topic, ch.type_name, typestore=defs) for ch in channels]
         rows = [encode_rows(ch.layout, ch.values, ch.t_ns.size) for ch in channels]
         for i in range(channels[0].t_ns.size):
             for conn, ch, r in zip(conns, channels, rows, strict=True):
