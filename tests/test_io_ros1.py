@@ -81,25 +81,28 @@ def assert_decodes_as_rosbags(path: Path) -> int:
     message with the bag's own definitions, bit for bit. Returns the number of messages compared."""
     with AnyReader([path]) as reader:
         ref: dict[str, list[tuple[int, Any]]] = defaultdict(list)
+        raws: dict[str, list[bytes]] = defaultdict(list)
         for conn, t, raw in reader.messages():
             ref[conn.topic].append((t, reader.deserialize(raw, conn.msgtype)))
+            raws[conn.topic].append(raw)
         types: dict[str, str] = {}
         for c in reader.connections:
             assert types.setdefault(c.topic, c.msgtype) == c.msgtype
         store, ros1 = reader.typestore, not reader.is2
-        decoders = {t: ChannelDecoder(store, typ, t, ros1=ros1) for t, typ in types.items()}
-        if ros1:
-            bag = reader.readers[0]
-            index = ros1_bag.index(bag)
-            conns: dict[str, list] = defaultdict(list)
-            for c in reader.connections:
-                conns[c.topic].append(index[c.id])
-            for batch in ros1_bag.batches(bag, path, conns):
-                for topic, dec in decoders.items():
-                    batch.add_to(topic, dec)
-        else:
-            for conn, t, raw in reader.messages():
-                decoders[conn.topic].add_bytes([raw], np.array([t]))
+    if ros1:
+        bag = ros1_bag.Bag(path)
+        store = bag.typestore()  # ours: the same definitions
+        ids: dict[str, list[int]] = defaultdict(list)
+        for c in bag.connections:
+            ids[c.topic].append(c.id)
+        decoders = {t: ChannelDecoder(store, typ, t, ros1=True) for t, typ in types.items()}
+        for batch in bag.batches(ids):
+            for topic, dec in decoders.items():
+                batch.add_to(topic, dec)
+    else:
+        decoders = {t: ChannelDecoder(store, typ, t) for t, typ in types.items()}
+        for topic, dec in decoders.items():
+            dec.add_bytes(raws[topic], np.array([t for t, _ in ref[topic]], dtype=np.int64))
     compared = 0
     for topic, dec in decoders.items():
         msgs = ref[topic]

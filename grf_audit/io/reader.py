@@ -6,9 +6,9 @@ grf_audit_msgs/msg/FootPressure) — decodes them into the stream dataclasses, a
 
 - MCAP: ``grf_audit.io.mcap_reader`` (message indexes, NumPy over chunks; CDR decoded by ``grf_audit.io.cdr``
   and ``grf_audit.io.decode``).
-- ROS 1 bags and rosbag2 directories (sqlite3 or mcap storage): rosbags' AnyReader yields the raw messages
-  and a typestore of the bag's own definitions (a ROS 1 bag's: Header with ``seq``, ROS 1 ``time``); the
-  same vectorised decoder reads them, with ROS 1's rules for a ROS 1 bag.
+- ROS 1 bags: ``grf_audit.io.ros1_bag`` (the index and the chunks' messages located with NumPy), decoded
+  with the bag's own definitions (Header with ``seq``, ROS 1 ``time``) under ROS 1's serialisation rules.
+- rosbag2 directories (sqlite3 or mcap storage): rosbags' AnyReader yields the raw CDR messages.
 
 Stamps: the header stamp of each message, or its log time where the stamp is zero. Streams are sorted by
 stamp. ``TopicInfo`` counts and first/last times are log times. Every problem with the file — missing, empty,
@@ -45,7 +45,6 @@ from grf_audit.parallel import Forked, parallel_allowed
 from grf_audit.robot.config import RobotConfig
 from grf_audit.types import TopicInfo, TrialLog
 
-ROS1_MAGIC = b"#ROSBAG V2.0\n"
 _BAG_BATCH_MESSAGES = 20_000  # raw bag messages decoded and spilled at a time
 SQLITE_MAGIC = b"SQLite format 3\x00"
 
@@ -90,7 +89,7 @@ def detect_format(path: str | Path) -> str:
         raise InputError(p, "empty file")
     if head.startswith(MAGIC):
         return "mcap"
-    if head.startswith(ROS1_MAGIC):
+    if head.startswith(ros1_bag.MAGIC):
         return "ros1"
     if head.startswith(SQLITE_MAGIC) and p.suffix == ".db3":
         return "rosbag2"
@@ -383,28 +382,35 @@ def _read_bag(
     decode: bool = True,
     use_header: bool = True,
 ) -> tuple[list[TopicInfo], dict[str, dict[str, str]], Selection]:
+    """A ROS 1 bag (``grf_audit.io.ros1_bag``) or a rosbag2 recording (rosbags' AnyReader)."""
     from rosbags.highlevel import AnyReader
 
+    ros1 = detect_format(path) == "ros1"
+    reader: Any = None
     try:
-        reader = AnyReader([path], default_typestore=default_typestore())
-        reader.open()
+        if ros1:
+            bag = ros1_bag.Bag(path)
+            conns = [(c.topic, c.msgtype, bag.index[c.id].shape[0]) for c in bag.connections]
+        else:
+            reader = AnyReader([path], default_typestore=default_typestore())
+            reader.open()
+            conns = [(c.topic, c.msgtype, c.msgcount) for c in reader.connections]
     except Exception as err:  # rosbags raises a variety (ReaderError, sqlite, yaml, KeyError) for bad bags
         raise InputError(path, f"cannot open ROS bag: {err}") from None
     try:
         topic_types: dict[str, str] = {}
         counts: dict[str, int] = defaultdict(int)
-        for c in reader.connections:
-            topic_types.setdefault(c.topic, c.msgtype)
-            counts[c.topic] += c.msgcount
+        for topic, typ, count in conns:
+            topic_types.setdefault(topic, typ)
+            counts[topic] += count
         sel = select_topics(topic_types, counts, config, path)
         if config is not None and decode:
             require_configured_topics(topic_types, config, path)
         wanted = sel.wanted() if decode and writer is not None else {}
-        for c in reader.connections:
-            if c.topic in wanted and c.msgtype != wanted[c.topic]:
-                raise InputError(path, f"topic {c.topic} has a connection of type {c.msgtype}")
-        ros1 = not reader.is2
-        decoders = {t: ChannelDecoder(reader.typestore, typ, t, ros1=ros1) for t, typ in wanted.items()}
+        for topic, typ, _ in conns:
+            if topic in wanted and typ != wanted[topic]:
+                raise InputError(path, f"topic {topic} has a connection of type {typ}")
+        decoders: dict[str, ChannelDecoder] = {}
 
         def spill(fill: Callable[[str, ChannelDecoder], None]) -> None:
             # One batch decoded and spilled: memory holds a batch, not the bag.
@@ -416,15 +422,17 @@ def _read_bag(
 
         try:
             if ros1:
-                bag = reader.readers[0]
-                entries = ros1_bag.index(bag)
-                by_topic: dict[str, list[NDArray[np.int64]]] = defaultdict(list)
-                for c in reader.connections:
-                    by_topic[c.topic].append(entries[c.id])
-                infos = [_topic_info(t, ty, by_topic[t]) for t, ty in topic_types.items()]
-                for batch in ros1_bag.batches(bag, path, {t: by_topic[t] for t in wanted}):
+                ids: dict[str, list[int]] = defaultdict(list)
+                for c in bag.connections:
+                    ids[c.topic].append(c.id)
+                infos = [_topic_info(t, ty, [bag.index[c] for c in ids[t]]) for t, ty in topic_types.items()]
+                if wanted:  # parsing the definitions costs: only to decode
+                    store = bag.typestore()
+                    decoders.update({t: ChannelDecoder(store, ty, t, ros1=True) for t, ty in wanted.items()})
+                for batch in bag.batches({t: ids[t] for t in wanted}):
                     spill(batch.add_to)
             else:
+                decoders.update({t: ChannelDecoder(reader.typestore, ty, t) for t, ty in wanted.items()})
                 infos = _rosbag2_messages(reader, topic_types, wanted, spill)
         except InputError:
             raise
@@ -432,7 +440,8 @@ def _read_bag(
             raise InputError(path, f"corrupt ROS bag: {type(err).__name__}: {err}") from None
         return infos, {}, sel
     finally:
-        reader.close()
+        if reader is not None:
+            reader.close()
 
 
 def _topic_info(topic: str, typ: str, entries: list[NDArray[np.int64]]) -> TopicInfo:
