@@ -30,6 +30,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 from test_bag_formats import _assert_same, _streams
 
+from grf_audit.errors import InputError
 from grf_audit.io import ros1_bag
 from grf_audit.io.decode import ChannelDecoder
 from grf_audit.io.reader import read_log
@@ -239,11 +240,7 @@ def test_bag_of_ros1_definitions_reads_its_streams(tmp_path: Path, monkeypatch: 
 def test_ros1_bag_with_ros2_header_definition_is_one_line_error(tmp_path: Path) -> None:
     """A bag whose Header definition lacks ``seq`` while its messages carry one (rosbags' writer given ROS 2
     definitions) contradicts itself; rosbags cannot deserialize it either: an InputError, not garbage."""
-    from rosbags.typesys import Stores as S
-
-    from grf_audit.errors import InputError
-
-    humble = get_typestore(S.ROS2_HUMBLE)
+    humble = get_typestore(Stores.ROS2_HUMBLE)
     ty = humble.types
     msg = ty[WRENCH_STAMPED](
         ty["std_msgs/msg/Header"](ty["builtin_interfaces/msg/Time"](1, 2), "l_sole"),
@@ -354,3 +351,37 @@ def test_converted_trial_audits_as_its_mcap(
         )
         pd.testing.assert_frame_equal(est, ref_est, check_exact=True)
     capsys.readouterr()
+
+
+def test_bad_ros1_bags_are_one_line_errors(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Truncated, unindexed and corrupted bags: an InputError naming the file; the CLI exits 2 on one line."""
+    good = tmp_path / "good.bag"
+    _write_noetic_bag(good, 200, varied=False)
+    data = good.read_bytes()
+    bag = ros1_bag.Bag(good)
+    first = bag.chunks[0].datapos + int(bag.index[bag.connections[0].id][0, 2])  # a message data record
+    header_len = int.from_bytes(data[first : first + 4], "little")
+    index_pos = data.index(b"index_pos=") + len(b"index_pos=")
+    cases = {
+        "truncated": (data[: len(data) // 2], "cannot open ROS bag"),
+        "unindexed": (data[:index_pos] + bytes(8) + data[index_pos + 8 :], "no index"),
+        "message longer than its chunk": (
+            data[: first + 4 + header_len] + b"\xf0\xff\xff\xff" + data[first + 8 + header_len :],
+            "past the end of its chunk",
+        ),
+    }
+    lz4 = tmp_path / "lz4.bag"
+    _write_noetic_bag(lz4, 200, varied=False, compression="LZ4")
+    raw = bytearray(lz4.read_bytes())
+    chunk = ros1_bag.Bag(lz4).chunks[0]
+    raw[chunk.datapos] ^= 0xFF  # the lz4 frame's magic number (its blocks carry no checksum)
+    cases["broken lz4 chunk"] = (bytes(raw), "corrupt ROS bag")
+    for name, (content, problem) in cases.items():
+        p = tmp_path / f"{name.replace(' ', '_')}.bag"
+        p.write_bytes(content)
+        with pytest.raises(InputError, match=problem) as err:
+            read_log(p)
+        assert err.value.path == str(p) and "\n" not in str(err.value), name
+        assert cli_main(["inspect", str(p)]) == 2
+        lines = capsys.readouterr().err.strip().splitlines()
+        assert len(lines) == 1 and str(p) in lines[0], name

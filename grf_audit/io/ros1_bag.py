@@ -93,6 +93,8 @@ class Bag:
                 _int(bag, b"conn_count", 4),
                 _int(bag, b"chunk_count", 4),
             )
+            if bag.get(b"encryptor"):
+                raise BagError("the bag is encrypted")
             if index_pos == 0:
                 raise BagError("the bag has no index (it was not closed; `rosbag reindex` writes one)")
             f.seek(index_pos)
