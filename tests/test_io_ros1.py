@@ -92,7 +92,7 @@ def assert_decodes_as_rosbags(path: Path) -> int:
         store, ros1 = reader.typestore, not reader.is2
     if ros1:
         bag = ros1_bag.Bag(path)
-        store = bag.typestore()  # ours: the same definitions
+        store = bag.typestore([c.id for c in bag.connections])  # ours: the same definitions
         ids: dict[str, list[int]] = defaultdict(list)
         for c in bag.connections:
             ids[c.topic].append(c.id)

@@ -427,7 +427,7 @@ def _read_bag(
                     ids[c.topic].append(c.id)
                 infos = [_topic_info(t, ty, [bag.index[c] for c in ids[t]]) for t, ty in topic_types.items()]
                 if wanted:  # parsing the definitions costs: only to decode
-                    store = bag.typestore()
+                    store = bag.typestore([c for t in wanted for c in ids[t]])
                     decoders.update({t: ChannelDecoder(store, ty, t, ros1=True) for t, ty in wanted.items()})
                 for batch in bag.batches({t: ids[t] for t in wanted}):
                     spill(batch.add_to)

@@ -132,11 +132,12 @@ class Bag:
                     entries[conn_id].append(block)
         self.index = {c: np.concatenate([np.zeros((0, 3), np.int64), *b]) for c, b in entries.items()}
 
-    def typestore(self) -> Typestore:
-        """The bag's own definitions (a ROS 1 robot's: Header with ``seq``, ``time`` and ``duration``)."""
+    def typestore(self, ids: list[int]) -> Typestore:
+        """The definitions the connections ``ids`` were recorded with (a ROS 1 robot's: Header with ``seq``,
+        ``time`` and ``duration``); each connection's text defines its type and all it is made of."""
         types = {}
-        for c in self.connections:
-            types.update(get_types_from_msg(c.msgdef, c.msgtype))
+        for c in dict.fromkeys((c.msgdef, c.msgtype) for c in self.connections if c.id in ids):
+            types.update(get_types_from_msg(*c))
         store = get_typestore(Stores.EMPTY)
         store.register(types)
         return store
