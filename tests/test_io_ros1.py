@@ -191,6 +191,7 @@ def _write_noetic_bag(path: Path, n: int, varied: bool, compression: str | None 
 def test_bag_of_ros1_definitions_decodes_as_rosbags(tmp_path: Path, compression: str | None) -> None:
     bag = tmp_path / "varied.bag"
     _write_noetic_bag(bag, 300, varied=True, compression=compression)
+    assert f"compression={(compression or 'none').lower()}".encode() in bag.read_bytes()
     with AnyReader([bag]) as r:
         assert r.typestore.fielddefs["std_msgs/msg/Header"][1][0][0] == "seq"  # ROS 1's Header
     assert assert_decodes_as_rosbags(bag) == 4 * 300
@@ -312,6 +313,7 @@ def test_converted_samples_read_as_their_mcap(tmp_path: Path, sample: str) -> No
     also message by message against rosbags (the simulated trial above is, too)."""
     mcap = SAMPLES / sample
     copies = _convert(mcap, tmp_path, compress="lz4")
+    assert b"compression=lz4" in copies["ros1"].read_bytes()
     ref = _streams(read_log(mcap))
     for name in ("ros1", "db3"):
         _assert_same(_streams(read_log(copies[name])), ref, f"{sample} {name}")
