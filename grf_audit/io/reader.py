@@ -6,8 +6,9 @@ grf_audit_msgs/msg/FootPressure) — decodes them into the stream dataclasses, a
 
 - MCAP: ``grf_audit.io.mcap_reader`` (message indexes, NumPy over chunks; CDR decoded by ``grf_audit.io.cdr``
   and ``grf_audit.io.decode``).
-- ROS 1 bags and rosbag2 directories (sqlite3 or mcap storage): rosbags' AnyReader yields the raw messages;
-  ROS 1 messages are converted to CDR by rosbags, then everything goes through the same CDR decoder.
+- ROS 1 bags: ``grf_audit.io.ros1_bag`` (the index and the chunks' messages located with NumPy), decoded
+  with the bag's own definitions (Header with ``seq``, ROS 1 ``time``) under ROS 1's serialisation rules.
+- rosbag2 directories (sqlite3 or mcap storage): rosbags' AnyReader yields the raw CDR messages.
 
 Stamps: the header stamp of each message, or its log time where the stamp is zero. Streams are sorted by
 stamp. ``TopicInfo`` counts and first/last times are log times. Every problem with the file — missing, empty,
@@ -27,12 +28,14 @@ from typing import Any
 
 import numpy as np
 import zstandard
+from numpy.typing import NDArray
 from rosbags.typesys import Stores as _Stores
 from rosbags.typesys import TypesysError, get_types_from_idl, get_types_from_msg, get_typestore
 from rosbags.typesys.base import Nodetype
 from rosbags.typesys.store import Typestore
 
 from grf_audit.errors import InputError
+from grf_audit.io import ros1_bag
 from grf_audit.io.cdr import CdrError
 from grf_audit.io.decode import ChannelDecoder, imu_batch, joint_batch, pressure_batch, wrench_batch
 from grf_audit.io.mcap_reader import LIBRARY_ERRORS, MAGIC, McapFile, McapFormatError
@@ -40,12 +43,8 @@ from grf_audit.io.spill import SpilledLog, SpillWriter
 from grf_audit.io.typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore
 from grf_audit.parallel import Forked, parallel_allowed
 from grf_audit.robot.config import RobotConfig
-from grf_audit.types import (
-    TopicInfo,
-    TrialLog,
-)
+from grf_audit.types import TopicInfo, TrialLog
 
-ROS1_MAGIC = b"#ROSBAG V2.0\n"
 _BAG_BATCH_MESSAGES = 20_000  # raw bag messages decoded and spilled at a time
 SQLITE_MAGIC = b"SQLite format 3\x00"
 
@@ -90,7 +89,7 @@ def detect_format(path: str | Path) -> str:
         raise InputError(p, "empty file")
     if head.startswith(MAGIC):
         return "mcap"
-    if head.startswith(ROS1_MAGIC):
+    if head.startswith(ros1_bag.MAGIC):
         return "ros1"
     if head.startswith(SQLITE_MAGIC) and p.suffix == ".db3":
         return "rosbag2"
@@ -383,72 +382,109 @@ def _read_bag(
     decode: bool = True,
     use_header: bool = True,
 ) -> tuple[list[TopicInfo], dict[str, dict[str, str]], Selection]:
+    """A ROS 1 bag (``grf_audit.io.ros1_bag``) or a rosbag2 recording (rosbags' AnyReader)."""
     from rosbags.highlevel import AnyReader
 
+    ros1 = detect_format(path) == "ros1"
+    reader: Any = None
     try:
-        reader = AnyReader([path], default_typestore=default_typestore())
-        reader.open()
+        if ros1:
+            bag = ros1_bag.Bag(path)
+            conns = [(c.topic, c.msgtype, bag.index[c.id].shape[0]) for c in bag.connections]
+        else:
+            reader = AnyReader([path], default_typestore=default_typestore())
+            reader.open()
+            conns = [(c.topic, c.msgtype, c.msgcount) for c in reader.connections]
     except Exception as err:  # rosbags raises a variety (ReaderError, sqlite, yaml, KeyError) for bad bags
         raise InputError(path, f"cannot open ROS bag: {err}") from None
     try:
         topic_types: dict[str, str] = {}
         counts: dict[str, int] = defaultdict(int)
-        for c in reader.connections:
-            topic_types.setdefault(c.topic, c.msgtype)
-            counts[c.topic] += c.msgcount
+        for topic, typ, count in conns:
+            topic_types.setdefault(topic, typ)
+            counts[topic] += count
         sel = select_topics(topic_types, counts, config, path)
         if config is not None and decode:
             require_configured_topics(topic_types, config, path)
         wanted = sel.wanted() if decode and writer is not None else {}
-        raw: dict[str, list[bytes]] = defaultdict(list)
-        raw_t: dict[str, list[int]] = defaultdict(list)
-        pending = 0
-        decoders = {t: ChannelDecoder(reader.typestore, typ, t) for t, typ in wanted.items()}
+        for topic, typ, _ in conns:
+            if topic in wanted and typ != wanted[topic]:
+                raise InputError(path, f"topic {topic} has a connection of type {typ}")
+        decoders: dict[str, ChannelDecoder] = {}
 
-        def flush() -> None:
-            # One batch of raw messages decoded and spilled: memory holds a batch, not the bag.
+        def spill(fill: Callable[[str, ChannelDecoder], None]) -> None:
+            # One batch decoded and spilled: memory holds a batch, not the bag.
             assert writer is not None
             decoders.update({t: d.fresh() for t, d in decoders.items()})
             for topic, dec in decoders.items():
-                dec.add_bytes(raw[topic], np.array(raw_t[topic], dtype=np.int64))
+                fill(topic, dec)
             _spill_batch(path, sel, decoders, writer, use_header)
-            raw.clear()
-            raw_t.clear()
 
-        first: dict[str, int] = {}
-        last: dict[str, int] = {}
-        n: dict[str, int] = defaultdict(int)
-        ros1 = not reader.is2
         try:
-            for conn, t, data in reader.messages():
-                topic = conn.topic
-                n[topic] += 1
-                first.setdefault(topic, t)
-                first[topic] = min(first[topic], t)
-                last[topic] = max(last.get(topic, t), t)
-                if topic in wanted:
-                    if conn.msgtype != wanted[topic]:
-                        raise InputError(path, f"topic {topic} has a connection of type {conn.msgtype}")
-                    raw[topic].append(
-                        bytes(reader.typestore.ros1_to_cdr(data, conn.msgtype)) if ros1 else data
-                    )
-                    raw_t[topic].append(t)
-                    pending += 1
-                    if pending >= _BAG_BATCH_MESSAGES:
-                        flush()
-                        pending = 0
-            if pending:
-                flush()
+            if ros1:
+                ids: dict[str, list[int]] = defaultdict(list)
+                for c in bag.connections:
+                    ids[c.topic].append(c.id)
+                infos = [_topic_info(t, ty, [bag.index[c] for c in ids[t]]) for t, ty in topic_types.items()]
+                if wanted:  # parsing the definitions costs: only to decode
+                    store = bag.typestore([c for t in wanted for c in ids[t]])
+                    decoders.update({t: ChannelDecoder(store, ty, t, ros1=True) for t, ty in wanted.items()})
+                for batch in bag.batches({t: ids[t] for t in wanted}):
+                    spill(batch.add_to)
+            else:
+                decoders.update({t: ChannelDecoder(reader.typestore, ty, t) for t, ty in wanted.items()})
+                infos = _rosbag2_messages(reader, topic_types, wanted, spill)
         except InputError:
             raise
         except Exception as err:
             raise InputError(path, f"corrupt ROS bag: {type(err).__name__}: {err}") from None
-        infos = [
-            TopicInfo(t, ty, n.get(t, 0), first.get(t, 0), last.get(t, 0)) for t, ty in topic_types.items()
-        ]
         return infos, {}, sel
     finally:
-        reader.close()
+        if reader is not None:
+            reader.close()
+
+
+def _topic_info(topic: str, typ: str, entries: list[NDArray[np.int64]]) -> TopicInfo:
+    """Count and log-time span of a ROS 1 bag's topic, from the index entries of its connections."""
+    t = np.concatenate([np.zeros(0, np.int64), *(e[:, 0] for e in entries)])
+    span = (int(t.min()), int(t.max())) if t.size else (0, 0)
+    return TopicInfo(topic, typ, int(t.size), *span)
+
+
+def _rosbag2_messages(
+    reader: Any,
+    topic_types: dict[str, str],
+    wanted: dict[str, str],
+    spill: Callable[[Callable[[str, ChannelDecoder], None]], None],
+) -> list[TopicInfo]:
+    """Every message of a rosbag2 recording, those of ``wanted`` spilled a batch at a time; the topics."""
+    raw: dict[str, list[bytes]] = defaultdict(list)
+    raw_t: dict[str, list[int]] = defaultdict(list)
+    pending = 0
+
+    def flush() -> None:
+        spill(lambda t, dec: dec.add_bytes(raw[t], np.array(raw_t[t], dtype=np.int64)))
+        raw.clear()
+        raw_t.clear()
+
+    first: dict[str, int] = {}
+    last: dict[str, int] = {}
+    n: dict[str, int] = defaultdict(int)
+    for conn, t, data in reader.messages():
+        topic = conn.topic
+        n[topic] += 1
+        first[topic] = min(first.get(topic, t), t)
+        last[topic] = max(last.get(topic, t), t)
+        if topic in wanted:
+            raw[topic].append(data)
+            raw_t[topic].append(t)
+            pending += 1
+            if pending >= _BAG_BATCH_MESSAGES:
+                flush()
+                pending = 0
+    if pending:
+        flush()
+    return [TopicInfo(t, ty, n.get(t, 0), first.get(t, 0), last.get(t, 0)) for t, ty in topic_types.items()]
 
 
 def list_topics(path: str | Path) -> tuple[str, tuple[TopicInfo, ...], dict[str, dict[str, str]]]:
