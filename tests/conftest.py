@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -20,6 +23,17 @@ def shared_path(*parts: str) -> Path:
     if not p.exists():
         pytest.skip(f"{p} is not available")
     return p
+
+
+def verify_rrd(*paths: Path) -> None:
+    """Rerun's own check of recordings (``rerun rrd verify``): each file loads in the installed Rerun and every
+    column has its component's declared type. Our reader (``test_viz._read``) would take a column of any type."""
+    bindir = Path(sys.executable).parent  # the venv's, where rerun-sdk installs the command
+    exe = shutil.which("rerun", path=os.pathsep.join([str(bindir), os.environ.get("PATH", "")]))
+    if exe is None:
+        pytest.skip("the `rerun` command (from rerun-sdk) is not installed")
+    done = subprocess.run([exe, "rrd", "verify", *map(str, paths)], capture_output=True, text=True)
+    assert done.returncode == 0, f"rerun rrd verify {' '.join(map(str, paths))}:\n{done.stderr[-3000:]}"
 
 
 @pytest.fixture(scope="session")

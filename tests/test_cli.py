@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import shared_path
+from conftest import shared_path, verify_rrd
 from grf_audit_cli.main import main
 
 
@@ -99,7 +99,7 @@ def test_audit_healthy_and_faulty_exit_codes(capsys, tmp_path, sim_trials):
     assert code == 0, out + err
     assert (tmp_path / "h" / "report.json").is_file()
     assert (tmp_path / "h" / "estimates.parquet").is_file()
-    assert (tmp_path / "h" / "healthy.rrd").is_file()
+    verify_rrd(tmp_path / "h" / "healthy.rrd")
     code, out, err = _run(capsys, "audit", str(sim_trials["faulty"]), "--out", str(tmp_path / "f"))
     assert code == 1, out + err
     report = json.loads((tmp_path / "f" / "report.json").read_text())

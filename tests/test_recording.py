@@ -13,6 +13,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import test_viz as tv
+from conftest import verify_rrd
 
 from grf_audit.errors import InputError
 from grf_audit.stream import take_frames
@@ -89,6 +90,7 @@ def test_a_series_range_falls_on_bins(tmp_path: Path, monkeypatch: pytest.Monkey
             w.send_series(0, 700)
         with pytest.raises(ValueError, match="bins of 6"):
             w.send_series(5, 696)
+    verify_rrd(tmp_path / "a.rrd")  # a recording left with its layout only is still one Rerun reads
 
 
 def test_truth_by_block_is_the_whole_interpolation(tmp_path: Path) -> None:

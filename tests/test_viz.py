@@ -1,4 +1,5 @@
-"""The Rerun stage: write a synthetic trial, read the .rrd back with rerun 0.41's chunk reader, compare."""
+"""The Rerun stage: write a synthetic trial, check it with ``rerun rrd verify``, read the .rrd back with Rerun's
+chunk reader, compare."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
+from conftest import verify_rrd
 from scipy.spatial.transform import Rotation
 
 from grf_audit.errors import GrfAuditError, InputError
@@ -111,7 +113,9 @@ def _robot() -> RobotScene:
 
 
 def _read(path: Path) -> tuple[dict[str, pa.Table], dict[str, dict[str, list]]]:
-    """Temporal rows per entity (sorted by log_time) and static components per entity."""
+    """Temporal rows per entity (sorted by log_time) and static components per entity, of a file that
+    Rerun itself accepts."""
+    verify_rrd(path)
     temporal: dict[str, list[pa.RecordBatch]] = {}
     static: dict[str, dict[str, list]] = {}
     for chunk in RrdReader(path).stream():
@@ -155,13 +159,13 @@ def test_time_series_round_trip(tmp_path: Path) -> None:
         table = tables[entity]
         assert table.num_rows == N  # one row per frame, gaps included
         assert pa.types.is_duration(table.schema.field("log_time").type)  # a clock from zero: durations
-        assert table.schema.field("Scalars:scalars").type.value_type == pa.float32()
+        assert table.schema.field("Scalars:scalars").type.value_type == pa.float64()  # Rerun's Scalar
         np.testing.assert_array_equal(_times_ns(table), trial["t_ns"])
         values = _scalars(table)
         channel = "/forces/left/fz" if entity == "/forces/left/residual" else entity
         for i, label in enumerate(labels):
             want = by_path[f"{channel[1:]}/{label}"].values
-            # float32 on the wire; a NaN stays a NaN (the viewer draws a gap).
+            # float32 values (Rerun's float64 holding them); a NaN stays a NaN (the viewer draws a gap).
             np.testing.assert_array_equal(values[:, i], want.astype(np.float32))
         names = static[entity]["SeriesLines:names"][0]
         unit = " [m]" if entity.startswith("/cop") else " [N]"
@@ -309,6 +313,7 @@ def test_long_series_are_sent_as_columns(tmp_path: Path) -> None:
         series=[Series("forces/left/fz", "estimated", values, "N")], phases=None, findings=[],
         summary_markdown="", start_ns=0,
     )  # fmt: skip
+    verify_rrd(out)
     chunks = [c for c in RrdReader(out).stream() if c.entity_path == "/forces/left/fz" and not c.is_static]
     rows = sorted((c.num_rows for c in chunks), reverse=True)
     assert rows == [viz._BLOCK_ROWS] * 3 + [n - 3 * viz._BLOCK_ROWS]

@@ -19,15 +19,16 @@ Entity tree::
     world/...                                            3-D scene, when a RobotScene is given
 
 The lines of a plot are instances of one entity, so that they share one time column and one row id per
-frame, and values travel as float32 (a 24-bit mantissa, 6e-8 relative: far below a pixel; the audit's
-numbers are in report.json and estimates.parquet): an hour at 1 kHz of a 40-channel audit is 5x smaller and
-faster than with a float64 entity per line. A NaN is drawn as a gap. Long trials are decimated to a min/max
+frame (an hour at 1 kHz of a 40-channel audit is 5x smaller and faster than with an entity per line). Values
+are Rerun's Scalars (float64) holding float32 values (a 24-bit mantissa, 6e-8 relative: far below a pixel;
+the audit's numbers are in report.json and estimates.parquet), which compress better. A NaN is drawn as a gap. Long trials are decimated to a min/max
 envelope (see :func:`series_bin_frames`) so that the file and the viewer stay responsive while every spike
 stays visible.
 
 Styling (colours, names) is static; the viewer layout is a blueprint declared in :func:`build_blueprint`
-and sent with the data. Rerun's Python API changes between releases: this module is written for
-rerun-sdk 0.41.
+and sent with the data. Rerun's Python API and file format change between minor releases: this module is
+written for rerun-sdk 0.46 (pyproject.toml pins the minor version; tests check every file with
+``rerun rrd verify``).
 """
 
 from __future__ import annotations
@@ -607,22 +608,14 @@ def _bins_envelope(bins: NDArray[np.floating]) -> NDArray[np.floating]:
 
 
 def _scalar_column(values: NDArray[np.float32]) -> rr.ComponentColumn:
-    """One row per frame with one scalar per line (NaN included: the viewer draws it as a gap)."""
+    """One row per frame with one scalar per line (NaN included: the viewer draws it as a gap), as Rerun's
+    Scalars, which are float64. The values are float32 widened (exactly): their 29 zero low bits are what the
+    file's LZ4 squeezes, so the file grows by a seventh, not by the third that full float64 values cost."""
     m, k = values.shape
+    flat = np.ascontiguousarray(values, dtype=np.float32).reshape(-1).astype(np.float64)
+    # Rows of k by offsets (``Scalars.columns(...).partition`` takes 100x longer to say the same).
     offsets = np.arange(m + 1, dtype=np.int32) * k
-    batch = _ArrowBatch(pa.array(np.ascontiguousarray(values, dtype=np.float32).reshape(-1)))
-    return rr.ComponentColumn(rr.Scalars.descriptor_scalars(), batch, offsets=offsets)
-
-
-@dataclass(frozen=True)
-class _ArrowBatch:
-    """An Arrow array handed to Rerun as it is (zero-copy from NumPy): ``rrc.ScalarBatch`` would widen float32
-    to float64, which Rerun's time-series view does not need (it plots any float or integer type)."""
-
-    array: pa.Array
-
-    def as_arrow_array(self) -> pa.Array:
-        return self.array
+    return rr.ComponentColumn(rr.Scalars.descriptor_scalars(), rr.components.ScalarBatch(flat), offsets=offsets)
 
 
 def _read_range(values: Any, a: int, b: int) -> np.ndarray:
