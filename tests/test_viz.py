@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pytest
-from rerun.chunk import RrdReader
 from conftest import verify_rrd
+from rerun.chunk import RrdReader
 from scipy.spatial.transform import Rotation
 
 from grf_audit.errors import GrfAuditError, InputError

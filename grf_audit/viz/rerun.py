@@ -21,9 +21,9 @@ Entity tree::
 The lines of a plot are instances of one entity, so that they share one time column and one row id per
 frame (an hour at 1 kHz of a 40-channel audit is 5x smaller and faster than with an entity per line). Values
 are Rerun's Scalars (float64) holding float32 values (a 24-bit mantissa, 6e-8 relative: far below a pixel;
-the audit's numbers are in report.json and estimates.parquet), which compress better. A NaN is drawn as a gap. Long trials are decimated to a min/max
-envelope (see :func:`series_bin_frames`) so that the file and the viewer stay responsive while every spike
-stays visible.
+the audit's numbers are in report.json and estimates.parquet), which compress better. A NaN is drawn as a
+gap. Long trials are decimated to a min/max envelope (see :func:`series_bin_frames`) so that the file and the
+viewer stay responsive while every spike stays visible.
 
 Styling (colours, names) is static; the viewer layout is a blueprint declared in :func:`build_blueprint`
 and sent with the data. Rerun's Python API and file format change between minor releases: this module is
