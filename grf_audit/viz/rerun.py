@@ -615,7 +615,9 @@ def _scalar_column(values: NDArray[np.float32]) -> rr.ComponentColumn:
     flat = np.ascontiguousarray(values, dtype=np.float32).reshape(-1).astype(np.float64)
     # Rows of k by offsets (``Scalars.columns(...).partition`` takes 100x longer to say the same).
     offsets = np.arange(m + 1, dtype=np.int32) * k
-    return rr.ComponentColumn(rr.Scalars.descriptor_scalars(), rr.components.ScalarBatch(flat), offsets=offsets)
+    return rr.ComponentColumn(
+        rr.Scalars.descriptor_scalars(), rr.components.ScalarBatch(flat), offsets=offsets
+    )
 
 
 def _read_range(values: Any, a: int, b: int) -> np.ndarray:
