@@ -168,7 +168,7 @@ def main() -> None:
             kwargs = trial if isinstance(trial, dict) else tile(base, trial)
             t = kwargs["t_ns"]
             bins = viz.series_bin_frames(t, args.series_rate)
-            n_rows = t.size if bins == 1 else int(viz._envelope_rows(t, bins)[0].size)
+            n_rows = t.size if bins == 1 else int(viz.envelope_rows(t, bins)[0].size)
             result = timed_write(kwargs, tmp_path / "bench.rrd", args.series_rate)
             rows.append(
                 (

@@ -203,10 +203,7 @@ def run_audit(
         ]
         writer.send("conclude", findings_json, "```\n" + result.summary + "\n```")
         (staging / "report.json").write_text(report_json(result.report), encoding="utf-8")
-        flagged = {(f.sensor, f.channel) for f in result.findings}
-        shown = list(channels.select(flagged))
-        (staging / "report.html").write_text(render_html(result.report, shown), encoding="utf-8")
-        del shown
+        (staging / "report.html").write_text(render_html(result.report, iter(channels)), encoding="utf-8")
         # The scratch directory may be on another file system (a tmpfs /tmp): move, not rename.
         shutil.move(acc.parquet_path, staging / "estimates.parquet")
         writer.wait()

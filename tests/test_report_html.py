@@ -1,7 +1,16 @@
-"""report.html: self-contained, escaped, one plot per finding."""
+"""report.html: self-contained, escaped, a plot of every sensor channel over the whole trial (measured against
+expected, the residual with its trust band, findings shaded), the same size whatever the trial's length."""
+
+from __future__ import annotations
+
+import gc
+import weakref
 
 import numpy as np
+import pytest
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 
+from grf_audit.report import html as H
 from grf_audit.report.build import build_report
 from grf_audit.report.html import render_html
 from grf_audit.robot import suralp
@@ -10,8 +19,63 @@ from grf_audit.types import TrialLog
 from grf_audit.verdict.detect import Finding
 from grf_audit.verdict.residuals import ChannelResidual
 
+LOAD_N = 1118.0
 
-def test_html_is_self_contained_and_escaped():
+
+def channel(
+    sensor: str, name: str, seconds: float, drift_n_per_s: float = 0.0, seed: int = 0
+) -> ChannelResidual:
+    """A walking F/T channel at 1 kHz: stance (1100 N) and swing (0 N) of 0.5 s each with 0.1 s contact
+    changes between them (not judged), noise, and a sensor drift of ``drift_n_per_s`` from the start."""
+    n = int(seconds * 1000)
+    rng = np.random.default_rng(seed)
+    t_ns = np.arange(n, dtype=np.int64) * 1_000_000
+    phase = (np.arange(n) // 100) % 12  # 1.2 s cycles of 100-frame steps
+    stance = phase < 5
+    swing = (phase >= 6) & (phase < 11)
+    expected = np.where(stance, 1100.0, 0.0) + np.where(~(stance | swing), 550.0, 0.0)
+    measured = expected + rng.normal(0.0, 8.0, n) + drift_n_per_s * t_ns * 1e-9
+    return ChannelResidual(
+        sensor,
+        "force_torque",
+        name,
+        "N",
+        t_ns,
+        measured,
+        expected,
+        measured - expected,
+        swing,
+        stance,
+        LOAD_N,
+    )
+
+
+def _report(seconds: float, findings: list[Finding], path: str = "trial.mcap") -> dict:
+    doc = suralp.config_document()
+    cfg = parse_config(doc, suralp.urdf(), "robot.json")
+    log = TrialLog(path, 0, int(seconds * 1e9), (), None, None)
+    accuracy = [
+        {
+            "sensor": s,
+            "channel": c,
+            "unit": "N",
+            "swing_sigma": None,
+            "stance_sigma": None,
+            "swing_frames": 0,
+            "stance_frames": 0,
+            "swing_floor": 0.015 * LOAD_N,
+            "stance_floor": 0.04 * LOAD_N,
+        }  # fmt: skip
+        for s in ("ft_left", "ft_right")
+        for c in ("fz", "fx")
+    ]
+    return build_report(
+        log, cfg, 114.0, "centroidal", np.zeros(10, np.int8), 0, findings, {"ft_left", "ft_right"},
+        accuracy=accuracy,
+    )  # fmt: skip
+
+
+def test_html_is_self_contained_escaped_and_plots_every_channel():
     doc = suralp.config_document()
     doc["ft_sensors"][1]["topic"] = "/ft/<script>alert(1)</script>"
     cfg = parse_config(doc, suralp.urdf(), "robot<b>.json")
@@ -20,24 +84,83 @@ def test_html_is_self_contained_and_escaped():
     report = build_report(
         log, cfg, 114.0, "centroidal", np.zeros(10, np.int8), 0, [f], {"ft_left", "ft_right"}
     )
-    t_ns = np.arange(5000, dtype=np.int64) * 1_000_000
-    e = 500 + 100 * np.sin(t_ns * 1e-9)
-    ch = ChannelResidual(
-        "ft_right",
-        "force_torque",
-        "fz",
-        "N",
-        t_ns,
-        e + 90,
-        e,
-        np.full(5000, 90.0),
-        np.ones(5000, bool),
-        np.zeros(5000, bool),
-        1118.0,
-    )
-    html = render_html(report, [ch])
+    channels = [channel("ft_left", "fz", 5.0), channel("ft_right", "fx", 5.0), channel("ft_right", "fz", 5.0)]
+    html = render_html(report, iter(channels))
     assert "<script>" not in html and "&lt;script&gt;" in html
     assert "<img src=x>" not in html and "<b>90</b>" not in html
-    assert html.count("data:image/png;base64,") == 1
+    # Every channel, flagged or not, has its plot, headed by its name and reached from the finding.
+    assert html.count("data:image/png;base64,") == 3
+    for sensor, name in (("ft_left", "fz"), ("ft_right", "fx"), ("ft_right", "fz")):
+        assert f"<h4 id='s-{sensor}-{name}'>{sensor}.{name}</h4>" in html
+    assert "href='#s-ft_right-fz'" in html
     assert "http://" not in html and "https://" not in html
     assert "Faulty:" in html and "ft_right" in html
+
+
+def _extent(artist, renderer):  # type: ignore[no-untyped-def]
+    return artist.get_window_extent(renderer)
+
+
+def test_a_drift_shows_on_the_residual_axis_with_the_trust_band_and_findings():
+    """10 minutes with a 0.05 N/s drift (30 N at the end, under 3 % of the load): the residual's axis spans the
+    drift and the band, not the load; lines are envelopes of ~PLOT_POINTS points with the extremes kept; the
+    finding is shaded where it lasts; the legends do not cover the data."""
+    ch = channel("ft_left", "fz", 600.0, drift_n_per_s=0.05)
+    f = {"channel": "fz", "type": "drift", "start_s": 200.0, "end_s": None}
+    other = {"channel": "fx", "type": "bias", "start_s": 10.0, "end_s": 20.0}  # not this channel's
+    accuracy = {"unit": "N", "swing_floor": 0.015 * LOAD_N, "stance_floor": 0.04 * LOAD_N}
+    fig = H.channel_figure(ch, [f, other], 0, accuracy)
+    top, bottom = fig.axes
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+
+    lo, hi = bottom.get_ylim()
+    assert hi - lo < 150.0 and hi > 30.0 + 8.0 * 3 and lo < -0.04 * LOAD_N  # drift, noise and band in view
+    assert top.get_ylim()[1] > 1100.0  # the load above, with its own axis
+    assert top.get_xlim() == pytest.approx((0.0, 599.999))  # the whole trial
+    for line in top.lines + bottom.lines[:2]:
+        assert len(line.get_xdata()) <= H.PLOT_POINTS
+    measured = top.lines[0].get_ydata()
+    assert np.nanmax(measured) == ch.measured.max()  # the envelope keeps the extremes
+    late = bottom.lines[1].get_ydata()[-200:]  # the observable residual at the end: the drift
+    assert np.nanmedian(late[late < 100]) == pytest.approx(0.05 * 590, abs=6.0)
+    # The trust band: +-1.5 % of the load in swing, +-4 % in stance.
+    band = bottom.collections[0].get_paths()
+    heights = {round(p.get_extents().height, 1) for p in band}
+    assert heights <= {round(2 * 0.015 * LOAD_N, 1), round(2 * 0.04 * LOAD_N, 1)}
+    # The drift finding shaded from its start to the end, on both axes; the other channel's not at all.
+    for ax in (top, bottom):
+        (span,) = [p.get_extents().transformed(ax.transData.inverted()) for p in ax.patches]
+        assert span.x0 == pytest.approx(200.0, abs=0.5) and span.x1 == pytest.approx(599.999, abs=0.5)
+    # Legends above their axes, clear of the data.
+    for ax in (top, bottom):
+        assert _extent(ax.get_legend(), renderer).y0 >= _extent(ax, renderer).y1 - 1.0
+
+
+def test_page_size_does_not_grow_with_the_trial():
+    pages = {}
+    for seconds in (60.0, 600.0):
+        chans = [channel("ft_left", "fz", seconds, 0.05, seed=1), channel("ft_left", "fx", seconds, seed=2)]
+        pages[seconds] = len(render_html(_report(seconds, []), iter(chans)))
+    assert pages[600.0] < 1.3 * pages[60.0]
+    assert pages[600.0] < 2 * 150_000  # two plots
+
+
+def test_channels_are_drawn_one_at_a_time():
+    """render_html draws each channel before it reads the next (an audit's stored channels: one in memory)."""
+    alive: list[weakref.ref] = []
+    most = 0
+
+    def stored():
+        nonlocal most
+        for name in ("fx", "fz"):
+            gc.collect()
+            most = max(most, sum(r() is not None for r in alive))
+            ch = channel("ft_left", name, 20.0)
+            alive.append(weakref.ref(ch))
+            yield ch
+            del ch
+
+    render_html(_report(20.0, []), stored())
+    assert most == 0  # the previous channel was gone when the next one was read

@@ -220,7 +220,7 @@ def test_series_rate() -> None:
     assert viz.series_bin_frames(hour, 500.0) == 4
     assert viz.series_bin_frames(hour, 1000.0) == 1  # bins of two frames would save nothing
     assert viz.series_bin_frames(hour, math.inf) == 1
-    times, keep = viz._envelope_rows(np.array([0, 1, 2, 3, 4, 5, 6], dtype=np.int64) * DT_NS, 3)
+    times, keep = viz.envelope_rows(np.array([0, 1, 2, 3, 4, 5, 6], dtype=np.int64) * DT_NS, 3)
     np.testing.assert_array_equal(times // DT_NS, [0, 2, 3, 5, 6])  # a one-frame last bin: one row
     rows = viz.min_max_envelope(np.array([3.0, 1.0, 2.0, 5.0, 9.0, 4.0, 7.0]), 3)[keep]
     np.testing.assert_array_equal(rows, [3.0, 1.0, 9.0, 4.0, 7.0])  # the extremes in their order

@@ -63,6 +63,7 @@ from grf_audit.errors import GrfAuditError, InputError  # noqa: E402
 from grf_audit.types import F64, I64  # noqa: E402
 from grf_audit.viz.data import PATH_PART as _PATH_PART  # noqa: E402
 from grf_audit.viz.data import RerunTarget, RobotScene, Series  # noqa: E402
+from grf_audit.viz.envelope import envelope_bin_frames, envelope_rows, min_max_envelope  # noqa: E402
 
 APPLICATION_ID = "grf_audit"
 TIMELINE = "log_time"
@@ -559,52 +560,12 @@ def series_bin_frames(t_ns: NDArray[np.int64], rate_hz: float | None = None) -> 
     t = np.asarray(t_ns, dtype=np.int64)
     n = t.size
     if rate_hz is None:
-        return 1 if n <= FULL_RATE_MAX_ROWS else math.ceil(2 * n / FULL_RATE_MAX_ROWS)
+        return envelope_bin_frames(n, FULL_RATE_MAX_ROWS)
     duration_s = (int(t[-1]) - int(t[0])) * 1e-9 if n > 1 else 0.0
     if duration_s <= 0 or math.isinf(rate_hz):
         return 1
     bin_frames = math.floor(2 * ((n - 1) / duration_s) / rate_hz + 1e-6)  # 19.9999... is 20
     return bin_frames if bin_frames > 2 else 1
-
-
-def _envelope_rows(t: I64, bin_frames: int) -> tuple[I64, NDArray[np.bool_]]:
-    """Times of the envelope's rows (each bin's first and last frame) and which of the 2 per bin are kept (a
-    bin whose first and last frame share a time gives one row: two values at one time would be aggregated)."""
-    starts = np.arange(0, t.size, bin_frames)
-    ends = np.minimum(starts + bin_frames - 1, t.size - 1)
-    times = np.column_stack((t[starts], t[ends])).reshape(-1)
-    keep = np.ones(times.size, dtype=bool)
-    keep[1::2] = t[ends] != t[starts]
-    return times[keep], keep
-
-
-def min_max_envelope(values: NDArray[np.floating], bin_frames: int) -> NDArray[np.floating]:
-    """Per bin of ``bin_frames`` frames of ``values`` (n,): the bin's minimum and maximum in the order they
-    occur, two per bin, so that a spike keeps its exact height and lands in its bin; NaN where the whole bin is
-    NaN (a gap shorter than a bin is bridged). Rows as :func:`_envelope_rows` times them, before ``keep``."""
-    v = np.asarray(values)
-    full = v.size // bin_frames * bin_frames
-    parts = [_bins_envelope(v[:full].reshape(-1, bin_frames))]  # a view: no copy of a long column
-    if full < v.size:
-        tail = np.full((1, bin_frames), np.nan, dtype=v.dtype)
-        tail[0, : v.size - full] = v[full:]
-        parts.append(_bins_envelope(tail))
-    return np.concatenate(parts).reshape(-1)
-
-
-def _bins_envelope(bins: NDArray[np.floating]) -> NDArray[np.floating]:
-    """(bins, 2): first and second extreme of each row of ``bins``, NaN ignored unless the row is all NaN."""
-    i_lo, i_hi = bins.argmin(axis=1), bins.argmax(axis=1)  # the first NaN's index where a bin has one
-    rows = np.arange(bins.shape[0])
-    with_nan = np.flatnonzero(np.isnan(bins[rows, i_lo]))  # the rare bins with a gap: NaN-aware, slower
-    if with_nan.size:
-        sub = bins[with_nan]
-        finite = np.isfinite(sub)
-        i_lo[with_nan] = np.where(finite, sub, np.inf).argmin(axis=1)  # all NaN: index 0, a NaN
-        i_hi[with_nan] = np.where(finite, sub, -np.inf).argmax(axis=1)
-    lo, hi = bins[rows, i_lo], bins[rows, i_hi]
-    min_first = i_lo <= i_hi
-    return np.column_stack((np.where(min_first, lo, hi), np.where(min_first, hi, lo)))
 
 
 def _scalar_column(values: NDArray[np.float32]) -> rr.ComponentColumn:
@@ -631,7 +592,7 @@ def _block_rows(clock: _Clock, t: I64, bin_frames: int) -> tuple[rr.TimeColumn, 
     """The time column of a block of frames ``t`` (whole envelope bins when ``bin_frames`` > 1), and which of
     the envelope's rows are kept (None: every frame is a row)."""
     if bin_frames > 1:
-        row_t, keep = _envelope_rows(t, bin_frames)
+        row_t, keep = envelope_rows(t, bin_frames)
         return clock.column(row_t), keep
     return clock.column(t), None
 
