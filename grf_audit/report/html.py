@@ -200,7 +200,11 @@ def channel_figure(
 
     t = (ch.t_ns - start_ns) * 1e-9
     bins = envelope_bin_frames(t.size, PLOT_POINTS)
-    t_rows, keep = envelope_rows(t, bins) if bins > 1 else (t, None)
+    keep = None
+    t_rows = t
+    if bins > 1:
+        rows_ns, keep = envelope_rows(ch.t_ns, bins)
+        t_rows = (rows_ns - start_ns) * 1e-9
 
     def rows(values: np.ndarray) -> np.ndarray:
         return values if keep is None else min_max_envelope(values, bins)[keep]
@@ -213,16 +217,32 @@ def channel_figure(
     top = fig.add_axes((0.055, 0.47, 0.935, 0.44))
     bottom = fig.add_axes((0.055, 0.11, 0.935, 0.28), sharex=top)
     top.tick_params(labelbottom=False)
-    line = {"antialiased": False}
     unit = f" ({ch.unit})" if ch.unit else ""
-    top.plot(t_rows, rows(ch.measured), lw=1.0, color=MEASURED, label="measured", **line)
+    top.plot(t_rows, rows(ch.measured), lw=1.0, color=MEASURED, label="measured", antialiased=False)
     top.plot(
-        t_rows, rows(ch.expected), lw=1.0, color=EXPECTED, label="expected from IMU + kinematics", **line
+        t_rows,
+        rows(ch.expected),
+        lw=1.0,
+        color=EXPECTED,
+        label="expected from IMU + kinematics",
+        antialiased=False,
     )
     top.set_ylabel(f"{ch.channel}{unit}")
-    bottom.plot(t_rows, rows(ch.residual), lw=1.0, color=RESIDUAL_OTHER, label="residual, not judged", **line)
     bottom.plot(
-        t_rows, rows(residual_seen), lw=1.0, color=RESIDUAL, label="residual (measured − expected)", **line
+        t_rows,
+        rows(ch.residual),
+        lw=1.0,
+        color=RESIDUAL_OTHER,
+        label="residual, not judged",
+        antialiased=False,
+    )
+    bottom.plot(
+        t_rows,
+        rows(residual_seen),
+        lw=1.0,
+        color=RESIDUAL,
+        label="residual (measured − expected)",
+        antialiased=False,
     )
     limit = 0.0
     if accuracy is not None:
@@ -231,7 +251,15 @@ def channel_figure(
         half[ch.stance] = accuracy["stance_floor"]
         band = rows(half)
         bottom.fill_between(
-            t_rows, -band, band, color=BAND, alpha=0.35, lw=0, label=_band_label(accuracy), zorder=0, **line
+            t_rows,
+            -band,
+            band,
+            color=BAND,
+            alpha=0.35,
+            lw=0,
+            label=_band_label(accuracy),
+            zorder=0,
+            antialiased=False,
         )
         limit = float(max(accuracy["swing_floor"], accuracy["stance_floor"]))
     bottom.axhline(0.0, color="#555", lw=0.6)
