@@ -2,8 +2,8 @@
 
 ``run_batch`` finds the logs (directories, globs, list files), skips those whose report is up to date, sends
 the rest to a Dask cluster (a local one on loopback by default, or an existing scheduler), one task per log,
-and writes the fleet summary: ``fleet.csv``, ``fleet.parquet`` and ``fleet.html``, rows sorted by the logs'
-start time so that a sensor degrading from one trial to the next reads down a column.
+and writes the fleet summary: ``fleet.csv``, ``fleet.parquet`` and ``fleet.html`` (``grf_audit.report.fleet``),
+rows sorted by the logs' start time so that a sensor degrading from one trial to the next reads down a column.
 
 Each log's outputs go to ``out_dir/<log stem>`` (the stem gets a short hash of the log's path when two logs
 of the batch share it). A log that fails is reported with its one-line error and does not stop the others;
@@ -16,7 +16,6 @@ from __future__ import annotations
 import contextlib
 import glob
 import hashlib
-import html
 import json
 import logging
 import os
@@ -492,7 +491,9 @@ def write_fleet(fleet: pd.DataFrame, out_dir: Path, outcomes: Sequence[LogOutcom
     csv, parquet, page = (out_dir / name for name in FLEET_FILES)
     _atomic_write(csv, lambda p: fleet.to_csv(p, index=False))
     _atomic_write(parquet, lambda p: fleet.to_parquet(p, index=False))
-    text = fleet_html(fleet, outcomes)
+    from grf_audit.report.fleet import fleet_html  # matplotlib: only once the logs are done
+
+    text = fleet_html(fleet, outcomes, out_dir)
     _atomic_write(page, lambda p: p.write_text(text, encoding="utf-8"))
     return csv, parquet, page
 
@@ -507,82 +508,3 @@ def _atomic_write(path: Path, write: Callable[[Path], object]) -> None:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
-
-
-_CSS = """
-body { font-family: system-ui, sans-serif; margin: 1.5em; color: #222; }
-table { border-collapse: collapse; margin: 0.5em 0 1.5em; font-size: 0.9em; }
-th, td { border: 1px solid #ccc; padding: 0.25em 0.6em; text-align: left; vertical-align: top; }
-th { background: #f3f3f3; position: sticky; top: 0; }
-td.ok { background: #e6f4ea; } td.suspect { background: #fff4d6; }
-td.faulty { background: #fbd9d6; font-weight: bold; } td.error { background: #e4e4e4; color: #800; }
-td.none { color: #999; } td.num { text-align: right; }
-"""
-
-
-def fleet_html(fleet: pd.DataFrame, outcomes: Sequence[LogOutcome]) -> str:
-    """A self-contained page (no script, no external file): a log x sensor status matrix, then the details.
-
-    Every string that comes from a log, a file name or an error message is HTML-escaped.
-    """
-    e = _esc
-    sensors = sorted(s for s in fleet["sensor"].unique() if s)
-    logs = fleet.drop_duplicates("log")
-    n = {s: sum(o.status == s for o in outcomes) for s in ("audited", "skipped", "error")}
-    out = [
-        "<!DOCTYPE html>",
-        '<html lang="en"><head><meta charset="utf-8">',
-        "<title>grf_audit fleet summary</title>",
-        f"<style>{_CSS}</style></head><body>",
-        "<h1>grf_audit fleet summary</h1>",
-        f"<p>{len(outcomes)} logs: {n['audited']} audited, {n['skipped']} up to date, {n['error']} failed. "
-        f"grf_audit {e(__version__)}. Logs in order of their start time (UTC): a sensor that degrades from one "
-        "trial to the next reads down its column.</p>",
-        "<h2>Sensor status per log</h2>",
-        "<table><thead><tr><th>log start</th><th>log</th>"
-        + "".join(f"<th>{e(s)}</th>" for s in sensors)
-        + "</tr></thead><tbody>",
-    ]
-    by_key = {(r.log, r.sensor): r for r in fleet.itertuples(index=False)}
-    for r in logs.itertuples(index=False):
-        cells = []
-        if r.batch_status == "error":
-            cells.append(f'<td class="error" colspan="{max(len(sensors), 1)}">error: {e(r.message)}</td>')
-        else:
-            for s in sensors:
-                c = by_key.get((r.log, s))
-                if c is None:
-                    cells.append('<td class="none">-</td>')
-                    continue
-                detail = f" ({e(c.finding_types.replace(';', ', '))})" if c.finding_types else ""
-                cells.append(f'<td class="{e(c.status)}">{e(c.status)}{detail}</td>')
-        out.append(
-            f'<tr><td>{e(r.log_start)}</td><td title="{e(r.log)}">{e(r.name)}</td>{"".join(cells)}</tr>'
-        )
-    out.append("</tbody></table>")
-    out.append("<h2>Details</h2><table><thead><tr>")
-    out.append("".join(f"<th>{e(c)}</th>" for c in FLEET_COLUMNS) + "</tr></thead><tbody>")
-    for r in fleet.itertuples(index=False):
-        cells = []
-        for c in FLEET_COLUMNS:
-            v = getattr(r, c)
-            cls = f' class="{e(v)}"' if c == "status" else (' class="num"' if c in _NUMERIC else "")
-            cells.append(f"<td{cls}>{e(_fmt(v))}</td>")
-        out.append("<tr>" + "".join(cells) + "</tr>")
-    out.append("</tbody></table></body></html>")
-    return "\n".join(out) + "\n"
-
-
-_NUMERIC = frozenset(("log_start_ns", "duration_s", "n_findings", "first_onset_s"))
-
-
-def _fmt(v: Any) -> str:
-    if v is None or v is pd.NA or (isinstance(v, float) and v != v):
-        return ""
-    if isinstance(v, float):
-        return f"{v:.3f}"
-    return str(v)
-
-
-def _esc(v: Any) -> str:
-    return html.escape(str(v), quote=True)

@@ -84,7 +84,7 @@ def render_html(report: dict[str, Any], channels: Iterable[ChannelResidual]) -> 
                 "</h3>"
             )
         label = f"{ch.sensor}.{ch.channel}"
-        png = _png(channel_figure(ch, findings.get(ch.sensor, []), log["start_ns"], floors.get(_key(ch))))
+        png = png_data(channel_figure(ch, findings.get(ch.sensor, []), log["start_ns"], floors.get(_key(ch))))
         parts.append(
             f"<h4 id='{_anchor(ch.sensor, ch.channel)}'>{escape(label)}</h4><img class='plot' "
             f"alt='{escape(label)}: measured, expected, residual' src='data:image/png;base64,{png}'>"
@@ -299,7 +299,8 @@ def _residual_limits(residual: np.ndarray, band: float) -> tuple[float, float]:
     return lo - pad, hi + pad
 
 
-def _png(fig: Any) -> str:
+def png_data(fig: Any) -> str:
+    """A matplotlib figure as base64 PNG, for a data URI."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return base64.b64encode(buf.getvalue()).decode("ascii")
