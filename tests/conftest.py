@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -34,6 +35,51 @@ def verify_rrd(*paths: Path) -> None:
         pytest.skip("the `rerun` command (from rerun-sdk) is not installed")
     done = subprocess.run([exe, "rrd", "verify", *map(str, paths)], capture_output=True, text=True)
     assert done.returncode == 0, f"rerun rrd verify {' '.join(map(str, paths))}:\n{done.stderr[-3000:]}"
+
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="needs Chromium (apt-get install -y chromium)")
+
+
+def chromium_command(profile: Path, *args: str) -> list[str]:
+    """Headless Chromium on a new profile that reaches for nothing on the network by itself (no updates,
+    sync, QUIC or first-run pages); ``args``: what to do (a page, ``--screenshot``, a DevTools port)."""
+    return [
+        str(CHROMIUM),
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-quic",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--disable-component-update",
+        "--disable-sync",
+        f"--user-data-dir={profile}",
+        *args,
+    ]
+
+
+def screenshot(page: Path, width: int = 1400, height: int = 3000) -> Any:
+    """The page as Chromium draws it in a ``width`` x ``height`` window: an (height, width, 3) RGB array.
+    The PNG stays beside the page (``<page>.png``), to look at after a failure."""
+    import numpy as np
+    from PIL import Image
+
+    png = page.with_suffix(".png")
+    args = (f"--screenshot={png}", f"--window-size={width},{height}", page.resolve().as_uri())
+    done = subprocess.run(chromium_command(page.parent / "chromium-profile", *args), capture_output=True)
+    assert done.returncode == 0 and png.is_file(), done.stderr.decode(errors="replace")[-2000:]
+    return np.asarray(Image.open(png).convert("RGB"), dtype=np.float64)
+
+
+def pixels_near(img: Any, color: tuple[int, int, int] | str, tol: float = 14.0) -> Any:
+    """Where an RGB image (``screenshot``) is within ``tol`` of ``color`` (RGB or "#rrggbb") in every channel:
+    a boolean (height, width) mask."""
+    import numpy as np
+
+    if isinstance(color, str):
+        color = (int(color[1:3], 16), int(color[3:5], 16), int(color[5:7], 16))
+    return np.all(np.abs(img - np.array(color, dtype=np.float64)) <= tol, axis=2)
 
 
 @pytest.fixture(scope="session")

@@ -8,6 +8,7 @@ import weakref
 
 import numpy as np
 import pytest
+from conftest import needs_chromium, pixels_near, screenshot
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 
 from grf_audit.report import html as H
@@ -164,3 +165,52 @@ def test_channels_are_drawn_one_at_a_time():
 
     render_html(_report(20.0, []), stored())
     assert most == 0  # the previous channel was gone when the next one was read
+
+
+def _bands(rows: np.ndarray, gap: int = 40) -> list[tuple[int, int]]:
+    """Runs of screen rows (indices, ascending) with gaps under ``gap`` px bridged: one run per plot panel."""
+    if rows.size == 0:
+        return []
+    cuts = np.flatnonzero(np.diff(rows) > gap)
+    starts = np.concatenate(([rows[0]], rows[cuts + 1]))
+    ends = np.concatenate((rows[cuts], [rows[-1]]))
+    return list(zip(starts.tolist(), ends.tolist(), strict=True))
+
+
+def _blend(colour: str, alpha: float) -> tuple[int, int, int]:
+    """``colour`` at ``alpha`` over white, as the page shows a translucent fill."""
+    rgb = [int(colour[i : i + 2], 16) for i in (1, 3, 5)]
+    return tuple(round(255 - alpha * (255 - c)) for c in rgb)  # type: ignore[return-value]
+
+
+@needs_chromium
+def test_the_plots_are_drawn_in_chromium(tmp_path):
+    """Headless Chromium draws one plot per channel: the measured and expected lines in each upper panel, the
+    residual and its trust band in each lower one, the finding shaded on its channel only, across the page."""
+    pytest.importorskip("PIL")
+    chans = [channel("ft_left", "fz", 30.0, 1.0, seed=1), channel("ft_right", "fx", 30.0, seed=2),
+             channel("ft_right", "fz", 30.0, seed=3)]  # fmt: skip
+    f = Finding("ft_left", "fz", "drift", 8.0, None, 1.0, "N/s", 1.0, "drifts")
+    html = render_html(_report(30.0, [f]), iter(chans))
+    assert html.count("<img class='plot'") == len(chans)
+    page = tmp_path / "report.html"
+    page.write_text(html, encoding="utf-8")
+    img = screenshot(page)
+
+    def near(colour, tol=30):  # type: ignore[no-untyped-def]
+        return pixels_near(img, colour, tol)
+
+    # The panels: the expected line marks each upper one, the observable residual each lower one.
+    upper = _bands(np.flatnonzero(near(H.EXPECTED).sum(axis=1) > 50))
+    lower = _bands(np.flatnonzero(near(H.RESIDUAL).sum(axis=1) > 20))
+    assert len(upper) == len(lower) == len(chans), (upper, lower)
+    measured, band = near(H.MEASURED), near(_blend(H.BAND, 0.35), 10) | near(_blend(H.BAND, 0.35 * 0.65), 40)
+    shaded = near(_blend(H.FINDING, 0.35), 12)
+    for i, ((u0, u1), (l0, l1)) in enumerate(zip(upper, lower, strict=True)):
+        assert u1 - u0 > 100 and u1 < l0 and l1 - l0 > 50  # a tall upper panel, the residual's below it
+        assert measured[u0:u1].sum() > 500  # the measured line beside the expected one
+        assert band[l0:l1].sum() > 2000  # the trust band behind the residual
+        assert (shaded[u0 : l1 + 1].sum() > 20_000) == (i == 0)  # the drift finding, on its channel only
+    # The lines run across the page's width, for the whole trial.
+    cols = np.flatnonzero(near(H.EXPECTED).any(axis=0))
+    assert cols[0] < 120 and cols[-1] > 1250

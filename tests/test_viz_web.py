@@ -15,7 +15,6 @@ os.environ["RERUN_TELEMETRY_ENABLED"] = "no"
 import base64
 import io
 import json
-import shutil
 import socket
 import subprocess
 import sys
@@ -27,13 +26,13 @@ from typing import Any
 
 import numpy as np
 import pytest
+from conftest import chromium_command, needs_chromium, pixels_near
 from test_viz import _robot_with_body, _trial
 
 from grf_audit.viz import rerun as viz
 from grf_audit.viz.rerun import RerunTarget, write_recording
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="needs Chromium (apt-get install -y chromium)")
+pytestmark = needs_chromium
 # The residual plot's line (the first channel's residual colour): no part of Rerun's own UI uses it.
 MARKER_COLOR = viz._PALETTE[0]
 DEADLINE_S = 120.0  # the wasm viewer loads in ~7 s here; a loaded CI machine (software rendering) gets room
@@ -98,14 +97,10 @@ def _rgb(png: bytes) -> np.ndarray:
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.float64)
 
 
-def _pixels_near(img: np.ndarray, color: tuple[int, int, int], tol: float = 14.0) -> int:
-    return int(np.sum(np.all(np.abs(img - np.array(color, dtype=np.float64)) <= tol, axis=2)))
-
-
 def _loaded(img: np.ndarray) -> bool:
     """The recording is on screen: not the loading screen (one colour and a line of text) nor the welcome
     screen: the residual's line covers a patch of the plot (~9,000 pixels here), on a picture with contrast."""
-    return bool(img.mean(axis=2).std() > 15.0 and _pixels_near(img, MARKER_COLOR) > 1500)
+    return bool(img.mean(axis=2).std() > 15.0 and int(pixels_near(img, MARKER_COLOR).sum()) > 1500)
 
 
 def test_web_viewer_shows_the_recording(tmp_path: Path) -> None:
@@ -130,21 +125,12 @@ def test_web_viewer_shows_the_recording(tmp_path: Path) -> None:
 
         profile = tmp_path / "chromium-profile"
         browser = subprocess.Popen(
-            [
-                str(CHROMIUM),
-                "--headless",
-                "--no-sandbox",
-                "--disable-gpu",
-                "--disable-quic",
-                "--no-first-run",
-                "--disable-background-networking",
-                "--disable-component-update",
-                "--disable-sync",
-                f"--user-data-dir={profile}",
+            chromium_command(
+                profile,
                 "--window-size=1280,800",
                 "--remote-debugging-port=0",  # Chromium picks a free port and writes it to the profile
                 "about:blank",
-            ],
+            ),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
         )
@@ -183,7 +169,7 @@ def test_web_viewer_shows_the_recording(tmp_path: Path) -> None:
         img = _rgb(png)
         assert img.shape[1] == 1280
         assert img.mean(axis=2).var() > 200.0  # not blank
-        assert _pixels_near(img, MARKER_COLOR) > 1500  # and our recording, not the welcome screen
+        assert int(pixels_near(img, MARKER_COLOR).sum()) > 1500  # and our recording, not the welcome screen
     finally:
         for proc in (browser, server):
             if proc is None:
