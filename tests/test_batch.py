@@ -1,4 +1,5 @@
-"""Fleets of logs: finding the logs, up-to-date reports, and a batch on a local Dask cluster on loopback."""
+"""Fleets of logs: finding the logs, up-to-date reports, a batch on a local Dask cluster on loopback, and the
+fleet page (each log linked to its report; per sensor channel the offset and findings across the logs)."""
 
 from __future__ import annotations
 
@@ -8,11 +9,13 @@ import os
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
+from conftest import needs_chromium, pixels_near, screenshot, verify_rrd
 
 from grf_audit import __version__
-from grf_audit.batch import find_logs, output_names, run_batch, up_to_date_report
+from grf_audit.batch import LogOutcome, find_logs, fleet_table, output_names, run_batch, up_to_date_report
 from grf_audit.errors import InputError
 from grf_audit.progress import Progress, progress_enabled
 
@@ -128,9 +131,8 @@ def test_batch_on_local_cluster(tmp_path, cluster):
     }
     assert "not an MCAP file" in by["<script>"].message and "\n" not in by["<script>"].message
     assert by["walk_ft_right_bias"].faulty == ("ft_right",) and by["walk_healthy"].faulty == ()
-    assert (out / "walk_healthy" / "report.json").is_file() and (
-        out / "walk_healthy" / "walk_healthy.rrd"
-    ).is_file()
+    assert (out / "walk_healthy" / "report.json").is_file()
+    verify_rrd(out / "walk_healthy" / "walk_healthy.rrd")
     assert res.exit_code == 2
 
     fleet = pd.read_parquet(out / "fleet.parquet")
@@ -144,6 +146,13 @@ def test_batch_on_local_cluster(tmp_path, cluster):
     assert right["status"] == "faulty" and right["finding_types"] == "bias" and right["first_onset_s"] > 0
     page = (out / "fleet.html").read_text()
     assert "<script" not in page and "&lt;script&gt;" in page
+    # Each audited log links to its own report (relative: the folder can move); the failed one to nothing.
+    assert '<a href="walk_healthy/report.html">walk_healthy</a>' in page
+    assert '<a href="walk_ft_right_bias/report.html">' in page and page.count("<a href=") == 2
+    assert page.index("walk_healthy/report.html") < page.index(
+        "&lt;script&gt;"
+    )  # by start time, failure last
+    assert "first_onset_s" not in page  # no dump of the table: it is in fleet.csv
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temporary file left
 
     mtime = (out / "walk_healthy" / "report.json").stat().st_mtime_ns
@@ -175,3 +184,89 @@ def test_batch_default_local_cluster_reports_a_broken_log(tmp_path):
     res = run_batch([broken], tmp_path / "out", n_workers=1, progress=False)
     assert [(o.status, o.message) for o in res.logs] == [("error", f"{broken}: empty file")]
     assert res.exit_code == 2 and (tmp_path / "out" / "fleet.html").is_file()
+
+
+DAY_NS = 86_400 * 10**9
+
+
+def _fleet_report(day: int, offset_n: float, bias: bool) -> dict:
+    """A report as the audit writes it, reduced to what the fleet reads: ft_right's Fz offset of the day and,
+    past some day, a bias finding of that size."""
+    finding = {
+        "channel": "fz",
+        "type": "bias",
+        "start_s": 0.5,
+        "end_s": None,
+        "magnitude": offset_n,
+        "unit": "N",
+    }
+    cal = [{"sensor": "ft_right", "channel": ch, "unit": "N", "offset": offset_n if ch == "fz" else 1.0,
+            "offset_ci95": 2.0} for ch in ("fx", "fy", "fz")]  # fmt: skip
+    return {
+        "log": {"start_ns": 1_760_000_000 * 10**9 + day * DAY_NS, "duration_s": 60.0},
+        "sensors": [
+            {
+                "sensor": "ft_right",
+                "kind": "force_torque",
+                "status": "faulty" if bias else "ok",
+                "findings": [finding] if bias else [],
+            },
+            {"sensor": "pressure_left", "kind": "pressure", "status": "ok", "findings": []},
+        ],  # fmt: skip
+        "calibration": cal,
+        "verdict": {"faulty": ["ft_right"] if bias else [], "suspect": []},
+    }
+
+
+def _degrading_fleet(out: Path) -> tuple[pd.DataFrame, list[LogOutcome]]:
+    """Eight days of one robot, its right F/T sensor's Fz offset growing 6 N a day, found from day 5; the
+    logs listed out of order (as workers finish)."""
+    outcomes = []
+    for day in (3, 0, 7, 1, 5, 2, 6, 4):
+        sub = out / f"day{day}"
+        sub.mkdir(parents=True)
+        (sub / "report.html").write_text("<p>one log</p>")
+        rep = _fleet_report(day, 6.0 * day, bias=day >= 5)
+        outcomes.append(LogOutcome(sub / "log.mcap", sub.name, "audited", sub, report=rep))
+    return fleet_table(outcomes), outcomes
+
+
+def test_fleet_page_links_reports_and_plots_each_sensor_across_logs(tmp_path):
+    from grf_audit.report.fleet import fleet_html, sensor_trends
+
+    fleet, outcomes = _degrading_fleet(tmp_path)
+    page = fleet_html(fleet, outcomes, tmp_path)
+    links = [page.index(f'<a href="day{d}/report.html">day{d}</a>') for d in range(8)]
+    assert links == sorted(links)  # by start time
+    assert page.count("data:image/png;base64,") == 1  # ft_right's plots; pressure_left has nothing to plot
+    assert "pressure_left</h3><p>No offset fitted and no finding in any log." in page
+    reports = [o.report for o in sorted(outcomes, key=lambda o: o.name)]
+    trends = sensor_trends("ft_right", reports)
+    assert list(trends) == ["fx", "fy", "fz"]
+    np.testing.assert_array_equal(trends["fz"]["offset"], 6.0 * np.arange(8))  # the degradation, in order
+    assert [(i, m) for i, m, _ in trends["fz"]["findings"]] == [(d, 6.0 * d) for d in (5, 6, 7)]
+
+
+@needs_chromium
+def test_fleet_plots_are_drawn_in_chromium(tmp_path):
+    """Headless Chromium draws the fleet's plots: the offset's line rising across ft_right's Fz plot, with the
+    findings marked on it, and flat on the other channels."""
+    pytest.importorskip("PIL")
+    from grf_audit.report import fleet as F
+
+    fleet, outcomes = _degrading_fleet(tmp_path)
+    page = tmp_path / "fleet.html"
+    page.write_text(F.fleet_html(fleet, outcomes, tmp_path), encoding="utf-8")
+    img = screenshot(page, height=1600)
+    offset, finding = pixels_near(img, F.OFFSET, 30), pixels_near(img, F.FINDING, 30)
+    rows, cols = np.nonzero(offset)
+    assert rows.size > 2000
+    # Three plots side by side (fx, fy, fz); in the right-hand one (fz) the line climbs from left to right.
+    right = cols > 2 * img.shape[1] // 3
+    fz_rows, fz_cols = rows[right], cols[right]
+    left_end = fz_rows[fz_cols < np.percentile(fz_cols, 10)].mean()
+    right_end = fz_rows[fz_cols > np.percentile(fz_cols, 90)].mean()
+    assert right_end < left_end - 80  # screen rows grow downwards: higher on the right
+    f_cols = np.nonzero(finding)[1]
+    on_fz = f_cols > 2 * img.shape[1] // 3
+    assert on_fz.sum() > 100 and (~on_fz).sum() < 80  # on the Fz plot only (and the legend's one marker)
