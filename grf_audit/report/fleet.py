@@ -96,7 +96,9 @@ def fleet_html(fleet: pd.DataFrame, outcomes: Sequence[Any], out_dir: Path) -> s
         if not trends:
             out.append(f"<h3>{e(sensor)}</h3><p>No offset fitted and no finding in any log.</p>")
             continue
-        labels = [f"{name[:18]}\n{start[:10]}" for name, start, _ in audited]
+        labels = [
+            f"{name[:14]}\n{start[5:10]}" for name, start, _ in audited
+        ]  # MM-DD: the table has the year
         png = png_data(trend_figure(sensor, trends, labels))
         out.append(
             f'<h3>{e(sensor)}</h3><img class="plot" alt="{e(sensor)}: offset and findings per log" '
@@ -163,7 +165,7 @@ def trend_figure(sensor: str, trends: dict[str, dict[str, Any]], labels: Sequenc
         ax.axhline(0.0, color="#777", lw=0.6)
         ax.set_title(f"{channel} ({tr['unit']})" if tr["unit"] else channel, loc="left", fontsize=10)
         ax.grid(True, color="#eee", lw=0.6)
-        ax.xaxis.set_major_locator(MaxNLocator(nbins=8, integer=True))
+        ax.xaxis.set_major_locator(MaxNLocator(nbins=6, integer=True))
         ax.xaxis.set_major_formatter(
             FuncFormatter(lambda v, _pos: labels[int(v)] if 0 <= v < len(labels) and v == int(v) else "")
         )
