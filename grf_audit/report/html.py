@@ -218,32 +218,15 @@ def channel_figure(
     bottom = fig.add_axes((0.055, 0.11, 0.935, 0.28), sharex=top)
     top.tick_params(labelbottom=False)
     unit = f" ({ch.unit})" if ch.unit else ""
-    top.plot(t_rows, rows(ch.measured), lw=1.0, color=MEASURED, label="measured", antialiased=False)
-    top.plot(
-        t_rows,
-        rows(ch.expected),
-        lw=1.0,
-        color=EXPECTED,
-        label="expected from IMU + kinematics",
-        antialiased=False,
+    lines = (
+        (top, ch.measured, MEASURED, "measured"),
+        (top, ch.expected, EXPECTED, "expected from IMU + kinematics"),
+        (bottom, ch.residual, RESIDUAL_OTHER, "residual, not judged"),
+        (bottom, residual_seen, RESIDUAL, "residual (measured − expected)"),
     )
+    for ax, values, colour, label in lines:
+        ax.plot(t_rows, rows(values), lw=1.0, color=colour, label=label, antialiased=False)
     top.set_ylabel(f"{ch.channel}{unit}")
-    bottom.plot(
-        t_rows,
-        rows(ch.residual),
-        lw=1.0,
-        color=RESIDUAL_OTHER,
-        label="residual, not judged",
-        antialiased=False,
-    )
-    bottom.plot(
-        t_rows,
-        rows(residual_seen),
-        lw=1.0,
-        color=RESIDUAL,
-        label="residual (measured − expected)",
-        antialiased=False,
-    )
     limit = 0.0
     if accuracy is not None:
         half = np.full(t.size, np.nan)
