@@ -255,7 +255,7 @@ def channel_figure(
             continue
         a, b = float(f["start_s"]), end_s if f["end_s"] is None else float(f["end_s"])
         until = "the end" if f["end_s"] is None else f"{b:.1f} s"
-        for ax, label in ((top, f"{f['type']} finding, {a:.1f} s to {until}"), (bottom, None)):
+        for ax, label in ((top, f"{f['type']} finding, {a:.1f} s to {until}"), (bottom, "_nolegend_")):
             ax.axvspan(a, max(b, a + 1e-3 * max(end_s, 1.0)), color=FINDING, alpha=0.35, lw=0, label=label)
     top.set_xlim(float(t[0]) if t.size else 0.0, end_s)
     for ax in (top, bottom):
