@@ -19,15 +19,16 @@ Entity tree::
     world/...                                            3-D scene, when a RobotScene is given
 
 The lines of a plot are instances of one entity, so that they share one time column and one row id per
-frame, and values travel as float32 (a 24-bit mantissa, 6e-8 relative: far below a pixel; the audit's
-numbers are in report.json and estimates.parquet): an hour at 1 kHz of a 40-channel audit is 5x smaller and
-faster than with a float64 entity per line. A NaN is drawn as a gap. Long trials are decimated to a min/max
-envelope (see :func:`series_bin_frames`) so that the file and the viewer stay responsive while every spike
-stays visible.
+frame (an hour at 1 kHz of a 40-channel audit is 5x smaller and faster than with an entity per line). Values
+are Rerun's Scalars (float64) holding float32 values (a 24-bit mantissa, 6e-8 relative: far below a pixel;
+the audit's numbers are in report.json and estimates.parquet), which compress better. A NaN is drawn as a
+gap. Long trials are decimated to a min/max envelope (see :func:`series_bin_frames`) so that the file and the
+viewer stay responsive while every spike stays visible.
 
 Styling (colours, names) is static; the viewer layout is a blueprint declared in :func:`build_blueprint`
-and sent with the data. Rerun's Python API changes between releases: this module is written for
-rerun-sdk 0.41.
+and sent with the data. Rerun's Python API and file format change between minor releases: this module is
+written for rerun-sdk 0.46 (pyproject.toml pins the minor version; tests check every file with
+``rerun rrd verify``).
 """
 
 from __future__ import annotations
@@ -62,6 +63,7 @@ from grf_audit.errors import GrfAuditError, InputError  # noqa: E402
 from grf_audit.types import F64, I64  # noqa: E402
 from grf_audit.viz.data import PATH_PART as _PATH_PART  # noqa: E402
 from grf_audit.viz.data import RerunTarget, RobotScene, Series  # noqa: E402
+from grf_audit.viz.envelope import envelope_bin_frames, envelope_rows, min_max_envelope  # noqa: E402
 
 APPLICATION_ID = "grf_audit"
 TIMELINE = "log_time"
@@ -558,7 +560,7 @@ def series_bin_frames(t_ns: NDArray[np.int64], rate_hz: float | None = None) -> 
     t = np.asarray(t_ns, dtype=np.int64)
     n = t.size
     if rate_hz is None:
-        return 1 if n <= FULL_RATE_MAX_ROWS else math.ceil(2 * n / FULL_RATE_MAX_ROWS)
+        return envelope_bin_frames(n, FULL_RATE_MAX_ROWS)
     duration_s = (int(t[-1]) - int(t[0])) * 1e-9 if n > 1 else 0.0
     if duration_s <= 0 or math.isinf(rate_hz):
         return 1
@@ -566,63 +568,17 @@ def series_bin_frames(t_ns: NDArray[np.int64], rate_hz: float | None = None) -> 
     return bin_frames if bin_frames > 2 else 1
 
 
-def _envelope_rows(t: I64, bin_frames: int) -> tuple[I64, NDArray[np.bool_]]:
-    """Times of the envelope's rows (each bin's first and last frame) and which of the 2 per bin are kept (a
-    bin whose first and last frame share a time gives one row: two values at one time would be aggregated)."""
-    starts = np.arange(0, t.size, bin_frames)
-    ends = np.minimum(starts + bin_frames - 1, t.size - 1)
-    times = np.column_stack((t[starts], t[ends])).reshape(-1)
-    keep = np.ones(times.size, dtype=bool)
-    keep[1::2] = t[ends] != t[starts]
-    return times[keep], keep
-
-
-def min_max_envelope(values: NDArray[np.floating], bin_frames: int) -> NDArray[np.floating]:
-    """Per bin of ``bin_frames`` frames of ``values`` (n,): the bin's minimum and maximum in the order they
-    occur, two per bin, so that a spike keeps its exact height and lands in its bin; NaN where the whole bin is
-    NaN (a gap shorter than a bin is bridged). Rows as :func:`_envelope_rows` times them, before ``keep``."""
-    v = np.asarray(values)
-    full = v.size // bin_frames * bin_frames
-    parts = [_bins_envelope(v[:full].reshape(-1, bin_frames))]  # a view: no copy of a long column
-    if full < v.size:
-        tail = np.full((1, bin_frames), np.nan, dtype=v.dtype)
-        tail[0, : v.size - full] = v[full:]
-        parts.append(_bins_envelope(tail))
-    return np.concatenate(parts).reshape(-1)
-
-
-def _bins_envelope(bins: NDArray[np.floating]) -> NDArray[np.floating]:
-    """(bins, 2): first and second extreme of each row of ``bins``, NaN ignored unless the row is all NaN."""
-    i_lo, i_hi = bins.argmin(axis=1), bins.argmax(axis=1)  # the first NaN's index where a bin has one
-    rows = np.arange(bins.shape[0])
-    with_nan = np.flatnonzero(np.isnan(bins[rows, i_lo]))  # the rare bins with a gap: NaN-aware, slower
-    if with_nan.size:
-        sub = bins[with_nan]
-        finite = np.isfinite(sub)
-        i_lo[with_nan] = np.where(finite, sub, np.inf).argmin(axis=1)  # all NaN: index 0, a NaN
-        i_hi[with_nan] = np.where(finite, sub, -np.inf).argmax(axis=1)
-    lo, hi = bins[rows, i_lo], bins[rows, i_hi]
-    min_first = i_lo <= i_hi
-    return np.column_stack((np.where(min_first, lo, hi), np.where(min_first, hi, lo)))
-
-
 def _scalar_column(values: NDArray[np.float32]) -> rr.ComponentColumn:
-    """One row per frame with one scalar per line (NaN included: the viewer draws it as a gap)."""
+    """One row per frame with one scalar per line (NaN included: the viewer draws it as a gap), as Rerun's
+    Scalars, which are float64. The values are float32 widened (exactly): their 29 zero low bits are what the
+    file's LZ4 squeezes, so the file grows by a seventh, not by the third that full float64 values cost."""
     m, k = values.shape
+    flat = np.ascontiguousarray(values, dtype=np.float32).reshape(-1).astype(np.float64)
+    # Rows of k by offsets (``Scalars.columns(...).partition`` takes 100x longer to say the same).
     offsets = np.arange(m + 1, dtype=np.int32) * k
-    batch = _ArrowBatch(pa.array(np.ascontiguousarray(values, dtype=np.float32).reshape(-1)))
-    return rr.ComponentColumn(rr.Scalars.descriptor_scalars(), batch, offsets=offsets)
-
-
-@dataclass(frozen=True)
-class _ArrowBatch:
-    """An Arrow array handed to Rerun as it is (zero-copy from NumPy): ``rrc.ScalarBatch`` would widen float32
-    to float64, which Rerun's time-series view does not need (it plots any float or integer type)."""
-
-    array: pa.Array
-
-    def as_arrow_array(self) -> pa.Array:
-        return self.array
+    return rr.ComponentColumn(
+        rr.Scalars.descriptor_scalars(), rr.components.ScalarBatch(flat), offsets=offsets
+    )
 
 
 def _read_range(values: Any, a: int, b: int) -> np.ndarray:
@@ -636,7 +592,7 @@ def _block_rows(clock: _Clock, t: I64, bin_frames: int) -> tuple[rr.TimeColumn, 
     """The time column of a block of frames ``t`` (whole envelope bins when ``bin_frames`` > 1), and which of
     the envelope's rows are kept (None: every frame is a row)."""
     if bin_frames > 1:
-        row_t, keep = _envelope_rows(t, bin_frames)
+        row_t, keep = envelope_rows(t, bin_frames)
         return clock.column(row_t), keep
     return clock.column(t), None
 
