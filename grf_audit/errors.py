@@ -26,7 +26,11 @@ class MissingExtraError(GrfAuditError):
     """An optional dependency is absent; the message says which extra installs it."""
 
     def __init__(self, module: str, extra: str) -> None:
-        super().__init__(f"{module} is not installed: pip install 'grf-audit[{extra}]'")
+        hint = f"pip install 'grf-audit[{extra}]'"
+        root = Path(__file__).resolve().parents[1]
+        if (root / "pyproject.toml").is_file():  # run from a checkout, where the package has no index name
+            hint = f"pip install -e '.[{extra}]' in {root} (an installed package: {hint})"
+        super().__init__(f"{module} is not installed: {hint}")
 
 
 class SimulationError(GrfAuditError):

@@ -1,7 +1,7 @@
 """Progress bars for long audits: a bar per task with rate and time left, drawn with rich on a terminal only.
 
-The bar is drawn only when its stream (stdout by default) is a terminal, so that piped output, CI logs and
-tests stay clean; ``GRF_AUDIT_PROGRESS=0`` turns it off and ``=1`` forces it on. Without rich installed
+The bar goes to stderr (stdout carries the data: ``--format json`` stays JSON) and is drawn only when stderr
+is a terminal, so that redirected output, CI logs and tests stay clean; ``GRF_AUDIT_PROGRESS=0`` turns it off and ``=1`` forces it on. Without rich installed
 (or off) every call is a no-op: callers never test whether a bar exists.
 
     with Progress() as progress:
@@ -25,13 +25,13 @@ ENV_VAR = "GRF_AUDIT_PROGRESS"
 
 
 def progress_enabled(stream: IO[str] | None = None) -> bool:
-    """Whether a bar should be drawn on ``stream`` (default stdout): a terminal, unless the variable says."""
+    """Whether a bar should be drawn on ``stream`` (default stderr): a terminal, unless the variable says."""
     forced = os.environ.get(ENV_VAR, "").strip().lower()
     if forced in ("0", "no", "false", "off"):
         return False
     if forced in ("1", "yes", "true", "on"):
         return True
-    stream = sys.stdout if stream is None else stream
+    stream = sys.stderr if stream is None else stream
     try:
         return bool(stream.isatty()) and os.environ.get("TERM") != "dumb"
     except (AttributeError, ValueError):  # a closed or replaced stream
@@ -60,7 +60,7 @@ class Progress:
     """A set of progress bars on one stream; a context manager. ``enabled=None`` decides by the stream."""
 
     def __init__(self, *, enabled: bool | None = None, stream: IO[str] | None = None) -> None:
-        self._stream = sys.stdout if stream is None else stream
+        self._stream = sys.stderr if stream is None else stream
         want = progress_enabled(self._stream) if enabled is None else enabled
         self._bar: Any | None = _rich_progress(self._stream) if want else None
 

@@ -154,3 +154,95 @@ def test_terminated_audit_leaves_nothing(tmp_path):
     assert err.strip().splitlines() == ["grf-audit: interrupted"]
     assert list(scratch.iterdir()) == []  # scratch removed
     assert not out.exists()  # the output directory it created is gone too
+
+
+def test_json_stays_json_with_progress_forced(capsys, monkeypatch, tmp_path, sim_trials):
+    """The bar goes to stderr: stdout is the report and nothing else, even when the bar is forced on."""
+    monkeypatch.setenv("GRF_AUDIT_PROGRESS", "1")
+    code, out, err = _run(
+        capsys, "audit", str(sim_trials["faulty"]), "--out", str(tmp_path / "o"), "--format", "json"
+    )
+    assert code == 1
+    assert json.loads(out)["verdict"]["faulty"] == ["ft_right"]
+    assert "verdict and report" in err  # the bar was drawn, on stderr
+
+
+def test_closed_pipe_ends_quietly_with_sigpipe_status():
+    """``inspect --json LOG | head -1``: the reader has gone; no message, and the status a process killed by
+    SIGPIPE has (141), so that a pipeline's status does not claim success for output nobody read."""
+    sample = Path(__file__).resolve().parents[1] / "sample_logs" / "walk_healthy.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "grf_audit_cli", "inspect", "--json", str(sample)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    assert proc.stdout is not None and proc.stderr is not None
+    proc.stdout.close()  # before the command has loaded, let alone printed
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 141
+    assert err == b""
+
+
+def test_help_documents_every_argument_the_exit_codes_and_the_fault_grammar():
+    from grf_audit_cli.main import _parser
+
+    parser = _parser()
+    subparsers = next(a for a in parser._actions if a.dest == "command").choices
+    for name, sub in subparsers.items():
+        for action in sub._actions:
+            assert action.help, f"{name} {action.dest} has no help"
+        assert "1  at least one faulty sensor" in sub.format_help(), name
+    simulate = subparsers["simulate"].format_help()
+    assert "SENSOR[.CHANNEL]:TYPE[:MAGNITUDE][@START[-END]]" in simulate
+    assert "saturation M" in simulate and "ft_right.fz:bias:+80@3.0-8.0" in simulate
+
+
+_HEAVY = ("numpy", "pinocchio", "cvxpy", "rerun")
+
+
+@pytest.mark.parametrize(
+    "argv, names",
+    [
+        (["audit", "{tmp}/nope.mcap"], "nope.mcap: no such file"),
+        (["audit", "{sample}", "--robot", "{tmp}/robot.json"], "robot.json: no such file"),
+        (["audit", "{sample}", "--urdf", "{tmp}"], "is a directory"),
+        (["audit", "{tmp}/empty.mcap"], "empty.mcap: empty file"),
+        (["inspect", "{tmp}/nope.bag"], "nope.bag: no such file"),
+        (["init", "{sample}", "--urdf", "{tmp}/robot.urdf"], "robot.urdf: no such file"),
+    ],
+)
+def test_bad_input_file_is_reported_before_the_heavy_imports(tmp_path, argv, names):
+    """A mistyped path is reported by the CLI itself, before the numerical stack is imported."""
+    (tmp_path / "empty.mcap").write_bytes(b"")
+    sample = Path(__file__).resolve().parents[1] / "sample_logs" / "walk_healthy.mcap"
+    argv = [a.format(tmp=tmp_path, sample=sample) for a in argv]
+    code = (
+        "import json, sys\n"
+        "from grf_audit_cli.main import main\n"
+        "code = main(sys.argv[1:])\n"
+        f"print(json.dumps([code, [m for m in {_HEAVY!r} if m in sys.modules]]))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code, *argv], capture_output=True, text=True)
+    assert json.loads(r.stdout) == [2, []], r.stderr
+    _one_line_error(r.stderr, names)
+
+
+def test_missing_extra_hint_fits_a_checkout_and_an_installed_package(tmp_path):
+    import importlib.util
+
+    from grf_audit.errors import MissingExtraError
+
+    # From this checkout: the editable install's command, and the index name for an installed package.
+    msg = str(MissingExtraError("dask.distributed", "fleet"))
+    assert "pip install -e '.[fleet]' in " in msg and "pip install 'grf-audit[fleet]'" in msg
+    # The same module installed in site-packages (no pyproject.toml above it): the index name alone.
+    site = tmp_path / "site-packages" / "grf_audit"
+    site.mkdir(parents=True)
+    source = Path(__file__).resolve().parents[1] / "grf_audit" / "errors.py"
+    (site / "errors.py").write_text(source.read_text())
+    spec = importlib.util.spec_from_file_location("installed_errors", site / "errors.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    msg = str(module.MissingExtraError("dask.distributed", "fleet"))
+    assert msg == "dask.distributed is not installed: pip install 'grf-audit[fleet]'"

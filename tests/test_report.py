@@ -59,3 +59,16 @@ def test_schema_rejects_a_bad_report():
     del bad["verdict"]
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate(bad, grf_audit_schemas.load("report"))
+
+
+def test_summary_writes_the_units_out():
+    """A gain is a factor (× 0.798, not "0.7984 1"), moments are N·m, drifts N/s."""
+    findings = [
+        Finding("ft_right", "fz", "gain", 4.0, None, 0.7984, "1", 1.0, "gain"),
+        Finding("ft_left", "tx", "bias", 2.0, 6.0, 4.2, "N*m", 1.0, "offset"),
+        Finding("ft_left", "fz", "drift", 1.0, None, 8.1, "N/s", 1.0, "drift"),
+    ]
+    text = summary_text(_report(findings))
+    assert "gain       × 0.798" in text
+    assert "+4.2 N·m" in text and "+8.1 N/s" in text
+    assert " 1 " not in text.replace("× 0.798", "")

@@ -199,7 +199,7 @@ def summary_text(report: dict[str, Any], colour: bool = False) -> str:
         for f in s["findings"]:
             end = "end" if f["end_s"] is None else f"{f['end_s']:.2f} s"
             lines.append(
-                f"      {f['channel']:<4} {f['type']:<10} {f['magnitude']:+.4g} {f['unit']:<6} "
+                f"      {f['channel']:<4} {f['type']:<10} {_quantity(f['magnitude'], f['unit']):<14} "
                 f"from {f['start_s']:.2f} s to {end}"
             )
     for i in report.get("stream_issues", []):
@@ -208,9 +208,10 @@ def summary_text(report: dict[str, Any], colour: bool = False) -> str:
         )
     for c in report.get("calibration", []):
         if c["recalibrate"]:
-            parts = [f"{c['channel']} offset {c['offset']:+.3g} {c['unit']}" + _pm(c["offset_ci95"])]
+            unit = _unit_text(c["unit"])
+            parts = [f"{c['channel']} offset {c['offset']:+.3g}" + _pm(c["offset_ci95"]) + f" {unit}"]
             if c["gain"] is not None and abs(c["gain"] - 1) > 0.02:
-                parts.append(f"gain {c['gain']:.3f}" + _pm(c["gain_ci95"]))
+                parts.append(f"gain × {c['gain']:.3f}" + _pm(c["gain_ci95"]))
             lines.append(
                 f"  recalibrate {c['sensor']}: " + ", ".join(parts) + f" (since {c['from_s']:.2f} s)"
             )
@@ -221,6 +222,18 @@ def summary_text(report: dict[str, Any], colour: bool = False) -> str:
     verdict = paint("faulty", "FAULTY: " + ", ".join(faulty)) if faulty else paint("ok", "no faulty sensor")
     lines.append("verdict: " + verdict)
     return "\n".join(lines)
+
+
+def _unit_text(unit: str) -> str:
+    """A report unit as people write it: ``N*m`` is N·m (the JSON keeps ASCII units for scripts)."""
+    return unit.replace("*", "·")
+
+
+def _quantity(value: float, unit: str) -> str:
+    """A finding's magnitude with its unit written out: a gain (unit ``1``) is a factor, ``× 0.798``."""
+    if unit == "1":
+        return f"× {value:.3f}"
+    return f"{value:+.4g} {_unit_text(unit)}".rstrip()
 
 
 def _pm(ci: float | None) -> str:
