@@ -246,3 +246,19 @@ def test_missing_extra_hint_fits_a_checkout_and_an_installed_package(tmp_path):
     spec.loader.exec_module(module)
     msg = str(module.MissingExtraError("dask.distributed", "fleet"))
     assert msg == "dask.distributed is not installed: pip install 'grf-audit[fleet]'"
+
+
+def test_simulated_trial_audits_the_same_with_its_written_configuration(capsys, tmp_path, sim_trials):
+    """OUT.robot.json and OUT.urdf beside the MCAP are the configuration its metadata carries: a converted
+    copy (which loses the metadata) audits with --robot to the same report."""
+    log = sim_trials["faulty"]
+    robot = log.with_name(log.stem + ".robot.json")
+    assert json.loads(robot.read_text())["urdf"] == log.stem + ".urdf"  # relative, beside it
+    assert (log.parent / (log.stem + ".urdf")).is_file()
+    code_meta, _, _ = _run(capsys, "audit", str(log), "--out", str(tmp_path / "meta"))
+    code_file, _, _ = _run(capsys, "audit", str(log), "--robot", str(robot), "--out", str(tmp_path / "file"))
+    assert code_meta == code_file == 1
+    meta = json.loads((tmp_path / "meta" / "report.json").read_text())
+    file = json.loads((tmp_path / "file" / "report.json").read_text())
+    assert meta["robot"].pop("config_source") != file["robot"].pop("config_source")
+    assert meta == file

@@ -1,10 +1,13 @@
-"""One simulated trial: physics -> sensor models -> faults -> OUT.mcap, OUT.truth.parquet, OUT.faults.json.
+"""One simulated trial: physics -> sensor models -> faults -> OUT.mcap, OUT.truth.parquet, OUT.faults.json,
+OUT.robot.json and OUT.urdf.
 
 ``OUT`` is the output path without its ``.mcap`` suffix. The truth table has one row per control step, on the
 log clock (``t_ns`` as in the MCAP), and per foot (``left.`` / ``right.``): ``contact``, the ground-on-foot
 wrench in the sole frame about its origin ``fx fy fz mx my mz`` (N, N·m), the CoP ``cop_x cop_y`` in the sole
 frame (m, NaN without contact), the contact point normal forces ``p1.fz .. p4.fz`` (N); then the whole-body
 centre of mass ``com.x com.y com.z`` (world, m). Column contract: ``schemas/truth.schema.json``.
+The MCAP carries the robot configuration and URDF in a metadata record, which converters to other formats drop;
+``OUT.robot.json`` (its ``urdf`` the relative path of ``OUT.urdf``) is the same configuration for ``--robot``.
 Every file is written under a temporary name and renamed, so a failure leaves no partial output.
 """
 
@@ -35,6 +38,8 @@ class SimulateResult:
     mcap_path: Path
     truth_path: Path
     faults_path: Path
+    robot_path: Path
+    urdf_path: Path
     duration_s: float
     seed: int
     messages: int
@@ -43,19 +48,17 @@ class SimulateResult:
     write_stats: WriteStats
 
     @property
-    def files(self) -> tuple[Path, Path, Path]:
-        return (self.mcap_path, self.truth_path, self.faults_path)
+    def files(self) -> tuple[Path, ...]:
+        return (self.mcap_path, self.truth_path, self.faults_path, self.robot_path, self.urdf_path)
 
 
-def output_paths(out_path: str | Path) -> tuple[Path, Path, Path]:
-    """OUT.mcap, OUT.truth.parquet, OUT.faults.json for ``out_path`` given with or without ``.mcap``."""
+def output_paths(out_path: str | Path) -> tuple[Path, ...]:
+    """OUT.mcap, OUT.truth.parquet, OUT.faults.json, OUT.robot.json, OUT.urdf for ``out_path`` given with or
+    without ``.mcap``."""
     out = Path(out_path)
     base = out.with_suffix("") if out.suffix == ".mcap" else out
-    return (
-        base.with_name(base.name + ".mcap"),
-        base.with_name(base.name + ".truth.parquet"),
-        base.with_name(base.name + ".faults.json"),
-    )
+    suffixes = (".mcap", ".truth.parquet", ".faults.json", ".robot.json", ".urdf")
+    return tuple(base.with_name(base.name + s) for s in suffixes)
 
 
 def simulate_trial(
@@ -91,8 +94,8 @@ def write_trial(
     faults: tuple[FaultSpec, ...] | list[FaultSpec] = (),
     physics_s: float = 0.0,
 ) -> SimulateResult:
-    """Sensor models, faults and the three output files for a recording (the part after the physics)."""
-    mcap_path, truth_path, faults_path = output_paths(out_path)
+    """Sensor models, faults and the five output files for a recording (the part after the physics)."""
+    mcap_path, truth_path, faults_path, robot_path, urdf_path = output_paths(out_path)
     mcap_path.parent.mkdir(parents=True, exist_ok=True)
     # Separate generators for sensor noise and fault randomness: adding a fault never changes the noise.
     g_sensors, g_faults = np.random.default_rng(seed).spawn(2)
@@ -104,15 +107,20 @@ def write_trial(
         _atomic(
             faults_path, lambda p: p.write_text(json.dumps(faults_to_json(tuple(faults)), indent=2) + "\n")
         )
+        config = {**suralp.config_document(), "urdf": urdf_path.name}  # relative to the configuration
+        _atomic(urdf_path, lambda p: p.write_text(suralp.urdf(), encoding="utf-8"))
+        _atomic(robot_path, lambda p: p.write_text(json.dumps(config, indent=2) + "\n", encoding="utf-8"))
     except BaseException:
-        # The three files are one result: none of them survives a failure.
-        for p in (mcap_path, truth_path):
+        # The files are one result: none of them survives a failure.
+        for p in (mcap_path, truth_path, faults_path, urdf_path):
             p.unlink(missing_ok=True)
         raise
     return SimulateResult(
         mcap_path=mcap_path,
         truth_path=truth_path,
         faults_path=faults_path,
+        robot_path=robot_path,
+        urdf_path=urdf_path,
         duration_s=rec.n * 1e-3,
         seed=seed,
         messages=stats.messages,
