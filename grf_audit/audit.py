@@ -20,6 +20,7 @@ import numpy as np
 from grf_audit.errors import InputError
 from grf_audit.estimate.estimator import Estimates, estimate_columns
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
+from grf_audit.io.estimates_mcap import write_estimates_mcap
 from grf_audit.io.reader import spill_log
 from grf_audit.io.spill import SpilledLog
 from grf_audit.io.store import ColumnStore, LazyMapping, ParquetSink, release_memory
@@ -209,6 +210,7 @@ def run_audit(
         del shown
         # The scratch directory may be on another file system (a tmpfs /tmp): move, not rename.
         shutil.move(acc.parquet_path, staging / "estimates.parquet")
+        write_estimates_mcap(staging / "estimates.parquet", staging / "estimates.mcap", result.report)
         writer.wait()
         deleting.join()
         files = []

@@ -1,8 +1,9 @@
 """Progress bars for long audits: a bar per task with rate and time left, drawn with rich on a terminal only.
 
 The bar goes to stderr (stdout carries the data: ``--format json`` stays JSON) and is drawn only when stderr
-is a terminal, so that redirected output, CI logs and tests stay clean; ``GRF_AUDIT_PROGRESS=0`` turns it off and ``=1`` forces it on. Without rich installed
-(or off) every call is a no-op: callers never test whether a bar exists.
+is a terminal, so that redirected output, CI logs and tests stay clean; ``GRF_AUDIT_PROGRESS=0`` turns it off
+and ``=1`` forces it on. Without rich installed (or off) every call is a no-op: callers never test whether a
+bar exists.
 
     with Progress() as progress:
         task = progress.add_task("estimate", total=n_frames, unit="frame")

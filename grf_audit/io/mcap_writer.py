@@ -70,13 +70,22 @@ _MSG_HEADER_SIZE = _MSG_HEADER.itemsize  # 31
 
 @dataclass(frozen=True)
 class ChannelData:
-    """One topic ready to write: every message shares ``layout``; ``values`` fills its numeric fields."""
+    """One topic ready to write: every message shares ``layout``; ``values`` fills its numeric fields.
+    A topic of a few messages of varying size (status texts) gives them serialised in ``payloads`` instead."""
 
     topic: str
     type_name: str
     t_ns: I64  # (n,) log time = publish time = header stamp
-    layout: Layout
+    layout: Layout | None
     values: dict[str, NDArray]  # numeric field path -> (n,) or (n, count)
+    payloads: tuple[bytes, ...] | None = None  # (n,) CDR messages, when ``layout`` is None
+
+    def record_sizes(self) -> I64:
+        """Bytes of each message's Message record."""
+        if self.payloads is not None:
+            return _MSG_HEADER_SIZE + np.array([len(p) for p in self.payloads], dtype=np.int64)
+        assert self.layout is not None
+        return np.full(self.t_ns.shape[0], _MSG_HEADER_SIZE + self.layout.size, dtype=np.int64)
 
 
 @dataclass(frozen=True)
@@ -298,7 +307,7 @@ class _McapFile:
     def _write_chunks(self, channels: list[ChannelData], chunk_size: int) -> list[ChunkIndex]:
         if not channels:
             return []
-        rec_size = np.array([_MSG_HEADER_SIZE + ch.layout.size for ch in channels], dtype=np.int64)
+        all_size = np.concatenate([ch.record_sizes() for ch in channels])
         all_t = np.concatenate([ch.t_ns.astype(np.int64) for ch in channels])
         all_ch = np.concatenate(
             [np.full(ch.t_ns.shape[0], i, dtype=np.int16) for i, ch in enumerate(channels)]
@@ -306,8 +315,8 @@ class _McapFile:
         all_idx = np.concatenate([np.arange(ch.t_ns.shape[0], dtype=np.int64) for ch in channels])
         # Log-time order; channels in their given order at equal times (each topic keeps its own order).
         order = np.lexsort((all_ch, all_t))
-        all_t, all_ch, all_idx = all_t[order], all_ch[order], all_idx[order]
-        ends = np.cumsum(rec_size[all_ch])
+        all_t, all_ch, all_idx, all_size = all_t[order], all_ch[order], all_idx[order], all_size[order]
+        ends = np.cumsum(all_size)
         cuts = np.searchsorted(
             ends, np.arange(chunk_size, int(ends[-1]) if ends.size else 0, chunk_size), side="right"
         )
@@ -316,20 +325,19 @@ class _McapFile:
         indexes = []
         for a, b in zip(bounds[:-1], bounds[1:], strict=True):
             indexes.append(
-                self._write_chunk(channels, rec_size, all_t[a:b], all_ch[a:b], all_idx[a:b], compressor)
+                self._write_chunk(channels, all_size[a:b], all_t[a:b], all_ch[a:b], all_idx[a:b], compressor)
             )
         return indexes
 
     def _write_chunk(
         self,
         channels: list[ChannelData],
-        rec_size: NDArray[np.int64],
+        sizes: I64,
         t: I64,
         ch: NDArray[np.int16],
         idx: I64,
         compressor: zstandard.ZstdCompressor,
     ) -> ChunkIndex:
-        sizes = rec_size[ch]
         offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
         total = int(sizes.sum())
         buf = np.empty(total, dtype=np.uint8)
@@ -340,18 +348,26 @@ class _McapFile:
             rows = idx[sel]
             lo, hi = int(rows[0]), int(rows[-1]) + 1  # a topic's messages in one chunk are consecutive
             cd = channels[c]
-            data = encode_rows(cd.layout, {k: v[lo:hi] for k, v in cd.values.items()}, hi - lo)
-            recs = np.empty((hi - lo, int(rec_size[c])), dtype=np.uint8)
             head = np.empty(hi - lo, dtype=_MSG_HEADER)
             head["op"] = Opcode.MESSAGE
-            head["len"] = rec_size[c] - 9
+            head["len"] = sizes[sel] - 9
             head["channel"] = c + 1
             head["seq"] = (np.arange(lo, hi) & 0xFFFFFFFF).astype(np.uint32)
             head["log"] = cd.t_ns[lo:hi]
             head["pub"] = cd.t_ns[lo:hi]
-            recs[:, :_MSG_HEADER_SIZE] = head.view(np.uint8).reshape(hi - lo, _MSG_HEADER_SIZE)
-            recs[:, _MSG_HEADER_SIZE:] = data
-            _scatter_rows(buf, offsets[sel], recs)
+            head_bytes = head.view(np.uint8).reshape(hi - lo, _MSG_HEADER_SIZE)
+            if cd.payloads is not None:  # a few messages of their own sizes: one by one
+                for k, at in enumerate(offsets[sel].tolist()):
+                    payload = np.frombuffer(cd.payloads[lo + k], dtype=np.uint8)
+                    buf[at : at + _MSG_HEADER_SIZE] = head_bytes[k]
+                    buf[at + _MSG_HEADER_SIZE : at + _MSG_HEADER_SIZE + payload.size] = payload
+            else:
+                assert cd.layout is not None
+                data = encode_rows(cd.layout, {k: v[lo:hi] for k, v in cd.values.items()}, hi - lo)
+                recs = np.empty((hi - lo, _MSG_HEADER_SIZE + cd.layout.size), dtype=np.uint8)
+                recs[:, :_MSG_HEADER_SIZE] = head_bytes
+                recs[:, _MSG_HEADER_SIZE:] = data
+                _scatter_rows(buf, offsets[sel], recs)
             pairs = np.empty((hi - lo, 2), dtype="<u8")
             pairs[:, 0] = t[sel]
             pairs[:, 1] = offsets[sel]
