@@ -13,6 +13,7 @@ import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from grf_audit import __version__
 from grf_audit.errors import GrfAuditError, InputError
@@ -50,7 +51,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"grf-audit {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     log_help = "the log: an MCAP file, a ROS 2 bag directory or a ROS 1 .bag"
-    models = {
+    models: dict[str, Any] = {
         "choices": ("paper", "centroidal"),
         "default": "centroidal",
         "help": "whole-body force model: centroidal (default; Note 1 done) or paper (eq. 1 as printed)",

@@ -1,0 +1,78 @@
+"""``grf-audit init``: a draft robot configuration from a log and a URDF, checked against known ones."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from conftest import REPO, shared_path
+from grf_audit_cli.main import main
+
+
+def _points(doc, foot):
+    return np.array([p["xyz"] for p in doc["feet"][foot]["contact_points"]])
+
+
+def _run(capsys, *argv):
+    code = main(list(argv))
+    cap = capsys.readouterr()
+    return code, cap.out, cap.err
+
+
+def test_init_on_the_real_icub_log_matches_the_shipped_configuration(capsys, tmp_path):
+    log = shared_path("real_logs", "icub", "icub_walk_12s.mcap")
+    urdf = shared_path("real_logs", "icub", "iCubGenova04.urdf")
+    out = tmp_path / "icub.json"
+    code, text, err = _run(capsys, "init", str(log), "--urdf", str(urdf), "--out", str(out))
+    assert code == 0, err
+    assert "fixed_joints" in text and "check" in text  # what it guessed and what to check
+    draft = json.loads(out.read_text())
+    shipped = json.loads((REPO / "sample_logs" / "robots" / "icub.json").read_text())
+    assert draft["base_link"] == shipped["base_link"] == "root_link"
+    assert draft["imu"] == shipped["imu"]  # the <sensor> mount, no orientation estimate
+    assert sorted(draft["fixed_joints"]) == sorted(shipped["fixed_joints"])
+    for foot in ("left", "right"):
+        assert draft["feet"][foot]["sole_frame"] == shipped["feet"][foot]["sole_frame"]
+        # The sole's outline from the skin taxels fixed to the foot: the shipped box within 6 mm.
+        a, b = _points(draft, foot), _points(shipped, foot)
+        assert np.allclose(np.sort(a, axis=0), np.sort(b, axis=0), atol=0.006)
+    keys = ("topic", "foot", "frame", "sign", "kind")
+    assert [{k: s[k] for k in keys} for s in draft["ft_sensors"]] == [
+        {k: s[k] for k in keys} for s in shipped["ft_sensors"]
+    ]
+    code, _, err = _run(capsys, "audit", str(log), "--robot", str(out), "--out", str(tmp_path / "audit"))
+    assert code in (0, 1), err
+
+
+def test_init_reproduces_a_simulated_trials_configuration(capsys, tmp_path, sim_trials):
+    log = sim_trials["healthy"]
+    written = json.loads(log.with_name(log.stem + ".robot.json").read_text())
+    out = tmp_path / "draft.json"
+    code, _, err = _run(
+        capsys, "init", str(log), "--urdf", str(log.with_name(log.stem + ".urdf")), "--out", str(out)
+    )
+    assert code == 0, err
+    draft = json.loads(out.read_text())
+    for key in ("name", "base_link", "imu", "joint_states", "pressure_sensors", "friction_coefficient"):
+        assert draft[key] == written[key], key
+    assert draft["ft_sensors"] == [{**s, "kind": "ankle"} for s in written["ft_sensors"]]
+    for foot in ("left", "right"):
+        assert draft["feet"][foot]["sole_frame"] == written["feet"][foot]["sole_frame"]
+        assert [p["name"] for p in draft["feet"][foot]["contact_points"]] == ["p1", "p2", "p3", "p4"]
+        # The foot's box (the URDF has no collision geometry, its visual box is the foot) against the
+        # simulator's contact points: the same corners within 8 mm.
+        assert np.allclose(_points(draft, foot), _points(written, foot), atol=0.008)
+    code, _, err = _run(capsys, "audit", str(log), "--robot", str(out), "--out", str(tmp_path / "audit"))
+    assert code == 0, err
+
+
+def test_init_says_in_one_line_when_the_log_does_not_match_the_urdf(capsys, tmp_path, sim_trials):
+    log = sim_trials["healthy"]
+    urdf = log.with_name(log.stem + ".urdf").read_text()
+    other = tmp_path / "other.urdf"
+    other.write_text(urdf.replace('<joint name="', '<joint name="other_'))  # no joint name in common
+    code, out, err = _run(capsys, "init", str(log), "--urdf", str(other), "--out", str(tmp_path / "x.json"))
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and str(log) in lines[0] and "joint" in lines[0], err
+    assert not (tmp_path / "x.json").exists()
