@@ -76,3 +76,32 @@ def test_init_says_in_one_line_when_the_log_does_not_match_the_urdf(capsys, tmp_
     lines = err.strip().splitlines()
     assert len(lines) == 1 and str(log) in lines[0] and "joint" in lines[0], err
     assert not (tmp_path / "x.json").exists()
+
+
+def test_init_places_pressure_cells_by_the_load_not_by_their_order(capsys, tmp_path, monkeypatch):
+    """A log whose pressure cells come in another order than the corners (here reversed: the cell named
+    p4 is the rear-left one): the F/T sensor of the same foot tells where each cell sits."""
+    import dataclasses
+
+    import grf_audit.sim.simulate as simulate
+
+    real = simulate.write_sensor_streams
+
+    def reversed_cells(path, streams, metadata=None):
+        renamed = {
+            k: dataclasses.replace(p, point_names=tuple(reversed(p.point_names)))
+            for k, p in streams.pressure.items()
+        }
+        return real(path, dataclasses.replace(streams, pressure=renamed), metadata)
+
+    monkeypatch.setattr(simulate, "write_sensor_streams", reversed_cells)
+    res = simulate.simulate_trial(tmp_path / "t.mcap", duration_s=3.0, seed=5)
+    out = tmp_path / "draft.json"
+    code, text, err = _run(
+        capsys, "init", str(res.mcap_path), "--urdf", str(res.urdf_path), "--out", str(out)
+    )
+    assert code == 0, err
+    assert "placed on the corners by the load" in text
+    draft = json.loads(out.read_text())
+    for foot in ("left", "right"):
+        assert [p["name"] for p in draft["feet"][foot]["contact_points"]] == ["p4", "p3", "p2", "p1"]

@@ -19,10 +19,12 @@ Poses are taken at q = 0 (the URDF's zero pose), which fixes only rigid transfor
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import re
 import xml.etree.ElementTree as ET
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,13 +44,15 @@ SIDES = {
     "right": re.compile(r"^(r|right)([_\W]|$)|^right", re.I),
 }
 SOLE_PLANE_M = 0.01  # frames within this of the sole plane outline the sole when the foot has no geometry
-WRENCH_SAMPLES = 2000  # messages per wrench topic read for the sign
+WRENCH_SAMPLES = 2000  # messages per wrench and pressure topic read for signs and the cells' places
 
 
 @dataclass
 class Draft:
-    document: dict[str, Any]
-    config: RobotConfig
+    """The drafted document, its validated configuration, and the notes for the user."""
+
+    document: dict[str, Any] = field(default_factory=dict)
+    config: RobotConfig | None = None
     guessed: list[str] = field(default_factory=list)
     check: list[str] = field(default_factory=list)
 
@@ -64,7 +68,7 @@ def draft_config(log_path: str | Path, urdf_path: str | Path, out_path: str | Pa
     log_path, urdf_path, out_path = Path(log_path), Path(urdf_path), Path(out_path)
     tree = _Tree(urdf_path)
     messages = _first_messages(log_path)
-    notes = Draft({}, None, [], [])  # type: ignore[arg-type]
+    notes = Draft()
 
     def one_topic(type_name: str, what: str) -> tuple[str, list[Any]]:
         topics = [t for t, (ty, _) in messages.items() if ty == type_name]
@@ -91,15 +95,7 @@ def draft_config(log_path: str | Path, urdf_path: str | Path, out_path: str | Pa
         doc["fixed_joints"] = fixed
     doc["feet"] = feet
     doc["ft_sensors"] = _wrenches(tree, messages, feet, bodies, notes)
-    doc["pressure_sensors"] = _pressures(tree, messages, bodies, notes)
-    for ps in doc["pressure_sensors"]:
-        cells, points = ps.pop("points"), feet[ps["foot"]]["contact_points"]
-        if len(cells) == len(points):  # the cells are the contact points, by name
-            for point, cell in zip(points, cells, strict=True):
-                point["name"] = cell
-            notes.check.append(
-                f"{ps['name']}: cells {cells} taken as the corners rear-left, front-left, rear-right, front-right"
-            )
+    doc["pressure_sensors"] = _pressures(tree, messages, feet, bodies, doc["ft_sensors"], notes)
     if not doc["ft_sensors"] and not doc["pressure_sensors"]:
         raise InputError(log_path, f"no {WRENCH_TYPE} or {PRESSURE_TYPE} topic whose frame_id is on a foot")
     doc["friction_coefficient"] = 0.8
@@ -228,7 +224,7 @@ def _first_messages(log_path: Path) -> dict[str, tuple[str, list[Any]]]:
                 out.setdefault(c.topic, (c.msgtype, []))
             for c, _, raw in reader.messages(conns):
                 msgs = out[c.topic][1]
-                if len(msgs) < (WRENCH_SAMPLES if c.msgtype == WRENCH_TYPE else 1):
+                if len(msgs) < (WRENCH_SAMPLES if c.msgtype in (WRENCH_TYPE, PRESSURE_TYPE) else 1):
                     msgs.append(reader.deserialize(raw, c.msgtype))
     except Exception as err:  # rosbags' errors have no common base: any of them means an unreadable log
         raise InputError(log_path, f"cannot read the log: {type(err).__name__}: {err}") from None
@@ -404,6 +400,25 @@ def _foot_of(tree: _Tree, frame: str, bodies: dict[str, str]) -> str | None:
     return None
 
 
+def _on_feet(
+    tree: _Tree,
+    messages: dict[str, tuple[str, list[Any]]],
+    type_name: str,
+    bodies: dict[str, str],
+    notes: Draft,
+) -> Iterator[tuple[str, str, str, list[Any]]]:
+    """(topic, foot, frame_id, messages) of each topic of ``type_name`` whose frame_id is on a foot."""
+    for topic, (ty, msgs) in messages.items():
+        if ty != type_name:
+            continue
+        frame = str(msgs[0].header.frame_id)
+        side = _foot_of(tree, frame, bodies) if frame in tree.links else None
+        if side is None:
+            notes.check.append(f"{topic}: frame_id {frame!r} is on no foot of the URDF: left out")
+            continue
+        yield topic, side, frame, msgs
+
+
 def _wrenches(
     tree: _Tree,
     messages: dict[str, tuple[str, list[Any]]],
@@ -412,18 +427,11 @@ def _wrenches(
     notes: Draft,
 ) -> list[dict[str, Any]]:
     out: list[dict[str, Any]] = []
-    for topic, (ty, msgs) in messages.items():
-        if ty != WRENCH_TYPE:
-            continue
-        frame = str(msgs[0].header.frame_id)
-        side = _foot_of(tree, frame, bodies) if frame in tree.links else None
-        if side is None:
-            notes.check.append(f"wrench {topic}: frame_id {frame!r} is on no foot of the URDF: left out")
-            continue
+    for topic, side, frame, msgs in _on_feet(tree, messages, WRENCH_TYPE, bodies, notes):
         sole = feet[side]["sole_frame"]
         kind = "sole_wrench" if frame == sole else "ankle"
-        f = np.array([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in msgs])
-        fz_sole = float(np.median(f @ tree.relative(sole, frame)[:3, :3].T, axis=0)[2])
+        f_sole, _ = _sole_wrench(tree, sole, frame, 1, msgs)
+        fz_sole = float(np.median(f_sole[:, 2]))
         sign = 1 if fz_sole >= 0 else -1
         notes.guessed.append(
             f"F/T {topic}: {side} foot, frame {frame}, {kind}, sign {sign:+d} (median Fz {fz_sole:+.0f} N in {sole})"
@@ -437,22 +445,81 @@ def _wrenches(
     return out
 
 
+def _sole_wrench(
+    tree: _Tree, sole: str, frame: str, sign: int, msgs: list[Any]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Force and moment about the sole origin, in the sole frame (q = 0), of each wrench message (foot's own
+    weight neglected: enough for a sign and for where the pressure cells sit)."""
+    t = tree.relative(sole, frame)
+    f = np.array([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in msgs]) @ t[:3, :3].T
+    m = np.array([[m.wrench.torque.x, m.wrench.torque.y, m.wrench.torque.z] for m in msgs]) @ t[:3, :3].T
+    return sign * f, sign * (m + np.cross(t[:3, 3], f))
+
+
 def _pressures(
-    tree: _Tree, messages: dict[str, tuple[str, list[Any]]], bodies: dict[str, str], notes: Draft
+    tree: _Tree,
+    messages: dict[str, tuple[str, list[Any]]],
+    feet: dict[str, Any],
+    bodies: dict[str, str],
+    ft: list[dict[str, Any]],
+    notes: Draft,
 ) -> list[dict[str, Any]]:
+    """Pressure arrays; each foot's contact points take the cells' names, matched to the corners by where the
+    F/T sensor of the same foot puts the load (mx = sum y_i f_i, my = -sum x_i f_i about the sole origin)."""
     out: list[dict[str, Any]] = []
-    for topic, (ty, msgs) in messages.items():
-        if ty != PRESSURE_TYPE:
+    for topic, side, _, msgs in _on_feet(tree, messages, PRESSURE_TYPE, bodies, notes):
+        cells = [str(n) for n in msgs[0].point_names]
+        out.append({"name": f"pressure_{side}", "topic": topic, "foot": side})
+        points = feet[side]["contact_points"]
+        if len(cells) != len(points):
+            notes.check.append(
+                f"{topic}: {len(cells)} cells {cells} on a foot of {len(points)} contact points"
+            )
             continue
-        frame = str(msgs[0].header.frame_id)
-        side = _foot_of(tree, frame, bodies) if frame in tree.links else None
-        if side is None:
-            side = next((s for s, p in SIDES.items() if p.search(topic.rsplit("/", 1)[-1])), None)
-        if side is None:
-            notes.check.append(f"pressure {topic}: frame_id {frame!r} is on no foot: left out")
-            continue
-        out.append(
-            {"name": f"pressure_{side}", "topic": topic, "foot": side, "points": list(msgs[0].point_names)}
-        )
-        notes.guessed.append(f"pressure {topic}: {side} foot, points {list(msgs[0].point_names)}")
+        wrench = next((s for s in ft if s["foot"] == side), None)
+        order = None
+        if wrench is not None:
+            order = _match_cells(
+                tree, feet[side]["sole_frame"], wrench, messages[wrench["topic"]][1], msgs, points
+            )
+        if order is None:
+            order = list(range(len(cells)))
+            notes.check.append(
+                f"{topic}: cells {cells} taken as the corners {[p['name'] for p in points]} in that order"
+            )
+        else:
+            notes.guessed.append(
+                f"{topic}: cells placed on the corners by the load the F/T {wrench['topic']} sees"
+            )
+        for point, k in zip(points, order, strict=True):
+            point["name"] = cells[k]
+        notes.guessed.append(f"pressure {topic}: {side} foot, cells {cells}")
     return out
+
+
+def _match_cells(
+    tree: _Tree, sole: str, wrench: dict[str, Any], wrench_msgs: list[Any], msgs: list[Any], points: list[Any]
+) -> list[int] | None:
+    """For each corner, the cell whose fitted position is nearest (None when the fit does not place them)."""
+    stamp = lambda ms: np.array([m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in ms])  # noqa: E731
+    tw, tp = stamp(wrench_msgs), stamp(msgs)
+    if len(msgs) < 20 or not np.all(np.diff(tw) >= 0):
+        return None
+    near = np.clip(np.searchsorted(tw, tp), 0, len(tw) - 1)
+    _, m = _sole_wrench(tree, sole, wrench["frame"], wrench["sign"], [wrench_msgs[i] for i in near])
+    cells = np.array([np.asarray(x.normal_force, dtype=np.float64) for x in msgs])
+    loaded = cells.sum(axis=1) > 0.3 * np.nanmax(cells.sum(axis=1))
+    if loaded.sum() < 10:
+        return None
+    x = np.linalg.lstsq(cells[loaded], -m[loaded, 1], rcond=None)[0]
+    y = np.linalg.lstsq(cells[loaded], m[loaded, 0], rcond=None)[0]
+    fitted = np.c_[x, y]
+    corners = np.array([p["xyz"][:2] for p in points])
+    best = min(
+        itertools.permutations(range(len(points))),
+        key=lambda perm: float(np.sum((fitted[list(perm)] - corners) ** 2)),
+    )
+    size = float(np.ptp(corners, axis=0).max())
+    if np.max(np.linalg.norm(fitted[list(best)] - corners, axis=1)) > 0.5 * size:
+        return None
+    return list(best)
