@@ -482,14 +482,14 @@ def _pressures(
             order = _match_cells(
                 tree, feet[side]["sole_frame"], wrench, messages[wrench["topic"]][1], msgs, points
             )
+            if order is not None:
+                notes.guessed.append(
+                    f"{topic}: cells placed on the corners by the load the F/T {wrench['topic']} sees"
+                )
         if order is None:
             order = list(range(len(cells)))
             notes.check.append(
                 f"{topic}: cells {cells} taken as the corners {[p['name'] for p in points]} in that order"
-            )
-        else:
-            notes.guessed.append(
-                f"{topic}: cells placed on the corners by the load the F/T {wrench['topic']} sees"
             )
         for point, k in zip(points, order, strict=True):
             point["name"] = cells[k]
