@@ -27,6 +27,7 @@ EXIT_CODES = """exit status:
   0  no faulty sensor (audit, batch), or done (simulate, inspect, init)
   1  at least one faulty sensor
   2  any error: one line on stderr naming the file and the problem (also when stopped by Ctrl-C or SIGTERM)
+  141  stdout closed before all was printed (| head): quietly, as a process ended by SIGPIPE
 """
 
 FAULT_GRAMMAR = """fault grammar (--fault SENSOR[.CHANNEL]:TYPE[:MAGNITUDE][@START[-END]]):
@@ -135,8 +136,8 @@ def _parser() -> argparse.ArgumentParser:
     n = sub.add_parser(
         "init",
         help="draft a robot configuration for a log from its messages and the robot's URDF",
-        description="Draft a robot configuration (schemas/robot_config.schema.json) for a log: the IMU, "
-        "joints, F/T sensors, feet, soles and contact points guessed from the log's messages and the URDF, "
+        description="Draft a robot configuration (schemas/robot_config.schema.json) for a log: the IMU,\n"
+        "joints, F/T sensors, feet, soles and contact points guessed from the log's messages and the URDF,\n"
         "validated as the audit loads it. Prints what it guessed and what to check.",
         epilog=EXIT_CODES,
         formatter_class=raw,

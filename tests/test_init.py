@@ -105,3 +105,34 @@ def test_init_places_pressure_cells_by_the_load_not_by_their_order(capsys, tmp_p
     draft = json.loads(out.read_text())
     for foot in ("left", "right"):
         assert [p["name"] for p in draft["feet"][foot]["contact_points"]] == ["p4", "p3", "p2", "p1"]
+
+
+def test_init_takes_the_contact_points_from_a_collision_mesh(capsys, tmp_path, sim_trials):
+    """A foot whose collision geometry is a binary STL beside the URDF: its bounding box at the sole."""
+    log = sim_trials["healthy"]
+    # A 0.20 x 0.10 m slab, 2 cm thick, across the sole plane (z = -0.124 m in l_foot), in mm as meshes often are.
+    lo, hi = np.array([-60.0, -50.0, -134.0]), np.array([140.0, 50.0, -114.0])
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    triangles = corners[np.array([[0, 1, 2], [1, 3, 2], [4, 5, 6], [5, 7, 6], [0, 4, 1], [1, 4, 5]])]
+    rec = np.zeros(len(triangles), dtype=np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")]))
+    rec["v"] = triangles
+    (tmp_path / "foot.stl").write_bytes(b"\0" * 80 + np.uint32(len(rec)).tobytes() + rec.tobytes())
+    urdf = log.with_name(log.stem + ".urdf").read_text()
+    collision = (
+        '<collision><origin xyz="0 0 0" rpy="0 0 0"/>'
+        '<geometry><mesh filename="foot.stl" scale="0.001 0.001 0.001"/></geometry></collision>'
+    )
+    head, sep, rest = urdf.partition('<link name="l_foot">')
+    (tmp_path / "robot.urdf").write_text(head + sep + collision + rest)
+    out = tmp_path / "draft.json"
+    code, text, err = _run(
+        capsys, "init", str(log), "--urdf", str(tmp_path / "robot.urdf"), "--out", str(out)
+    )
+    assert code == 0, err
+    assert "left foot: sole frame l_sole, contact points from the collision geometry" in text
+    draft = json.loads(out.read_text())
+    # l_sole is 0.124 m below l_foot's origin, axes aligned: the slab's outline in x and y.
+    assert np.allclose(
+        _points(draft, "left")[:, :2], [[-0.06, 0.05], [0.14, 0.05], [-0.06, -0.05], [0.14, -0.05]]
+    )
+    assert "visual geometry" in text  # the right foot, without the mesh, keeps its visual box

@@ -261,6 +261,7 @@ def _feet(tree: _Tree, log_path: Path, notes: Draft) -> tuple[dict[str, Any], di
 def _sole_outline(tree: _Tree, sole: str, body: str) -> tuple[list[dict[str, Any]], str]:
     """The contact points of a foot: its geometry's outline on the sole plane, and where it came from."""
     group = tree.rigid_group(body)
+    unread = set()
     for tag in ("collision", "visual"):
         corners = []
         for link in group:
@@ -268,17 +269,18 @@ def _sole_outline(tree: _Tree, sole: str, body: str) -> tuple[list[dict[str, Any
                 c = _geometry_corners(g, tree.path.parent)
                 if c is not None:
                     corners.append((tree.relative(sole, link) @ np.c_[c, np.ones(len(c))].T).T[:, :3])
+                unread |= {str(m.get("filename")) for m in g.iter("mesh")} if c is None else set()
         if corners:
-            xy = np.concatenate(corners)
-            return _corner_points(xy), f"from the {tag} geometry's bounding box"
+            return _corner_points(np.concatenate(corners)), f"from the {tag} geometry's bounding box"
+    why = f"meshes not read: {sorted(unread)[:2]}" if unread else "no geometry"
     frames = np.array([tree.relative(sole, n)[:3, 3] for n in group if n != sole])
     on_plane = frames[np.abs(frames[:, 2]) < SOLE_PLANE_M] if frames.size else frames
     if len(on_plane) >= 3:
         return _corner_points(
             on_plane
-        ), f"from the {len(on_plane)} frames fixed to the foot on the sole plane"
+        ), f"from the {len(on_plane)} frames fixed to the foot on the sole plane ({why})"
     box = np.array([[-0.1, -0.05, 0.0], [0.1, 0.05, 0.0]])
-    return _corner_points(box), "a placeholder 0.2 m x 0.1 m rectangle (the foot has no readable geometry)"
+    return _corner_points(box), f"a placeholder 0.2 m x 0.1 m rectangle ({why})"
 
 
 def _geometry_corners(g: ET.Element, urdf_dir: Path) -> np.ndarray | None:
@@ -304,7 +306,8 @@ def _geometry_corners(g: ET.Element, urdf_dir: Path) -> np.ndarray | None:
 
 
 def _stl_bounds(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
-    """The bounding box of a binary STL file (a relative path; package:// and ASCII STL are not read)."""
+    """The bounding box of a binary STL file (a path relative to the URDF; package:// URIs and ASCII STL are
+    not read: the caller says so)."""
     try:
         data = path.read_bytes()
         n = int(np.frombuffer(data, dtype="<u4", count=1, offset=80)[0])
