@@ -73,3 +73,27 @@ def test_estimates_mcap_holds_the_parquet_values_by_mcap_and_by_rosbags(audited)
             [reader.deserialize(raw, c.msgtype).wrench.force.z for c, _, raw in reader.messages(conn)]
         )
         assert np.array_equal(fz, est["right.fz"].to_numpy())
+
+
+def test_estimates_mcap_written_in_blocks_holds_the_same_messages(audited, tmp_path, monkeypatch):
+    """A long trial is written a block of frames at a time: the same messages, in time order, whatever the block."""
+    import grf_audit.io.estimates_mcap as em
+
+    report = json.loads((audited / "report.json").read_text())
+    monkeypatch.setattr(em, "BLOCK_ROWS", 700)
+    stats = em.write_estimates_mcap(audited / "estimates.parquet", tmp_path / "blocks.mcap", report)
+    assert stats.chunks > 4
+
+    def messages(path):
+        with open(path, "rb") as f:
+            return [
+                (c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages(log_time_order=True)
+            ]
+
+    blocked = messages(tmp_path / "blocks.mcap")
+    assert blocked == messages(audited / "estimates.mcap")
+    with open(tmp_path / "blocks.mcap", "rb") as f:
+        chunks = list(make_reader(f).get_summary().chunk_indexes)
+    chunks.sort(key=lambda c: c.chunk_start_offset)
+    # Chunks follow each other in time, none overlapping: the findings' messages went with their frames.
+    assert all(a.message_end_time <= b.message_start_time for a, b in zip(chunks, chunks[1:], strict=False))

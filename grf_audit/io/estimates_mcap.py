@@ -15,6 +15,7 @@ The per-frame topics are serialised as arrays (``grf_audit.io.mcap_writer``): no
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,26 +31,52 @@ WRENCH_COLUMNS = ("fx", "fy", "fz", "mx", "my", "mz")
 WRENCH_FIELDS = tuple(f"wrench.{v}.{a}" for v in ("force", "torque") for a in "xyz")
 FAULTY_CONFIDENCE = 0.7  # README: a finding of this confidence or more makes its sensor faulty
 OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/msg/DiagnosticStatus levels
+BLOCK_ROWS = 200_000  # frames serialised at a time (~25 MB of messages)
 
 
 def write_estimates_mcap(
     parquet_path: str | Path, out_path: str | Path, report: dict[str, Any]
 ) -> WriteStats:
-    """Write ``out_path`` from the audit's ``estimates.parquet`` and its report (sole frames, findings)."""
+    """Write ``out_path`` from the audit's ``estimates.parquet`` and its report (sole frames, findings), a block
+    of BLOCK_ROWS frames at a time, so that memory does not grow with the trial's length."""
     feet = report["robot"]["config"]["feet"]
     columns = ["t_ns"] + [f"{foot}.{c}" for foot in feet for c in ("contact", *WRENCH_COLUMNS)]
-    table = pq.read_table(parquet_path, columns=columns)
-    t_ns = table.column("t_ns").to_numpy().astype(np.int64)
+    t_all = pq.read_table(parquet_path, columns=["t_ns"]).column(0).to_numpy().astype(np.int64)
+    stamps, payloads = _diagnostics(report, int(t_all[0]) if t_all.size else int(report["log"]["start_ns"]))
+    # Block k holds frames [k B, (k + 1) B) and the findings' messages up to the next block's first frame.
+    bounds = np.r_[t_all[BLOCK_ROWS::BLOCK_ROWS], np.iinfo(np.int64).max]
+    taken = np.asarray(np.searchsorted(stamps, bounds))
+
+    def blocks() -> Iterator[list[ChannelData]]:
+        batches = pq.ParquetFile(parquet_path).iter_batches(batch_size=BLOCK_ROWS, columns=columns)
+        for k, batch in enumerate(batches):
+            yield _block(feet, batch, stamps, payloads, int(taken[k - 1]) if k else 0, int(taken[k]))
+        if not t_all.size:  # no frame: the findings' messages alone
+            yield _block(feet, None, stamps, payloads, 0, len(payloads))
+
+    it = blocks()
+    return write_mcap(out_path, next(it), more=it)
+
+
+def _block(
+    feet: dict[str, Any], batch: Any, stamps: np.ndarray, payloads: list[bytes], a: int, b: int
+) -> list[ChannelData]:
+    def column(name: str) -> np.ndarray:
+        return np.zeros(0) if batch is None else batch.column(name).to_numpy(zero_copy_only=False)
+
+    t_ns = column("t_ns").astype(np.int64)
     channels = []
     for foot, spec in feet.items():
-        channels.append(_wrench_channel(foot, spec["sole_frame"], t_ns, table))
-        channels.append(_contact_channel(foot, t_ns, table.column(f"{foot}.contact").to_numpy()))
-    start_ns = int(report["log"]["start_ns"])
-    channels.append(_diagnostics_channel(report, t_ns[0] if t_ns.size else start_ns))
-    return write_mcap(out_path, channels)
+        wrench = np.stack([column(f"{foot}.{c}").astype(np.float64) for c in WRENCH_COLUMNS], axis=1)
+        channels.append(_wrench_channel(foot, spec["sole_frame"], t_ns, wrench))
+        channels.append(_contact_channel(foot, t_ns, column(f"{foot}.contact")))
+    channels.append(
+        ChannelData("/diagnostics", DIAGNOSTIC_ARRAY, stamps[a:b], None, {}, tuple(payloads[a:b]))
+    )
+    return channels
 
 
-def _wrench_channel(foot: str, sole_frame: str, t_ns: np.ndarray, table: Any) -> ChannelData:
+def _wrench_channel(foot: str, sole_frame: str, t_ns: np.ndarray, wrench: np.ndarray) -> ChannelData:
     T = default_typestore().types
     zero = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
     msg = T[WRENCH_STAMPED](
@@ -57,8 +84,8 @@ def _wrench_channel(foot: str, sole_frame: str, t_ns: np.ndarray, table: Any) ->
         wrench=T["geometry_msgs/msg/Wrench"](force=zero, torque=zero),
     )
     values = _stamp(t_ns)
-    for c, field in zip(WRENCH_COLUMNS, WRENCH_FIELDS, strict=True):
-        values[field] = table.column(f"{foot}.{c}").to_numpy().astype(np.float64)
+    for j, field in enumerate(WRENCH_FIELDS):
+        values[field] = wrench[:, j]
     return ChannelData(
         f"/grf_audit/{foot}/wrench", WRENCH_STAMPED, t_ns, _template(WRENCH_STAMPED, msg), values
     )
@@ -70,8 +97,9 @@ def _contact_channel(foot: str, t_ns: np.ndarray, contact: np.ndarray) -> Channe
     return ChannelData(f"/grf_audit/{foot}/contact", BOOL, t_ns, _template(BOOL, msg), values)
 
 
-def _diagnostics_channel(report: dict[str, Any], first_ns: int) -> ChannelData:
-    """One DiagnosticArray at the first frame and at each finding's start and end (statuses as they stand)."""
+def _diagnostics(report: dict[str, Any], first_ns: int) -> tuple[np.ndarray, list[bytes]]:
+    """One DiagnosticArray at the first frame and at each finding's start and end (statuses as they stand):
+    the stamps (sorted) and the serialised messages."""
     start_ns = int(report["log"]["start_ns"])
     end_s = float(report["log"]["duration_s"])
     sensors = report["sensors"]
@@ -81,19 +109,16 @@ def _diagnostics_channel(report: dict[str, Any], first_ns: int) -> ChannelData:
             events.add(float(f["start_s"]))
             if f["end_s"] is not None:
                 events.add(float(f["end_s"]))
-    times = sorted(t for t in events if t <= end_s)
     store = default_typestore()
     T = store.types
     payloads, stamps = [], []
-    for t_s in times:
+    for t_s in sorted(t for t in events if t <= end_s):
         stamp_ns = max(first_ns, start_ns + round(t_s * 1e9))
         statuses = [_status(T, s, t_s) for s in sensors]
         msg = T[DIAGNOSTIC_ARRAY](header=_header(stamp_ns, ""), status=statuses)
         payloads.append(bytes(store.serialize_cdr(msg, DIAGNOSTIC_ARRAY)))
         stamps.append(stamp_ns)
-    return ChannelData(
-        "/diagnostics", DIAGNOSTIC_ARRAY, np.array(stamps, dtype=np.int64), None, {}, tuple(payloads)
-    )
+    return np.array(stamps, dtype=np.int64), payloads
 
 
 def _status(T: Any, sensor: dict[str, Any], t_s: float) -> Any:

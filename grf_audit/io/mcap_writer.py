@@ -15,11 +15,13 @@ half-written output.
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import struct
 import time
 import zlib
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -111,14 +113,16 @@ def write_mcap(
     channels: list[ChannelData],
     metadata: dict[str, dict[str, str]] | None = None,
     chunk_size: int = CHUNK_SIZE,
+    more: Iterable[list[ChannelData]] = (),
 ) -> WriteStats:
-    """Write the channels (and metadata records) to ``path`` atomically."""
+    """Write the channels (and metadata records) to ``path`` atomically. ``more``: later blocks of the same
+    channels in the same order, each written when it comes (a long log's messages need not all be in memory)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     start = time.perf_counter()
     try:
         with open(tmp, "wb") as f:
-            n_msgs, n_chunks = _McapFile(f).write(channels, metadata or {}, chunk_size)
+            n_msgs, n_chunks = _McapFile(f).write(channels, metadata or {}, chunk_size, more)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -253,7 +257,11 @@ class _McapFile:
         return self._emit(data), len(data)
 
     def write(
-        self, channels: list[ChannelData], metadata: dict[str, dict[str, str]], chunk_size: int
+        self,
+        channels: list[ChannelData],
+        metadata: dict[str, dict[str, str]],
+        chunk_size: int,
+        more: Iterable[list[ChannelData]] = (),
     ) -> tuple[int, int]:
         self._emit(MAGIC)
         self._record(Header(profile="ros2", library=LIBRARY))
@@ -285,19 +293,24 @@ class _McapFile:
             offset, length = self._record(Metadata(name=name, metadata=dict(data)))
             metadata_indexes.append(MetadataIndex(offset=offset, length=length, name=name))
 
-        chunk_indexes = self._write_chunks(channels, chunk_size)
+        chunk_indexes = []
+        counts = dict.fromkeys(range(1, len(channels) + 1), 0)
+        all_t: list[int] = []
+        for block in itertools.chain([channels], more):
+            chunk_indexes += self._write_chunks(block, chunk_size)
+            for i, ch in enumerate(block):
+                counts[i + 1] += int(ch.t_ns.shape[0])
+            all_t += [int(f(ch.t_ns)) for ch in block if ch.t_ns.size for f in (np.min, np.max)]
 
         self._record(DataEnd(data_section_crc=self.crc))
-        counts = {i + 1: int(ch.t_ns.shape[0]) for i, ch in enumerate(channels)}
-        all_t = [ch.t_ns for ch in channels if ch.t_ns.size]
         stats = Statistics(
             attachment_count=0,
             channel_count=len(chans),
             channel_message_counts=counts,
             chunk_count=len(chunk_indexes),
             message_count=sum(counts.values()),
-            message_end_time=int(max(int(t.max()) for t in all_t)) if all_t else 0,
-            message_start_time=int(min(int(t.min()) for t in all_t)) if all_t else 0,
+            message_end_time=max(all_t, default=0),
+            message_start_time=min(all_t, default=0),
             metadata_count=len(metadata_indexes),
             schema_count=len(schemas),
         )
