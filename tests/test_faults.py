@@ -77,7 +77,7 @@ def _matrix(streams, sensor):  # (t_ns, (n, c)) of a sensor's channels
     return p.t_ns, p.normal_force
 
 
-@pytest.mark.parametrize("kind", FAULT_TYPES)
+@pytest.mark.parametrize("kind", [k for k in FAULT_TYPES if k != "crosstalk"])  # fz's own: below
 @pytest.mark.parametrize(("sensor", "channel", "col"), [("ft_right", "fz", 2), ("pressure_left", "p3", 2)])
 def test_each_fault_changes_only_its_channel_in_its_interval(
     kind: str, sensor: str, channel: str, col: int
@@ -133,6 +133,29 @@ def test_each_fault_changes_only_its_channel_in_its_interval(
         np.testing.assert_array_equal(x1, v0[idx - lag, col])
 
 
+def test_crosstalk_adds_a_share_of_fz_to_its_channel_only() -> None:
+    fault = parse_fault("ft_left.fx:crosstalk:0.1@0.5-1.2")
+    out = inject_faults(STREAMS, [fault], np.random.default_rng(0))
+    t0, v0 = _matrix(STREAMS, "ft_left")
+    _, v1 = _matrix(out, "ft_left")
+    inside = ((t0 - T0) * 1e-9 >= 0.5) & ((t0 - T0) * 1e-9 < 1.2)
+    np.testing.assert_allclose(v1[inside, 0] - v0[inside, 0], 0.1 * v0[inside, 2])
+    assert np.all(np.abs(v1[inside, 0] - v0[inside, 0]) > 10.0)  # standing: fz ~ +m g / 2 on each sensor
+    np.testing.assert_array_equal(v1[~inside, 0], v0[~inside, 0])
+    np.testing.assert_array_equal(v1[:, 1:], v0[:, 1:])
+    np.testing.assert_array_equal(_matrix(out, "ft_right")[1], _matrix(STREAMS, "ft_right")[1])
+    assert parse_fault(fault.spec()) == fault
+    for bad, why in [
+        ("ft_left.fz:crosstalk:0.1", "other channels"),
+        ("ft_left:crosstalk:0.1", "other channels"),
+        ("pressure_left.p1:crosstalk:0.1", "F/T sensor"),
+        ("ft_left.fx:crosstalk:0", "non-zero"),
+        ("ft_left.fx:crosstalk", "needs a magnitude"),
+    ]:
+        with pytest.raises(ValueError, match=why):
+            parse_fault(bad)
+
+
 def test_faults_apply_in_order_and_whole_sensor() -> None:
     out = inject_faults(
         STREAMS, [parse_fault("ft_left:gain:2"), parse_fault("ft_left.fz:bias:10")], np.random.default_rng(0)
@@ -152,6 +175,7 @@ def test_faults_json_validates_against_its_schema() -> None:
             "pressure_left.p2:stuck@4",
             "ft_left:dropout@5-5.5",
             "pressure_right.*:noise:3",
+            "ft_left.fx:crosstalk:-0.1@2",
         ]
     ]
     doc = faults_to_json(faults)
@@ -173,6 +197,9 @@ def test_faults_json_validates_against_its_schema() -> None:
         [{**doc[0], "magnitude": None}],
         [{k: v for k, v in doc[0].items() if k != "end_s"}],
         [{**doc[3], "magnitude": -1.0}],
+        [{**doc[4], "channel": "fz"}],  # cross-talk of fz into itself is a gain
+        [{**doc[4], "sensor": "pressure_left", "channel": "p1"}],
+        [{**doc[4], "magnitude": 0}],
     ]:
         with pytest.raises(jsonschema.ValidationError):
             jsonschema.validate(bad, schema)

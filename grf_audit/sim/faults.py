@@ -21,6 +21,8 @@ Syntax of one ``--fault SPEC``::
                 average (at least one), at seeded random samples
   delay M       the channel lags by M seconds (> 0): each sample shows the value logged M s earlier
                 (zero-order hold; the first value before the stream begins); stamps are unchanged
+  crosstalk M   adds M × the sensor's fz (F/T channels other than fz; M a share, non-zero): a
+                miscalibrated F/T matrix, e.g. ``ft_left.fx:crosstalk:0.1``
   ============  ==========================================================================================
 
 - START, END: seconds from the first message of the log; the fault acts on samples with
@@ -56,7 +58,19 @@ SENSOR_CHANNELS: dict[str, tuple[str, ...]] = {
 ALL_CHANNELS = "*"
 # Types that take no magnitude, and the constraint on the magnitude of the others.
 NO_MAGNITUDE = ("stuck", "dropout")
-FAULT_TYPES = ("bias", "drift", "gain", "stuck", "dropout", "noise", "saturation", "spikes", "delay")
+FAULT_TYPES = (
+    "bias",
+    "drift",
+    "gain",
+    "stuck",
+    "dropout",
+    "noise",
+    "saturation",
+    "spikes",
+    "delay",
+    "crosstalk",
+)
+CROSSTALK_SOURCE = "fz"  # the channel whose load a cross-talk fault leaks into another
 POSITIVE_MAGNITUDE = ("noise", "saturation", "delay")
 SPIKE_RATE_HZ = 5.0
 
@@ -212,6 +226,8 @@ def _apply(
         at = np.sort(rng.choice(idx, size=count, replace=False))
         sign = rng.choice(np.array([-1.0, 1.0]), size=(count, len(cols)))
         out[np.ix_(at, cols_a)] += sign * m
+    elif kind == "crosstalk":
+        out[sub] += m * values[idx, FT_CHANNELS.index(CROSSTALK_SOURCE)][:, None]
     elif kind == "delay":
         # Zero-order hold: the last sample logged at or before t - delay (the first one before the stream).
         delayed_ns = t_ns[idx] - int(round(m * 1e9))
@@ -255,6 +271,13 @@ def _validate(f: FaultSpec) -> None:
         raise ValueError(f"{f.type} needs a positive magnitude, got {f.magnitude:g}")
     elif f.type == "spikes" and f.magnitude == 0:
         raise ValueError("spikes need a non-zero amplitude")
+    elif f.type == "crosstalk" and f.magnitude == 0:
+        raise ValueError("crosstalk needs a non-zero share of fz")
+    if f.type == "crosstalk" and (valid != FT_CHANNELS or f.channel in (CROSSTALK_SOURCE, ALL_CHANNELS)):
+        raise ValueError(
+            f"crosstalk adds a share of an F/T sensor's fz to one of its other channels, e.g. "
+            f"ft_left.fx:crosstalk:0.1 (got {f.sensor}.{f.channel})"
+        )
     if not math.isfinite(f.start_s) or f.start_s < 0:
         raise ValueError(f"start {f.start_s:g} s must be >= 0 (seconds from the first message)")
     if f.end_s is not None and not (math.isfinite(f.end_s) and f.end_s > f.start_s):
