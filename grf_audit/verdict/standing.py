@@ -36,6 +36,7 @@ QUIET_WINDOW_S = 0.5
 QUIET_JOINT_VELOCITY = 0.1  # rad/s
 QUIET_ANGULAR_RATE = 0.05  # rad/s
 QUIET_SPECIFIC_FORCE_STD = 0.4  # m/s²
+VIBRATION_AVERAGE_S = 0.1  # a moving average's first null at 10 Hz
 QUIET_TRAVEL_M = 0.003  # motion capture: the base's travel over the window
 MIN_STANDING_S = 0.5
 MODEL_AGREEMENT = 0.06  # every sensor's load ratio within this of the common one: the model's mass error
@@ -127,9 +128,14 @@ def standing_frames(
     def rms(x: F64) -> F64:  # the running sums can round a mean of squares to just below zero
         return np.sqrt(np.maximum(mean(x**2), 0.0))
 
+    # The IMU's vibration (10-50 Hz: a structure's, not the body's motion) averaged out first.
+    shake = max(1, round(VIBRATION_AVERAGE_S / dt))
+    gyro = uniform_filter1d(np.nan_to_num(angular_velocity_imu), shake, axis=0, mode="nearest")
     joints = rms(joint_velocity).max(axis=1, initial=0.0)
-    rate = rms(np.linalg.norm(angular_velocity_imu, axis=1))
-    f = np.linalg.norm(specific_force_imu, axis=1)
+    rate = rms(np.linalg.norm(gyro, axis=1))
+    f = np.linalg.norm(
+        uniform_filter1d(np.nan_to_num(specific_force_imu), shake, axis=0, mode="nearest"), axis=1
+    )
     f_std = np.sqrt(np.maximum(mean(f**2) - mean(f) ** 2, 0.0))
     still = (
         (joints < QUIET_JOINT_VELOCITY)
