@@ -3,10 +3,19 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from synthetic_trial import standing_recording
 
 from grf_audit.robot import suralp
-from grf_audit.sim.sensors import EPOCH_BASE_S, SensorNoise, apply_sensor_models
+from grf_audit.sim.sensors import (
+    EPOCH_BASE_S,
+    PROFILES,
+    SensorNoise,
+    SensorProfile,
+    apply_sensor_models,
+    sensor_profile,
+)
+from grf_audit.verdict.response import lowpass
 
 REC = standing_recording(4.0, seed=1)
 
@@ -75,3 +84,98 @@ def test_orientation_error_is_small_and_slow() -> None:
     assert 0.0 < angle.max() < 1.0
     # Slowly varying: the error changes far less in 1 ms than its size.
     assert np.abs(np.diff(angle)).max() < 0.01
+
+
+# --- real-robot profiles ---
+
+
+def test_the_ideal_profile_is_the_default_and_profiles_are_named() -> None:
+    a = apply_sensor_models(REC, np.random.default_rng(4))
+    b = apply_sensor_models(REC, np.random.default_rng(4), profile=sensor_profile("ideal"))
+    for name in a.ft:
+        np.testing.assert_array_equal(a.ft[name].force_sensor, b.ft[name].force_sensor)
+    np.testing.assert_array_equal(a.imu.specific_force_imu, b.imu.specific_force_imu)
+    assert set(PROFILES) == {"ideal", "filtered", "real", "icub"}
+    assert sensor_profile("ideal").model_errors() is None
+    with pytest.raises(ValueError, match="profiles are ideal, filtered, real, icub"):
+        sensor_profile("atlas")
+    with pytest.raises(ValueError, match="encoder_rate_hz"):
+        SensorProfile("x", encoder_rate_hz=2000.0)
+
+
+def test_filtered_ft_is_the_raw_reading_through_a_first_order_lowpass() -> None:
+    """The same noise drawn, the profile's F/T reading is the ideal profile's through the low-pass, every
+    channel; the other streams are untouched."""
+    raw = apply_sensor_models(REC, np.random.default_rng(5))
+    prof = SensorProfile("f", ft_lowpass_hz=5.0)
+    out = apply_sensor_models(REC, np.random.default_rng(5), profile=prof)
+    for name, w in out.ft.items():
+        np.testing.assert_allclose(w.force_sensor, lowpass(w.t_ns, raw.ft[name].force_sensor, 5.0), atol=1e-9)
+        np.testing.assert_allclose(
+            w.torque_sensor, lowpass(w.t_ns, raw.ft[name].torque_sensor, 5.0), atol=1e-9
+        )
+        # The sensor's white noise (0.5 N at 1 kHz) is cut to an eighth (a noise bandwidth of π/2 · 5 Hz).
+        side = "left" if name == "ft_left" else "right"
+        err = w.force_sensor - lowpass(w.t_ns, REC.ft_force_sensor[side], 5.0)
+        assert np.all(np.std(err, axis=0) < 0.25 * SensorNoise().ft_force_noise_std)  # 0.07-0.10 N
+    np.testing.assert_array_equal(out.joints.position, raw.joints.position)
+    np.testing.assert_array_equal(
+        out.pressure["pressure_left"].normal_force, raw.pressure["pressure_left"].normal_force
+    )
+
+
+@pytest.mark.parametrize(("rate_hz", "jitter_s"), [(100.0, 0.002), (200.0, 0.001)])
+def test_slow_encoders_sample_at_their_rate_with_jittered_stamps(rate_hz: float, jitter_s: float) -> None:
+    raw = apply_sensor_models(REC, np.random.default_rng(6))
+    prof = SensorProfile("e", encoder_rate_hz=rate_hz, encoder_stamp_jitter_s=jitter_s)
+    out = apply_sensor_models(REC, np.random.default_rng(6), profile=prof)
+    j = out.joints
+    step = round(1000 / rate_hz)
+    assert j.t_ns.shape[0] == -(-REC.n // step)
+    assert np.all(np.diff(j.t_ns) > 0)
+    nominal = raw.joints.t_ns[::step]
+    jitter = (j.t_ns - nominal) * 1e-9
+    assert jitter_s * 0.85 < np.std(jitter) < jitter_s * 1.15
+    assert np.abs(jitter).max() <= 0.4 * step * 1e-3
+    np.testing.assert_array_equal(j.position, raw.joints.position[::step])  # sampled at the nominal instant
+    np.testing.assert_allclose(j.velocity[1:], np.diff(j.position, axis=0) / (step * 1e-3))
+    assert out.imu.t_ns.shape[0] == REC.n  # the other streams keep the control rate
+
+
+def test_imu_vibration_has_its_size_and_band() -> None:
+    raw = apply_sensor_models(REC, np.random.default_rng(7))
+    out = apply_sensor_models(
+        REC, np.random.default_rng(7), profile=SensorProfile("v", imu_vibration_rms=1.3)
+    )
+    shake = out.imu.specific_force_imu - raw.imu.specific_force_imu
+    np.testing.assert_allclose(np.sqrt(np.mean(shake**2, axis=0)), 1.3, rtol=0.1)
+    spectrum = np.abs(np.fft.rfft(shake, axis=0)) ** 2
+    f = np.fft.rfftfreq(shake.shape[0], 1e-3)
+    in_band = (f >= 10.0) & (f <= 50.0)
+    assert spectrum[in_band].sum() > 0.99 * spectrum.sum()
+    gyro = out.imu.angular_velocity_imu - raw.imu.angular_velocity_imu
+    assert 0.01 < np.sqrt(np.mean(gyro**2)) < 0.05
+
+
+def test_crosstalk_reads_a_share_of_fz_in_the_shear_channels() -> None:
+    raw = apply_sensor_models(REC, np.random.default_rng(8))
+    out = apply_sensor_models(
+        REC, np.random.default_rng(8), profile=SensorProfile("c", ft_crosstalk=(-0.1, 0.05))
+    )
+    for side, name in (("left", "ft_left"), ("right", "ft_right")):
+        d = out.ft[name].force_sensor - raw.ft[name].force_sensor
+        fz = REC.ft_force_sensor[side][:, 2]
+        f_lsb = 2 * 2500.0 / 2**16  # one converter step of rounding either way
+        np.testing.assert_allclose(d[:, 0], -0.1 * fz, atol=f_lsb)
+        np.testing.assert_allclose(d[:, 1], 0.05 * fz, atol=f_lsb)
+        assert np.all(d[:, 2] == 0.0)
+
+
+def test_a_payload_is_extra_trunk_mass_for_the_physics() -> None:
+    from grf_audit.robot import suralp
+
+    errors = SensorProfile("p", payload_kg=3.0).model_errors()
+    assert errors is not None and set(errors.mass_scale) == {"trunk"}
+    trunk = next(b for b in suralp.bodies() if b.name == "trunk")
+    assert trunk.mass_kg * errors.mass_scale["trunk"] == pytest.approx(trunk.mass_kg + 3.0)
+    # What the F/T sensors then weigh: test_standing.py (a simulated trial on the icub profile).
