@@ -41,6 +41,7 @@ QUIET_TRAVEL_M = 0.003  # motion capture: the base's travel over the window
 MIN_STANDING_S = 0.5
 MODEL_AGREEMENT = 0.06  # every sensor's load ratio within this of the common one: the model's mass error
 BATCHES = 10
+BATCH_MIN_S = 1.0
 CROSSTALK_MIN = 0.02  # |coefficient| below this is not reported as cross-talk, whatever its interval
 SHEAR_CHANNELS = ("fx", "fy")
 
@@ -178,7 +179,8 @@ def standing_check(
     total = sum(np.asarray(f, dtype=np.float64) for f in force_world.values())
     assert isinstance(total, np.ndarray)
     rows = np.flatnonzero(standing & np.all(np.isfinite(total), axis=1))
-    ratio = _mean95(total[rows, 2] / weight) if rows.size >= BATCHES else None
+    t_s = (t_ns - t_ns[0]) * 1e-9
+    ratio = _mean95(total[rows, 2] / weight, t_s[rows]) if rows.size >= BATCHES else None
     shear_world = total[rows, :2].mean(axis=0) if rows.size else np.full(2, np.nan)
 
     load: dict[str, Estimate95] = {}
@@ -189,14 +191,16 @@ def standing_check(
         if on.sum() >= BATCHES:
             # Ratio of means, the mean residual linearised: (m - r e) / mean(e) has mean zero at the ratio.
             r = float(np.sum(w[on, 2]) / np.sum(e[on, 2]))
-            load[s] = Estimate95(r, _mean95((w[on, 2] - r * e[on, 2]) / np.mean(e[on, 2])).half_width)
+            load[s] = Estimate95(
+                r, _mean95((w[on, 2] - r * e[on, 2]) / np.mean(e[on, 2]), t_s[on]).half_width
+            )
         errs = []
         for ch in SHEAR_CHANNELS:
             j = SHEAR_CHANNELS.index(ch)
             res = w[:, j] - e[:, j]  # in swing the estimate is zero, or the response's decay of the stance
             use = (swing[s] | stance[s]) & np.isfinite(res) & np.isfinite(w[:, 2])
             x = np.column_stack([np.ones(int(use.sum())), w[use, 2]])
-            coef, half = _regression95(x, res[use])
+            coef, half = _regression95(x, res[use], t_s[use])
             offset, crosstalk = Estimate95(coef[0], half[0]), Estimate95(coef[1], half[1])
             errs.append(ShearError(ch, offset, crosstalk, _kind(offset, crosstalk, weight), int(use.sum())))
         shear[s] = tuple(errs)
@@ -255,14 +259,19 @@ def _kind(offset: Estimate95, crosstalk: Estimate95, weight: float) -> str:
     )
 
 
-def _batches(n: int) -> list[slice]:
-    edges = np.linspace(0, n, BATCHES + 1).round().astype(int)
-    return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True) if b > a]
+def _batches(t_s: F64) -> list[NDArray[np.intp]]:
+    """Indices of the frames (times ``t_s``, ascending) in each of up to BATCHES contiguous spans of the
+    trial, each at least BATCH_MIN_S long: a batch must outlast the residual's memory."""
+    span = float(t_s[-1] - t_s[0]) if t_s.size else 0.0
+    length = max(BATCH_MIN_S, span / BATCHES)
+    which = np.floor((t_s - t_s[0]) / length).astype(np.int64) if t_s.size else np.zeros(0, np.int64)
+    edges = np.flatnonzero(np.diff(which)) + 1
+    return [b for b in np.split(np.arange(t_s.size), edges) if b.size]
 
 
-def _mean95(x: F64) -> Estimate95:
+def _mean95(x: F64, t_s: F64) -> Estimate95:
     """Mean and 95 % half-width from batch means of contiguous batches."""
-    means = np.array([np.mean(x[b]) for b in _batches(x.shape[0])])
+    means = np.array([np.mean(x[b]) for b in _batches(t_s)])
     k = means.size
     if k < 2:
         return Estimate95(float(np.mean(x)), float("nan"))
@@ -270,16 +279,17 @@ def _mean95(x: F64) -> Estimate95:
     return Estimate95(float(np.mean(x)), half)
 
 
-def _regression95(x: F64, y: F64) -> tuple[F64, F64]:
+def _regression95(x: F64, y: F64, t_s: F64) -> tuple[F64, F64]:
     """Least-squares coefficients and 95 % half-widths, the scores summed per contiguous batch (a sandwich
     estimate robust to autocorrelation within a batch)."""
-    if y.shape[0] < 2 * BATCHES:
+    batches = _batches(t_s)
+    k = len(batches)
+    if y.shape[0] < 2 * BATCHES or k < 3:
         return np.full(x.shape[1], np.nan), np.full(x.shape[1], np.nan)
     bread = np.linalg.pinv(x.T @ x)
     coef = bread @ (x.T @ y)
     e = y - x @ coef
-    scores = np.array([x[b].T @ e[b] for b in _batches(y.shape[0])])
-    k = scores.shape[0]
+    scores = np.array([x[b].T @ e[b] for b in batches])
     cov = bread @ (scores.T @ scores) @ bread * k / (k - 1)
     return coef, student_t.ppf(0.975, k - 1) * np.sqrt(np.diag(cov))
 
