@@ -44,7 +44,8 @@ MARGIN = 0.05
 CLIP_MADS = 3.0  # clip level of the residual, in robust standard deviations of the unfiltered fit
 GAP_SAMPLES = 5  # a stamp gap longer than this many sample intervals restarts the filter
 COHERENCE_BAND_HZ = (0.5, 10.0)
-ANALYSIS_BAND_HZ = 20.0  # Butterworth order 2, forward and backward
+ANALYSIS_BAND_HZ = 20.0
+MAX_FIT_FRAMES = 50_000  # Butterworth order 2, forward and backward
 # A trial that pins the cut-off down only loosely (few steps, a flat cost) says so: the range of cut-offs whose
 # cost is within this share of the best one's.
 RANGE_SHARE = 0.05
@@ -149,6 +150,15 @@ def _runs(finite: NDArray[np.bool_], broken: NDArray[np.bool_]) -> list[tuple[in
     return list(zip(starts.tolist(), ends.tolist(), strict=True))
 
 
+def _interpolation(t: F64, at: F64) -> tuple[NDArray[np.intp], F64]:
+    """Linear interpolation of samples at ``t`` (ascending) to ``at``: the left sample and the right one's
+    weight (held at the ends, as np.interp)."""
+    at = np.clip(at, t[0], t[-1])
+    lo = np.clip(np.searchsorted(t, at, side="right") - 1, 0, max(t.size - 2, 0))
+    span = t[lo + 1] - t[lo] if t.size > 1 else np.ones_like(at)
+    return lo, np.clip((at - t[lo]) / np.where(span > 0, span, 1.0), 0.0, 1.0)
+
+
 def _delayed(t_ns: I64, y: F64, delay_s: float) -> F64:
     if delay_s <= 0.0:
         return y
@@ -188,18 +198,32 @@ def identify_response(
     # NaN frames of the expected series are held at their neighbour's value only to keep the filter running;
     # they are never fitted.
     filled = _band_limited(_fill(expected), fs)
-    m = _band_limited(_fill(measured), fs)[use]
-    clip = _clip_level(filled[use], m)
+    # The cost is read on at most MAX_FIT_FRAMES of them, evenly spread (a long trial's grid stays cheap).
+    rows = np.flatnonzero(use)
+    rows = rows[:: max(1, -(-rows.size // MAX_FIT_FRAMES))]
+    m = _band_limited(_fill(measured), fs)[rows]
+    clip = _clip_level(filled[rows], m)
     if np.any(clip == 0.0):
         return NO_RESPONSE
     # One channel: its own unit; several: each in its plain fit's robust standard deviations.
     unit = np.ones_like(clip) if one else clip / CLIP_MADS
 
+    t_s = (t_ns - t_ns[0]).astype(np.float64) * 1e-9
+    taps: dict[
+        float, tuple[NDArray[np.intp], F64]
+    ] = {}  # per delay: where the rows read, shared by all cut-offs
+
     def fit(lowpass_hz: float | None, delays: F64) -> list[_Fit]:
         y = lowpass(t_ns, filled, lowpass_hz)
-        return [
-            _Fit(lowpass_hz, float(d), _offset_fit(_delayed(t_ns, y, d)[use], m, clip, unit)) for d in delays
-        ]
+        out = []
+        for d in delays:
+            key = round(float(d), 9)
+            if key not in taps:
+                taps[key] = _interpolation(t_s, t_s[rows] - key)
+            lo, w = taps[key]
+            y_rows = y[lo] * (1.0 - w)[:, None] + y[lo + 1] * w[:, None]
+            out.append(_Fit(lowpass_hz, float(d), _offset_fit(y_rows, m, clip, unit)))
+        return out
 
     top = min(LOWPASS_RANGE_HZ[1], GRID_TOP_SHARE * fs / 2.0)
     coarse_hz = np.geomspace(LOWPASS_RANGE_HZ[0], top, COARSE_LOWPASS_STEPS)
