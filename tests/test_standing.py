@@ -9,6 +9,7 @@ import pytest
 from conftest import REPO, shared_path
 
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
+from grf_audit.robot.model import RobotModel
 from grf_audit.verdict.standing import standing_check, standing_frames
 
 RATE_HZ = 100.0
@@ -157,7 +158,7 @@ def icub_profile_trial(tmp_path_factory):
     path = tmp_path_factory.mktemp("profile") / "icub_profile.mcap"
     write_sensor_streams(path, streams)
     log, cfg = load_trial(path, None)
-    return rec, profile, estimate(log, cfg), align(log, cfg)
+    return rec, profile, estimate(log, cfg), align(log, RobotModel.from_config(cfg))
 
 
 def test_a_simulated_icub_like_robot_shows_its_filter_payload_and_crosstalk(icub_profile_trial) -> None:
@@ -200,7 +201,7 @@ def test_a_healthy_ideal_trial_has_no_shear_error(sim_trials) -> None:
     from grf_audit.verdict.standing import standing_from_estimate
 
     log, cfg = load_trial(sim_trials["healthy"], None)
-    c = standing_from_estimate(estimate(log, cfg), align(log, cfg))
+    c = standing_from_estimate(estimate(log, cfg), align(log, RobotModel.from_config(cfg)))
     assert {x.kind for errs in c.shear.values() for x in errs} == {"none"}
     assert all(abs(r.value - 1.0) < 0.02 for r in c.sensor_load_ratio.values())
 
@@ -245,4 +246,4 @@ def icub_estimate_and_aligned():
     from grf_audit.estimate.align import align
 
     log, cfg = load_trial(log_path, REPO / "sample_logs" / "robots" / "icub.json", urdf=urdf)
-    return estimate(log, cfg), align(log, cfg)
+    return estimate(log, cfg), align(log, RobotModel.from_config(cfg))
