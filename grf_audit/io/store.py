@@ -67,24 +67,16 @@ class Column:
                     shutil.copyfileobj(src, dst, 1 << 22)
         self.rows += other.rows
 
-    def memmap(self) -> np.memmap:
+    def memmap(self) -> np.ndarray:
         self.flush()
-        return np.memmap(self.path, dtype=self.dtype, mode="r", shape=(self.rows,))
+        return mapped(self.path, self.dtype, (self.rows,))
 
     def load(self) -> np.ndarray:
-        self.flush()
-        if self.rows == 0:
-            return np.zeros(0, dtype=self.dtype)
-        return np.fromfile(self.path, dtype=self.dtype, count=self.rows)
+        return self.read(0, self.rows)
 
     def read(self, a: int, b: int) -> np.ndarray:
-        """Rows [a, b), read from disk."""
-        self.flush()
-        if b <= a:
-            return np.zeros(0, dtype=self.dtype)
-        with open(self.path, "rb") as fh:
-            fh.seek(a * self.dtype.itemsize)
-            return np.fromfile(fh, dtype=self.dtype, count=b - a)
+        """Rows [a, b), copied from disk."""
+        return np.array(self.memmap()[a : max(a, b)])
 
     def take(self, rows: np.ndarray) -> np.ndarray:
         """The given rows (mostly one contiguous stretch): their span is read, then indexed."""
@@ -95,82 +87,70 @@ class Column:
 
 
 class ColumnStore:
-    """Named arrays of one length, appended window by window: (m,) arrays, or (m, k) as k columns."""
+    """Named per-frame arrays of a trial whose frame count is known, (rows,) or (rows, k), each one raw file
+    in column order (the k columns one after the other, each a ``Column`` file's format), written a window
+    of rows at a time and read back as a read-only ``np.memmap``: ``array(name)[:, j]`` is one contiguous
+    column, so reading a wrench's Fz maps one column's pages, not six. A fresh map on each ``array`` call:
+    its pages leave the process's resident memory when the caller drops it (a map held for the whole
+    verdict would keep every page it ever touched)."""
 
-    def __init__(self, directory: Path) -> None:
+    def __init__(self, directory: Path, rows: int) -> None:
         self.directory = Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)
-        self._columns: dict[str, list[Column]] = {}
-        self._two_d: set[str] = set()  # names appended as (m, k) arrays
+        self.rows = rows
+        self._arrays: dict[str, tuple[Path, np.dtype, tuple[int, ...]]] = {}
 
-    def append(self, name: str, values: np.ndarray) -> None:
+    def write(self, name: str, a: int, values: np.ndarray) -> None:
+        """Rows [a, a + len(values)) of array ``name`` (made, zero-filled, on its first write)."""
         v = np.asarray(values)
-        width = 1 if v.ndim == 1 else v.shape[1]
-        cols = self._columns.get(name)
-        if cols is None:
-            cols = self._columns[name] = [
-                Column(self.directory / f"{len(self._columns)}_{j}.bin", v.dtype) for j in range(width)
-            ]
-        if len(cols) != width:
-            raise ValueError(f"{name}: {width} columns, earlier windows had {len(cols)}")
-        if v.ndim == 2:
-            self._two_d.add(name)
-        if v.ndim == 1:
-            cols[0].write(v)
-        else:
-            for j, c in enumerate(cols):
-                c.write(v[:, j])
-
-    def flush(self) -> None:
-        """Write every pending row (before another process reads the store)."""
-        for cols in self._columns.values():
-            for c in cols:
-                c.flush()
+        entry = self._arrays.get(name)
+        if entry is None:
+            path = self.directory / f"{len(self._arrays)}.bin"
+            entry = self._arrays[name] = (path, v.dtype, (self.rows, *v.shape[1:]))
+            with open(path, "wb") as fh:
+                fh.truncate(self.rows * int(np.prod(v.shape[1:], dtype=np.int64)) * v.dtype.itemsize)
+        path, dtype, shape = entry
+        if v.shape[1:] != shape[1:]:
+            raise ValueError(f"{name}: rows of shape {v.shape[1:]}, earlier windows had {shape[1:]}")
+        cols = v.reshape(v.shape[0], -1, order="F")  # the trailing axes in the file's (column) order
+        with open(path, "r+b") as fh:
+            for j in range(cols.shape[1]):
+                os.pwrite(
+                    fh.fileno(),
+                    np.ascontiguousarray(cols[:, j], dtype=dtype).tobytes(),
+                    (j * self.rows + a) * dtype.itemsize,
+                )
 
     def __contains__(self, name: str) -> bool:
-        return name in self._columns
+        return name in self._arrays
 
-    def load(self, name: str, column: int | None = None) -> np.ndarray:
-        """The whole array (or one of its columns), read from disk into memory."""
-        cols = self._columns[name]
-        if column is not None:
-            return cols[column].load()
-        if name not in self._two_d:
-            return cols[0].load()
-        return np.column_stack([c.load() for c in cols])
+    def array(self, name: str) -> np.ndarray:
+        """The whole array, mapped (read-only; rows not yet written read as zeros)."""
+        path, dtype, shape = self._arrays[name]
+        return mapped(path, dtype, shape)
 
-    def read(self, name: str, a: int, b: int, column: int | None = None) -> np.ndarray:
-        """Rows [a, b) of the array (or of one of its columns)."""
-        cols = self._columns[name]
-        if column is not None:
-            return cols[column].read(a, b)
-        if name not in self._two_d:
-            return cols[0].read(a, b)
-        return np.column_stack([c.read(a, b) for c in cols])
+    def lazy(self, name: str, *at: int) -> LazyArray:
+        """The array, or its part ``array(name)[:, *at]`` (a column), as a stand-in that maps it only when
+        NumPy asks for its values, or a block of rows (``read(a, b)``): for a reader that must not keep it
+        mapped."""
+        _, dtype, shape = self._arrays[name]
 
-    def lazy(self, name: str, column: int | None = None) -> LazyArray:
-        """The array (or one column) as a stand-in that reads it only when NumPy asks for its values (or a
-        block of rows, ``read(a, b)``)."""
-        cols = self._columns[name]
-        n = cols[0].rows
-        shape = (n, len(cols)) if column is None and name in self._two_d else (n,)
-        return LazyArray(
-            lambda: self.load(name, column), shape, cols[0].dtype, lambda a, b: self.read(name, a, b, column)
-        )
+        def read(a: int, b: int) -> np.ndarray:
+            key: tuple[slice | int, ...] = (slice(a, b), *at)
+            return np.array(self.array(name)[key])
 
-    def reader(self, rows: int) -> ColumnStore:
-        """A read-only copy for another process: the same files, with the ``rows`` they will have once every
-        window is appended (``flush`` after each one; read only rows written so far)."""
-        copy = ColumnStore.__new__(ColumnStore)
-        copy.directory = self.directory
-        copy._columns = {
-            k: [Column(c.path, c.dtype, rows) for c in cols] for k, cols in self._columns.items()
-        }
-        copy._two_d = set(self._two_d)
-        return copy
+        return LazyArray(lambda: read(0, self.rows), shape[:1] + shape[1 + len(at) :], dtype, read)
 
     def close(self) -> None:
         shutil.rmtree(self.directory, ignore_errors=True)
+
+
+def mapped(path: Path, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
+    """The raw file at ``path`` as a read-only array of ``shape``, in column order (Fortran): the store's
+    one format, a column after the other. An empty array for no rows (``np.memmap`` cannot map 0 bytes)."""
+    if 0 in shape:
+        return np.zeros(shape, dtype=dtype)
+    return np.memmap(path, dtype=dtype, mode="r", shape=shape, order="F").view(np.ndarray)
 
 
 def release_memory() -> None:
@@ -239,23 +219,23 @@ class LazyArray:
         return np.asarray(self)[key]
 
 
-class LazyMapping(Mapping[str, Any]):
-    """name -> array, each read from disk when looked up."""
+class LazyMapping(Mapping[str, np.ndarray]):
+    """name -> array, each read (``load(key)``) when looked up, never held."""
 
-    def __init__(self, loaders: dict[str, Callable[[], np.ndarray]]) -> None:
-        self._loaders = loaders
+    def __init__(self, keys: dict[str, str], load: Callable[[str], np.ndarray]) -> None:
+        self._keys, self._load = keys, load
 
-    def __getitem__(self, key: str) -> np.ndarray:
-        return self._loaders[key]()
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self._load(self._keys[name])
 
-    def __contains__(self, key: object) -> bool:
-        return key in self._loaders  # a name, not a read of the array (Mapping's default looks it up)
+    def __contains__(self, name: object) -> bool:
+        return name in self._keys  # a name, not a read of the array (Mapping's default looks it up)
 
     def __iter__(self) -> Iterator[str]:
-        return iter(self._loaders)
+        return iter(self._keys)
 
     def __len__(self) -> int:
-        return len(self._loaders)
+        return len(self._keys)
 
 
 class ParquetSink:

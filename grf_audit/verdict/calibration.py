@@ -19,10 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from grf_audit.verdict.detect import FLOOR_STANCE, FLOOR_SWING
-from grf_audit.verdict.residuals import FRAME_BLOCK, ChannelResidual
+from grf_audit.robot.config import RobotConfig
+from grf_audit.verdict.detect import FLOOR_STANCE, FLOOR_SWING, Finding
+from grf_audit.verdict.residuals import FRAME_BLOCK, ChannelResidual, EstimateArrays
 
 CALIBRATION_BLOCK_S = 2.0
+START_UP_S = 0.3  # the first frames carry the smoothers' start-up; not used for model checks
 T_95 = 2.0  # two-sided 95 % for the block counts we see (a Student t with >= 5 blocks is within 15 % of it)
 MASS_RATIO_TOLERANCE = 0.005  # beyond this, with a 95 % interval that excludes 1, the model's mass is off
 MIN_GAIN_RANGE = 0.1  # a gain is fitted only where the expected value spans this much of the load scale
@@ -181,3 +183,37 @@ def mass_consistency(
     ]
     ci = float(T_95 * np.std(per, ddof=1) / np.sqrt(len(per))) if len(per) >= 3 else float("inf")
     return MassConsistency(ratio, ci, len(per))
+
+
+def calibrate_trial(
+    start_ns: int,
+    end_ns: int,
+    config: RobotConfig,
+    est: EstimateArrays,
+    channels: Iterable[ChannelResidual],
+    findings: list[Finding],
+) -> tuple[list[ChannelCalibration], MassConsistency | None]:
+    """Per-channel offset/gain (fitted since the latest offset finding on that channel) and the model's mass
+    consistency (on frames where no F/T sensor is under suspicion). ``start_ns`` / ``end_ns``: the log's span,
+    the origin and the open end of the findings' times."""
+    onsets: dict[tuple[str, str], int] = {}
+    ft_names = {s.name for s in config.ft_sensors}
+    suspicious = np.zeros(est.t_ns.shape, dtype=bool)
+    for f in findings:
+        f_start = start_ns + int(round(f.start_s * 1e9))
+        if f.type in ("bias", "drift", "gain"):
+            onsets[(f.sensor, f.channel)] = max(onsets.get((f.sensor, f.channel), f_start), f_start)
+        if f.sensor in ft_names:
+            f_end = end_ns if f.end_s is None else start_ns + int(round(f.end_s * 1e9))
+            suspicious |= (est.t_ns >= f_start) & (est.t_ns <= f_end)
+    calibration = calibrate(channels, onsets)
+    ft_present = set(est.measured_ft_wrench_sole)
+    if {s.foot for s in config.ft_sensors if s.name in ft_present} != set(config.feet):
+        return calibration, None  # the sum over all feet needs a sensor on every foot
+    measured = np.zeros(est.t_ns.shape)  # the sensors' Fz summed as sum() adds them (0 + the first, ...)
+    for s in config.ft_sensors:
+        if s.name in ft_present:
+            measured += est.measured_ft_wrench_sole[s.name][:, 2]
+    settled = est.t_ns >= est.t_ns[0] + int(START_UP_S * 1e9)
+    valid = settled & ~suspicious
+    return calibration, mass_consistency(est.t_ns, measured, est.total_force_world[:, 2], valid)

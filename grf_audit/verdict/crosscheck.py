@@ -10,20 +10,13 @@ with the estimate is blamed. When the estimate cannot tell them apart, both are 
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import RobotConfig
+from grf_audit.types import F64, I64
 from grf_audit.verdict.detect import DetectionContext, Finding, OffsetDetector, _overlaps_any
-from grf_audit.verdict.residuals import (
-    FRAME_BLOCK,
-    ChannelResidual,
-    _masks,
-    _near_change,
-    ft_sole_column,
-    pressure_block,
-    pressure_sum,
-    sole_wrench_column,
-)
+from grf_audit.verdict.residuals import ChannelResidual, EstimateArrays, masks, near_change
 
 # The estimate sides with one sensor when the other's mismatch with it is this many times larger.
 BLAME_RATIO = 2.0
@@ -33,16 +26,15 @@ SENSORS_AGREE_RATIO = 0.3
 
 
 def cross_check(
-    est, config: RobotConfig, ctx: DetectionContext, known: list[Finding] | None = None
+    est: EstimateArrays, config: RobotConfig, ctx: DetectionContext, known: list[Finding] | None = None
 ) -> list[Finding]:
     """Findings from the pressure-sum vs F/T-Fz comparison of every foot that has both sensors.
 
     A mismatch already explained by a ``known`` finding (on the F/T sensor's Fz, or on any point or all of the
     pressure array, overlapping in time) is not reported again.
 
-    Whole-trial arrays are read one column at a time (``compare.ft_sole_column`` and the like): a foot holds
-    the pressure sum, the F/T Fz and their difference while the detector runs, and reads the estimate's Fz
-    only for a finding's blame.
+    A foot holds the pressure sum, the F/T Fz and their difference while the detector runs, and reads the
+    estimate's Fz only for a finding's blame.
     """
     out: list[Finding] = []
     weight = est.total_mass_kg * GRAVITY_M_S2
@@ -57,13 +49,19 @@ def cross_check(
 
 
 def _cross_check_foot(
-    est, p_name: str, ft_name: str, foot: str, weight: float, ctx: DetectionContext, known: list[Finding]
+    est: EstimateArrays,
+    p_name: str,
+    ft_name: str,
+    foot: str,
+    weight: float,
+    ctx: DetectionContext,
+    known: list[Finding],
 ) -> list[Finding]:
-    p_sum = pressure_sum(est, p_name)
-    ft_fz = ft_sole_column(est, ft_name, 2)
+    p_sum = np.sum(est.measured_pressure[p_name], axis=1)
+    ft_fz = est.measured_ft_wrench_sole[ft_name][:, 2]
     contact = np.asarray(est.feet[foot].contact, dtype=bool)
     # Swing: both must read zero; contact (any phase): both read the same load.
-    near = _near_change(contact, est.t_ns)
+    near = near_change(contact, est.t_ns)
     swing, loaded = (~contact, contact) if near is None else (~contact & ~near, contact & ~near)
     del near
     ch = ChannelResidual(
@@ -90,14 +88,24 @@ def _cross_check_foot(
     del ch, swing, loaded
     out: list[Finding] = []
     if found:
-        _, stance = _masks(est, foot)
-        est_fz = sole_wrench_column(est, foot, 2)
+        _, stance = masks(est, foot)
+        est_fz = est.feet[foot].wrench_sole[:, 2]
         for f in found:
             out.extend(_blame(f, p_name, ft_name, p_sum, ft_fz, est_fz, stance, est.t_ns, ctx))
     return out
 
 
-def _blame(f: Finding, p_name: str, ft_name: str, p_sum, ft_fz, est_fz, stance, t_ns, ctx) -> list[Finding]:
+def _blame(
+    f: Finding,
+    p_name: str,
+    ft_name: str,
+    p_sum: F64,
+    ft_fz: F64,
+    est_fz: F64,
+    stance: NDArray[np.bool_],
+    t_ns: I64,
+    ctx: DetectionContext,
+) -> list[Finding]:
     t0 = ctx.start_ns + int(f.start_s * 1e9)
     t1 = ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
     sel = _frames_during(stance, t_ns, t0, t1)
@@ -158,7 +166,7 @@ MIN_SPIKES = 3  # as the noise detector: fewer spike frames are no spikes findin
 
 
 def drop_estimate_errors(
-    findings: list[Finding], est, config: RobotConfig, ctx: DetectionContext
+    findings: list[Finding], est: EstimateArrays, config: RobotConfig, ctx: DetectionContext
 ) -> list[Finding]:
     """Drop the findings that the foot's two redundant sensors contradict.
 
@@ -171,7 +179,7 @@ def drop_estimate_errors(
     so a spikes finding left with fewer than MIN_SPIKES spike frames of its own is dropped. The other
     sensor-level findings (stuck, dropout, noise, saturation, delay) are kept.
     """
-    findings = _drop_impacts(findings, _sensor_feet(config))
+    findings = _drop_impacts(findings, sensor_feet(config))
     weight = est.total_mass_kg * GRAVITY_M_S2
     pairs = {}
     # Names only: a stored view's membership test would read the array.
@@ -183,8 +191,8 @@ def drop_estimate_errors(
     if not pairs:
         return findings
     ft_names = {s.name for s in config.ft_sensors}
-    foot_of = _sensor_feet(config)
-    stances: dict[str, np.ndarray] = {}
+    foot_of = sensor_feet(config)
+    stances: dict[str, NDArray[np.bool_]] = {}
     keep = []
     for f in findings:
         foot = foot_of.get(f.sensor)
@@ -194,14 +202,14 @@ def drop_estimate_errors(
             keep.append(f)
             continue
         if foot not in stances:
-            stances[foot] = _masks(est, foot)[1]
+            stances[foot] = masks(est, foot)[1]
         p_name, ft_name = pairs[foot]
         if not _sensors_agree_estimate_off(f, est, config, foot, p_name, ft_name, weight, ctx, stances[foot]):
             keep.append(f)
     return keep
 
 
-def _sensor_feet(config: RobotConfig) -> dict[str, str]:
+def sensor_feet(config: RobotConfig) -> dict[str, str]:
     """Each F/T and pressure sensor's foot, by sensor name."""
     feet = {s.name: s.foot for s in config.ft_sensors}
     feet.update({p.name: p.foot for p in config.pressure_sensors})
@@ -233,27 +241,31 @@ def _drop_impacts(findings: list[Finding], foot_of: dict[str, str]) -> list[Find
     return keep
 
 
-def _sensors_agree_estimate_off(f, est, config, foot, p_name, ft_name, weight, ctx, stance) -> bool:
+def _sensors_agree_estimate_off(
+    f: Finding,
+    est: EstimateArrays,
+    config: RobotConfig,
+    foot: str,
+    p_name: str,
+    ft_name: str,
+    weight: float,
+    ctx: DetectionContext,
+    stance: NDArray[np.bool_],
+) -> bool:
     """Over the single-support stance frames of ``f``'s interval: the pressure array's wrench (Fz, Mx, My)
     against the F/T sensor's, and the F/T sensor's against the estimate's (see ``drop_estimate_errors``).
-
-    Only the interval's stance frames are gathered, a block of rows at a time: a finding that lasts the
-    whole trial holds three columns of its stance frames per side, not the trial's (n, 6) wrenches."""
+    Only those frames of the three columns are gathered, not the trial's (n, 6) wrenches."""
     pts = config.feet[foot].contact_points_sole
     t0 = ctx.start_ns + int(f.start_s * 1e9)
     t1 = ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
     rows = _frames_during(stance, est.t_ns, t0, t1)
     if rows.size < 50:
         return False  # finiteness below only removes frames
-
-    def from_pressure(a: int, b: int, at: np.ndarray) -> np.ndarray:
-        # The array's wrench about the sole origin: Fz = sum p, Mx = sum y p, My = -sum x p (each frame's
-        # row alone: the same numbers as over the whole trial).
-        p = pressure_block(est, p_name, a, b)[at]
-        return np.column_stack([p.sum(axis=1), p @ pts[:, 1], -(p @ pts[:, 0])])
-
-    from_p = _gather(rows, from_pressure)
-    ft = _gather(rows, lambda a, b, at: _columns(est, ft_sole_column, ft_name, a, b, at))
+    # The array's wrench about the sole origin: Fz = sum p, Mx = sum y p, My = -sum x p.
+    p = np.ascontiguousarray(est.measured_pressure[p_name][rows])  # C order: the products' BLAS kernel
+    from_p = np.column_stack([p.sum(axis=1), p @ pts[:, 1], -(p @ pts[:, 0])])
+    del p
+    ft = est.measured_ft_wrench_sole[ft_name][:, 2:5][rows]
     sel = np.all(np.isfinite(from_p), axis=1) & np.all(np.isfinite(ft), axis=1)
     if sel.sum() < 50:
         return False
@@ -266,30 +278,9 @@ def _sensors_agree_estimate_off(f, est, config, foot, p_name, ft_name, weight, c
     from_p /= norm
     d_pair = float(np.median(np.linalg.norm(from_p, axis=1)))
     del from_p
-    e = _gather(rows, lambda a, b, at: _columns(est, sole_wrench_column, foot, a, b, at))
+    e = est.feet[foot].wrench_sole[:, 2:5][rows]
     np.subtract(ft, e, out=e)
     e /= norm
     del ft
     d_est = float(np.median(np.linalg.norm(e, axis=1)))
     return d_pair < SENSORS_AGREE_RATIO * d_est
-
-
-def _columns(est, column, name: str, a: int, b: int, at: np.ndarray) -> np.ndarray:
-    """Frames ``at`` (of rows [a, b)) of a wrench's Fz, Mx, My, (len(at), 3)."""
-    out = np.empty((at.size, 3))
-    for c, j in enumerate((2, 3, 4)):
-        out[:, c] = column(est, name, j, a, b)[at]
-    return out
-
-
-def _gather(rows: np.ndarray, part) -> np.ndarray:
-    """``part(a, b, at)`` over blocks [a, b) of FRAME_BLOCK frames spanning ``rows`` (ascending), ``at`` the
-    block's rows from a, concatenated: the rows' values without the whole trial's columns."""
-    out = []
-    lo, hi = int(rows[0]), int(rows[-1]) + 1
-    for a in range(lo, hi, FRAME_BLOCK):
-        b = min(hi, a + FRAME_BLOCK)
-        i0, i1 = np.searchsorted(rows, [a, b])
-        if i1 > i0:
-            out.append(part(a, b, rows[i0:i1] - a))
-    return np.concatenate(out)

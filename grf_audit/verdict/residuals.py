@@ -15,13 +15,16 @@ leaks into through the lever arm.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
 from grf_audit.errors import ConfigError
+from grf_audit.estimate.estimator import Estimates
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import FtSensorConfig, RobotConfig
 from grf_audit.types import F64, I64
@@ -66,11 +69,11 @@ def _sensor_in_sole(model: pin.Model, sole_frame: str, sensor_frame: str, source
 
 def _guarded(mask: NDArray[np.bool_], contact: NDArray[np.bool_], t_ns: I64) -> NDArray[np.bool_]:
     """``mask`` minus every frame within TRANSITION_GUARD_S of a change of ``contact``."""
-    near = _near_change(contact, t_ns)
+    near = near_change(contact, t_ns)
     return mask if near is None else mask & ~near
 
 
-def _near_change(contact: NDArray[np.bool_], t_ns: I64) -> NDArray[np.bool_] | None:
+def near_change(contact: NDArray[np.bool_], t_ns: I64) -> NDArray[np.bool_] | None:
     """Frames within TRANSITION_GUARD_S of a change of ``contact`` (``t_ns`` ascending); None: no change.
 
     Each change marks the frames of [t - guard, t + guard] (two searches per change, not per frame): a
@@ -93,17 +96,51 @@ def _near_change(contact: NDArray[np.bool_], t_ns: I64) -> NDArray[np.bool_] | N
     return np.cumsum(edges[:-1], dtype=np.int8) > 0
 
 
-def _masks(est, foot: str) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+class FootArrays(Protocol):
+    """What the verdict reads of one foot's estimate (``estimator.FootEstimate``, or the stored one)."""
+
+    @property
+    def contact(self) -> NDArray[np.bool_]: ...  # (n,)
+
+    @property
+    def wrench_sole(self) -> F64: ...  # (n, 6) fx fy fz mx my mz, ground on foot, sole frame
+
+
+class EstimateArrays(Protocol):
+    """What the verdict reads of a trial's estimates, whole-trial arrays: ``estimator.Estimates`` in memory,
+    or ``results.StoredEstimates`` mapped from the column store (the same arrays, read when touched)."""
+
+    @property
+    def t_ns(self) -> I64: ...
+
+    @property
+    def total_mass_kg(self) -> float: ...
+
+    @property
+    def feet(self) -> Mapping[str, FootArrays]: ...
+
+    @property
+    def measured_ft_wrench_sole(self) -> Mapping[str, F64]: ...  # sensor -> (n, 6), as wrench_sole
+
+    @property
+    def measured_pressure(self) -> Mapping[str, F64]: ...  # sensor -> (n, k) N
+
+    @property
+    def total_force_world(self) -> F64: ...  # (n, 3)
+
+
+def masks(est: EstimateArrays, foot: str) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """``foot``'s observable frames: swing (the others down) and single-support stance, far from a change."""
     contact = np.asarray(est.feet[foot].contact, dtype=bool)
     other = [f for f in est.feet if f != foot]
     others_down = np.zeros_like(contact)
     for f in other:
         others_down |= np.asarray(est.feet[f].contact, dtype=bool)
-    near_own = _near_change(contact, est.t_ns)
+    near_own = near_change(contact, est.t_ns)
     swing = ~contact & others_down
     stance = contact & ~others_down
     for f in other:
-        near = _near_change(np.asarray(est.feet[f].contact, dtype=bool), est.t_ns)
+        near = near_change(np.asarray(est.feet[f].contact, dtype=bool), est.t_ns)
         if near is not None:
             stance &= ~near
     if near_own is not None:
@@ -112,52 +149,7 @@ def _masks(est, foot: str) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
     return swing, stance
 
 
-# Per-frame (n, k) arrays of the estimates, a column or a block of rows at a time. ``Estimates`` holds them in
-# memory; a streaming audit's stored view (``pipeline.EstimatesView``) reads from disk only the column and rows
-# asked for, so that a 6-column wrench costs one column's memory (or a block's), not six plus their stacking.
-# Rows [a, b); b None: to the end.
-
-
-def sole_wrench_column(est, foot: str, j: int, a: int = 0, b: int | None = None) -> F64:
-    """Column j (fx fy fz mx my mz) of foot ``foot``'s estimated ground wrench at the sole."""
-    fe = est.feet[foot]
-    read = getattr(fe, "wrench_column", None)
-    return read(j, a, b) if read is not None else np.asarray(fe.wrench_sole)[a:b, j]
-
-
-def ft_sole_column(est, sensor: str, j: int, a: int = 0, b: int | None = None) -> F64:
-    """Column j of F/T sensor ``sensor``'s measured ground wrench at the sole."""
-    read = getattr(est, "measured_ft_column", None)
-    if read is not None:
-        return read(sensor, j, a, b)
-    return np.asarray(est.measured_ft_wrench_sole[sensor])[a:b, j]
-
-
-def pressure_block(est, sensor: str, a: int, b: int) -> F64:
-    """Rows [a, b) of pressure array ``sensor``'s readings, (b - a, points), C order."""
-    read = getattr(est, "measured_pressure_block", None)
-    return read(sensor, a, b) if read is not None else np.asarray(est.measured_pressure[sensor])[a:b]
-
-
-def pressure_sum(est, sensor: str) -> F64:
-    """Per frame, the sum of pressure array ``sensor``'s points: ``np.sum(p, axis=1)`` to the bit, computed
-    over blocks of FRAME_BLOCK frames (each frame's sum is its own), so that a stored view never holds more
-    of the array than a block."""
-    n = int(np.shape(est.t_ns)[0])
-    out = np.empty(n)
-    for a in range(0, n, FRAME_BLOCK):
-        b = min(n, a + FRAME_BLOCK)
-        out[a:b] = np.sum(pressure_block(est, sensor, a, b), axis=1)
-    return out
-
-
-def total_force_column(est, j: int) -> F64:
-    """Column j of the estimated total ground force (world frame)."""
-    read = getattr(est, "total_force_column", None)
-    return read(j) if read is not None else np.asarray(est.total_force_world)[:, j]
-
-
-def ft_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[ChannelResidual]:
+def ft_residuals(est: Estimates, config: RobotConfig, total_mass_kg: float) -> list[ChannelResidual]:
     """Residuals of every F/T sensor, per channel of the sensor's own frame."""
     model = pin.buildModelFromXML(config.urdf_xml, pin.JointModelFreeFlyer())
     out: list[ChannelResidual] = []
@@ -173,7 +165,7 @@ def ft_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[Channel
         # foot-inertia compensation cancels; expected = raw reading - residual is what a healthy sensor reads.
         raw = np.asarray(est.measured_ft_raw[s.name], dtype=np.float64)
         resid = _sole_to_sensor_channels(meas_sole - est_sole, x_sole_sensor, s)
-        swing, stance = _masks(est, s.foot)
+        swing, stance = masks(est, s.foot)
         foot_len = float(np.ptp(foot.contact_points_sole[:, 0]))
         for j, ch in enumerate(FT_CHANNELS):
             scale = weight if j < 3 else weight * foot_len / 2
@@ -209,7 +201,7 @@ def _sole_to_sensor_channels(w_sole: F64, x_sole_sensor: pin.SE3, s: FtSensorCon
     return s.sign * np.hstack([f_s, m_s])
 
 
-def pressure_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[ChannelResidual]:
+def pressure_residuals(est: Estimates, config: RobotConfig, total_mass_kg: float) -> list[ChannelResidual]:
     """Residuals of every pressure array: per point, the single-point fault that best explains the observable
     part of the mismatch (in stance) or the reading itself (in swing, where every point must read zero)."""
     out: list[ChannelResidual] = []
@@ -230,7 +222,7 @@ def pressure_residuals(est, config: RobotConfig, total_mass_kg: float) -> list[C
         diag = np.clip(np.diag(proj), 1e-9, None)
         diff = meas - exp
         obs = (diff @ proj.T) / diag  # least-squares single-point fault size, per point
-        swing, stance = _masks(est, s.foot)
+        swing, stance = masks(est, s.foot)
         for j, name in enumerate(foot.point_names):
             # Swing: compare directly; stance: the observable projection.
             r = np.where(swing, diff[:, j], obs[:, j])

@@ -35,6 +35,7 @@ from grf_audit.parallel import parallel_allowed
 from grf_audit.robot.config import RobotConfig
 
 if TYPE_CHECKING:
+    from grf_audit.results import ChannelMeta
     from grf_audit.viz.data import RerunTarget, RobotScene, Series
     from grf_audit.viz.rerun import RecordingWriter
 
@@ -142,13 +143,13 @@ class _TruthLine(LazyArray):
 class _Bands:
     """Per channel the band's two half-widths and per foot its swing / stance masks, known at ``end``."""
 
-    widths: dict[str, tuple[float, float]]
+    widths: dict[tuple[str, str], tuple[float, float]]  # (sensor, channel) ->
     masks: dict[str, tuple[np.ndarray, np.ndarray]]
 
 
 def audit_series(
     config: RobotConfig,
-    meta: Sequence[Any],  # pipeline._ChannelMeta
+    meta: Sequence[ChannelMeta],
     measured_ft: Sequence[str],
     store: ColumnStore,
     truth: _Truth,
@@ -174,11 +175,13 @@ def audit_series(
                 Series(entity, "truth", LazyArray(lambda: read(0, n), (n,), np.float64, read), unit)
             )
 
-    def banded(key: str, foot: str, sign: float) -> LazyArray:
+    def banded(m: ChannelMeta, sign: float) -> LazyArray:
+        expected = store.lazy(m.key, 1, m.index)
+
         def read(a: int, b: int) -> np.ndarray:
-            swing, stance = bands.masks[foot]
-            return store.read(f"{key}/expected", a, b) + sign * band_per_frame(
-                bands.widths[key], swing[a:b], stance[a:b]
+            swing, stance = bands.masks[m.foot]
+            return expected.read(a, b) + sign * band_per_frame(
+                bands.widths[(m.sensor, m.channel)], swing[a:b], stance[a:b]
             )
 
         return LazyArray(lambda: read(0, n), (n,), np.float64, read)
@@ -186,13 +189,13 @@ def audit_series(
     pressure_foot = {p.name: p.foot for p in config.pressure_sensors}
     for m in meta:
         entity = f"sensors/{m.sensor}/{m.channel}"
-        series.append(Series(entity, "measured", store.lazy(f"{m.key}/measured"), m.unit))
-        series.append(Series(entity, "estimated", store.lazy(f"{m.key}/expected"), m.unit))
-        series.append(Series(entity, "estimated_lo", banded(m.key, m.foot, -1.0), m.unit))
-        series.append(Series(entity, "estimated_hi", banded(m.key, m.foot, 1.0), m.unit))
+        series.append(Series(entity, "measured", store.lazy(m.key, 0, m.index), m.unit))
+        series.append(Series(entity, "estimated", store.lazy(m.key, 1, m.index), m.unit))
+        series.append(Series(entity, "estimated_lo", banded(m, -1.0), m.unit))
+        series.append(Series(entity, "estimated_hi", banded(m, 1.0), m.unit))
         if m.kind == "pressure":  # a pressure channel reads the point's normal force itself
             truth_series(entity, f"{pressure_foot[m.sensor]}.{m.channel}.fz", m.unit)
-        series.append(Series(entity, "residual", store.lazy(f"{m.key}/residual"), m.unit))
+        series.append(Series(entity, "residual", store.lazy(m.key, 2, m.index), m.unit))
 
     for foot in config.feet:
         ft_here = [s.name for s in config.ft_sensors if s.foot == foot and s.name in measured_ft]
@@ -201,16 +204,14 @@ def audit_series(
             # The band is on the sensor tabs; here it would add 24 lines to 168 (+14 % to the file).
             series.append(Series(entity, "estimated", store.lazy(f"feet/{foot}/wrench", j), unit))
             for s in ft_here:
-                series.append(Series(entity, f"measured_{s}", store.lazy(f"ft/{s}/sole", j), unit))
+                series.append(Series(entity, f"measured_{s}", store.lazy(f"ft/{s}", j), unit))
             truth_series(entity, f"{foot}.{name}", unit)
         for i, point in enumerate(config.feet[foot].point_names):
             entity = f"feet/{foot}/{point}"
             series.append(Series(entity, "estimated", store.lazy(f"feet/{foot}/points", i), "N"))
             for m in meta:
                 if m.kind == "pressure" and m.foot == foot and m.channel == point:
-                    series.append(
-                        Series(entity, f"measured_{m.sensor}", store.lazy(f"{m.key}/measured"), "N")
-                    )
+                    series.append(Series(entity, f"measured_{m.sensor}", store.lazy(m.key, 0, m.index), "N"))
             truth_series(entity, f"{foot}.{point}.fz", "N")
     truth.copy([s.values.column for s in series if isinstance(s.values, _TruthLine)])
     return series
@@ -228,7 +229,7 @@ class _Job:
         self.truth_path, self.scratch = truth_path, scratch
         self.writer: RecordingWriter | None = None
         self.store: ColumnStore | None = None
-        self.meta: Sequence[Any] = ()
+        self.meta: Sequence[ChannelMeta] = ()
         self.bands = _Bands({}, {})
         self.feet_paths: list[str] = []
         self.sensor_paths: list[str] = []
@@ -242,7 +243,7 @@ class _Job:
         config: RobotConfig,
         frame_t_ns: np.ndarray,
         store: ColumnStore,
-        meta: Sequence[Any],
+        meta: Sequence[ChannelMeta],
         measured_ft: Sequence[str],
         first_scene: Path | None,
     ) -> None:
@@ -289,8 +290,8 @@ class _Job:
         self.bands.masks.update(masks)
         for m in self.meta:
             swing, stance = masks[m.foot]
-            residual = store.load(f"{m.key}/residual")
-            self.bands.widths[m.key] = residual_band_widths(residual, swing, stance)
+            residual = np.asarray(store.lazy(m.key, 2, m.index))
+            self.bands.widths[(m.sensor, m.channel)] = residual_band_widths(residual, swing, stance)
         w.send_series(0, n, self.sensor_paths)
         w.send_phases(phases)
 

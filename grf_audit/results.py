@@ -1,0 +1,227 @@
+"""A streamed audit's per-frame results: collected window by window, read back as one trial's estimates.
+
+Each window's kept frames go to the column store (``grf_audit.io.store``): every sensor channel's measured,
+expected and residual values, the feet's estimated wrenches and point forces, the F/T sensors' readings at the
+sole, the total force. Small per-frame arrays (stamps, phases, contact and observability masks) stay in
+memory. Once the trial is complete, ``StoredEstimates`` and ``StoredChannels`` give the verdict the whole
+trial as arrays mapped from the store (``residuals.EstimateArrays``, a sequence of ``ChannelResidual``): the
+verdict is written once, on arrays, and memory holds only what it touches at a time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import overload
+
+import numpy as np
+
+from grf_audit.estimate.estimator import Estimates, estimate_columns
+from grf_audit.io.store import ColumnStore, LazyMapping, ParquetSink
+from grf_audit.robot.config import RobotConfig
+from grf_audit.stream import WindowPlan, slice_frames
+from grf_audit.verdict.crosscheck import sensor_feet
+from grf_audit.verdict.residuals import ChannelResidual, ft_residuals, masks, pressure_residuals
+
+
+@dataclass(frozen=True)
+class ChannelMeta:
+    """A stored channel without its arrays: ``index`` is its column in its sensor's ``ch/<sensor>`` array."""
+
+    sensor: str
+    kind: str
+    channel: str
+    unit: str
+    load_scale: float
+    foot: str
+    index: int
+
+    @property
+    def key(self) -> str:
+        return f"ch/{self.sensor}"
+
+
+class StoredChannels(Sequence[ChannelResidual]):
+    """The trial's channel residuals, each mapped from the column store when it is reached (a sequence of
+    ``ChannelResidual``): the detectors, the calibration and the report visit them one at a time."""
+
+    def __init__(
+        self,
+        store: ColumnStore,
+        meta: list[ChannelMeta],
+        t_ns: np.ndarray,
+        masks: dict[str, tuple[np.ndarray, np.ndarray]],
+    ) -> None:
+        self.store, self.meta, self.t_ns, self.masks = store, meta, t_ns, masks
+
+    def __len__(self) -> int:
+        return len(self.meta)
+
+    def __iter__(self) -> Iterator[ChannelResidual]:
+        for i in range(len(self.meta)):  # one channel at a time: the previous one's map is gone
+            yield self[i]
+
+    @overload
+    def __getitem__(self, i: int) -> ChannelResidual: ...
+
+    @overload
+    def __getitem__(self, i: slice) -> list[ChannelResidual]: ...
+
+    def __getitem__(self, i: int | slice) -> ChannelResidual | list[ChannelResidual]:
+        if isinstance(i, slice):
+            return [self[k] for k in range(len(self))[i]]
+        m = self.meta[i]
+        swing, stance = self.masks[m.foot]
+        parts = self.store.array(m.key)  # (n, 3, channels): measured, expected, residual
+        return ChannelResidual(
+            sensor=m.sensor,
+            kind=m.kind,
+            channel=m.channel,
+            unit=m.unit,
+            t_ns=self.t_ns,
+            measured=parts[:, 0, m.index],
+            expected=parts[:, 1, m.index],
+            residual=parts[:, 2, m.index],
+            swing=swing,
+            stance=stance,
+            load_scale=m.load_scale,
+        )
+
+    def select(self, keys: set[tuple[str, str]]) -> Iterator[ChannelResidual]:
+        for i, m in enumerate(self.meta):
+            if (m.sensor, m.channel) in keys:
+                yield self[i]
+
+
+class StoredFoot:
+    """A foot's estimate over the trial (``residuals.FootArrays``): its contact in memory, the rest mapped."""
+
+    def __init__(self, store: ColumnStore, name: str, contact: np.ndarray) -> None:
+        self.store, self.name, self.contact = store, name, contact
+
+    @property
+    def wrench_sole(self) -> np.ndarray:
+        return self.store.array(f"feet/{self.name}/wrench")
+
+    @property
+    def point_normal_force(self) -> np.ndarray:
+        return self.store.array(f"feet/{self.name}/points")
+
+
+class StoredEstimates:
+    """The trial's estimates that the verdict and the report read (``residuals.EstimateArrays``): small
+    arrays in memory, the others mapped from the column store at each access."""
+
+    def __init__(
+        self,
+        config: RobotConfig,
+        store: ColumnStore,
+        small: dict[str, np.ndarray],
+        mass: float,
+        model: str,
+        measured_ft: tuple[str, ...],
+        pressure: tuple[str, ...],
+    ) -> None:
+        self.t_ns = small["t_ns"]
+        self.phase = small["phase"]
+        self.qp_failed = small["qp_failed"]
+        self.total_mass_kg = mass
+        self.model = model
+        self.store = store
+        self.feet = {f: StoredFoot(store, f, small[f"contact/{f}"]) for f in config.feet}
+        self.measured_ft_wrench_sole = LazyMapping({s: f"ft/{s}" for s in measured_ft}, store.array)
+        self.measured_ft_foot = {s.name: s.foot for s in config.ft_sensors}
+        # A pressure array's readings are its channels' measured values, (n, points).
+        self.measured_pressure = LazyMapping({s: f"ch/{s}" for s in pressure}, lambda k: store.array(k)[:, 0])
+        self.measured_pressure_foot = {p.name: p.foot for p in config.pressure_sensors}
+
+    @property
+    def n(self) -> int:
+        return int(self.t_ns.shape[0])
+
+    @property
+    def total_force_world(self) -> np.ndarray:
+        return self.store.array("total_force_world")
+
+
+class Results:
+    """Collects each window's kept frames: small per-frame arrays in memory, the rest in the column store,
+    the estimates table in a Parquet file."""
+
+    def __init__(self, config: RobotConfig, scratch: Path, frame_t_ns: np.ndarray) -> None:
+        self.config = config
+        self.frame_t_ns = frame_t_ns  # the trial's timeline: the kept frames' stamps, window after window
+        self.store = ColumnStore(scratch / "record", frame_t_ns.size)
+        self.parquet_path = scratch / "estimates.parquet"
+        self.parquet = ParquetSink(self.parquet_path)
+        self.small: dict[str, np.ndarray] = {}
+        self.channels: list[ChannelMeta] = []
+        self.mass = float("nan")
+        self.model = ""
+        self.measured_ft: tuple[str, ...] = ()
+
+    def _small(self, name: str, a: int, values: np.ndarray) -> None:
+        """Frames [a, a + len(values)) of a per-frame array kept in memory. Each is allocated once for the whole
+        trial: pieces appended per window would sit between the windows' freed working memory, which then
+        could not be reused and stayed resident."""
+        values = np.asarray(values)
+        whole = self.small.get(name)
+        if whole is None:
+            whole = self.small[name] = np.zeros(self.frame_t_ns.size, dtype=values.dtype)
+        whole[a : a + values.shape[0]] = values
+
+    def add(self, plan: WindowPlan, est: Estimates) -> None:
+        """Keeps the window's frames (``plan.keep``) of its estimates."""
+        k0, k1 = plan.keep[0] - plan.first, plan.keep[1] - plan.first
+        a = plan.keep[0]
+        config, store = self.config, self.store
+        self.mass, self.model = float(est.total_mass_kg), est.model
+        self.measured_ft = tuple(est.measured_ft_wrench_sole)
+        # Channels on the whole window (their transition guards look past the kept span), then kept.
+        chans = ft_residuals(est, config, self.mass) + pressure_residuals(est, config, self.mass)
+        by_sensor: dict[str, list[ChannelResidual]] = {}
+        for ch in chans:
+            by_sensor.setdefault(ch.sensor, []).append(ch)
+        first = not self.small
+        for sensor, sc in by_sensor.items():
+            if first:
+                foot = sensor_feet(config)[sensor]
+                self.channels += [
+                    ChannelMeta(sensor, ch.kind, ch.channel, ch.unit, ch.load_scale, foot, j)
+                    for j, ch in enumerate(sc)
+                ]
+            parts = [
+                np.stack([ch.measured[k0:k1], ch.expected[k0:k1], ch.residual[k0:k1]], axis=1) for ch in sc
+            ]
+            store.write(f"ch/{sensor}", a, np.stack(parts, axis=2))
+        kept = slice_frames(est, k0, k1, est.n)
+        if not np.array_equal(kept.t_ns, self.frame_t_ns[a : a + kept.t_ns.size]):
+            raise RuntimeError(
+                f"window of frames [{a}, {a + kept.t_ns.size}) is not the trial's timeline there"
+            )
+        self._small("phase", a, kept.phase)
+        self._small("qp_failed", a, kept.qp_failed)
+        for foot, fe in kept.feet.items():
+            self._small(f"contact/{foot}", a, fe.contact)
+            store.write(f"feet/{foot}/wrench", a, fe.wrench_sole)
+            store.write(f"feet/{foot}/points", a, fe.point_normal_force)
+        for foot in config.feet:
+            swing, stance = masks(est, foot)
+            self._small(f"swing/{foot}", a, swing[k0:k1])
+            self._small(f"stance/{foot}", a, stance[k0:k1])
+        for s, w in kept.measured_ft_wrench_sole.items():
+            store.write(f"ft/{s}", a, w)
+        store.write("total_force_world", a, kept.total_force_world)
+        self.parquet.write(estimate_columns(kept, config))
+
+    def finish(self) -> tuple[StoredEstimates, StoredChannels]:
+        self.parquet.close()
+        small = {"t_ns": self.frame_t_ns, **self.small}  # the timeline itself, not a copy of it
+        foot_masks = {f: (small[f"swing/{f}"], small[f"stance/{f}"]) for f in self.config.feet}
+        channels = StoredChannels(self.store, self.channels, small["t_ns"], foot_masks)
+        pressure = tuple(dict.fromkeys(m.sensor for m in self.channels if m.kind == "pressure"))
+        view = StoredEstimates(
+            self.config, self.store, small, self.mass, self.model, self.measured_ft, pressure
+        )
+        return view, channels
