@@ -67,7 +67,7 @@ def test_estimate_error_seen_by_both_sensors_is_not_a_sensor_fault(tmp_path):
 def test_spikes_both_sensors_of_a_foot_see_are_an_impact_not_a_fault():
     from conftest import SAMPLES
 
-    from grf_audit.verdict.crosscheck import _drop_impacts, _sensor_feet
+    from grf_audit.verdict.crosscheck import _drop_impacts, sensor_feet
     from grf_audit.verdict.detect import Finding
 
     _, cfg = load_trial(SAMPLES / "walk_healthy.mcap", None)
@@ -87,5 +87,5 @@ def test_spikes_both_sensors_of_a_foot_see_are_an_impact_not_a_fault():
         spikes("pressure_right", "p1", [7100, 7101, 7102, 9900]),  # three of its four frames are shared
         Finding("ft_left", "fx", "bias", 1.0, None, 30.0, "N", 1.0, ""),  # not spikes: untouched
     ]
-    kept = _drop_impacts(found, _sensor_feet(cfg))
+    kept = _drop_impacts(found, sensor_feet(cfg))
     assert [(f.sensor, f.channel) for f in kept] == [("ft_right", "fx"), ("ft_left", "fx")]

@@ -67,12 +67,6 @@ def _sensor_in_sole(model: pin.Model, sole_frame: str, sensor_frame: str, source
     return fs.placement.inverse() * ft.placement
 
 
-def _guarded(mask: NDArray[np.bool_], contact: NDArray[np.bool_], t_ns: I64) -> NDArray[np.bool_]:
-    """``mask`` minus every frame within TRANSITION_GUARD_S of a change of ``contact``."""
-    near = near_change(contact, t_ns)
-    return mask if near is None else mask & ~near
-
-
 def near_change(contact: NDArray[np.bool_], t_ns: I64) -> NDArray[np.bool_] | None:
     """Frames within TRANSITION_GUARD_S of a change of ``contact`` (``t_ns`` ascending); None: no change.
 
