@@ -19,6 +19,7 @@ from grf_audit.errors import InputError
 from grf_audit.io.reader import spill_log
 from grf_audit.io.spill import SpilledLog
 from grf_audit.io.store import release_memory
+from grf_audit.parallel import Worker
 from grf_audit.progress import Progress
 from grf_audit.report.build import build_report, report_json, summary_text
 from grf_audit.report.html import render_html
@@ -27,8 +28,9 @@ from grf_audit.robot.config import RobotConfig, config_from_metadata, load_confi
 from grf_audit.stream import DEFAULT_WINDOW_S, estimate_windows, trial_timeline
 from grf_audit.types import TrialLog
 from grf_audit.verdict.run import judge
+from grf_audit.viz.data import RerunTarget
 from grf_audit.viz.scene import robot_scene, scene_rows
-from grf_audit.viz.writer import RecordingProcess, save_scene
+from grf_audit.viz.writer import recording_worker, save_scene
 
 
 @dataclass(frozen=True)
@@ -106,7 +108,7 @@ def run_audit(
     created = False
     done = False
     staging: Path | None = None
-    writer: RecordingProcess | None = None
+    writer: Worker | None = None
     results: Results | None = None
     try:
         spilled, config = open_trial(log_path, robot_config, urdf, scratch / "log")
@@ -114,14 +116,9 @@ def run_audit(
         out_dir.mkdir(parents=True, exist_ok=True)
         staging = Path(tempfile.mkdtemp(prefix=".grf_audit-", dir=out_dir))
         stem = log_path.name.split(".")[0] if log_path.is_file() else log_path.name
-        from grf_audit.viz.data import (
-            RerunTarget,  # Rerun itself: only in the process that writes the recording
-        )
-
         target = rerun or RerunTarget(save_path=staging / f"{stem}.rrd", series_rate_hz=rerun_rate_hz)
-        release_memory()
-        # A file's writer is forked now, while this process is small (its resident size starts from this one's).
-        writer = RecordingProcess(target, stem, spilled.start_ns, _truth_beside(log_path), scratch / "writer")
+        release_memory()  # the reading's freed heap, before the windows' working memory grows
+        writer = recording_worker(target, stem, spilled.start_ns, _truth_beside(log_path), scratch / "writer")
         clock = trial_timeline(spilled)
         frame_t_ns = np.zeros(0, dtype=np.int64) if clock is None else clock.frame_t_ns
         results = Results(config, scratch, frame_t_ns)

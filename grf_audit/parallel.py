@@ -1,9 +1,12 @@
-"""When the audit may use a second process, and a forked helper that hands back one result.
+"""The audit's one helper process: a job that handles messages in order, beside the audit.
 
-An audit forks helpers for work that would otherwise wait its turn on one core (half of a log's chunks, the
-recording). A fork starts with this process's memory, so a helper needs no inputs sent; its result comes
-back pickled through a pipe. Not allowed in a daemonic process (a Dask worker may have no children), with
-``GRF_AUDIT_PARALLEL=0``, or where ``fork`` does not exist: callers then do the same work themselves.
+The job (the Rerun recording's writer, ``grf_audit.viz.writer``) runs in a process *spawned* afresh, never
+forked: a fork would copy the audit's threads' locks (BLAS, Arrow and progress-bar threads run by then) but not
+the threads. The job is pickled to it once; each message goes through a pipe, its large arrays through files
+(a pipe holds 64 kB: a large message would stop the audit until the busy helper reads it). Errors come back
+and are raised in the audit as they were. No helper in a daemonic process (a Dask worker may have no
+children) or with ``GRF_AUDIT_PARALLEL=0``: the job then runs in the audit's process, between its steps, with
+the same result.
 """
 
 from __future__ import annotations
@@ -12,79 +15,179 @@ import multiprocessing as mp
 import os
 import traceback
 from collections.abc import Callable
-from typing import Any
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
 
-from grf_audit.errors import GrfAuditError
+import numpy as np
+
+from grf_audit.errors import GrfAuditError, InputError
 
 
 def parallel_allowed() -> bool:
-    """Whether the audit may fork a helper process (not in a daemonic process such as a Dask worker, which
-    may not have children; not with ``GRF_AUDIT_PARALLEL=0``; not where ``fork`` does not exist)."""
-    return (
-        os.environ.get("GRF_AUDIT_PARALLEL", "1") != "0"
-        and "fork" in mp.get_all_start_methods()
-        and not mp.current_process().daemon
-    )
+    """Whether the audit may start a helper process (not in a daemonic process such as a Dask worker, which
+    may not have children; not with ``GRF_AUDIT_PARALLEL=0``)."""
+    return os.environ.get("GRF_AUDIT_PARALLEL", "1") != "0" and not mp.current_process().daemon
 
 
-class Forked:
-    """``fn()`` run in a forked child. ``result()`` is its return value; an exception it raised is turned by
-    ``describe`` (in the child) into a picklable value that ``result`` hands to ``rebuild`` (in this process),
-    so that the error raised here is the one the same call raises in this process (``describe`` returns None
-    for an error it does not know: a RuntimeError with the child's traceback). A fork copies only the calling
-    thread, not the locks other threads hold: ``fn`` must need none that they use (the audit's helpers read
-    files and compute; a progress bar's or a file-deleting thread may run), and the child leaves with
-    ``os._exit``, never flushing a stream such a thread may have locked."""
+class Job(Protocol):
+    def handle(self, kind: str, *args: Any) -> None: ...
 
-    def __init__(
-        self,
-        fn: Callable[[], Any],
-        describe: Callable[[BaseException], Any],
-        rebuild: Callable[[Any], BaseException],
-    ) -> None:
-        self._rebuild = rebuild
-        ctx = mp.get_context("fork")
-        self._conn, child = ctx.Pipe(duplex=False)
-        self._proc: Any = ctx.Process(target=_child, args=(fn, describe, child), daemon=True)
-        self._proc.start()
-        child.close()
+    def abort(self, err: BaseException) -> None:
+        """Clean up after an error (the audit's or the job's own)."""
 
-    def result(self) -> Any:
+
+class Worker:
+    """``job.handle(kind, *args)`` for each ``send``, in order, in a spawned process (``spawn`` True and
+    ``parallel_allowed()``) or here. A job's first message is ``start``, sent by the worker itself.
+    ``wait`` returns once every message is handled; ``close`` stops the job after an error."""
+
+    def __init__(self, job: Job, scratch: Path, spawn: bool = True) -> None:
+        self._job: Job | None = job
+        self._scratch = scratch
+        self._sent = 0
+        self._proc: Any = None
+        self._conn: Any = None
+        if spawn and parallel_allowed():
+            ctx = mp.get_context("spawn")
+            self._conn, child_conn = ctx.Pipe(duplex=True)
+            self._proc = ctx.Process(target=_worker_main, args=(job, child_conn), daemon=True)
+            self._proc.start()
+            child_conn.close()
+            self._job = None
+        else:
+            self.send("start")
+
+    def send(self, kind: str, *args: Any) -> None:
+        if self._job is not None:
+            try:
+                self._job.handle(kind, *args)
+            except BaseException as err:
+                self._job.abort(err)
+                self._job = None
+                raise
+            return
+        if self._proc is None:
+            raise RuntimeError("the helper process has stopped")
+        self._raise_if_failed(block=False)
+        self._sent += 1
+        args = _arrays_to_files(args, self._scratch / f"message{self._sent}")
+        try:
+            self._conn.send((kind, args))
+        except (BrokenPipeError, OSError):
+            self._raise_if_failed(block=True)
+            raise GrfAuditError("a helper process of the audit stopped") from None
+
+    def wait(self) -> None:
+        """Block until the job has handled every message."""
+        if self._proc is not None:
+            try:
+                self._conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass  # it stopped: its last word says why
+            self._raise_if_failed(block=True, expect_done=True)
+            self.close()
+
+    def _raise_if_failed(self, block: bool, expect_done: bool = False) -> None:
+        if not block and not self._conn.poll():
+            return
         try:
             status, payload = self._conn.recv()
         except (EOFError, OSError):
-            # Killed from outside (out of memory, a signal): nothing of ours to show but that.
-            raise GrfAuditError("a helper process of the audit ended without a result (killed?)") from None
-        finally:
             self.close()
-        if status == "ok":
-            return payload
+            raise GrfAuditError("a helper process of the audit ended without a word (killed?)") from None
+        if status == "done" and expect_done:
+            return
+        self.close()
+        if status == "input_error":
+            raise InputError(*payload)
         if status == "error":
-            raise self._rebuild(payload)
-        raise RuntimeError(f"a helper process failed:\n{payload}")
+            raise GrfAuditError(payload)
+        raise RuntimeError(f"a helper process of the audit failed:\n{payload}")
 
     def close(self) -> None:
-        """Stop the child (if it still runs) and reap it."""
         if self._proc is not None:
-            self._conn.close()
+            self._conn.close()  # the job sees the end of its messages and aborts, unless it is done
+            self._proc.join(timeout=10)
             if self._proc.is_alive():
                 self._proc.kill()
-            self._proc.join()
+                self._proc.join()
             self._proc = None
+        if self._job is not None:
+            job, self._job = self._job, None
+            job.abort(GrfAuditError("the audit stopped"))
 
 
-def _child(fn: Callable[[], Any], describe: Callable[[BaseException], Any], conn: Any) -> None:
+def _worker_main(job: Job, conn: Any) -> None:
     try:
-        out: tuple[str, Any] = ("ok", fn())
-    except BaseException as err:  # noqa: BLE001 - every failure goes back to the parent
-        described = describe(err)
-        out = ("error", described) if described is not None else ("crash", traceback.format_exc())
-    try:
-        conn.send(out)
-    except BaseException:  # noqa: BLE001 - e.g. a result that does not pickle
-        conn.send(("crash", traceback.format_exc()))
+        job.handle("start")
+        while True:
+            try:
+                message = conn.recv()
+            except EOFError:  # the audit stopped (an error of its own)
+                job.abort(GrfAuditError("the audit stopped"))
+                return
+            if message is None:
+                conn.send(("done", None))
+                return
+            kind, args = message
+            job.handle(kind, *_files_to_arrays(args))
+    except InputError as err:
+        job.abort(err)
+        conn.send(("input_error", (err.path, err.problem)))
+    except GrfAuditError as err:
+        job.abort(err)
+        conn.send(("error", str(err)))
+    except BaseException as err:  # noqa: BLE001 (a bug: its traceback goes back to the audit)
+        job.abort(err)
+        conn.send(("bug", traceback.format_exc()))
     finally:
         conn.close()
-        # Out now, without the interpreter's clean-up: it would flush streams whose locks another thread of the
-        # parent (a progress bar) may have held at the fork, and the parent owns every file and directory.
-        os._exit(0)
+
+
+_PIPE_MAX_BYTES = 1 << 16  # larger arrays go as files
+
+
+@dataclass(frozen=True)
+class _ArrayFile:
+    path: Path
+
+
+def _map_leaves(obj: Any, leaf: Callable[[Any], Any]) -> Any:
+    """``obj`` (tuples, lists and dicts of values) with ``leaf`` applied to every value in it."""
+    if isinstance(obj, tuple):
+        return tuple(_map_leaves(v, leaf) for v in obj)
+    if isinstance(obj, list):
+        return [_map_leaves(v, leaf) for v in obj]
+    if isinstance(obj, dict):
+        return {k: _map_leaves(v, leaf) for k, v in obj.items()}
+    return leaf(obj)
+
+
+def _arrays_to_files(obj: Any, stem: Path) -> Any:
+    """``obj`` with each large array in it saved to a file next to ``stem``."""
+    count = [0]
+
+    def to_file(x: Any) -> Any:
+        if not (isinstance(x, np.ndarray) and x.nbytes > _PIPE_MAX_BYTES and x.dtype != object):
+            return x
+        count[0] += 1
+        path = stem.with_name(f"{stem.name}_{count[0]}.npy")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.save(path, x, allow_pickle=False)
+        return _ArrayFile(path)
+
+    return _map_leaves(obj, to_file)
+
+
+def _files_to_arrays(obj: Any) -> Any:
+    """The inverse of ``_arrays_to_files`` (each file read once, then removed)."""
+
+    def from_file(x: Any) -> Any:
+        if not isinstance(x, _ArrayFile):
+            return x
+        array = np.load(x.path, allow_pickle=False)
+        x.path.unlink(missing_ok=True)
+        return array
+
+    return _map_leaves(obj, from_file)

@@ -126,15 +126,11 @@ def test_writer_errors_are_one_line_and_leave_nothing(
 def test_parallel_and_inline_writers_give_the_same_recording(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Every helper process (the log's later half, the writer, half the channels' detectors) or none: the same
-    recording, report and estimates."""
+    """The writer in a helper process or in the audit's: the same recording, report and estimates."""
     import pyarrow.parquet as pq
 
     from grf_audit.audit import run_audit
-    from grf_audit.io import mcap_reader, reader
 
-    monkeypatch.setattr(mcap_reader, "_BATCH_BYTES", 64 * 1024)  # a short log in enough batches to split
-    monkeypatch.setattr(reader, "_TWO_PROCESS_MIN_BATCHES", 2)
     results = {}
     for parallel in ("1", "0"):
         monkeypatch.setenv("GRF_AUDIT_PARALLEL", parallel)

@@ -17,10 +17,8 @@ not a recording, truncated, corrupted, a topic of the wrong type — raises ``In
 from __future__ import annotations
 
 import functools
-import shutil
 import tempfile
 from collections import defaultdict
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,7 +36,6 @@ from grf_audit.io.decode import ChannelDecoder, imu_batch, joint_batch, pressure
 from grf_audit.io.mcap_reader import LIBRARY_ERRORS, MAGIC, McapFile, McapFormatError
 from grf_audit.io.spill import SpilledLog, SpillWriter
 from grf_audit.io.typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore
-from grf_audit.parallel import Forked, parallel_allowed
 from grf_audit.robot.config import RobotConfig
 from grf_audit.types import (
     TopicInfo,
@@ -324,56 +321,9 @@ def _read_mcap(
             return {cid: decoders[t] for t in wanted for cid in topic_channels[t]}
 
         channels = {cid for t in wanted for cid in topic_channels[t]}
-        cut = mf.halfway(channels, _TWO_PROCESS_MIN_BATCHES) if parallel_allowed() else None
-        if cut is None:
-            for _ in mf.read_batches(fresh, channels):
-                _spill_batch(path, sel, decoders, writer, use_header)
-        else:
-            _spill_in_two(path, mf, cut, fresh, channels, sel, decoders, writer, use_header)
-        return infos, mf.metadata, sel
-
-
-# A log of at least this many batches (4 MB of decompressed messages each) is read by two processes.
-_TWO_PROCESS_MIN_BATCHES = 8
-
-
-def _spill_in_two(
-    path: Path,
-    mf: McapFile,
-    cut: int,
-    fresh: Callable[[], dict[int, ChannelDecoder]],
-    channels: set[int],
-    sel: Selection,
-    decoders: dict[str, ChannelDecoder],
-    writer: SpillWriter,
-    use_header: bool,
-) -> None:
-    """The chunks before ``cut`` read here, those after it by a forked child into a directory of its own,
-    appended once both are done (``SpillWriter.extend``): the spill one process writes, in half the time.
-    Errors are the ones one process meets: this half's first, else the child's (rebuilt here)."""
-
-    later_dir = writer.directory / "later"
-
-    def later_half() -> SpillWriter:
-        mf.reopen()  # the file position is shared with the parent's handle
-        part = SpillWriter(later_dir)
-        for _ in mf.read_batches(fresh, channels, slice(cut, None)):
-            _spill_batch(path, sel, decoders, part, use_header)
-        part.flush()
-        return part
-
-    def describe(err: BaseException) -> str | None:
-        known = _input_error(path, "mcap", err)
-        return None if known is None else known.problem
-
-    child = Forked(later_half, describe, lambda problem: InputError(path, problem))
-    try:
-        for _ in mf.read_batches(fresh, channels, slice(None, cut)):
+        for _ in mf.read_batches(fresh, channels):
             _spill_batch(path, sel, decoders, writer, use_header)
-        writer.extend(child.result())
-    finally:
-        child.close()
-        shutil.rmtree(later_dir, ignore_errors=True)
+        return infos, mf.metadata, sel
 
 
 def _read_bag(

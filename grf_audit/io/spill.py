@@ -106,29 +106,6 @@ class SpillWriter:
             for col in s.columns.values():
                 col.flush()
 
-    def extend(self, later: SpillWriter) -> None:
-        """Append what ``later`` read (the batches that follow this writer's, read apart) as if this writer had
-        read them itself: the same columns in the same order, NaN (not bad) where one side lacks a column, a
-        stream's names in order of first appearance, streams first seen later after this writer's."""
-        for topic, ls in later.streams.items():
-            s = self._stream(ls.kind, topic)
-            s.frame_id = s.frame_id or ls.frame_id
-            s.has_velocity |= ls.has_velocity
-            s.has_orientation |= ls.has_orientation
-            if ls.kind == "pressure":
-                s.names = s.names or list(ls.names)
-            else:
-                s.names += [n for n in ls.names if n not in s.names]
-            for name, col in ls.columns.items():
-                mine = s.columns.get(name)
-                if mine is None:  # first seen later: filler for this writer's rows (as ``append`` writes)
-                    mine = s.columns[name] = Column(s.directory / f"{len(s.columns)}.bin", col.dtype)
-                    if s.rows:
-                        mine.write(_filler(col.dtype, s.rows))
-                mine.append_file(col)  # (it writes out what either column still holds first)
-            s.rows += ls.rows
-            s.finish_batch(0)  # this writer's columns that ``later`` never carried
-
     def _stream(self, kind: str, topic: str) -> _SpilledStream:
         s = self.streams.get(topic)
         if s is None:

@@ -48,25 +48,6 @@ class Column:
                 np.concatenate(self.pending).tofile(fh)
             self.pending, self.pending_rows = [], 0
 
-    def append_file(self, other: Column) -> None:
-        """Append another column file's rows (same dtype), copied by the kernel."""
-        if other.dtype != self.dtype:
-            raise ValueError(f"{self.path}: cannot append {other.dtype} rows to {self.dtype}")
-        self.flush()
-        other.flush()
-        if other.rows:
-            size = other.rows * self.dtype.itemsize
-            with open(other.path, "rb") as src, open(self.path, "r+b" if self.path.exists() else "wb") as dst:
-                dst.seek(0, os.SEEK_END)
-                try:  # in the kernel, no copy through this process (not allowed on an O_APPEND file)
-                    while size > 0 and (done := os.copy_file_range(src.fileno(), dst.fileno(), size)) > 0:
-                        size -= done
-                except (AttributeError, OSError):  # elsewhere: through a buffer, from where it stopped
-                    dst.seek(0, os.SEEK_END)
-                    src.seek(other.rows * self.dtype.itemsize - size)
-                    shutil.copyfileobj(src, dst, 1 << 22)
-        self.rows += other.rows
-
     def memmap(self) -> np.ndarray:
         self.flush()
         return mapped(self.path, self.dtype, (self.rows,))

@@ -1,14 +1,14 @@
 """The audit's Rerun recording, written while the trial is still being estimated.
 
-The recording is owned by a writer process of its own, forked when the audit starts (or run in the audit's
-process, between windows, where a process may not have children or with ``GRF_AUDIT_PARALLEL=0``; the
-recording is the same). The audit hands it, over a pipe, what it needs in this order:
+The recording is owned by a writer, ``grf_audit.parallel.Worker``'s job: a process of its own, started when
+the audit starts (or the audit's process, between windows, where a process may not have children or with
+``GRF_AUDIT_PARALLEL=0``; the recording is the same). The audit hands it what it needs in this order:
 
     open        the plots' layout (sensor channels, feet, the first window's 3-D scene), the column store
     window      after each window: that window's frames of the per-foot plots (``feet/...``) and its 3-D scene
     end         once the whole trial is estimated: the sensor channels' plots (``sensors/...``; their estimate
                 band needs the whole trial's residual spread), the gait phases
-    conclude    the findings and the summary; the writer finishes the recording and answers
+    conclude    the findings and the summary; the writer finishes the recording
 
 so that the estimation and then the verdict (in the audit's process) overlap the Rerun encoder (in the
 writer's). The two share files only: the column store (``grf_audit.io.store``: every value is read from disk by
@@ -17,10 +17,8 @@ block of rows, so neither process holds a whole-trial plot) and one scene file p
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import pickle
-import traceback
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -29,9 +27,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from grf_audit.errors import GrfAuditError, InputError
 from grf_audit.io.store import Column, ColumnStore, LazyArray
-from grf_audit.parallel import parallel_allowed
+from grf_audit.parallel import Worker
 from grf_audit.robot.config import RobotConfig
 
 if TYPE_CHECKING:
@@ -238,6 +235,10 @@ class _Job:
     def handle(self, kind: str, *args: Any) -> None:
         getattr(self, f"_{kind}")(*args)
 
+    def _start(self) -> None:
+        # Rerun is imported now, while the audit estimates its first window.
+        from grf_audit.viz import rerun  # noqa: F401
+
     def _open(
         self,
         config: RobotConfig,
@@ -329,156 +330,10 @@ def _load_scene(path: Path) -> tuple[RobotScene, np.ndarray]:
     return scene, t
 
 
-class RecordingProcess:
-    """The audit's side of the writer: ``send`` messages in order, then ``wait`` for the finished recording.
-
-    Errors the writer meets come back here and are raised as they were (a ``GrfAuditError`` with its one-line
-    message); ``close`` stops a writer that is still running (after an error of the audit's own)."""
-
-    def __init__(self, target: RerunTarget, stem: str, start_ns: int, truth_path: Path | None, scratch: Path):
-        self._job: _Job | None = _Job(target, stem, start_ns, truth_path, scratch)
-        self._job_scratch = scratch
-        self._sent = 0
-        self._proc: Any = None
-        self._conn: Any = None
-        # A file is written by the forked writer. A viewer (spawned, or at a URL) is fed from this process:
-        # Rerun's network client does not survive a fork of a process that imported it (it hangs), and a
-        # live viewer is watched, not waited for.
-        if parallel_allowed() and target.save_path is not None:
-            ctx = mp.get_context("fork")
-            self._conn, child_conn = ctx.Pipe(duplex=True)
-            self._proc = ctx.Process(target=_writer_main, args=(self._job, child_conn), daemon=True)
-            self._proc.start()
-            child_conn.close()
-            self._job = None
-
-    def send(self, kind: str, *args: Any) -> None:
-        if self._job is not None:
-            try:
-                self._job.handle(kind, *args)
-            except BaseException as err:
-                self._job.abort(err)
-                self._job = None
-                raise
-            return
-        self._raise_if_failed(block=False)
-        self._sent += 1
-        args = _arrays_to_files(args, self._job_scratch / f"message{self._sent}")
-        try:
-            self._conn.send((kind, args))
-        except (BrokenPipeError, OSError):
-            self._raise_if_failed(block=True)
-            raise GrfAuditError("the Rerun recording's writer process stopped") from None
-
-    def wait(self) -> None:
-        """Block until the writer has finished the recording (after ``conclude``)."""
-        if self._proc is not None:
-            self._raise_if_failed(block=True, expect_done=True)
-            self.close()
-
-    def _raise_if_failed(self, block: bool, expect_done: bool = False) -> None:
-        if not block and not self._conn.poll():
-            return
-        try:
-            status, payload = self._conn.recv()
-        except (EOFError, OSError):
-            self.close()
-            raise GrfAuditError("the Rerun recording's writer process stopped") from None
-        if status == "done" and expect_done:
-            return
-        self.close()
-        if status == "input_error":
-            raise InputError(*payload)
-        if status == "error":
-            raise GrfAuditError(payload)
-        raise RuntimeError(f"the Rerun recording's writer failed:\n{payload}")
-
-    def close(self) -> None:
-        if self._proc is not None:
-            self._conn.close()
-            self._proc.join(timeout=10)
-            if self._proc.is_alive():
-                self._proc.kill()
-                self._proc.join()
-            self._proc = None
-        if self._job is not None and self._job.writer is not None:
-            self._job.abort(GrfAuditError("the audit stopped"))
-
-
-# An array this large goes to the writer as a file, not through the pipe: a pipe holds 64 kB, so sending it
-# would stop the audit until the writer, busy with the previous window, reads it (0.4 s per 10 minutes).
-_PIPE_MAX_BYTES = 1 << 16
-
-
-@dataclass(frozen=True)
-class _ArrayFile:
-    path: Path
-
-
-def _map_leaves(obj: Any, leaf: Callable[[Any], Any]) -> Any:
-    """``obj`` (tuples, lists and dicts of values) with ``leaf`` applied to every value in it."""
-    if isinstance(obj, tuple):
-        return tuple(_map_leaves(v, leaf) for v in obj)
-    if isinstance(obj, list):
-        return [_map_leaves(v, leaf) for v in obj]
-    if isinstance(obj, dict):
-        return {k: _map_leaves(v, leaf) for k, v in obj.items()}
-    return leaf(obj)
-
-
-def _arrays_to_files(obj: Any, stem: Path) -> Any:
-    """``obj`` with each large array in it saved to a file next to ``stem``."""
-    count = [0]
-
-    def to_file(x: Any) -> Any:
-        if not (isinstance(x, np.ndarray) and x.nbytes > _PIPE_MAX_BYTES and x.dtype != object):
-            return x
-        count[0] += 1
-        path = stem.with_name(f"{stem.name}_{count[0]}.npy")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        np.save(path, x, allow_pickle=False)
-        return _ArrayFile(path)
-
-    return _map_leaves(obj, to_file)
-
-
-def _files_to_arrays(obj: Any) -> Any:
-    """The inverse of ``_arrays_to_files`` (each file read once, then removed)."""
-
-    def from_file(x: Any) -> Any:
-        if not isinstance(x, _ArrayFile):
-            return x
-        array = np.load(x.path, allow_pickle=False)
-        x.path.unlink(missing_ok=True)
-        return array
-
-    return _map_leaves(obj, from_file)
-
-
-def _writer_main(job: _Job, conn: Any) -> None:
-    try:
-        # Rerun is imported here, while the audit estimates its first window (the audit's process never
-        # imports it for a file target: 0.4 s off its path).
-        from grf_audit.viz import rerun  # noqa: F401
-
-        while True:
-            try:
-                kind, args = conn.recv()
-            except EOFError:  # the audit stopped (an error of its own): no recording
-                job.abort(GrfAuditError("the audit stopped"))
-                return
-            job.handle(kind, *_files_to_arrays(args))
-            if kind == "conclude":
-                conn.send(("done", None))
-                return
-    except InputError as err:
-        job.abort(err)
-        conn.send(("input_error", (err.path, err.problem)))
-    except GrfAuditError as err:
-        job.abort(err)
-        conn.send(("error", str(err)))
-    except BaseException as err:  # noqa: BLE001 (a bug: its traceback goes back to the audit)
-        job.abort(err)
-        conn.send(("bug", traceback.format_exc()))
-    finally:
-        conn.close()
+def recording_worker(
+    target: RerunTarget, stem: str, start_ns: int, truth_path: Path | None, scratch: Path
+) -> Worker:
+    """The writer of ``target``: in a helper process of its own for a file; fed from the audit's process for a
+    viewer (spawned, or at a URL), which is watched, not waited for."""
+    job = _Job(target, stem, start_ns, truth_path, scratch)
+    return Worker(job, scratch, spawn=target.save_path is not None)
