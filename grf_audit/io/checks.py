@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from grf_audit.types import F64, I64, StreamIssue
+from grf_audit.types import I64, StreamIssue
 
 GAP_PERIODS = (
     3.0  # same as grf_audit.estimate.align.MAX_GAP_PERIODS: what the aligner treats as an interruption
@@ -35,165 +35,124 @@ EDGE_MIN_NS = 50_000_000  # 50 ms
 MAX_LISTED = 20  # per topic and kind: further occurrences are summed up in one last issue
 
 
-def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
-    """(first, last) indices of the runs of True in ``mask``."""
-    if not mask.any():
-        return []
-    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
-    starts = np.flatnonzero(d == 1)
-    ends = np.flatnonzero(d == -1) - 1
-    return list(zip(starts.tolist(), ends.tolist(), strict=True))
-
-
-def _capped(issues: list[StreamIssue], topic: str, kind: str) -> list[StreamIssue]:
-    if len(issues) <= MAX_LISTED:
-        return issues
-    rest = issues[MAX_LISTED - 1 :]
-    more = StreamIssue(
-        topic, kind, rest[0].start_ns, rest[-1].end_ns, f"{len(rest)} more {kind.replace('_', ' ')} events"
-    )
-    return issues[: MAX_LISTED - 1] + [more]
-
-
 def median_period_ns(t_sorted: I64) -> float:
     dt = np.diff(t_sorted)
     dt = dt[dt > 0]
     return float(np.median(dt)) if dt.size else 0.0
 
 
-def check_stream(
-    topic: str,
-    stamp_ns: I64,
-    log_ns: I64,
-    values: dict[str, F64],
-    log_span_ns: tuple[int, int],
-) -> list[StreamIssue]:
-    """Every issue of one stream. ``stamp_ns`` (the stamps the audit uses), ``log_ns`` and ``values`` (field ->
-    (n, c) array) are in the order the messages were recorded; ``log_span_ns`` is the log's first and last
-    log time over the audit's streams."""
-    issues: list[StreamIssue] = []
-    n = int(stamp_ns.shape[0])
-    if n == 0:
-        return issues
-    t = np.sort(stamp_ns)
-    period = median_period_ns(t)
-
-    # Values: NaN and inf, per run of consecutive bad samples (recording order).
-    bad = np.zeros(n, dtype=bool)
-    bad_fields: list[str] = []
-    for name, v in values.items():
-        b = ~np.isfinite(v).reshape(n, -1).all(axis=1)
-        if b.any():
-            bad_fields.append(name)
-            bad |= b
-    runs = _runs(bad)
-    issues += _capped(
-        [
-            StreamIssue(
-                topic,
-                "non_finite",
-                int(stamp_ns[a : b + 1].min()),
-                int(stamp_ns[a : b + 1].max()),
-                f"{b - a + 1} sample(s) with NaN or infinite values in {', '.join(bad_fields)}",
-            )
-            for a, b in runs
-        ],
-        topic,
-        "non_finite",
-    )
-
-    # Clock jumps: steps of the stamp - log time offset (only meaningful where the two clocks differ).
-    offset = stamp_ns - log_ns
-    jump = np.abs(np.diff(offset)) > CLOCK_JUMP_NS
-    jumps = np.flatnonzero(jump)
-    issues += _capped(
-        [
-            StreamIssue(
-                topic,
-                "clock_jump",
-                int(log_ns[k]),
-                int(log_ns[k + 1]),
-                f"header stamps jump by {(offset[k + 1] - offset[k]) * 1e-9:+.3f} s against the log time",
-            )
-            for k in jumps.tolist()
-        ],
-        topic,
-        "clock_jump",
-    )
-
-    # Stamps going backwards in recording order (a clock jump back is already reported as such).
-    back = np.diff(stamp_ns) < 0
-    back &= ~jump
-    if back.any():
-        k = np.flatnonzero(back)
-        issues.append(
-            StreamIssue(
-                topic,
-                "non_monotonic",
-                int(stamp_ns[k].min()),
-                int(stamp_ns[k].max()),
-                f"{k.size} stamp(s) earlier than the one recorded before them (samples re-sorted by stamp)",
-            )
-        )
-    dup = np.diff(t) == 0
-    if dup.any():
-        k = np.flatnonzero(dup)
-        issues.append(
-            StreamIssue(
-                topic,
-                "duplicate_stamps",
-                int(t[k].min()),
-                int(t[k].max()),
-                f"{k.size} sample(s) with the stamp of another (the last one recorded is used)",
-            )
-        )
-    late = np.diff(log_ns) < 0
-    if late.any():
-        k = np.flatnonzero(late)
-        issues.append(
-            StreamIssue(
-                topic,
-                "out_of_order",
-                int(log_ns[k + 1].min()),
-                int(log_ns[k].max()),
-                f"{k.size} message(s) recorded after later ones (log times go backwards)",
-            )
-        )
-
-    # Gaps in the sorted stamps.
-    if period > 0:
-        dt = np.diff(t)
-        g = np.flatnonzero(dt > GAP_PERIODS * period)
-        issues += _capped(
-            [
-                StreamIssue(
-                    topic,
-                    "gap",
-                    int(t[k]),
-                    int(t[k + 1]),
-                    f"no sample for {dt[k] * 1e-9:.3f} s ({dt[k] / period:.0f} periods of {period * 1e-6:.3g} ms)",
-                )
-                for k in g.tolist()
-            ],
-            topic,
-            "gap",
-        )
-
-    # Coverage of the log, on the common clock (log times).
-    return issues + _coverage(topic, int(log_ns.min()), int(log_ns.max()), period, log_span_ns)
-
-
-# --- the same checks over a stream read a chunk at a time ---------------------------------------------------
-#
-# A spilled stream is checked without holding it: when its stamps never decrease in recording order (nearly
-# always), sorting it changes nothing, every check is a scan with one sample of overlap between chunks, and
-# the median period is selected exactly from histograms of the stamp steps. The issues are those
-# ``check_stream`` gives, to the bit (tests/test_spill_chunked.py compares them on random streams).
-
 CHUNK_ROWS = 1 << 18
 
-# read(a, b): the stamps, log times and per-field bad flags (True: NaN or infinite) of samples [a, b).
+# read(a, b): the stamps, log times and per-field bad flags (True: NaN or infinite) of samples [a, b), in the
+# order the messages were recorded.
 ChunkReader = Callable[[int, int], tuple[I64, I64, dict[str, NDArray[np.bool_]]]]
+
+
+def check_stream(
+    topic: str,
+    n: int,
+    read: ChunkReader,
+    read_sorted: Callable[[int, int], I64],
+    log_span_ns: tuple[int, int],
+    chunk: int = CHUNK_ROWS,
+) -> list[StreamIssue]:
+    """Every issue of one stream of ``n`` samples, read ``chunk`` samples at a time, so that memory does not
+    grow with the log: ``read`` gives them in recording order, ``read_sorted(a, b)`` the stamps sorted (the
+    gaps, repeats and the median period are those of the sorted stamps). ``log_span_ns`` is the log's first
+    and last log time over the audit's streams. Every check is a scan with one sample of overlap between
+    chunks, and the median period is selected exactly from histograms of the stamp steps, so the issues do
+    not depend on ``chunk``."""
+    if n == 0:
+        return []
+    chunk = max(chunk, 2)
+    non_finite, jumps, gaps = _Capped(), _Capped(), _Capped()
+    fields: list[str] = []  # every flagged field, in the order ``read`` gives them
+    bad_fields: set[str] = set()
+    open_run: tuple[int, int, int] | None = None  # (first sample, lowest, highest stamp) of a run going on
+    back, late, dup = _Span(), _Span(), _Span()
+    first_log, last_log = 0, 0
+    for a0, b in _overlapping(n, chunk):
+        stamp, log, flags = read(a0, b)
+
+        # Runs of bad samples, over the samples this chunk owns (the overlap one is the previous chunk's).
+        own = 0 if a0 == 0 else 1
+        a = a0 + own
+        bad = np.zeros(b - a, dtype=bool)
+        for name, f in flags.items():
+            if name not in fields:
+                fields.append(name)
+            if f[own:].any():
+                bad_fields.add(name)
+                bad |= f[own:]
+        edges = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
+        starts, ends = np.flatnonzero(edges == 1).tolist(), (np.flatnonzero(edges == -1) - 1).tolist()
+        if open_run is not None and not (bad.size and bad[0]):
+            non_finite.add(open_run[1], open_run[2], (open_run[0], a - 1))
+            open_run = None
+        for s, e in zip(starts, ends, strict=True):
+            run = stamp[own + s : own + e + 1]
+            first, lo, hi = a + s, int(run.min()), int(run.max())
+            if s == 0 and open_run is not None:
+                first, lo, hi = open_run[0], min(lo, open_run[1]), max(hi, open_run[2])
+            if a + e == b - 1 and b < n:  # reaches the end of the chunk: may go on in the next one
+                open_run = (first, lo, hi)
+            else:
+                open_run = None
+                non_finite.add(lo, hi, (first, a + e))
+
+        # Clock jumps: steps of the stamp - log time offset; stamps going backwards in recording order (a
+        # clock jump back is already reported as such); log times going backwards.
+        step = np.diff(stamp - log)
+        jump = np.abs(step) > CLOCK_JUMP_NS
+        for j in np.flatnonzero(jump).tolist():
+            jumps.add(int(log[j]), int(log[j + 1]), step[j])
+        at = np.flatnonzero((np.diff(stamp) < 0) & ~jump)
+        back.add(at.size, stamp[at], stamp[at])
+        at = np.flatnonzero(np.diff(log) < 0)
+        late.add(at.size, log[at + 1], log[at])
+        lmin, lmax = int(log.min()), int(log.max())
+        first_log = lmin if a0 == 0 else min(first_log, lmin)
+        last_log = lmax if a0 == 0 else max(last_log, lmax)
+
+    steps = _StepStats()
+    for a0, b in _overlapping(n, chunk):
+        t = read_sorted(a0, b)
+        d = np.diff(t)
+        steps.add(d)
+        z = np.flatnonzero(d == 0)
+        dup.add(z.size, t[z], t[z])
+    period = steps.median(lambda: (np.diff(read_sorted(a0, b)) for a0, b in _overlapping(n, chunk)))
+    if period > 0:
+        for a0, b in _overlapping(n, chunk):
+            t = read_sorted(a0, b)
+            dt = np.diff(t)
+            for j in np.flatnonzero(dt > GAP_PERIODS * period).tolist():
+                gaps.add(int(t[j]), int(t[j + 1]), dt[j])
+
+    listed = ", ".join(f for f in fields if f in bad_fields)
+    issues = non_finite.issues(
+        topic, "non_finite", lambda r: f"{r[1] - r[0] + 1} sample(s) with NaN or infinite values in {listed}"
+    )
+    issues += jumps.issues(
+        topic, "clock_jump", lambda s: f"header stamps jump by {s * 1e-9:+.3f} s against the log time"
+    )
+    for span, kind, detail in (
+        (
+            back,
+            "non_monotonic",
+            "stamp(s) earlier than the one recorded before them (samples re-sorted by stamp)",
+        ),
+        (dup, "duplicate_stamps", "sample(s) with the stamp of another (the last one recorded is used)"),
+        (late, "out_of_order", "message(s) recorded after later ones (log times go backwards)"),
+    ):
+        if span.count:
+            issues.append(StreamIssue(topic, kind, span.lo, span.hi, f"{span.count} {detail}"))
+    issues += gaps.issues(
+        topic,
+        "gap",
+        lambda g: f"no sample for {g * 1e-9:.3f} s ({g / period:.0f} periods of {period * 1e-6:.3g} ms)",
+    )
+    return issues + _coverage(topic, first_log, last_log, period, log_span_ns)
 
 
 class _Capped:
@@ -236,100 +195,18 @@ def _overlapping(n: int, chunk: int) -> Iterator[tuple[int, int]]:
         a = b
 
 
-def check_stream_chunked(
-    topic: str, n: int, read: ChunkReader, log_span_ns: tuple[int, int], chunk: int = CHUNK_ROWS
-) -> list[StreamIssue] | None:
-    """``check_stream`` of a stream of ``n`` samples read a chunk at a time, or None when its stamps decrease
-    somewhere in recording order (only a sort of the whole stream answers then)."""
-    if n == 0:
-        return []
-    chunk = max(chunk, 2)
-    steps = _StepStats()
-    non_finite, jumps, gaps = _Capped(), _Capped(), _Capped()
-    fields: list[str] = []  # every flagged field, in the order ``read`` gives them
-    bad_fields: set[str] = set()
-    open_run: tuple[int, int] | None = None  # (first sample, its stamp) of a run going on past the chunk
-    dup_count, dup_lo, dup_hi = 0, 0, 0
-    late_count, late_lo, late_hi = 0, 0, 0
-    first_log, last_log = 0, 0
-    for a0, b in _overlapping(n, chunk):
-        stamp, log, flags = read(a0, b)
-        d = np.diff(stamp)
-        if (d < 0).any():
-            return None
-        steps.add(d)
+class _Span:
+    """How many occurrences of a kind of issue, and the lowest and highest of their stamps."""
 
-        # Runs of bad samples, over the samples this chunk owns (the overlap one is the previous chunk's).
-        own = 0 if a0 == 0 else 1
-        a = a0 + own
-        bad = np.zeros(b - a, dtype=bool)
-        for name, f in flags.items():
-            if name not in fields:
-                fields.append(name)
-            if f[own:].any():
-                bad_fields.add(name)
-                bad |= f[own:]
-        edges = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
-        starts, ends = np.flatnonzero(edges == 1).tolist(), (np.flatnonzero(edges == -1) - 1).tolist()
-        if open_run is not None and not (bad.size and bad[0]):
-            non_finite.add(open_run[1], int(stamp[0]), (open_run[0], a - 1))  # stamp[0]: sample a - 1
-            open_run = None
-        for s, e in zip(starts, ends, strict=True):
-            if s == 0 and open_run is not None:
-                first, first_ns = open_run
-            else:
-                first, first_ns = a + s, int(stamp[own + s])
-            if a + e == b - 1 and b < n:  # reaches the end of the chunk: may go on in the next one
-                open_run = (first, first_ns)
-            else:
-                open_run = None
-                non_finite.add(first_ns, int(stamp[own + e]), (first, a + e))
+    def __init__(self) -> None:
+        self.count, self.lo, self.hi = 0, 0, 0
 
-        step = np.diff(stamp - log)
-        for k in np.flatnonzero(np.abs(step) > CLOCK_JUMP_NS).tolist():
-            jumps.add(int(log[k]), int(log[k + 1]), step[k])
-        z = np.flatnonzero(d == 0)
-        if z.size:
-            dup_lo = int(stamp[z[0]]) if dup_count == 0 else dup_lo  # stamps never decrease: first, last
-            dup_hi = int(stamp[z[-1]])
-            dup_count += z.size
-        late = np.flatnonzero(np.diff(log) < 0)
-        if late.size:
-            lo, hi = int(log[late + 1].min()), int(log[late].max())
-            late_lo = lo if late_count == 0 else min(late_lo, lo)
-            late_hi = hi if late_count == 0 else max(late_hi, hi)
-            late_count += late.size
-        lmin, lmax = int(log.min()), int(log.max())
-        first_log = lmin if a0 == 0 else min(first_log, lmin)
-        last_log = lmax if a0 == 0 else max(last_log, lmax)
-
-    period = steps.median(lambda: (np.diff(read(a0, b)[0]) for a0, b in _overlapping(n, chunk)))
-    if period > 0:
-        for a0, b in _overlapping(n, chunk):
-            t = read(a0, b)[0]
-            dt = np.diff(t)
-            for k in np.flatnonzero(dt > GAP_PERIODS * period).tolist():
-                gaps.add(int(t[k]), int(t[k + 1]), dt[k])
-
-    listed = ", ".join(f for f in fields if f in bad_fields)
-    issues = non_finite.issues(
-        topic, "non_finite", lambda r: f"{r[1] - r[0] + 1} sample(s) with NaN or infinite values in {listed}"
-    )
-    issues += jumps.issues(
-        topic, "clock_jump", lambda s: f"header stamps jump by {s * 1e-9:+.3f} s against the log time"
-    )
-    if dup_count:
-        detail = f"{dup_count} sample(s) with the stamp of another (the last one recorded is used)"
-        issues.append(StreamIssue(topic, "duplicate_stamps", dup_lo, dup_hi, detail))
-    if late_count:
-        detail = f"{late_count} message(s) recorded after later ones (log times go backwards)"
-        issues.append(StreamIssue(topic, "out_of_order", late_lo, late_hi, detail))
-    issues += gaps.issues(
-        topic,
-        "gap",
-        lambda g: f"no sample for {g * 1e-9:.3f} s ({g / period:.0f} periods of {period * 1e-6:.3g} ms)",
-    )
-    return issues + _coverage(topic, first_log, last_log, period, log_span_ns)
+    def add(self, count: int, lows: I64, highs: I64) -> None:
+        if count:
+            lo, hi = int(lows.min()), int(highs.max())
+            self.lo = lo if self.count == 0 else min(self.lo, lo)
+            self.hi = hi if self.count == 0 else max(self.hi, hi)
+            self.count += count
 
 
 def _coverage(

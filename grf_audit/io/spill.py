@@ -8,9 +8,9 @@ fall in the window, sorted by stamp exactly as a whole-trial read sorts them (st
 recording order), with the reference signals' non-finite samples dropped the same way. A window covering the
 whole trial is the whole-trial read, so both paths are one code.
 
-The stream checks and the index are built a chunk at a time (``checks.check_stream_chunked``) when a stream's
-stamps never decrease in recording order, the usual case, so that reading a log takes the same memory however
-long it is; a stream whose stamps go backwards is sorted whole in memory, one stream at a time.
+The stream checks and the index are built a chunk at a time (``checks.check_stream``), so that reading a log
+takes the same memory however long it is; only a stream whose stamps go backwards in recording order is
+sorted whole in memory, one stream at a time.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from grf_audit.io.checks import CHUNK_ROWS, check_stream, check_stream_chunked
+from grf_audit.io.checks import CHUNK_ROWS, check_stream
 from grf_audit.io.decode import ImuBatch, JointBatch, PressureBatch, WrenchBatch
 from grf_audit.io.store import Column
 from grf_audit.types import (
@@ -213,10 +213,7 @@ class SpilledLog:
         spans = [self._log_span(s) for s in self.streams.values()]
         span = (min(a for a, _ in spans), max(b for _, b in spans)) if spans else (0, 0)
         for topic, s in self.streams.items():
-            # A stream whose stamps never decrease (the usual case) is checked and indexed a chunk at a
-            # time, so that memory does not grow with the log; any other is sorted whole in memory.
-            found = self._check_chunked(topic, s, span)
-            issues += found if found is not None else self._check_in_memory(topic, s, span)
+            issues += self._index_and_check(topic, s, span)
         self.issues = tuple(issues)
 
     @staticmethod
@@ -235,42 +232,42 @@ class SpilledLog:
     def _flag_fields(s: _SpilledStream) -> list[str]:
         return [k for k in s.bad_fields() if k != "orientation" or s.has_orientation]
 
-    def _check_chunked(
-        self, topic: str, s: _SpilledStream, span: tuple[int, int]
-    ) -> list[StreamIssue] | None:
-        """The stream's issues and index, read a chunk at a time (None: its stamps go backwards somewhere)."""
+    def _index_and_check(self, topic: str, s: _SpilledStream, span: tuple[int, int]) -> list[StreamIssue]:
+        """The stream's index (its stable order by stamp, the sorted stamps, the usable rows) and its issues,
+        a chunk at a time; a stream whose stamps go backwards somewhere is sorted whole in memory."""
         stamp, log = s.columns["@stamp"], s.columns["@log"]
         fields = self._flag_fields(s)
         flag_cols = [s.columns[f"@bad:{k}"] for k in fields]
+        d = s.directory
+        ix = _Index(Column(d / "order.bin", _INT), Column(d / "sorted.bin", _INT), None)
+        chunks = [(a, min(s.rows, a + CHUNK_ROWS)) for a in range(0, s.rows, CHUNK_ROWS)]
+        if all((np.diff(stamp.read(max(a - 1, 0), b)) >= 0).all() for a, b in chunks):
+            for a, b in chunks:  # the stable order by stamp is the recording order
+                ix.order.write(np.arange(a, b, dtype=np.int64))
+                ix.sorted_ns.write(stamp.read(a, b))
+        else:
+            t_rec = stamp.load()
+            order = np.argsort(t_rec, kind="stable")
+            ix.order.write(order)
+            ix.sorted_ns.write(t_rec[order])
+            del t_rec, order
+        keep_rows = self._keep_rows(s, fields)
+        if keep_rows is not None:
+            kept = sum(int(keep_rows(a, b).sum()) for a, b in chunks)
+            if 0 < kept < s.rows:  # a keep list only when it drops some rows, not all
+                ix.keep = Column(d / "keep.bin", _BOOL)
+                for a, b in chunks:
+                    ix.keep.write(keep_rows(a, b))
+        for c in (ix.order, ix.sorted_ns, ix.keep):
+            if c is not None:
+                c.flush()
+        self.index[topic] = ix
 
         def read(a: int, b: int) -> tuple[I64, I64, dict[str, np.ndarray]]:
             flags = {k: c.read(a, b).astype(bool) for k, c in zip(fields, flag_cols, strict=True)}
             return stamp.read(a, b), log.read(a, b), flags
 
-        found = check_stream_chunked(topic, s.rows, read, span)
-        if found is None:
-            return None
-        keep_rows = self._keep_rows(s, fields)
-        d = s.directory
-        ix = _Index(Column(d / "order.bin", _INT), Column(d / "sorted.bin", _INT), None)
-        # Stamps that never decrease: the stable order by stamp is the recording order.
-        for a in range(0, s.rows, CHUNK_ROWS):
-            b = min(s.rows, a + CHUNK_ROWS)
-            ix.order.write(np.arange(a, b, dtype=np.int64))
-            ix.sorted_ns.write(stamp.read(a, b))
-        if keep_rows is not None:
-            kept = sum(
-                int(keep_rows(a, min(s.rows, a + CHUNK_ROWS)).sum()) for a in range(0, s.rows, CHUNK_ROWS)
-            )
-            if 0 < kept < s.rows:  # as in memory: a keep list only when it drops some rows, not all
-                ix.keep = Column(d / "keep.bin", _BOOL)
-                for a in range(0, s.rows, CHUNK_ROWS):
-                    ix.keep.write(keep_rows(a, min(s.rows, a + CHUNK_ROWS)))
-        for c in (ix.order, ix.sorted_ns, ix.keep):
-            if c is not None:
-                c.flush()
-        self.index[topic] = ix
-        return found
+        return check_stream(topic, s.rows, read, ix.sorted_ns.read, span)
 
     def _keep_rows(self, s: _SpilledStream, fields: list[str]) -> Callable[[int, int], np.ndarray] | None:
         """Which of the rows [a, b) the estimator can use (reference signals; None for the audited ones):
@@ -303,48 +300,6 @@ class SpilledLog:
 
             return joints_ok
         return None
-
-    def _check_in_memory(self, topic: str, s: _SpilledStream, span: tuple[int, int]) -> list[StreamIssue]:
-        """The stream's issues and index with the whole stream in memory (its stamps, log times, flags)."""
-        t_rec = s.columns["@stamp"].load()
-        bad = {k: s.columns[f"@bad:{k}"].load().astype(bool) for k in self._flag_fields(s)}
-        # check_stream reads non-finite values: hand it the per-sample flags as NaN / 0.
-        flags = {k: np.where(b, np.nan, 0.0) for k, b in bad.items()}
-        issues = check_stream(topic, t_rec, s.columns["@log"].load(), flags, span)
-        del flags
-        keep = None
-        if s.kind in ("imu", "joints"):
-            # The estimator's reference signals cannot carry NaN: those samples are dropped (reported
-            # above as non_finite); the audited sensors keep theirs for the detectors to judge. Joint
-            # columns never reported at all stay NaN for the aligner to name.
-            ok = np.ones(s.rows, dtype=bool)
-            if s.kind == "imu":
-                for b in bad.values():
-                    ok &= ~b
-            else:
-                ok = self._joint_rows_finite(s)
-            keep = ok if (not ok.all() and ok.any()) else None
-        order = np.argsort(t_rec, kind="stable")
-        d = s.directory
-        ix = _Index(Column(d / "order.bin", _INT), Column(d / "sorted.bin", _INT), None)
-        ix.order.write(order)
-        ix.sorted_ns.write(t_rec[order])
-        if keep is not None:
-            ix.keep = Column(d / "keep.bin", _BOOL)
-            ix.keep.write(keep)
-        for c in (ix.order, ix.sorted_ns, ix.keep):
-            if c is not None:
-                c.flush()
-        self.index[topic] = ix
-        return issues
-
-    def _joint_rows_finite(self, s: _SpilledStream) -> np.ndarray:
-        ok = np.ones(s.rows, dtype=bool)
-        for name in s.names:
-            q = self._column(s, f"q:{name}")
-            if np.isfinite(q).any():  # a joint never reported stays NaN: align names it
-                ok &= np.isfinite(q)
-        return ok
 
     @staticmethod
     def _column(s: _SpilledStream, name: str, rows: I64 | tuple[int, int] | None = None) -> np.ndarray:
