@@ -17,8 +17,7 @@ import numpy as np
 
 from grf_audit.errors import InputError
 from grf_audit.io.reader import spill_log
-from grf_audit.io.spill import SpilledLog
-from grf_audit.io.store import release_memory
+from grf_audit.io.store import SpilledLog, release_memory
 from grf_audit.parallel import Worker
 from grf_audit.progress import Progress
 from grf_audit.report.build import build_report, report_json, summary_text
@@ -52,7 +51,7 @@ def open_trial(
     urdf: str | Path | None,
     scratch: Path,
 ) -> tuple[SpilledLog, RobotConfig]:
-    """Read a log into ``scratch`` (``grf_audit.io.spill``) and find its robot configuration (the given
+    """Read a log into ``scratch`` (``grf_audit.io.store``) and find its robot configuration (the given
     file, else the one the log carries). ``urdf`` overrides the configuration's URDF path."""
     if urdf is not None and robot_config is None:
         raise InputError(urdf, "--urdf needs --robot CONFIG (the configuration it belongs to)")

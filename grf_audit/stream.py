@@ -25,7 +25,7 @@ import numpy as np
 from grf_audit.estimate.align import TrialClock, _distinct_sorted, nominal_period_ns
 from grf_audit.estimate.estimator import Estimates, StageWindows, estimate
 from grf_audit.estimate.kinematics import Window
-from grf_audit.io.spill import SpilledLog
+from grf_audit.io.store import SpilledLog
 from grf_audit.robot.config import RobotConfig
 from grf_audit.types import I64, TrialLog
 

@@ -18,7 +18,7 @@ from grf_audit.io.decode import ChannelDecoder
 from grf_audit.io.mcap_reader import McapFile, McapFormatError, _Prefetch
 from grf_audit.io.mcap_writer import sensor_channels
 from grf_audit.io.reader import spill_log, typestore_from_schemas
-from grf_audit.io.spill import bad_rows
+from grf_audit.io.store import bad_rows
 from grf_audit.io.typestore import IMU, default_typestore, ros2msg_schema
 from grf_audit.sim.sensors import apply_sensor_models
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from synthetic_trial import standing_recording
 
-from grf_audit.io import checks, spill
+from grf_audit.io import checks, store
 from grf_audit.io.checks import (
     CLOCK_JUMP_NS,
     GAP_PERIODS,
@@ -296,7 +296,7 @@ def test_spilled_log_does_not_depend_on_the_chunk_size(
     path = tmp_path / "t.mcap"
     write_mcap(path, chans, {})
     whole = spill_log(path, tmp_path / "whole")
-    monkeypatch.setattr(spill, "CHUNK_ROWS", 97)
+    monkeypatch.setattr(store, "CHUNK_ROWS", 97)
     monkeypatch.setattr(checks, "CHUNK_ROWS", 97)
     chunked = spill_log(path, tmp_path / "chunked")
     assert chunked.issues == whole.issues and any(i.kind == "non_finite" for i in whole.issues)

@@ -34,7 +34,7 @@ from grf_audit.errors import InputError
 from grf_audit.io.cdr import CdrError
 from grf_audit.io.decode import ChannelDecoder, imu_batch, joint_batch, pressure_batch, wrench_batch
 from grf_audit.io.mcap_reader import LIBRARY_ERRORS, MAGIC, McapFile, McapFormatError
-from grf_audit.io.spill import SpilledLog, SpillWriter
+from grf_audit.io.store import SpilledLog, SpillWriter
 from grf_audit.io.typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore
 from grf_audit.robot.config import RobotConfig
 from grf_audit.types import (
@@ -160,7 +160,7 @@ def read_log(path: str | Path, config: RobotConfig | None = None, stamps: str | 
 def spill_log(
     path: str | Path, directory: Path, config: RobotConfig | None = None, stamps: str | None = None
 ) -> SpilledLog:
-    """Read a recording batch by batch into ``directory`` (see ``grf_audit.io.spill``); memory holds one
+    """Read a recording batch by batch into ``directory`` (see ``grf_audit.io.store``); memory holds one
     batch (an MCAP chunk, or a few thousand bag messages) and the streams' stamps."""
     p = Path(path)
     kind = detect_format(p)

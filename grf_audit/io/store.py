@@ -1,10 +1,22 @@
-"""The per-frame results of a streaming audit, kept on disk column by column until the trial is complete.
+"""Raw column files on disk: the audit's one store, for the decoded log and for the per-frame results.
 
-A streaming audit estimates a trial window by window (``grf_audit.stream``); what the later stages need of
-every frame (each sensor channel's measured and expected values, the feet's estimated wrenches and point
-forces, the sensors' readings in the sole frame, the total force) is appended here, one raw file per column.
-Those stages then load one column, or one channel, at a time (``load``, ``LazyArray``), so that memory holds a
-window and a column, not the trial. Small per-frame arrays (stamps, contact flags, phases) stay in memory.
+One format: a raw file of one dtype holding an array column after column (``Column``: one column appended in
+blocks; ``ColumnStore``: an (n,) or (n, k, ...) array of a known row count, written a window of rows at a
+time), read back by one reader, ``mapped`` (a read-only ``np.memmap``), so that memory holds what is touched,
+not the trial.
+
+The decoded log: reading a log decodes it batch by batch (a few MCAP chunks, or a few thousand messages of a
+bag) and appends each stream's columns to raw files in a scratch directory (``SpillWriter``), so that memory
+holds one batch, not the trial. ``SpilledLog`` keeps each stream's index (its stable order by stamp) on disk
+too, and hands out any time window of the trial as an ordinary in-memory ``TrialLog`` (``window``): the
+messages whose stamps fall in the window, sorted by stamp exactly as a whole-trial read sorts them (stable:
+equal stamps keep their recording order), with the reference signals' non-finite samples dropped the same
+way. A window covering the whole trial is the whole-trial read, so both paths are one code. The stream checks
+and the index are built a chunk at a time (``checks.check_stream``); only a stream whose stamps go backwards
+in recording order is sorted whole in memory, one stream at a time.
+
+The per-frame results of a streamed audit (``grf_audit.results``): what the verdict and the recording need
+of every frame, in a ``ColumnStore``, read back one column or one channel at a time.
 """
 
 from __future__ import annotations
@@ -12,6 +24,7 @@ from __future__ import annotations
 import ctypes
 import os
 import shutil
+import threading
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,14 +32,27 @@ from typing import Any
 
 import numpy as np
 
+from grf_audit.io.checks import CHUNK_ROWS, check_stream
+from grf_audit.io.decode import ImuBatch, JointBatch, PressureBatch, WrenchBatch
+from grf_audit.types import (
+    F64,
+    I64,
+    ImuStream,
+    JointStream,
+    PressureStream,
+    StreamIssue,
+    TopicInfo,
+    TrialLog,
+    WrenchStream,
+)
+
 _BLOCK_ROWS = 65_536  # rows a column gathers in memory before it is written (0.5 MB of float64)
 
 
 @dataclass
 class Column:
     """One raw column file appended in blocks (callers hand it small pieces: an MCAP chunk's ~100 samples,
-    or a window's kept frames), read back whole, by row range, or by rows. Shared by the spilled log
-    (``grf_audit.io.spill``) and the results store below."""
+    or a window's kept frames), read back whole, by row range, or by rows: the decoded log's columns."""
 
     path: Path
     dtype: np.dtype
@@ -132,6 +158,394 @@ def mapped(path: Path, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
     if 0 in shape:
         return np.zeros(shape, dtype=dtype)
     return np.memmap(path, dtype=dtype, mode="r", shape=shape, order="F").view(np.ndarray)
+
+
+KINDS = ("imu", "joints", "wrench", "pressure")
+_FLOAT = np.dtype(np.float64)
+_INT = np.dtype(np.int64)
+_BOOL = np.dtype(np.uint8)
+
+
+@dataclass
+class _SpilledStream:
+    """One stream on disk: 1-D columns of equal length in recording order, and its stamps in memory."""
+
+    kind: str  # one of KINDS
+    topic: str
+    directory: Path
+    frame_id: str = ""
+    names: list[str] = field(default_factory=list)  # joint names / pressure point names (column order)
+    has_velocity: bool = False
+    has_orientation: bool = False
+    # Columns, also the stamps ("@stamp"), log times ("@log") and per-field non-finite flags ("@bad:<field>").
+    columns: dict[str, Column] = field(default_factory=dict)
+    rows: int = 0
+
+    def append(self, name: str, values: np.ndarray, dtype: np.dtype = _FLOAT) -> None:
+        col = self.columns.get(name)
+        if col is None:
+            col = self.columns[name] = Column(self.directory / f"{len(self.columns)}.bin", dtype)
+            if self.rows:  # a column first seen now (a joint name new in this batch): NaN (not bad) before
+                col.write(_filler(dtype, self.rows))
+        col.write(values)
+
+    def finish_batch(self, n: int) -> None:
+        self.rows += n
+        for col in self.columns.values():  # a column this batch did not carry: NaN (not bad)
+            if col.rows < self.rows:
+                col.write(_filler(col.dtype, self.rows - col.rows))
+
+    def note_bad(self, name: str, columns: list[np.ndarray], n: int) -> None:
+        self.append(f"@bad:{name}", bad_rows(columns, n), _BOOL)
+
+    def bad_fields(self) -> list[str]:
+        return [k.split(":", 1)[1] for k in self.columns if k.startswith("@bad:")]
+
+
+def bad_rows(columns: list[np.ndarray], n: int) -> np.ndarray:
+    """Rows with a NaN or infinite value in any of the (n,) ``columns``: ``~np.isfinite(a).all(axis=1)`` of
+    the (n, k) array they make (no column: no bad row), one column at a time, which is ~20x faster than
+    reducing along a short last axis."""
+    ok = np.ones(n, dtype=bool)
+    for c in columns:
+        ok &= np.isfinite(c)
+    return ~ok
+
+
+def _filler(dtype: np.dtype, n: int) -> np.ndarray:
+    return np.full(n, np.nan) if dtype == _FLOAT else np.zeros(n, dtype=dtype)
+
+
+class SpillWriter:
+    """Receives each batch's streams (in recording order) and appends them to ``directory``."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = Path(directory)
+        self.streams: dict[str, _SpilledStream] = {}
+
+    def flush(self) -> None:
+        for s in self.streams.values():
+            for col in s.columns.values():
+                col.flush()
+
+    def _stream(self, kind: str, topic: str) -> _SpilledStream:
+        s = self.streams.get(topic)
+        if s is None:
+            d = self.directory / f"s{len(self.streams)}"
+            d.mkdir(parents=True, exist_ok=True)
+            s = self.streams[topic] = _SpilledStream(kind, topic, d)
+        return s
+
+    def _stamps(self, s: _SpilledStream, t_ns: I64, log_ns: I64, frame_id: str) -> None:
+        s.append("@stamp", t_ns, _INT)
+        s.append("@log", log_ns, _INT)
+        s.frame_id = s.frame_id or frame_id
+
+    def add_imu(self, b: ImuBatch, log_ns: I64) -> None:
+        s = self._stream("imu", b.topic)
+        n = b.t_ns.shape[0]
+        self._stamps(s, b.t_ns, log_ns, b.frame_id)
+        q = b.orientation if b.orientation is not None else [np.full(n, np.nan)] * 4
+        s.has_orientation |= b.orientation is not None
+        s.note_bad("orientation", q, n)  # counted only if the stream has an orientation at all
+        for name, cols in (("gyro", b.angular_velocity), ("acc", b.specific_force), ("quat", q)):
+            for c, col in enumerate(cols):
+                s.append(f"{name}{c}", col)
+        s.note_bad("angular_velocity", b.angular_velocity, n)
+        s.note_bad("linear_acceleration", b.specific_force, n)
+        s.finish_batch(n)
+
+    def add_joints(self, b: JointBatch, log_ns: I64) -> None:
+        s = self._stream("joints", b.topic)
+        n = b.t_ns.shape[0]
+        self._stamps(s, b.t_ns, log_ns, "")
+        for c, name in enumerate(b.names):
+            if name not in s.names:
+                s.names.append(name)
+            s.append(f"q:{name}", b.position[c])
+            if b.velocity is not None:
+                s.has_velocity = True
+                s.append(f"v:{name}", b.velocity[c])
+        s.note_bad("position", b.position, n)
+        s.finish_batch(n)
+
+    def add_wrench(self, b: WrenchBatch, log_ns: I64) -> None:
+        s = self._stream("wrench", b.topic)
+        n = b.t_ns.shape[0]
+        self._stamps(s, b.t_ns, log_ns, b.frame_id)
+        for c in range(3):
+            s.append(f"f{c}", b.force[c])
+            s.append(f"m{c}", b.torque[c])
+        s.note_bad("force", b.force, n)
+        s.note_bad("torque", b.torque, n)
+        s.finish_batch(n)
+
+    def add_pressure(self, b: PressureBatch, log_ns: I64) -> None:
+        s = self._stream("pressure", b.topic)
+        n = b.t_ns.shape[0]
+        self._stamps(s, b.t_ns, log_ns, b.frame_id)
+        s.names = s.names or list(b.point_names)
+        for c, col in enumerate(b.normal_force):
+            s.append(f"p{c}", col)
+        s.note_bad("normal_force", b.normal_force, n)
+        s.finish_batch(n)
+
+
+@dataclass
+class _Index:
+    """A stream's stamps on disk: the stable order by stamp (recording positions), the sorted stamps, and
+    which samples are usable (reference signals: all finite; None: all)."""
+
+    order: Column
+    sorted_ns: Column
+    keep: Column | None
+
+    def searchsorted(self, t_ns: int) -> int:
+        mm = self.sorted_ns.memmap()
+        try:
+            return int(np.searchsorted(mm, t_ns, side="left"))
+        finally:
+            del mm
+
+
+class SpilledLog:
+    """A read recording: its summary (path, span, topics, metadata, stream issues) and its streams on disk."""
+
+    def __init__(
+        self,
+        path: str,
+        writer: SpillWriter,
+        topics: tuple[TopicInfo, ...],
+        metadata: dict[str, dict[str, str]],
+        roles: dict[str, str],  # topic -> kind, for the streams the audit reads
+    ) -> None:
+        self.path = path
+        self.directory = writer.directory
+        self.topics = topics
+        self.metadata = metadata
+        for s in writer.streams.values():
+            for col in s.columns.values():
+                col.flush()
+        self.streams = {t: s for t, s in writer.streams.items() if t in roles and s.rows > 0}
+        counted = [i for i in topics if i.count]
+        self.start_ns = min((i.first_ns for i in counted), default=0)
+        self.end_ns = max((i.last_ns for i in counted), default=0)
+        self.index: dict[str, _Index] = {}
+        issues: list[StreamIssue] = []
+        spans = [self._log_span(s) for s in self.streams.values()]
+        span = (min(a for a, _ in spans), max(b for _, b in spans)) if spans else (0, 0)
+        for topic, s in self.streams.items():
+            issues += self._index_and_check(topic, s, span)
+        self.issues = tuple(issues)
+
+    @staticmethod
+    def _log_span(s: _SpilledStream) -> tuple[int, int]:
+        col = s.columns["@log"]
+        lo, hi = None, None
+        for a in range(0, s.rows, CHUNK_ROWS):
+            v = col.read(a, min(s.rows, a + CHUNK_ROWS))
+            vlo, vhi = int(v.min()), int(v.max())
+            lo = vlo if lo is None else min(lo, vlo)
+            hi = vhi if hi is None else max(hi, vhi)
+        assert lo is not None and hi is not None  # a stream kept here has rows
+        return lo, hi
+
+    @staticmethod
+    def _flag_fields(s: _SpilledStream) -> list[str]:
+        return [k for k in s.bad_fields() if k != "orientation" or s.has_orientation]
+
+    def _index_and_check(self, topic: str, s: _SpilledStream, span: tuple[int, int]) -> list[StreamIssue]:
+        """The stream's index (its stable order by stamp, the sorted stamps, the usable rows) and its issues,
+        a chunk at a time; a stream whose stamps go backwards somewhere is sorted whole in memory."""
+        stamp, log = s.columns["@stamp"], s.columns["@log"]
+        fields = self._flag_fields(s)
+        flag_cols = [s.columns[f"@bad:{k}"] for k in fields]
+        d = s.directory
+        ix = _Index(Column(d / "order.bin", _INT), Column(d / "sorted.bin", _INT), None)
+        chunks = [(a, min(s.rows, a + CHUNK_ROWS)) for a in range(0, s.rows, CHUNK_ROWS)]
+        if all((np.diff(stamp.read(max(a - 1, 0), b)) >= 0).all() for a, b in chunks):
+            for a, b in chunks:  # the stable order by stamp is the recording order
+                ix.order.write(np.arange(a, b, dtype=np.int64))
+                ix.sorted_ns.write(stamp.read(a, b))
+        else:
+            t_rec = stamp.load()
+            order = np.argsort(t_rec, kind="stable")
+            ix.order.write(order)
+            ix.sorted_ns.write(t_rec[order])
+            del t_rec, order
+        keep_rows = self._keep_rows(s, fields)
+        if keep_rows is not None:
+            kept = sum(int(keep_rows(a, b).sum()) for a, b in chunks)
+            if 0 < kept < s.rows:  # a keep list only when it drops some rows, not all
+                ix.keep = Column(d / "keep.bin", _BOOL)
+                for a, b in chunks:
+                    ix.keep.write(keep_rows(a, b))
+        for c in (ix.order, ix.sorted_ns, ix.keep):
+            if c is not None:
+                c.flush()
+        self.index[topic] = ix
+
+        def read(a: int, b: int) -> tuple[I64, I64, dict[str, np.ndarray]]:
+            flags = {k: c.read(a, b).astype(bool) for k, c in zip(fields, flag_cols, strict=True)}
+            return stamp.read(a, b), log.read(a, b), flags
+
+        return check_stream(topic, s.rows, read, ix.sorted_ns.read, span)
+
+    def _keep_rows(self, s: _SpilledStream, fields: list[str]) -> Callable[[int, int], np.ndarray] | None:
+        """Which of the rows [a, b) the estimator can use (reference signals; None for the audited ones):
+        the IMU's finite samples, the joint states' rows finite in every joint ever reported."""
+        if s.kind == "imu":
+            cols = [s.columns[f"@bad:{k}"] for k in fields]
+
+            def imu_ok(a: int, b: int) -> np.ndarray:
+                ok = np.ones(b - a, dtype=bool)
+                for c in cols:
+                    ok &= ~c.read(a, b).astype(bool)
+                return ok
+
+            return imu_ok
+        if s.kind == "joints":
+            reported = [
+                s.columns[f"q:{name}"]
+                for name in s.names
+                if any(
+                    np.isfinite(s.columns[f"q:{name}"].read(a, min(s.rows, a + CHUNK_ROWS))).any()
+                    for a in range(0, s.rows, CHUNK_ROWS)
+                )
+            ]
+
+            def joints_ok(a: int, b: int) -> np.ndarray:
+                ok = np.ones(b - a, dtype=bool)
+                for c in reported:
+                    ok &= np.isfinite(c.read(a, b))
+                return ok
+
+            return joints_ok
+        return None
+
+    @staticmethod
+    def _column(s: _SpilledStream, name: str, rows: I64 | tuple[int, int] | None = None) -> np.ndarray:
+        """A column whole, at the given rows, or over a (first, end) range of rows (read, not indexed)."""
+        col = s.columns[name]
+        if rows is None:
+            return col.load()
+        return col.read(*rows) if isinstance(rows, tuple) else col.take(rows)
+
+    def topic_of(self, kind: str) -> list[str]:
+        return [t for t, s in self.streams.items() if s.kind == kind]
+
+    def usable_sorted_stamps(self, topic: str) -> I64:
+        """The sorted stamps of the samples a window hands out (reference signals: finite ones only)."""
+        ix = self.index[topic]
+        if ix.keep is None:
+            return ix.sorted_ns.load()
+        return ix.sorted_ns.load()[ix.keep.load().astype(bool)[ix.order.load()]]
+
+    def summary(self) -> TrialLog:
+        """The log without its streams: path, span, topics, metadata and stream issues (for the report)."""
+        return self._trial_log(None, None, {}, {})
+
+    def window(self, lo_ns: int | None = None, hi_ns: int | None = None) -> TrialLog:
+        """The trial restricted to the samples stamped in ``[lo_ns, hi_ns)`` (None: unbounded)."""
+        imu: ImuStream | None = None
+        joints: JointStream | None = None
+        wrenches: dict[str, WrenchStream] = {}
+        pressures: dict[str, PressureStream] = {}
+        for topic, s in self.streams.items():
+            ix = self.index[topic]
+            a = 0 if lo_ns is None else ix.searchsorted(lo_ns)
+            b = ix.sorted_ns.rows if hi_ns is None else ix.searchsorted(hi_ns)
+            rows = ix.order.read(a, b)
+            t = ix.sorted_ns.read(a, b)
+            if ix.keep is not None:
+                use = ix.keep.take(rows).astype(bool)
+                rows, t = rows[use], t[use]
+            n = rows.shape[0]
+            # Rows in recording order without a hole (stamps that never decrease): each column is read
+            # as one stretch instead of read and indexed.
+            run = n > 0 and int(rows[-1]) - int(rows[0]) == n - 1 and bool((np.diff(rows) == 1).all())
+            at: I64 | tuple[int, int] = (int(rows[0]), int(rows[-1]) + 1) if run else rows
+
+            def cols(
+                prefix: str, k: int, s: _SpilledStream = s, at: I64 | tuple[int, int] = at, n: int = n
+            ) -> F64:
+                return (
+                    np.column_stack([self._column(s, f"{prefix}{c}", at) for c in range(k)])
+                    if k
+                    else np.zeros((n, 0))
+                )
+
+            if s.kind == "imu":
+                imu = ImuStream(
+                    topic=topic,
+                    frame_id=s.frame_id,
+                    t_ns=t,
+                    angular_velocity_imu=cols("gyro", 3),
+                    specific_force_imu=cols("acc", 3),
+                    orientation_xyzw=cols("quat", 4) if s.has_orientation else None,
+                )
+            elif s.kind == "joints":
+                pos = np.column_stack([self._column(s, f"q:{name}", at) for name in s.names])
+                vel = None
+                if s.has_velocity:
+                    vel = np.column_stack(
+                        [
+                            self._column(s, f"v:{name}", at)
+                            if f"v:{name}" in s.columns
+                            else np.full(rows.shape, np.nan)
+                            for name in s.names
+                        ]
+                    )
+                joints = JointStream(topic=topic, names=tuple(s.names), t_ns=t, position=pos, velocity=vel)
+            elif s.kind == "wrench":
+                wrenches[topic] = WrenchStream(
+                    topic=topic,
+                    frame_id=s.frame_id,
+                    t_ns=t,
+                    force_sensor=np.column_stack([self._column(s, f"f{c}", at) for c in range(3)]),
+                    torque_sensor=np.column_stack([self._column(s, f"m{c}", at) for c in range(3)]),
+                )
+            else:
+                k = sum(1 for c in s.columns if c.startswith("p"))
+                pressures[topic] = PressureStream(
+                    topic=topic,
+                    frame_id=s.frame_id,
+                    point_names=tuple(s.names),
+                    t_ns=t,
+                    normal_force=cols("p", k),
+                )
+        return self._trial_log(imu, joints, wrenches, pressures)
+
+    def _trial_log(
+        self,
+        imu: ImuStream | None,
+        joints: JointStream | None,
+        wrenches: dict[str, WrenchStream],
+        pressures: dict[str, PressureStream],
+    ) -> TrialLog:
+        return TrialLog(
+            path=self.path,
+            start_ns=self.start_ns,
+            end_ns=self.end_ns,
+            topics=self.topics,
+            imu=imu,
+            joints=joints,
+            wrenches=wrenches,
+            pressures=pressures,
+            metadata=self.metadata,
+            issues=self.issues,
+        )
+
+    def close(self) -> None:
+        self.streams, self.index = {}, {}
+        shutil.rmtree(self.directory, ignore_errors=True)
+
+    def close_in_background(self) -> threading.Thread:
+        """``close`` in a thread (hundreds of MB take a second to unlink), returned for the caller to join."""
+        self.streams, self.index = {}, {}
+        thread = threading.Thread(target=shutil.rmtree, args=(self.directory, True), daemon=True)
+        thread.start()
+        return thread
 
 
 def release_memory() -> None:
