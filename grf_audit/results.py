@@ -104,10 +104,6 @@ class StoredFoot:
     def wrench_sole(self) -> np.ndarray:
         return self.store.array(f"feet/{self.name}/wrench")
 
-    @property
-    def point_normal_force(self) -> np.ndarray:
-        return self.store.array(f"feet/{self.name}/points")
-
 
 class StoredEstimates:
     """The trial's estimates that the verdict and the report read (``residuals.EstimateArrays``): small
@@ -135,10 +131,6 @@ class StoredEstimates:
         # A pressure array's readings are its channels' measured values, (n, points).
         self.measured_pressure = LazyMapping({s: f"ch/{s}" for s in pressure}, lambda k: store.array(k)[:, 0])
         self.measured_pressure_foot = {p.name: p.foot for p in config.pressure_sensors}
-
-    @property
-    def n(self) -> int:
-        return int(self.t_ns.shape[0])
 
     @property
     def total_force_world(self) -> np.ndarray:

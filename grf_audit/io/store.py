@@ -128,9 +128,6 @@ class ColumnStore:
                     (j * self.rows + a) * dtype.itemsize,
                 )
 
-    def __contains__(self, name: str) -> bool:
-        return name in self._arrays
-
     def array(self, name: str) -> np.ndarray:
         """The whole array, mapped (read-only; rows not yet written read as zeros)."""
         path, dtype, shape = self._arrays[name]
@@ -147,9 +144,6 @@ class ColumnStore:
             return np.array(self.array(name)[key])
 
         return LazyArray(lambda: read(0, self.rows), shape[:1] + shape[1 + len(at) :], dtype, read)
-
-    def close(self) -> None:
-        shutil.rmtree(self.directory, ignore_errors=True)
 
 
 def mapped(path: Path, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
@@ -601,16 +595,6 @@ class LazyArray:
         return a if dtype is None else a.astype(dtype)
 
     def __getitem__(self, key: Any) -> Any:
-        # ``a[:, j]`` of a 2-D array stays lazy (a column); anything else reads the array.
-        if (
-            self.ndim == 2
-            and isinstance(key, tuple)
-            and len(key) == 2
-            and key[0] == slice(None)
-            and isinstance(key[1], int | np.integer)
-        ):
-            j = int(key[1])
-            return LazyArray(lambda: np.asarray(self)[:, j], (self.shape[0],), self.dtype)
         return np.asarray(self)[key]
 
 
