@@ -1,10 +1,12 @@
 """The audit's one helper process: a job that handles messages in order, beside the audit.
 
-The job (the Rerun recording's writer, ``grf_audit.viz.writer``) runs in a process *spawned* afresh, never
-forked: a fork would copy the audit's threads' locks (BLAS, Arrow and progress-bar threads run by then) but not
-the threads. The job is pickled to it once; each message goes through a pipe, its large arrays through files
-(a pipe holds 64 kB: a large message would stop the audit until the busy helper reads it). Errors come back
-and are raised in the audit as they were. No helper in a daemonic process (a Dask worker may have no
+The job (the Rerun recording's writer, ``grf_audit.viz.writer``) runs in a new Python process, never a fork:
+a fork would copy the audit's threads' locks (BLAS, Arrow and progress-bar threads run by then) but not the
+threads. It is started as ``python -c`` rather than by ``multiprocessing``'s spawn, which would run the
+caller's main script again in it (a script without an ``if __name__ == "__main__"`` guard would fail). The
+job is pickled to it once over a socket; each message follows, its large arrays through files (a socket
+buffer holds some 200 kB: a large message would stop the audit until the busy helper reads it). Errors come
+back and are raised in the audit as they were. No helper in a daemonic process (a Dask worker may have no
 children) or with ``GRF_AUDIT_PARALLEL=0``: the job then runs in the audit's process, between its steps, with
 the same result.
 """
@@ -13,9 +15,13 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import socket
+import subprocess
+import sys
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -46,14 +52,18 @@ class Worker:
         self._job: Job | None = job
         self._scratch = scratch
         self._sent = 0
-        self._proc: Any = None
+        self._proc: subprocess.Popen[bytes] | None = None
         self._conn: Any = None
         if spawn and parallel_allowed():
-            ctx = mp.get_context("spawn")
-            self._conn, child_conn = ctx.Pipe(duplex=True)
-            self._proc = ctx.Process(target=_worker_main, args=(job, child_conn), daemon=True)
-            self._proc.start()
-            child_conn.close()
+            mine, theirs = socket.socketpair()
+            code = "import sys; sys.path[:0] = sys.argv[2:]; from grf_audit.parallel import _worker_main; "
+            code += "_worker_main(int(sys.argv[1]))"
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", code, str(theirs.fileno()), *sys.path], pass_fds=[theirs.fileno()]
+            )
+            theirs.close()
+            self._conn = Connection(mine.detach())
+            self._conn.send(job)
             self._job = None
         else:
             self.send("start")
@@ -108,18 +118,24 @@ class Worker:
     def close(self) -> None:
         if self._proc is not None:
             self._conn.close()  # the job sees the end of its messages and aborts, unless it is done
-            self._proc.join(timeout=10)
-            if self._proc.is_alive():
+            try:
+                self._proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
                 self._proc.kill()
-                self._proc.join()
+                self._proc.wait()
             self._proc = None
         if self._job is not None:
             job, self._job = self._job, None
             job.abort(GrfAuditError("the audit stopped"))
 
 
-def _worker_main(job: Job, conn: Any) -> None:
+def _worker_main(fd: int) -> None:
+    """The helper process: the job, then its messages until None (done) or the end of the socket."""
+    conn = Connection(fd)
+    job: Job | None = None
     try:
+        job = conn.recv()
+        assert job is not None
         job.handle("start")
         while True:
             try:
@@ -132,15 +148,15 @@ def _worker_main(job: Job, conn: Any) -> None:
                 return
             kind, args = message
             job.handle(kind, *_files_to_arrays(args))
-    except InputError as err:
-        job.abort(err)
-        conn.send(("input_error", (err.path, err.problem)))
-    except GrfAuditError as err:
-        job.abort(err)
-        conn.send(("error", str(err)))
-    except BaseException as err:  # noqa: BLE001 (a bug: its traceback goes back to the audit)
-        job.abort(err)
-        conn.send(("bug", traceback.format_exc()))
+    except BaseException as err:  # noqa: BLE001 - every failure goes back to the audit
+        if job is not None:
+            job.abort(err)
+        if isinstance(err, InputError):
+            conn.send(("input_error", (err.path, err.problem)))
+        elif isinstance(err, GrfAuditError):
+            conn.send(("error", str(err)))
+        else:  # a bug: its traceback goes back to the audit
+            conn.send(("bug", traceback.format_exc()))
     finally:
         conn.close()
 
