@@ -11,35 +11,17 @@ verdict is written once, on arrays, and memory holds only what it touches at a t
 from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import overload
 
 import numpy as np
 
 from grf_audit.estimate.estimator import Estimates, estimate_columns
-from grf_audit.io.store import ColumnStore, LazyMapping, ParquetSink
+from grf_audit.io.store import ChannelMeta, ColumnStore, LazyMapping, ParquetSink
 from grf_audit.robot.config import RobotConfig
 from grf_audit.stream import WindowPlan, slice_frames
 from grf_audit.verdict.crosscheck import sensor_feet
 from grf_audit.verdict.residuals import ChannelResidual, ft_residuals, masks, pressure_residuals
-
-
-@dataclass(frozen=True)
-class ChannelMeta:
-    """A stored channel without its arrays: ``index`` is its column in its sensor's ``ch/<sensor>`` array."""
-
-    sensor: str
-    kind: str
-    channel: str
-    unit: str
-    load_scale: float
-    foot: str
-    index: int
-
-    @property
-    def key(self) -> str:
-        return f"ch/{self.sensor}"
 
 
 class StoredChannels(Sequence[ChannelResidual]):

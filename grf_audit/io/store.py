@@ -146,6 +146,24 @@ class ColumnStore:
         return LazyArray(lambda: read(0, self.rows), shape[:1] + shape[1 + len(at) :], dtype, read)
 
 
+@dataclass(frozen=True)
+class ChannelMeta:
+    """A sensor channel's place in the per-frame results (``grf_audit.results``), without its arrays:
+    ``index`` is its column in its sensor's ``ch/<sensor>`` array (measured, expected, residual)."""
+
+    sensor: str
+    kind: str
+    channel: str
+    unit: str
+    load_scale: float
+    foot: str
+    index: int
+
+    @property
+    def key(self) -> str:
+        return f"ch/{self.sensor}"
+
+
 def mapped(path: Path, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
     """The raw file at ``path`` as a read-only array of ``shape``, in column order (Fortran): the store's
     one format, a column after the other. An empty array for no rows (``np.memmap`` cannot map 0 bytes)."""

@@ -27,12 +27,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from grf_audit.io.store import Column, ColumnStore, LazyArray
+from grf_audit.io.store import ChannelMeta, Column, ColumnStore, LazyArray
 from grf_audit.parallel import Worker
 from grf_audit.robot.config import RobotConfig
 
 if TYPE_CHECKING:
-    from grf_audit.results import ChannelMeta
     from grf_audit.viz.data import RerunTarget, RobotScene, Series
     from grf_audit.viz.rerun import RecordingWriter
 
