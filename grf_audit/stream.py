@@ -22,7 +22,7 @@ import numpy as np
 
 from grf_audit.estimate.align import TrialClock, distinct_sorted, nominal_period_ns
 from grf_audit.estimate.estimator import Estimates, Estimator
-from grf_audit.io.spill import SpilledLog
+from grf_audit.io.store import SpilledLog
 from grf_audit.robot.model import RobotModel
 from grf_audit.types import I64, TrialLog
 

@@ -224,7 +224,7 @@ def standing_from_estimate(
     """The check on an estimated trial (``estimate.Estimates`` and the ``AlignedTrial`` it came from): the
     F/T readings in their sole frames (``Estimates.measured_ft_wrench_sole``) against the estimate, passed
     through each sensor's response in ``responses`` (none where it has no entry)."""
-    from grf_audit.verdict.residuals import _masks
+    from grf_audit.verdict.residuals import masks
 
     feet_down = np.ones(est.t_ns.shape[0], dtype=bool)
     for f in est.feet.values():
@@ -246,7 +246,7 @@ def standing_from_estimate(
         r = (responses or {}).get(s)
         e = est.feet[foot].wrench_sole
         expected[s] = e if r is None else lowpass(est.t_ns, e, r.lowpass_hz, r.delay_s)
-        swing[s], stance[s] = _masks(est, foot)
+        swing[s], stance[s] = masks(est, foot)
     return standing_check(est.t_ns, standing, est.total_mass_kg, force_world, wrench, expected, swing, stance)
 
 
