@@ -16,8 +16,9 @@ from grf_audit.io.store import release_memory
 from grf_audit.robot.config import RobotConfig
 from grf_audit.types import TrialLog
 from grf_audit.verdict.calibration import ChannelCalibration, MassConsistency, calibrate_trial
+from grf_audit.verdict.consolidate import detect_all
 from grf_audit.verdict.crosscheck import add_cross_check, cross_check, drop_estimate_errors
-from grf_audit.verdict.detect import DetectionContext, Finding, detect_all
+from grf_audit.verdict.findings import DetectionContext, Finding
 from grf_audit.verdict.residuals import ChannelResidual, EstimateArrays, claimed_accuracy
 
 
