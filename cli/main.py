@@ -76,6 +76,13 @@ def _parser() -> argparse.ArgumentParser:
         help="what to print on stdout: a summary (default) or report.json",
     )
     a.add_argument(
+        "--mcap-out",
+        action="store_true",
+        help="also write estimates.mcap: the estimated wrench (geometry_msgs/msg/WrenchStamped) and contact "
+        "(std_msgs/msg/Bool) per foot and the findings (diagnostic_msgs/msg/DiagnosticArray), to overlay on the "
+        "log in Foxglove or PlotJuggler",
+    )
+    a.add_argument(
         "--rerun-rate",
         type=float,
         metavar="HZ",
@@ -194,6 +201,7 @@ def _audit(args: argparse.Namespace) -> int:
         rerun=target,
         urdf=args.urdf,
         rerun_rate_hz=args.rerun_rate,
+        mcap_out=args.mcap_out,
     )
     if args.format == "json":
         print(json.dumps(result.report, indent=2))

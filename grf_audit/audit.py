@@ -95,6 +95,7 @@ def run_audit(
     rerun_rate_hz: float | None = None,
     window_s: float = DEFAULT_WINDOW_S,
     show_progress: bool | None = None,
+    mcap_out: bool = False,
 ) -> AuditResult:
     """Audit one log. ``rerun`` is a ``grf_audit.viz.rerun.RerunTarget``; None writes ``out_dir/<log stem>.rrd``.
 
@@ -193,7 +194,8 @@ def run_audit(
         (staging / "report.html").write_text(render_html(report, iter(channels)), encoding="utf-8")
         # The scratch directory may be on another file system (a tmpfs /tmp): move, not rename.
         shutil.move(results.parquet_path, staging / "estimates.parquet")
-        write_estimates_mcap(staging / "estimates.parquet", staging / "estimates.mcap", report)
+        if mcap_out:  # opt-in: a 10-minute trial's is ~100 MB and ~2 s of work
+            write_estimates_mcap(staging / "estimates.parquet", staging / "estimates.mcap", report)
         writer.wait()
         deleting.join()
         files = []

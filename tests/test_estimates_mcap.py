@@ -17,7 +17,7 @@ from grf_audit.io.typestore import default_typestore
 @pytest.fixture(scope="module")
 def audited(tmp_path_factory, sim_trials):
     out = tmp_path_factory.mktemp("est")
-    run_audit(sim_trials["faulty"], out, show_progress=False)
+    run_audit(sim_trials["faulty"], out, show_progress=False, mcap_out=True)
     return out
 
 

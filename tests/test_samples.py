@@ -58,7 +58,6 @@ def test_faulty_sample_names_the_injected_fault(audits):
 def test_outputs_and_estimates_against_truth(audits):
     res, d = audits["walk_healthy"]
     assert sorted(p.name for p in d.iterdir()) == [
-        "estimates.mcap",
         "estimates.parquet",
         "report.html",
         "report.json",

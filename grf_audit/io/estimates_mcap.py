@@ -22,7 +22,14 @@ from typing import Any
 import numpy as np
 import pyarrow.parquet as pq
 
-from grf_audit.io.mcap_writer import ChannelData, WriteStats, _header, _stamp, _template, write_mcap
+from grf_audit.io.mcap_writer import (
+    ChannelData,
+    WriteStats,
+    header_msg,
+    message_layout,
+    stamp_values,
+    write_mcap,
+)
 from grf_audit.io.typestore import WRENCH_STAMPED, default_typestore
 
 BOOL = "std_msgs/msg/Bool"
@@ -31,7 +38,7 @@ WRENCH_COLUMNS = ("fx", "fy", "fz", "mx", "my", "mz")
 WRENCH_FIELDS = tuple(f"wrench.{v}.{a}" for v in ("force", "torque") for a in "xyz")
 FAULTY_CONFIDENCE = 0.7  # README: a finding of this confidence or more makes its sensor faulty
 OK, WARN, ERROR = 0, 1, 2  # diagnostic_msgs/msg/DiagnosticStatus levels
-BLOCK_ROWS = 200_000  # frames serialised at a time (~25 MB of messages)
+BLOCK_ROWS = 50_000  # frames serialised at a time (~6 MB of messages)
 
 
 def write_estimates_mcap(
@@ -80,21 +87,21 @@ def _wrench_channel(foot: str, sole_frame: str, t_ns: np.ndarray, wrench: np.nda
     T = default_typestore().types
     zero = T["geometry_msgs/msg/Vector3"](x=0.0, y=0.0, z=0.0)
     msg = T[WRENCH_STAMPED](
-        header=_header(int(t_ns[0]) if t_ns.size else 0, sole_frame),
+        header=header_msg(int(t_ns[0]) if t_ns.size else 0, sole_frame),
         wrench=T["geometry_msgs/msg/Wrench"](force=zero, torque=zero),
     )
-    values = _stamp(t_ns)
+    values = stamp_values(t_ns)
     for j, field in enumerate(WRENCH_FIELDS):
         values[field] = wrench[:, j]
     return ChannelData(
-        f"/grf_audit/{foot}/wrench", WRENCH_STAMPED, t_ns, _template(WRENCH_STAMPED, msg), values
+        f"/grf_audit/{foot}/wrench", WRENCH_STAMPED, t_ns, message_layout(WRENCH_STAMPED, msg), values
     )
 
 
 def _contact_channel(foot: str, t_ns: np.ndarray, contact: np.ndarray) -> ChannelData:
     msg = default_typestore().types[BOOL](data=False)
     values = {"data": contact.astype(bool)}
-    return ChannelData(f"/grf_audit/{foot}/contact", BOOL, t_ns, _template(BOOL, msg), values)
+    return ChannelData(f"/grf_audit/{foot}/contact", BOOL, t_ns, message_layout(BOOL, msg), values)
 
 
 def _diagnostics(report: dict[str, Any], first_ns: int) -> tuple[np.ndarray, list[bytes]]:
@@ -115,7 +122,7 @@ def _diagnostics(report: dict[str, Any], first_ns: int) -> tuple[np.ndarray, lis
     for t_s in sorted(t for t in events if t <= end_s):
         stamp_ns = max(first_ns, start_ns + round(t_s * 1e9))
         statuses = [_status(T, s, t_s) for s in sensors]
-        msg = T[DIAGNOSTIC_ARRAY](header=_header(stamp_ns, ""), status=statuses)
+        msg = T[DIAGNOSTIC_ARRAY](header=header_msg(stamp_ns, ""), status=statuses)
         payloads.append(bytes(store.serialize_cdr(msg, DIAGNOSTIC_ARRAY)))
         stamps.append(stamp_ns)
     return np.array(stamps, dtype=np.int64), payloads

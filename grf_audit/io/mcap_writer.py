@@ -135,19 +135,19 @@ def write_mcap(
 # --- streams -> channels ------------------------------------------------------------------------------------
 
 
-def _stamp(t_ns: I64) -> dict[str, NDArray]:
+def stamp_values(t_ns: I64) -> dict[str, NDArray]:
     sec, nsec = np.divmod(t_ns.astype(np.int64), 1_000_000_000)
     if sec.size and (sec.min() < -(2**31) or sec.max() >= 2**31):
         raise ValueError("stamps beyond the int32 seconds of builtin_interfaces/msg/Time")
     return {"header.stamp.sec": sec.astype(np.int32), "header.stamp.nanosec": nsec.astype(np.uint32)}
 
 
-def _template(type_name: str, msg: Any) -> Layout:
+def message_layout(type_name: str, msg: Any) -> Layout:
     store = default_typestore()
     return layout_of(store, type_name, bytes(store.serialize_cdr(msg, type_name)))
 
 
-def _header(t_ns: int, frame_id: str) -> Any:
+def header_msg(t_ns: int, frame_id: str) -> Any:
     T = default_typestore().types
     sec, nsec = divmod(int(t_ns), 1_000_000_000)
     return T["std_msgs/msg/Header"](
@@ -169,7 +169,7 @@ def imu_channel(
     cov_q = np.diag(cov_orientation).ravel() if have_q else np.r_[-1.0, np.zeros(8)]
     vec, quat = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
     msg = T[IMU](
-        header=_header(s.t_ns[0] if n else 0, s.frame_id),
+        header=header_msg(s.t_ns[0] if n else 0, s.frame_id),
         orientation=quat(x=0.0, y=0.0, z=0.0, w=1.0),
         orientation_covariance=cov_q,
         angular_velocity=vec(x=0.0, y=0.0, z=0.0),
@@ -177,13 +177,13 @@ def imu_channel(
         linear_acceleration=vec(x=0.0, y=0.0, z=0.0),
         linear_acceleration_covariance=np.diag(cov_accel).ravel(),
     )
-    values = _stamp(s.t_ns)
+    values = stamp_values(s.t_ns)
     for i, a in enumerate("xyzw"):
         values[f"orientation.{a}"] = q[:, i]
     for i, a in enumerate("xyz"):
         values[f"angular_velocity.{a}"] = s.angular_velocity_imu[:, i]
         values[f"linear_acceleration.{a}"] = s.specific_force_imu[:, i]
-    return ChannelData(s.topic, IMU, s.t_ns, _template(IMU, msg), values)
+    return ChannelData(s.topic, IMU, s.t_ns, message_layout(IMU, msg), values)
 
 
 def joint_channel(s: JointStream) -> ChannelData:
@@ -191,17 +191,17 @@ def joint_channel(s: JointStream) -> ChannelData:
     j = len(s.names)
     nvel = j if s.velocity is not None else 0
     msg = T[JOINT_STATE](
-        header=_header(s.t_ns[0] if s.t_ns.size else 0, ""),
+        header=header_msg(s.t_ns[0] if s.t_ns.size else 0, ""),
         name=list(s.names),
         position=np.zeros(j),
         velocity=np.zeros(nvel),
         effort=np.zeros(0),
     )
-    values = _stamp(s.t_ns)
+    values = stamp_values(s.t_ns)
     values["position"] = s.position
     if s.velocity is not None:
         values["velocity"] = s.velocity
-    return ChannelData(s.topic, JOINT_STATE, s.t_ns, _template(JOINT_STATE, msg), values)
+    return ChannelData(s.topic, JOINT_STATE, s.t_ns, message_layout(JOINT_STATE, msg), values)
 
 
 def wrench_channel(s: WrenchStream) -> ChannelData:
@@ -209,26 +209,26 @@ def wrench_channel(s: WrenchStream) -> ChannelData:
     vec = T["geometry_msgs/msg/Vector3"]
     zero = vec(x=0.0, y=0.0, z=0.0)
     msg = T[WRENCH_STAMPED](
-        header=_header(s.t_ns[0] if s.t_ns.size else 0, s.frame_id),
+        header=header_msg(s.t_ns[0] if s.t_ns.size else 0, s.frame_id),
         wrench=T["geometry_msgs/msg/Wrench"](force=zero, torque=zero),
     )
-    values = _stamp(s.t_ns)
+    values = stamp_values(s.t_ns)
     for i, a in enumerate("xyz"):
         values[f"wrench.force.{a}"] = s.force_sensor[:, i]
         values[f"wrench.torque.{a}"] = s.torque_sensor[:, i]
-    return ChannelData(s.topic, WRENCH_STAMPED, s.t_ns, _template(WRENCH_STAMPED, msg), values)
+    return ChannelData(s.topic, WRENCH_STAMPED, s.t_ns, message_layout(WRENCH_STAMPED, msg), values)
 
 
 def pressure_channel(s: PressureStream) -> ChannelData:
     T = default_typestore().types
     msg = T[FOOT_PRESSURE](
-        header=_header(s.t_ns[0] if s.t_ns.size else 0, s.frame_id),
+        header=header_msg(s.t_ns[0] if s.t_ns.size else 0, s.frame_id),
         point_names=list(s.point_names),
         normal_force=np.zeros(len(s.point_names)),
     )
-    values = _stamp(s.t_ns)
+    values = stamp_values(s.t_ns)
     values["normal_force"] = s.normal_force
-    return ChannelData(s.topic, FOOT_PRESSURE, s.t_ns, _template(FOOT_PRESSURE, msg), values)
+    return ChannelData(s.topic, FOOT_PRESSURE, s.t_ns, message_layout(FOOT_PRESSURE, msg), values)
 
 
 # --- the file -----------------------------------------------------------------------------------------------
