@@ -107,6 +107,14 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--duration", type=float, default=10.6, help="trial length, s (default 10.6)")
     s.add_argument("--seed", type=int, default=0, help="random seed of the sensors' noise and offsets")
     s.add_argument(
+        "--profile",
+        default="ideal",
+        help="how far the sensors are from ideal ones: ideal (default); filtered (F/T through a 5 Hz first-order "
+        "low-pass, as a robot's estimator logs them); real (8 Hz F/T, 200 Hz jittered encoders, IMU vibration, "
+        "a 2.3 kg payload the URDF lacks); icub (3 Hz F/T, 100 Hz encoders, vibration, 3.1 kg payload and Fx "
+        "reading -0.1 Fz on both F/T sensors, listed in OUT.faults.json)",
+    )
+    s.add_argument(
         "--fault",
         action="append",
         default=[],
@@ -222,7 +230,15 @@ def _simulate(args: argparse.Namespace) -> int:
         raise GrfAuditError(f"--fault: {err}") from err
     if args.duration <= 0 or args.duration > 3600 * 4:
         raise GrfAuditError(f"--duration must be in (0, 14400] s, got {args.duration}")
-    res = simulate_trial(args.out, duration_s=args.duration, seed=args.seed, faults=faults)
+    from grf_audit.sim.sensors import sensor_profile
+
+    try:
+        sensor_profile(args.profile)
+    except ValueError as err:
+        raise GrfAuditError(f"--profile: {err}") from err
+    res = simulate_trial(
+        args.out, duration_s=args.duration, seed=args.seed, faults=faults, profile=args.profile
+    )
     print(f"wrote {', '.join(str(p) for p in res.files)}")
     return EXIT_OK
 

@@ -15,7 +15,7 @@ def savgol_filter(
 ) -> F64:
     """``x`` filtered (or differentiated) along ``axis`` by the least-squares polynomial of degree
     ``polyorder`` through ``window_length`` samples (odd), ``delta`` apart: scipy.signal's
-    ``savgol_filter(mode="interp")`` to rounding (``tests/test_savgol.py``). Inside, the convolution; within
+    ``savgol_filter(mode="interp")`` to rounding (``tests/test_numerics.py``). Inside, the convolution; within
     ``window_length // 2`` of each end, the derivative of the polynomial fitted to the first or last window.
     Each end is one precomputed linear map: scipy fits the end polynomials on every call (1.2-1.7 times this
     on the estimator's arrays), and importing ``scipy.signal`` costs ~0.5 s."""

@@ -37,7 +37,7 @@ G x <= 0) in a Clarabel solver whose data are updated per frame; ``solve_wrench_
   to a vectorised active-set iteration in the multipliers' space (``active_set_reduced``, exact: it stops
   on the KKT conditions), and what it leaves (singular or cycling active sets) to Clarabel directly. About
   700,000 frames/s on one core, objective within 1e-11 of the CVXPY reference (benchmarks/qp_speed.py);
-  tests/test_estimate_fast_path.py checks the fast path's matrices against the CVXPY model and the closed
+  tests/estimate/test_estimate_fast_path.py checks the fast path's matrices against the CVXPY model and the closed
   form against the path through the matrices;
 - method "cvxpy": CVXPY + Clarabel on every frame with a foot in contact: the reference (about 2 ms a frame).
 """

@@ -25,7 +25,7 @@ operation. Its cost is about 90 ufunc calls per joint (12-joint SURALP: ~1,060 c
 
 Chunk invariance: every per-frame result is built from elementwise ``+ - * rint take`` only (no reductions
 across frames), so a frame's result does not depend on which other frames are in the batch (to rounding:
-``tests/test_tree_kinematics.py``).
+``tests/robot/test_tree_kinematics.py``).
 """
 
 from __future__ import annotations

@@ -27,7 +27,7 @@ from grf_audit.errors import MissingExtraError
 from grf_audit.io.mcap_writer import WriteStats, write_sensor_streams
 from grf_audit.robot import suralp
 from grf_audit.sim.faults import FaultSpec, faults_to_json, inject_faults
-from grf_audit.sim.sensors import SensorStreams, apply_sensor_models
+from grf_audit.sim.sensors import SensorProfile, SensorStreams, apply_sensor_models, sensor_profile
 from grf_audit.sim.signals import SIDES, SimRecording
 
 WRENCH_COLUMNS = ("fx", "fy", "fz", "mx", "my", "mz")
@@ -67,10 +67,13 @@ def simulate_trial(
     seed: int = 0,
     faults: tuple[FaultSpec, ...] | list[FaultSpec] = (),
     gait: dict[str, Any] | None = None,
+    profile: str = "ideal",
 ) -> SimulateResult:
     """Simulate a walking trial with MuJoCo and write its log, ground truth and injected faults.
 
     ``gait``: GaitParams fields to change (e.g. ``{"single_support_s": 0.45, "step_length_m": 0.2}``).
+    ``profile``: how far the sensors are from ideal ones (``sim.sensors.PROFILES``: filtered F/T, slow
+    encoders, vibration, a payload the URDF lacks, cross-talk).
     """
     try:
         import mujoco  # noqa: F401 - the optional simulator; physics needs it
@@ -82,9 +85,10 @@ def simulate_trial(
     from grf_audit.sim.gait import GaitParams
 
     params = GaitParams(**gait) if gait else None
-    rec = physics.simulate_walk(duration_s, seed, gait_params=params)
+    prof = sensor_profile(profile)
+    rec = physics.simulate_walk(duration_s, seed, gait_params=params, model_errors=prof.model_errors())
     physics_s = time.perf_counter() - t0
-    return write_trial(out_path, rec, seed, faults, physics_s=physics_s)
+    return write_trial(out_path, rec, seed, faults, physics_s=physics_s, profile=prof)
 
 
 def write_trial(
@@ -93,19 +97,29 @@ def write_trial(
     seed: int = 0,
     faults: tuple[FaultSpec, ...] | list[FaultSpec] = (),
     physics_s: float = 0.0,
+    profile: SensorProfile | None = None,
 ) -> SimulateResult:
-    """Sensor models, faults and the five output files for a recording (the part after the physics)."""
+    """Sensor models, faults and the five output files for a recording (the part after the physics). A
+    profile's cross-talk is a sensor defect: it is listed in OUT.faults.json with the injected faults."""
+    prof = profile or SensorProfile()
+    built_in = tuple(
+        FaultSpec(sensor, channel, "crosstalk", k)
+        for sensor in ("ft_left", "ft_right")
+        for channel, k in zip(("fx", "fy"), prof.ft_crosstalk, strict=True)
+        if k != 0.0
+    )
     mcap_path, truth_path, faults_path, robot_path, urdf_path = output_paths(out_path)
     mcap_path.parent.mkdir(parents=True, exist_ok=True)
     # Separate generators for sensor noise and fault randomness: adding a fault never changes the noise.
     g_sensors, g_faults = np.random.default_rng(seed).spawn(2)
-    streams = apply_sensor_models(rec, g_sensors)
+    streams = apply_sensor_models(rec, g_sensors, profile=prof)
     streams = inject_faults(streams, tuple(faults), g_faults)
     stats = write_sensor_streams(mcap_path, streams)
     try:
         _atomic(truth_path, lambda p: truth_table(rec, streams).to_parquet(p, index=False))
         _atomic(
-            faults_path, lambda p: p.write_text(json.dumps(faults_to_json(tuple(faults)), indent=2) + "\n")
+            faults_path,
+            lambda p: p.write_text(json.dumps(faults_to_json(built_in + tuple(faults)), indent=2) + "\n"),
         )
         config = {**suralp.config_document(), "urdf": urdf_path.name}  # relative to the configuration
         _atomic(urdf_path, lambda p: p.write_text(suralp.urdf(), encoding="utf-8"))

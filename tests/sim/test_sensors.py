@@ -179,3 +179,22 @@ def test_a_payload_is_extra_trunk_mass_for_the_physics() -> None:
     trunk = next(b for b in suralp.bodies() if b.name == "trunk")
     assert trunk.mass_kg * errors.mass_scale["trunk"] == pytest.approx(trunk.mass_kg + 3.0)
     # What the F/T sensors then weigh: test_standing.py (a simulated trial on the icub profile).
+
+
+def test_a_profiles_crosstalk_is_listed_with_the_injected_faults(tmp_path) -> None:
+    import json
+
+    from grf_audit.sim.faults import FaultSpec
+    from grf_audit.sim.sensors import sensor_profile
+    from grf_audit.sim.simulate import write_trial
+
+    bias = FaultSpec("ft_right", "fz", "bias", 50.0, 1.0)
+    res = write_trial(tmp_path / "t.mcap", REC, seed=1, faults=[bias], profile=sensor_profile("icub"))
+    listed = json.loads(res.faults_path.read_text())
+    assert [(f["sensor"], f["channel"], f["type"], f["magnitude"]) for f in listed] == [
+        ("ft_left", "fx", "crosstalk", -0.1),
+        ("ft_right", "fx", "crosstalk", -0.1),
+        ("ft_right", "fz", "bias", 50.0),
+    ]
+    ideal = write_trial(tmp_path / "i.mcap", REC, seed=1, faults=[bias])
+    assert len(json.loads(ideal.faults_path.read_text())) == 1

@@ -11,7 +11,7 @@ from rosbags.highlevel import AnyReader
 from grf_audit.io.inspect import format_inspect, inspect_log
 from grf_audit.io.reader import read_log
 
-SHARED = Path(__file__).parents[2] / "shared"
+SHARED = Path(__file__).parents[3] / "shared"
 FORMATS = SHARED / "fixtures" / "formats"
 ICUB = SHARED / "real_logs" / "icub" / "icub_walk_12s.mcap"
 

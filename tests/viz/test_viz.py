@@ -472,7 +472,7 @@ def test_pipeline_recording(tmp_path: Path) -> None:
 
     from grf_audit.audit import run_audit
 
-    samples = Path(__file__).resolve().parents[1] / "sample_logs"
+    samples = Path(__file__).resolve().parents[2] / "sample_logs"
     result = run_audit(samples / "walk_ft_right_bias.mcap", tmp_path)
     rrd = tmp_path / "walk_ft_right_bias.rrd"
     assert rrd in result.files

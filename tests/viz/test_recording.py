@@ -21,7 +21,7 @@ from grf_audit.viz import rerun as viz
 from grf_audit.viz.rerun import RecordingWriter, RerunTarget, write_recording
 from grf_audit.viz.writer import _Truth
 
-SAMPLES = Path(__file__).resolve().parents[1] / "sample_logs"
+SAMPLES = Path(__file__).resolve().parents[2] / "sample_logs"
 
 
 def _rows(path: Path) -> tuple[dict[str, dict[str, list]], dict[str, dict[str, list]]]:

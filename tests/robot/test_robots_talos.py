@@ -25,7 +25,7 @@ from grf_audit.robot.config import RobotConfig, load_config_file
 from grf_audit.robot.model import RobotModel
 from grf_audit.types import ImuStream, JointStream, TrialLog, WrenchStream
 
-CONFIG = Path(__file__).resolve().parents[1] / "sample_logs" / "robots" / "talos.json"
+CONFIG = Path(__file__).resolve().parents[2] / "sample_logs" / "robots" / "talos.json"
 G_WORLD = np.array([0.0, 0.0, -GRAVITY_M_S2])
 FEET = {"left": "left_sole_link", "right": "right_sole_link"}
 FT = {
