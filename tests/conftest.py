@@ -37,6 +37,16 @@ def verify_rrd(*paths: Path) -> None:
     assert done.returncode == 0, f"rerun rrd verify {' '.join(map(str, paths))}:\n{done.stderr[-3000:]}"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def every_recording_verified(tmp_path_factory: pytest.TempPathFactory):
+    """After the session, ``rerun rrd verify`` of every recording any test wrote under its temporary folders
+    (each xdist worker checks its own): none that Rerun would reject goes unnoticed."""
+    yield
+    files = sorted(tmp_path_factory.getbasetemp().rglob("*.rrd"))
+    if files:
+        verify_rrd(*files)
+
+
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="needs Chromium (apt-get install -y chromium)")
 
