@@ -8,7 +8,7 @@ random bytes, truncation, zeroed or 0xff ranges, deleted or duplicated ranges, h
 or 8-byte fields (lengths, offsets, counts) and flips aimed inside compressed chunks. Each case runs
 ``read_log`` (with and without the robot configuration) and ``list_topics``.
 
-    /work/venv/bin/python benchmarks/fuzz_readers.py --cases 5000 [--seed 0]
+    python benchmarks/fuzz_readers.py --cases 5000 [--seed 0]
 
 prints a table of outcomes per seed and exits 1 if any case raised anything but InputError.
 """

@@ -1,10 +1,10 @@
 """Reading speed and memory: grf_audit's reader against rosbags' AnyReader + deserialize, same file (an
 MCAP, a ROS 1 bag or a rosbag2 recording).
 
-    /work/venv/bin/grf-audit simulate /tmp/walk600.mcap --duration 600     # ~75 s, once
-    /work/venv/bin/python benchmarks/read_speed.py /tmp/walk600.mcap [--repeat 3] [--no-rosbags]
+    grf-audit simulate /tmp/walk600.mcap --duration 600     # ~75 s, once
+    python benchmarks/read_speed.py /tmp/walk600.mcap [--repeat 3] [--no-rosbags]
     rosbags-convert --src /tmp/walk600.mcap --dst /tmp/walk600.bag --dst-typestore ros1_noetic  # ROS 1
-    /work/venv/bin/python benchmarks/read_speed.py /tmp/walk600.bag
+    python benchmarks/read_speed.py /tmp/walk600.bag
 
 Prints messages per second of both for the fixed-layout types (Imu, JointState, WrenchStamped, and our
 FootPressure), the ratio, and whether every decoded value is bit-identical (stamps and floats compared as
