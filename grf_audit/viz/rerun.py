@@ -92,7 +92,7 @@ _PALETTE = (
 # small enough for the viewer to page and for the writer not to hold the whole column twice.
 _BLOCK_ROWS = 65_536
 # Rows per time series kept at the log's full rate; a longer trial becomes a min/max envelope of this many rows
-# (10 minutes at 1 kHz: ~0.4 GB for the audit's 40 channels, written in ~5 s; the viewer stays fluid).
+# (10 minutes at 1 kHz: what the viewer still shows fluidly).
 FULL_RATE_MAX_ROWS = 600_000
 # A log clock that starts after 2000-01-01 is Unix time; before that it counts from zero (simulation).
 _UNIX_TIME_FROM_NS = 946_684_800 * 10**9
@@ -220,7 +220,7 @@ class RecordingWriter:
             raise ValueError(f"series range [{a}, {b}) does not fall on bins of {self.bin_frames} frames")
         rec = self._open()
         step = _BLOCK_ROWS if self.bin_frames == 1 else self.bin_frames * (_BLOCK_ROWS // 2)
-        # Each block's rows and time column, made once for every plot (0.3 s per 10 minutes made per plot).
+        # Each block's rows and time column, made once for every plot rather than once per plot.
         blocks = [
             (lo, min(lo + step, b), *_block_rows(self.clock, self.t[lo : min(lo + step, b)], self.bin_frames))
             for lo in range(a, b, step)
@@ -242,7 +242,7 @@ class RecordingWriter:
                 _send_series_rows(rec, path, times, keep, lines, lo, hi, self.bin_frames)
             if b - a > _BLOCK_ROWS:
                 # The encoder is slower than send_columns: waiting for it after each long entity bounds the
-                # queue to one entity (an hour of 40 series at 1 kHz: peak RSS 3.5 -> 1.5 GB, 25 -> 16 s).
+                # queue to one entity, so that memory does not grow with the trial's length.
                 self.flush()
 
     def send_phases(self, phases: NDArray[np.integer]) -> None:
@@ -938,8 +938,8 @@ def _joint_motion(joint: Any, q: F64) -> tuple[F64, F64]:
     axis = axis / (np.linalg.norm(axis) or 1.0)
     m = q.shape[0]
     if joint.joint_type in ("revolute", "continuous"):
-        # origin * rotation(q about axis), as the Hamilton product of their quaternions (scipy's Rotation
-        # product and conversions were 0.7 s of a 10-minute scene).
+        # origin * rotation(q about axis), as the Hamilton product of their quaternions (vectorised: scipy's
+        # Rotation product and conversions are several times slower per frame).
         o = r_origin.as_quat()
         v1, w1 = o[:3], o[3]
         v2 = np.sin(0.5 * q)[:, None] * axis
