@@ -4,12 +4,13 @@ expected, the residual with its trust band, findings shaded), the same size what
 from __future__ import annotations
 
 import gc
+import re
 import weakref
+import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
 from conftest import needs_chromium, pixels_near, screenshot
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 
 from grf_audit.report import html as H
 from grf_audit.report.build import build_report
@@ -90,7 +91,8 @@ def test_html_is_self_contained_escaped_and_plots_every_channel():
     assert "<script>" not in html and "&lt;script&gt;" in html
     assert "<img src=x>" not in html and "<b>90</b>" not in html
     # Every channel, flagged or not, has its plot, headed by its name and reached from the finding.
-    assert html.count("data:image/png;base64,") == 3
+    plots = _plots(html)
+    assert len(plots) == 3  # inline SVG, each well-formed XML (nothing unescaped inside)
     for sensor, name in (("ft_left", "fz"), ("ft_right", "fx"), ("ft_right", "fz")):
         assert f"<h4 id='s-{sensor}-{name}'>{sensor}.{name}</h4>" in html
     assert "href='#s-ft_right-fz'" in html
@@ -98,54 +100,130 @@ def test_html_is_self_contained_escaped_and_plots_every_channel():
     assert "Faulty:" in html and "ft_right" in html
 
 
-def _extent(artist, renderer):  # type: ignore[no-untyped-def]
-    return artist.get_window_extent(renderer)
+def _plots(html: str) -> list[ET.Element]:
+    """Each channel's ``<svg class='plot'>`` in ``html``, parsed (a nested ``<svg>`` holds each panel's data)."""
+    plots = []
+    for m in re.finditer("<svg class='plot'", html):
+        depth = 0
+        for tag in re.finditer(r"<svg|</svg>", html[m.start() :]):
+            depth += 1 if tag.group() == "<svg" else -1
+            if depth == 0:
+                plots.append(ET.fromstring(html[m.start() : m.start() + tag.end()]))
+                break
+    return plots
+
+
+class _Panel:
+    """One panel of a plot as a reader sees it: its data in px, the values its axes' tick labels give them."""
+
+    def __init__(self, g: ET.Element) -> None:
+        data = g.find("svg")
+        assert data is not None
+        self.data = data
+        self.left, self.top, self.width, self.height = (
+            float(data.get(k, "")) for k in ("x", "y", "width", "height")
+        )
+        self.sub = float(data.get("viewBox", "").split()[2]) / self.width  # data units per px
+        self.legend_y = float(g.find("text[@class='legend']").get("y"))  # type: ignore[union-attr]
+        self.value_of_y = self._axis(g, "yt", "y")
+        self.second_of_x = self._axis(g, "xt", "x")
+
+    @staticmethod
+    def _axis(g: ET.Element, cls: str, coord: str) -> np.ndarray | None:
+        ticks = g.findall(f"text[@class='{cls}']")
+        if len(ticks) < 2:
+            return None
+        pos = [float(t.get(coord, "")) for t in ticks]
+        return np.polyfit(pos, [float(t.text.replace("−", "-")) for t in ticks], 1)  # type: ignore[union-attr]
+
+    def points(self, colour: str, tag: str = "polyline") -> list[np.ndarray]:
+        """Per ``tag`` drawn in ``colour`` (stroke or fill), its points in the page's px, (k, 2)."""
+        (group,) = [g for g in self.data.findall("g") if colour in (g.get("stroke"), g.get("fill"))]
+        return [
+            np.array(p.get("points", "").replace(",", " ").split(), float).reshape(-1, 2) / self.sub
+            + (self.left, self.top)
+            for p in group.findall(tag)
+        ]
+
+    def value(self, y_px: np.ndarray) -> np.ndarray:
+        assert self.value_of_y is not None
+        return np.polyval(self.value_of_y, y_px)
+
+    def y_range(self) -> tuple[float, float]:
+        """The values at the panel's bottom and top edge."""
+        return tuple(self.value(np.array([self.top + self.height, self.top])).tolist())  # type: ignore[return-value]
+
+    def shades_px(self) -> list[tuple[float, float]]:
+        return [
+            (
+                self.left + float(r.get("x", "")) / self.sub,
+                self.left + (float(r.get("x", "")) + float(r.get("width", ""))) / self.sub,
+            )
+            for r in self.data.findall("rect")
+        ]
 
 
 def test_a_drift_shows_on_the_residual_axis_with_the_trust_band_and_findings():
     """10 minutes with a 0.05 N/s drift (30 N at the end, under 3 % of the load): the residual's axis spans the
-    drift and the band, not the load; lines are envelopes of ~PLOT_POINTS points with the extremes kept; the
-    finding is shaded where it lasts; the legends do not cover the data."""
+    drift and the band, not the load; lines are envelopes of ~PLOT_POINTS points with the extremes kept, across
+    the whole width; the finding is shaded where it lasts; the legends do not cover the data. Read from the SVG
+    as a reader reads the plot: positions against the axes' tick labels."""
     ch = channel("ft_left", "fz", 600.0, drift_n_per_s=0.05)
     f = {"channel": "fz", "type": "drift", "start_s": 200.0, "end_s": None}
     other = {"channel": "fx", "type": "bias", "start_s": 10.0, "end_s": 20.0}  # not this channel's
     accuracy = {"unit": "N", "swing_floor": 0.015 * LOAD_N, "stance_floor": 0.04 * LOAD_N}
-    fig = H.channel_figure(ch, [f, other], 0, accuracy)
-    top, bottom = fig.axes
-    canvas = FigureCanvasAgg(fig)
-    canvas.draw()
-    renderer = canvas.get_renderer()
+    (svg,) = _plots(H.channel_svg(ch, [f, other], 0, accuracy))
+    top, bottom = (_Panel(g) for g in svg.findall("g[@class='panel']"))
+    assert svg.get("width") == "100%" and svg.get("viewBox")
 
-    lo, hi = bottom.get_ylim()
+    lo, hi = bottom.y_range()
     assert hi - lo < 150.0 and hi > 30.0 + 8.0 * 3 and lo < -0.04 * LOAD_N  # drift, noise and band in view
-    assert top.get_ylim()[1] > 1100.0  # the load above, with its own axis
-    assert top.get_xlim() == pytest.approx((0.0, 599.999))  # the whole trial
-    for line in top.lines + bottom.lines[:2]:
-        assert len(line.get_xdata()) <= H.PLOT_POINTS
-    measured = top.lines[0].get_ydata()
-    assert np.nanmax(measured) == ch.measured.max()  # the envelope keeps the extremes
-    late = bottom.lines[1].get_ydata()[-200:]  # the observable residual at the end: the drift
-    assert np.nanmedian(late[late < 100]) == pytest.approx(0.05 * 590, abs=6.0)
-    # The trust band: +-1.5 % of the load in swing, +-4 % in stance.
-    band = bottom.collections[0].get_paths()
-    heights = {round(p.get_extents().height, 1) for p in band}
-    assert heights <= {round(2 * 0.015 * LOAD_N, 1), round(2 * 0.04 * LOAD_N, 1)}
-    # The drift finding shaded from its start to the end, on both axes; the other channel's not at all.
-    for ax in (top, bottom):
-        (span,) = [p.get_extents().transformed(ax.transData.inverted()) for p in ax.patches]
-        assert span.x0 == pytest.approx(200.0, abs=0.5) and span.x1 == pytest.approx(599.999, abs=0.5)
-    # Legends above their axes, clear of the data.
-    for ax in (top, bottom):
-        assert _extent(ax.get_legend(), renderer).y0 >= _extent(ax, renderer).y1 - 1.0
+    assert top.y_range()[1] > 1100.0  # the load above, with its own axis
+    assert bottom.second_of_x is not None and top.second_of_x is None  # one time axis, under the residual
+    t_edges = np.polyval(bottom.second_of_x, [bottom.left, bottom.left + bottom.width])
+    np.testing.assert_allclose(t_edges, (0.0, 599.999), atol=0.1)  # the axis spans the whole trial
+    for panel, colour in ((top, H.MEASURED), (top, H.EXPECTED), (bottom, H.RESIDUAL_OTHER)):
+        (line,) = panel.points(colour)  # no gap: one polyline
+        assert len(line) <= H.PLOT_POINTS
+        assert (
+            line[0, 0] == panel.left and line[-1, 0] == panel.left + panel.width
+        )  # the line spans the width
+    (measured,) = top.points(H.MEASURED)
+    px = (top.y_range()[1] - top.y_range()[0]) / top.height  # N per px
+    assert top.value(measured[:, 1].min()) == pytest.approx(
+        ch.measured.max(), abs=px / top.sub
+    )  # the extremes kept
+    late = np.concatenate(bottom.points(H.RESIDUAL))[
+        -200:, 1
+    ]  # the observable residual at the end: the drift
+    assert np.median(bottom.value(late)) == pytest.approx(0.05 * 590, abs=6.0)
+    # The trust band: +-1.5 % of the load in swing, +-4 % in stance (the polygon's upper edge, then its lower).
+    px = (hi - lo) / bottom.height
+    heights = set()
+    for polygon in bottom.points(H.BAND, "polygon"):
+        k = len(polygon) // 2
+        heights |= set(np.round((polygon[::-1][:k, 1] - polygon[:k, 1]) * px, 1).tolist())
+    assert heights and all(
+        min(abs(h - 2 * 0.015 * LOAD_N), abs(h - 2 * 0.04 * LOAD_N)) < 2 * px / bottom.sub for h in heights
+    )
+    # The drift finding shaded from its start to the end, on both panels; the other channel's not at all.
+    for panel in (top, bottom):
+        (span,) = panel.shades_px()
+        np.testing.assert_allclose(np.polyval(bottom.second_of_x, span), (200.0, 599.999), atol=0.5)
+    # Legends above their panels, clear of the data.
+    for panel in (top, bottom):
+        assert panel.legend_y <= panel.top - 5
 
 
 def test_page_size_does_not_grow_with_the_trial():
+    """Lines of at most PLOT_POINTS points: twice the trial, the same page (a short trial's page is smaller: a
+    level stretch of a line takes two points)."""
     pages = {}
-    for seconds in (60.0, 600.0):
-        chans = [channel("ft_left", "fz", seconds, 0.05, seed=1), channel("ft_left", "fx", seconds, seed=2)]
-        pages[seconds] = len(render_html(_report(seconds, []), iter(chans)))
-    assert pages[600.0] < 1.3 * pages[60.0]
-    assert pages[600.0] < 2 * 150_000  # two plots
+    for seconds in (600.0, 1200.0):
+        chans = (channel("ft_left", name, seconds, 0.05, seed=i) for i, name in enumerate(("fz", "fx")))
+        pages[seconds] = len(render_html(_report(seconds, []), chans))
+    assert pages[1200.0] < 1.05 * pages[600.0]
+    assert pages[1200.0] < 2 * 150_000  # two plots
 
 
 def test_channels_are_drawn_one_at_a_time():
@@ -165,6 +243,11 @@ def test_channels_are_drawn_one_at_a_time():
 
     render_html(_report(20.0, []), stored())
     assert most == 0  # the previous channel was gone when the next one was read
+
+
+def _runs(mask: np.ndarray) -> list[int]:
+    """Starts of the runs of True in ``mask``."""
+    return np.flatnonzero(np.diff(np.concatenate(([0], mask.astype(np.int8)))) == 1).tolist()
 
 
 def _bands(rows: np.ndarray, gap: int = 40) -> list[tuple[int, int]]:
@@ -192,7 +275,20 @@ def test_the_plots_are_drawn_in_chromium(tmp_path):
              channel("ft_right", "fz", 30.0, seed=3)]  # fmt: skip
     f = Finding("ft_left", "fz", "drift", 8.0, None, 1.0, "N/s", 1.0, "drifts")
     html = render_html(_report(30.0, [f]), iter(chans))
-    assert html.count("<img class='plot'") == len(chans)
+    plots = _plots(html)
+    assert len(plots) == len(chans)
+    for ch, svg in zip(
+        chans, plots, strict=True
+    ):  # a polyline per line, broken where the residual is not judged
+        top, bottom = (_Panel(g) for g in svg.findall("g[@class='panel']"))
+        assert (
+            len(top.points(H.MEASURED))
+            == len(top.points(H.EXPECTED))
+            == len(bottom.points(H.RESIDUAL_OTHER))
+            == 1
+        )
+        judged = len(_runs(ch.swing | ch.stance))
+        assert len(bottom.points(H.RESIDUAL)) == len(bottom.points(H.BAND, "polygon")) == judged
     page = tmp_path / "report.html"
     page.write_text(html, encoding="utf-8")
     img = screenshot(page)

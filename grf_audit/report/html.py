@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import base64
 import io
+import math
 import re
 from collections.abc import Iterable
 from html import escape
@@ -50,7 +51,7 @@ def render_html(report: dict[str, Any], channels: Iterable[ChannelResidual]) -> 
         "<style>body{font-family:system-ui,sans-serif;max-width:1400px;margin:2em auto;padding:0 1em;color:#222}"
         "table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:left}"
         "th{background:#f4f4f4}.st{color:#fff;font-weight:bold;padding:2px 6px;border-radius:3px}"
-        "h4{margin:1em 0 0}img.plot{display:block;width:100%;height:auto}"
+        "h4{margin:1em 0 0}svg.plot{display:block;width:100%;height:auto}"
         "code{background:#f4f4f4;padding:1px 3px}</style></head><body>",
         f"<h1>Sensor audit of <code>{escape(log['path'])}</code></h1>",
         _verdict_line(report),
@@ -84,10 +85,9 @@ def render_html(report: dict[str, Any], channels: Iterable[ChannelResidual]) -> 
                 "</h3>"
             )
         label = f"{ch.sensor}.{ch.channel}"
-        png = png_data(channel_figure(ch, findings.get(ch.sensor, []), log["start_ns"], floors.get(_key(ch))))
         parts.append(
-            f"<h4 id='{_anchor(ch.sensor, ch.channel)}'>{escape(label)}</h4><img class='plot' "
-            f"alt='{escape(label)}: measured, expected, residual' src='data:image/png;base64,{png}'>"
+            f"<h4 id='{_anchor(ch.sensor, ch.channel)}'>{escape(label)}</h4>"
+            + channel_svg(ch, findings.get(ch.sensor, []), log["start_ns"], floors.get(_key(ch)))
         )
         del ch  # before the next channel is read: one in memory at a time
     issues = report.get("stream_issues", [])
@@ -186,82 +186,227 @@ def _context(report: dict[str, Any]) -> str:
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Plots
+# Plots: inline SVG written by hand (a matplotlib figure cost ~0.2 s of CPU a channel, in ticks and text)
+
+# The drawing's px (the page is at most 1400 px wide): the plot area's left and right edge, and each panel's
+# top and bottom, with room above each for its legend and below the residual's for the time axis.
+_WIDTH, _HEIGHT = 1400, 460
+_LEFT, _RIGHT = 76, 1388
+_UPPER, _LOWER = (34, 236), (278, 406)
+_TRANSLUCENT = " fill-opacity='0.35'"  # the band and the findings: what is behind shows through
+_SUB = 4  # data coordinates are integers in 1/_SUB px: short numbers, finer places than a screen's pixels
 
 
-def channel_figure(
+def channel_svg(
     ch: ChannelResidual, findings: list[dict[str, Any]], start_ns: int, accuracy: dict[str, Any] | None
-) -> Any:
-    """The matplotlib Figure of one channel over the whole trial: measured and expected above; the residual
-    below, in colour where the channel is observable, with the trust band (``accuracy``'s swing and stance
-    floors, from ``report.json``'s ``estimator.accuracy``); the intervals of the sensor's ``findings`` on this
-    channel (or on all of its channels) shaded on both; legends above the axes, off the data."""
-    from matplotlib.figure import Figure
-
-    t = (ch.t_ns - start_ns) * 1e-9
-    bins = envelope_bin_frames(t.size, PLOT_POINTS)
+) -> str:
+    """The SVG of one channel over the whole trial: measured and expected above; the residual below, in
+    colour where the channel is observable, with the trust band (``accuracy``'s swing and stance floors, from
+    ``report.json``'s ``estimator.accuracy``); the intervals of the sensor's ``findings`` on this channel (or
+    on all of its channels) shaded on both; legends above the axes, off the data."""
+    n = ch.t_ns.size
+    bins = envelope_bin_frames(n, PLOT_POINTS)
     keep = None
-    t_rows = t
+    rows_ns = ch.t_ns
     if bins > 1:
         rows_ns, keep = envelope_rows(ch.t_ns, bins)
-        t_rows = (rows_ns - start_ns) * 1e-9
+    t_rows = (rows_ns - start_ns) * 1e-9
 
     def rows(values: np.ndarray) -> np.ndarray:
         return values if keep is None else min_max_envelope(values, bins)[keep]
 
     observable = ch.swing | ch.stance
     residual_seen = np.where(observable, ch.residual, np.nan)
-    # Fixed axes (a layout engine would take half the drawing time) with room above each for its legend;
-    # lines without anti-aliasing: PNGs a quarter the size, the same picture at this density.
-    fig = Figure(figsize=(14, 4.6), dpi=100)
-    top = fig.add_axes((0.055, 0.47, 0.935, 0.44))
-    bottom = fig.add_axes((0.055, 0.11, 0.935, 0.28), sharex=top)
-    top.tick_params(labelbottom=False)
+    t_lim = (float(t_rows[0]), float(t_rows[-1])) if n else (0.0, 1.0)
+    if t_lim[1] <= t_lim[0]:
+        t_lim = (t_lim[0], t_lim[0] + 1.0)
     unit = f" ({ch.unit})" if ch.unit else ""
-    lines = (
-        (top, ch.measured, MEASURED, "measured"),
-        (top, ch.expected, EXPECTED, "expected from IMU + kinematics"),
-        (bottom, ch.residual, RESIDUAL_OTHER, "residual, not judged"),
-        (bottom, residual_seen, RESIDUAL, "residual (measured − expected)"),
-    )
-    for ax, values, colour, label in lines:
-        ax.plot(t_rows, rows(values), lw=1.0, color=colour, label=label, antialiased=False)
-    top.set_ylabel(f"{ch.channel}{unit}")
-    limit = 0.0
-    if accuracy is not None:
-        half = np.full(t.size, np.nan)
-        half[ch.swing] = accuracy["swing_floor"]
-        half[ch.stance] = accuracy["stance_floor"]
-        band = rows(half)
-        bottom.fill_between(
-            t_rows,
-            -band,
-            band,
-            color=BAND,
-            alpha=0.35,
-            lw=0,
-            label=_band_label(accuracy),
-            zorder=0,
-            antialiased=False,
-        )
-        limit = float(max(accuracy["swing_floor"], accuracy["stance_floor"]))
-    bottom.axhline(0.0, color="#555", lw=0.6)
-    bottom.set_ylim(*_residual_limits(residual_seen if observable.any() else ch.residual, limit))
-    bottom.set_ylabel(f"residual{unit}")
-    bottom.set_xlabel("time since the first message (s)")
-    end_s = float(t[-1]) if t.size else 0.0
+    shades, shade_labels = [], []
     for f in findings:
         if f["channel"] not in (ch.channel, "all"):
             continue
-        a, b = float(f["start_s"]), end_s if f["end_s"] is None else float(f["end_s"])
+        a, b = float(f["start_s"]), t_lim[1] if f["end_s"] is None else float(f["end_s"])
+        shades.append((a, max(b, a + 1e-3 * max(t_lim[1], 1.0))))
         until = "the end" if f["end_s"] is None else f"{b:.1f} s"
-        for ax, label in ((top, f"{f['type']} finding, {a:.1f} s to {until}"), (bottom, "_nolegend_")):
-            ax.axvspan(a, max(b, a + 1e-3 * max(end_s, 1.0)), color=FINDING, alpha=0.35, lw=0, label=label)
-    top.set_xlim(float(t[0]) if t.size else 0.0, end_s)
-    for ax in (top, bottom):
-        ax.grid(True, color="#eee", lw=0.6)
-        ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=4, fontsize=8, frameon=False)
-    return fig
+        shade_labels.append((FINDING, "■", f"{f['type']} finding, {a:.1f} s to {until}"))
+    measured, expected = rows(ch.measured), rows(ch.expected)
+    upper = _Panel(_UPPER, t_lim, t_rows, _data_limits(measured, expected))
+    upper.legend = [
+        (MEASURED, "—", "measured"),
+        (EXPECTED, "—", "expected from IMU + kinematics"),
+        *shade_labels,
+    ]
+    upper.shade(shades)
+    upper.polylines(measured, MEASURED)
+    upper.polylines(expected, EXPECTED)
+    limit, band, band_label = 0.0, None, ""
+    if accuracy is not None:
+        half = np.full(n, np.nan)
+        half[ch.swing] = accuracy["swing_floor"]
+        half[ch.stance] = accuracy["stance_floor"]
+        band = rows(half)
+        limit = float(max(accuracy["swing_floor"], accuracy["stance_floor"]))
+        band_label = _band_label(accuracy)
+    lower = _Panel(
+        _LOWER, t_lim, t_rows, _residual_limits(residual_seen if observable.any() else ch.residual, limit)
+    )
+    lower.legend = [
+        (RESIDUAL_OTHER, "—", "residual, not judged"),
+        (RESIDUAL, "—", "residual (measured − expected)"),
+    ]
+    if band is not None:
+        lower.band(band)
+        lower.legend.append((BAND, "■", band_label))
+    lower.shade(shades)
+    lower.zero_line()
+    lower.polylines(rows(ch.residual), RESIDUAL_OTHER)
+    lower.polylines(rows(residual_seen), RESIDUAL)
+    label = escape(f"{ch.sensor}.{ch.channel}")
+    return (
+        f"<svg class='plot' viewBox='0 0 {_WIDTH} {_HEIGHT}' width='100%' font-size='11' role='img' "
+        f"aria-label='{label}: measured, expected, residual'>"
+        + upper.svg(f"{ch.channel}{unit}", None)
+        + lower.svg(f"residual{unit}", "time since the first message (s)")
+        + "</svg>"
+    )
+
+
+class _Panel:
+    """One panel of a channel's plot: its data drawn in a nested ``<svg>`` (which clips it to the axes), the
+    axes' ticks, grid and labels around it."""
+
+    def __init__(
+        self, box: tuple[int, int], t_lim: tuple[float, float], t_rows: np.ndarray, y_lim: tuple[float, float]
+    ) -> None:
+        self.top, self.height = box[0], box[1] - box[0]
+        self.t_lim, self.y_lim = t_lim, y_lim
+        self.x = _scaled(t_rows, t_lim, _RIGHT - _LEFT)
+        self.legend: list[tuple[str, str, str]] = []
+        self.data: list[str] = []
+
+    def y(self, values: np.ndarray) -> np.ndarray:
+        return self.height * _SUB - _scaled(values, self.y_lim, self.height)
+
+    def polylines(self, values: np.ndarray, colour: str) -> None:
+        """``values`` (one per row) as a line; NaN breaks it."""
+        y = self.y(values)
+        lines = []
+        for a, b in _runs(np.isfinite(values)):
+            i = _corners(y[a:b]) + a
+            lines.append(f"<polyline points='{_points(self.x[i].tolist(), y[i].tolist())}'/>")
+        self.data.append(f"<g fill='none' stroke='{colour}' stroke-width='5'>{''.join(lines)}</g>")
+
+    def band(self, half: np.ndarray) -> None:
+        """The filled band of ±``half`` (one per row; NaN: none), a polygon per stretch of rows that has one."""
+        up, down = self.y(half), self.y(-half)
+        polygons = []
+        for a, b in _runs(np.isfinite(half)):
+            i = _corners(up[a:b]) + a
+            xs = self.x[i].tolist()
+            pts = _points(xs + xs[::-1], up[i].tolist() + down[i][::-1].tolist())
+            polygons.append(f"<polygon points='{pts}'/>")
+        self.data.append(f"<g fill='{BAND}'{_TRANSLUCENT}>{''.join(polygons)}</g>")
+
+    def shade(self, intervals: list[tuple[float, float]]) -> None:
+        """Each interval (s) shaded over the panel's height."""
+        for a, b in intervals:
+            x0, x1 = _scaled(np.array([a, b]), self.t_lim, _RIGHT - _LEFT).tolist()
+            self.data.append(
+                f"<rect x='{x0}' y='0' width='{max(x1 - x0, 1)}' height='{self.height * _SUB}' "
+                f"fill='{FINDING}'{_TRANSLUCENT}/>"
+            )
+
+    def zero_line(self) -> None:
+        (y0,) = self.y(np.zeros(1)).tolist()
+        self.data.append(f"<path d='M0 {y0}H{(_RIGHT - _LEFT) * _SUB}' stroke='#555' stroke-width='3'/>")
+
+    def svg(self, y_label: str, x_label: str | None) -> str:
+        """The panel: legend, grid, data, frame, ticks and axis labels."""
+        top, h, w = self.top, self.height, _RIGHT - _LEFT
+        parts = [f"<g class='panel'><text class='legend' x='{_LEFT}' y='{top - 8}'>"]
+        parts += [
+            f"<tspan fill='{c}'{'' if s == '—' else _TRANSLUCENT}>{s}</tspan>"
+            f"<tspan fill='#222'>\u2002{escape(text)}\u2003\u2003</tspan>"
+            for c, s, text in self.legend
+        ]
+        parts.append("</text>")
+        grid, marks = [], []
+        for v, text in _ticks(*self.y_lim, 5):
+            y = round(top + h - (v - self.y_lim[0]) / (self.y_lim[1] - self.y_lim[0]) * h, 1)
+            grid.append(f"M{_LEFT} {y}H{_RIGHT}")
+            marks.append(f"M{_LEFT - 4} {y}h4")
+            parts.append(
+                f"<text class='yt' x='{_LEFT - 7}' y='{y}' text-anchor='end' dominant-baseline='central'>"
+                f"{text}</text>"
+            )
+        for v, text in _ticks(*self.t_lim, 10):
+            x = round(_LEFT + (v - self.t_lim[0]) / (self.t_lim[1] - self.t_lim[0]) * w, 1)
+            grid.append(f"M{x} {top}V{top + h}")
+            if x_label is not None:
+                marks.append(f"M{x} {top + h}v4")
+                parts.append(
+                    f"<text class='xt' x='{x}' y='{top + h + 16}' text-anchor='middle'>{text}</text>"
+                )
+        parts.append(f"<path d='{''.join(grid)}' stroke='#eee' stroke-width='0.8'/>")
+        parts.append(
+            f"<svg x='{_LEFT}' y='{top}' width='{w}' height='{h}' viewBox='0 0 {w * _SUB} {h * _SUB}' "
+            f"shape-rendering='crispEdges'>{''.join(self.data)}</svg>"
+        )
+        parts.append(
+            f"<rect x='{_LEFT}' y='{top}' width='{w}' height='{h}' fill='none' stroke='#444' stroke-width='0.8'/>"
+            f"<path d='{''.join(marks)}' stroke='#444' stroke-width='0.8'/>"
+            f"<text transform='translate(16 {top + h / 2}) rotate(-90)' text-anchor='middle'>"
+            f"{escape(y_label)}</text>"
+        )
+        if x_label is not None:
+            parts.append(
+                f"<text x='{(_LEFT + _RIGHT) / 2}' y='{top + h + 40}' text-anchor='middle'>{x_label}</text>"
+            )
+        parts.append("</g>")
+        return "".join(parts)
+
+
+def _scaled(values: np.ndarray, lim: tuple[float, float], size: int) -> np.ndarray:
+    """``values`` from ``lim`` onto 0 to ``size`` px, in integer 1/_SUB px; far off the axes clamped (the
+    nested SVG clips them) so that no number is long; NaN stays a number (its rows are not drawn)."""
+    scaled = (np.asarray(values, dtype=np.float64) - lim[0]) * (size * _SUB / (lim[1] - lim[0]))
+    return np.rint(np.clip(np.nan_to_num(scaled), -10 * size * _SUB, 11 * size * _SUB)).astype(np.int64)
+
+
+def _corners(y: np.ndarray) -> np.ndarray:
+    """Indices of the points of a line of heights ``y`` that it needs: not those inside a level stretch."""
+    corner = np.ones(y.size, dtype=bool)
+    corner[1:-1] = (y[1:-1] != y[:-2]) | (y[1:-1] != y[2:])
+    return np.flatnonzero(corner)
+
+
+def _points(x: list[int], y: list[int]) -> str:
+    """An SVG ``points`` attribute."""
+    return " ".join(map("{},{}".format, x, y))
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """The [start, end) index ranges of the runs of True in ``mask``."""
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], mask.astype(np.int8), [0]))))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
+
+
+def _ticks(lo: float, hi: float, most: int) -> list[tuple[float, str]]:
+    """Tick values in [lo, hi] at a 1-2-5 step making at most about ``most`` intervals, with their labels."""
+    raw = (hi - lo) / most
+    mag = 10.0 ** math.floor(math.log10(raw))
+    step = next(m * mag for m in (1, 2, 5, 10) if m * mag >= raw * (1 - 1e-9))
+    digits = max(0, -math.floor(math.log10(step) + 1e-9))
+    ks = range(math.ceil(lo / step - 1e-9), math.floor(hi / step + 1e-9) + 1)
+    return [(k * step, f"{k * step:.{digits}f}".replace("-", "−")) for k in ks]
+
+
+def _data_limits(*lines: np.ndarray) -> tuple[float, float]:
+    """The axis of the measured and expected lines: their whole range with a margin; never a range of zero."""
+    finite = np.concatenate([v[np.isfinite(v)] for v in lines])
+    lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 0.0)
+    pad = 0.05 * (hi - lo) or max(abs(hi), 1.0)
+    return lo - pad, hi + pad
 
 
 def _band_label(accuracy: dict[str, Any]) -> str:
@@ -283,7 +428,7 @@ def _residual_limits(residual: np.ndarray, band: float) -> tuple[float, float]:
 
 
 def png_data(fig: Any) -> str:
-    """A matplotlib figure as base64 PNG, for a data URI."""
+    """A matplotlib figure as base64 PNG, for a data URI (``report.fleet``'s plots)."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     return base64.b64encode(buf.getvalue()).decode("ascii")
