@@ -194,6 +194,8 @@ _WIDTH, _HEIGHT = 1400, 460
 _LEFT, _RIGHT = 76, 1388
 _UPPER, _LOWER = (34, 236), (278, 406)
 _TRANSLUCENT = " fill-opacity='0.35'"  # the band and the findings: what is behind shows through
+_BOLD = " font-weight='bold'"  # a legend's line
+_LIMIT_FRAMES = 100_000
 _SUB = 4  # data coordinates are integers in 1/_SUB px: short numbers, finer places than a screen's pixels
 
 
@@ -325,7 +327,7 @@ class _Panel:
         top, h, w = self.top, self.height, _RIGHT - _LEFT
         parts = [f"<g class='panel'><text class='legend' x='{_LEFT}' y='{top - 8}'>"]
         parts += [
-            f"<tspan fill='{c}'{'' if s == '—' else _TRANSLUCENT}>{s}</tspan>"
+            f"<tspan fill='{c}'{_BOLD if s == '—' else _TRANSLUCENT}>{s}</tspan>"
             f"<tspan fill='#222'>\u2002{escape(text)}\u2003\u2003</tspan>"
             for c, s, text in self.legend
         ]
@@ -419,8 +421,11 @@ def _band_label(accuracy: dict[str, Any]) -> str:
 
 def _residual_limits(residual: np.ndarray, band: float) -> tuple[float, float]:
     """The residual axis: the data's range (0.1 to 99.9 percentile: a handful of wild frames do not squash
-    it) and the trust band, with a margin; never a range of zero."""
-    finite = residual[np.isfinite(residual)]
+    it) and the trust band, with a margin; never a range of zero. The percentiles of a long trial are those of
+    every k-th frame (about _LIMIT_FRAMES of them): the same axis to a fraction of a pixel, in a tenth of the
+    time of a sort of every frame."""
+    sample = residual[:: max(1, residual.size // _LIMIT_FRAMES)]
+    finite = sample[np.isfinite(sample)]
     lo, hi = (float(v) for v in np.percentile(finite, [0.1, 99.9])) if finite.size else (0.0, 0.0)
     lo, hi = min(lo, -band), max(hi, band)
     pad = 0.08 * (hi - lo) or 1.0
