@@ -5,10 +5,10 @@ against what a healthy one would read (the expected, from IMU + kinematics) and,
 trust band the detectors judge it by (a drift shows there: its axis is the residual's, not the load's), each
 finding's interval shaded on both; then stream issues, calibration and the trial's context.
 
-Plots are PNG images embedded as data URIs: the page needs no network. A long trial's lines are min/max
-envelopes of about :data:`PLOT_POINTS` points (every spike at its height), so the page's size does not grow
-with the trial's length; channels are drawn as an iterator hands them over, one in memory at a time. Every
-string that comes from the log or the configuration is escaped.
+Plots are inline SVG, written here (a plotting library's axes cost ~0.2 s a channel): the page needs no
+network. A long trial's lines are min/max envelopes of about :data:`PLOT_POINTS` points (every spike at its
+height), so the page's size does not grow with the trial's length; channels are drawn as an iterator hands
+them over, one in memory at a time. Every string that comes from the log or the configuration is escaped.
 """
 
 from __future__ import annotations
