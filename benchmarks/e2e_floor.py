@@ -11,8 +11,8 @@ load changes from minute to minute:
 - ``serial``: ``GRF_AUDIT_PARALLEL=0``, every stage in one process: its CPU time is the audit's work.
 
 For each: the wall time, the CPU time of the process and of its helpers (user + system), and the wall time of
-each stage in the audit's process (read, clock, windows, verdict and report, waiting for the writer). The
-``full`` run also counts the rows the writer hands to Rerun (per entity, summed).
+each stage in the audit's process (read, clock, windows, verdict, waiting for the writer). The ``serial`` run,
+whose writer runs in the audit's process, also counts the rows the writer hands to Rerun (per entity, summed).
 
 Then Rerun's own cost per row on this machine: one entity of 400,000 rows of 1 and of 5 lines sent with
 ``send_columns`` into an ``.rrd`` (the recording's own column builder, flushed: CPU time of every thread), so
@@ -57,17 +57,22 @@ def timed(obj, name, key):
 
 timed(P, "open_trial", "read")
 timed(P, "trial_timeline", "clock")
-timed(P, "_conclude", "verdict")
+timed(P, "judge", "verdict")
 if mode == "no_rrd":
     class NoWriter:
         def __init__(self, *a, **k): pass
         def send(self, *a, **k): pass
         def wait(self): pass
         def close(self): pass
-    P.RecordingProcess = NoWriter
+    P.recording_worker = lambda *a, **k: NoWriter()
 else:
-    timed(P.RecordingProcess, "wait", "writer_wait")
-    send = V._Recording.send_columns
+    real_worker = P.recording_worker
+    def worker(*a, **k):
+        w = real_worker(*a, **k)
+        timed(w, "wait", "writer_wait")
+        return w
+    P.recording_worker = worker
+    send = V._Recording.send_columns  # counted where the writer runs inline (the serial run)
     def counting(self, path, **kw):  # in the writer's process: appends "entity rows" per chunk
         n = len(kw["indexes"][0].as_arrow_array())
         with open(counts, "a") as fh:
@@ -177,7 +182,7 @@ def main() -> None:
             )
     print(f"\nmachine: {_cpu_name()}, {os.cpu_count()} cores; trial {args.duration:.0f} s at 1 kHz")
     print(
-        "| run | wall (s), median | CPU, all processes (s) | read | clock | windows | verdict + report "
+        "| run | wall (s), median | CPU, all processes (s) | read | clock | windows | verdict "
         "| waiting for the writer |"
     )
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
@@ -190,12 +195,12 @@ def main() -> None:
             for k in ("read", "clock", "windows", "verdict", "writer_wait")
         ]
         print(f"| {m} | {wall:.2f} | {cpu:.2f} | " + " | ".join(f"{s:.2f}" for s in stage) + " |")
-    rows = runs["full"][0].get("rows", {})
+    rows = runs["serial"][0].get("rows", {})
     plotted = [p for p in rows if p.startswith(("sensors/", "feet/"))]
     series = sum(rows[p] for p in plotted)
     scene = sum(rows.values()) - series
     print(
-        f"\nrows handed to Rerun by the full run: {series:,} of time series ({len(plotted)} entities) and "
+        f"\nrows handed to Rerun (serial run): {series:,} of time series ({len(plotted)} entities) and "
         f"{scene:,} of the 3-D scene and the rest"
     )
     # Per row: ten entities of n rows, less an empty recording (the stream's start and flush).
