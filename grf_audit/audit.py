@@ -62,7 +62,11 @@ def open_trial(
     if config is None:
         config = config_from_metadata(spilled.metadata, str(log_path))
     if config is None:
-        raise InputError(log_path, "the log carries no robot configuration: pass one with --robot CONFIG")
+        raise InputError(
+            log_path,
+            "the log carries no robot configuration: pass one with --robot CONFIG "
+            "(`grf-audit init LOG --urdf URDF` drafts one)",
+        )
     kinds = {s.kind for s in spilled.streams.values()}
     missing = []
     if "imu" not in kinds:
