@@ -40,11 +40,18 @@ def verify_rrd(*paths: Path) -> None:
 @pytest.fixture(scope="session", autouse=True)
 def every_recording_verified(tmp_path_factory: pytest.TempPathFactory):
     """After the session, ``rerun rrd verify`` of every recording any test wrote under its temporary folders
-    (each xdist worker checks its own): none that Rerun would reject goes unnoticed."""
+    (each xdist worker checks its own): none that Rerun would reject goes unnoticed. A recording is a file
+    that starts with Rerun's FourCC; a test's own stand-in (e.g. an "earlier file" a failed write must leave
+    alone) is not one."""
     yield
-    files = sorted(tmp_path_factory.getbasetemp().rglob("*.rrd"))
+    files = [f for f in sorted(tmp_path_factory.getbasetemp().rglob("*.rrd")) if _starts_with(f, b"RRF2")]
     if files:
         verify_rrd(*files)
+
+
+def _starts_with(path: Path, magic: bytes) -> bool:
+    with open(path, "rb") as f:
+        return f.read(len(magic)) == magic
 
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
