@@ -21,7 +21,6 @@ import pandas as pd
 import pytest
 from conftest import SAMPLES, shared_path
 from grf_audit_cli.main import main as cli_main
-from mcap.reader import make_reader
 from rosbags.convert.commands import command as rosbags_convert
 from rosbags.highlevel import AnyReader
 from rosbags.interfaces import Nodetype
@@ -35,7 +34,6 @@ from grf_audit.io import ros1_bag
 from grf_audit.io.decode import ChannelDecoder
 from grf_audit.io.reader import read_log
 from grf_audit.io.typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED
-from grf_audit.robot.config import config_from_metadata
 
 ROS1_FIXTURES = [
     "evo_tf_example.bag",
@@ -281,14 +279,9 @@ def trial(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
     d = tmp_path_factory.mktemp("ros1")
     mcap = d / "walk.mcap"
-    simulate_trial(mcap, duration_s=3.0, seed=8, faults=[parse_fault("ft_left.fz:bias:+100@1.0")])
-    with open(mcap, "rb") as f:
-        metadata = {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
-    config = config_from_metadata(metadata, str(mcap))
-    assert config is not None
-    (d / "robot.json").write_text(json.dumps(config.to_json_dict()))
-    (d / "robot.urdf").write_text(config.urdf_xml)
-    return {"mcap": mcap, "dir": d, "copies": _convert(mcap, d)}
+    res = simulate_trial(mcap, duration_s=3.0, seed=8, faults=[parse_fault("ft_left.fz:bias:+100@1.0")])
+    # The configuration simulate writes beside the log (the copies lose the MCAP's metadata record).
+    return {"mcap": mcap, "dir": d, "robot": res.robot_path, "copies": _convert(mcap, d)}
 
 
 @pytest.mark.parametrize("copy", ["ros1", "db3"])
@@ -342,7 +335,7 @@ def test_converted_trial_audits_as_its_mcap(
     ref, ref_est = _audit(trial["mcap"], d / "audit_mcap")
     by_sensor = {s["sensor"]: s for s in ref["sensors"]}
     assert any(f["channel"] == "fz" and f["type"] == "bias" for f in by_sensor["ft_left"]["findings"])
-    robot = ("--robot", str(d / "robot.json"), "--urdf", str(d / "robot.urdf"))
+    robot = ("--robot", str(trial["robot"]))
     for copy in ("ros1", "db3"):
         got, est = _audit(trial["copies"][copy], d / f"audit_{copy}", *robot)
         for key in ("sensors", "stream_issues", "calibration", "model", "estimator", "verdict"):
