@@ -124,12 +124,14 @@ def run_audit(
         stem = log_path.name.split(".")[0] if log_path.is_file() else log_path.name
         target = rerun or RerunTarget(save_path=staging / f"{stem}.rrd", series_rate_hz=rerun_rate_hz)
         release_memory()  # the reading's freed heap, before the windows' working memory grows
-        writer = recording_worker(target, stem, spilled.start_ns, _truth_beside(log_path), scratch / "writer")
+        span_s = (spilled.end_ns - spilled.start_ns) * 1e-9
+        writer = recording_worker(
+            target, stem, spilled.start_ns, _truth_beside(log_path), scratch / "writer", span_s
+        )
         clock = trial_timeline(spilled)
         frame_t_ns = np.zeros(0, dtype=np.int64) if clock is None else clock.frame_t_ns
         robot = RobotModel.from_config(config)  # the one model of this audit, passed to who needs it
         results = Results(robot, scratch, frame_t_ns)
-        span_s = (spilled.end_ns - spilled.start_ns) * 1e-9
         with Progress(enabled=show_progress) as bars:
             task = bars.add_task(f"audit {log_path.name}", total=span_s, unit="s")
             for i, (plan, est, wlog) in enumerate(

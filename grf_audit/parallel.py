@@ -29,6 +29,19 @@ import numpy as np
 
 from grf_audit.errors import GrfAuditError, InputError
 
+# A trial shorter than this is audited sooner with the writer inline: the helper's start (a new Python and its
+# imports, about a second of wall time) is not won back (README: the sample 1.5x, a 60 s trial 1.3x slower
+# with it; 180 s about even; 600 s 15 % faster).
+HELPER_MIN_SPAN_S = 150.0
+
+
+def helper_wanted(span_s: float) -> bool:
+    """Whether the audit of a trial ``span_s`` long starts its helper process: never where ``parallel_allowed``
+    says no; always with ``GRF_AUDIT_PARALLEL=1``; otherwise from HELPER_MIN_SPAN_S on."""
+    if not parallel_allowed():
+        return False
+    return os.environ.get("GRF_AUDIT_PARALLEL") == "1" or span_s >= HELPER_MIN_SPAN_S
+
 
 def parallel_allowed() -> bool:
     """Whether the audit may start a helper process (not in a daemonic process such as a Dask worker, which

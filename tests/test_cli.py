@@ -136,7 +136,8 @@ def test_terminated_audit_leaves_nothing(tmp_path):
         "from grf_audit_cli.main import main\n"
         "sys.exit(main(sys.argv[1:]))\n"
     )
-    env = dict(os.environ, TMPDIR=str(scratch), GRF_AUDIT_PROGRESS="0")
+    # With the writer's helper process (a trial this short would otherwise write inline).
+    env = dict(os.environ, TMPDIR=str(scratch), GRF_AUDIT_PROGRESS="0", GRF_AUDIT_PARALLEL="1")
     sample = Path(__file__).resolve().parents[1] / "sample_logs" / "walk_healthy.mcap"
     proc = subprocess.Popen(
         [sys.executable, "-c", code, "audit", str(sample), "--out", str(out)],

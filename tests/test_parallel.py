@@ -77,3 +77,20 @@ def test_a_killed_helper_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyP
     with pytest.raises(GrfAuditError, match="ended without a word"):
         w.wait()
     w.close()
+
+
+@pytest.mark.parametrize(
+    ("setting", "span_s", "wanted"),
+    [(None, 10.0, False), (None, 600.0, True), ("1", 10.0, True), ("0", 600.0, False)],
+)
+def test_the_helper_is_started_for_long_trials_or_when_asked(
+    monkeypatch: pytest.MonkeyPatch, setting: str | None, span_s: float, wanted: bool
+) -> None:
+    from grf_audit.parallel import HELPER_MIN_SPAN_S, helper_wanted
+
+    if setting is None:
+        monkeypatch.delenv("GRF_AUDIT_PARALLEL", raising=False)
+    else:
+        monkeypatch.setenv("GRF_AUDIT_PARALLEL", setting)
+    assert 10.0 < HELPER_MIN_SPAN_S < 600.0
+    assert helper_wanted(span_s) is wanted

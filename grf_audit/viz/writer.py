@@ -28,7 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from grf_audit.io.store import ChannelMeta, Column, ColumnStore, LazyArray
-from grf_audit.parallel import Worker
+from grf_audit.parallel import Worker, helper_wanted
 from grf_audit.robot.config import RobotConfig
 
 if TYPE_CHECKING:
@@ -330,9 +330,10 @@ def _load_scene(path: Path) -> tuple[RobotScene, np.ndarray]:
 
 
 def recording_worker(
-    target: RerunTarget, stem: str, start_ns: int, truth_path: Path | None, scratch: Path
+    target: RerunTarget, stem: str, start_ns: int, truth_path: Path | None, scratch: Path, span_s: float
 ) -> Worker:
-    """The writer of ``target``: in a helper process of its own for a file; fed from the audit's process for a
-    viewer (spawned, or at a URL), which is watched, not waited for."""
+    """The writer of ``target``: in a helper process of its own for a file of a long enough trial
+    (``parallel.helper_wanted``); fed from the audit's process otherwise, and for a viewer (spawned, or at a
+    URL), which is watched, not waited for."""
     job = _Job(target, stem, start_ns, truth_path, scratch)
-    return Worker(job, scratch, spawn=target.save_path is not None)
+    return Worker(job, scratch, spawn=target.save_path is not None and helper_wanted(span_s))
