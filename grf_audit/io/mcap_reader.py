@@ -275,10 +275,6 @@ class McapFile:
         for _ in self.read_batches(lambda: decoders, set(decoders)):
             pass
 
-    def reopen(self) -> None:
-        """A file handle of this object's own (a forked child's: the parent's shares its position)."""
-        self.f = open(self.path, "rb")  # noqa: SIM115 - closed by close()/__exit__
-
     def _todo(self, channels: set[int]) -> list[ChunkIndex]:
         """The chunks that hold messages of ``channels``, in file order."""
         return [
@@ -287,37 +283,13 @@ class McapFile:
             if not present.isdisjoint(channels)
         ]
 
-    def halfway(self, channels: set[int], min_batches: int) -> int | None:
-        """The chunk (position among those ``read_batches`` reads) that starts the batch nearest to half the
-        data, where batches are cut as one read cuts them: reading the chunks before it and those after it
-        apart gives the same batches. None without chunk indexes or with fewer than ``min_batches``."""
-        if self._stream_messages is not None:
-            return None
-        starts, total = [], 0
-        for i, ci in enumerate(self._todo(channels)):
-            total += ci.uncompressed_size
-            if total >= _BATCH_BYTES:  # as _Prefetch._batches cuts them
-                starts.append((i + 1, total))
-                total = 0
-        if len(starts) < min_batches:
-            return None
-        whole = sum(b for _, b in starts) + total
-        done, best = 0, None
-        for i, b in starts[:-1]:
-            done += b
-            if best is None or abs(done - whole / 2) < abs(best[1] - whole / 2):
-                best = (i, done)
-        return None if best is None else best[0]
-
     def read_batches(
         self,
         new_decoders: Callable[[], dict[int, ChannelDecoder]],
         channels: set[int],
-        part: slice = slice(None),
     ) -> Iterator[dict[int, ChannelDecoder]]:
         """Decode the messages of ``channels`` a few chunks at a time: for each batch of chunks, fresh decoders
-        from ``new_decoders()`` receive its messages and are yielded (a file without chunk indexes: one batch).
-        ``part``: only those of the chunks holding ``channels`` (see ``halfway``)."""
+        from ``new_decoders()`` receive its messages and are yielded (a file without chunk indexes: one batch)."""
         if not channels:
             return
         if self._stream_messages is not None:
@@ -329,7 +301,7 @@ class McapFile:
                 )
             yield decoders
             return
-        todo = self._todo(channels)[part]
+        todo = self._todo(channels)
         # A thread reads and decompresses the next batch while this one is decoded and spilled (zstd and
         # zlib release the GIL); its batches come in file order, so errors surface in the same order, after
         # the same earlier work, as when everything ran here.
