@@ -76,22 +76,16 @@ def channel_findings(
     return ChannelFindings(ch.sensor, ch.channel, ch.kind, found, leak)
 
 
-def detect_all(
-    channels: Channels,
-    ctx: DetectionContext,
-    found: Mapping[int, ChannelFindings] | None = None,
-) -> list[Finding]:
+def detect_all(channels: Channels, ctx: DetectionContext) -> list[Finding]:
     """Every detector on every channel, then the verdict-level clean-ups (see ``_consolidate``). Channels are
     read once each, in order (a streaming audit reads each from disk when it is reached), and again, two at a
-    time, where the leak test needs their residuals; nothing of a channel is held past its turn.
-    ``found``: ``channel_findings`` of some channels (by position) computed elsewhere, e.g. by another process
-    (those channels are not read here but for the leak test)."""
+    time, where the leak test needs their residuals; nothing of a channel is held past its turn."""
     findings: list[Finding] = []
     kinds: dict[str, str] = {}
     n_channels: Counter[str] = Counter()
     readable: dict[tuple[str, str], int] = {}  # the leak candidates' positions
     for i in range(len(channels)):
-        res = found[i] if found is not None and i in found else channel_findings(channels[i], ctx)
+        res = channel_findings(channels[i], ctx)
         kinds[res.sensor] = res.kind
         n_channels[res.sensor] += 1
         findings.extend(res.findings)

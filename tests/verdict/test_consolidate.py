@@ -8,7 +8,7 @@ from test_detectors import WEIGHT, _channel, _ctx, _gait
 from test_detectors_localise import _array, _points
 from test_detectors_localise import _ctx as _ctx_centroidal
 
-from grf_audit.verdict.consolidate import channel_findings, detect_all
+from grf_audit.verdict.consolidate import detect_all
 from grf_audit.verdict.residuals import ChannelResidual
 
 
@@ -122,7 +122,7 @@ class _Reread:
 def test_leak_test_reads_the_sequence_again_with_the_same_verdict():
     """A third of one point's gain error leaks onto another point, large enough to be flagged there: the leak
     test drops that finding on residuals read again from the channel sequence (a fresh copy each time, as a
-    streaming audit's stored channels), as on channels held in a list, and whatever was found elsewhere."""
+    streaming audit's stored channels), as on channels held in a list."""
     t_ns, t, stance, swing, expected, measured = _points(4)
     m = [x.copy() for x in measured]
     fault = np.where(t >= 3.0, 1.2 * expected[1], 0.0)
@@ -135,7 +135,4 @@ def test_leak_test_reads_the_sequence_again_with_the_same_verdict():
     assert detect_all(seq, ctx) == held
     assert [(f.channel, f.type) for f in held] == [("p2", "gain")]
     assert len(seq.read_at) > len(chans)  # p1's finding was judged a leak on residuals read again
-    elsewhere = _Reread(chans)
-    found = {i: channel_findings(c, ctx) for i, c in enumerate(chans)}
-    assert detect_all(elsewhere, ctx, found) == held
-    assert set(elsewhere.read_at) == {0, 1}  # only the leak test's channels, p1 and p2
+    assert set(seq.read_at[len(chans) :]) == {0, 1}  # read again: only the leak test's channels, p1 and p2
