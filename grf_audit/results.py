@@ -71,11 +71,6 @@ class StoredChannels(Sequence[ChannelResidual]):
             load_scale=m.load_scale,
         )
 
-    def select(self, keys: set[tuple[str, str]]) -> Iterator[ChannelResidual]:
-        for i, m in enumerate(self.meta):
-            if (m.sensor, m.channel) in keys:
-                yield self[i]
-
 
 class StoredFoot:
     """A foot's estimate over the trial (``residuals.FootArrays``): its contact in memory, the rest mapped."""
