@@ -28,7 +28,8 @@ from grf_audit.robot.config import RobotConfig, config_from_metadata, load_confi
 from grf_audit.robot.model import RobotModel
 from grf_audit.stream import DEFAULT_WINDOW_S, estimate_windows, trial_timeline
 from grf_audit.types import TrialLog
-from grf_audit.verdict.run import judge
+from grf_audit.verdict.matched import rewrite_store
+from grf_audit.verdict.run import judge, matching_of
 from grf_audit.viz.data import RerunTarget
 from grf_audit.viz.scene import robot_scene, scene_rows
 from grf_audit.viz.writer import recording_worker, save_scene
@@ -137,7 +138,7 @@ def run_audit(
             for i, (plan, est, wlog) in enumerate(
                 estimate_windows(spilled, robot, model, window_s=window_s, clock=clock)
             ):
-                results.add(plan, est)
+                results.add(plan, est, wlog)
                 # The scene's frames only (kinematics, wrenches and sensors picked first: 1/20 of the work).
                 k0, k1 = plan.keep[0] - plan.first, plan.keep[1] - plan.first
                 rows = scene_rows(est.t_ns, int(frame_t_ns[0]), k0, k1, first=plan.keep[0] == 0)
@@ -163,10 +164,14 @@ def run_audit(
             log = spilled.summary()
             deleting = spilled.close_in_background()  # while the verdict runs
             est_view, channels = results.finish()
+            verdict_task = bars.add_task("verdict and report", total=None)
+            # Like with like first (verdict/matched.py): the stored comparisons become the matched ones, which
+            # the recording, the report and the verdict then all show.
+            matching = matching_of(log, config, est_view, channels)
+            rewrite_store(results.store, channels.meta, est_view.t_ns, matching)
             writer.send("end", channels.masks, est_view.phase)
             # The verdict here while the writer sends the bands: a bar of its own (no rate to show).
-            verdict_task = bars.add_task("verdict and report", total=None)
-            verdict = judge(log, config, model, est_view, channels)
+            verdict = judge(log, config, model, est_view, channels, matching)
             present = set(est_view.measured_ft_wrench_sole) | set(est_view.measured_pressure)
             report = build_report(
                 log,
@@ -180,6 +185,7 @@ def run_audit(
                 calibration=verdict.calibration,
                 mass_check=verdict.mass_check,
                 accuracy=verdict.accuracy,
+                matching=verdict.matching,
             )
             summary = summary_text(report)
             verdict_task.update(total=1, completed=1)

@@ -21,8 +21,10 @@ from grf_audit.io.store import ChannelMeta, ColumnStore, LazyMapping, ParquetSin
 from grf_audit.robot.config import RobotConfig
 from grf_audit.robot.model import RobotModel
 from grf_audit.stream import WindowPlan, slice_frames
+from grf_audit.types import TrialLog
 from grf_audit.verdict.crosscheck import sensor_feet
 from grf_audit.verdict.residuals import ChannelResidual, ft_residuals, masks, pressure_residuals
+from grf_audit.verdict.standing import quiet_from_log
 
 
 class StoredChannels(Sequence[ChannelResidual]):
@@ -109,10 +111,16 @@ class StoredEstimates:
         # A pressure array's readings are its channels' measured values, (n, points).
         self.measured_pressure = LazyMapping({s: f"ch/{s}" for s in pressure}, lambda k: store.array(k)[:, 0])
         self.measured_pressure_foot = {p.name: p.foot for p in config.pressure_sensors}
+        self.quiet = small.get("quiet")  # (n,) the robot is quiet (verdict/standing.py); None: not known
 
     @property
     def total_force_world(self) -> np.ndarray:
         return self.store.array("total_force_world")
+
+    @property
+    def measured_force_world(self) -> np.ndarray | None:
+        """(n, 3) the F/T sensors' summed ground force in the world (None without F/T sensors)."""
+        return self.store.array("measured_force_world") if self.store.has("measured_force_world") else None
 
 
 class Results:
@@ -141,8 +149,9 @@ class Results:
             whole = self.small[name] = np.zeros(self.frame_t_ns.size, dtype=values.dtype)
         whole[a : a + values.shape[0]] = values
 
-    def add(self, plan: WindowPlan, est: Estimates) -> None:
-        """Keeps the window's frames (``plan.keep``) of its estimates."""
+    def add(self, plan: WindowPlan, est: Estimates, log: TrialLog | None = None) -> None:
+        """Keeps the window's frames (``plan.keep``) of its estimates; ``log``, the window's part of the log,
+        gives the frames where the robot is quiet (the standing-still check, verdict/standing.py)."""
         k0, k1 = plan.keep[0] - plan.first, plan.keep[1] - plan.first
         a = plan.keep[0]
         config, store = self.config, self.store
@@ -182,6 +191,15 @@ class Results:
             self._small(f"stance/{foot}", a, stance[k0:k1])
         for s, w in kept.measured_ft_wrench_sole.items():
             store.write(f"ft/{s}", a, w)
+        if log is not None:
+            self._small("quiet", a, quiet_from_log(est.t_ns, log)[k0:k1])
+        if kept.measured_ft_wrench_sole:
+            # The F/T sensors' summed ground force in the world: standing still it must be (0, 0, m g).
+            force = np.zeros((kept.n, 3))
+            for s, w in kept.measured_ft_wrench_sole.items():
+                rot = kept.kinematics.sole[kept.measured_ft_foot[s]].rotation_world
+                force += np.einsum("nij,nj->ni", rot, w[:, :3])
+            store.write("measured_force_world", a, force)
         store.write("total_force_world", a, kept.total_force_world)
         self.parquet.write(estimate_columns(kept, config))
 

@@ -128,6 +128,19 @@ class ColumnStore:
                     (j * self.rows + a) * dtype.itemsize,
                 )
 
+    def has(self, name: str) -> bool:
+        return name in self._arrays
+
+    def write_column(self, name: str, at: tuple[int, ...], values: np.ndarray) -> None:
+        """Replaces the whole column ``array(name)[:, *at]`` (an array written before) by ``values``."""
+        path, dtype, shape = self._arrays[name]
+        v = np.ascontiguousarray(values, dtype=dtype)
+        if v.shape != (self.rows,):
+            raise ValueError(f"{name}{list(at)}: {v.shape[0]} rows for a column of {self.rows}")
+        j = int(np.ravel_multi_index(at, shape[1:], order="F")) if at else 0
+        with open(path, "r+b") as fh:
+            os.pwrite(fh.fileno(), v.tobytes(), j * self.rows * dtype.itemsize)
+
     def array(self, name: str) -> np.ndarray:
         """The whole array, mapped (read-only; rows not yet written read as zeros)."""
         path, dtype, shape = self._arrays[name]

@@ -15,6 +15,8 @@ from grf_audit.robot.config import RobotConfig
 from grf_audit.types import TrialLog
 from grf_audit.verdict.calibration import ChannelCalibration, MassConsistency
 from grf_audit.verdict.findings import Finding, sensor_status
+from grf_audit.verdict.matched import Matching
+from grf_audit.verdict.response import NO_RESPONSE
 
 PHASE_NAMES = {0: "double_support", 1: "left_single_support", 2: "right_single_support", 3: "no_contact"}
 
@@ -40,6 +42,7 @@ def build_report(
     calibration: list[ChannelCalibration] | None = None,
     mass_check: MassConsistency | None = None,
     accuracy: list[dict[str, Any]] | None = None,
+    matching: Matching | None = None,
 ) -> dict[str, Any]:
     verdicts = sensor_verdicts(config, findings, sensors_present)
     # Recalibration is advised only where a detector found an offset-type fault: the fit alone also absorbs
@@ -48,7 +51,7 @@ def build_report(
     counts = np.bincount(np.asarray(phase, dtype=np.int64), minlength=4) if len(phase) else np.zeros(4)
     n = int(len(phase))
     report = {
-        "report_version": 2,
+        "report_version": 3,
         "tool": {"name": "grf_audit", "version": __version__},
         "log": {
             "path": log.path,
@@ -76,6 +79,9 @@ def build_report(
                 "kind": v.kind,
                 "topic": v.topic,
                 "status": v.status,
+                # How the reading was produced, which the estimate went through before it was compared
+                # (verdict/matched.py); pressure arrays are read raw.
+                "response": _response_json(matching, v.sensor, v.kind),
                 "findings": [_finding_json(f) for f in v.findings],
             }
             for v in verdicts
@@ -91,7 +97,7 @@ def build_report(
             for i in getattr(log, "issues", ())
         ],
         "calibration": [_calibration_json(c, model, flagged) for c in (calibration or [])],
-        "model": _model_json(mass_check, mass_kg),
+        "model": _model_json(mass_check, mass_kg, matching),
         "verdict": {
             "faulty": [v.sensor for v in verdicts if v.status == "faulty"],
             "suspect": [v.sensor for v in verdicts if v.status == "suspect"],
@@ -143,26 +149,64 @@ def _calibration_json(c: ChannelCalibration, model: str, flagged: set[tuple[str,
     }
 
 
-def _model_json(m: MassConsistency | None, mass_kg: float) -> dict[str, Any]:
-    if m is None:
+def _response_json(matching: Matching | None, sensor: str, kind: str) -> dict[str, Any] | None:
+    if kind != "force_torque":
+        return None
+    r = NO_RESPONSE if matching is None else matching.response_of(sensor)
+    return r.to_json()
+
+
+def _model_json(m: MassConsistency | None, mass_kg: float, matching: Matching | None) -> dict[str, Any]:
+    """The model's mass as the force sensors see it: over the walk (``mass_check``, against the estimate as
+    the URDF gives it) and, where they agree on it, the mass fitted for the model (matched.ModelMass)."""
+    fitted = None if matching is None else matching.mass
+    extra: dict[str, Any] = {
+        "fitted": None if fitted is None else fitted.to_json(),
+        "standing": None if matching is None or matching.standing is None else matching.standing.to_json(),
+        "total_fz_rms_pct_bw": None if matching is None else matching.total_fz_rms_pct_bw,
+    }
+    if m is None and fitted is None:
         return {
             "mass_ratio": None,
             "mass_ratio_ci95": None,
             "mass_off": False,
             "text": "not checked: needs an F/T sensor on every foot",
+            **extra,
         }
-    ci = f"± {m.ratio_ci95:.4f}" if np.isfinite(m.ratio_ci95) else "no interval: too few clean blocks"
-    text = (
-        f"the force sensors see {m.ratio * mass_kg:.2f} kg against the model's {mass_kg:.2f} kg "
-        f"(ratio {m.ratio:.4f} {ci})"
+    if fitted is not None and fitted.is_model_error:
+        r = fitted.ratio
+        how = "standing still" if fitted.source == "standing" else "over the walk"
+        text = (
+            f"the model's mass is off: the force sensors agree on {fitted.fitted_mass_kg:.2f} kg against the "
+            f"URDF's {mass_kg:.2f} kg ({how}, ratio {r.value:.4f}{_pm(_finite(r.half_width))}); the expected "
+            "wrenches are rescaled to it and no sensor is flagged for it"
+        )
+        off = True
+    elif m is not None:
+        ci = f"± {m.ratio_ci95:.4f}" if np.isfinite(m.ratio_ci95) else "no interval: too few clean blocks"
+        text = (
+            f"the force sensors see {m.ratio * mass_kg:.2f} kg against the model's {mass_kg:.2f} kg "
+            f"(ratio {m.ratio:.4f} {ci})"
+        )
+        off = m.model_mass_off
+        if off:
+            text = "model mass is off: " + text + "; the sensors disagree on it, so it is not rescaled"
+    else:
+        assert fitted is not None
+        text = f"the force sensors see {fitted.fitted_mass_kg:.2f} kg against the model's {mass_kg:.2f} kg"
+        off = False
+    ratio = fitted.ratio.value if m is None and fitted is not None else (m.ratio if m is not None else None)
+    ci95 = (
+        _finite(fitted.ratio.half_width)
+        if m is None and fitted is not None
+        else (_finite(m.ratio_ci95) if m is not None else None)
     )
-    if m.model_mass_off:
-        text = "model mass is off: " + text
     return {
-        "mass_ratio": round(m.ratio, 6),
-        "mass_ratio_ci95": _finite(m.ratio_ci95),
-        "mass_off": m.model_mass_off,
+        "mass_ratio": None if ratio is None else round(ratio, 6),
+        "mass_ratio_ci95": ci95,
+        "mass_off": off,
         "text": text,
+        **extra,
     }
 
 
@@ -216,7 +260,7 @@ def summary_text(report: dict[str, Any], colour: bool = False) -> str:
                 f"  recalibrate {c['sensor']}: " + ", ".join(parts) + f" (since {c['from_s']:.2f} s)"
             )
     model = report.get("model")
-    if model and model["mass_ratio"] is not None:
+    if model and (model["mass_ratio"] is not None or model.get("fitted")):
         lines.append(f"  model: {model['text']}")
     faulty = report["verdict"]["faulty"]
     verdict = paint("faulty", "FAULTY: " + ", ".join(faulty)) if faulty else paint("ok", "no faulty sensor")
@@ -233,6 +277,8 @@ def _quantity(value: float, unit: str) -> str:
     """A finding's magnitude with its unit written out: a gain (unit ``1``) is a factor, ``× 0.798``."""
     if unit == "1":
         return f"× {value:.3f}"
+    if unit == "N/N":  # cross-talk: a share of the sensor's fz
+        return f"{value:+.3f} × fz"
     return f"{value:+.4g} {_unit_text(unit)}".rstrip()
 
 

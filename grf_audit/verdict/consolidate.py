@@ -11,6 +11,7 @@ from typing import Protocol
 import numpy as np
 
 from grf_audit.verdict.detectors import Detector, default_detectors
+from grf_audit.verdict.detectors.noise import NoiseDetector
 from grf_audit.verdict.detectors.saturation import SaturationDetector
 from grf_audit.verdict.detectors.windows import grouped_median, windows
 from grf_audit.verdict.findings import (
@@ -23,7 +24,7 @@ from grf_audit.verdict.findings import (
     overlaps_any,
     until_s,
 )
-from grf_audit.verdict.floors import FLOORS
+from grf_audit.verdict.floors import FLOORS, channel_floors
 from grf_audit.verdict.residuals import ChannelResidual
 
 MERGE_GAP_S = 2.0  # two pieces of one offset or delay this close, alike in size, are one finding
@@ -35,6 +36,9 @@ LEAK_MAX_SHARE = 0.75
 DELAY_LEAK_RATIO = 1.25
 
 _DETECTORS = default_detectors()
+# The noise detector reads the residual's part above ~50 Hz (a 9-sample running median at 1 kHz): a reading
+# low-passed below this has none of it left to judge.
+FULL_BAND_MIN_HZ = 50.0
 _MERGED_TYPES = OFFSET_TYPES | {FindingType.DELAY}
 _LEAK_RIVALS = OFFSET_TYPES | LEAKING_CAUSES
 
@@ -67,6 +71,10 @@ def channel_findings(
     """Every detector on one channel. Channels are independent here, so they may be run anywhere, in any
     order (``detect_all``'s ``found``)."""
     clip = next((d for d in detectors if isinstance(d, SaturationDetector)), SaturationDetector())
+    # A low-passed reading (its sensor's response, verdict/matched.py) carries no fast content: noise and
+    # spikes there would be judged on what the reference cannot carry.
+    if ch.bandwidth_hz is not None and ch.bandwidth_hz < FULL_BAND_MIN_HZ:
+        detectors = [d for d in detectors if not isinstance(d, NoiseDetector)]
     found0 = _stuck_or_clipped([f for d in detectors for f in d.detect(ch, ctx)], ch, ctx, clip)
     # A stuck or saturated channel also disagrees with the estimate: report the cause, not the symptom.
     causes = [f for f in found0 if f.type in CAUSES]
@@ -296,7 +304,7 @@ def _is_leak(f: Finding, g: Finding, residual_of: ResidualOf, ctx: DetectionCont
     c = float(x @ y / (x @ x))
     if abs(c) > LEAK_MAX_SHARE:
         return False
-    swing_floor, stance_floor = (floor * a.load_scale for floor in FLOORS.of(a.kind, ctx.model))
+    swing_floor, stance_floor = channel_floors(a, FLOORS, ctx.model)
     win = windows(a.t_ns)[sel]
     rest = grouped_median(y - c * x, win - win[0], int(win[-1] - win[0]) + 1, 10)
     if (np.abs(np.nan_to_num(rest)) >= stance_floor).any():

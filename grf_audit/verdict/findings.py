@@ -18,8 +18,11 @@ class FindingType(StrEnum):
     SPIKES = "spikes"
     SATURATION = "saturation"
     DELAY = "delay"
+    CROSSTALK = "crosstalk"  # a shear channel reads a share of the sensor's fz (crosstalk.py)
 
 
+# Found from several channels of a sensor together (crosstalk.py), not by one channel's registered detector.
+SENSOR_TYPES = frozenset({FindingType.CROSSTALK})
 # A persistent mismatch with the estimate, explained by the best of three models (detectors/offset.py).
 OFFSET_TYPES = frozenset({FindingType.BIAS, FindingType.DRIFT, FindingType.GAIN})
 # Sensor faults that also make the reading disagree with the estimate: where one is found, an overlapping

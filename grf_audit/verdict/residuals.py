@@ -29,7 +29,7 @@ from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import FtSensorConfig, RobotConfig
 from grf_audit.robot.model import RobotModel
 from grf_audit.types import F64, I64
-from grf_audit.verdict.floors import FLOORS
+from grf_audit.verdict.floors import FLOORS, channel_floors
 
 FT_CHANNELS = ("fx", "fy", "fz", "tx", "ty", "tz")
 # Frames this close to a contact change are not compared: the estimate's switch is binary and real
@@ -53,6 +53,12 @@ class ChannelResidual:
     swing: NDArray[np.bool_]  # (n,) foot in the air, far from a transition: expected is exact
     stance: NDArray[np.bool_]  # (n,) single-support stance foot, far from a transition
     load_scale: float  # typical magnitude of the channel under load (for relative thresholds), unit as above
+    # The reading's bandwidth, Hz: the low-pass its sensor's response passes it through (the estimate in
+    # ``expected`` went through it too: verdict/matched.py); None: the raw reading, the full sampled band.
+    bandwidth_hz: float | None = None
+    # (swing, stance) factors >= 1 on the trust floors (floors.py): how much less accurate than on the
+    # simulated trials the floors were set on the estimate is on this trial (floors.trial_floor_scale).
+    floor_scale: tuple[float, float] = (1.0, 1.0)
 
 
 def near_change(contact: NDArray[np.bool_], t_ns: I64) -> NDArray[np.bool_] | None:
@@ -109,6 +115,12 @@ class EstimateArrays(Protocol):
 
     @property
     def total_force_world(self) -> F64: ...  # (n, 3)
+
+    @property
+    def phase(self) -> NDArray[np.int8]: ...  # (n,) estimate.contact's phase codes
+
+    @property
+    def measured_ft_foot(self) -> Mapping[str, str]: ...  # F/T sensor -> its foot
 
 
 def masks(est: EstimateArrays, foot: str) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
@@ -243,6 +255,7 @@ def claimed_accuracy(ch: ChannelResidual, model: str, flagged: list[tuple[int, i
             return None, int(r.size)
         return round(1.4826 * float(np.median(np.abs(r - np.median(r)))), 4), int(r.size)
 
+    swing_floor, stance_floor = channel_floors(ch, FLOORS, model)
     sw, n_sw = spread(ch.swing)
     st, n_st = spread(ch.stance)
     return {
@@ -253,6 +266,7 @@ def claimed_accuracy(ch: ChannelResidual, model: str, flagged: list[tuple[int, i
         "stance_sigma": st,
         "swing_frames": n_sw,
         "stance_frames": n_st,
-        "swing_floor": round(FLOORS.swing * ch.load_scale, 4),
-        "stance_floor": round(FLOORS.stance(model) * ch.load_scale, 4),
+        "swing_floor": round(swing_floor, 4),
+        "stance_floor": round(stance_floor, 4),
+        "floor_scale": [round(x, 3) for x in ch.floor_scale],
     }

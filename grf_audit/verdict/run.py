@@ -8,9 +8,12 @@ of ``ChannelResidual`` read one at a time.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
+
+import numpy as np
 
 from grf_audit.io.store import release_memory
 from grf_audit.robot.config import RobotConfig
@@ -18,8 +21,12 @@ from grf_audit.types import TrialLog
 from grf_audit.verdict.calibration import ChannelCalibration, MassConsistency, calibrate_trial
 from grf_audit.verdict.consolidate import detect_all
 from grf_audit.verdict.crosscheck import add_cross_check, cross_check, drop_estimate_errors
+from grf_audit.verdict.crosstalk import crosstalk_findings, explain_by_crosstalk
 from grf_audit.verdict.findings import DetectionContext, Finding
+from grf_audit.verdict.matched import MappedChannels, Matching, match_sensors
 from grf_audit.verdict.residuals import ChannelResidual, EstimateArrays, claimed_accuracy
+from grf_audit.verdict.standing import quiet_from_log
+from grf_audit.verdict.trial_floors import floor_scales
 
 
 @dataclass(frozen=True)
@@ -28,6 +35,29 @@ class Verdict:
     calibration: list[ChannelCalibration]
     mass_check: MassConsistency | None
     accuracy: list[dict[str, Any]]  # per channel, ``residuals.claimed_accuracy``
+    matching: Matching  # the sensors' responses, the model's mass, the standing-still check
+    floor_scales: dict[tuple[str, str], tuple[float, float]]  # per channel: trial_floors.floor_scales
+
+
+def matching_of(
+    log: TrialLog, config: RobotConfig, est: EstimateArrays, channels: Sequence[ChannelResidual]
+) -> Matching:
+    """The trial's ``matched.Matching``: quiet frames from the stored estimate (a streamed audit) or from the
+    log's streams (in memory), the F/T sensors' summed world force likewise."""
+    quiet = getattr(est, "quiet", None)
+    if quiet is None:
+        quiet = quiet_from_log(est.t_ns, log)
+    feet_down = np.ones(est.t_ns.shape, dtype=bool)
+    for f in est.feet.values():
+        feet_down &= np.asarray(f.contact, dtype=bool)
+    force_world = getattr(est, "measured_force_world", None)
+    kin = getattr(est, "kinematics", None)
+    if force_world is None and kin is not None and est.measured_ft_wrench_sole:
+        force_world = np.zeros((est.t_ns.shape[0], 3))
+        for s, w in est.measured_ft_wrench_sole.items():
+            rot = kin.sole[est.measured_ft_foot[s]].rotation_world
+            force_world += np.einsum("nij,nj->ni", rot, np.asarray(w)[:, :3])
+    return match_sensors(config, est, channels, est.phase, quiet & feet_down, force_world)
 
 
 def judge(
@@ -36,14 +66,40 @@ def judge(
     model: str,
     est: EstimateArrays,
     channels: Sequence[ChannelResidual],
+    matching: Matching | None = None,
 ) -> Verdict:
     """Findings (detectors, estimate errors dropped, cross-checks), calibration, mass consistency, and the
-    accuracy the estimate claims per channel outside its findings."""
+    accuracy the estimate claims per channel outside its findings.
+
+    The channels are compared like with like first (``matched.py``): with ``matching`` given, ``channels``
+    already are (the streamed audit rewrote its store with it); without, it is found here and applied."""
     ctx = DetectionContext(start_ns=log.start_ns, end_ns=log.end_ns, model=model)
+    if matching is None:
+        matching = matching_of(log, config, est, channels)
+        channels = MappedChannels(channels, matching.matched)
+    else:
+        bandwidth = {s: r.lowpass_hz for s, r in matching.responses.items()}
+        channels = MappedChannels(
+            channels, lambda ch: dataclasses.replace(ch, bandwidth_hz=bandwidth.get(ch.sensor))
+        )
+    release_memory()
     # Each stage reads what it needs of the whole trial and drops it; the heap's freed pages go back between
     # stages, so that one stage's high-water mark is not the next one's floor.
-    findings = detect_all(channels, ctx)
+    first = detect_all(channels, ctx)
     release_memory()
+    # The floors from the trial's own accuracy, outside the first pass's findings (trial_floors.py); the
+    # detectors run again only where a floor widened.
+    scales = floor_scales(channels, first, log.start_ns, model, abs(matching.scale - 1.0))
+    if any(sc != (1.0, 1.0) for sc in scales.values()):
+        inner = channels
+        channels = MappedChannels(
+            inner, lambda ch: dataclasses.replace(ch, floor_scale=scales[(ch.sensor, ch.channel)])
+        )
+        findings = detect_all(channels, ctx)
+    else:
+        findings = first
+    release_memory()
+    findings = explain_by_crosstalk(findings, crosstalk_findings(channels, ctx))
     findings = drop_estimate_errors(findings, est, config, ctx)
     release_memory()
     findings = add_cross_check(findings, cross_check(est, config, ctx, findings))
@@ -59,4 +115,4 @@ def judge(
         claimed_accuracy(ch, model, spans.get((ch.sensor, ch.channel), []) + spans.get((ch.sensor, "*"), []))
         for ch in channels
     ]
-    return Verdict(findings, calibration, mass_check, accuracy)
+    return Verdict(findings, calibration, mass_check, accuracy, matching, scales)

@@ -26,7 +26,7 @@ from scipy.ndimage import uniform_filter1d
 from scipy.stats import t as student_t
 
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
-from grf_audit.types import F64, I64
+from grf_audit.types import F64, I64, TrialLog
 from grf_audit.verdict.response import SensorResponse, lowpass
 
 # A frame is still when, over QUIET_WINDOW_S around it, the RMS of every joint's velocity, the RMS of the IMU's
@@ -117,6 +117,29 @@ def standing_frames(
     """(n,) bool: the robot stands still (module constants) on all its feet (``feet_down``), in runs of at
     least MIN_STANDING_S. ``base_position_world`` (n, 3), from motion capture where the log has it, must also
     stay within QUIET_TRAVEL_M."""
+    still = quiet_frames(t_ns, joint_velocity, angular_velocity_imu, specific_force_imu, base_position_world)
+    return long_runs(t_ns, still & np.asarray(feet_down, dtype=bool))
+
+
+def long_runs(t_ns: I64, still: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """``still`` kept only in its runs of at least MIN_STANDING_S."""
+    out = np.zeros(t_ns.shape[0], dtype=bool)
+    for lo, hi in _runs(still):
+        if (t_ns[hi - 1] - t_ns[lo]) * 1e-9 >= MIN_STANDING_S:
+            out[lo:hi] = True
+    return out
+
+
+def quiet_frames(
+    t_ns: I64,
+    joint_velocity: F64,
+    angular_velocity_imu: F64,
+    specific_force_imu: F64,
+    base_position_world: F64 | None = None,
+) -> NDArray[np.bool_]:
+    """(n,) bool: the joints, the IMU (and the base, with motion capture) are quiet over QUIET_WINDOW_S
+    around the frame (module constants). A window of frames extended by QUIET_WINDOW_S / 2 on each side gives
+    its kept frames exactly what the whole trial would (the streamed audit's windows are)."""
     n = t_ns.shape[0]
     if n < 2:
         return np.zeros(n, dtype=bool)
@@ -138,23 +161,37 @@ def standing_frames(
         uniform_filter1d(np.nan_to_num(specific_force_imu), shake, axis=0, mode="nearest"), axis=1
     )
     f_std = np.sqrt(np.maximum(mean(f**2) - mean(f) ** 2, 0.0))
-    still = (
-        (joints < QUIET_JOINT_VELOCITY)
-        & (rate < QUIET_ANGULAR_RATE)
-        & (f_std < QUIET_SPECIFIC_FORCE_STD)
-        & np.asarray(feet_down, dtype=bool)
-    )
+    still = (joints < QUIET_JOINT_VELOCITY) & (rate < QUIET_ANGULAR_RATE) & (f_std < QUIET_SPECIFIC_FORCE_STD)
     if base_position_world is not None:
         from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
         p = np.asarray(base_position_world, dtype=np.float64)
         travel = maximum_filter1d(p, size, axis=0) - minimum_filter1d(p, size, axis=0)
         still &= np.all(travel < QUIET_TRAVEL_M, axis=1)
-    out = np.zeros(n, dtype=bool)
-    for lo, hi in _runs(still):
-        if (t_ns[hi - 1] - t_ns[lo]) * 1e-9 >= MIN_STANDING_S:
-            out[lo:hi] = True
-    return out
+    return np.asarray(still, dtype=bool)
+
+
+def quiet_from_log(t_ns: I64, log: TrialLog) -> NDArray[np.bool_]:
+    """``quiet_frames`` on the frames ``t_ns`` from a log's own joint and IMU streams (each interpolated to
+    the frames; joint velocities differenced from the positions where the log has none). All False without
+    both streams."""
+    n = t_ns.shape[0]
+    if log.imu is None or log.joints is None or log.imu.t_ns.size < 2 or log.joints.t_ns.size < 2:
+        return np.zeros(n, dtype=bool)
+    j = log.joints
+    if j.velocity is not None:
+        dq = j.velocity
+    else:
+        dq = np.gradient(j.position, (j.t_ns - j.t_ns[0]) * 1e-9, axis=0)
+    imu = log.imu
+
+    def at(src_t: I64, x: F64) -> F64:
+        ts, tf = (src_t - t_ns[0]) * 1e-9, (t_ns - t_ns[0]) * 1e-9
+        return np.column_stack([np.interp(tf, ts, x[:, k]) for k in range(x.shape[1])])
+
+    return quiet_frames(
+        t_ns, at(j.t_ns, dq), at(imu.t_ns, imu.angular_velocity_imu), at(imu.t_ns, imu.specific_force_imu)
+    )
 
 
 def standing_check(
@@ -176,8 +213,9 @@ def standing_check(
         (float((t_ns[lo] - t_ns[0]) * 1e-9), float((t_ns[hi - 1] - t_ns[0]) * 1e-9))
         for lo, hi in _runs(standing)
     )
-    total = sum(np.asarray(f, dtype=np.float64) for f in force_world.values())
-    assert isinstance(total, np.ndarray)
+    total = np.full((t_ns.shape[0], 3), np.nan)  # no sensor's force in the world: nothing to sum
+    for i, f in enumerate(force_world.values()):
+        total = np.asarray(f, dtype=np.float64) if i == 0 else total + f
     rows = np.flatnonzero(standing & np.all(np.isfinite(total), axis=1))
     t_s = (t_ns - t_ns[0]) * 1e-9
     ratio = _mean95(total[rows, 2] / weight, t_s[rows]) if rows.size >= BATCHES else None

@@ -30,7 +30,7 @@ def test_stored_verdict_is_the_in_memory_one(tmp_path, monkeypatch):
         est, config, est.total_mass_kg
     )
     before = pickle.dumps(est)
-    in_memory = judge(log, config, model, est, chans)
+    in_memory = judge(mem_log, config, model, est, chans)  # its streams give the quiet frames
     assert pickle.dumps(in_memory) == pickle.dumps(streamed)
     assert any(f.sensor == "ft_right" and f.type == "bias" for f in in_memory.findings)
     assert pickle.dumps(est) == before  # the verdict computes on columns of the estimates, never into them

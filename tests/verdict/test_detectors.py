@@ -7,7 +7,7 @@ import pytest
 from grf_audit.verdict.consolidate import detect_all
 from grf_audit.verdict.detectors.base import REGISTRY, detector_for
 from grf_audit.verdict.detectors.dropout import DropoutDetector
-from grf_audit.verdict.findings import DetectionContext, FindingType, sensor_status
+from grf_audit.verdict.findings import SENSOR_TYPES, DetectionContext, FindingType, sensor_status
 from grf_audit.verdict.residuals import ChannelResidual
 
 RATE = 1000
@@ -141,7 +141,7 @@ DETECTOR_CLASSES = list(dict.fromkeys(REGISTRY.values()))
 
 
 def test_every_finding_type_has_one_registered_detector():
-    assert set(REGISTRY) == set(FindingType)
+    assert set(REGISTRY) == set(FindingType) - SENSOR_TYPES  # those: verdict/crosstalk.py
     for ftype, cls in REGISTRY.items():
         assert ftype in cls.emits and isinstance(detector_for(ftype.value), cls)
 
@@ -153,7 +153,7 @@ def test_no_registered_detector_flags_a_healthy_channel(cls, seed):
     assert cls().detect(_channel(t_ns, stance, swing, expected, measured), _ctx(t_ns)) == []
 
 
-@pytest.mark.parametrize("ftype", list(FindingType), ids=str)
+@pytest.mark.parametrize("ftype", sorted(set(FindingType) - SENSOR_TYPES), ids=str)
 def test_the_registered_detector_finds_its_injected_type(ftype):
     t_ns, ch = _with_fault(ftype.value)
     found = detector_for(ftype).detect(ch, _ctx(t_ns))

@@ -21,7 +21,7 @@ from grf_audit.types import F64
 from grf_audit.verdict.detectors.base import Detector, finding
 from grf_audit.verdict.detectors.windows import WINDOW_S, bridge, grouped_median, runs, window_span, windows
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
-from grf_audit.verdict.floors import CROSS_CHECK_KIND, FLOORS, TrustFloors
+from grf_audit.verdict.floors import CROSS_CHECK_KIND, FLOORS, TrustFloors, channel_floors
 from grf_audit.verdict.residuals import FRAME_BLOCK, ChannelResidual
 
 Rows = NDArray[np.intp]
@@ -105,18 +105,15 @@ class OffsetDetector(Detector):
         """Views of one residual: absolute in swing and in stance; relative to the load in loaded stance (a gain
         error is a constant fraction of the load, which the absolute view blurs across windows of light and
         heavy load); and its projection on the load's shape in stance (see _window_stat)."""
-        swing_floor, stance_floor = self.floors.of(ch.kind, ctx.model)
-        views = [
-            _View(ch.swing, swing_floor * ch.load_scale),
-            _View(ch.stance, stance_floor * ch.load_scale),
-        ]
+        swing_floor, stance_floor = channel_floors(ch, self.floors, ctx.model)
+        views = [_View(ch.swing, swing_floor), _View(ch.stance, stance_floor)]
         if ch.kind != CROSS_CHECK_KIND:
             # Sensor against sensor: the "expected" side is itself noisy, so selecting its loaded frames biases
             # the ratio; a scale mismatch under these loads shows in the absolute view anyway.
             loaded = ch.stance & (np.abs(ch.expected) > self.min_relative_load * ch.load_scale)
             views += [
-                _View(loaded, stance_floor, "relative"),
-                _View(ch.stance, stance_floor * ch.load_scale, "projection"),
+                _View(loaded, stance_floor / ch.load_scale, "relative"),
+                _View(ch.stance, stance_floor, "projection"),
             ]
         return views
 

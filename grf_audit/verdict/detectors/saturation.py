@@ -9,7 +9,7 @@ import numpy as np
 from grf_audit.types import F64
 from grf_audit.verdict.detectors.base import Detector, finding
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
-from grf_audit.verdict.floors import FLOORS, TrustFloors
+from grf_audit.verdict.floors import FLOORS, TrustFloors, channel_floors
 from grf_audit.verdict.residuals import ChannelResidual
 
 
@@ -35,7 +35,7 @@ class SaturationDetector(Detector):
             return []
         out = []
         margin = self.margin * ch.load_scale
-        swing_floor, stance_floor = (f * ch.load_scale for f in self.floors.of(ch.kind, ctx.model))
+        swing_floor, stance_floor = channel_floors(ch, self.floors, ctx.model)
         pile_up = self.pile_up(int(ok.sum()))
         for sign in (1.0, -1.0):
             # sign * m and its comparisons, one sign at a time (-x is exact: v == level is m == -level).

@@ -1,0 +1,203 @@
+"""Cross-talk: a shear channel whose error is proportional to the sensor's own normal load (issue 14).
+
+An F/T sensor's calibration matrix couples its channels; a wrong one makes fx (or fy) read a share of fz.
+That error is absent in swing (no load), grows with the load in stance, and does not follow the channel's
+own expected value. One regression per shear channel tells the three persistent faults apart by that
+contrast, over the observable frames (swing and single-support stance, NOTES.md):
+
+    residual = offset + (gain - 1) * expected + crosstalk * fz_measured       (after an onset t0)
+
+an offset shows in swing, a gain scales the channel's own load, cross-talk follows fz. Intervals are 95 %
+from batch means (standing._regression95: contiguous batches, a sandwich estimate robust to the residual's
+autocorrelation). The onset is the window boundary that best splits the trial into "without" and "with"
+cross-talk (least squares over window sums).
+
+A channel with significant cross-talk gets one finding that names the cause; the bias, drift or gain
+findings the offset detector raised on that channel over the same span are its symptoms and go
+(``explain_by_crosstalk``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from grf_audit.types import F64
+from grf_audit.verdict.detectors.windows import windows
+from grf_audit.verdict.findings import OFFSET_TYPES, DetectionContext, Finding, FindingType, overlaps_any
+from grf_audit.verdict.floors import FLOORS, channel_floors
+from grf_audit.verdict.residuals import ChannelResidual
+from grf_audit.verdict.standing import _regression95
+
+SHEAR_CHANNELS = ("fx", "fy")
+LOAD_CHANNEL = "fz"
+# |coefficient| below this is not reported, whatever its interval: a sensor mounted 1 deg off its sole, or an
+# orientation estimate 1 deg off, couples 0.017 of the load into the shear.
+CROSSTALK_MIN = 0.02
+# The coupled error under a typical load must also exceed the channel's swing trust floor, as share of
+# the load: 1.5 % of the body weight (floors.py) at a load of half the body weight.
+TYPICAL_LOAD_SHARE = 0.5
+MIN_FRAMES = 200
+MIN_ONSET_S = 2.0  # an onset leaves at least this much of observable frames on each side to fit
+ONSET_GAIN = 0.05  # a split must lower the squared error by this share to place an onset after the start
+
+
+@dataclass(frozen=True)
+class CrosstalkFit:
+    sensor: str
+    channel: str
+    coefficient: float  # N of the channel per N of fz
+    half_width: float  # 95 %
+    offset: float  # N, the channel's own offset (read in swing)
+    offset_half_width: float
+    gain: float  # the channel's own gain, 1 when healthy
+    onset_ns: int
+    frames: int
+
+    @property
+    def significant(self) -> bool:
+        return bool(np.isfinite(self.half_width) and abs(self.coefficient) > self.half_width)
+
+    @property
+    def confidence(self) -> float:
+        """0..1 from the coefficient in units of its interval (1 at four half-widths)."""
+        if not self.significant:
+            return 0.0
+        return float(min(1.0, 0.25 * abs(self.coefficient) / self.half_width))
+
+
+def fit_crosstalk(ch: ChannelResidual, load: ChannelResidual) -> CrosstalkFit | None:
+    """The regression of the module docstring for shear channel ``ch`` on its sensor's ``load`` (fz)."""
+    use = (ch.swing | ch.stance) & np.isfinite(ch.residual) & np.isfinite(load.measured)
+    use &= np.isfinite(ch.expected)
+    idx = np.flatnonzero(use)
+    if idx.size < MIN_FRAMES:
+        return None
+    t_ns = ch.t_ns[idx]
+    y = ch.residual[idx]
+    e = ch.expected[idx]
+    fz = load.measured[idx]
+    onset = _onset(t_ns, y, e, fz)
+    after = t_ns >= onset
+    x = np.column_stack([np.ones(idx.size), e, fz * after])
+    t_s = (t_ns - t_ns[0]) * 1e-9
+    coef, half = _regression95(x, y, t_s)
+    if not np.all(np.isfinite(coef)):
+        return None
+    return CrosstalkFit(
+        ch.sensor,
+        ch.channel,
+        float(coef[2]),
+        float(half[2]),
+        float(coef[0]),
+        float(half[0]),
+        1.0 + float(coef[1]),
+        int(onset),
+        int(idx.size),
+    )
+
+
+def _onset(t_ns: np.ndarray, y: F64, e: F64, fz: F64) -> int:
+    """The window boundary t0 minimising the squared error of y = o + g e + k fz [t >= t0], with at least
+    MIN_ONSET_S of observable frames on each side; the first frame unless a split lowers the error by
+    ONSET_GAIN (the fault was there from the start, as far as the observable frames tell)."""
+    win = windows(t_ns)
+    n_win = int(win[-1]) + 1
+    cols = [np.ones_like(y), e, fz]
+    # Per window: sums of the products of the regressors and of y (3x3 and 3).
+    xx = np.zeros((n_win, 3, 3))
+    xy = np.zeros((n_win, 3))
+    for i in range(3):
+        xy[:, i] = np.bincount(win, cols[i] * y, n_win)
+        for j in range(i, 3):
+            xx[:, i, j] = xx[:, j, i] = np.bincount(win, cols[i] * cols[j], n_win)
+    yy = float(y @ y)
+    cxx, cxy = np.cumsum(xx, axis=0), np.cumsum(xy, axis=0)
+    frames_before = np.concatenate([[0], np.cumsum(np.bincount(win, minlength=n_win))])  # before window w
+    dt_s = float(np.median(np.diff(t_ns))) * 1e-9 if t_ns.size > 1 else 1e-3
+    min_frames = MIN_ONSET_S / dt_s
+
+    def sse(w0: int) -> float:
+        # Regressors [1, e, fz * after]: the fz column only sums over the windows from w0 on.
+        a, b = cxx[-1].copy(), cxy[-1].copy()
+        if w0 > 0:
+            a[2, :] -= cxx[w0 - 1][2, :]
+            a[:, 2] = a[2, :]
+            b[2] -= cxy[w0 - 1][2]
+        try:
+            beta = np.linalg.solve(a, b)
+        except np.linalg.LinAlgError:
+            return np.inf
+        return yy - float(beta @ b)
+
+    whole = sse(0)
+    best_sse, best_w = whole, 0
+    for w0 in range(1, n_win):
+        if frames_before[w0] < min_frames or frames_before[-1] - frames_before[w0] < min_frames:
+            continue
+        v = sse(w0)
+        if v < best_sse:
+            best_sse, best_w = v, w0
+    if best_w == 0 or best_sse > (1.0 - ONSET_GAIN) * whole:
+        return int(t_ns[0])
+    return int(t_ns[np.searchsorted(win, best_w)])
+
+
+def crosstalk_findings(channels: Sequence[ChannelResidual], ctx: DetectionContext) -> list[Finding]:
+    """One finding per F/T shear channel whose error follows its sensor's fz (module docstring)."""
+    by_sensor: dict[str, dict[str, ChannelResidual]] = {}
+    for ch in channels:
+        if ch.kind == "force_torque" and ch.channel in (*SHEAR_CHANNELS, LOAD_CHANNEL):
+            by_sensor.setdefault(ch.sensor, {})[ch.channel] = ch
+    out = []
+    for chans in by_sensor.values():
+        load = chans.get(LOAD_CHANNEL)
+        if load is None:
+            continue
+        for name in SHEAR_CHANNELS:
+            shear = chans.get(name)
+            if shear is None:
+                continue
+            fit = fit_crosstalk(shear, load)
+            if fit is None or not fit.significant or abs(fit.coefficient) < CROSSTALK_MIN:
+                continue
+            # The coupled error must matter next to what the estimate can vouch for in swing.
+            swing_floor = channel_floors(shear, FLOORS, ctx.model)[0]
+            if abs(fit.coefficient) * TYPICAL_LOAD_SHARE * load.load_scale < swing_floor:
+                continue
+            out.append(_finding(fit, ctx))
+    return out
+
+
+def _finding(fit: CrosstalkFit, ctx: DetectionContext) -> Finding:
+    k = fit.coefficient
+    axis = fit.channel[1].upper()
+    return Finding(
+        sensor=fit.sensor,
+        channel=fit.channel,
+        type=FindingType.CROSSTALK,
+        start_s=ctx.to_s(fit.onset_ns),
+        end_s=None,
+        magnitude=round(k, 4),
+        unit="N/N",
+        confidence=round(fit.confidence, 3),
+        text=(
+            f"{fit.channel} reads {k:+.3f} × fz (± {fit.half_width:.3f}, 95 %): Fz-to-F{axis} cross-talk; "
+            "recalibrate the F/T matrix"
+        ),
+        evidence=abs(k),
+    )
+
+
+def explain_by_crosstalk(findings: list[Finding], crosstalk: list[Finding]) -> list[Finding]:
+    """The findings with each cross-talk finding in place of the offset-family findings (bias, drift, gain)
+    of its channel that overlap it: one root cause, one finding."""
+    out = []
+    for f in findings:
+        same = [c for c in crosstalk if c.sensor == f.sensor and c.channel == f.channel]
+        if f.type in OFFSET_TYPES and same and overlaps_any(f, same):
+            continue
+        out.append(f)
+    return out + crosstalk
