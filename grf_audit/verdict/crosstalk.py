@@ -145,6 +145,12 @@ def _onset(t_ns: np.ndarray, y: F64, e: F64, fz: F64) -> int:
     return int(t_ns[np.searchsorted(win, best_w)])
 
 
+def _start_s(fit: CrosstalkFit, ctx: DetectionContext, first_ns: int) -> float:
+    """The finding's start: its onset, or the log's start when the fit found none after the first observable
+    frame (the coupling was there as far back as the data can tell)."""
+    return 0.0 if fit.onset_ns <= first_ns else ctx.to_s(fit.onset_ns)
+
+
 def crosstalk_findings(channels: Sequence[ChannelResidual], ctx: DetectionContext) -> list[Finding]:
     """One finding per F/T shear channel whose error follows its sensor's fz (module docstring)."""
     by_sensor: dict[str, dict[str, ChannelResidual]] = {}
@@ -167,18 +173,23 @@ def crosstalk_findings(channels: Sequence[ChannelResidual], ctx: DetectionContex
             swing_floor = channel_floors(shear, FLOORS, ctx.model)[0]
             if abs(fit.coefficient) * TYPICAL_LOAD_SHARE * load.load_scale < swing_floor:
                 continue
-            out.append(_finding(fit, ctx))
+            out.append(_finding(fit, ctx, _first_observable_ns(shear)))
     return out
 
 
-def _finding(fit: CrosstalkFit, ctx: DetectionContext) -> Finding:
+def _first_observable_ns(ch: ChannelResidual) -> int:
+    use = np.flatnonzero((ch.swing | ch.stance) & np.isfinite(ch.residual))
+    return int(ch.t_ns[use[0]]) if use.size else int(ch.t_ns[0])
+
+
+def _finding(fit: CrosstalkFit, ctx: DetectionContext, first_ns: int) -> Finding:
     k = fit.coefficient
     axis = fit.channel[1].upper()
     return Finding(
         sensor=fit.sensor,
         channel=fit.channel,
         type=FindingType.CROSSTALK,
-        start_s=ctx.to_s(fit.onset_ns),
+        start_s=_start_s(fit, ctx, first_ns),
         end_s=None,
         magnitude=round(k, 4),
         unit="N/N",

@@ -183,7 +183,7 @@ class OffsetDetector(Detector):
         ss_bias, ss_drift, ss_gain, b_gain, c_drift = _fits(ch, rows, t0, r)
         start_ns = t0
         conf = confs[0]
-        if ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift:
+        if ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift and self._gain_identifiable(ch, rows, ctx):
             ftype, mag, unit = FindingType.GAIN, 1.0 + b_gain, "1"
             text = f"{ch.sensor}.{ch.channel} reads {mag:.3f} x the estimate"
         elif ss_drift < 0.5 * ss_bias:
@@ -200,6 +200,16 @@ class OffsetDetector(Detector):
             start_ns = self._refine_onset(ch, t0, a if ftype == FindingType.BIAS else None, b_gain)
         evidence = float(np.median(np.abs(r)))
         return finding(ch, ctx, ftype, start_ns, t1, float(mag), unit, round(conf, 3), text, evidence)
+
+    def _gain_identifiable(self, ch: ChannelResidual, rows: Rows, ctx: DetectionContext) -> bool:
+        """A scale error can be told from the estimate's own error only where the channel's expected value
+        varies by more than what the estimate vouches for in stance (its stance floor, scaled to the trial):
+        a shear channel whose lateral load is smaller than the estimate's error there has a fitted "gain"
+        that is the estimate's error regressed on itself (attenuated towards 0, even negative)."""
+        e = ch.expected[rows]
+        e = e[np.isfinite(e)]
+        # Over swing and stance together: an ankle's Fz from the foot's weight to the body's pins a gain.
+        return bool(e.size >= 20 and np.std(e) > channel_floors(ch, self.floors, ctx.model)[1])
 
     def _refine_onset(self, ch: ChannelResidual, t0: int, bias: float | None, gain_b: float) -> int:
         """Least-squares change point of an offset near the first flagged window's start ``t0``.
