@@ -178,8 +178,8 @@ def _model_json(m: MassConsistency | None, mass_kg: float, matching: Matching | 
         how = "standing still" if fitted.source == "standing" else "over the walk"
         text = (
             f"the model's mass is off: the force sensors agree on {fitted.fitted_mass_kg:.2f} kg against the "
-            f"URDF's {mass_kg:.2f} kg ({how}, ratio {r.value:.4f}{_pm(_finite(r.half_width))}); the expected "
-            "wrenches are rescaled to it and no sensor is flagged for it"
+            f"URDF's {mass_kg:.2f} kg ({how}, ratio {r.value:.4f}{_pm(_finite(r.half_width))}); no sensor "
+            f"is flagged for it (the expected wrenches are rescaled to it)"
         )
         off = True
     elif m is not None:

@@ -72,8 +72,17 @@ class ModelMass:
         return self.urdf_mass_kg * self.ratio.value
 
     @property
+    def walking_ratio(self) -> float | None:
+        """The mean of the sensors' single-support load ratios (None without any)."""
+        rs = [r.value for r in self.sensor_ratios.values() if np.isfinite(r.value)]
+        return float(np.mean(rs)) if rs else None
+
+    @property
     def scale(self) -> float:
-        """The factor on every expected wrench (1 unless the model's mass is found off)."""
+        """The factor on every expected F/T wrench: the common ratio when it is the model's error, else 1.
+        The standing ratio is filter-free and long; single-support load ratios rest on short stances seen
+        through the sensors' response (on iCub's 12 s log, 0.1 s of unguarded stance per step, 0.98 and 1.00
+        against 1.027 standing): they widen the force channels' floors instead (``Matching.mass_uncertainty``)."""
         return self.ratio.value if self.is_model_error else 1.0
 
     def to_json(self) -> dict[str, Any]:
@@ -84,6 +93,7 @@ class ModelMass:
             "source": self.source,
             "sensor_load_ratio": {s: r.to_json() for s, r in self.sensor_ratios.items()},
             "model_error": self.is_model_error,
+            "walking_load_ratio": None if self.walking_ratio is None else round(self.walking_ratio, 5),
             "expected_rescaled_by": round(self.scale, 5),
         }
 
@@ -102,6 +112,16 @@ class Matching:
     @property
     def scale(self) -> float:
         return 1.0 if self.mass is None else self.mass.scale
+
+    @property
+    def mass_uncertainty(self) -> float:
+        """How far the mass the force channels are judged by may be off, as a share of the weight: the
+        correction applied, or the standing and walking ratios' disagreement (0 when the mass is not off)."""
+        m = self.mass
+        if m is None or not m.is_model_error:
+            return 0.0
+        walking = m.ratio.value if m.walking_ratio is None else m.walking_ratio
+        return max(abs(m.ratio.value - 1.0), abs(m.ratio.value - walking))
 
     def response_of(self, sensor: str) -> SensorResponse:
         return self.responses.get(sensor, NO_RESPONSE)

@@ -89,7 +89,7 @@ def judge(
     release_memory()
     # The floors from the trial's own accuracy, outside the first pass's findings (trial_floors.py); the
     # detectors run again only where a floor widened.
-    scales = floor_scales(channels, first, log.start_ns, model, abs(matching.scale - 1.0))
+    scales = floor_scales(channels, first, log.start_ns, model, matching.mass_uncertainty)
     if any(sc != (1.0, 1.0) for sc in scales.values()):
         inner = channels
         channels = MappedChannels(
