@@ -1,0 +1,101 @@
+"""Cross-talk (issue 14): a shear channel's error proportional to its sensor's fz is found with its
+coefficient and onset, and told apart from an offset (present in swing) and from a gain (following the
+channel's own load) by the swing/stance contrast."""
+
+import numpy as np
+import pytest
+
+from grf_audit.verdict.crosstalk import CROSSTALK_MIN, crosstalk_findings, explain_by_crosstalk, fit_crosstalk
+from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
+from grf_audit.verdict.residuals import ChannelResidual
+
+RATE = 1000
+DUR = 16.0
+WEIGHT = 114 * 9.81
+
+
+def _gait(seed: int):
+    rng = np.random.default_rng(seed)
+    t_ns = np.arange(int(DUR * RATE), dtype=np.int64) * 1_000_000 + 7_000_000_000
+    t = (t_ns - t_ns[0]) * 1e-9
+    phase = (t % 1.0) / 1.0
+    stance = phase < 0.55
+    swing = (phase > 0.7) & (phase < 0.95)
+    load = np.where(stance, WEIGHT * (1.0 + 0.1 * np.sin(2 * np.pi * phase / 0.55)), 0.0)
+    fz = load + rng.normal(0, 1.0, t.size)
+    fx_expected = np.where(stance, 0.15 * WEIGHT * np.sin(2 * np.pi * phase / 0.55 + 0.7), 0.0)
+    # The estimate's own error on fx: slow, gait-correlated, a few newtons.
+    fx_error = 4.0 * np.sin(2 * np.pi * t / 3.1) + rng.normal(0, 1.5, t.size)
+    return t_ns, t, stance, swing, fz, fx_expected, fx_error
+
+
+def _channels(t_ns, stance, swing, fz, fx_measured, fx_expected):
+    def ch(name, measured, expected):
+        return ChannelResidual(
+            "ft_left",
+            "force_torque",
+            name,
+            "N",
+            t_ns,
+            measured,
+            expected,
+            measured - expected,
+            swing,
+            stance,
+            WEIGHT,
+        )
+
+    return ch("fx", fx_measured, fx_expected), ch("fz", fz, fz)
+
+
+@pytest.mark.parametrize(("k", "onset_s"), [(0.1, None), (-0.06, 6.0), (0.04, 3.0)])
+def test_crosstalk_is_found_with_its_coefficient_and_onset(k, onset_s):
+    t_ns, t, stance, swing, fz, fx_e, err = _gait(3)
+    on = t >= (onset_s or 0.0)
+    fx_m = fx_e + err + np.where(on, k * fz, 0.0)
+    fx, load = _channels(t_ns, stance, swing, fz, fx_m, fx_e)
+    fit = fit_crosstalk(fx, load)
+    assert fit is not None and fit.significant
+    assert abs(fit.coefficient - k) <= max(fit.half_width, 0.005), fit
+    ctx = DetectionContext(int(t_ns[0]), int(t_ns[-1]), "centroidal")
+    (f,) = crosstalk_findings([fx, load], ctx)
+    assert f.type == FindingType.CROSSTALK and f.channel == "fx" and f.unit == "N/N"
+    assert f.magnitude == pytest.approx(k, abs=0.01)
+    assert "cross-talk" in f.text and "recalibrate" in f.text
+    if onset_s is None:
+        assert f.start_s == 0.0  # there from the start
+    else:
+        assert abs(f.start_s - onset_s) <= 0.6, f
+
+
+def test_an_offset_or_a_gain_is_not_crosstalk():
+    t_ns, t, stance, swing, fz, fx_e, err = _gait(4)
+    ctx = DetectionContext(int(t_ns[0]), int(t_ns[-1]), "centroidal")
+    for fx_m in (fx_e + err + 25.0, fx_e + err + 0.3 * fx_e):  # an offset (read in swing too); a gain
+        fx, load = _channels(t_ns, stance, swing, fz, fx_m, fx_e)
+        fit = fit_crosstalk(fx, load)
+        assert fit is not None and abs(fit.coefficient) < CROSSTALK_MIN, fit
+        assert crosstalk_findings([fx, load], ctx) == []
+
+
+def test_healthy_shear_has_no_crosstalk():
+    for seed in range(3):
+        t_ns, t, stance, swing, fz, fx_e, err = _gait(10 + seed)
+        fx, load = _channels(t_ns, stance, swing, fz, fx_e + err, fx_e)
+        ctx = DetectionContext(int(t_ns[0]), int(t_ns[-1]), "centroidal")
+        assert crosstalk_findings([fx, load], ctx) == []
+
+
+def test_the_crosstalk_finding_replaces_its_symptoms_on_that_channel_only():
+    def f(channel, ftype, start, end=None):
+        return Finding("ft_left", channel, ftype, start, end, 1.0, "N", 1.0, "")
+
+    xt = f("fx", FindingType.CROSSTALK, 0.0)
+    found = [
+        f("fx", FindingType.BIAS, 5.0, 8.0),
+        f("fx", FindingType.GAIN, 9.0),
+        f("fy", FindingType.BIAS, 5.0),
+    ]
+    found.append(f("fx", FindingType.STUCK, 3.0, 4.0))
+    out = explain_by_crosstalk(found, [xt])
+    assert [(g.channel, g.type) for g in out] == [("fy", "bias"), ("fx", "stuck"), ("fx", "crosstalk")]
