@@ -22,6 +22,8 @@ from grf_audit.errors import ConfigError
 from grf_audit.types import F64
 
 METADATA_NAME = "grf_audit.robot"  # MCAP metadata record holding {"config": json, "urdf": xml}
+# An F/T message's six fields, in the order of the reading's columns (force then torque, sensor frame).
+FT_CHANNELS = ("fx", "fy", "fz", "tx", "ty", "tz")
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,24 @@ class FootConfig:
 
 
 @dataclass(frozen=True)
+class ResponseConfig:
+    """How a sensor's reading was produced from the load (``ft_sensors[].response``): a robot may log its own
+    estimator's output through a low-pass, late. None fields: not declared (the verdict identifies them)."""
+
+    lowpass_hz: float | None = None  # cut-off of the low-pass, Hz (> 0); None: not declared
+    order: int = 1  # order of that low-pass: first order only
+    delay_s: float | None = None  # pure delay of the reading, s (>= 0); None: not declared
+
+    def to_json_dict(self) -> dict[str, Any]:
+        doc: dict[str, Any] = {"order": self.order}
+        if self.lowpass_hz is not None:
+            doc["lowpass_hz"] = self.lowpass_hz
+        if self.delay_s is not None:
+            doc["delay_s"] = self.delay_s
+        return doc
+
+
+@dataclass(frozen=True)
 class FtSensorConfig:
     name: str
     topic: str
@@ -61,6 +81,15 @@ class FtSensorConfig:
     # "ankle": a load cell between leg and foot (the foot's weight and inertia must be compensated);
     # "sole_wrench": the reading already is the ground's wrench on the foot (e.g. an estimate at the sole).
     kind: str = "ankle"
+    # The channels the sensor measures (a subset of FT_CHANNELS, in that order): a load cell gives only fz,
+    # some feet three forces. The message's other fields are never read, whatever they hold.
+    channels: tuple[str, ...] = FT_CHANNELS
+    response: ResponseConfig | None = None  # declared response of the reading; None: not declared
+
+    @property
+    def measured(self) -> tuple[bool, ...]:
+        """Per column of the reading (FT_CHANNELS order): whether the sensor measures it."""
+        return tuple(c in self.channels for c in FT_CHANNELS)
 
 
 @dataclass(frozen=True)
@@ -113,17 +142,7 @@ class RobotConfig:
                 }
                 for n, f in self.feet.items()
             },
-            "ft_sensors": [
-                {
-                    "name": s.name,
-                    "topic": s.topic,
-                    "foot": s.foot,
-                    "frame": s.frame,
-                    "sign": s.sign,
-                    "kind": s.kind,
-                }
-                for s in self.ft_sensors
-            ],
+            "ft_sensors": [_ft_json(s) for s in self.ft_sensors],
             "pressure_sensors": [
                 {"name": s.name, "topic": s.topic, "foot": s.foot} for s in self.pressure_sensors
             ],
@@ -135,6 +154,50 @@ class RobotConfig:
         if self.fixed_joints:
             doc["fixed_joints"] = list(self.fixed_joints)
         return doc
+
+
+def _ft_json(s: FtSensorConfig) -> dict[str, Any]:
+    doc: dict[str, Any] = {
+        "name": s.name,
+        "topic": s.topic,
+        "foot": s.foot,
+        "frame": s.frame,
+        "sign": s.sign,
+        "kind": s.kind,
+    }
+    if s.channels != FT_CHANNELS:  # left out: all six (what a configuration without the field means)
+        doc["channels"] = list(s.channels)
+    if s.response is not None:
+        doc["response"] = s.response.to_json_dict()
+    return doc
+
+
+def _ft_channels(s: dict[str, Any]) -> tuple[str, ...]:
+    """``ft_sensors[k].channels`` (the schema has checked the names, repeats and emptiness), in FT_CHANNELS
+    order; all six when left out."""
+    given = s.get("channels", FT_CHANNELS)
+    return tuple(c for c in FT_CHANNELS if c in given)
+
+
+def _ft_response(s: dict[str, Any], where: str, source: str) -> ResponseConfig | None:
+    """``ft_sensors[k].response`` (the schema has checked lowpass_hz > 0 and delay_s >= 0); the order is
+    checked here, so that the error says what is supported."""
+    r = s.get("response")
+    if r is None:
+        return None
+    order = r.get("order", 1)
+    if order != 1:
+        raise ConfigError(
+            source,
+            f"invalid robot configuration at {where}/order: {order!r}; only a first-order low-pass "
+            "(order 1) is supported",
+        )
+    lowpass, delay = r.get("lowpass_hz"), r.get("delay_s")
+    return ResponseConfig(
+        lowpass_hz=None if lowpass is None else float(lowpass),
+        order=1,
+        delay_s=None if delay is None else float(delay),
+    )
 
 
 def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | None = None) -> RobotConfig:
@@ -211,8 +274,10 @@ def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | N
                 s["frame"],
                 float(s.get("sign", 1.0)),
                 s.get("kind", "ankle"),
+                channels=_ft_channels(s),
+                response=_ft_response(s, f"ft_sensors/{k}/response", source),
             )
-            for s in doc.get("ft_sensors", [])
+            for k, s in enumerate(doc.get("ft_sensors", []))
         ),
         pressure_sensors=tuple(
             PressureConfig(s["name"], s["topic"], s["foot"]) for s in doc.get("pressure_sensors", [])

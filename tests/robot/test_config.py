@@ -145,3 +145,47 @@ def test_icub_log_reads_with_its_config_and_joint_names_are_checked() -> None:
             read_log(log_path, parse_config(doc, None, "x.json")),
             RobotModel.from_config(parse_config(doc, None, "x.json")),
         )
+
+
+def test_ft_channels_and_response_parse_and_round_trip() -> None:
+    doc = suralp.config_document()
+    assert all(s.channels == ("fx", "fy", "fz", "tx", "ty", "tz") for s in _parse(doc).ft_sensors)
+    assert all(s.response is None for s in _parse(doc).ft_sensors)
+    doc["ft_sensors"][0]["channels"] = ["fz", "fx", "fy"]  # any order: kept in the message's order
+    doc["ft_sensors"][1]["channels"] = ["fz"]
+    doc["ft_sensors"][0]["response"] = {"lowpass_hz": 3, "delay_s": 0.004}
+    doc["ft_sensors"][1]["response"] = {"order": 1}
+    c = _parse(doc)
+    left, right = c.ft_sensors
+    assert left.channels == ("fx", "fy", "fz") and right.channels == ("fz",)
+    assert left.measured == (True, True, True, False, False, False)
+    assert right.measured == (False, False, True, False, False, False)
+    assert left.response is not None and left.response.lowpass_hz == 3.0 and left.response.delay_s == 0.004
+    assert right.response is not None and right.response.lowpass_hz is None and right.response.delay_s is None
+    again = _parse(c.to_json_dict())
+    assert again.ft_sensors == c.ft_sensors and again.to_json_dict() == c.to_json_dict()
+    # All six is what leaving the field out means: the written document leaves it out.
+    assert "channels" not in _parse(suralp.config_document()).to_json_dict()["ft_sensors"][0]
+
+
+@pytest.mark.parametrize(
+    ("ft", "message"),
+    [
+        ({"channels": ["fz", "mz"]}, "ft_sensors/0/channels/1: 'mz' is not one of"),
+        ({"channels": ["fz", "fz"]}, "ft_sensors/0/channels: ['fz', 'fz'] has non-unique elements"),
+        ({"channels": []}, "ft_sensors/0/channels"),
+        ({"channels": "fz"}, "ft_sensors/0/channels: 'fz' is not of type 'array'"),
+        ({"response": {"lowpass_hz": 0}}, "ft_sensors/0/response/lowpass_hz"),
+        ({"response": {"lowpass_hz": -3}}, "ft_sensors/0/response/lowpass_hz"),
+        ({"response": {"delay_s": -0.01}}, "ft_sensors/0/response/delay_s"),
+        ({"response": {"order": 2}}, "ft_sensors/0/response/order: 2; only a first-order low-pass"),
+        ({"response": {"cutoff": 3}}, "ft_sensors/0/response"),
+        ({"response": 3}, "ft_sensors/0/response"),
+    ],
+)
+def test_ft_channels_and_response_errors_name_file_and_field(ft: dict, message: str) -> None:
+    doc = suralp.config_document()
+    doc["ft_sensors"][0].update(ft)
+    with pytest.raises(ConfigError, match="cfg.json") as err:
+        _parse(doc)
+    assert message in str(err.value)
