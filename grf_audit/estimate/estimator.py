@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from grf_audit.errors import ConfigError
 from grf_audit.estimate.align import AlignedTrial, TrialClock, align
@@ -103,11 +104,11 @@ class Estimates:
     observable: dict[str, np.ndarray]  # "left"/"right" (each foot) and "sum" -> (n,) bool
     measured_ft_wrench_sole: dict[
         str, F64
-    ]  # F/T sensor -> (n, 6) ground on its foot, sole frame, sole origin
+    ]  # F/T sensor -> (n, 6) ground on its foot, sole frame, sole origin; NaN where unmeasured channels count
     measured_ft_foot: dict[str, str]  # F/T sensor -> foot
     measured_ft_raw: dict[
         str, F64
-    ]  # F/T sensor -> (n, 6) the reading as logged (sensor frame), on this timeline
+    ]  # F/T sensor -> (n, 6) the reading as logged (sensor frame), on this timeline; unmeasured channels NaN
     measured_pressure: dict[str, F64]  # pressure sensor -> (n, k) N
     measured_pressure_foot: dict[str, str]
     measured_pressure_point_names: dict[str, tuple[str, ...]]
@@ -287,7 +288,8 @@ class Estimator:
         min_fz = _COP_MIN_FZ_FRACTION * kin.total_mass_kg * abs(GRAVITY_WORLD[2])
         cop = {f: cop_from_wrench(wrench_sole[f], contact.contact[f], min_fz) for f in config.feet}
 
-        ft = {s.name: ft_to_ground_wrench_sole(aligned, kin, s) for s in config.ft_sensors}
+        placement = self.robot.sensor_in_sole
+        ft = {s.name: ft_to_ground_wrench_sole(aligned, kin, s, placement[s.name]) for s in config.ft_sensors}
         valid = res.status != STATUS_NO_DATA
         phase = contact.phase
         left_obs = valid & ((phase == PHASE_LEFT) | (phase == PHASE_RIGHT) | (phase == PHASE_NONE))
@@ -323,7 +325,9 @@ class Estimator:
             observable=observable,
             measured_ft_wrench_sole=ft,
             measured_ft_foot={s.name: s.foot for s in config.ft_sensors},
-            measured_ft_raw={s.name: aligned.ft[s.name] for s in config.ft_sensors if s.name in ft},
+            measured_ft_raw={
+                s.name: measured_reading(aligned.ft[s.name], s) for s in config.ft_sensors if s.name in ft
+            },
             measured_pressure=dict(aligned.pressure),
             measured_pressure_foot={p.name: p.foot for p in config.pressure_sensors},
             measured_pressure_point_names=dict(aligned.pressure_point_names),
@@ -376,7 +380,47 @@ def cop_from_wrench(wrench_sole: F64, contact: np.ndarray, min_fz: float) -> F64
     return out
 
 
-def ft_to_ground_wrench_sole(aligned: AlignedTrial, kin: KinematicsResult, sensor: FtSensorConfig) -> F64:
+# A coefficient of the reading-to-sole map below this is a rounding of the URDF's angles (rpy 3.14159 leaves
+# 2.7e-6), not a coupling: an unmeasured channel that large in N or N*m moves a sole component by far less than
+# any floor. Above it the sole component needs that channel and is not formed (NaN).
+_COUPLING_TOL = 1e-4
+
+
+def ft_channel_map(x_sole_sensor: Any, sign: float) -> F64:
+    """The (6, 6) linear map from an F/T reading (fx fy fz tx ty tz, sensor frame) to the ground's wrench on
+    the foot at the sole (fx fy fz mx my mz): rotation into the sole and the lever arm of the sensor's origin.
+    The foot's own weight and inertia add to it (``ft_foot_compensation_sole``)."""
+    r = np.asarray(x_sole_sensor.rotation, dtype=np.float64)  # sensor axes in sole coordinates
+    p = np.asarray(x_sole_sensor.translation, dtype=np.float64)  # sensor origin in sole coordinates
+    px = np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
+    a = np.zeros((6, 6))
+    a[:3, :3] = r
+    a[3:, 3:] = r
+    a[3:, :3] = px @ r
+    return sign * a
+
+
+def sole_components_formed(x_sole_sensor: Any, sensor: FtSensorConfig) -> NDArray[np.bool_]:
+    """(6,) which components of the sole wrench (fx fy fz mx my mz) the sensor's measured channels determine
+    alone: those that need none of its unmeasured channels."""
+    unmeasured = ~np.asarray(sensor.measured, dtype=bool)
+    a = np.abs(ft_channel_map(x_sole_sensor, 1.0))
+    return ~np.any(a[:, unmeasured] > _COUPLING_TOL, axis=1)
+
+
+def measured_reading(raw: F64, sensor: FtSensorConfig) -> F64:
+    """The reading with the channels the sensor does not measure NaN: what the message holds there (zeros,
+    NaN, garbage) is never used."""
+    if all(sensor.measured):
+        return raw
+    out = np.array(raw, dtype=np.float64, copy=True)
+    out[:, ~np.asarray(sensor.measured, dtype=bool)] = np.nan
+    return out
+
+
+def ft_to_ground_wrench_sole(
+    aligned: AlignedTrial, kin: KinematicsResult, sensor: FtSensorConfig, x_sole_sensor: Any = None
+) -> F64:
     """The ground's wrench on the foot (n, 6), sole frame about the sole origin, from an ankle F/T reading.
 
     The sensor measures the wrench between leg and foot; the ground's differs from it by the foot's weight and
@@ -386,8 +430,35 @@ def ft_to_ground_wrench_sole(aligned: AlignedTrial, kin: KinematicsResult, senso
     leg), moved from the sensor origin to the foot's CoM; the result is moved to the sole origin and rotated
     into the sole frame. Ignoring the foot (m = 0) would read as a bias of m g (~20 N for a 2 kg foot) on a
     healthy sensor.
+
+    A sensor that measures only some channels (``sensor.channels``) forms the components its channels
+    determine; the others, which would need an unmeasured channel, are NaN (``x_sole_sensor``, the sensor's
+    placement in its sole, ``RobotModel.sensor_in_sole``, says which: required then).
     """
     raw = aligned.ft[sensor.name]
+    if all(sensor.measured):
+        return _ground_wrench_sole(raw, kin, sensor)
+    if x_sole_sensor is None:
+        raise ValueError(f"{sensor.name} measures {sensor.channels} only: give its placement in the sole")
+    unmeasured = ~np.asarray(sensor.measured, dtype=bool)
+    known = np.array(raw, dtype=np.float64, copy=True)
+    known[:, unmeasured] = 0.0  # contributes nothing to the components kept below
+    out = _ground_wrench_sole(known, kin, sensor)
+    out[:, ~sole_components_formed(x_sole_sensor, sensor)] = np.nan
+    return out
+
+
+def ft_foot_compensation_sole(kin: KinematicsResult, sensor: FtSensorConfig) -> F64:
+    """(n, 6) the part of the sole wrench that the reading does not explain: the foot's weight and inertia
+    below the sensor (zero for a reading that already is the sole wrench). Sole wrench = ``ft_channel_map``
+    @ reading + this, so a healthy sensor reads ``ft_channel_map^-1 (estimate - this)``."""
+    n = kin.sole[sensor.foot].position_world.shape[0]
+    if sensor.kind == "sole_wrench":
+        return np.zeros((n, 6))
+    return _ground_wrench_sole(np.zeros((n, 6)), kin, sensor)
+
+
+def _ground_wrench_sole(raw: F64, kin: KinematicsResult, sensor: FtSensorConfig) -> F64:
     frame = kin.ft_frame[sensor.name]
     sole = kin.sole[sensor.foot]
     rt = np.transpose(sole.rotation_world, (0, 2, 1))

@@ -24,14 +24,13 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from grf_audit.errors import ConfigError
-from grf_audit.estimate.estimator import Estimates
+from grf_audit.estimate.estimator import Estimates, ft_foot_compensation_sole
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
-from grf_audit.robot.config import FtSensorConfig, RobotConfig
+from grf_audit.robot.config import FT_CHANNELS, FtSensorConfig, RobotConfig
 from grf_audit.robot.model import RobotModel
 from grf_audit.types import F64, I64
 from grf_audit.verdict.floors import FLOORS
 
-FT_CHANNELS = ("fx", "fy", "fz", "tx", "ty", "tz")
 # Frames this close to a contact change are not compared: the estimate's switch is binary and real
 # touchdowns have impulses the paper model cannot see (Figs. 6-7).
 TRANSITION_GUARD_S = 0.06
@@ -132,7 +131,8 @@ def masks(est: EstimateArrays, foot: str) -> tuple[NDArray[np.bool_], NDArray[np
 
 
 def ft_residuals(est: Estimates, robot: RobotModel, total_mass_kg: float) -> list[ChannelResidual]:
-    """Residuals of every F/T sensor, per channel of the sensor's own frame."""
+    """Residuals of every F/T sensor, per channel of the sensor's own frame that the sensor measures
+    (``FtSensorConfig.channels``): the others are neither read nor judged."""
     config = robot.config
     out: list[ChannelResidual] = []
     weight = total_mass_kg * GRAVITY_M_S2
@@ -141,16 +141,24 @@ def ft_residuals(est: Estimates, robot: RobotModel, total_mass_kg: float) -> lis
             continue
         foot = config.feet[s.foot]
         x_sole_sensor = robot.sensor_in_sole[s.name]
-        meas_sole = np.asarray(est.measured_ft_wrench_sole[s.name], dtype=np.float64)
         est_sole = np.asarray(est.feet[s.foot].wrench_sole, dtype=np.float64)
-        # residual = T (measured - estimated) at the sole, T the linear map into sensor channels, so the
-        # foot-inertia compensation cancels; expected = raw reading - residual is what a healthy sensor reads.
+        # What a healthy sensor reads: the estimated ground wrench less the foot's own weight and inertia,
+        # mapped into the sensor's channels. Formed from the estimate alone, so that no channel's expected
+        # value depends on another channel's reading (through the sensor-to-sole rotation, a residual taken at
+        # the sole and mapped back would mix in the unmeasured ones), and a fault on one channel stays there.
+        healthy = _sole_to_sensor_channels(
+            est_sole - ft_foot_compensation_sole(est.kinematics, s), x_sole_sensor, s
+        )
         raw = np.asarray(est.measured_ft_raw[s.name], dtype=np.float64)
-        resid = _sole_to_sensor_channels(meas_sole - est_sole, x_sole_sensor, s)
         swing, stance = masks(est, s.foot)
         foot_len = float(np.ptp(foot.contact_points_sole[:, 0]))
         for j, ch in enumerate(FT_CHANNELS):
+            if ch not in s.channels:
+                continue
             scale = weight if j < 3 else weight * foot_len / 2
+            measured = raw[:, j]
+            # Where the sensor gave nothing, nothing is expected of it either (the detectors see a gap).
+            expected = np.where(np.isnan(measured), np.nan, healthy[:, j])
             out.append(
                 ChannelResidual(
                     sensor=s.name,
@@ -158,9 +166,9 @@ def ft_residuals(est: Estimates, robot: RobotModel, total_mass_kg: float) -> lis
                     channel=ch,
                     unit="N" if j < 3 else "N*m",
                     t_ns=est.t_ns,
-                    measured=raw[:, j],
-                    expected=raw[:, j] - resid[:, j],
-                    residual=resid[:, j],
+                    measured=measured,
+                    expected=expected,
+                    residual=measured - expected,
                     swing=swing,
                     stance=stance,
                     load_scale=scale,
@@ -170,11 +178,8 @@ def ft_residuals(est: Estimates, robot: RobotModel, total_mass_kg: float) -> lis
 
 
 def _sole_to_sensor_channels(w_sole: F64, x_sole_sensor: pin.SE3, s: FtSensorConfig) -> F64:
-    """Ground-on-foot wrench at the sole (n,6) -> the part of the sensor reading it explains, sensor channels.
-
-    Both sides of a comparison go through this same linear map, so the foot-inertia compensation cancels out of
-    the residual and a fault on one raw channel stays on that channel.
-    """
+    """Ground-on-foot wrench at the sole (n,6) -> the part of the sensor reading it explains, sensor channels
+    (the inverse of ``estimator.ft_channel_map``)."""
     r = x_sole_sensor.rotation  # sensor axes in sole coordinates
     p = x_sole_sensor.translation  # sensor origin in sole coordinates
     f_sole, m_sole = w_sole[:, :3], w_sole[:, 3:]
