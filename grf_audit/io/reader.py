@@ -33,14 +33,14 @@ from rosbags.typesys import TypesysError, get_types_from_idl, get_types_from_msg
 from rosbags.typesys.base import Nodetype
 from rosbags.typesys.store import Typestore
 
-from grf_audit.errors import InputError
+from grf_audit.errors import GrfAuditError, InputError
 from grf_audit.io import ros1_bag
 from grf_audit.io.cdr import CdrError
 from grf_audit.io.decode import ChannelDecoder, imu_batch, joint_batch, pressure_batch, wrench_batch
 from grf_audit.io.mcap_reader import LIBRARY_ERRORS, MAGIC, McapFile, McapFormatError
 from grf_audit.io.store import SpilledLog, SpillWriter
 from grf_audit.io.typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore
-from grf_audit.robot.config import RobotConfig
+from grf_audit.robot.config import RobotConfig, config_from_metadata
 from grf_audit.types import TopicInfo, TrialLog
 
 _BAG_BATCH_MESSAGES = 20_000  # raw bag messages decoded and spilled at a time
@@ -56,6 +56,8 @@ class Selection:
     wrenches: list[str] = field(default_factory=list)
     pressures: list[str] = field(default_factory=list)
     point_names: dict[str, tuple[str, ...]] = field(default_factory=dict)  # pressure topic -> config's names
+    # F/T topic -> which of fx fy fz tx ty tz the configured sensor measures (absent: all six)
+    wrench_measured: dict[str, tuple[bool, ...]] = field(default_factory=dict)
 
     def wanted(self) -> dict[str, str]:
         """topic -> expected message type."""
@@ -115,6 +117,9 @@ def select_topics(
         sel.pressures = [s.topic for s in config.pressure_sensors if s.topic in present]
         for s in config.pressure_sensors:
             sel.point_names[s.topic] = config.feet[s.foot].point_names
+        for f in config.ft_sensors:
+            if not all(f.measured):
+                sel.wrench_measured[f.topic] = f.measured
         return sel
 
     def best(typ: str) -> str | None:
@@ -126,6 +131,18 @@ def select_topics(
     sel.wrenches = sorted(t for t, ty in types.items() if ty == WRENCH_STAMPED)
     sel.pressures = sorted(t for t, ty in types.items() if ty == FOOT_PRESSURE)
     return sel
+
+
+def _declared_channels(metadata: dict[str, dict[str, str]], path: Path) -> dict[str, tuple[bool, ...]]:
+    """F/T topic -> measured channels, as the configuration the log carries declares them (none: {}). A
+    record that does not parse gives {} here: the audit reports it when it reads the configuration."""
+    try:
+        config = config_from_metadata(metadata, str(path))
+    except GrfAuditError:
+        return {}
+    if config is None:
+        return {}
+    return {s.topic: s.measured for s in config.ft_sensors if not all(s.measured)}
 
 
 def require_configured_topics(types: dict[str, str], config: RobotConfig, path: str | Path) -> None:
@@ -269,7 +286,7 @@ def _spill_batch(
             elif topic == sel.joints:
                 writer.add_joints(joint_batch(dec, use_header), log)
             elif topic in sel.wrenches:
-                writer.add_wrench(wrench_batch(dec, use_header), log)
+                writer.add_wrench(wrench_batch(dec, use_header), log, sel.wrench_measured.get(topic))
             elif topic in sel.pressures:
                 writer.add_pressure(pressure_batch(dec, sel.point_names.get(topic), use_header), log)
     except (CdrError, KeyError) as err:
@@ -304,6 +321,8 @@ def _read_mcap(
         sel = select_topics(topic_types, counts, config, path)
         if config is not None:
             require_configured_topics(topic_types, config, path)
+        else:  # the audit will take the log's own configuration: its sensors' channels apply already
+            sel.wrench_measured = _declared_channels(mf.metadata, path)
         wanted = sel.wanted()
         store = typestore_from_schemas(
             [(s.name, s.encoding, s.data.decode("utf-8", errors="replace")) for s in mf.schemas.values()],

@@ -281,15 +281,21 @@ class SpillWriter:
         s.note_bad("position", b.position, n)
         s.finish_batch(n)
 
-    def add_wrench(self, b: WrenchBatch, log_ns: I64) -> None:
+    def add_wrench(self, b: WrenchBatch, log_ns: I64, measured: tuple[bool, ...] | None = None) -> None:
+        """``measured``: which of fx fy fz tx ty tz the sensor measures (None: all). The others are stored NaN
+        and not checked: a load cell's message may hold anything there."""
         s = self._stream("wrench", b.topic)
         n = b.t_ns.shape[0]
         self._stamps(s, b.t_ns, log_ns, b.frame_id)
+        keep = measured or (True,) * 6
+        force = [b.force[c] if keep[c] else np.full(n, np.nan) for c in range(3)]
+        torque = [b.torque[c] if keep[3 + c] else np.full(n, np.nan) for c in range(3)]
         for c in range(3):
-            s.append(f"f{c}", b.force[c])
-            s.append(f"m{c}", b.torque[c])
-        s.note_bad("force", b.force, n)
-        s.note_bad("torque", b.torque, n)
+            s.append(f"f{c}", force[c])
+            s.append(f"m{c}", torque[c])
+        for name, cols, part in (("force", force, keep[:3]), ("torque", torque, keep[3:])):
+            if any(part):
+                s.note_bad(name, [col for col, k in zip(cols, part, strict=True) if k], n)
         s.finish_batch(n)
 
     def add_pressure(self, b: PressureBatch, log_ns: I64) -> None:

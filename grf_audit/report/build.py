@@ -47,6 +47,9 @@ def build_report(
     flagged = {(f.sensor, f.channel) for f in findings if f.type in ("bias", "drift", "gain")}
     counts = np.bincount(np.asarray(phase, dtype=np.int64), minlength=4) if len(phase) else np.zeros(4)
     n = int(len(phase))
+    # What each sensor measures: an F/T sensor's configured channels, a pressure array's points.
+    channels = {s.name: list(s.channels) for s in config.ft_sensors}
+    channels.update({p.name: list(config.feet[p.foot].point_names) for p in config.pressure_sensors})
     report = {
         "report_version": 2,
         "tool": {"name": "grf_audit", "version": __version__},
@@ -75,6 +78,7 @@ def build_report(
                 "sensor": v.sensor,
                 "kind": v.kind,
                 "topic": v.topic,
+                "channels": channels[v.sensor],
                 "status": v.status,
                 "findings": [_finding_json(f) for f in v.findings],
             }
