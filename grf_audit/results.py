@@ -10,13 +10,13 @@ verdict is written once, on arrays, and memory holds only what it touches at a t
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import overload
 
 import numpy as np
 
-from grf_audit.estimate.estimator import Estimates, estimate_columns
+from grf_audit.estimate.estimator import Estimates, estimate_columns, sole_components_formed
 from grf_audit.io.store import ChannelMeta, ColumnStore, LazyMapping, ParquetSink
 from grf_audit.robot.config import RobotConfig
 from grf_audit.robot.model import RobotModel
@@ -94,7 +94,7 @@ class StoredEstimates:
         small: dict[str, np.ndarray],
         mass: float,
         model: str,
-        measured_ft: tuple[str, ...],
+        measured_ft: Iterable[str],
         pressure: tuple[str, ...],
     ) -> None:
         self.t_ns = small["t_ns"]
@@ -129,7 +129,9 @@ class Results:
         self.channels: list[ChannelMeta] = []
         self.mass = float("nan")
         self.model = ""
-        self.measured_ft: tuple[str, ...] = ()
+        # F/T sensor read -> the columns of its sole wrench (fx fy fz mx my mz) its measured channels form (a
+        # force-only sensor's others are NaN)
+        self.measured_ft: dict[str, tuple[int, ...]] = {}
 
     def _small(self, name: str, a: int, values: np.ndarray) -> None:
         """Frames [a, a + len(values)) of a per-frame array kept in memory. Each is allocated once for the whole
@@ -147,7 +149,13 @@ class Results:
         a = plan.keep[0]
         config, store = self.config, self.store
         self.mass, self.model = float(est.total_mass_kg), est.model
-        self.measured_ft = tuple(est.measured_ft_wrench_sole)
+        self.measured_ft = {
+            s.name: tuple(
+                np.flatnonzero(sole_components_formed(self.robot.sensor_in_sole[s.name], s)).tolist()
+            )
+            for s in config.ft_sensors
+            if s.name in est.measured_ft_wrench_sole
+        }
         # Channels on the whole window (their transition guards look past the kept span), then kept.
         chans = ft_residuals(est, self.robot, self.mass) + pressure_residuals(est, config, self.mass)
         by_sensor: dict[str, list[ChannelResidual]] = {}

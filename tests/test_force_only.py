@@ -119,10 +119,21 @@ def test_force_only_audit_judges_the_measured_channels_only(
 
     from rerun.chunk import RrdReader
 
-    entities = {chunk.entity_path for chunk in RrdReader(out / f"{log.stem}.rrd").stream()}
+    lines: dict[str, int] = {}  # plot entity -> its lines (instances of its Scalars)
+    for chunk in RrdReader(out / f"{log.stem}.rrd").stream():
+        rb = chunk.to_record_batch()
+        if not chunk.is_static and "Scalars:scalars" in rb.schema.names:
+            rows = rb.column("Scalars:scalars").to_pylist()
+            lines[chunk.entity_path] = max([lines.get(chunk.entity_path, 0)] + [len(r or []) for r in rows])
     for name, cs in channels.items():
         for c in FT_CHANNELS:
-            assert (f"/sensors/{name}/{c}" in entities) == (c in cs), (name, c)
+            assert (f"/sensors/{name}/{c}" in lines) == (c in cs), (name, c)
+    # Per foot, the sensor's sole wrench is drawn beside the estimate where its channels form it: Fz from a
+    # load cell, the three forces from a three-force sensor (the SURALP sensor is level in its foot), no
+    # moment from either (they need the torques).
+    sole = [c for c in ("fx", "fy", "fz") if c in channels["ft_left"]]
+    for c in ("fx", "fy", "fz", "mx", "my", "mz"):
+        assert lines[f"/feet/left/{c}"] == (2 if c in sole else 1), c
 
 
 def test_expected_reading_does_not_depend_on_unmeasured_channels(tmp_path: Path, streams) -> None:

@@ -58,9 +58,11 @@ def robot_scene(log: TrialLog, config: RobotConfig, est: Estimates, rows: np.nda
         for s, f in est.measured_pressure_foot.items():
             if f == foot and s in est.measured_pressure and foot not in measured_points:
                 measured_points[foot] = est.measured_pressure[s][rows]
-        ft = [s.name for s in config.ft_sensors if s.foot == foot and s.name in est.measured_ft_wrench_sole]
-        if ft:
-            w = est.measured_ft_wrench_sole[ft[0]][rows]
+        ft = [s for s in config.ft_sensors if s.foot == foot and s.name in est.measured_ft_wrench_sole]
+        w = est.measured_ft_wrench_sole[ft[0].name][rows] if ft else None
+        # A force-only sensor's sole moments are NaN (not measured): its foot's CoP is then the pressures'.
+        moments = w is not None and (all(ft[0].measured) or bool(np.isfinite(w[:, 2:5]).all(axis=1).any()))
+        if w is not None and (moments or foot not in measured_points):
             cop_measured[foot] = cop_from_wrench(w, np.ones(n, dtype=bool), _MEASURED_COP_MIN_LOAD * weight)
         elif foot in measured_points:
             p = measured_points[foot]

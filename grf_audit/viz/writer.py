@@ -18,7 +18,7 @@ block of rows, so neither process holds a whole-trial plot) and one scene file p
 from __future__ import annotations
 
 import pickle
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -146,7 +146,7 @@ class _Bands:
 def audit_series(
     config: RobotConfig,
     meta: Sequence[ChannelMeta],
-    measured_ft: Sequence[str],
+    measured_ft: Mapping[str, tuple[int, ...]],
     store: ColumnStore,
     truth: _Truth,
     bands: _Bands,
@@ -154,7 +154,8 @@ def audit_series(
     """The recording's plots: per sensor channel measured, estimated with its band (and the truth of a
     pressure point) as the lines of ``sensors/<sensor>/<channel>``, the sensor's residuals as the lines of
     ``sensors/<sensor>/residual``; per foot the sole-frame wrench and point forces against the F/T and
-    pressure sensors and the simulator's truth (``feet/<foot>/<channel>``)."""
+    pressure sensors and the simulator's truth (``feet/<foot>/<channel>``). ``measured_ft``: each F/T sensor
+    read, with the sole-wrench columns its measured channels form (``Results.measured_ft``)."""
     from grf_audit.estimate.estimator import WRENCH_COLUMNS
     from grf_audit.viz.data import Series
 
@@ -200,7 +201,8 @@ def audit_series(
             # The band is on the sensor tabs; here it would add 24 lines to 168 (+14 % to the file).
             series.append(Series(entity, "estimated", store.lazy(f"feet/{foot}/wrench", j), unit))
             for s in ft_here:
-                series.append(Series(entity, f"measured_{s}", store.lazy(f"ft/{s}", j), unit))
+                if j in measured_ft[s]:  # a force-only sensor forms only some sole components
+                    series.append(Series(entity, f"measured_{s}", store.lazy(f"ft/{s}", j), unit))
             truth_series(entity, f"{foot}.{name}", unit)
         for i, point in enumerate(config.feet[foot].point_names):
             entity = f"feet/{foot}/{point}"
@@ -244,7 +246,7 @@ class _Job:
         frame_t_ns: np.ndarray,
         store: ColumnStore,
         meta: Sequence[ChannelMeta],
-        measured_ft: Sequence[str],
+        measured_ft: Mapping[str, tuple[int, ...]],
         first_scene: Path | None,
     ) -> None:
         from grf_audit.viz.rerun import RecordingWriter
