@@ -167,3 +167,23 @@ def test_expected_reading_does_not_depend_on_unmeasured_channels(tmp_path: Path,
         np.testing.assert_allclose(ch.expected, ref.expected, rtol=0, atol=1e-9)
         np.testing.assert_allclose(ch.residual, ref.residual, rtol=0, atol=1e-9)
         np.testing.assert_array_equal(ch.measured, ref.measured)
+
+
+def test_init_leaves_channels_out_and_names_the_empty_ones(tmp_path: Path, streams) -> None:
+    """``grf-audit init`` cannot know what a sensor measures: it leaves ``channels`` out (all six) and says
+    which fields carry nothing (a load cell's NaN torques); its sign guess is not spoiled by them."""
+    from grf_audit.robot.draft import draft_config
+
+    nan_cells = {"ft_left": LOAD_CELL, "ft_right": list(FT_CHANNELS)}
+    log = _write_log(tmp_path / "cells.mcap", streams, nan_cells, {"ft_left": "nan"})
+    urdf = tmp_path / "suralp.urdf"
+    urdf.write_text(suralp.urdf())
+    draft = draft_config(log, urdf, tmp_path / "draft.json")
+    assert all("channels" not in s for s in draft.document["ft_sensors"])
+    assert draft.config is not None
+    assert all(s.channels == FT_CHANNELS for s in draft.config.ft_sensors)
+    assert {s["topic"]: s["sign"] for s in draft.document["ft_sensors"]} == {
+        s["topic"]: s.get("sign", 1) for s in suralp.config_document()["ft_sensors"]
+    }
+    empty = [c for c in draft.check if "read NaN or 0 throughout" in c]
+    assert len(empty) == 1 and "/ft/left" in empty[0] and "fx, fy, tx, ty, tz" in empty[0], draft.check

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from grf_audit.errors import InputError
-from grf_audit.robot.config import RobotConfig, parse_config
+from grf_audit.robot.config import FT_CHANNELS, RobotConfig, parse_config
 
 IMU_TYPE = "sensor_msgs/msg/Imu"
 JOINT_TYPE = "sensor_msgs/msg/JointState"
@@ -443,9 +443,28 @@ def _wrenches(
             notes.check.append(
                 f"F/T {topic}: sign {sign:+d} from a median vertical force of {fz_sole:+.1f} N only"
             )
+        dead = _dead_channels(msgs)
+        if dead:
+            notes.check.append(
+                f"F/T {topic}: {', '.join(dead)} read NaN or 0 throughout; if the sensor does not measure them "
+                "(a load cell, a three-force sensor), list the channels it does measure in 'channels' "
+                '(e.g. ["fz"]); left out, all six are audited'
+            )
         name = f"ft_{side}" if not any(s["name"] == f"ft_{side}" for s in out) else f"ft_{side}_{len(out)}"
         out.append({"name": name, "topic": topic, "foot": side, "frame": frame, "sign": sign, "kind": kind})
     return out
+
+
+def _dead_channels(msgs: list[Any]) -> list[str]:
+    """The F/T channels (FT_CHANNELS) that carry nothing over the messages: never finite, or exactly 0."""
+    raw = np.array([[*_xyz(m.wrench.force), *_xyz(m.wrench.torque)] for m in msgs], dtype=np.float64).reshape(
+        -1, 6
+    )
+    return [c for j, c in enumerate(FT_CHANNELS) if not np.any(np.isfinite(raw[:, j]) & (raw[:, j] != 0.0))]
+
+
+def _xyz(v: Any) -> tuple[float, float, float]:
+    return float(v.x), float(v.y), float(v.z)
 
 
 def _sole_wrench(
@@ -454,8 +473,9 @@ def _sole_wrench(
     """Force and moment about the sole origin, in the sole frame (q = 0), of each wrench message (foot's own
     weight neglected: enough for a sign and for where the pressure cells sit)."""
     t = tree.relative(sole, frame)
-    f = np.array([[m.wrench.force.x, m.wrench.force.y, m.wrench.force.z] for m in msgs]) @ t[:3, :3].T
-    m = np.array([[m.wrench.torque.x, m.wrench.torque.y, m.wrench.torque.z] for m in msgs]) @ t[:3, :3].T
+    # A field the sensor does not fill (NaN: a load cell's torques) counts as 0 here, not as a NaN guess.
+    f = np.nan_to_num(np.array([_xyz(m.wrench.force) for m in msgs]), nan=0.0) @ t[:3, :3].T
+    m = np.nan_to_num(np.array([_xyz(m.wrench.torque) for m in msgs]), nan=0.0) @ t[:3, :3].T
     return sign * f, sign * (m + np.cross(t[:3, 3], f))
 
 
