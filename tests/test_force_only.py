@@ -46,9 +46,11 @@ def streams():
     return inject_faults(s, (parse_fault(f"ft_right.fz:bias:+{BIAS_N}@{BIAS_START_S}"),), g_faults)
 
 
-def _write_log(path: Path, streams, channels: dict[str, list[str]], kinds: dict[str, str]) -> Path:
+def _write_log(
+    path: Path, streams, channels: dict[str, list[str]], kinds: dict[str, str], urdf: str | None = None
+) -> Path:
     """The trial with each F/T sensor's unmeasured fields spoiled, and a configuration (in the log's
-    metadata) that lists the measured ``channels``."""
+    metadata, with ``urdf``, default SURALP's) that lists the measured ``channels``."""
     from grf_audit.io.mcap_writer import write_sensor_streams
 
     rng = np.random.default_rng(5)
@@ -61,7 +63,7 @@ def _write_log(path: Path, streams, channels: dict[str, list[str]], kinds: dict[
     doc = suralp.config_document()
     for s in doc["ft_sensors"]:
         s["channels"] = channels[s["name"]]
-    meta = {METADATA_NAME: {"config": json.dumps(doc), "urdf": suralp.urdf()}}
+    meta = {METADATA_NAME: {"config": json.dumps(doc), "urdf": urdf or suralp.urdf()}}
     write_sensor_streams(path, dataclasses.replace(streams, ft=ft), meta)
     return path
 
@@ -107,7 +109,7 @@ def test_force_only_audit_judges_the_measured_channels_only(
     cal = {(c["sensor"], c["channel"]) for c in report["calibration"]}
     assert cal <= {(n, c) for n, cs in channels.items() for c in cs} and ("ft_left", "fz") in cal
     # The model's mass is checked on the sole Fz, which the measured channels form here.
-    assert report["model"] is not None
+    assert report["model"]["mass_ratio"] is not None and abs(report["model"]["mass_ratio"] - 1) < 0.05
     # The fields the sensors do not measure are no stream defect of theirs.
     topics = {s["topic"] for s in ft.values()}
     assert not [i for i in report["stream_issues"] if i["topic"] in topics]
@@ -187,3 +189,35 @@ def test_init_leaves_channels_out_and_names_the_empty_ones(tmp_path: Path, strea
     }
     empty = [c for c in draft.check if "read NaN or 0 throughout" in c]
     assert len(empty) == 1 and "/ft/left" in empty[0] and "fx, fy, tx, ty, tz" in empty[0], draft.check
+
+
+def test_tilted_load_cell_is_judged_and_its_sole_wrench_left_out(tmp_path: Path, streams) -> None:
+    """Load cells mounted 11.5 deg off the sole's normal: their Fz is judged (the expected reading is the
+    estimate's force along the tilted axis) and the injected offset found, but no sole-frame component can be
+    formed from Fz alone (sole Fz needs the unmeasured Fy too): the wrench at the sole is NaN, and the mass
+    check and the pressure cross-check, which use it, skip it instead of using the garbage."""
+    import re
+
+    from grf_audit.audit import run_audit
+
+    tilt = 0.2  # rad about the sensor's x axis
+    c, s = np.cos(tilt), np.sin(tilt)
+    r = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])  # tilted sensor axes in the foot's
+    urdf = re.sub(r'(<joint name="[lr]_ft_sensor_fixed".*?rpy=")0 0 0"', rf'\g<1>{tilt} 0 0"', suralp.urdf())
+    assert urdf.count(f'rpy="{tilt} 0 0"') == 2
+    # The simulator's level sensors read the foot's axes; the tilted ones read the same load in theirs.
+    ft = {
+        n: dataclasses.replace(w, force_sensor=w.force_sensor @ r, torque_sensor=w.torque_sensor @ r)
+        for n, w in streams.ft.items()
+    }
+    cells = dict.fromkeys(ft, LOAD_CELL)
+    log = _write_log(tmp_path / "tilted.mcap", dataclasses.replace(streams, ft=ft), cells, {}, urdf)
+    out = tmp_path / "out"
+    run_audit(log, out)
+    report = json.loads((out / "report.json").read_text())
+    sensors = {v["sensor"]: v for v in report["sensors"]}
+    assert sensors["ft_left"]["status"] == "ok", sensors["ft_left"]["findings"]
+    fz = [f for f in sensors["ft_right"]["findings"] if f["channel"] == "fz" and f["type"] == "bias"]
+    assert fz and abs(fz[0]["magnitude"] - BIAS_N * c) < 0.15 * BIAS_N, sensors["ft_right"]["findings"]
+    assert all(f["channel"] == "fz" for f in sensors["ft_right"]["findings"])
+    assert report["model"]["mass_ratio"] is None  # no sole Fz to sum
