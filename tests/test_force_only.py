@@ -115,6 +115,7 @@ def test_force_only_audit_judges_the_measured_channels_only(
     assert not [i for i in report["stream_issues"] if i["topic"] in topics]
 
     html = (out / "report.html").read_text()
+    assert f"<td>{' '.join(channels['ft_left'])}</td>" in html  # the verdict table says what is measured
     for name, cs in channels.items():
         for c in FT_CHANNELS:
             assert (f"id='s-{name}-{c}'" in html) == (c in cs), (name, c)

@@ -126,7 +126,7 @@ def _verdict_line(report: dict[str, Any]) -> str:
 
 
 def _verdict_table(report: dict[str, Any]) -> str:
-    rows = ["<table><tr><th>sensor</th><th>topic</th><th>status</th><th>findings</th></tr>"]
+    rows = ["<table><tr><th>sensor</th><th>topic</th><th>channels</th><th>status</th><th>findings</th></tr>"]
     for s in report["sensors"]:
         colour = STATUS_COLOUR.get(s["status"], "#555")
         summary = "; ".join(
@@ -136,6 +136,8 @@ def _verdict_table(report: dict[str, Any]) -> str:
         rows.append(
             f"<tr><td><a href='#{_anchor(s['sensor'], '')}'>{escape(s['sensor'])}</a></td>"
             f"<td><code>{escape(s['topic'])}</code></td>"
+            # What the sensor measures and was judged on (a load cell: fz alone).
+            f"<td>{escape(' '.join(s.get('channels', [])))}</td>"
             f"<td><span class='st' style='background:{colour}'>{escape(s['status'])}</span></td>"
             f"<td>{escape(summary) or '-'}</td></tr>"
         )
