@@ -24,7 +24,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from grf_audit.errors import ConfigError
-from grf_audit.estimate.estimator import Estimates, ft_foot_compensation_sole
+from grf_audit.estimate.estimator import Estimates, ft_channel_map, ft_foot_compensation_sole
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import FT_CHANNELS, FtSensorConfig, RobotConfig
 from grf_audit.robot.model import RobotModel
@@ -146,10 +146,16 @@ def ft_residuals(est: Estimates, robot: RobotModel, total_mass_kg: float) -> lis
         # mapped into the sensor's channels. Formed from the estimate alone, so that no channel's expected
         # value depends on another channel's reading (through the sensor-to-sole rotation, a residual taken at
         # the sole and mapped back would mix in the unmeasured ones), and a fault on one channel stays there.
-        healthy = _sole_to_sensor_channels(
-            est_sole - ft_foot_compensation_sole(est.kinematics, s), x_sole_sensor, s
-        )
         raw = np.asarray(est.measured_ft_raw[s.name], dtype=np.float64)
+        if all(s.measured):
+            # The compensation is what the measured sole wrench holds beyond the reading's own part: the
+            # reading cancels out of it exactly, and it costs a 6 x 6 product a frame where forming it from
+            # the kinematics again costs ten (0.18 s of a 600 s audit).
+            meas_sole = np.asarray(est.measured_ft_wrench_sole[s.name], dtype=np.float64)
+            compensation = meas_sole - raw @ ft_channel_map(x_sole_sensor, s.sign).T
+        else:
+            compensation = ft_foot_compensation_sole(est.kinematics, s)
+        healthy = _sole_to_sensor_channels(est_sole - compensation, x_sole_sensor, s)
         swing, stance = masks(est, s.foot)
         foot_len = float(np.ptp(foot.contact_points_sole[:, 0]))
         for j, ch in enumerate(FT_CHANNELS):
