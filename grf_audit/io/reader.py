@@ -18,6 +18,7 @@ not a recording, truncated, corrupted, a topic of the wrong type — raises ``In
 from __future__ import annotations
 
 import functools
+import json
 import tempfile
 from collections import defaultdict
 from collections.abc import Callable
@@ -33,14 +34,14 @@ from rosbags.typesys import TypesysError, get_types_from_idl, get_types_from_msg
 from rosbags.typesys.base import Nodetype
 from rosbags.typesys.store import Typestore
 
-from grf_audit.errors import GrfAuditError, InputError
+from grf_audit.errors import InputError
 from grf_audit.io import ros1_bag
 from grf_audit.io.cdr import CdrError
 from grf_audit.io.decode import ChannelDecoder, imu_batch, joint_batch, pressure_batch, wrench_batch
 from grf_audit.io.mcap_reader import LIBRARY_ERRORS, MAGIC, McapFile, McapFormatError
 from grf_audit.io.store import SpilledLog, SpillWriter
 from grf_audit.io.typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore
-from grf_audit.robot.config import RobotConfig, config_from_metadata
+from grf_audit.robot.config import FT_CHANNELS, METADATA_NAME, RobotConfig
 from grf_audit.types import TopicInfo, TrialLog
 
 _BAG_BATCH_MESSAGES = 20_000  # raw bag messages decoded and spilled at a time
@@ -133,16 +134,21 @@ def select_topics(
     return sel
 
 
-def _declared_channels(metadata: dict[str, dict[str, str]], path: Path) -> dict[str, tuple[bool, ...]]:
-    """F/T topic -> measured channels, as the configuration the log carries declares them (none: {}). A
-    record that does not parse gives {} here: the audit reports it when it reads the configuration."""
+def _declared_channels(metadata: dict[str, dict[str, str]]) -> dict[str, tuple[bool, ...]]:
+    """F/T topic -> measured channels, as the configuration the log carries declares them (none: {}). Read
+    from the JSON alone: validating the whole configuration (80 ms) is the audit's, once it has the log, and
+    reports what this leaves aside."""
     try:
-        config = config_from_metadata(metadata, str(path))
-    except GrfAuditError:
+        doc = json.loads(metadata[METADATA_NAME]["config"])
+        sensors = doc.get("ft_sensors", [])
+        declared = {s["topic"]: s["channels"] for s in sensors if isinstance(s, dict) and "channels" in s}
+    except (KeyError, TypeError, AttributeError, ValueError):
         return {}
-    if config is None:
-        return {}
-    return {s.topic: s.measured for s in config.ft_sensors if not all(s.measured)}
+    return {
+        t: tuple(c in chans for c in FT_CHANNELS)
+        for t, chans in declared.items()
+        if isinstance(t, str) and isinstance(chans, list) and any(c in chans for c in FT_CHANNELS)
+    }
 
 
 def require_configured_topics(types: dict[str, str], config: RobotConfig, path: str | Path) -> None:
@@ -322,7 +328,7 @@ def _read_mcap(
         if config is not None:
             require_configured_topics(topic_types, config, path)
         else:  # the audit will take the log's own configuration: its sensors' channels apply already
-            sel.wrench_measured = _declared_channels(mf.metadata, path)
+            sel.wrench_measured = _declared_channels(mf.metadata)
         wanted = sel.wanted()
         store = typestore_from_schemas(
             [(s.name, s.encoding, s.data.decode("utf-8", errors="replace")) for s in mf.schemas.values()],
