@@ -101,9 +101,8 @@ def test_force_only_audit_judges_the_measured_channels_only(
     assert ft["ft_left"]["status"] == "ok", ft["ft_left"]["findings"]
 
     # Judged, calibrated, reported: the measured channels and no others.
-    for part in ("accuracy",):
-        got = {(a["sensor"], a["channel"]) for a in report["estimator"][part] if a["sensor"] in ft}
-        assert got == {(n, c) for n, cs in channels.items() for c in cs}
+    got = {(a["sensor"], a["channel"]) for a in report["estimator"]["accuracy"] if a["sensor"] in ft}
+    assert got == {(n, c) for n, cs in channels.items() for c in cs}
     acc = [a for a in report["estimator"]["accuracy"] if a["sensor"] == "ft_left"]
     assert all(a["swing_sigma"] is not None and np.isfinite(a["swing_sigma"]) for a in acc)
     cal = {(c["sensor"], c["channel"]) for c in report["calibration"]}
@@ -113,6 +112,13 @@ def test_force_only_audit_judges_the_measured_channels_only(
     # The fields the sensors do not measure are no stream defect of theirs.
     topics = {s["topic"] for s in ft.values()}
     assert not [i for i in report["stream_issues"] if i["topic"] in topics]
+
+    # The estimates (what the estimate MCAP and Parquet carry) come from IMU and kinematics alone.
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(out / "estimates.parquet", columns=["left.fz", "right.fz"])
+    assert all(np.isfinite(table.column(c).to_numpy()).mean() > 0.95 for c in table.column_names)
+    assert (out / "estimates.mcap").stat().st_size > 0
 
     html = (out / "report.html").read_text()
     assert f"<td>{' '.join(channels['ft_left'])}</td>" in html  # the verdict table says what is measured

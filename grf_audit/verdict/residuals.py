@@ -26,11 +26,12 @@ from numpy.typing import NDArray
 from grf_audit.errors import ConfigError
 from grf_audit.estimate.estimator import Estimates, ft_channel_map, ft_foot_compensation_sole
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
-from grf_audit.robot.config import FT_CHANNELS, FtSensorConfig, RobotConfig
+from grf_audit.robot.config import FtSensorConfig, RobotConfig
 from grf_audit.robot.model import RobotModel
 from grf_audit.types import F64, I64
 from grf_audit.verdict.floors import FLOORS
 
+FT_CHANNELS = ("fx", "fy", "fz", "tx", "ty", "tz")
 # Frames this close to a contact change are not compared: the estimate's switch is binary and real
 # touchdowns have impulses the paper model cannot see (Figs. 6-7).
 TRANSITION_GUARD_S = 0.06
@@ -148,9 +149,9 @@ def ft_residuals(est: Estimates, robot: RobotModel, total_mass_kg: float) -> lis
         # the sole and mapped back would mix in the unmeasured ones), and a fault on one channel stays there.
         raw = np.asarray(est.measured_ft_raw[s.name], dtype=np.float64)
         if all(s.measured):
-            # The compensation is what the measured sole wrench holds beyond the reading's own part: the
-            # reading cancels out of it exactly, and it costs a 6 x 6 product a frame where forming it from
-            # the kinematics again costs ten (0.18 s of a 600 s audit).
+            # The compensation is what the measured sole wrench holds beyond the reading's own part (the
+            # reading cancels out of it exactly): one 6 x 6 product a frame, where forming it from the
+            # kinematics again would cost 0.18 s of a 600 s audit.
             meas_sole = np.asarray(est.measured_ft_wrench_sole[s.name], dtype=np.float64)
             compensation = meas_sole - raw @ ft_channel_map(x_sole_sensor, s.sign).T
         else:
@@ -184,8 +185,11 @@ def ft_residuals(est: Estimates, robot: RobotModel, total_mass_kg: float) -> lis
 
 
 def _sole_to_sensor_channels(w_sole: F64, x_sole_sensor: pin.SE3, s: FtSensorConfig) -> F64:
-    """Ground-on-foot wrench at the sole (n,6) -> the part of the sensor reading it explains, sensor channels
-    (the inverse of ``estimator.ft_channel_map``)."""
+    """Ground-on-foot wrench at the sole (n,6) -> the part of the sensor reading it explains, sensor channels.
+
+    Both sides of a comparison go through this same linear map, so the foot-inertia compensation cancels out of
+    the residual and a fault on one raw channel stays on that channel.
+    """
     r = x_sole_sensor.rotation  # sensor axes in sole coordinates
     p = x_sole_sensor.translation  # sensor origin in sole coordinates
     f_sole, m_sole = w_sole[:, :3], w_sole[:, 3:]
