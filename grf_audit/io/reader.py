@@ -18,6 +18,7 @@ not a recording, truncated, corrupted, a topic of the wrong type — raises ``In
 from __future__ import annotations
 
 import functools
+import json
 import tempfile
 from collections import defaultdict
 from collections.abc import Callable
@@ -40,7 +41,7 @@ from grf_audit.io.decode import ChannelDecoder, imu_batch, joint_batch, pressure
 from grf_audit.io.mcap_reader import LIBRARY_ERRORS, MAGIC, McapFile, McapFormatError
 from grf_audit.io.store import SpilledLog, SpillWriter
 from grf_audit.io.typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore
-from grf_audit.robot.config import RobotConfig
+from grf_audit.robot.config import FT_CHANNELS, METADATA_NAME, RobotConfig
 from grf_audit.types import TopicInfo, TrialLog
 
 _BAG_BATCH_MESSAGES = 20_000  # raw bag messages decoded and spilled at a time
@@ -56,6 +57,8 @@ class Selection:
     wrenches: list[str] = field(default_factory=list)
     pressures: list[str] = field(default_factory=list)
     point_names: dict[str, tuple[str, ...]] = field(default_factory=dict)  # pressure topic -> config's names
+    # F/T topic -> which of fx fy fz tx ty tz the configured sensor measures (absent: all six)
+    wrench_measured: dict[str, tuple[bool, ...]] = field(default_factory=dict)
 
     def wanted(self) -> dict[str, str]:
         """topic -> expected message type."""
@@ -115,6 +118,9 @@ def select_topics(
         sel.pressures = [s.topic for s in config.pressure_sensors if s.topic in present]
         for s in config.pressure_sensors:
             sel.point_names[s.topic] = config.feet[s.foot].point_names
+        for f in config.ft_sensors:
+            if not all(f.measured):
+                sel.wrench_measured[f.topic] = f.measured
         return sel
 
     def best(typ: str) -> str | None:
@@ -126,6 +132,23 @@ def select_topics(
     sel.wrenches = sorted(t for t, ty in types.items() if ty == WRENCH_STAMPED)
     sel.pressures = sorted(t for t, ty in types.items() if ty == FOOT_PRESSURE)
     return sel
+
+
+def _declared_channels(metadata: dict[str, dict[str, str]]) -> dict[str, tuple[bool, ...]]:
+    """F/T topic -> measured channels, as the configuration the log carries declares them (none: {}). Read
+    from the JSON alone: validating the whole configuration (80 ms) is the audit's, once it has the log, and
+    reports what this leaves aside."""
+    try:
+        doc = json.loads(metadata[METADATA_NAME]["config"])
+        sensors = doc.get("ft_sensors", [])
+        declared = {s["topic"]: s["channels"] for s in sensors if isinstance(s, dict) and "channels" in s}
+    except (KeyError, TypeError, AttributeError, ValueError):
+        return {}
+    return {
+        t: tuple(c in chans for c in FT_CHANNELS)
+        for t, chans in declared.items()
+        if isinstance(t, str) and isinstance(chans, list) and any(c in chans for c in FT_CHANNELS)
+    }
 
 
 def require_configured_topics(types: dict[str, str], config: RobotConfig, path: str | Path) -> None:
@@ -269,7 +292,7 @@ def _spill_batch(
             elif topic == sel.joints:
                 writer.add_joints(joint_batch(dec, use_header), log)
             elif topic in sel.wrenches:
-                writer.add_wrench(wrench_batch(dec, use_header), log)
+                writer.add_wrench(wrench_batch(dec, use_header), log, sel.wrench_measured.get(topic))
             elif topic in sel.pressures:
                 writer.add_pressure(pressure_batch(dec, sel.point_names.get(topic), use_header), log)
     except (CdrError, KeyError) as err:
@@ -304,6 +327,8 @@ def _read_mcap(
         sel = select_topics(topic_types, counts, config, path)
         if config is not None:
             require_configured_topics(topic_types, config, path)
+        else:  # the audit will take the log's own configuration: its sensors' channels apply already
+            sel.wrench_measured = _declared_channels(mf.metadata)
         wanted = sel.wanted()
         store = typestore_from_schemas(
             [(s.name, s.encoding, s.data.decode("utf-8", errors="replace")) for s in mf.schemas.values()],

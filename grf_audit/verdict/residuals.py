@@ -24,7 +24,7 @@ import pinocchio as pin
 from numpy.typing import NDArray
 
 from grf_audit.errors import ConfigError
-from grf_audit.estimate.estimator import Estimates
+from grf_audit.estimate.estimator import Estimates, ft_channel_map, ft_foot_compensation_sole
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import FtSensorConfig, RobotConfig
 from grf_audit.robot.model import RobotModel
@@ -144,7 +144,8 @@ def masks(est: EstimateArrays, foot: str) -> tuple[NDArray[np.bool_], NDArray[np
 
 
 def ft_residuals(est: Estimates, robot: RobotModel, total_mass_kg: float) -> list[ChannelResidual]:
-    """Residuals of every F/T sensor, per channel of the sensor's own frame."""
+    """Residuals of every F/T sensor, per channel of the sensor's own frame that the sensor measures
+    (``FtSensorConfig.channels``): the others are neither read nor judged."""
     config = robot.config
     out: list[ChannelResidual] = []
     weight = total_mass_kg * GRAVITY_M_S2
@@ -153,16 +154,30 @@ def ft_residuals(est: Estimates, robot: RobotModel, total_mass_kg: float) -> lis
             continue
         foot = config.feet[s.foot]
         x_sole_sensor = robot.sensor_in_sole[s.name]
-        meas_sole = np.asarray(est.measured_ft_wrench_sole[s.name], dtype=np.float64)
         est_sole = np.asarray(est.feet[s.foot].wrench_sole, dtype=np.float64)
-        # residual = T (measured - estimated) at the sole, T the linear map into sensor channels, so the
-        # foot-inertia compensation cancels; expected = raw reading - residual is what a healthy sensor reads.
+        # What a healthy sensor reads: the estimated ground wrench less the foot's own weight and inertia,
+        # mapped into the sensor's channels. Formed from the estimate alone, so that no channel's expected
+        # value depends on another channel's reading (through the sensor-to-sole rotation, a residual taken at
+        # the sole and mapped back would mix in the unmeasured ones), and a fault on one channel stays there.
         raw = np.asarray(est.measured_ft_raw[s.name], dtype=np.float64)
-        resid = _sole_to_sensor_channels(meas_sole - est_sole, x_sole_sensor, s)
+        if all(s.measured):
+            # The compensation is what the measured sole wrench holds beyond the reading's own part (the
+            # reading cancels out of it exactly): one 6 x 6 product a frame, where forming it from the
+            # kinematics again would cost 0.18 s of a 600 s audit.
+            meas_sole = np.asarray(est.measured_ft_wrench_sole[s.name], dtype=np.float64)
+            compensation = meas_sole - raw @ ft_channel_map(x_sole_sensor, s.sign).T
+        else:
+            compensation = ft_foot_compensation_sole(est.kinematics, s)
+        healthy = _sole_to_sensor_channels(est_sole - compensation, x_sole_sensor, s)
         swing, stance = masks(est, s.foot)
         foot_len = float(np.ptp(foot.contact_points_sole[:, 0]))
         for j, ch in enumerate(FT_CHANNELS):
+            if ch not in s.channels:
+                continue
             scale = weight if j < 3 else weight * foot_len / 2
+            measured = raw[:, j]
+            # Where the sensor gave nothing, nothing is expected of it either (the detectors see a gap).
+            expected = np.where(np.isnan(measured), np.nan, healthy[:, j])
             out.append(
                 ChannelResidual(
                     sensor=s.name,
@@ -170,9 +185,9 @@ def ft_residuals(est: Estimates, robot: RobotModel, total_mass_kg: float) -> lis
                     channel=ch,
                     unit="N" if j < 3 else "N*m",
                     t_ns=est.t_ns,
-                    measured=raw[:, j],
-                    expected=raw[:, j] - resid[:, j],
-                    residual=resid[:, j],
+                    measured=measured,
+                    expected=expected,
+                    residual=measured - expected,
                     swing=swing,
                     stance=stance,
                     load_scale=scale,
