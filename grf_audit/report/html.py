@@ -74,6 +74,7 @@ def render_html(report: dict[str, Any], channels: Iterable[ChannelResidual]) -> 
         "detectors call a fault, in swing and in single-support stance; grey frames are not judged). Findings "
         "are shaded.</p>"
     )
+    responses = {s["sensor"]: s.get("response") for s in report["sensors"]}
     sensor = None
     for ch in channels:
         if ch.sensor != sensor:
@@ -82,7 +83,7 @@ def render_html(report: dict[str, Any], channels: Iterable[ChannelResidual]) -> 
             parts.append(
                 f"<h3 id='{_anchor(sensor, '')}'>{escape(sensor)} "
                 f"<span class='st' style='background:{colour}'>{escape(status.get(sensor, 'not judged'))}</span>"
-                "</h3>"
+                "</h3>" + _response_note(responses.get(sensor))
             )
         label = f"{ch.sensor}.{ch.channel}"
         parts.append(
@@ -199,6 +200,20 @@ _TRANSLUCENT = " fill-opacity='0.35'"  # the band and the findings: what is behi
 _BOLD = " font-weight='bold'"  # a legend's line
 _LIMIT_FRAMES = 100_000
 _SUB = 4  # data coordinates are integers in 1/_SUB px: short numbers, finer places than a screen's pixels
+
+
+def _response_note(r: dict[str, Any] | None) -> str:
+    """One line on what the expected values went through before they were compared (report.json's
+    per-sensor ``response``)."""
+    if not r or (r.get("lowpass_hz") is None and not r.get("delay_s")):
+        return ""
+    parts = []
+    if r.get("lowpass_hz") is not None:
+        parts.append(f"a first-order low-pass of {float(r['lowpass_hz']):.2f} Hz")
+    if r.get("delay_s"):
+        parts.append(f"a delay of {1e3 * float(r['delay_s']):.0f} ms")
+    how = "declared in the configuration" if r.get("source") == "config" else "identified from the trial"
+    return f"<p>Expected values shown through the sensor's response, {' and '.join(parts)} ({how}).</p>"
 
 
 def channel_svg(

@@ -213,9 +213,9 @@ def sensor_responses(
         chans = by_sensor.get(s.name)
         if not chans:
             continue
-        declared = getattr(s, "response", None)  # ft_sensors[].response
+        declared = s.response  # ft_sensors[].response: used as declared, a field left out is none of it
         if declared is not None:
-            out[s.name] = configured_response(declared.lowpass_hz, declared.delay_s)
+            out[s.name] = configured_response(declared.lowpass_hz, declared.delay_s or 0.0)
             continue
         t_ns = chans[0].t_ns
         rows = identification_rows(t_ns, observable)
@@ -267,9 +267,10 @@ def model_mass(
     # The sensors agree with one another on the load they carry alone (a gain of one sensor shows as a
     # difference), and none reads an offset where its foot is in the air (an offset adds to the sum as a
     # heavier robot would).
-    agree = len(loads) == len(present) and max(r.value for r in loads) - min(r.value for r in loads) <= max(
-        MODEL_AGREEMENT,
-        float(np.hypot(*sorted(_finite_hw(r) for r in loads)[-2:])) if len(loads) > 1 else 0.0,
+    widest = sorted(_finite_hw(r) for r in loads)[-2:]  # the two loosest intervals, combined
+    tolerance = max(MODEL_AGREEMENT, float(np.sqrt(sum(w * w for w in widest))))
+    agree = (
+        len(loads) == len(present) and max(r.value for r in loads) - min(r.value for r in loads) <= tolerance
     )
     weight = est.total_mass_kg * GRAVITY_M_S2
     level_in_swing = all(
