@@ -9,6 +9,8 @@ with the estimate is blamed. When the estimate cannot tell them apart, both are 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -17,6 +19,7 @@ from grf_audit.robot.config import RobotConfig
 from grf_audit.types import F64, I64
 from grf_audit.verdict.detectors.offset import OffsetDetector
 from grf_audit.verdict.findings import DetectionContext, Finding, overlaps_any
+from grf_audit.verdict.matched import Matching, match_series
 from grf_audit.verdict.residuals import ChannelResidual, EstimateArrays, masks, near_change
 
 # The estimate sides with one sensor when the other's mismatch with it is this many times larger.
@@ -163,7 +166,11 @@ MIN_SPIKES = 3  # as the noise detector: fewer spike frames are no spikes findin
 
 
 def drop_estimate_errors(
-    findings: list[Finding], est: EstimateArrays, config: RobotConfig, ctx: DetectionContext
+    findings: list[Finding],
+    est: EstimateArrays,
+    config: RobotConfig,
+    ctx: DetectionContext,
+    matching: Matching | None = None,
 ) -> list[Finding]:
     """Drop the findings that the foot's two redundant sensors contradict.
 
@@ -190,6 +197,7 @@ def drop_estimate_errors(
     ft_names = {s.name for s in config.ft_sensors}
     foot_of = sensor_feet(config)
     stances: dict[str, NDArray[np.bool_]] = {}
+    matched: dict[str, _FootPair] = {}
     keep = []
     for f in findings:
         foot = foot_of.get(f.sensor)
@@ -201,9 +209,46 @@ def drop_estimate_errors(
         if foot not in stances:
             stances[foot] = masks(est, foot)[1]
         p_name, ft_name = pairs[foot]
-        if not _sensors_agree_estimate_off(f, est, config, foot, p_name, ft_name, weight, ctx, stances[foot]):
+        if foot not in matched:
+            matched[foot] = _matched_pair(est, config, foot, p_name, ft_name, matching)
+        if not _sensors_agree_estimate_off(f, est, matched[foot], ft_names, weight, ctx, stances[foot]):
             keep.append(f)
     return keep
+
+
+# Per finding's channel, the components of the foot's (Fz, Mx, My) at the sole that judge it: an F/T channel its
+# own; a pressure point all three (a point's fault moves the sum and both moments).
+_PAIR_COMPONENT = {"fz": [0], "tx": [1], "ty": [2]}
+
+
+@dataclass(frozen=True)
+class _FootPair:
+    """A foot's (Fz, Mx, My) at the sole, (n, 3) each, and its sole's half sizes (m)."""
+
+    from_pressure: F64
+    from_ft: F64
+    estimated: F64
+    half_x: float
+    half_y: float
+
+
+def _matched_pair(
+    est: EstimateArrays, config: RobotConfig, foot: str, p_name: str, ft_name: str, matching: Matching | None
+) -> _FootPair:
+    """The foot's (Fz, Mx, My) at the sole over the trial: from the pressure array, from the F/T sensor, and
+    from the estimate, the first and the last through the F/T sensor's response (and the estimate rescaled to
+    the model's mass: matched.py), so that all three are compared like with like."""
+    pts = config.feet[foot].contact_points_sole
+    p = np.asarray(est.measured_pressure[p_name])
+    from_p = np.column_stack([p.sum(axis=1), p @ pts[:, 1], -(p @ pts[:, 0])])
+    del p
+    ft = np.array(est.measured_ft_wrench_sole[ft_name][:, 2:5])
+    e = np.array(est.feet[foot].wrench_sole[:, 2:5])
+    if matching is not None:
+        r = matching.response_of(ft_name)
+        from_p = match_series(est.t_ns, from_p, r, 1.0)
+        e = match_series(est.t_ns, e, r, matching.scale)
+    return _FootPair(from_p, ft, e, float(np.ptp(pts[:, 0])) / 2, float(np.ptp(pts[:, 1])) / 2)
 
 
 def sensor_feet(config: RobotConfig) -> dict[str, str]:
@@ -241,43 +286,29 @@ def _drop_impacts(findings: list[Finding], foot_of: dict[str, str]) -> list[Find
 def _sensors_agree_estimate_off(
     f: Finding,
     est: EstimateArrays,
-    config: RobotConfig,
-    foot: str,
-    p_name: str,
-    ft_name: str,
+    pair: _FootPair,
+    ft_names: set[str],
     weight: float,
     ctx: DetectionContext,
     stance: NDArray[np.bool_],
 ) -> bool:
-    """Over the single-support stance frames of ``f``'s interval: the pressure array's wrench (Fz, Mx, My)
-    against the F/T sensor's, and the F/T sensor's against the estimate's (see ``drop_estimate_errors``).
-    Only those frames of the three columns are gathered, not the trial's (n, 6) wrenches."""
-    pts = config.feet[foot].contact_points_sole
+    """Over the single-support stance frames of ``f``'s interval: the pressure array's wrench (Fz, Mx, My;
+    ``pair``, from ``_matched_pair``) against the F/T sensor's, and the F/T sensor's against the estimate's
+    (see ``drop_estimate_errors``), on the components that judge ``f``'s channel only: the estimate's error
+    on a moment says nothing of a sensor's Fz."""
     t0 = ctx.start_ns + int(f.start_s * 1e9)
     t1 = ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
     rows = _frames_during(stance, est.t_ns, t0, t1)
     if rows.size < 50:
         return False  # finiteness below only removes frames
-    # The array's wrench about the sole origin: Fz = sum p, Mx = sum y p, My = -sum x p.
-    p = np.ascontiguousarray(est.measured_pressure[p_name][rows])  # C order: the products' BLAS kernel
-    from_p = np.column_stack([p.sum(axis=1), p @ pts[:, 1], -(p @ pts[:, 0])])
-    del p
-    ft = est.measured_ft_wrench_sole[ft_name][:, 2:5][rows]
-    sel = np.all(np.isfinite(from_p), axis=1) & np.all(np.isfinite(ft), axis=1)
+    cols = _PAIR_COMPONENT[f.channel] if f.sensor in ft_names else [0, 1, 2]
+    from_p, ft, e = (x[rows][:, cols] for x in (pair.from_pressure, pair.from_ft, pair.estimated))
+    sel = (
+        np.all(np.isfinite(from_p), axis=1) & np.all(np.isfinite(ft), axis=1) & np.all(np.isfinite(e), axis=1)
+    )
     if sel.sum() < 50:
         return False
-    if not sel.all():
-        rows, from_p, ft = rows[sel], from_p[sel], ft[sel]
-    half_x = float(np.ptp(pts[:, 0])) / 2
-    half_y = float(np.ptp(pts[:, 1])) / 2
-    norm = np.array([weight, weight * half_y, weight * half_x])
-    np.subtract(from_p, ft, out=from_p)  # (from_p - ft) / norm, in place
-    from_p /= norm
-    d_pair = float(np.median(np.linalg.norm(from_p, axis=1)))
-    del from_p
-    e = est.feet[foot].wrench_sole[:, 2:5][rows]
-    np.subtract(ft, e, out=e)
-    e /= norm
-    del ft
-    d_est = float(np.median(np.linalg.norm(e, axis=1)))
+    norm = np.array([weight, weight * pair.half_y, weight * pair.half_x])[cols]
+    d_pair = float(np.median(np.linalg.norm((from_p[sel] - ft[sel]) / norm, axis=1)))
+    d_est = float(np.median(np.linalg.norm((ft[sel] - e[sel]) / norm, axis=1)))
     return d_pair < SENSORS_AGREE_RATIO * d_est

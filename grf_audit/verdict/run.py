@@ -100,7 +100,7 @@ def judge(
         findings = first
     release_memory()
     findings = explain_by_crosstalk(findings, crosstalk_findings(channels, ctx))
-    findings = drop_estimate_errors(findings, est, config, ctx)
+    findings = drop_estimate_errors(findings, est, config, ctx, matching)
     release_memory()
     findings = add_cross_check(findings, cross_check(est, config, ctx, findings))
     release_memory()
