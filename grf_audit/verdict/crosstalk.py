@@ -152,20 +152,22 @@ def _start_s(fit: CrosstalkFit, ctx: DetectionContext, first_ns: int) -> float:
 
 
 def crosstalk_findings(channels: Sequence[ChannelResidual], ctx: DetectionContext) -> list[Finding]:
-    """One finding per F/T shear channel whose error follows its sensor's fz (module docstring)."""
-    by_sensor: dict[str, dict[str, ChannelResidual]] = {}
-    for ch in channels:
+    """One finding per F/T shear channel whose error follows its sensor's fz (module docstring). Channels
+    are read two at a time (a stored channel's pages stay resident while it is held)."""
+    where: dict[tuple[str, str], int] = {}
+    for i in range(len(channels)):
+        ch = channels[i]
         if ch.kind == "force_torque" and ch.channel in (*SHEAR_CHANNELS, LOAD_CHANNEL):
-            by_sensor.setdefault(ch.sensor, {})[ch.channel] = ch
+            where[(ch.sensor, ch.channel)] = i
+        del ch
     out = []
-    for chans in by_sensor.values():
-        load = chans.get(LOAD_CHANNEL)
-        if load is None:
+    for sensor in dict.fromkeys(s for s, _ in where):
+        if (sensor, LOAD_CHANNEL) not in where:
             continue
         for name in SHEAR_CHANNELS:
-            shear = chans.get(name)
-            if shear is None:
+            if (sensor, name) not in where:
                 continue
+            load, shear = channels[where[(sensor, LOAD_CHANNEL)]], channels[where[(sensor, name)]]
             fit = fit_crosstalk(shear, load)
             if fit is None or not fit.significant or abs(fit.coefficient) < CROSSTALK_MIN:
                 continue
@@ -174,6 +176,7 @@ def crosstalk_findings(channels: Sequence[ChannelResidual], ctx: DetectionContex
             if abs(fit.coefficient) * TYPICAL_LOAD_SHARE * load.load_scale < swing_floor:
                 continue
             out.append(_finding(fit, ctx, _first_observable_ns(shear)))
+            del load, shear
     return out
 
 

@@ -44,9 +44,10 @@ from grf_audit.verdict.response import (
 from grf_audit.verdict.standing import Estimate95, StandingCheck, long_runs, standing_check
 
 PHASE_DOUBLE = 0  # estimate.contact's phase code of double support: only the feet's sum is observable there
-# A long trial's response is identified on IDENTIFY_SEGMENTS segments of IDENTIFY_SEGMENT_S spread over it
-# (the grid search costs ~1 s of CPU per minute of six channels; two minutes pin a first-order filter down).
-IDENTIFY_SEGMENT_S = 30.0
+# A long trial's response is identified on IDENTIFY_SEGMENTS segments of IDENTIFY_SEGMENT_S spread over it:
+# a minute of walking pins a first-order filter down (iCub's 12 s do), and the grid search's working set
+# (every candidate filter's output, six channels) grows with the frames, ~0.7 kB a frame.
+IDENTIFY_SEGMENT_S = 15.0
 IDENTIFY_SEGMENTS = 4
 MODEL_MAX_ERROR = 0.06  # a common-mode weight error up to this share is the model's (cables, a battery)
 # The sensors' single-support load ratios (measured / expected Fz) agree within this (or their intervals):
