@@ -17,6 +17,7 @@ from typing import overload
 import numpy as np
 
 from grf_audit.estimate.estimator import Estimates, estimate_columns
+from grf_audit.estimate.orientation import OrientationCheck
 from grf_audit.io.store import ChannelMeta, ColumnStore, LazyMapping, ParquetSink
 from grf_audit.robot.config import RobotConfig
 from grf_audit.robot.model import RobotModel
@@ -96,7 +97,9 @@ class StoredEstimates:
         model: str,
         measured_ft: tuple[str, ...],
         pressure: tuple[str, ...],
+        orientation_check: OrientationCheck | None = None,
     ) -> None:
+        self.orientation_check = orientation_check  # the log's IMU orientation: checked, used or not
         self.t_ns = small["t_ns"]
         self.phase = small["phase"]
         self.qp_failed = small["qp_failed"]
@@ -130,6 +133,7 @@ class Results:
         self.mass = float("nan")
         self.model = ""
         self.measured_ft: tuple[str, ...] = ()
+        self.orientation_check: OrientationCheck | None = None
 
     def _small(self, name: str, a: int, values: np.ndarray) -> None:
         """Frames [a, a + len(values)) of a per-frame array kept in memory. Each is allocated once for the whole
@@ -147,6 +151,7 @@ class Results:
         a = plan.keep[0]
         config, store = self.config, self.store
         self.mass, self.model = float(est.total_mass_kg), est.model
+        self.orientation_check = est.orientation_check  # decided once for the trial: every window's is it
         self.measured_ft = tuple(est.measured_ft_wrench_sole)
         # Channels on the whole window (their transition guards look past the kept span), then kept.
         chans = ft_residuals(est, self.robot, self.mass) + pressure_residuals(est, config, self.mass)
@@ -192,6 +197,13 @@ class Results:
         channels = StoredChannels(self.store, self.channels, small["t_ns"], foot_masks)
         pressure = tuple(dict.fromkeys(m.sensor for m in self.channels if m.kind == "pressure"))
         view = StoredEstimates(
-            self.config, self.store, small, self.mass, self.model, self.measured_ft, pressure
+            self.config,
+            self.store,
+            small,
+            self.mass,
+            self.model,
+            self.measured_ft,
+            pressure,
+            self.orientation_check,
         )
         return view, channels

@@ -22,6 +22,7 @@ import numpy as np
 
 from grf_audit.estimate.align import TrialClock, distinct_sorted, nominal_period_ns
 from grf_audit.estimate.estimator import Estimates, Estimator
+from grf_audit.estimate.orientation import CHECK_SPAN_S
 from grf_audit.io.store import SpilledLog
 from grf_audit.robot.model import RobotModel
 from grf_audit.types import I64, TrialLog
@@ -97,6 +98,9 @@ def estimate_windows(
         return
     estimator = Estimator(robot, model)
     t = clock.frame_t_ns
+    # Whether the log's IMU orientation is used is decided on the trial's first seconds, whatever the windows.
+    span_ns = int(round(CHECK_SPAN_S * 1e9))
+    estimator.check_orientation(spilled.window(clock.t0_ns, clock.t0_ns + span_ns), clock.t0_ns)
     for p in plan_windows(t, window_s, margin_s):
         log = spilled.window(p.lo_ns, p.hi_ns + 1)
         commit_ns = int(t[p.keep[1]]) if p.keep[1] < t.shape[0] else None

@@ -41,7 +41,7 @@ from grf_audit.estimate.kinematics import (
     cross3,
 )
 from grf_audit.estimate.odometry import LegOdometry
-from grf_audit.estimate.orientation import OrientationFilter
+from grf_audit.estimate.orientation import OrientationCheck, OrientationFilter, check_log_orientation
 from grf_audit.estimate.point_qp import DEFAULT_POINT_REGULARIZATION, build_point_qp, solve_point_qp
 from grf_audit.estimate.smoothing import (
     DEFAULT_CUTOFF_HZ,
@@ -113,6 +113,8 @@ class Estimates:
     measured_pressure_point_names: dict[str, tuple[str, ...]]
     kinematics: KinematicsResult
     frames_per_s: dict[str, float]  # stage -> speed
+    # The log's IMU orientation against gravity, and whether the kinematics used it (decided once a trial).
+    orientation_check: OrientationCheck | None = None
 
     @property
     def n(self) -> int:
@@ -188,6 +190,7 @@ class Estimator:
         self.derivative_window_s = derivative_window_s
         self.smoothing, self.smoothing_cutoff_hz = smoothing, smoothing_cutoff_hz
         self.orientation = OrientationFilter()
+        self.orientation_check: OrientationCheck | None = None  # decided on the trial's first frames, kept
         params = contact_params if contact_params is not None else contact_params_from_config(config)
         self.contact = ContactDetector(config, params)
         self.odometry = LegOdometry(derivative_window_s)
@@ -209,12 +212,49 @@ class Estimator:
         started = time.perf_counter()
         aligned = align(log, self.robot, allow_missing_joints=allow_missing_joints, clock=clock)
         align_s = time.perf_counter() - started
+        if self.orientation_check is None:  # a trial in memory, or a streamed one not checked beforehand
+            self.check_orientation(log, aligned.t0_ns)
         est = self.advance_aligned(aligned, commit_ns)
         est.frames_per_s["align"] = aligned.n / align_s if align_s > 0 else float("inf")
         return est
 
+    def check_orientation(self, log: TrialLog, t0_ns: int) -> OrientationCheck:
+        """Decide, once for the trial, whether the log's IMU orientation is used (``check_log_orientation`` on
+        the IMU samples of ``log`` from the trial's first frame ``t0_ns``). A streamed audit calls it before
+        its first window with the trial's first ``orientation.CHECK_SPAN_S`` (``stream.estimate_windows``), so
+        that the decision does not depend on the window size; otherwise the first window decides."""
+        if self.orientation_check is None:
+            imu = log.imu
+            if imu is None:
+                self.orientation_check = check_log_orientation(
+                    np.empty(0, np.int64),
+                    None,
+                    np.empty((0, 3)),
+                    np.empty((0, 3)),
+                    requested=self.robot.config.imu.use_orientation,
+                )
+            else:
+                self.orientation_check = check_log_orientation(
+                    imu.t_ns,
+                    imu.orientation_xyzw,
+                    imu.angular_velocity_imu,
+                    imu.specific_force_imu,
+                    requested=self.robot.config.imu.use_orientation,
+                    t0_ns=t0_ns,
+                )
+        return self.orientation_check
+
     def advance_aligned(self, aligned: AlignedTrial, commit_ns: int | None = None) -> Estimates:
         """The pipeline after alignment."""
+        if self.orientation_check is None:  # aligned by the caller: its IMU samples at the frames
+            self.orientation_check = check_log_orientation(
+                aligned.t_ns,
+                aligned.imu_orientation_xyzw,
+                aligned.imu_angular_velocity_imu,
+                aligned.imu_specific_force_imu,
+                requested=self.robot.config.imu.use_orientation,
+                t0_ns=aligned.t0_ns,
+            )
         if commit_ns is not None and self.smoothing != "none":
             raise ValueError(
                 "a streaming window needs smoothing 'none' (the smoothers run over whole intervals)"
@@ -233,6 +273,7 @@ class Estimator:
             derivative_window_s=self.derivative_window_s,
             orientation=self.orientation,
             commit_ns=commit_ns,
+            log_orientation=self.orientation_check.used,
         )
         timed("kinematics", t0)
         t0 = time.perf_counter()
@@ -329,6 +370,7 @@ class Estimator:
             measured_pressure_point_names=dict(aligned.pressure_point_names),
             kinematics=kin,
             frames_per_s=fps,
+            orientation_check=self.orientation_check,
         )
 
 

@@ -89,11 +89,14 @@ def compute_kinematics(
     derivative_window_s: float = DEFAULT_DERIVATIVE_WINDOW_S,
     orientation: OrientationFilter | None = None,
     commit_ns: int | None = None,
+    log_orientation: bool | None = None,
 ) -> KinematicsResult:
     """Forward kinematics, CoM and centroidal momentum of every frame, with the base at the world origin.
 
     ``orientation``: the filter that estimates the IMU's orientation when the log has none (a new one when
-    None), advanced over this window with ``commit_ns`` (``estimate.advance``)."""
+    None), advanced over this window with ``commit_ns`` (``estimate.advance``). ``log_orientation``: whether
+    to take the log's orientation where it has one (the estimator's ``OrientationCheck.used``); None: as the
+    configuration's ``imu.use_orientation`` says."""
     config, model, src = robot.config, robot.model, robot.config.source
     urdf_joint_names = [model.names[j] for j in range(2, model.njoints)]
     if set(urdf_joint_names) != set(aligned.joint_names):
@@ -114,7 +117,8 @@ def compute_kinematics(
 
     gyro = aligned.imu_angular_velocity_imu
     acc = aligned.imu_specific_force_imu
-    if config.imu.use_orientation and aligned.imu_orientation_xyzw is not None:
+    use_log = config.imu.use_orientation if log_orientation is None else log_orientation
+    if use_log and aligned.imu_orientation_xyzw is not None:
         quat = aligned.imu_orientation_xyzw
         valid = finite_rows(quat) & finite_rows(gyro) & finite_rows(acc)
         if valid.all():
