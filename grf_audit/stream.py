@@ -98,9 +98,10 @@ def estimate_windows(
         return
     estimator = Estimator(robot, model)
     t = clock.frame_t_ns
-    # Whether the log's IMU orientation is used is decided on the trial's first seconds, whatever the windows.
+    # What is decided once a trial (the log's IMU orientation used or not, the IMU's vibration lines) is
+    # decided on its first seconds, whatever the windows.
     span_ns = int(round(CHECK_SPAN_S * 1e9))
-    estimator.check_orientation(spilled.window(clock.t0_ns, clock.t0_ns + span_ns), clock.t0_ns)
+    estimator.prepare(spilled.window(clock.t0_ns, clock.t0_ns + span_ns), clock.t0_ns)
     for p in plan_windows(t, window_s, margin_s):
         log = spilled.window(p.lo_ns, p.hi_ns + 1)
         commit_ns = int(t[p.keep[1]]) if p.keep[1] < t.shape[0] else None

@@ -163,6 +163,9 @@ def align(
     t0 = np.int64(clock.t0_ns)
     t = _seconds(t_ns, t0)
     periods = clock.stream_period_ns
+    # The other streams are taken at the encoders' sampling instants (the regularised clock behind jittered
+    # joint-state stamps), not at the stamps themselves: ``sample_instants``.
+    ts = sample_instants(t_ns, t, clock) if SAMPLE_AT_CLOCK else t
 
     names, q, dq, vel_source, missing = _map_joints(
         log, config, robot.moving_joints, order, t, allow_missing_joints
@@ -172,11 +175,11 @@ def align(
     it_ns, iorder = _timeline(imu.t_ns, log.path, imu.topic, allow_empty=True)
     ti = _seconds(it_ns, t0)
     ip = periods.get(imu.topic, 0.0)
-    gyro = _resample(ti, imu.angular_velocity_imu[iorder], t, ip)
-    acc = _resample(ti, imu.specific_force_imu[iorder], t, ip)
+    gyro = _resample(ti, imu.angular_velocity_imu[iorder], ts, ip)
+    acc = _resample(ti, imu.specific_force_imu[iorder], ts, ip)
     quat = None
     if imu.orientation_xyzw is not None:
-        quat = _resample_quaternion(ti, imu.orientation_xyzw[iorder], t, ip)
+        quat = _resample_quaternion(ti, imu.orientation_xyzw[iorder], ts, ip)
 
     missing_topics: list[str] = []
     ft: dict[str, F64] = {}
@@ -188,7 +191,7 @@ def align(
             continue
         wt_ns, worder = _timeline(w.t_ns, log.path, w.topic, allow_empty=True)
         vals = np.hstack([w.force_sensor, w.torque_sensor])[worder]
-        ft[s.name] = _resample(_seconds(wt_ns, t0), vals, t, periods.get(w.topic, 0.0))
+        ft[s.name] = _resample(_seconds(wt_ns, t0), vals, ts, periods.get(w.topic, 0.0))
     pressure: dict[str, F64] = {}
     pnames: dict[str, tuple[str, ...]] = {}
     for p in config.pressure_sensors:
@@ -206,7 +209,7 @@ def align(
             # Same cells as the foot's contact points: put them in the configuration's order.
             idx = [cols.index(n) for n in foot_points]
             vals, cols = vals[:, idx], foot_points
-        pressure[p.name] = _resample(_seconds(pt_ns, t0), vals, t, periods.get(ps.topic, 0.0))
+        pressure[p.name] = _resample(_seconds(pt_ns, t0), vals, ts, periods.get(ps.topic, 0.0))
         pnames[p.name] = tuple(cols)
 
     return AlignedTrial(
@@ -226,6 +229,26 @@ def align(
         source=log.path,
         clock=clock,
     )
+
+
+SAMPLE_AT_CLOCK = True
+
+
+def sample_instants(t_ns: I64, t: F64, clock: TrialClock) -> F64:
+    """The instants (s from the trial's origin) the encoders sampled the frames ``t_ns`` (``t``: their stamps in
+    s): the trial's regularised sampling clock there. A robot stamps its joint states when they arrive
+    (iCub: 0.2-27 ms apart around a steady 10.1 ms), not when they were sampled; taking the IMU and the force
+    sensors at the stamps pairs each encoder sample with an IMU sample up to a jitter away (at 1 ms and
+    10-50 Hz of vibration, an error of the vibration's size times 2 pi f 1 ms). On a steady clock (a simulator,
+    a hardware-timed bus) the stamps are returned as they are, bit for bit."""
+    k = np.searchsorted(clock.frame_t_ns, t_ns)
+    reg = clock.regular_s[np.minimum(k, clock.regular_s.shape[0] - 1)]
+    if reg.shape != t.shape or np.max(np.abs(reg - t), initial=0.0) < STEADY_CLOCK_S:
+        return t
+    return reg
+
+
+STEADY_CLOCK_S = 1e-6  # stamps within this of the regularised clock are its own (rounding of a line fit)
 
 
 def _map_joints(

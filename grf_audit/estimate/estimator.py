@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -41,7 +41,12 @@ from grf_audit.estimate.kinematics import (
     cross3,
 )
 from grf_audit.estimate.odometry import LegOdometry
-from grf_audit.estimate.orientation import OrientationCheck, OrientationFilter, check_log_orientation
+from grf_audit.estimate.orientation import (
+    CHECK_SPAN_S,
+    OrientationCheck,
+    OrientationFilter,
+    check_log_orientation,
+)
 from grf_audit.estimate.point_qp import DEFAULT_POINT_REGULARIZATION, build_point_qp, solve_point_qp
 from grf_audit.estimate.smoothing import (
     DEFAULT_CUTOFF_HZ,
@@ -50,6 +55,7 @@ from grf_audit.estimate.smoothing import (
     smoothing_gain,
     zero_lag_smooth,
 )
+from grf_audit.estimate.vibration import VibrationLines, find_vibration_lines, notch_vibration
 from grf_audit.estimate.wrench_qp import (
     DEFAULT_REGULARIZATION,
     STATUS_FAILED,
@@ -115,6 +121,8 @@ class Estimates:
     frames_per_s: dict[str, float]  # stage -> speed
     # The log's IMU orientation against gravity, and whether the kinematics used it (decided once a trial).
     orientation_check: OrientationCheck | None = None
+    # The accelerometer's vibration lines, notched out before the kinematics (decided once a trial).
+    vibration: VibrationLines | None = None
 
     @property
     def n(self) -> int:
@@ -191,6 +199,7 @@ class Estimator:
         self.smoothing, self.smoothing_cutoff_hz = smoothing, smoothing_cutoff_hz
         self.orientation = OrientationFilter()
         self.orientation_check: OrientationCheck | None = None  # decided on the trial's first frames, kept
+        self.vibration: VibrationLines | None = None  # likewise
         params = contact_params if contact_params is not None else contact_params_from_config(config)
         self.contact = ContactDetector(config, params)
         self.odometry = LegOdometry(derivative_window_s)
@@ -212,36 +221,37 @@ class Estimator:
         started = time.perf_counter()
         aligned = align(log, self.robot, allow_missing_joints=allow_missing_joints, clock=clock)
         align_s = time.perf_counter() - started
-        if self.orientation_check is None:  # a trial in memory, or a streamed one not checked beforehand
-            self.check_orientation(log, aligned.t0_ns)
+        if self.orientation_check is None:  # a trial in memory, or a streamed one not prepared beforehand
+            self.prepare(log, aligned.t0_ns)
         est = self.advance_aligned(aligned, commit_ns)
         est.frames_per_s["align"] = aligned.n / align_s if align_s > 0 else float("inf")
         return est
 
-    def check_orientation(self, log: TrialLog, t0_ns: int) -> OrientationCheck:
-        """Decide, once for the trial, whether the log's IMU orientation is used (``check_log_orientation`` on
-        the IMU samples of ``log`` from the trial's first frame ``t0_ns``). A streamed audit calls it before
-        its first window with the trial's first ``orientation.CHECK_SPAN_S`` (``stream.estimate_windows``), so
-        that the decision does not depend on the window size; otherwise the first window decides."""
+    def prepare(self, log: TrialLog, t0_ns: int) -> OrientationCheck:
+        """What is decided once a trial from its first ``orientation.CHECK_SPAN_S`` (IMU samples of ``log``
+        from the trial's first frame ``t0_ns``): whether the log's IMU orientation is used
+        (``check_log_orientation``) and the accelerometer's vibration lines (``find_vibration_lines``). A
+        streamed audit calls it before its first window with those seconds (``stream.estimate_windows``), so
+        that nothing depends on the window size; otherwise the first window decides."""
         if self.orientation_check is None:
+            requested = self.robot.config.imu.use_orientation
             imu = log.imu
             if imu is None:
+                empty = np.empty((0, 3))
                 self.orientation_check = check_log_orientation(
-                    np.empty(0, np.int64),
-                    None,
-                    np.empty((0, 3)),
-                    np.empty((0, 3)),
-                    requested=self.robot.config.imu.use_orientation,
+                    np.empty(0, np.int64), None, empty, empty, requested=requested
                 )
+                self.vibration = find_vibration_lines(np.empty(0, np.int64), empty, t0_ns, CHECK_SPAN_S)
             else:
                 self.orientation_check = check_log_orientation(
                     imu.t_ns,
                     imu.orientation_xyzw,
                     imu.angular_velocity_imu,
                     imu.specific_force_imu,
-                    requested=self.robot.config.imu.use_orientation,
+                    requested=requested,
                     t0_ns=t0_ns,
                 )
+                self.vibration = find_vibration_lines(imu.t_ns, imu.specific_force_imu, t0_ns, CHECK_SPAN_S)
         return self.orientation_check
 
     def advance_aligned(self, aligned: AlignedTrial, commit_ns: int | None = None) -> Estimates:
@@ -255,6 +265,13 @@ class Estimator:
                 requested=self.robot.config.imu.use_orientation,
                 t0_ns=aligned.t0_ns,
             )
+            self.vibration = find_vibration_lines(
+                aligned.t_ns, aligned.imu_specific_force_imu, aligned.t0_ns, CHECK_SPAN_S
+            )
+        if self.vibration is not None and self.vibration.any and aligned.n > 1:
+            # The mount's vibration out of the accelerometer before anything uses it (vibration module).
+            acc = notch_vibration(aligned.imu_specific_force_imu, self.vibration, aligned.sampling_clock()[1])
+            aligned = replace(aligned, imu_specific_force_imu=acc)
         if commit_ns is not None and self.smoothing != "none":
             raise ValueError(
                 "a streaming window needs smoothing 'none' (the smoothers run over whole intervals)"
@@ -371,6 +388,7 @@ class Estimator:
             kinematics=kin,
             frames_per_s=fps,
             orientation_check=self.orientation_check,
+            vibration=self.vibration,
         )
 
 
