@@ -9,9 +9,10 @@ acceleration below ``LINE_MIN_HZ`` is the gait (harmonics of a 1-2 Hz step rate)
 
 ``find_vibration_lines`` looks for such lines, per IMU axis, over the trial's first seconds (the same samples
 the orientation check reads, so the decision is one per trial whatever the streaming windows);
-``notch_vibration`` removes them from the accelerometer at the estimator's frames with a local least-squares
-fit (a polynomial for the body's motion plus the lines' sinusoids, over ``NOTCH_HALF_S`` either side of each
-frame: a fixed FIR filter whose response is exactly zero at each line, one within the streaming margin). A
+``notch_vibration`` removes them from the accelerometer at the estimator's frames with a local
+least-squares fit (a polynomial for the body's motion plus the lines' sinusoids, over ``NOTCH_HALF_S`` either
+side of each frame: a fixed FIR filter whose response is exactly zero at each line, one within the streaming
+margin). A
 trial without lines (every simulated trial with ideal sensors) is left exactly as it is.
 """
 
@@ -122,6 +123,11 @@ def notch_filter(lines_hz: tuple[float, ...], dt_s: float, half_s: float = NOTCH
     poly = (tau / (h * dt_s)) ** np.arange(NOTCH_POLY_DEGREE + 1)[None, :]
     w = 2.0 * np.pi * np.asarray(lines_hz, dtype=np.float64)[None, :]
     design = np.hstack([poly, np.cos(w * tau), np.sin(w * tau)])
+    # Unweighted: narrow notches (about 1 / (2 half_s) wide). A tapered fit ripples less below the lines (an
+    # unweighted one gains up to 10-30 % around 5 Hz with several lines at 12-44 Hz) but its notches are twice
+    # as wide and take more of the touchdowns' broadband content with them: against the simulator's truth the
+    # total Fz near contact changes erred by 4.7 % of the weight (Hann taper), 4.1 % (its square root) and
+    # 3.6 % (unweighted) on the "real" profile's nominal walk (benchmarks/accuracy.py).
     coef = np.linalg.pinv(design)  # (columns, taps)
     k = len(lines_hz)
     p = NOTCH_POLY_DEGREE + 1
