@@ -18,6 +18,7 @@ import numpy as np
 
 from grf_audit.estimate.estimator import Estimates, estimate_columns
 from grf_audit.estimate.orientation import OrientationCheck
+from grf_audit.estimate.vibration import VibrationLines
 from grf_audit.io.store import ChannelMeta, ColumnStore, LazyMapping, ParquetSink
 from grf_audit.robot.config import RobotConfig
 from grf_audit.robot.model import RobotModel
@@ -98,8 +99,10 @@ class StoredEstimates:
         measured_ft: tuple[str, ...],
         pressure: tuple[str, ...],
         orientation_check: OrientationCheck | None = None,
+        vibration: VibrationLines | None = None,
     ) -> None:
         self.orientation_check = orientation_check  # the log's IMU orientation: checked, used or not
+        self.vibration = vibration  # the accelerometer's vibration lines notched out
         self.t_ns = small["t_ns"]
         self.phase = small["phase"]
         self.qp_failed = small["qp_failed"]
@@ -134,6 +137,7 @@ class Results:
         self.model = ""
         self.measured_ft: tuple[str, ...] = ()
         self.orientation_check: OrientationCheck | None = None
+        self.vibration: VibrationLines | None = None
 
     def _small(self, name: str, a: int, values: np.ndarray) -> None:
         """Frames [a, a + len(values)) of a per-frame array kept in memory. Each is allocated once for the whole
@@ -151,7 +155,8 @@ class Results:
         a = plan.keep[0]
         config, store = self.config, self.store
         self.mass, self.model = float(est.total_mass_kg), est.model
-        self.orientation_check = est.orientation_check  # decided once for the trial: every window's is it
+        # Decided once for the trial: every window's are the same.
+        self.orientation_check, self.vibration = est.orientation_check, est.vibration
         self.measured_ft = tuple(est.measured_ft_wrench_sole)
         # Channels on the whole window (their transition guards look past the kept span), then kept.
         chans = ft_residuals(est, self.robot, self.mass) + pressure_residuals(est, config, self.mass)
@@ -205,5 +210,6 @@ class Results:
             self.measured_ft,
             pressure,
             self.orientation_check,
+            self.vibration,
         )
         return view, channels

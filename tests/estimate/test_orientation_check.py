@@ -112,3 +112,20 @@ def test_a_streamed_trial_decides_once_as_in_memory(sim_trials, tmp_path: Path) 
         for _, est, _ in estimate_windows(spilled, RobotModel.from_config(config), "centroidal", window_s=0.2)
     ]
     assert len(checks) > 10 and all(c == whole for c in checks)
+
+
+def test_the_stored_estimates_carry_the_decision(sim_trials, tmp_path: Path) -> None:
+    """What the verdict and the report read of a streamed trial (``results.StoredEstimates``) has the check."""
+    from grf_audit.results import Results
+    from grf_audit.stream import trial_timeline
+
+    spilled, config = open_trial(sim_trials["healthy"], None, None, tmp_path / "read")
+    robot = RobotModel.from_config(config)
+    clock = trial_timeline(spilled)
+    assert clock is not None
+    results = Results(robot, tmp_path, clock.frame_t_ns)
+    for plan, est, _ in estimate_windows(spilled, robot, "centroidal", window_s=1.0, clock=clock):
+        results.add(plan, est)
+    view, _ = results.finish()
+    assert view.orientation_check is not None and view.orientation_check.used
+    assert view.vibration is not None and not view.vibration.any
