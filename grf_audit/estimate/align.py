@@ -332,10 +332,14 @@ def _seconds(t_ns: I64, t0_ns: np.int64) -> F64:
 
 def _gap_mask(ts: F64, t: F64, period_ns: float) -> np.ndarray:
     """True where ``t`` lies inside the stream's span and not inside one of its gaps (steps of more than
-    MAX_GAP_PERIODS of the stream's nominal period ``period_ns``, the whole trial's median)."""
+    MAX_GAP_PERIODS of the stream's nominal period ``period_ns``, the whole trial's median). The span reaches
+    half a period beyond the first and last samples (where the nearest sample stands for the stream, as a
+    sample does for the half period around it): a frame's sampling instant may fall a few milliseconds before
+    the IMU's first stamp when the joint-state stamps jitter (``sample_instants``)."""
     if ts.shape[0] == 0:
         return np.zeros(t.shape[0], dtype=bool)
-    inside = (t >= ts[0]) & (t <= ts[-1])
+    half = 0.5 * period_ns * 1e-9
+    inside = (t >= ts[0] - half) & (t <= ts[-1] + half)
     if ts.shape[0] < 2:
         return inside & (t == ts[0])
     dt = np.diff(ts)
