@@ -165,7 +165,7 @@ def align(
     periods = clock.stream_period_ns
     # The other streams are taken at the encoders' sampling instants (the regularised clock behind jittered
     # joint-state stamps), not at the stamps themselves: ``sample_instants``.
-    ts = sample_instants(t_ns, t, clock) if SAMPLE_AT_CLOCK else t
+    ts = sample_instants(t_ns, t, clock)
 
     names, q, dq, vel_source, missing = _map_joints(
         log, config, robot.moving_joints, order, t, allow_missing_joints
@@ -229,9 +229,6 @@ def align(
         source=log.path,
         clock=clock,
     )
-
-
-SAMPLE_AT_CLOCK = True
 
 
 def sample_instants(t_ns: I64, t: F64, clock: TrialClock) -> F64:

@@ -159,3 +159,24 @@ def test_streams_stamped_on_the_timeline_are_taken_as_interpolation_gives_them()
     mid = 0.5 * (t[1:] + t[:-1])
     half = _resample(t, values, mid, 1e6)
     np.testing.assert_allclose(half[:, 0], 0.5 * (values[1:, 0] + values[:-1, 0]), rtol=1e-12, atol=1e-12)
+
+
+def test_jittered_joint_stamps_take_the_imu_at_the_encoders_instants(cfg) -> None:
+    """Encoders sampled every 5 ms and stamped up to a few ms off (as on arrival): the IMU (1 kHz, its own
+    steady clock) is taken where the encoders sampled, the regularised clock, not at the stamps."""
+    rng = np.random.default_rng(8)
+    true_ns = np.arange(0, 4000, 5, dtype=np.int64) * MS  # 200 Hz for 4 s
+    jt = true_ns + np.round(np.clip(rng.normal(0.0, 1.0, true_ns.size), -2.0, 2.0) * MS).astype(np.int64)
+    it = np.arange(-10, 4010, dtype=np.int64) * MS
+    log = _log(jt, imu_t=it)
+    f = 20.0  # a 20 Hz gyro signal: 1 ms of timing error is 0.13 of its amplitude
+    gyro = np.sin(2 * np.pi * f * it * 1e-9)[:, None] * np.ones(3)
+    assert log.imu is not None
+    log = dataclasses.replace(log, imu=dataclasses.replace(log.imu, angular_velocity_imu=gyro))
+    al = align(log, RobotModel.from_config(cfg))
+    assert np.array_equal(al.t_ns, jt)  # the frames keep their stamps
+    at_true = np.sin(2 * np.pi * f * true_ns * 1e-9)
+    at_stamps = np.sin(2 * np.pi * f * jt * 1e-9)
+    err = np.sqrt(np.mean((al.imu_angular_velocity_imu[:, 0] - at_true) ** 2))
+    stamp_err = np.sqrt(np.mean((at_stamps - at_true) ** 2))
+    assert stamp_err > 0.08 and err < 0.2 * stamp_err
