@@ -2,7 +2,9 @@
 
 The estimator works frame by frame on synchronous samples: joint positions and velocities (URDF order), the
 IMU (interpolated: linear for vectors, normalised lerp for the orientation quaternion), and the sensors being
-audited (F/T wrenches and foot pressures, resampled linearly). A sensor sample is NaN where its stream has a
+audited (F/T wrenches and foot pressures, resampled linearly). The other streams are taken at the encoders'
+sampling instants, the regularised clock behind the joint-state stamps (``sample_instants``): the stamps
+themselves on a steady clock. A sensor sample is NaN where its stream has a
 gap longer than a few of its periods or where the timeline runs outside its span: an audit must not invent
 data a sensor never sent.
 """
