@@ -13,6 +13,15 @@ the pooled frames of all trials:
   "obs.": the part the data determine, the null-space twist removed from both);
 - double support: the sum of both feet's Fx Fy Fz (% BW): the split is not observable (NOTES.md);
 - contact: % of frames where both feet's estimated contact state matches the engine's (all frames).
+A second table splits them by phase: total Fz in single and double support more than 50 ms from any true
+contact change and within 50 ms of one, the bias part (mean) of the total Fz (a payload the URDF lacks), a
+stance foot's Fz near contact changes, a swinging foot's Fz, the stance foot's moments (N m), and the contact
+timing: per touchdown and lift-off (the engine's chatter, runs under 20 ms, removed) the nearest estimated
+event of its kind, median signed and absolute error (ms; + late) and how many had none within 100 ms.
+``--profiles`` simulates the sensors of a real robot (``grf_audit.sim.sensors.PROFILES``: slow jittered
+encoders, IMU vibration, a payload, filtered F/T); each frame is then compared with the truth at the instant it
+stands for (its regularised sampling time: the stamps themselves on a steady clock), interpolated from the
+engine's 1 kHz steps.
 Also printed: the iCub recording against its sole wrenches when sample_logs/robots/icub.json exists.
 """
 
@@ -37,6 +46,7 @@ POINTS = ("p1", "p2", "p3", "p4")
 FEET = ("left", "right")
 NEAR_S = 0.05  # "near a contact change": within this of a true touchdown or lift-off
 MATCH_S = 0.1  # an estimated contact event this far from a true one of its kind does not match it
+CHATTER_FRAMES = 20  # true contact runs shorter than this many 1 kHz steps are the engine's chatter
 
 
 @dataclass
@@ -110,6 +120,19 @@ def truth_at(truth: pd.DataFrame, t_ns: np.ndarray) -> pd.DataFrame:
         v = truth[c].to_numpy()
         cols[c] = v[nearest] if v.dtype == bool else np.interp(x, xt, v.astype(np.float64))
     return pd.DataFrame(cols)
+
+
+def without_chatter(contact: np.ndarray, min_frames: int) -> np.ndarray:
+    """Contact flags with runs (on or off) shorter than ``min_frames`` inside the trial flipped: the engine's
+    contacts chatter for a few milliseconds at touchdown, which is not a gait event to time."""
+    c = np.asarray(contact, dtype=bool).copy()
+    for value in (False, True):
+        edges = np.flatnonzero(np.diff(c.astype(np.int8))) + 1
+        starts, ends = np.concatenate([[0], edges]), np.concatenate([edges, [c.size]])
+        for a, b in zip(starts, ends, strict=True):
+            if c[a] == value and b - a < min_frames and a > 0 and b < c.size:
+                c[a:b] = not value
+    return c
 
 
 def contact_events(t_ns: np.ndarray, contact: np.ndarray) -> dict[str, np.ndarray]:
@@ -191,7 +214,8 @@ def accumulate(
         nr = df[near & df[f"{foot}.contact_t"].to_numpy()]
         acc.add("near.foot_fz", 100.0 * (nr[f"{foot}.fz_e"] - nr[f"{foot}.fz_t"]).to_numpy() / weight)
         # Contact timing: each true event against the nearest estimated one of the same kind and foot.
-        true_ev = contact_events(tt, truth_1khz[f"{foot}.contact"].to_numpy())
+        steady = without_chatter(truth_1khz[f"{foot}.contact"].to_numpy(), CHATTER_FRAMES)
+        true_ev = contact_events(tt, steady)
         est_ev = contact_events(inst, est_df[f"{foot}.contact"].to_numpy())
         lo = int(inst[0] + SKIP_S * 1e9)
         for kind in ("touchdown", "liftoff"):
