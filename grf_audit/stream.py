@@ -60,7 +60,10 @@ def plan_windows(
     bounds[-1] = n
     plans = []
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-        lo = int(frame_t_ns[a]) - (pad_ns if a else 0)
+        # The first window reads a margin too: a frame stands for its sampling instant (align.sample_instants),
+        # which may fall before the first joint-state stamp, and the other streams must be read there as a
+        # whole-trial run reads them.
+        lo = int(frame_t_ns[a]) - pad_ns
         hi = int(frame_t_ns[b - 1]) + pad_ns
         first = int(np.searchsorted(frame_t_ns, lo, side="left"))
         end = int(np.searchsorted(frame_t_ns, hi, side="right"))
