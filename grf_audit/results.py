@@ -17,6 +17,8 @@ from typing import overload
 import numpy as np
 
 from grf_audit.estimate.estimator import Estimates, estimate_columns, sole_components_formed
+from grf_audit.estimate.orientation import OrientationCheck
+from grf_audit.estimate.vibration import VibrationLines
 from grf_audit.io.store import ChannelMeta, ColumnStore, LazyMapping, ParquetSink
 from grf_audit.robot.config import RobotConfig
 from grf_audit.robot.model import RobotModel
@@ -98,7 +100,11 @@ class StoredEstimates:
         model: str,
         measured_ft: Iterable[str],
         pressure: tuple[str, ...],
+        orientation_check: OrientationCheck | None = None,
+        vibration: VibrationLines | None = None,
     ) -> None:
+        self.orientation_check = orientation_check  # the log's IMU orientation: checked, used or not
+        self.vibration = vibration  # the accelerometer's vibration lines notched out
         self.t_ns = small["t_ns"]
         self.phase = small["phase"]
         self.qp_failed = small["qp_failed"]
@@ -140,6 +146,8 @@ class Results:
         # F/T sensor read -> the columns of its sole wrench (fx fy fz mx my mz) its measured channels form (a
         # force-only sensor's others are NaN)
         self.measured_ft: dict[str, tuple[int, ...]] = {}
+        self.orientation_check: OrientationCheck | None = None
+        self.vibration: VibrationLines | None = None
 
     def _small(self, name: str, a: int, values: np.ndarray) -> None:
         """Frames [a, a + len(values)) of a per-frame array kept in memory. Each is allocated once for the whole
@@ -165,6 +173,8 @@ class Results:
             for s in config.ft_sensors
             if s.name in est.measured_ft_wrench_sole
         }
+        # Decided once for the trial: every window's are the same.
+        self.orientation_check, self.vibration = est.orientation_check, est.vibration
         # Channels on the whole window (their transition guards look past the kept span), then kept.
         chans = ft_residuals(est, self.robot, self.mass) + pressure_residuals(est, config, self.mass)
         by_sensor: dict[str, list[ChannelResidual]] = {}
@@ -218,6 +228,14 @@ class Results:
         channels = StoredChannels(self.store, self.channels, small["t_ns"], foot_masks)
         pressure = tuple(dict.fromkeys(m.sensor for m in self.channels if m.kind == "pressure"))
         view = StoredEstimates(
-            self.config, self.store, small, self.mass, self.model, self.measured_ft, pressure
+            self.config,
+            self.store,
+            small,
+            self.mass,
+            self.model,
+            self.measured_ft,
+            pressure,
+            self.orientation_check,
+            self.vibration,
         )
         return view, channels

@@ -22,6 +22,7 @@ import numpy as np
 
 from grf_audit.estimate.align import TrialClock, distinct_sorted, nominal_period_ns
 from grf_audit.estimate.estimator import Estimates, Estimator
+from grf_audit.estimate.orientation import CHECK_SPAN_S
 from grf_audit.io.store import SpilledLog
 from grf_audit.robot.model import RobotModel
 from grf_audit.types import I64, TrialLog
@@ -59,7 +60,10 @@ def plan_windows(
     bounds[-1] = n
     plans = []
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
-        lo = int(frame_t_ns[a]) - (pad_ns if a else 0)
+        # The first window reads a margin too: a frame stands for its sampling instant (align.sample_instants),
+        # which may fall before the first joint-state stamp, and the other streams must be read there as a
+        # whole-trial run reads them.
+        lo = int(frame_t_ns[a]) - pad_ns
         hi = int(frame_t_ns[b - 1]) + pad_ns
         first = int(np.searchsorted(frame_t_ns, lo, side="left"))
         end = int(np.searchsorted(frame_t_ns, hi, side="right"))
@@ -97,6 +101,10 @@ def estimate_windows(
         return
     estimator = Estimator(robot, model)
     t = clock.frame_t_ns
+    # What is decided once a trial (the log's IMU orientation used or not, the IMU's vibration lines) is
+    # decided on its first seconds, whatever the windows.
+    span_ns = int(round(CHECK_SPAN_S * 1e9))
+    estimator.prepare(spilled.window(clock.t0_ns, clock.t0_ns + span_ns), clock.t0_ns)
     for p in plan_windows(t, window_s, margin_s):
         log = spilled.window(p.lo_ns, p.hi_ns + 1)
         commit_ns = int(t[p.keep[1]]) if p.keep[1] < t.shape[0] else None
