@@ -48,7 +48,7 @@ from bench_profiles import (  # noqa: E402
 )
 
 # (spec template, magnitudes): {m} is the magnitude, {t0} the onset.
-SUITE = [
+SUITE: list[tuple[str, list[float | None]]] = [
     ("ft_right.fz:bias:{m}@{t0}", [25.0, 60.0]),
     ("ft_left.fx:bias:{m}@{t0}", [-25.0]),
     ("ft_left.ty:bias:{m}@{t0}", [4.0]),
@@ -224,14 +224,15 @@ def score(results: list[dict], key: str = "found") -> dict:
             continue
         typed += 1
         h = min(right, key=lambda h: h[3])
+        m = f.magnitude or 0.0  # stuck and dropout have none
         if f.type == "gain":
-            mag.append(abs((h[5] - 1.0) - (f.magnitude - 1.0)) / abs(f.magnitude - 1.0))
+            mag.append(abs((h[5] - 1.0) - (m - 1.0)) / abs(m - 1.0))
         elif f.type == "dropout" and f.end_s is not None:
             mag.append(abs(h[5] - (f.end_s - f.start_s)) / (f.end_s - f.start_s))
         elif f.type == "saturation":  # clips at +-M: either sign's finding is the level
-            mag.append(abs(abs(h[5]) - f.magnitude) / f.magnitude)
-        elif f.magnitude and f.type != "stuck":
-            mag.append(abs(h[5] - f.magnitude) / abs(f.magnitude))
+            mag.append(abs(abs(h[5]) - m) / m)
+        elif m and f.type != "stuck":
+            mag.append(abs(h[5] - m) / abs(m))
     return {
         "events": n,
         "recall": hit / max(n, 1),

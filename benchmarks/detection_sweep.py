@@ -1,6 +1,7 @@
 """Magnitude sweep: each fault type's documented detectable size, on simulated trials.
 
     python benchmarks/detection_sweep.py [--events 24] [--jobs 1] [--full] [--types bias,gain] [--json OUT]
+                                         [--profile ideal] [--profile real,icub]
 
 For every fault type, a ladder of magnitudes from large to small. At each magnitude, ``--events`` trials with
 one injected fault each, spread over F/T and pressure channels, onsets (2-6 s), signs, ending and unending
@@ -23,6 +24,14 @@ baseline of ``detection.py`` is scored on the same trials.
 
 A trial's physics is simulated once per recording and reused with each injected fault (``write_trial``: the
 same sensor noise whatever the fault, as ``simulate_trial`` with that seed gives).
+
+``--profile`` (repeatable or comma-separated; default ideal) runs the sweep on each sensor profile of the
+simulator (``grf_audit.sim.sensors.PROFILES``), recordings and faults alike, one table per profile. A
+profile's own sensor defects (listed in OUT.faults.json: the icub profile's Fx cross-talk) are expected
+findings, neither hits nor false alarms, and the events avoid the channels that carry them
+(``bench_profiles``). Cross-talk (``fx`` or ``fy`` reads a share of the sensor's ``fz``) is scored by strict
+type; the "found as" column counts each event's earliest finding's type at the size shown, and "any type"
+is the smallest size that meets every target but the type accuracy.
 """
 
 from __future__ import annotations
@@ -40,6 +49,15 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_profiles import (  # noqa: E402
+    add_profile_argument,
+    built_in_channels,
+    built_in_faults,
+    built_in_summary,
+    fmt_counter,
+    profiles_from_args,
+    split_expected,
+)
 from detection import HARD_GAITS, audit_log, score  # noqa: E402
 
 SIDES = ("left", "right")
@@ -51,6 +69,8 @@ FT_LOAD = [f"ft_{s}.fz" for s in SIDES]
 # A clip level is a fraction of the channel's own peak: the tipping torques too.
 FT_PEAKED = [f"ft_{s}.{c}" for s in SIDES for c in ("fz", "tx", "ty")]
 PRESSURE = [f"pressure_{s}.p{k}" for s in SIDES for k in range(1, 5)]
+# Cross-talk from Fz into the shear forces, as iCub's soles show (issue 14).
+FT_SHEAR = [f"ft_{s}.{c}" for s in SIDES for c in ("fx", "fy")]
 SENSORS = [f"ft_{s}" for s in SIDES] + [f"pressure_{s}" for s in SIDES]
 
 
@@ -85,6 +105,8 @@ LADDERS: dict[str, Ladder] = {
     ),
     "spikes": Ladder("spikes", (0.2, 0.12, 0.08, 0.05), "x load scale", tuple(FT_ALL + PRESSURE), 2),
     "delay": Ladder("delay", (0.05, 0.03, 0.02, 0.015), "s", tuple(FT_ALL + PRESSURE), 2),
+    # Last: each row's events are drawn by its index in LADDERS, so the rows above keep theirs.
+    "crosstalk": Ladder("crosstalk", (0.15, 0.1, 0.07, 0.05, 0.03), "x fz", tuple(FT_SHEAR), 3),
 }
 RECORDINGS: list[tuple[str, int]] = [("nominal", s) for s in range(8)] + [
     (g, 10 + s) for g in HARD_GAITS for s in range(2)
@@ -101,11 +123,13 @@ class Event:
     sign: float
 
 
-def _events(row: str, n: int) -> list[Event]:
+def _events(row: str, n: int, profile: str = "ideal") -> list[Event]:
+    """The row's events; on a profile, none on a channel that carries one of its own faults."""
     lad = LADDERS[row]
     n = lad.events or n
     rng = np.random.default_rng(list(LADDERS).index(row))
-    chans = list(lad.channels)
+    taken = {f"{s}.{c}" for s, c in built_in_channels(profile)}
+    chans = [c for c in lad.channels if c not in taken]
     order = rng.permutation(len(RECORDINGS))
     out = []
     for e in range(n):
@@ -131,6 +155,8 @@ def _spec(ftype: str, level: float, ev: Event, scales: dict[str, float], peaks: 
     mag: float | None
     if ftype in ("bias", "drift"):
         mag = ev.sign * level * scale
+    elif ftype == "crosstalk":  # a share of fz: no unit, no scale
+        mag = ev.sign * level
     elif ftype == "gain":
         mag = 1.0 + ev.sign * level
     elif ftype in ("noise", "spikes"):
@@ -147,58 +173,77 @@ def _spec(ftype: str, level: float, ev: Event, scales: dict[str, float], peaks: 
 
 # --- trials (one worker process caches the physics of the recordings it has used) ---
 
-_PHYSICS: dict[int, object] = {}
+_PHYSICS: dict[tuple[str, int], object] = {}
 _TMP = Path(tempfile.mkdtemp(prefix="detection_sweep_"))
 
 
-def _recording(k: int):
-    if k not in _PHYSICS:
+def _recording(k: int, profile: str):
+    """The physics of recording ``k`` (a profile's payload changes it), simulated once per worker."""
+    if (profile, k) not in _PHYSICS:
         from grf_audit.sim import physics
         from grf_audit.sim.gait import GaitParams
+        from grf_audit.sim.sensors import sensor_profile
 
         gait, seed = RECORDINGS[k]
         params = GaitParams(**HARD_GAITS[gait]) if gait in HARD_GAITS else None
-        _PHYSICS[k] = physics.simulate_walk(10.6, 1000 + seed, gait_params=params)
-    return _PHYSICS[k]
+        errors = sensor_profile(profile).model_errors()
+        _PHYSICS[profile, k] = physics.simulate_walk(
+            10.6, 1000 + seed, gait_params=params, model_errors=errors
+        )
+    return _PHYSICS[profile, k]
 
 
-def _trial(task: tuple[int, str | None, str]) -> dict:
+Task = tuple[int, str | None, str, str]  # recording, injected spec (None: healthy), model, profile
+
+
+def _trial(task: Task) -> dict:
     from grf_audit.sim.faults import parse_fault
+    from grf_audit.sim.sensors import sensor_profile
     from grf_audit.sim.simulate import write_trial
 
-    k, spec, model = task
+    k, spec, model, profile = task
     gait, seed = RECORDINGS[k]
-    path = _TMP / f"r{k}-{os.getpid()}.mcap"
-    write_trial(path, _recording(k), 1000 + seed, [parse_fault(spec)] if spec else [])
+    path = _TMP / f"r{k}-{profile}-{os.getpid()}.mcap"
+    res = write_trial(
+        path,
+        _recording(k, profile),
+        1000 + seed,
+        [parse_fault(spec)] if spec else [],
+        profile=sensor_profile(profile),
+    )
+    expected = built_in_faults(res.faults_path, [spec] if spec else [])
     found, naive, chans = audit_log(path, model)
-    for p in _TMP.glob(f"r{k}-{os.getpid()}.*"):
+    for p in _TMP.glob(f"r{k}-{profile}-{os.getpid()}.*"):
         p.unlink()
-    out: dict = {"rec": k, "spec": spec, "found": found, "naive": naive}
+    out: dict = {"rec": k, "spec": spec, "found": found, "naive": naive, "expected": expected}
     if spec is None:
         out["scales"] = {f"{c.sensor}.{c.channel}": c.load_scale for c in chans}
         out["peaks"] = {f"{c.sensor}.{c.channel}": float(np.nanmax(np.abs(c.measured))) for c in chans}
     return out
 
 
-def _run(tasks: list[tuple[int, str | None, str]], pool) -> list[dict]:
+def _run(tasks: list[Task], pool) -> list[dict]:
     if pool is None:
         return [_trial(t) for t in tasks]
     # Tasks of one recording together, so that a worker reuses its physics.
     chunk = max(1, len(tasks) // 8)
-    return list(pool.map(_trial, sorted(tasks, key=lambda t: t[0]), chunksize=chunk))
+    return list(pool.map(_trial, sorted(tasks, key=lambda t: (t[3], t[0])), chunksize=chunk))
 
 
 # --- scoring (detection.score) ---
 
 
-def _passes(s: dict, ftype: str) -> bool:
+def _passes(s: dict, ftype: str, typed: bool = True) -> bool:
     """The issue's targets at one magnitude: recall and precision >= 0.95, type accuracy >= 0.9, median onset
-    error <= 0.5 s; a bias's magnitude within 15 % (median)."""
-    mag_ok = ftype != "bias" or (s["magnitude_error"] is not None and s["magnitude_error"] <= 0.15)
+    error <= 0.5 s; a bias's magnitude within 15 % (median). ``typed=False``: all but the type accuracy (and
+    the bias's magnitude, which is that of a finding of the right type)."""
+    mag_ok = (
+        not typed or ftype != "bias" or (s["magnitude_error"] is not None and s["magnitude_error"] <= 0.15)
+    )
     return (
         s["recall"] >= TARGET
         and s["precision"] >= TARGET
-        and s["type_accuracy"] >= 0.9
+        and (not typed or s["type_accuracy"] >= 0.9)
         and s["onset_error_s"] is not None
         and s["onset_error_s"] <= 0.5
         and mag_ok
@@ -220,6 +265,8 @@ def _size(ftype: str, level: float, scales: dict[str, float]) -> str:
         return f"{100 * level:g} %/s ({level * force:.0f} N/s, {level * torque:.1f} N*m/s)"
     if ftype == "gain":
         return f"factor 1 +- {level:g}"
+    if ftype == "crosstalk":
+        return f"{level:g} x fz ({level * force:.0f} N at body weight)"
     if ftype == "saturation":
         return f"clip at {level:g} x peak"
     if ftype == "delay":
@@ -227,23 +274,19 @@ def _size(ftype: str, level: float, scales: dict[str, float]) -> str:
     return f"{level:g} s"
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--events", type=int, default=24, help="events per magnitude")
-    ap.add_argument("--jobs", type=int, default=1)
-    ap.add_argument("--model", default="centroidal")
-    ap.add_argument("--full", action="store_true", help="every magnitude (default: down from the start level")
-    ap.add_argument("--types", default=",".join(dict.fromkeys(lad.ftype for lad in LADDERS.values())))
-    ap.add_argument("--json", type=Path, help="write every result here")
-    ap.add_argument("--verbose", action="store_true", help="list the misses and false findings")
-    args = ap.parse_args()
-    t_start = time.perf_counter()
-    pool = None
-    if args.jobs > 1:
-        from concurrent.futures import ProcessPoolExecutor
+def _smallest(res: dict[int, tuple[dict, dict]], ftype: str, typed: bool = True) -> int | None:
+    """The index of the smallest passing level with every evaluated larger one passing too."""
+    best = None
+    for i in sorted(res):
+        if not _passes(res[i][0], ftype, typed):
+            break
+        best = i
+    return best
 
-        pool = ProcessPoolExecutor(args.jobs)
-    healthy = _run([(k, None, args.model) for k in range(len(RECORDINGS))], pool)
+
+def _sweep(profile: str, args: argparse.Namespace, pool, t_start: float) -> dict:
+    """Every requested row's ladder on one profile; prints its progress and table, returns its results."""
+    healthy = _run([(k, None, args.model, profile) for k in range(len(RECORDINGS))], pool)
     scales = healthy[0]["scales"]
     peaks = {h["rec"]: h["peaks"] for h in healthy}
     n_trials = len(healthy)
@@ -252,17 +295,20 @@ def main() -> None:
     def evaluate(row: str, i: int, events: list[Event]) -> bool:
         nonlocal n_trials
         ftype, level = LADDERS[row].ftype, LADDERS[row].levels[i]
-        tasks = [(ev.rec, _spec(ftype, level, ev, scales, peaks[ev.rec]), args.model) for ev in events]
+        tasks: list[Task] = [
+            (ev.rec, _spec(ftype, level, ev, scales, peaks[ev.rec]), args.model, profile) for ev in events
+        ]
         results = _run(tasks, pool)
         s = score(results)
         naive = score(results, "naive")
         n_trials += len(tasks)
         done[row][i] = (s, naive)
         print(
-            f"{row:14s} {level:<7g} recall {s['recall']:.2f} precision {s['precision']:.2f} "
+            f"{profile:8s} {row:14s} {level:<7g} recall {s['recall']:.2f} precision {s['precision']:.2f} "
             f"type {s['type_accuracy']:.2f} onset {_fmt(s['onset_error_s'])} s "
             f"magnitude {_fmt(s['magnitude_error'], True)} (p90 {_fmt(s['magnitude_error_p90'], True)}) "
-            f"naive {naive['recall']:.2f}/{naive['precision']:.2f}  [{time.perf_counter() - t_start:.0f} s]",
+            f"naive {naive['recall']:.2f}/{naive['precision']:.2f} found as {fmt_counter(s['found_as'])} "
+            f"[{time.perf_counter() - t_start:.0f} s]",
             flush=True,
         )
         if args.verbose:
@@ -275,7 +321,7 @@ def main() -> None:
     rows = [r for r in LADDERS if LADDERS[r].ftype in args.types.split(",")]
     for row in rows:
         lad = LADDERS[row]
-        events = _events(row, args.events)
+        events = _events(row, args.events, profile)
         if args.full:
             for i in range(len(lad.levels)):
                 evaluate(row, i, events)
@@ -288,26 +334,23 @@ def main() -> None:
         else:
             while i > 0 and not evaluate(row, i - 1, events):
                 i -= 1
-    if pool is not None:
-        pool.shutdown()
-    false_healthy = [(RECORDINGS[h["rec"]], x) for h in healthy for x in h["found"]]
-    naive_healthy = sum(len(h["naive"]) for h in healthy)
-    print(f"\n{n_trials} trials of 10.6 s, model {args.model}, in {time.perf_counter() - t_start:.0f} s\n")
+    # A profile's own faults are expected findings on every recording, not false alarms.
+    false_healthy = [
+        (RECORDINGS[h["rec"]], x) for h in healthy for x in split_expected(h["found"], h["expected"])[0]
+    ]
+    naive_healthy = sum(len(split_expected(h["naive"], h["expected"])[0]) for h in healthy)
+    print(f"\n{n_trials} trials of 10.6 s, model {args.model}, profile {profile}\n")
     print(
         "| fault type | documented size | channels | events | recall | precision | type accuracy "
-        "| median onset error (s) | median magnitude error | naive recall / precision "
-        "| next size down: recall / precision / type / onset |"
+        "| median onset error (s) | median magnitude error | found as | any type "
+        "| naive recall / precision | next size down: recall / precision / type / onset |"
     )
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|---|---|")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---|---|---|---|")
     for row, res in done.items():
         lad = LADDERS[row]
         ftype = lad.ftype
-        # The smallest passing level with every evaluated larger one passing too.
-        best = None
-        for i in sorted(res):
-            if not _passes(res[i][0], ftype):
-                break
-            best = i
+        best = _smallest(res, ftype)
+        untyped = _smallest(res, ftype, typed=False)
         nxt = "-"
         if best is not None and best + 1 in res:
             s = res[best + 1][0]
@@ -320,21 +363,61 @@ def main() -> None:
         shown = best if best is not None else min(res)
         size = _size(ftype, lad.levels[shown], scales)
         s, naive = res[shown]
+        any_type = "-" if untyped is None else f"{lad.levels[untyped]:g}"
+        if untyped is not None and max(res) == untyped and untyped + 1 < len(lad.levels):
+            any_type += " (smallest tried)"
         print(
             f"| {row} | {size if best is not None else 'not reached at ' + size} | {chans} | {s['events']} "
             f"| {s['recall']:.2f} | {s['precision']:.2f} | {s['type_accuracy']:.2f} "
             f"| {_fmt(s['onset_error_s'])} | {_fmt(s['magnitude_error'], True)} "
+            f"| {fmt_counter(s['found_as'])} | {any_type} "
             f"| {naive['recall']:.2f} / {naive['precision']:.2f} | {nxt} |"
         )
     print(
-        f"\nhealthy recordings: {len(healthy)} ({10.6 * len(healthy):.0f} s): {len(false_healthy)} false findings "
-        f"{false_healthy[:5]}; naive baseline: {naive_healthy}"
+        f"\nhealthy recordings, profile {profile}: {len(healthy)} ({10.6 * len(healthy):.0f} s): "
+        f"{len(false_healthy)} false findings {false_healthy[:5]}; naive baseline: {naive_healthy}"
     )
-    if args.json:
-        rows = {t: {LADDERS[t].levels[i]: v for i, v in r.items()} for t, r in done.items()}
-        args.json.write_text(
-            json.dumps({"rows": rows, "false_healthy": false_healthy}, indent=1, default=str)
+    b = built_in_summary(healthy)
+    if b["faults"]:
+        print(
+            f"the profile's own faults on the healthy recordings: {b['found']} of {b['faults']} found, "
+            f"{b['typed']} of the right type; found as: {fmt_counter(b['found_as'])}"
         )
+    if args.verbose:
+        for rec, x in false_healthy:
+            print(f"    false  {rec}: {x}")
+    rows_out = {t: {LADDERS[t].levels[i]: v for i, v in r.items()} for t, r in done.items()}
+    return {"trials": n_trials, "rows": rows_out, "false_healthy": false_healthy}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--events", type=int, default=24, help="events per magnitude")
+    ap.add_argument("--jobs", type=int, default=1)
+    ap.add_argument("--model", default="centroidal")
+    ap.add_argument("--full", action="store_true", help="every magnitude (default: down from the start level")
+    ap.add_argument("--types", default=",".join(dict.fromkeys(lad.ftype for lad in LADDERS.values())))
+    ap.add_argument("--json", type=Path, help="write every result here")
+    ap.add_argument("--verbose", action="store_true", help="list the misses and false findings")
+    add_profile_argument(ap)
+    args = ap.parse_args()
+    try:
+        profiles = profiles_from_args(args.profile)
+    except ValueError as err:
+        ap.error(str(err))
+    t_start = time.perf_counter()
+    pool = None
+    if args.jobs > 1:
+        from concurrent.futures import ProcessPoolExecutor
+
+        pool = ProcessPoolExecutor(args.jobs)
+    out = {p: _sweep(p, args, pool, t_start) for p in profiles}
+    if pool is not None:
+        pool.shutdown()
+    trials = sum(o["trials"] for o in out.values())
+    print(f"\n{trials} trials of 10.6 s in {time.perf_counter() - t_start:.0f} s")
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=1, default=str))
 
 
 if __name__ == "__main__":
