@@ -10,8 +10,11 @@ finding: it is neither a hit of the injected event nor a false alarm, and it is 
 the URDF lacks) are not sensor faults: any finding they cause is false.
 
 Findings are tuples ``(sensor, channel, type, start_s, end_s, magnitude)`` (``end_s`` None: to the end), as
-``detection.audit_log`` returns them. A finding matches a fault when it is on the fault's sensor and channel
-(or on ``all`` channels of that sensor, or the fault names no channel) and their intervals overlap.
+``detection.audit_log`` returns them. A finding matches an injected fault when it is on the fault's sensor and
+channel (or on ``all`` channels of that sensor, or the fault names no channel) and their intervals overlap
+(``matches``). A finding is on a profile's own fault only when it is on that very channel (``on_own``): a
+finding on ``all`` channels of the sensor (a dropout) says nothing of its cross-talk, and a finding on the
+faulted channel is not the hit of an event on another channel or on the whole sensor.
 
 An event whose channel already carries a built-in fault cannot be scored apart from it (a whole-trial
 finding there would count as its hit), so the benchmarks move such events to a channel of the same sensor that
@@ -104,9 +107,17 @@ def matches(x: Found, spec: str) -> bool:
     return x[0] == f.sensor and channel_ok and overlaps(x[3], x[4], f.start_s, f.end_s)
 
 
+def on_own(x: Found, spec: str) -> bool:
+    """Whether finding ``x`` is on the profile's own fault ``spec``: its very sensor and channel, overlapping."""
+    from grf_audit.sim.faults import parse_fault
+
+    f = parse_fault(spec)
+    return x[0] == f.sensor and x[1] == f.channel and overlaps(x[3], x[4], f.start_s, f.end_s)
+
+
 def split_expected(found: Sequence[Found], expected: Sequence[str]) -> tuple[list[Found], list[Found]]:
-    """(findings that match no built-in fault, findings that match one)."""
-    rest = [x for x in found if not any(matches(x, e) for e in expected)]
+    """(findings on none of the profile's own faults, findings on one: ``on_own``)."""
+    rest = [x for x in found if not any(on_own(x, e) for e in expected)]
     return rest, [x for x in found if x not in rest]
 
 
@@ -124,7 +135,7 @@ def built_in_summary(results: Sequence[dict], key: str = "found") -> dict:
     how: Counter[str] = Counter()
     for r in results:
         for spec in r.get("expected", []):
-            hits = [x for x in r[key] if matches(x, spec)]
+            hits = [x for x in r[key] if on_own(x, spec)]
             n += 1
             hit += bool(hits)
             typed += any(h[2] == parse_fault(spec).type for h in hits)

@@ -185,11 +185,11 @@ def score(results: list[dict], key: str = "found") -> dict:
     tuples (sensor, channel, type, start_s, end_s, magnitude).
 
     An event is found when a finding on its sensor and channel (or ``all``) overlaps its interval
-    (``bench_profiles.matches``). A finding on one of the profile's own faults (``expected``) is neither found
-    nor false; every other finding of the trial is false, except a cross-check finding on a faulty pressure
-    array's ``sum``, which names the right sensor but no point. Type accuracy is strict: the earliest
-    finding of the injected type (a cross-talk found as a gain is found, not typed); ``found_as`` counts the
-    type of each event's earliest finding. Onset error: |start of the first such finding - the injected
+    (``bench_profiles.matches``). A finding on one of the profile's own faults (``expected``, on its very
+    channel: ``bench_profiles.on_own``) is neither found nor false; every other finding of the trial is
+    false, except a cross-check finding on a faulty pressure array's ``sum``, which names the right sensor but
+    no point. Type accuracy is strict: the earliest finding of the injected type (a cross-talk found as a gain
+    is found, not typed); ``found_as`` counts the type of each event's earliest finding. Onset error: |start of the first such finding - the injected
     start|. Magnitude error, of the earliest finding of the right type, relative: gain of the factor's
     deviation from 1, saturation of the clip level (either sign), dropout of its duration, cross-talk of its
     coefficient.
@@ -204,8 +204,10 @@ def score(results: list[dict], key: str = "found") -> dict:
         f = parse_fault(r["spec"])
         n += 1
         found = r[key]
-        hits = [x for x in found if matches(x, r["spec"])]
-        rest, _ = split_expected([x for x in found if x not in hits], r.get("expected", []))
+        # A finding on a channel the profile itself has faulted is that fault's, not this event's.
+        rest, _ = split_expected(found, r.get("expected", []))
+        hits = [x for x in rest if matches(x, r["spec"])]
+        rest = [x for x in rest if x not in hits]
         others = [
             x
             for x in rest

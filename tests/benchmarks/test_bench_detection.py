@@ -122,3 +122,17 @@ def test_crosstalk_specs_in_the_sweep_and_the_unseen_draws_parse_within_their_ra
         assert lo - 1e-3 <= abs(f.magnitude or 0.0) <= hi + 1e-3
         moved = unseen_faults.on_profile((spec, sensor, ch, kind), "icub")
         assert moved[2] != "fx" and parse_fault(moved[0]).channel == moved[2]
+
+
+def test_a_whole_sensor_event_and_a_profiles_own_fault_do_not_take_each_others_findings() -> None:
+    """A dropout of a sensor whose fx the profile has faulted: the fx finding is the profile's fault's, the
+    sensor's ``all`` finding the dropout's."""
+    own = ["ft_left.fx:crosstalk:-0.1@0"]
+    on_fx = ("ft_left", "fx", "bias", 0.6, None, -110.0)
+    gap = ("ft_left", "all", "dropout", 3.0, 4.0, 1.0)
+    r = {"spec": "ft_left:dropout@3-4", "found": [on_fx], "expected": own}
+    assert detection.score([r])["recall"] == 0.0
+    s = detection.score([{**r, "found": [on_fx, gap]}])
+    assert (s["recall"], s["precision"], s["magnitude_error"]) == (1.0, 1.0, 0.0)
+    b = bench_profiles.built_in_summary([{**r, "found": [gap]}])
+    assert (b["found"], dict(b["found_as"])) == (0, {"missed": 1})
