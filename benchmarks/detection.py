@@ -189,10 +189,10 @@ def score(results: list[dict], key: str = "found") -> dict:
     channel: ``bench_profiles.on_own``) is neither found nor false; every other finding of the trial is
     false, except a cross-check finding on a faulty pressure array's ``sum``, which names the right sensor but
     no point. Type accuracy is strict: the earliest finding of the injected type (a cross-talk found as a gain
-    is found, not typed); ``found_as`` counts the type of each event's earliest finding. Onset error: |start of the first such finding - the injected
-    start|. Magnitude error, of the earliest finding of the right type, relative: gain of the factor's
-    deviation from 1, saturation of the clip level (either sign), dropout of its duration, cross-talk of its
-    coefficient.
+    is found, not typed); ``found_as`` counts the type of each event's earliest finding. Onset error: |start
+    of the first such finding - the injected start|. Magnitude error, of the earliest finding of the right
+    type, relative: gain of the factor's deviation from 1, saturation of the clip level (either sign),
+    dropout of its duration, cross-talk of its coefficient.
     """
     from grf_audit.sim.faults import parse_fault
 
