@@ -136,3 +136,17 @@ def test_a_whole_sensor_event_and_a_profiles_own_fault_do_not_take_each_others_f
     assert (s["recall"], s["precision"], s["magnitude_error"]) == (1.0, 1.0, 0.0)
     b = bench_profiles.built_in_summary([{**r, "found": [gap]}])
     assert (b["found"], dict(b["found_as"])) == (0, {"missed": 1})
+
+
+def test_a_trial_runs_on_the_profile_it_names(tmp_path) -> None:
+    """A short healthy trial of the suite on the icub profile: simulated with that profile's sensors (its
+    cross-talk read back from OUT.faults.json as the trial's expected findings), audited, files removed."""
+    pytest.importorskip("mujoco")
+    r = detection._run_case(("healthy-0", 1000, None, 2.0, "centroidal", str(tmp_path), "icub"))
+    k = sensor_profile("icub").ft_crosstalk[0]
+    assert r["profile"] == "icub" and r["spec"] is None
+    assert [parse_fault(s) for s in r["expected"]] == [
+        parse_fault(f"{s}.fx:crosstalk:{k}@0") for s in ("ft_left", "ft_right")
+    ]
+    assert all(len(x) == 6 and isinstance(x[2], str) for x in r["found"] + r["naive"])
+    assert not list(tmp_path.iterdir())
