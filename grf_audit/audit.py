@@ -186,6 +186,12 @@ def run_audit(
                 mass_check=verdict.mass_check,
                 accuracy=verdict.accuracy,
                 matching=verdict.matching,
+                imu={
+                    "orientation": None
+                    if est_view.orientation_check is None
+                    else est_view.orientation_check.to_json(),
+                    "vibration": None if est_view.vibration is None else est_view.vibration.to_json(),
+                },
             )
             summary = summary_text(report)
             verdict_task.update(total=1, completed=1)

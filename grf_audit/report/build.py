@@ -43,6 +43,7 @@ def build_report(
     mass_check: MassConsistency | None = None,
     accuracy: list[dict[str, Any]] | None = None,
     matching: Matching | None = None,
+    imu: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     verdicts = sensor_verdicts(config, findings, sensors_present)
     # Recalibration is advised only where a detector found an offset-type fault: the fit alone also absorbs
@@ -101,7 +102,7 @@ def build_report(
             for i in getattr(log, "issues", ())
         ],
         "calibration": [_calibration_json(c, model, flagged) for c in (calibration or [])],
-        "model": _model_json(mass_check, mass_kg, matching),
+        "model": {**_model_json(mass_check, mass_kg, matching), "imu": imu},
         "verdict": {
             "faulty": [v.sensor for v in verdicts if v.status == "faulty"],
             "suspect": [v.sensor for v in verdicts if v.status == "suspect"],
@@ -266,6 +267,9 @@ def summary_text(report: dict[str, Any], colour: bool = False) -> str:
     model = report.get("model")
     if model and (model["mass_ratio"] is not None or model.get("fitted")):
         lines.append(f"  model: {model['text']}")
+    orientation = ((model or {}).get("imu") or {}).get("orientation")
+    if orientation and orientation.get("requested") and not orientation.get("used"):
+        lines.append(f"  imu: {orientation['text']}")
     faulty = report["verdict"]["faulty"]
     verdict = paint("faulty", "FAULTY: " + ", ".join(faulty)) if faulty else paint("ok", "no faulty sensor")
     lines.append("verdict: " + verdict)

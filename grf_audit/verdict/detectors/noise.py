@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.ndimage import median_filter
 
 from grf_audit.types import F64, I64
@@ -49,7 +50,7 @@ class NoiseDetector(Detector):
             # The fast part on the condition's frames only (``fast_values`` of the residual masked to them,
             # without the masked copy and its whole-trial output).
             idx = np.flatnonzero(cond & np.isfinite(ch.residual))
-            fast = fast_values(ch.residual[idx], idx, self.fast_median_size)
+            fast = self._fast(ch, idx)
             ok = np.isfinite(fast)
             at, fast_ok = (idx, fast) if ok.all() else (idx[ok], fast[ok])
             level = 1.4826 * grouped_median(np.abs(fast_ok), win[at], n_win, 10)
@@ -100,6 +101,17 @@ class NoiseDetector(Detector):
                 finding(ch, ctx, FindingType.SPIKES, t0, t1, round(amp, 3), ch.unit, 0.7, text, 0.0, stamps)
             )
         return out
+
+    def _fast(self, ch: ChannelResidual, idx: NDArray[np.intp]) -> F64:
+        """The fast part the sensor is judged by at frames ``idx``: the residual's, unless the estimate's own
+        fast part exceeds the reading's, when the reading's alone (what the estimate cannot carry it must not
+        judge: differentiated 100-200 Hz encoders give a point-force estimate 15-20 N of fast error, where the
+        pressure sensor's own is a converter step). A sensor's noise or spike adds to both alike."""
+        fast = fast_values(ch.residual[idx], idx, self.fast_median_size)
+        reading = fast_values(ch.measured[idx], idx, self.fast_median_size)
+        if np.nanmedian(np.abs(reading)) < np.nanmedian(np.abs(fast)):
+            return reading
+        return fast
 
 
 def fast_values(x: F64, idx: I64, size: int) -> F64:
