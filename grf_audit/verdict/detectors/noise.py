@@ -5,7 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.ndimage import median_filter
 
 from grf_audit.types import F64, I64
@@ -50,10 +49,19 @@ class NoiseDetector(Detector):
             # The fast part on the condition's frames only (``fast_values`` of the residual masked to them,
             # without the masked copy and its whole-trial output).
             idx = np.flatnonzero(cond & np.isfinite(ch.residual))
-            fast = self._fast(ch, idx)
-            ok = np.isfinite(fast)
+            # Two fast parts: the residual's and the reading's own. A sensor's noise or spike is in both; the
+            # estimate's own fast error (differentiated 100-200 Hz encoders give a point-force estimate 15-20 N
+            # of it) only in the residual; the fast loads the estimate follows only in the reading. The sensor
+            # is judged by the smaller of the two levels, and a spike must be in both.
+            fast = fast_values(ch.residual[idx], idx, self.fast_median_size)
+            reading = fast_values(ch.measured[idx], idx, self.fast_median_size)
+            ok = np.isfinite(fast) & np.isfinite(reading)
             at, fast_ok = (idx, fast) if ok.all() else (idx[ok], fast[ok])
-            level = 1.4826 * grouped_median(np.abs(fast_ok), win[at], n_win, 10)
+            reading_ok = reading if ok.all() else reading[ok]
+            level = 1.4826 * np.fmin(
+                grouped_median(np.abs(fast_ok), win[at], n_win, 10),
+                grouped_median(np.abs(reading_ok), win[at], n_win, 10),
+            )
             have = np.isfinite(level)
             if have.sum() < 3:
                 continue
@@ -71,12 +79,15 @@ class NoiseDetector(Detector):
             bridge(noisy_here, self.max_bridge_s, have & (np.nan_to_num(level) < 2.0 * typical))
             noisy |= noisy_here
             big = np.zeros(ch.t_ns.shape, dtype=bool)
-            big[idx] = np.abs(np.nan_to_num(fast)) > max(12.0 * typical, 5 * floor)
+            spike_level = max(12.0 * typical, 5 * floor)
+            big[idx] = (np.abs(np.nan_to_num(fast)) > spike_level) & (
+                np.abs(np.nan_to_num(reading)) > spike_level
+            )
             for i0, i1 in runs(big):
                 if i1 - i0 <= self.max_spike_samples:
                     spike_flags[i0:i1] = True
             fast_all[at] = fast_ok
-            del idx, fast, ok, at, fast_ok, big
+            del idx, fast, reading, ok, at, fast_ok, reading_ok, big
         out: list[Finding] = []
         for w0, w1 in runs(noisy):
             if (w1 - w0) * WINDOW_S < self.min_finding_s:
@@ -101,17 +112,6 @@ class NoiseDetector(Detector):
                 finding(ch, ctx, FindingType.SPIKES, t0, t1, round(amp, 3), ch.unit, 0.7, text, 0.0, stamps)
             )
         return out
-
-    def _fast(self, ch: ChannelResidual, idx: NDArray[np.intp]) -> F64:
-        """The fast part the sensor is judged by at frames ``idx``: the residual's, unless the estimate's own
-        fast part exceeds the reading's, when the reading's alone (what the estimate cannot carry it must not
-        judge: differentiated 100-200 Hz encoders give a point-force estimate 15-20 N of fast error, where the
-        pressure sensor's own is a converter step). A sensor's noise or spike adds to both alike."""
-        fast = fast_values(ch.residual[idx], idx, self.fast_median_size)
-        reading = fast_values(ch.measured[idx], idx, self.fast_median_size)
-        if np.nanmedian(np.abs(reading)) < np.nanmedian(np.abs(fast)):
-            return reading
-        return fast
 
 
 def fast_values(x: F64, idx: I64, size: int) -> F64:
