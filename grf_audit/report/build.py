@@ -129,17 +129,38 @@ def _finding_json(f: Finding) -> dict[str, Any]:
 
 
 def _calibration_json(c: ChannelCalibration, model: str, flagged: set[tuple[str, str]]) -> dict[str, Any]:
+    recalibrate = (c.sensor, c.channel) in flagged and c.needs_recalibration(model)
     return {
         "sensor": c.sensor,
         "channel": c.channel,
         "unit": c.unit,
         "offset": round(c.offset, 6),
         "offset_ci95": _finite(c.offset_ci95),
+        "offset_ci95_statistical": _finite(c.offset_statistical_ci95),
+        "offset_systematic": _finite(c.offset_systematic),
         "gain": None if c.gain is None else round(c.gain, 6),
         "gain_ci95": None if c.gain_ci95 is None else _finite(c.gain_ci95),
+        "gain_ci95_statistical": None
+        if c.gain_statistical_ci95 is None
+        else _finite(c.gain_statistical_ci95),
+        "gain_systematic": None if c.gain_systematic is None else _finite(c.gain_systematic),
         "blocks": c.blocks,
         "from_s": c.from_s,
-        "recalibrate": (c.sensor, c.channel) in flagged and c.needs_recalibration(model),
+        "determined": c.determined,
+        "offset_determined": c.offset_determined,
+        "gain_determined": None if c.gain is None else c.gain_determined,
+        "reason": c.reason,
+        "drift": None
+        if c.drift is None
+        else {
+            "rate": round(c.drift.rate, 6),
+            "rate_ci95": None if c.drift.rate_ci95 is None else _finite(c.drift.rate_ci95),
+            "unit": f"{c.unit}/s",
+            "since_s": c.drift.since_s,
+            "blocks": c.drift.blocks,
+        },
+        "recalibrate": recalibrate,
+        "advice": c.advice() if recalibrate else None,
     }
 
 
@@ -208,13 +229,7 @@ def summary_text(report: dict[str, Any], colour: bool = False) -> str:
         )
     for c in report.get("calibration", []):
         if c["recalibrate"]:
-            unit = _unit_text(c["unit"])
-            parts = [f"{c['channel']} offset {c['offset']:+.3g}" + _pm(c["offset_ci95"]) + f" {unit}"]
-            if c["gain"] is not None and abs(c["gain"] - 1) > 0.02:
-                parts.append(f"gain × {c['gain']:.3f}" + _pm(c["gain_ci95"]))
-            lines.append(
-                f"  recalibrate {c['sensor']}: " + ", ".join(parts) + f" (since {c['from_s']:.2f} s)"
-            )
+            lines.append(f"  {c['sensor']}: {c['advice']}")
     model = report.get("model")
     if model and model["mass_ratio"] is not None:
         lines.append(f"  model: {model['text']}")

@@ -155,6 +155,9 @@ class SensorStreams:
     ft: dict[str, WrenchStream]  # "ft_left" / "ft_right"
     pressure: dict[str, PressureStream]  # "pressure_left" / "pressure_right"
     epoch_ns: int = 0  # log clock minus simulation clock
+    # The constant offset each F/T channel was given (sensor -> fx fy fz tx ty tz, N and N·m, sensor frame),
+    # before faults: what a calibration of a healthy sensor must find (OUT.truth.parquet's metadata).
+    ft_offsets: dict[str, tuple[float, ...]] = field(default_factory=dict)
 
     @property
     def start_ns(self) -> int:
@@ -240,14 +243,18 @@ def apply_sensor_models(
         joints = _slow_encoders(joints, dt, prof.encoder_rate_hz, prof.encoder_stamp_jitter_s, g_jitter)
 
     ft: dict[str, WrenchStream] = {}
+    ft_offsets: dict[str, tuple[float, ...]] = {}
     f_lsb = 2.0 * p.ft_force_range / 2**p.ft_bits
     t_lsb = 2.0 * p.ft_torque_range / 2**p.ft_bits
     for s, g in zip(doc["ft_sensors"], g_ft.spawn(len(doc["ft_sensors"])), strict=True):
         side = s["foot"]
-        force = rec.ft_force_sensor[side] + g.normal(0.0, p.ft_force_offset_std, 3)
+        force_offset = g.normal(0.0, p.ft_force_offset_std, 3)
+        force = rec.ft_force_sensor[side] + force_offset
         if any(prof.ft_crosstalk):
             force = force + rec.ft_force_sensor[side][:, 2:3] * np.array([*prof.ft_crosstalk, 0.0])
-        torque = rec.ft_torque_sensor[side] + g.normal(0.0, p.ft_torque_offset_std, 3)
+        torque_offset = g.normal(0.0, p.ft_torque_offset_std, 3)
+        torque = rec.ft_torque_sensor[side] + torque_offset
+        ft_offsets[s["name"]] = tuple(float(v) for v in (*force_offset, *torque_offset))
         force = force + g.normal(0.0, p.ft_force_noise_std, (n, 3))
         torque = torque + g.normal(0.0, p.ft_torque_noise_std, (n, 3))
         force = np.clip(_quantise(force, f_lsb), -p.ft_force_range, p.ft_force_range - f_lsb)
@@ -275,7 +282,13 @@ def apply_sensor_models(
             normal_force=np.clip(_quantise(force, p_lsb), 0.0, p.pressure_range - p_lsb),
         )
     return SensorStreams(
-        imu=imu, imu_covariance=cov, joints=joints, ft=ft, pressure=pressure, epoch_ns=epoch_ns
+        imu=imu,
+        imu_covariance=cov,
+        joints=joints,
+        ft=ft,
+        pressure=pressure,
+        epoch_ns=epoch_ns,
+        ft_offsets=ft_offsets,
     )
 
 

@@ -5,7 +5,10 @@ OUT.robot.json and OUT.urdf.
 log clock (``t_ns`` as in the MCAP), and per foot (``left.`` / ``right.``): ``contact``, the ground-on-foot
 wrench in the sole frame about its origin ``fx fy fz mx my mz`` (N, N·m), the CoP ``cop_x cop_y`` in the sole
 frame (m, NaN without contact), the contact point normal forces ``p1.fz .. p4.fz`` (N); then the whole-body
-centre of mass ``com.x com.y com.z`` (world, m). Column contract: ``schemas/truth.schema.json``.
+centre of mass ``com.x com.y com.z`` (world, m). Column contract: ``schemas/truth.schema.json``. The table's
+attrs (``pd.read_parquet(...).attrs``, kept in the Parquet metadata) hold under ``grf_audit.ft_offsets``
+(sensor -> channel -> N or N·m, sensor frame) the constant offset the sensor model gave each F/T channel,
+before any injected fault (``sensor_offsets`` reads it back): the truth a calibration is scored against.
 The MCAP carries the robot configuration and URDF in a metadata record, which converters to other formats drop;
 ``OUT.robot.json`` (its ``urdf`` the relative path of ``OUT.urdf``) is the same configuration for ``--robot``.
 Every file is written under a temporary name and renamed, so a failure leaves no partial output.
@@ -22,6 +25,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import pyarrow.parquet as pq
 
 from grf_audit.errors import MissingExtraError
 from grf_audit.io.mcap_writer import WriteStats, write_sensor_streams
@@ -31,6 +35,8 @@ from grf_audit.sim.sensors import SensorProfile, SensorStreams, apply_sensor_mod
 from grf_audit.sim.signals import SIDES, SimRecording
 
 WRENCH_COLUMNS = ("fx", "fy", "fz", "mx", "my", "mz")
+FT_CHANNELS = ("fx", "fy", "fz", "tx", "ty", "tz")
+OFFSETS_KEY = "grf_audit.ft_offsets"  # in the table's attrs (pandas keeps them in the Parquet metadata)
 
 
 @dataclass(frozen=True)
@@ -116,7 +122,7 @@ def write_trial(
     streams = inject_faults(streams, tuple(faults), g_faults)
     stats = write_sensor_streams(mcap_path, streams)
     try:
-        _atomic(truth_path, lambda p: truth_table(rec, streams).to_parquet(p, index=False))
+        _atomic(truth_path, lambda p: write_truth(p, truth_table(rec, streams), streams.ft_offsets))
         _atomic(
             faults_path,
             lambda p: p.write_text(json.dumps(faults_to_json(built_in + tuple(faults)), indent=2) + "\n"),
@@ -159,6 +165,20 @@ def truth_table(rec: SimRecording, streams: SensorStreams) -> pd.DataFrame:
     for i, a in enumerate("xyz"):
         cols[f"com.{a}"] = rec.com_world[:, i]
     return pd.DataFrame(cols)
+
+
+def write_truth(path: Path, table: pd.DataFrame, ft_offsets: dict[str, tuple[float, ...]]) -> None:
+    """The truth table as Parquet, the F/T sensors' drawn offsets in its metadata (module docstring): pandas
+    keeps ``DataFrame.attrs`` in the file and gives them back on reading."""
+    table.attrs[OFFSETS_KEY] = {n: dict(zip(FT_CHANNELS, v, strict=True)) for n, v in ft_offsets.items()}
+    table.to_parquet(path, index=False)
+
+
+def sensor_offsets(truth_path: str | Path) -> dict[str, dict[str, float]]:
+    """The drawn F/T offsets recorded in a truth table (sensor -> channel -> N or N·m); {} when absent."""
+    meta = pq.read_schema(truth_path).metadata or {}
+    raw = meta.get(b"PANDAS_ATTRS")
+    return {} if raw is None else dict(json.loads(raw).get(OFFSETS_KEY, {}))
 
 
 def _atomic(path: Path, write: Any) -> None:

@@ -48,7 +48,9 @@ def judge(
     release_memory()
     findings = add_cross_check(findings, cross_check(est, config, ctx, findings))
     release_memory()
-    calibration, mass_check = calibrate_trial(log.start_ns, log.end_ns, config, est, channels, findings)
+    calibration, mass_check = calibrate_trial(
+        log.start_ns, log.end_ns, config, est, channels, findings, model=model
+    )
     release_memory()
     spans: dict[tuple[str, str], list[tuple[int, int]]] = {}
     for f in findings:
