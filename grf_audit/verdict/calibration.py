@@ -27,8 +27,9 @@ floor of its load scale for an offset, the model's stance floor for a gain) or t
 the value is reported as not determined, with the reason, rather than as a narrow interval.
 
 Drift: where a detector found a drift, or the swing offset changes linearly beyond its interval, the offset is
-fitted as ``o0 + rate * (t - t0)`` from the block means of the swing residual (Student t on the blocks less
-two), and the rate reported with its interval.
+fitted as ``o0 + rate * max(t - since, 0)`` from the block means of the swing residual over the whole trial
+(the onset where it fits best, a Student t on the blocks less three), kept where that ramp explains the blocks
+better than a step, and the rate reported with its interval; the offset is then the level before the ramp.
 
 Model consistency: a URDF whose mass is off (cables, batteries, covers) shows in every force sensor at once. The
 sum of all feet's measured vertical ground forces is observable in every phase (NOTES.md); its ratio to the
@@ -68,8 +69,7 @@ class Drift:
     rate_ci95: float | None  # half-width; None with too few blocks
     since_s: float
     blocks: int
-    offset_at_since: float  # the line's value at since_s
-    offset_at_since_ci95: float | None
+    since_ci95: float = 0.0  # s, the onsets the blocks do not tell apart
 
 
 @dataclass(frozen=True)
@@ -201,6 +201,7 @@ class _Partial:
     halves: float  # half the difference of the two halves' swing offsets
     vertical_swing: float | None  # fz channel only: mean |expected| in swing and stance
     vertical_stance: float | None
+    swing_expected: float  # mean expected value in swing: how far a gain error moves the offset
 
 
 def _fit_channel(
@@ -252,18 +253,21 @@ def _fit_channel(
     if with_gain:
         res = m[st] - o - g * e[st]
         g_sys = float(np.sqrt(np.mean(res * res)) / max(np.sqrt(np.mean(e[st] ** 2)), 1e-12))
-    drift = _drift(ch, sw_mask, g, since_ns) if trend and (drift_found or k >= MIN_BLOCKS) else None
     from_s = 0.0 if since_ns is None else round((since_ns - int(ch.t_ns[0])) * 1e-9, 3)
-    if not (drift_found or _significant_trend(drift, o_stat, ch, sw_mask)):
-        drift = None
-    elif drift is not None:
-        # A drifting offset has no one value: the channel less its line is fitted again, so that the offset
-        # (at the start of the fit) and its budget are those of the sensor without the drift.
+    sw_all = ch.swing & np.isfinite(ch.measured) & np.isfinite(ch.expected)
+    ramp = _drift(ch, sw_all, g) if trend else None
+    if ramp is not None and _significant_trend(ramp, o_stat, ch, sw_all, drift_found):
+        # A drifting offset has no one value: the channel less its ramp is fitted again over the whole
+        # trial, so that the offset (the level before the ramp, its value at since_s) and its budget are
+        # those of the sensor without the drift.
+        drift = ramp[0]
         t_s = (ch.t_ns - ch.t_ns[0]) * 1e-9
         flat = replace(ch, measured=ch.measured - drift.rate * np.maximum(t_s - drift.since_s, 0.0))
-        p = _fit_channel(flat, since_ns, False, min_frames, trend=False)
+        p = _fit_channel(flat, None, False, min_frames, trend=False)
         if p is not None:
-            return replace(p, cal=replace(p.cal, drift=drift))
+            return replace(
+                p, cal=replace(p.cal, drift=drift), halves=p.halves + abs(drift.rate) * drift.since_ci95
+            )
     cal = ChannelCalibration(
         ch.sensor,
         ch.channel,
@@ -278,61 +282,99 @@ def _fit_channel(
         offset_statistical_ci95=o_stat,
         gain_statistical_ci95=g_stat if with_gain else None,
         gain_systematic=g_sys,
-        drift=drift,
+        drift=None,
     )
     v_sw = v_st = None
     if ch.channel == "fz":
         v_sw = float(np.mean(np.abs(e[sw])))
         v_st = float(np.mean(np.abs(e[st]))) if st.size else None
-    return _Partial(cal, disagreement, halves, v_sw, v_st)
+    return _Partial(cal, disagreement, halves, v_sw, v_st, float(np.mean(e[sw])))
 
 
-def _drift(ch: ChannelResidual, sw_mask: np.ndarray, g: float, since_ns: int | None) -> Drift | None:
-    """Rate of the swing offset over time: a line through the DRIFT_BLOCK_S block means of the swing
-    residual (each block one point: the residual is correlated within a swing), with a Student t on the
-    blocks less two."""
-    t, o = [], []
+def _drift(ch: ChannelResidual, sw_mask: np.ndarray, g: float) -> tuple[Drift, bool] | None:
+    """The swing offset as a ramp ``o0 + rate * max(t - since, 0)`` through the DRIFT_BLOCK_S block means of
+    the swing residual over the whole trial (each block one point: the residual is correlated within a
+    swing), ``since`` the block time that fits best, the rate's interval a Student t on the blocks less three
+    (level, rate, onset); and whether that ramp explains the blocks better than the best step does (a bias
+    found late would otherwise pass for a drift, and a drift for a late bias)."""
+    times, o = [], []
     for blk in _blocks(ch.t_ns, sw_mask, DRIFT_BLOCK_S):
         if blk.size >= MIN_DRIFT_BLOCK_FRAMES:
-            t.append(float(np.mean((ch.t_ns[blk] - ch.t_ns[0]) * 1e-9)))
+            times.append((ch.t_ns[blk] - ch.t_ns[0]) * 1e-9)
             o.append(float(np.mean(ch.measured[blk] - g * ch.expected[blk])))
-    if len(t) < 3:
+    k = len(times)
+    if k < 5:
         return None
-    tt, oo = np.array(t), np.array(o)
-    t0 = 0.0 if since_ns is None else (since_ns - int(ch.t_ns[0])) * 1e-9
-    x = tt - tt.mean()
-    sxx = float(np.dot(x, x))
-    if sxx <= 0:
-        return None
-    rate = float(np.dot(x, oo - oo.mean()) / sxx)
-    k = len(t)
-    o0 = float(oo.mean() + rate * (t0 - tt.mean()))
-    ci = o0_ci = None
-    if k >= 4:
-        resid = oo - oo.mean() - rate * x
-        s2 = float(np.dot(resid, resid) / (k - 2))
-        tq = float(stats.t.ppf(0.975, k - 2))
-        ci = tq * float(np.sqrt(s2 / sxx))
-        o0_ci = tq * float(np.sqrt(s2 * (1.0 / k + (t0 - tt.mean()) ** 2 / sxx)))
-    return Drift(rate, ci, round(t0, 3), k, o0, o0_ci)
+    oo = np.array(o)
+    tt = np.array([float(np.mean(ts)) for ts in times])
+
+    def ramp_fit(since: float) -> tuple[float, float, float, float]:
+        # Each block's mean of max(t - since, 0) over its own frames: a block that straddles the onset
+        # holds part of the ramp, and the onset is found finer than a block.
+        x = np.array([float(np.mean(np.maximum(ts - since, 0.0))) for ts in times])
+        (o0, rate), *_ = np.linalg.lstsq(np.column_stack([np.ones(k), x]), oo, rcond=None)
+        xc = x - x.mean()
+        return float(np.sum((oo - o0 - rate * x) ** 2)), float(o0), float(rate), float(np.dot(xc, xc))
+
+    # Onsets at the block times (at least three blocks on the ramp), then refined around the best one.
+    coarse = [0.0, *tt[: k - 4].tolist()]
+    j = int(np.argmin([ramp_fit(c)[0] for c in coarse]))
+    lo, hi = coarse[max(j - 1, 0)], coarse[min(j + 1, len(coarse) - 1)]
+    fine = np.linspace(lo, hi, 21)
+    profile = np.array([ramp_fit(float(c))[0] for c in fine])
+    since = float(fine[int(np.argmin(profile))])
+    rss, _, rate, sxx = ramp_fit(since)
+    # The onsets the blocks do not tell apart (a profile within an F(1, k - 3) of ~4 of the best, widened
+    # by a grid step): the level before the ramp is only known to the rate times this.
+    near = fine[profile <= rss * (1.0 + 4.0 / (k - 3))]
+    since_ci = float(max(since - near.min(), near.max() - since)) + float(fine[1] - fine[0])
+    step_rss = min(
+        float(np.sum((oo[:i] - oo[:i].mean()) ** 2) + np.sum((oo[i:] - oo[i:].mean()) ** 2))
+        for i in range(1, k)
+    )
+    tq = float(stats.t.ppf(0.975, k - 3))
+    ci = tq * float(np.sqrt(rss / (k - 3) / sxx)) if sxx > 0 else None
+    return Drift(rate, ci, round(since, 3), k, round(since_ci, 3)), rss < step_rss
 
 
-def _significant_trend(d: Drift | None, o_ci: float, ch: ChannelResidual, sw_mask: np.ndarray) -> bool:
-    """A trend the offset's interval cannot hold: the rate's interval excludes 0 and the change over the
-    fitted span exceeds the offset's interval and the swing trust floor."""
-    if d is None or d.rate_ci95 is None or not np.isfinite(o_ci):
+def _significant_trend(
+    d: tuple[Drift, bool] | None, o_ci: float, ch: ChannelResidual, sw_mask: np.ndarray, found: bool
+) -> bool:
+    """A ramp the offset cannot hold: the rate's interval excludes 0 and a ramp explains the swing offsets
+    better than a step; without a drift finding, also a change over the ramp beyond twice the offset's
+    interval and beyond the swing trust floor (a healthy channel's slow wander is not a drift)."""
+    if d is None or d[0].rate_ci95 is None or not d[1]:
         return False
+    drift = d[0]
+    if drift.rate_ci95 is None or abs(drift.rate) <= drift.rate_ci95:
+        return False
+    if found:
+        return True
     idx = np.flatnonzero(sw_mask)
-    span = (int(ch.t_ns[idx[-1]]) - int(ch.t_ns[idx[0]])) * 1e-9
-    change = abs(d.rate) * span
-    return abs(d.rate) > d.rate_ci95 and change > max(2 * o_ci, FLOORS.swing * ch.load_scale)
+    change = abs(drift.rate) * ((int(ch.t_ns[idx[-1]]) - int(ch.t_ns[0])) * 1e-9 - drift.since_s)
+    held = 2 * o_ci if np.isfinite(o_ci) else 0.0
+    return change > max(held, FLOORS.swing * ch.load_scale)
 
 
-def _finish(p: _Partial, share: float | None, model: str) -> ChannelCalibration:
-    """The whole budget of one channel, ``share``: the estimate's error as a share of the vertical load it
-    carries in swing (from its sensor's fz: stance disagreement scaled by the swing-to-stance load ratio)."""
+def _finish(
+    p: _Partial, error_share: float | None, swing_load: float | None, common_gain: float, model: str
+) -> ChannelCalibration:
+    """The whole budget of one channel. ``error_share``: the estimate's error on this channel per newton of
+    vertical load, the larger of the two feet's (stance disagreement over the stance load: a tilt or a mass
+    error of the estimate is common to both feet, and each foot sees its own sample of it); ``swing_load``:
+    the sensor's vertical load in swing (its foot's weight), to which the share applies; ``common_gain``:
+    the gain that all force sensors share with the model's mass (|mass ratio - 1|), not one sensor's."""
     c = p.cal
-    o_sys = p.halves + (p.stance_disagreement * share if share is not None else 0.0)
+    o_sys = p.halves
+    if error_share is not None and swing_load is not None:
+        o_sys += error_share * swing_load
+    g_ci = None
+    g_sys = None
+    if c.gain is not None:
+        g_sys = (c.gain_systematic or 0.0) + common_gain
+        g_ci = (c.gain_statistical_ci95 or 0.0) + g_sys
+        # The offset is pinned at the fitted gain: the gain's own uncertainty moves it by the swing load.
+        o_sys += (g_ci if np.isfinite(g_ci) else 0.0) * abs(p.swing_expected)
     o_ci = c.offset_statistical_ci95 + o_sys
     reasons = []
     off_det = True
@@ -344,21 +386,19 @@ def _finish(p: _Partial, share: float | None, model: str) -> ChannelCalibration:
         reasons.append(
             f"offset interval ±{o_ci:.3g} wider than the swing trust floor {FLOORS.swing * c.load_scale:.3g}"
         )
-    g_ci = None
     gain_det = True
-    if c.gain is not None:
-        g_ci = (c.gain_statistical_ci95 or 0.0) + (c.gain_systematic or 0.0)
-        if not np.isfinite(g_ci) or g_ci > FLOORS.stance(model):
-            gain_det = False
-            reasons.append(
-                f"the estimate's stance error is {100 * (c.gain_systematic or 0):.1f} % of the load it "
-                f"explains: gain interval ±{g_ci:.3g} wider than the stance trust floor {FLOORS.stance(model):.3g}"
-            )
+    if g_ci is not None and (not np.isfinite(g_ci) or g_ci > FLOORS.stance(model)):
+        gain_det = False
+        reasons.append(
+            f"the estimate's stance error is {100 * (c.gain_systematic or 0):.1f} % of the load it explains: "
+            f"gain interval ±{g_ci:.3g} wider than the stance trust floor {FLOORS.stance(model):.3g}"
+        )
     return replace(
         c,
         offset_ci95=o_ci,
         offset_systematic=o_sys,
         gain_ci95=g_ci,
+        gain_systematic=g_sys,
         offset_determined=off_det,
         gain_determined=gain_det,
         reason="; ".join(reasons) or None,
@@ -379,8 +419,8 @@ def calibrate_channel(
         return None
     share = None
     if p.vertical_swing is not None and p.vertical_stance:
-        share = p.vertical_swing / p.vertical_stance
-    return _finish(p, share, model)
+        share = p.stance_disagreement / p.vertical_stance
+    return _finish(p, share, p.vertical_swing, 0.0, model)
 
 
 def calibrate(
@@ -388,12 +428,14 @@ def calibrate(
     onsets_ns: dict[tuple[str, str], int],
     drifts: set[tuple[str, str]] | None = None,
     model: str = "centroidal",
+    common_gain: float = 0.0,
 ) -> list[ChannelCalibration]:
     """Calibration of every F/T channel (pressure points are judged through combinations, not calibrated).
 
     ``onsets_ns``: (sensor, channel) -> onset of the latest offset/gain finding on it, if any; ``drifts``:
-    the channels with a drift finding. Each channel is fitted as it is read; the systematic part waits for
-    its sensor's fz (the vertical loads in swing and stance).
+    the channels with a drift finding; ``common_gain``: |mass ratio - 1| (``_finish``). Each channel is
+    fitted as it is read; the systematic part waits for every sensor's fz (the vertical loads in swing and
+    stance) and for the same channel of the other feet (the estimate's error they share).
     """
     parts: list[_Partial] = []
     drifts = drifts or set()
@@ -404,11 +446,16 @@ def calibrate(
             if p is not None:
                 parts.append(p)
         del ch  # before the next channel is read (a streamed audit reads each from disk)
+    loads = {p.cal.sensor: (p.vertical_swing, p.vertical_stance) for p in parts if p.cal.channel == "fz"}
     share: dict[str, float] = {}
     for p in parts:
-        if p.vertical_swing is not None and p.vertical_stance:
-            share[p.cal.sensor] = p.vertical_swing / p.vertical_stance
-    return [_finish(p, share.get(p.cal.sensor), model) for p in parts]
+        v_sw, v_st = loads.get(p.cal.sensor, (None, None))
+        if v_st:
+            share[p.cal.channel] = max(share.get(p.cal.channel, 0.0), p.stance_disagreement / v_st)
+    return [
+        _finish(p, share.get(p.cal.channel), loads.get(p.cal.sensor, (None, None))[0], common_gain, model)
+        for p in parts
+    ]
 
 
 def mass_consistency(
@@ -438,9 +485,10 @@ def calibrate_trial(
     model: str = "centroidal",
 ) -> tuple[list[ChannelCalibration], MassConsistency | None]:
     """Per-channel offset/gain (fitted since the latest offset finding on that channel) and the model's mass
-    consistency (on frames where no F/T sensor is under suspicion). ``start_ns`` / ``end_ns``: the log's span,
-    the origin and the open end of the findings' times; ``model``: the estimator's (its stance trust floor
-    decides whether a gain is determined)."""
+        consistency (on frames where no F/T sensor is under suspicion), computed first: a gain all sensors share
+    with the model's mass is budgeted as the estimate's, not a sensor's. ``start_ns`` / ``end_ns``: the log's span,
+        the origin and the open end of the findings' times; ``model``: the estimator's (its stance trust floor
+        decides whether a gain is determined)."""
     onsets: dict[tuple[str, str], int] = {}
     drifts: set[tuple[str, str]] = set()
     ft_names = {s.name for s in config.ft_sensors}
@@ -454,14 +502,19 @@ def calibrate_trial(
         if f.sensor in ft_names:
             f_end = end_ns if f.end_s is None else start_ns + int(round(f.end_s * 1e9))
             suspicious |= (est.t_ns >= f_start) & (est.t_ns <= f_end)
-    calibration = calibrate(channels, onsets, drifts, model)
+    mass = _mass_check(config, est, suspicious)
+    common = 0.0 if mass is None or not np.isfinite(mass.ratio) else abs(mass.ratio - 1.0)
+    return calibrate(channels, onsets, drifts, model, common), mass
+
+
+def _mass_check(config: RobotConfig, est: EstimateArrays, suspicious: np.ndarray) -> MassConsistency | None:
     ft_present = set(est.measured_ft_wrench_sole)
     if {s.foot for s in config.ft_sensors if s.name in ft_present} != set(config.feet):
-        return calibration, None  # the sum over all feet needs a sensor on every foot
+        return None  # the sum over all feet needs a sensor on every foot
     measured = np.zeros(est.t_ns.shape)  # the sensors' Fz summed as sum() adds them (0 + the first, ...)
     for s in config.ft_sensors:
         if s.name in ft_present:
             measured += est.measured_ft_wrench_sole[s.name][:, 2]
     settled = est.t_ns >= est.t_ns[0] + int(START_UP_S * 1e9)
     valid = settled & ~suspicious
-    return calibration, mass_consistency(est.t_ns, measured, est.total_force_world[:, 2], valid)
+    return mass_consistency(est.t_ns, measured, est.total_force_world[:, 2], valid)
