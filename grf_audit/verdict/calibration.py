@@ -328,12 +328,18 @@ def _drift(ch: ChannelResidual, sw_mask: np.ndarray, g: float) -> tuple[Drift, b
     # by a grid step): the level before the ramp is only known to the rate times this.
     near = fine[profile <= rss * (1.0 + 4.0 / (k - 3))]
     since_ci = float(max(since - near.min(), near.max() - since)) + float(fine[1] - fine[0])
+
     step_rss = min(
         float(np.sum((oo[:i] - oo[:i].mean()) ** 2) + np.sum((oo[i:] - oo[i:].mean()) ** 2))
         for i in range(1, k)
     )
+    # The rate's interval given the onset, widened by how far the rate moves over the onsets the blocks do
+    # not tell apart (and one grid step beyond them).
+    step = float(fine[1] - fine[0])
+    others = [ramp_fit(float(c))[2] for c in (near.min() - step, near.max() + step)]
+    rate_sys = max(abs(r - rate) for r in others)
     tq = float(stats.t.ppf(0.975, k - 3))
-    ci = tq * float(np.sqrt(rss / (k - 3) / sxx)) if sxx > 0 else None
+    ci = tq * float(np.sqrt(rss / (k - 3) / sxx)) + rate_sys if sxx > 0 else None
     return Drift(rate, ci, round(since, 3), k, round(since_ci, 3)), rss < step_rss
 
 
