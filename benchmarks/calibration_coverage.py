@@ -14,7 +14,8 @@ A fit that starts before an injected fault's onset mixes two sensors (the truth 
 are counted apart ("mixed") and not scored. Channels under a profile's cross-talk (fx reading k * fz) are not
 scored either: an offset-and-gain fit does not model it. Prints, per profile and channel (both sensors
 pooled), how often the interval holds the truth, over all channels and over the determined ones, the share
-determined and the median half-width; then the gains and the drift rates. ~3-4 s a trial on one core.
+determined and the determined ones' median half-width; the same for the gains; then the drift rates.
+~3-5 s a trial on one core (the default, 64 trials on 2 jobs: 3-6 min).
 """
 
 from __future__ import annotations
@@ -144,24 +145,24 @@ def report(results: list[dict[str, Any]]) -> str:
         for row in r["rows"]:
             by[(r["profile"], row["channel"])].append(row)
     lines.append(
-        "| profile | channel | offset in 95 % interval | of the determined | offset determined | median ± "
-        "| gain in 95 % interval | gain determined | not scored (mixed, cross-talk) |"
+        "| profile | channel | offset in its 95 % interval | of the determined | offset determined | median ± "
+        "| gain in its 95 % interval | of the determined | gain determined | not scored |"
     )
-    lines.append("|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    lines.append("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for (profile, ch), rows in sorted(by.items(), key=lambda kv: (kv[0][0], CHANNELS.index(kv[0][1]))):
         scored = [r for r in rows if not r["mixed"]]
         det = [r for r in scored if r["offset_determined"]]
         gains = [r for r in scored if "gain_in" in r]
+        gdet = [r for r in gains if r["gain_determined"]]
         unit = "N" if ch.startswith("f") else "N·m"
-        hw = [r["offset_halfwidth"] for r in scored if np.isfinite(r["offset_halfwidth"])]
+        hw = [r["offset_halfwidth"] for r in det]
         lines.append(
             f"| {profile} | {ch} | {_pct(sum(r['offset_in'] for r in scored), len(scored))} "
-            f"| {_pct(sum(r['offset_in'] for r in det), len(det))} "
-            f"| {_pct(len(det), len(scored))} "
-            f"| {np.median(hw):.3g} {unit} | {_pct(sum(r['gain_in'] for r in gains), len(gains))} "
-            f"| {_pct(sum(r['gain_determined'] for r in gains), len(gains))} | {len(rows) - len(scored)} |"
-            if hw
-            else f"| {profile} | {ch} | – | – | – | – | – | – | {len(rows) - len(scored)} |"
+            f"| {_pct(sum(r['offset_in'] for r in det), len(det))} | {_pct(len(det), len(scored))} "
+            f"| {f'{np.median(hw):.2g} {unit}' if hw else '–'} "
+            f"| {_pct(sum(r['gain_in'] for r in gains), len(gains))} "
+            f"| {_pct(sum(r['gain_in'] for r in gdet), len(gdet))} | {_pct(len(gdet), len(gains))} "
+            f"| {len(rows) - len(scored)} |"
         )
     for profile in sorted({r["profile"] for r in results}):
         rates = [row for r in results if r["profile"] == profile for row in r["rows"] if "rate_found" in row]
@@ -200,8 +201,8 @@ def main() -> None:
     if a.misses:
         for r in results:
             for row in r["rows"]:
-                out = not row["offset_in"] or not row.get("gain_in", True) or not row.get("rate_in", True)
-                if out and not row["mixed"]:
+                out = not row["offset_in"] or not (row.get("gain_in", True) or not row["gain_determined"])
+                if (out and not row["mixed"]) or not row.get("rate_in", True):
                     print(f"miss: {r['name']} {row['sensor']}.{row['channel']}: {row['text']}")
     print(f"\n{len(cases)} trials of {a.duration:g} s in {time.perf_counter() - t0:.0f} s ({a.jobs} jobs)")
 

@@ -202,6 +202,8 @@ class _Partial:
     vertical_swing: float | None  # fz channel only: mean |expected| in swing and stance
     vertical_stance: float | None
     swing_expected: float  # mean expected value in swing: how far a gain error moves the offset
+    offset_unit_gain: float  # the swing-pinned offset at gain 1, for a gain the trial does not determine
+    halves_unit_gain: float  # ``halves`` at gain 1
 
 
 def _fit_channel(
@@ -242,13 +244,8 @@ def _fit_channel(
     # from the swing-pinned one is the estimate's error under load.
     r_st = (m[st] - g * e[st]) if st.size else np.empty(0)
     disagreement = abs(float(np.mean(r_st)) - o) if r_st.size else 0.0
-    half = sw.size // 2
-    halves = (
-        abs(float(np.mean(m[sw[:half]] - g * e[sw[:half]])) - float(np.mean(m[sw[half:]] - g * e[sw[half:]])))
-        / 2
-        if half >= MIN_BLOCK_FRAMES
-        else 0.0
-    )
+    halves = _halves(sw, m, e, g) + _early_late(sw, m, e, g)
+    halves_unit_gain = _halves(sw, m, e, 1.0) + _early_late(sw, m, e, 1.0) if with_gain else halves
     g_sys = None
     if with_gain:
         res = m[st] - o - g * e[st]
@@ -288,7 +285,41 @@ def _fit_channel(
     if ch.channel == "fz":
         v_sw = float(np.mean(np.abs(e[sw])))
         v_st = float(np.mean(np.abs(e[st]))) if st.size else None
-    return _Partial(cal, disagreement, halves, v_sw, v_st, float(np.mean(e[sw])))
+    return _Partial(
+        cal,
+        disagreement,
+        halves,
+        v_sw,
+        v_st,
+        float(np.mean(e[sw])),
+        float(np.mean(m[sw] - e[sw])),
+        halves_unit_gain,
+    )
+
+
+def _halves(sw: np.ndarray, m: np.ndarray, e: np.ndarray, g: float) -> float:
+    """Half the difference of the swing offsets of the trial's two halves (what does not stay put)."""
+    half = sw.size // 2
+    if half < MIN_BLOCK_FRAMES:
+        return 0.0
+    a, b = sw[:half], sw[half:]
+    return abs(float(np.mean(m[a] - g * e[a])) - float(np.mean(m[b] - g * e[b]))) / 2
+
+
+def _early_late(sw: np.ndarray, m: np.ndarray, e: np.ndarray, g: float) -> float:
+    """Half the difference of the swing offset in the first and the second half of each swing: what the
+    estimate gets wrong next to a contact change (a filtered reading's tail after lift-off, a touchdown seen
+    early) biases the swing mean by about that much, where a sensor's offset is the same all through."""
+    if sw.size < 2 * MIN_BLOCK_FRAMES:
+        return 0.0
+    starts = np.flatnonzero(np.diff(sw, prepend=sw[0] - 2) > 1)  # first frame of each run of swing frames
+    ends = np.append(starts[1:], sw.size)
+    pos = np.arange(sw.size) - np.repeat(starts, ends - starts)
+    early = pos < np.repeat((ends - starts) / 2.0, ends - starts)
+    if early.sum() < MIN_BLOCK_FRAMES or (~early).sum() < MIN_BLOCK_FRAMES:
+        return 0.0
+    r = m[sw] - g * e[sw]
+    return abs(float(np.mean(r[early])) - float(np.mean(r[~early]))) / 2
 
 
 def _drift(ch: ChannelResidual, sw_mask: np.ndarray, g: float) -> tuple[Drift, bool] | None:
@@ -376,11 +407,20 @@ def _finish(
         o_sys += error_share * swing_load
     g_ci = None
     g_sys = None
+    offset = c.offset
+    gain_det = True
     if c.gain is not None:
         g_sys = (c.gain_systematic or 0.0) + common_gain
         g_ci = (c.gain_statistical_ci95 or 0.0) + g_sys
-        # The offset is pinned at the fitted gain: the gain's own uncertainty moves it by the swing load.
-        o_sys += (g_ci if np.isfinite(g_ci) else 0.0) * abs(p.swing_expected)
+        gain_det = bool(np.isfinite(g_ci)) and g_ci <= FLOORS.stance(model)
+        if gain_det:
+            # The offset is pinned at the fitted gain: the gain's own uncertainty moves it by the swing load.
+            o_sys += g_ci * abs(p.swing_expected)
+        else:
+            # A gain the trial cannot pin is mostly the estimate's stance error: the offset is the one a
+            # healthy gain (1) gives, not one pinned at that gain.
+            offset = p.offset_unit_gain
+            o_sys += p.halves_unit_gain - p.halves
     o_ci = c.offset_statistical_ci95 + o_sys
     reasons = []
     off_det = True
@@ -392,15 +432,14 @@ def _finish(
         reasons.append(
             f"offset interval ±{o_ci:.3g} wider than the swing trust floor {FLOORS.swing * c.load_scale:.3g}"
         )
-    gain_det = True
-    if g_ci is not None and (not np.isfinite(g_ci) or g_ci > FLOORS.stance(model)):
-        gain_det = False
+    if g_ci is not None and not gain_det:
         reasons.append(
             f"the estimate's stance error is {100 * (c.gain_systematic or 0):.1f} % of the load it explains: "
             f"gain interval ±{g_ci:.3g} wider than the stance trust floor {FLOORS.stance(model):.3g}"
         )
     return replace(
         c,
+        offset=offset,
         offset_ci95=o_ci,
         offset_systematic=o_sys,
         gain_ci95=g_ci,
