@@ -253,7 +253,7 @@ def _fit_channel(
     from_s = 0.0 if since_ns is None else round((since_ns - int(ch.t_ns[0])) * 1e-9, 3)
     sw_all = ch.swing & np.isfinite(ch.measured) & np.isfinite(ch.expected)
     ramp = _drift(ch, sw_all, g) if trend else None
-    if ramp is not None and _significant_trend(ramp, o_stat, ch, sw_all, drift_found):
+    if ramp is not None and _significant_trend(ramp, ch, sw_all, drift_found):
         # A drifting offset has no one value: the channel less its ramp is fitted again over the whole
         # trial, so that the offset (the level before the ramp, its value at since_s) and its budget are
         # those of the sensor without the drift.
@@ -375,11 +375,11 @@ def _drift(ch: ChannelResidual, sw_mask: np.ndarray, g: float) -> tuple[Drift, b
 
 
 def _significant_trend(
-    d: tuple[Drift, bool] | None, o_ci: float, ch: ChannelResidual, sw_mask: np.ndarray, found: bool
+    d: tuple[Drift, bool] | None, ch: ChannelResidual, sw_mask: np.ndarray, found: bool
 ) -> bool:
     """A ramp the offset cannot hold: the rate's interval excludes 0 and a ramp explains the swing offsets
-    better than a step; without a drift finding, also a change over the ramp beyond twice the offset's
-    interval and beyond the swing trust floor (a healthy channel's slow wander is not a drift)."""
+    better than a step; without a drift finding, also a change over the ramp beyond the swing trust floor
+    (a healthy channel's slow wander is not a drift)."""
     if d is None or d[0].rate_ci95 is None or not d[1]:
         return False
     drift = d[0]
@@ -387,10 +387,10 @@ def _significant_trend(
         return False
     if found:
         return True
+    # Not the offset's interval: a drift widens its own batch means, and would hide itself.
     idx = np.flatnonzero(sw_mask)
     change = abs(drift.rate) * ((int(ch.t_ns[idx[-1]]) - int(ch.t_ns[0])) * 1e-9 - drift.since_s)
-    held = 2 * o_ci if np.isfinite(o_ci) else 0.0
-    return change > max(held, FLOORS.swing * ch.load_scale)
+    return change > FLOORS.swing * ch.load_scale
 
 
 def _finish(
@@ -413,12 +413,12 @@ def _finish(
         g_sys = (c.gain_systematic or 0.0) + common_gain
         g_ci = (c.gain_statistical_ci95 or 0.0) + g_sys
         gain_det = bool(np.isfinite(g_ci)) and g_ci <= FLOORS.stance(model)
-        if gain_det:
+        if gain_det or (np.isfinite(g_ci) and abs(c.gain - 1.0) > g_ci):
             # The offset is pinned at the fitted gain: the gain's own uncertainty moves it by the swing load.
             o_sys += g_ci * abs(p.swing_expected)
         else:
-            # A gain the trial cannot pin is mostly the estimate's stance error: the offset is the one a
-            # healthy gain (1) gives, not one pinned at that gain.
+            # A gain the trial cannot tell from 1 is mostly the estimate's stance error: the offset is the one
+            # a healthy gain (1) gives, not one pinned at that gain.
             offset = p.offset_unit_gain
             o_sys += p.halves_unit_gain - p.halves
     o_ci = c.offset_statistical_ci95 + o_sys
