@@ -57,8 +57,17 @@ T_95 = 2.0  # two-sided 95 % for the mass ratio's block counts (within 15 % of a
 MASS_RATIO_TOLERANCE = 0.005  # beyond this, with a 95 % interval that excludes 1, the model's mass is off
 MIN_GAIN_RANGE = 0.1  # a gain is fitted only where the expected value spans this much of the load scale
 MIN_BLOCKS = 3  # fewer independent blocks give no interval at all
-MIN_BLOCK_FRAMES = 50
-MIN_DRIFT_BLOCK_FRAMES = 20
+# Observable time a block needs for its estimate to count (50 and 20 frames at 1 kHz; a log whose timeline is
+# its 100 Hz encoders' has a tenth of the frames in the same time).
+MIN_BLOCK_S = 0.05
+MIN_DRIFT_BLOCK_S = 0.02
+
+
+def _frames(t_ns: np.ndarray, seconds: float) -> int:
+    """How many frames of this timeline make ``seconds`` (at least 5)."""
+    head = t_ns[: min(t_ns.shape[0], 10_001)]
+    dt = float(np.median(np.diff(head))) * 1e-9 if head.shape[0] > 1 else 1e-3
+    return max(5, int(round(seconds / max(dt, 1e-6))))
 
 
 @dataclass(frozen=True)
@@ -218,6 +227,7 @@ def _fit_channel(
         return None
     m, e = ch.measured, ch.expected
     sw, st = np.flatnonzero(sw_mask), np.flatnonzero(st_mask)
+    n_min = _frames(ch.t_ns, MIN_BLOCK_S)
     with_gain = bool(st.size) and bool(
         np.ptp(e[np.flatnonzero(sw_mask | st_mask)]) > MIN_GAIN_RANGE * ch.load_scale
     )
@@ -229,7 +239,7 @@ def _fit_channel(
     for blk in _blocks(ch.t_ns, sw_mask | st_mask):
         bs = blk[sw_mask[blk]]
         bt = blk[st_mask[blk]]
-        if bs.size < MIN_BLOCK_FRAMES or (with_gain and bt.size < MIN_BLOCK_FRAMES):
+        if bs.size < n_min or (with_gain and bt.size < n_min):
             continue
         f = _fit(m, e, bs, bt, with_gain)
         if f is not None:
@@ -244,8 +254,10 @@ def _fit_channel(
     # from the swing-pinned one is the estimate's error under load.
     r_st = (m[st] - g * e[st]) if st.size else np.empty(0)
     disagreement = abs(float(np.mean(r_st)) - o) if r_st.size else 0.0
-    halves = _halves(sw, m, e, g) + _early_late(sw, m, e, g)
-    halves_unit_gain = _halves(sw, m, e, 1.0) + _early_late(sw, m, e, 1.0) if with_gain else halves
+    halves = _halves(sw, m, e, g, n_min) + _early_late(sw, m, e, g, n_min)
+    halves_unit_gain = (
+        _halves(sw, m, e, 1.0, n_min) + _early_late(sw, m, e, 1.0, n_min) if with_gain else halves
+    )
     g_sys = None
     if with_gain:
         res = m[st] - o - g * e[st]
@@ -297,26 +309,26 @@ def _fit_channel(
     )
 
 
-def _halves(sw: np.ndarray, m: np.ndarray, e: np.ndarray, g: float) -> float:
+def _halves(sw: np.ndarray, m: np.ndarray, e: np.ndarray, g: float, n_min: int) -> float:
     """Half the difference of the swing offsets of the trial's two halves (what does not stay put)."""
     half = sw.size // 2
-    if half < MIN_BLOCK_FRAMES:
+    if half < n_min:
         return 0.0
     a, b = sw[:half], sw[half:]
     return abs(float(np.mean(m[a] - g * e[a])) - float(np.mean(m[b] - g * e[b]))) / 2
 
 
-def _early_late(sw: np.ndarray, m: np.ndarray, e: np.ndarray, g: float) -> float:
+def _early_late(sw: np.ndarray, m: np.ndarray, e: np.ndarray, g: float, n_min: int) -> float:
     """Half the difference of the swing offset in the first and the second half of each swing: what the
     estimate gets wrong next to a contact change (a filtered reading's tail after lift-off, a touchdown seen
     early) biases the swing mean by about that much, where a sensor's offset is the same all through."""
-    if sw.size < 2 * MIN_BLOCK_FRAMES:
+    if sw.size < 2 * n_min:
         return 0.0
     starts = np.flatnonzero(np.diff(sw, prepend=sw[0] - 2) > 1)  # first frame of each run of swing frames
     ends = np.append(starts[1:], sw.size)
     pos = np.arange(sw.size) - np.repeat(starts, ends - starts)
     early = pos < np.repeat((ends - starts) / 2.0, ends - starts)
-    if early.sum() < MIN_BLOCK_FRAMES or (~early).sum() < MIN_BLOCK_FRAMES:
+    if early.sum() < n_min or (~early).sum() < n_min:
         return 0.0
     r = m[sw] - g * e[sw]
     return abs(float(np.mean(r[early])) - float(np.mean(r[~early]))) / 2
@@ -329,8 +341,9 @@ def _drift(ch: ChannelResidual, sw_mask: np.ndarray, g: float) -> tuple[Drift, b
     (level, rate, onset); and whether that ramp explains the blocks better than the best step does (a bias
     found late would otherwise pass for a drift, and a drift for a late bias)."""
     times, o = [], []
+    n_min = _frames(ch.t_ns, MIN_DRIFT_BLOCK_S)
     for blk in _blocks(ch.t_ns, sw_mask, DRIFT_BLOCK_S):
-        if blk.size >= MIN_DRIFT_BLOCK_FRAMES:
+        if blk.size >= n_min:
             times.append((ch.t_ns[blk] - ch.t_ns[0]) * 1e-9)
             o.append(float(np.mean(ch.measured[blk] - g * ch.expected[blk])))
     k = len(times)
