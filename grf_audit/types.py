@@ -61,6 +61,18 @@ class PressureStream:
 
 
 @dataclass(frozen=True)
+class PoseStream:
+    """Motion capture of one body: geometry_msgs/msg/PoseStamped (or TransformStamped, nav_msgs/msg/Odometry)
+    samples, the body's pose in the capture system's world frame ``frame_id``."""
+
+    topic: str
+    frame_id: str
+    t_ns: I64  # (n,)
+    position_world: F64  # (n, 3) m
+    orientation_xyzw: F64  # (n, 4) body frame in the world
+
+
+@dataclass(frozen=True)
 class TopicInfo:
     topic: str
     msgtype: str
@@ -79,7 +91,8 @@ class StreamIssue:
     """Something wrong with a stream that the audit works around and reports (the reader's findings).
 
     kind: "non_finite" | "gap" | "duplicate_stamps" | "non_monotonic" | "clock_jump" | "out_of_order" |
-    "started_late" | "stopped_early". Times are the log's clock, ns; ``detail`` is one line for the report.
+    "started_late" | "stopped_early" | "unusable" (an optional stream the audit leaves out: motion capture absent,
+    of another type or undecodable). Times are the log's clock, ns; ``detail`` is one line for the report.
     """
 
     topic: str
@@ -103,3 +116,4 @@ class TrialLog:
     pressures: dict[str, PressureStream] = field(default_factory=dict)  # keyed by topic
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)  # MCAP metadata records by name
     issues: tuple[StreamIssue, ...] = ()  # problems found in the audit's streams (``grf_audit.io.checks``)
+    mocap: PoseStream | None = None  # motion capture of the configured body, where the log has it

@@ -20,7 +20,18 @@ from numpy.typing import NDArray
 from rosbags.typesys.store import Typestore
 
 from grf_audit.io.cdr import CdrError, Layout, layout_of
-from grf_audit.types import F64, I64, ImuStream, JointStream, PressureStream, WrenchStream
+from grf_audit.types import F64, I64, ImuStream, JointStream, PoseStream, PressureStream, WrenchStream
+
+# Motion capture: the message types a body's pose is read from, and where each keeps its position and its
+# orientation (the fields' dotted paths, as the layouts name them).
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+TRANSFORM_STAMPED = "geometry_msgs/msg/TransformStamped"
+ODOMETRY = "nav_msgs/msg/Odometry"
+POSE_FIELDS = {
+    POSE_STAMPED: ("pose.position", "pose.orientation"),
+    TRANSFORM_STAMPED: ("transform.translation", "transform.rotation"),
+    ODOMETRY: ("pose.pose.position", "pose.pose.orientation"),
+}
 
 
 @dataclass
@@ -81,6 +92,7 @@ class ChannelDecoder:
         topic: str,
         layouts: list[Layout] | None = None,
         ros1: bool = False,
+        errors: list[str] | None = None,
     ) -> None:
         self.store = store  # the definitions the messages were written with (a ROS 1 bag's own, for ROS 1)
         self.type_name = type_name
@@ -92,13 +104,32 @@ class ChannelDecoder:
         self.layouts: list[Layout] = [] if layouts is None else layouts
         self.log_times: list[I64] = []
         self.count = 0
+        # An optional stream's decoder (motion capture) is tolerant: a message that does not decode is noted
+        # here (shared with the decoders of later batches) and the topic's messages are ignored from then on,
+        # where a required stream's error stops the read. None: not tolerant.
+        self.errors = errors
 
     def fresh(self) -> ChannelDecoder:
         """An empty decoder of the same topic that knows this one's message shapes."""
-        return ChannelDecoder(self.store, self.type_name, self.topic, self.layouts, self.ros1)
+        return ChannelDecoder(self.store, self.type_name, self.topic, self.layouts, self.ros1, self.errors)
+
+    @property
+    def broken(self) -> bool:
+        return bool(self.errors)
 
     def add(self, buf: NDArray[np.uint8], offsets: I64, lengths: I64, log_times: I64) -> None:
         """Messages whose data are ``buf[offsets[i] : offsets[i] + lengths[i]]``, logged at ``log_times``."""
+        if self.errors is None:
+            self._add(buf, offsets, lengths, log_times)
+            return
+        if self.errors:
+            return
+        try:
+            self._add(buf, offsets, lengths, log_times)
+        except CdrError as err:
+            self.errors.append(str(err))
+
+    def _add(self, buf: NDArray[np.uint8], offsets: I64, lengths: I64, log_times: I64) -> None:
         n = offsets.shape[0]
         positions = np.arange(self.count, self.count + n, dtype=np.int64)
         self.count += n
@@ -313,6 +344,18 @@ def wrench_stream(dec: ChannelDecoder, use_header: bool = True, sort: bool = Tru
     )
 
 
+def pose_stream(dec: ChannelDecoder, use_header: bool = True, sort: bool = True) -> PoseStream:
+    """Motion capture samples of any type of ``POSE_FIELDS``."""
+    position, orientation = POSE_FIELDS[dec.type_name]
+    t = stamps(dec, use_header)
+    p = _gather(dec, [f"{position}.{a}" for a in "xyz"])
+    q = _gather(dec, [f"{orientation}.{a}" for a in "xyzw"])
+    o = _order(t, sort)
+    return PoseStream(
+        topic=dec.topic, frame_id=_frame(dec), t_ns=t[o], position_world=p[o], orientation_xyzw=q[o]
+    )
+
+
 def pressure_stream(
     dec: ChannelDecoder,
     default_point_names: tuple[str, ...] | None = None,
@@ -380,6 +423,15 @@ class WrenchBatch:
 
 
 @dataclass(frozen=True)
+class PoseBatch:
+    topic: str
+    frame_id: str
+    t_ns: I64
+    position: list[NDArray]  # x, y, z
+    orientation: list[NDArray]  # x, y, z, w
+
+
+@dataclass(frozen=True)
 class PressureBatch:
     topic: str
     frame_id: str
@@ -428,6 +480,17 @@ def wrench_batch(dec: ChannelDecoder, use_header: bool = True) -> WrenchBatch:
     force = [only.column(f"wrench.force.{a}") for a in "xyz"]
     torque = [only.column(f"wrench.torque.{a}") for a in "xyz"]
     return WrenchBatch(dec.topic, _frame(dec), stamps(dec, use_header), force, torque)
+
+
+def pose_batch(dec: ChannelDecoder, use_header: bool = True) -> PoseBatch:
+    only = _single(dec)
+    if only is None:
+        s = pose_stream(dec, use_header, sort=False)
+        return PoseBatch(dec.topic, s.frame_id, s.t_ns, _cols(s.position_world), _cols(s.orientation_xyzw))
+    position, orientation = POSE_FIELDS[dec.type_name]
+    p = [only.column(f"{position}.{a}") for a in "xyz"]
+    q = [only.column(f"{orientation}.{a}") for a in "xyzw"]
+    return PoseBatch(dec.topic, _frame(dec), stamps(dec, use_header), p, q)
 
 
 def pressure_batch(

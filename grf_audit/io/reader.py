@@ -37,7 +37,15 @@ from rosbags.typesys.store import Typestore
 from grf_audit.errors import InputError
 from grf_audit.io import ros1_bag
 from grf_audit.io.cdr import CdrError
-from grf_audit.io.decode import ChannelDecoder, imu_batch, joint_batch, pressure_batch, wrench_batch
+from grf_audit.io.decode import (
+    POSE_FIELDS,
+    ChannelDecoder,
+    imu_batch,
+    joint_batch,
+    pose_batch,
+    pressure_batch,
+    wrench_batch,
+)
 from grf_audit.io.mcap_reader import LIBRARY_ERRORS, MAGIC, McapFile, McapFormatError
 from grf_audit.io.store import SpilledLog, SpillWriter
 from grf_audit.io.typestore import FOOT_PRESSURE, IMU, JOINT_STATE, WRENCH_STAMPED, default_typestore
@@ -59,6 +67,11 @@ class Selection:
     point_names: dict[str, tuple[str, ...]] = field(default_factory=dict)  # pressure topic -> config's names
     # F/T topic -> which of fx fy fz tx ty tz the configured sensor measures (absent: all six)
     wrench_measured: dict[str, tuple[bool, ...]] = field(default_factory=dict)
+    # Motion capture (optional): its topic and message type (one of decode.POSE_FIELDS), and the topics an
+    # audit was asked to read but cannot, with why (reported as "unusable" stream issues, never an error).
+    mocap: str | None = None
+    mocap_type: str = ""
+    unusable: dict[str, str] = field(default_factory=dict)
 
     def wanted(self) -> dict[str, str]:
         """topic -> expected message type."""
@@ -69,7 +82,31 @@ class Selection:
             out[self.joints] = JOINT_STATE
         out.update({t: WRENCH_STAMPED for t in self.wrenches})
         out.update({t: FOOT_PRESSURE for t in self.pressures})
+        if self.mocap:
+            out[self.mocap] = self.mocap_type
         return out
+
+    def select_mocap(self, topic: str | None, types: dict[str, str], source: str) -> None:
+        """Read ``topic`` as motion capture when the log has it with a pose type; else say why not."""
+        self.mocap, self.mocap_type = None, ""
+        if topic is None:
+            return
+        typ = types.get(topic)
+        if typ is None:
+            self.unusable[topic] = f"motion capture topic of {source} absent from the log: not used"
+        elif typ not in POSE_FIELDS:
+            self.unusable[topic] = (
+                f"motion capture topic of {source} is {typ}, not one of {', '.join(sorted(POSE_FIELDS))}: "
+                "not used"
+            )
+        else:
+            self.mocap, self.mocap_type = topic, typ
+
+    def drop_mocap(self, why: str) -> None:
+        """Give up the motion capture stream (it is optional: reported, the audit goes on without it)."""
+        if self.mocap:
+            self.unusable[self.mocap] = f"motion capture not used: {why}"
+        self.mocap, self.mocap_type = None, ""
 
 
 def detect_format(path: str | Path) -> str:
@@ -121,6 +158,8 @@ def select_topics(
         for f in config.ft_sensors:
             if not all(f.measured):
                 sel.wrench_measured[f.topic] = f.measured
+        if config.mocap is not None:
+            sel.select_mocap(config.mocap.topic, types, f"the robot configuration {config.source}")
         return sel
 
     def best(typ: str) -> str | None:
@@ -149,6 +188,16 @@ def _declared_channels(metadata: dict[str, dict[str, str]]) -> dict[str, tuple[b
         for t, chans in declared.items()
         if isinstance(t, str) and isinstance(chans, list) and any(c in chans for c in FT_CHANNELS)
     }
+
+
+def _declared_mocap(metadata: dict[str, dict[str, str]]) -> str | None:
+    """The motion capture topic the configuration the log carries declares (None: none). From the JSON
+    alone, as ``_declared_channels``: the audit validates the configuration once it has the log."""
+    try:
+        topic = json.loads(metadata[METADATA_NAME]["config"])["mocap"]["topic"]
+    except (KeyError, TypeError, ValueError):
+        return None
+    return topic if isinstance(topic, str) else None
 
 
 def require_configured_topics(types: dict[str, str], config: RobotConfig, path: str | Path) -> None:
@@ -205,7 +254,9 @@ def spill_log(
         if known is None:
             raise
         raise known from None
-    return SpilledLog(str(p), writer, tuple(sorted(infos, key=lambda i: i.topic)), metadata, sel.wanted())
+    return SpilledLog(
+        str(p), writer, tuple(sorted(infos, key=lambda i: i.topic)), metadata, sel.wanted(), sel.unusable
+    )
 
 
 def _input_error(path: Path, kind: str, err: BaseException) -> InputError | None:
@@ -291,12 +342,36 @@ def _spill_batch(
                 writer.add_imu(imu_batch(dec, use_header), log)
             elif topic == sel.joints:
                 writer.add_joints(joint_batch(dec, use_header), log)
+            elif topic == sel.mocap:
+                continue  # below
             elif topic in sel.wrenches:
                 writer.add_wrench(wrench_batch(dec, use_header), log, sel.wrench_measured.get(topic))
             elif topic in sel.pressures:
                 writer.add_pressure(pressure_batch(dec, sel.point_names.get(topic), use_header), log)
     except (CdrError, KeyError) as err:
         raise InputError(path, f"message does not match its schema: {err}") from None
+    mocap = decoders.get(sel.mocap) if sel.mocap else None
+    if mocap is None or mocap.count == 0 or mocap.broken:
+        return
+    try:  # optional: a stream that does not decode is reported and left out, the audit goes on
+        batch = pose_batch(mocap, use_header)
+    except (CdrError, KeyError, ValueError) as err:
+        assert mocap.errors is not None
+        mocap.errors.append(f"message does not match its schema: {err}")
+        return
+    writer.add_pose(batch, mocap.log_time())
+
+
+def _decoder(store: Typestore, typ: str, topic: str, sel: Selection, ros1: bool = False) -> ChannelDecoder:
+    """A topic's decoder: a tolerant one for the optional motion capture (``ChannelDecoder.errors``)."""
+    return ChannelDecoder(store, typ, topic, ros1=ros1, errors=[] if topic == sel.mocap else None)
+
+
+def _mocap_errors(sel: Selection, decoders: dict[str, ChannelDecoder]) -> None:
+    """Motion capture that failed to decode is dropped from the selection (its rows spilled so far with it)."""
+    dec = decoders.get(sel.mocap) if sel.mocap else None
+    if dec is not None and dec.errors:
+        sel.drop_mocap(dec.errors[0])
 
 
 def _read_mcap(
@@ -329,6 +404,9 @@ def _read_mcap(
             require_configured_topics(topic_types, config, path)
         else:  # the audit will take the log's own configuration: its sensors' channels apply already
             sel.wrench_measured = _declared_channels(mf.metadata)
+            sel.select_mocap(_declared_mocap(mf.metadata), topic_types, f"the log's metadata {METADATA_NAME}")
+        if sel.mocap and any(mf.channels[c].message_encoding != "cdr" for c in topic_channels[sel.mocap]):
+            sel.drop_mocap("its messages are not ROS 2 CDR")
         wanted = sel.wanted()
         store = typestore_from_schemas(
             [(s.name, s.encoding, s.data.decode("utf-8", errors="replace")) for s in mf.schemas.values()],
@@ -339,7 +417,7 @@ def _read_mcap(
                 enc = mf.channels[cid].message_encoding
                 if enc != "cdr":
                     raise InputError(path, f"topic {topic} is encoded as {enc!r}; grf_audit reads ROS 2 CDR")
-        decoders = {t: ChannelDecoder(store, typ, t) for t, typ in wanted.items()}
+        decoders = {t: _decoder(store, typ, t, sel) for t, typ in wanted.items()}
 
         def fresh() -> dict[int, ChannelDecoder]:
             decoders.update({t: d.fresh() for t, d in decoders.items()})
@@ -348,6 +426,7 @@ def _read_mcap(
         channels = {cid for t in wanted for cid in topic_channels[t]}
         for _ in mf.read_batches(fresh, channels):
             _spill_batch(path, sel, decoders, writer, use_header)
+        _mocap_errors(sel, decoders)
         return infos, mf.metadata, sel
 
 
@@ -404,12 +483,13 @@ def _read_bag(
                 infos = [_topic_info(t, ty, [bag.index[c] for c in ids[t]]) for t, ty in topic_types.items()]
                 if wanted:  # parsing the definitions costs: only to decode
                     store = bag.typestore([c for t in wanted for c in ids[t]])
-                    decoders.update({t: ChannelDecoder(store, ty, t, ros1=True) for t, ty in wanted.items()})
+                    decoders.update({t: _decoder(store, ty, t, sel, ros1=True) for t, ty in wanted.items()})
                 for batch in bag.batches({t: ids[t] for t in wanted}):
                     spill(batch.add_to)
             else:
-                decoders.update({t: ChannelDecoder(reader.typestore, ty, t) for t, ty in wanted.items()})
+                decoders.update({t: _decoder(reader.typestore, ty, t, sel) for t, ty in wanted.items()})
                 infos = _rosbag2_messages(reader, topic_types, wanted, spill)
+            _mocap_errors(sel, decoders)
         except InputError:
             raise
         except Exception as err:

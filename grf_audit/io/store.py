@@ -33,12 +33,13 @@ from typing import Any
 import numpy as np
 
 from grf_audit.io.checks import CHUNK_ROWS, check_stream
-from grf_audit.io.decode import ImuBatch, JointBatch, PressureBatch, WrenchBatch
+from grf_audit.io.decode import ImuBatch, JointBatch, PoseBatch, PressureBatch, WrenchBatch
 from grf_audit.types import (
     F64,
     I64,
     ImuStream,
     JointStream,
+    PoseStream,
     PressureStream,
     StreamIssue,
     TopicInfo,
@@ -185,7 +186,7 @@ def mapped(path: Path, dtype: np.dtype, shape: tuple[int, ...]) -> np.ndarray:
     return np.memmap(path, dtype=dtype, mode="r", shape=shape, order="F").view(np.ndarray)
 
 
-KINDS = ("imu", "joints", "wrench", "pressure")
+KINDS = ("imu", "joints", "wrench", "pressure", "mocap")
 _FLOAT = np.dtype(np.float64)
 _INT = np.dtype(np.int64)
 _BOOL = np.dtype(np.uint8)
@@ -311,6 +312,17 @@ class SpillWriter:
                 s.note_bad(name, [col for col, k in zip(cols, part, strict=True) if k], n)
         s.finish_batch(n)
 
+    def add_pose(self, b: PoseBatch, log_ns: I64) -> None:
+        s = self._stream("mocap", b.topic)
+        n = b.t_ns.shape[0]
+        self._stamps(s, b.t_ns, log_ns, b.frame_id)
+        for name, cols in (("pos", b.position), ("quat", b.orientation)):
+            for c, col in enumerate(cols):
+                s.append(f"{name}{c}", col)
+        # One flag for the pose: a marker body out of view is published as NaN by most capture drivers.
+        s.note_bad("pose", [*b.position, *b.orientation], n)
+        s.finish_batch(n)
+
     def add_pressure(self, b: PressureBatch, log_ns: I64) -> None:
         s = self._stream("pressure", b.topic)
         n = b.t_ns.shape[0]
@@ -349,6 +361,7 @@ class SpilledLog:
         topics: tuple[TopicInfo, ...],
         metadata: dict[str, dict[str, str]],
         roles: dict[str, str],  # topic -> kind, for the streams the audit reads
+        unusable: dict[str, str] | None = None,  # optional topic -> why it is not read (reported as issues)
     ) -> None:
         self.path = path
         self.directory = writer.directory
@@ -363,10 +376,17 @@ class SpilledLog:
         self.end_ns = max((i.last_ns for i in counted), default=0)
         self.index: dict[str, _Index] = {}
         issues: list[StreamIssue] = []
-        spans = [self._log_span(s) for s in self.streams.values()]
+        # The span the streams' late starts and early stops are judged against is the audit's required
+        # streams': an optional motion capture stream is judged against it, and never changes their issues.
+        spans = [self._log_span(s) for s in self.streams.values() if s.kind != "mocap"]
+        spans = spans or [self._log_span(s) for s in self.streams.values()]
         span = (min(a for a, _ in spans), max(b for _, b in spans)) if spans else (0, 0)
         for topic, s in self.streams.items():
             issues += self._index_and_check(topic, s, span)
+        issues += [
+            StreamIssue(topic, "unusable", self.start_ns, self.end_ns, why)
+            for topic, why in sorted((unusable or {}).items())
+        ]
         self.issues = tuple(issues)
 
     @staticmethod
@@ -425,7 +445,7 @@ class SpilledLog:
     def _keep_rows(self, s: _SpilledStream, fields: list[str]) -> Callable[[int, int], np.ndarray] | None:
         """Which of the rows [a, b) the estimator can use (reference signals; None for the audited ones):
         the IMU's finite samples, the joint states' rows finite in every joint ever reported."""
-        if s.kind == "imu":
+        if s.kind in ("imu", "mocap"):
             cols = [s.columns[f"@bad:{k}"] for k in fields]
 
             def imu_ok(a: int, b: int) -> np.ndarray:
@@ -482,6 +502,7 @@ class SpilledLog:
         joints: JointStream | None = None
         wrenches: dict[str, WrenchStream] = {}
         pressures: dict[str, PressureStream] = {}
+        mocap: PoseStream | None = None
         for topic, s in self.streams.items():
             ix = self.index[topic]
             a = 0 if lo_ns is None else ix.searchsorted(lo_ns)
@@ -528,6 +549,14 @@ class SpilledLog:
                         ]
                     )
                 joints = JointStream(topic=topic, names=tuple(s.names), t_ns=t, position=pos, velocity=vel)
+            elif s.kind == "mocap":
+                mocap = PoseStream(
+                    topic=topic,
+                    frame_id=s.frame_id,
+                    t_ns=t,
+                    position_world=cols("pos", 3),
+                    orientation_xyzw=cols("quat", 4),
+                )
             elif s.kind == "wrench":
                 wrenches[topic] = WrenchStream(
                     topic=topic,
@@ -545,7 +574,7 @@ class SpilledLog:
                     t_ns=t,
                     normal_force=cols("p", k),
                 )
-        return self._trial_log(imu, joints, wrenches, pressures)
+        return self._trial_log(imu, joints, wrenches, pressures, mocap)
 
     def _trial_log(
         self,
@@ -553,6 +582,7 @@ class SpilledLog:
         joints: JointStream | None,
         wrenches: dict[str, WrenchStream],
         pressures: dict[str, PressureStream],
+        mocap: PoseStream | None = None,
     ) -> TrialLog:
         return TrialLog(
             path=self.path,
@@ -565,6 +595,7 @@ class SpilledLog:
             pressures=pressures,
             metadata=self.metadata,
             issues=self.issues,
+            mocap=mocap,
         )
 
     def close(self) -> None:

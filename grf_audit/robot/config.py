@@ -100,6 +100,18 @@ class PressureConfig:
 
 
 @dataclass(frozen=True)
+class MocapConfig:
+    """Motion capture of the robot (``mocap``): a marker body tracked in the capture system's world frame,
+    read for the standing-still check (the base must not travel)."""
+
+    topic: str  # geometry_msgs/msg/PoseStamped, geometry_msgs/msg/TransformStamped or nav_msgs/msg/Odometry
+    body: str  # URDF link the marker body is fixed to
+
+    def to_json_dict(self) -> dict[str, Any]:
+        return {"topic": self.topic, "body": self.body}
+
+
+@dataclass(frozen=True)
 class RobotConfig:
     name: str
     urdf_xml: str
@@ -118,6 +130,7 @@ class RobotConfig:
     # URDF joints the log does not carry, held at 0 rad: ``urdf_xml`` has them turned into fixed joints.
     fixed_joints: tuple[str, ...] = ()
     use_header_stamps: bool = True  # stamp samples with their header stamps (else: the log times)
+    mocap: MocapConfig | None = None  # motion capture, where the robot was tracked; None: none
 
     def to_json_dict(self) -> dict[str, Any]:
         """The configuration as the JSON document it was read from (URDF not included)."""
@@ -153,6 +166,8 @@ class RobotConfig:
             doc["contact"] = self.contact
         if self.fixed_joints:
             doc["fixed_joints"] = list(self.fixed_joints)
+        if self.mocap is not None:
+            doc["mocap"] = self.mocap.to_json_dict()
         return doc
 
 
@@ -250,6 +265,12 @@ def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | N
                 source,
                 f"invalid robot configuration at {field_name}: {frame!r} is not a link or joint of the URDF",
             )
+    mocap = doc.get("mocap")
+    links = {str(e.get("name")) for e in root.findall("link")}
+    if mocap is not None and mocap["body"] not in links:
+        raise ConfigError(
+            source, f"invalid robot configuration at mocap/body: {mocap['body']!r} is not a link of the URDF"
+        )
     js = doc.get("joint_states", {})
     return RobotConfig(
         name=doc["name"],
@@ -287,6 +308,7 @@ def parse_config(doc: Any, urdf_xml: str | None, source: str, base_dir: Path | N
         contact=doc.get("contact"),
         fixed_joints=fixed,
         use_header_stamps=doc.get("stamps", "header") == "header",
+        mocap=None if mocap is None else MocapConfig(mocap["topic"], mocap["body"]),
     )
 
 

@@ -173,8 +173,9 @@ def quiet_frames(
 
 def quiet_from_log(t_ns: I64, log: TrialLog) -> NDArray[np.bool_]:
     """``quiet_frames`` on the frames ``t_ns`` from a log's own joint and IMU streams (each interpolated to
-    the frames; joint velocities differenced from the positions where the log has none). All False without
-    both streams."""
+    the frames; joint velocities differenced from the positions where the log has none), and from its motion
+    capture where it has one (``TrialLog.mocap``: the tracked body's position interpolated to the frames, as
+    ``base_position_world``). All False without both joint and IMU streams."""
     n = t_ns.shape[0]
     if log.imu is None or log.joints is None or log.imu.t_ns.size < 2 or log.joints.t_ns.size < 2:
         return np.zeros(n, dtype=bool)
@@ -189,8 +190,21 @@ def quiet_from_log(t_ns: I64, log: TrialLog) -> NDArray[np.bool_]:
         ts, tf = (src_t - t_ns[0]) * 1e-9, (t_ns - t_ns[0]) * 1e-9
         return np.column_stack([np.interp(tf, ts, x[:, k]) for k in range(x.shape[1])])
 
+    base = None
+    if log.mocap is not None:
+        m = log.mocap
+        # Samples with the whole position only (the reader drops a lost marker's NaN rows; a stream of
+        # nothing but NaN comes through whole). Frames beyond the capture's span see its first or last
+        # position, so there it vetoes nothing; across a gap the travel is the straight line's.
+        ok = np.all(np.isfinite(m.position_world), axis=1)
+        if int(ok.sum()) >= 2:
+            base = at(m.t_ns[ok], m.position_world[ok])
     return quiet_frames(
-        t_ns, at(j.t_ns, dq), at(imu.t_ns, imu.angular_velocity_imu), at(imu.t_ns, imu.specific_force_imu)
+        t_ns,
+        at(j.t_ns, dq),
+        at(imu.t_ns, imu.angular_velocity_imu),
+        at(imu.t_ns, imu.specific_force_imu),
+        base,
     )
 
 
