@@ -13,7 +13,9 @@ Everything is guessed from the log's messages and the URDF, then validated by th
 - F/T sensors: ``geometry_msgs/msg/WrenchStamped`` topics, foot and frame by their ``frame_id``: a wrench in
   the sole frame is the contact wrench itself (``sole_wrench``), any other an ankle load cell; the sign from
   the median vertical force in the sole frame (+ when the reading is the load of a standing robot);
-- pressure arrays: ``grf_audit_msgs/msg/FootPressure`` topics, foot by ``frame_id``, point names from the message.
+- pressure arrays: ``grf_audit_msgs/msg/FootPressure`` topics, foot by ``frame_id``, point names from the message;
+- motion capture: a ``geometry_msgs/msg/PoseStamped`` topic (one whose last name is a URDF link first, the base
+  link's before any other), on the link its name ends with, else on the base link.
 Poses are taken at q = 0 (the URDF's zero pose), which fixes only rigid transforms and the signs.
 """
 
@@ -38,6 +40,7 @@ IMU_TYPE = "sensor_msgs/msg/Imu"
 JOINT_TYPE = "sensor_msgs/msg/JointState"
 WRENCH_TYPE = "geometry_msgs/msg/WrenchStamped"
 PRESSURE_TYPE = "grf_audit_msgs/msg/FootPressure"
+POSE_TYPE = "geometry_msgs/msg/PoseStamped"
 MOVING = ("revolute", "continuous", "prismatic")
 SIDES = {
     "left": re.compile(r"^(l|left)([_\W]|$)|^left", re.I),
@@ -98,6 +101,9 @@ def draft_config(log_path: str | Path, urdf_path: str | Path, out_path: str | Pa
     doc["pressure_sensors"] = _pressures(tree, messages, feet, bodies, doc["ft_sensors"], notes)
     if not doc["ft_sensors"] and not doc["pressure_sensors"]:
         raise InputError(log_path, f"no {WRENCH_TYPE} or {PRESSURE_TYPE} topic whose frame_id is on a foot")
+    mocap = _mocap(tree, messages, notes)
+    if mocap is not None:
+        doc["mocap"] = mocap
     doc["friction_coefficient"] = 0.8
     notes.check.append("friction_coefficient 0.8 (a typical rubber sole on a hard floor)")
     config = parse_config(doc, None, str(out_path), out_path.parent)
@@ -215,7 +221,7 @@ def _first_messages(log_path: Path) -> dict[str, tuple[str, list[Any]]]:
 
     from grf_audit.io.typestore import default_typestore
 
-    wanted = (IMU_TYPE, JOINT_TYPE, WRENCH_TYPE, PRESSURE_TYPE)
+    wanted = (IMU_TYPE, JOINT_TYPE, WRENCH_TYPE, PRESSURE_TYPE, POSE_TYPE)
     out: dict[str, tuple[str, list[Any]]] = {}
     try:
         with AnyReader([log_path], default_typestore=default_typestore()) as reader:
@@ -477,6 +483,34 @@ def _sole_wrench(
     f = np.nan_to_num(np.array([_xyz(m.wrench.force) for m in msgs]), nan=0.0) @ t[:3, :3].T
     m = np.nan_to_num(np.array([_xyz(m.wrench.torque) for m in msgs]), nan=0.0) @ t[:3, :3].T
     return sign * f, sign * (m + np.cross(t[:3, 3], f))
+
+
+def _mocap(tree: _Tree, messages: dict[str, tuple[str, list[Any]]], notes: Draft) -> dict[str, str] | None:
+    """The motion capture entry: a PoseStamped topic and the URDF link its marker body is on (None: no such
+    topic). A capture system names a tracked body (``/vicon/root_link``), the message's frame_id is its world:
+    the topic's last name is the body when the URDF has such a link."""
+    topics = sorted(t for t, (ty, _) in messages.items() if ty == POSE_TYPE)
+    if not topics:
+        return None
+
+    def body(topic: str) -> str | None:
+        last = topic.rstrip("/").rsplit("/", 1)[-1]
+        return last if last in tree.links else None
+
+    topics.sort(key=lambda t: (body(t) is None, body(t) != tree.root))
+    topic = topics[0]
+    link = body(topic)
+    if len(topics) > 1:
+        notes.check.append(f"motion capture: {topic} of {topics} taken")
+    if link is None:
+        notes.check.append(
+            f"motion capture {topic}: no URDF link of its name, its marker body taken on the base link "
+            f"{tree.root}"
+        )
+        link = tree.root
+    else:
+        notes.guessed.append(f"motion capture {topic}: marker body on the URDF link {link}")
+    return {"topic": topic, "body": link}
 
 
 def _pressures(
