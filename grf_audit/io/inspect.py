@@ -107,6 +107,7 @@ def inspect_log(path: str | Path) -> dict[str, Any]:
             "joints": sel.joints,
             "wrenches": sel.wrenches,
             "pressures": sel.pressures,
+            "mocap": sel.mocap,
             "missing": missing,
             "ready": ready,
         },
@@ -129,7 +130,7 @@ def _check_streams(
             log = read_log(path, None, stamps=stamps)
     except InputError as err:
         return None, [], err.problem
-    return log, [i for i in log.issues if i.topic in wanted], None
+    return log, [i for i in log.issues if i.topic in wanted or i.topic in sel.unusable], None
 
 
 def _configured(config: RobotConfig) -> list[tuple[str, str]]:
@@ -150,6 +151,8 @@ def _stream_stamps(log: TrialLog) -> dict[str, I64]:
         out[log.joints.topic] = log.joints.t_ns
     out.update({t: w.t_ns for t, w in log.wrenches.items()})
     out.update({t: p.t_ns for t, p in log.pressures.items()})
+    if log.mocap is not None:
+        out[log.mocap.topic] = log.mocap.t_ns
     return out
 
 
@@ -234,6 +237,8 @@ def format_inspect(d: dict[str, Any]) -> str:
     lines.append(f"    joint states   {a['joints'] or '-'}")
     lines.append(f"    F/T sensors    {', '.join(a['wrenches']) or '-'}")
     lines.append(f"    foot pressure  {', '.join(a['pressures']) or '-'}")
+    if a.get("mocap"):
+        lines.append(f"    motion capture {a['mocap']}")
     if a["missing"]:
         lines.append(f"  missing signals: {'; '.join(a['missing'])}")
     elif d["streams_error"]:

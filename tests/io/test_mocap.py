@@ -20,6 +20,7 @@ from synthetic_trial import standing_recording
 
 from grf_audit.errors import ConfigError
 from grf_audit.io.decode import ODOMETRY, POSE_FIELDS, POSE_STAMPED, TRANSFORM_STAMPED
+from grf_audit.io.inspect import format_inspect, inspect_log
 from grf_audit.io.mcap_writer import ChannelData, header_msg, sensor_channels, write_mcap
 from grf_audit.io.reader import read_log, spill_log
 from grf_audit.io.typestore import default_typestore
@@ -153,6 +154,10 @@ def test_the_logs_own_configuration_declares_mocap(tmp_path: Path, streams: Sens
     log = read_log(path)
     assert log.mocap is not None
     np.testing.assert_array_equal(log.mocap.position_world, p)
+    d = inspect_log(path)  # inspect reads what the audit reads, and checks it
+    assert d["audit"]["mocap"] == TOPIC and f"motion capture {TOPIC}" in format_inspect(d)
+    (row,) = [r for r in d["topics"] if r["topic"] == TOPIC]
+    assert row["checked"] and row["stamp_rate_hz"] == pytest.approx(MOCAP_HZ, rel=1e-3)
 
 
 def test_bags_converted_from_the_mcap_read_the_same_stream(tmp_path: Path, streams: SensorStreams) -> None:
