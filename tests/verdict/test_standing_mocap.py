@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -78,6 +79,13 @@ def test_a_stream_of_lost_markers_changes_nothing() -> None:
     np.testing.assert_array_equal(quiet_from_log(t_ns, replace(log, mocap=lost)), without)
 
 
+def _verdict(report: dict) -> list:
+    return [
+        (s["sensor"], s["status"], sorted((f["type"], f["channel"]) for f in s["findings"]))
+        for s in report["sensors"]
+    ]
+
+
 @pytest.fixture(scope="module")
 def icub_reports(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, dict]:
     from grf_audit.audit import run_audit
@@ -108,15 +116,29 @@ def test_icub_standing_with_mocap_matches_kinematics_and_imu(icub_reports: tuple
     assert np.abs(a - b).max() <= 0.3
 
     # The verdict is the same: sensors, findings and the model's mass.
-    def verdict(r: dict) -> list:
-        return [
-            (s["sensor"], s["status"], sorted((f["type"], f["channel"]) for f in s["findings"]))
-            for s in r["sensors"]
-        ]
-
-    assert verdict(with_mocap) == verdict(without)
+    assert _verdict(with_mocap) == _verdict(without)
     assert with_mocap["model"]["fitted"]["model_error"] == without["model"]["fitted"]["model_error"]
     assert (
         abs(with_mocap["model"]["fitted"]["fitted_mass_kg"] - without["model"]["fitted"]["fitted_mass_kg"])
         < 0.1
     )
+
+
+def test_icub_audit_goes_on_when_its_motion_capture_is_unusable(
+    tmp_path: Path, icub_reports: tuple[dict, dict]
+) -> None:
+    from grf_audit.audit import run_audit
+
+    log = shared_path("real_logs", "icub", "icub_walk_12s.mcap")
+    urdf = shared_path("real_logs", "icub", "iCubGenova04.urdf")
+    doc = json.loads((REPO / "sample_logs" / "robots" / "icub.json").read_text())
+    doc["mocap"]["topic"] = "/imu"  # a topic of another type
+    doc["urdf"] = str(urdf)
+    cfg = tmp_path / "icub_bad_mocap.json"
+    cfg.write_text(json.dumps(doc))
+    report = run_audit(log, tmp_path / "out", cfg).report  # validated against its schema
+    (issue,) = [i for i in report["stream_issues"] if i["kind"] == "unusable"]
+    assert issue["topic"] == "/imu" and "sensor_msgs/msg/Imu" in issue["detail"]
+    _, without = icub_reports
+    assert report["model"]["standing"]["intervals_s"] == without["model"]["standing"]["intervals_s"]
+    assert _verdict(report) == _verdict(without)
