@@ -461,6 +461,8 @@ def _read_bag(
         sel = select_topics(topic_types, counts, config, path)
         if config is not None and decode:
             require_configured_topics(topic_types, config, path)
+        if sel.mocap and any(t == sel.mocap and ty != sel.mocap_type for t, ty, _ in conns):
+            sel.drop_mocap("its connections carry more than one message type")
         wanted = sel.wanted() if decode and writer is not None else {}
         for topic, typ, _ in conns:
             if topic in wanted and typ != wanted[topic]:
