@@ -39,6 +39,8 @@ FAULTS = [
     ("ft_left.fz:drift:{m}@{t0}", 8.0),
     ("ft_right.fx:drift:{m}@{t0}", 3.0),
     ("ft_right.fz:gain:{m}@{t0}", 0.8),
+    ("ft_left.fx:crosstalk:{m}@{t0}", -0.1),
+    ("ft_right.fy:crosstalk:{m}@{t0}", 0.06),
 ]
 ONSETS = (3.0, 5.0)
 
@@ -88,8 +90,20 @@ def _run_case(args: tuple[str, int, str | None, str, float, str]) -> dict[str, A
         if k != 0.0
     }
     rows = []
+    xt_faults = {(f.sensor, ch): f.magnitude for f in faults if f.type == "crosstalk" for ch in f.channels}
     for c in verdict.calibration:
-        rows.append(_score(c, offsets[c.sensor][c.channel], faults, (c.sensor, c.channel) in crosstalk))
+        mixed = (c.sensor, c.channel) in crosstalk or (c.sensor, c.channel) in xt_faults
+        rows.append(_score(c, offsets[c.sensor][c.channel], faults, mixed))
+    # Cross-talk coefficients, the profile's own and the injected, against the cross-talk finding's interval.
+    truth = {k: v for k, v in zip(("fx", "fy"), sensor_profile(profile).ft_crosstalk, strict=True) if v}
+    expected = {(s, c): k for s in ("ft_left", "ft_right") for c, k in truth.items()} | xt_faults
+    for (sensor, channel), k in expected.items():
+        found = [f for f in verdict.findings if f.sensor == sensor and f.channel == channel and f.ci95]
+        row = {"sensor": sensor, "channel": channel, "crosstalk_found": bool(found), "mixed": False}
+        if found:
+            row["crosstalk_in"] = bool(abs(found[0].magnitude - k) <= found[0].ci95)
+            row["text"] = f"crosstalk {found[0].magnitude:+.4f} ± {found[0].ci95:.4f} (true {k:+.4f})"
+        rows.append(row)
     return {"name": name, "profile": profile, "rows": rows}
 
 
@@ -143,7 +157,8 @@ def report(results: list[dict[str, Any]]) -> str:
     by: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in results:
         for row in r["rows"]:
-            by[(r["profile"], row["channel"])].append(row)
+            if "crosstalk_found" not in row:
+                by[(r["profile"], row["channel"])].append(row)
     lines.append(
         "| profile | channel | offset in its 95 % interval | of the determined | offset determined | median ± "
         "| gain in its 95 % interval | of the determined | gain determined | not scored |"
@@ -169,13 +184,24 @@ def report(results: list[dict[str, Any]]) -> str:
         false = sum(
             1 for r in results if r["profile"] == profile for row in r["rows"] if row.get("false_drift")
         )
-        n_ch = sum(len(r["rows"]) for r in results if r["profile"] == profile)
+        n_ch = sum(
+            1 for r in results if r["profile"] == profile for row in r["rows"] if "crosstalk_found" not in row
+        )
         lines.append(
             f"\n{profile}: drift rate reported on {_pct(sum(r['rate_found'] for r in rates), len(rates))} of the "
             f"drifting channels, its interval holding the injected rate on "
             f"{_pct(sum(r['rate_in'] for r in rates), len(rates))}; a drift reported on {false} of the "
             f"{n_ch - len(rates)} other channels"
         )
+        xt = [
+            row for r in results if r["profile"] == profile for row in r["rows"] if "crosstalk_found" in row
+        ]
+        if xt:
+            found = [row for row in xt if row["crosstalk_found"]]
+            lines.append(
+                f"{profile}: cross-talk found on {_pct(len(found), len(xt))} of the coupled channels, its "
+                f"coefficient in its 95 % interval on {_pct(sum(row['crosstalk_in'] for row in found), len(found))}"
+            )
     return "\n".join(lines)
 
 
@@ -201,6 +227,12 @@ def main() -> None:
     if a.misses:
         for r in results:
             for row in r["rows"]:
+                if "crosstalk_found" in row:
+                    if not row.get("crosstalk_in", False):
+                        print(
+                            f"miss: {r['name']} {row['sensor']}.{row['channel']}: {row.get('text', 'not found')}"
+                        )
+                    continue
                 out = not row["offset_in"] or not (row.get("gain_in", True) or not row["gain_determined"])
                 if (out and not row["mixed"]) or not row.get("rate_in", True):
                     print(f"miss: {r['name']} {row['sensor']}.{row['channel']}: {row['text']}")

@@ -127,7 +127,9 @@ def sensor_verdicts(
 
 
 def _finding_json(f: Finding) -> dict[str, Any]:
+    extra = {} if f.ci95 is None else {"ci95": f.ci95}
     return {
+        **extra,
         "channel": f.channel,
         "type": f.type,
         "start_s": f.start_s,

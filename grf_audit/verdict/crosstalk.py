@@ -202,6 +202,7 @@ def _finding(fit: CrosstalkFit, ctx: DetectionContext, first_ns: int) -> Finding
             "recalibrate the F/T matrix"
         ),
         evidence=abs(k),
+        ci95=round(fit.half_width, 4),
     )
 
 

@@ -49,6 +49,8 @@ class Finding:
     # Spikes only: the stamps of the spike frames (not in the report: for the cross-check of a foot's two
     # sensors, which tells an impact both see from a sensor's own glitches; crosscheck.drop_estimate_errors).
     spike_ns: tuple[int, ...] = ()
+    # Half-width of the magnitude's 95 % interval where the finding's fit gives one (cross-talk), else None.
+    ci95: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "type", FindingType(self.type))  # a misspelt type fails here
