@@ -208,7 +208,13 @@ def _model_json(m: MassConsistency | None, mass_kg: float, matching: Matching | 
         text = (
             f"the model's mass is off: the force sensors agree on {fitted.fitted_mass_kg:.2f} kg against the "
             f"URDF's {mass_kg:.2f} kg ({how}, ratio {r.value:.4f}{_pm(_finite(r.half_width))}); no sensor "
-            f"is flagged for it (the expected wrenches are rescaled to it)"
+            "is flagged for it "
+            + (
+                "(the expected wrenches are rescaled to it)"
+                if fitted.walking_confirms
+                else f"(alone in single support the sensors carry {fitted.walking_ratio:.3f} × the estimate: "
+                "the expected wrenches are not rescaled, the force channels' floors widen by the difference)"
+            )
         )
         off = True
     elif m is not None:

@@ -28,11 +28,13 @@ from typing import Any, overload
 import numpy as np
 from numpy.typing import NDArray
 
+from grf_audit.estimate.contact import PHASE_DOUBLE
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.io.store import ChannelMeta, ColumnStore
 from grf_audit.robot.config import RobotConfig
 from grf_audit.types import F64, I64
 from grf_audit.verdict.calibration import MASS_RATIO_TOLERANCE, START_UP_S, mass_consistency
+from grf_audit.verdict.floors import FLOORS
 from grf_audit.verdict.residuals import ChannelResidual, EstimateArrays, masks
 from grf_audit.verdict.response import (
     NO_RESPONSE,
@@ -43,7 +45,6 @@ from grf_audit.verdict.response import (
 )
 from grf_audit.verdict.standing import Estimate95, StandingCheck, long_runs, standing_check
 
-PHASE_DOUBLE = 0  # estimate.contact's phase code of double support: only the feet's sum is observable there
 # A long trial's response is identified on IDENTIFY_SEGMENTS segments of IDENTIFY_SEGMENT_S spread over it:
 # a minute of walking pins a first-order filter down (iCub's 12 s do), and the grid search's working set
 # (every candidate filter's output, six channels) grows with the frames, ~0.7 kB a frame.
@@ -53,9 +54,8 @@ MODEL_MAX_ERROR = 0.06  # a common-mode weight error up to this share is the mod
 # The sensors' single-support load ratios (measured / expected Fz) agree within this (or their intervals):
 # one sensor's gain error shows as a difference between them.
 MODEL_AGREEMENT = 0.03
-SWING_OFFSET_MAX = (
-    0.015  # of the body weight: the swing trust floor (floors.py); an offset beyond it is a sensor's
-)
+STANCE_CONFIRMS = 0.01  # the single-support loads carry the common ratio within this (or their interval)
+SWING_OFFSET_MAX = FLOORS.swing  # of the body weight: an offset beyond the swing trust floor is a sensor's
 
 
 @dataclass(frozen=True)
@@ -79,12 +79,25 @@ class ModelMass:
         return float(np.mean(rs)) if rs else None
 
     @property
+    def walking_confirms(self) -> bool:
+        """Whether the sensors' single-support loads carry the common ratio too (within the interval of their
+        mean, at least STANCE_CONFIRMS): what a payload does. iCub's 12 s log does not: standing still the
+        soles sum to 1.027 x the URDF's weight, alone in single support they carry 0.98 and 1.00 x the
+        estimate (rescaled, its stance-foot Fz would fit 5.3 % of the body weight RMS instead of 3.1 %)."""
+        walking = self.walking_ratio
+        if walking is None:
+            return True
+        hws = [r.half_width for r in self.sensor_ratios.values() if np.isfinite(r.half_width)]
+        interval = float(np.sqrt(np.sum(np.square(hws)))) / max(len(hws), 1)
+        return abs(walking - self.ratio.value) <= max(STANCE_CONFIRMS, interval)
+
+    @property
     def scale(self) -> float:
-        """The factor on every expected F/T wrench: the common ratio when it is the model's error, else 1.
-        The standing ratio is filter-free and long; single-support load ratios rest on short stances seen
-        through the sensors' response (on iCub's 12 s log, 0.1 s of unguarded stance per step, 0.98 and 1.00
-        against 1.027 standing): they widen the force channels' floors instead (``Matching.mass_uncertainty``)."""
-        return self.ratio.value if self.is_model_error else 1.0
+        """The factor on every expected F/T wrench: the common ratio when it is the model's error and the
+        single-support loads carry it, else 1 (the disagreement then widens the force channels' floors:
+        ``Matching.mass_uncertainty``). It also scales an ankle sensor's expected foot inertia, a few newtons:
+        within the floors."""
+        return self.ratio.value if self.is_model_error and self.walking_confirms else 1.0
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -95,6 +108,7 @@ class ModelMass:
             "sensor_load_ratio": {s: r.to_json() for s, r in self.sensor_ratios.items()},
             "model_error": self.is_model_error,
             "walking_load_ratio": None if self.walking_ratio is None else round(self.walking_ratio, 5),
+            "walking_confirms": self.walking_confirms,
             "expected_rescaled_by": round(self.scale, 5),
         }
 
@@ -176,7 +190,8 @@ class MappedChannels(Sequence[ChannelResidual]):
 
 
 def observable_frames(est: EstimateArrays, phase: NDArray[np.int8]) -> NDArray[np.bool_]:
-    """Frames whose every foot's wrench is determined (not double support), after the start-up."""
+    """Frames whose every foot's wrench is determined (not double support: only the feet's sum is observable
+    there), after the start-up."""
     settled = est.t_ns >= est.t_ns[0] + int(START_UP_S * 1e9)
     return settled & (np.asarray(phase) != PHASE_DOUBLE)
 

@@ -1,5 +1,7 @@
-"""The verdict over a whole trial, in order: detectors, estimate errors dropped, cross-checks, calibration and
-mass consistency, and the accuracy the estimate claims per channel.
+"""The verdict over a whole trial, in order: like with like (each sensor's response, the model's mass:
+matched.py), the detectors with the default floors, the floors from the trial and the detectors again where
+one widened (trial_floors.py), cross-talk in place of its symptoms (crosstalk.py), estimate errors dropped,
+cross-checks, calibration and mass consistency, and the accuracy the estimate claims per channel.
 
 The same code judges a trial estimated in memory (``estimator.Estimates``) and one streamed window by window
 into the column store (``results.StoredEstimates``): both are ``EstimateArrays``, and the channels a sequence
