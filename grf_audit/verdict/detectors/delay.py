@@ -39,7 +39,8 @@ class DelayDetector(Detector):
     max_s: float = 0.1  # lags searched up to this
     min_s: float = 0.015  # the estimate's own timing is good to a few ms (its derivative windows span 31 ms)
     min_improvement: float = 0.3
-    # Segments are judged only where the residual's spread exceeds this share of the stance trust floor.
+    # On a low-passed reading, segments are judged only where the residual's spread exceeds this share of the
+    # stance trust floor.
     min_mismatch_floors: float = 0.25
     # Frames of the lag search that share one way of computing it, and computed at once (its (lags, frames)
     # temporaries fit a cache); see _segment_lagged_mse.
@@ -70,12 +71,14 @@ class DelayDetector(Detector):
         lag_n = fine[np.arange(n_seg), k_best]
         best_sse = fine_mse[np.arange(n_seg), k_best]
         sse0 = mse[:, 0]
-        # A segment whose mismatch is already within what the estimate vouches for in stance says nothing of
-        # timing: a smooth (low-passed) reading's small residual is lowered by a lag that follows the
-        # estimate's own error, not the sensor's clock.
+        # On a low-passed reading, a segment whose mismatch is already within what the estimate vouches for in
+        # stance says nothing of timing: the smooth reading's small residual is lowered by a lag that follows
+        # the estimate's own error, not the sensor's clock. (A raw reading's small lag on a slowly varying
+        # single-support Fz is still one: 30 ms there leaves a few newtons.)
         stance_floor = channel_floors(ch, FLOORS, ctx.model)[1]
         judged = np.isfinite(sse0) & (sse0 > 0)
-        mismatched = sse0 > (self.min_mismatch_floors * stance_floor) ** 2
+        smooth = ch.bandwidth_hz is not None  # a low-passed reading (its sensor's response, matched.py)
+        mismatched = ~smooth | (sse0 > (self.min_mismatch_floors * stance_floor) ** 2)
         # A lag at the edge of the searched range is no estimate (the fit would go on improving beyond it: a
         # scale error on a ramping load, not a shift).
         flagged = (
