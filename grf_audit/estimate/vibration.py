@@ -30,6 +30,9 @@ LINE_MIN_HZ = 10.0  # lines are looked for above the gait's own band
 LINE_RATIO = 100.0  # a line's power over the median of its +-LINE_FLOOR_HZ neighbourhood (20 dB)
 LINE_FLOOR_HZ = 2.0
 LINE_MERGE_HZ = 1.0  # peaks closer than this are one line
+# Nor near the sampling's Nyquist frequency: a peak there is the converter's aliasing, and a notch so close to
+# it is ill-conditioned (one at 499.6 Hz of a 1 kHz IMU multiplied an iCub-like trial's load estimate by 9).
+LINE_MAX_NYQUIST_SHARE = 0.8
 MAX_LINES_PER_AXIS = 8
 MIN_SPAN_S = 4.0  # a shorter IMU record is not searched (its spectrum cannot tell a line from the floor)
 NOTCH_HALF_S = 0.15  # half-width of the notch's fit: within the streaming margin (0.25 s) less the verdict's
@@ -97,7 +100,8 @@ def find_vibration_lines(t_ns: I64, acc_imu: F64, t0_ns: int, span_s: float) -> 
             r = np.where(floor > 0, p / floor, 0.0)
         peak = np.zeros(p.shape[0], dtype=bool)
         peak[1:-1] = (p[1:-1] >= p[:-2]) & (p[1:-1] > p[2:])
-        cand = np.flatnonzero(peak & (freq >= LINE_MIN_HZ) & (r > LINE_RATIO))
+        band = (freq >= LINE_MIN_HZ) & (freq <= LINE_MAX_NYQUIST_SHARE * 0.5 / dt)
+        cand = np.flatnonzero(peak & band & (r > LINE_RATIO))
         cand = cand[np.argsort(-r[cand])]
         found: list[tuple[float, float]] = []
         for k in cand:

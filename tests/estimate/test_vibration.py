@@ -145,3 +145,14 @@ def test_a_frame_outside_the_notch_half_width_of_a_gap_is_filtered() -> None:
     assert np.isnan(out[200:210]).all()
     assert np.abs(out[h : 200 - h, 0]).max() < 1e-9  # the line gone
     np.testing.assert_array_equal(out[:h, 0], acc[:h, 0])  # within the half-width of the run's end: as is
+
+
+def test_no_line_is_taken_near_the_nyquist_frequency() -> None:
+    """A converter's aliasing just under the Nyquist frequency is no structure's vibration, and a notch there
+    is ill-conditioned (one at 499.6 Hz of a 1 kHz IMU multiplied an iCub-like trial's load estimate by 9)."""
+    dt = 1e-3
+    t, body = _walking_accelerometer(15_000, dt, seed=6)
+    acc = body.copy()
+    acc[:, 1] += 0.4 * np.sin(2 * np.pi * 499.6 * t) + 0.4 * np.sin(2 * np.pi * LINES_HZ[0] * t)
+    lines = find_vibration_lines((t * 1e9).astype(np.int64), acc, 0, 20.0)
+    np.testing.assert_allclose(lines.hz[1], [LINES_HZ[0]], atol=0.05)
