@@ -21,6 +21,7 @@ from grf_audit.verdict.detectors.offset import OffsetDetector
 from grf_audit.verdict.findings import DetectionContext, Finding, overlaps_any
 from grf_audit.verdict.matched import Matching, match_series
 from grf_audit.verdict.residuals import ChannelResidual, EstimateArrays, masks, near_change
+from grf_audit.verdict.response import NO_RESPONSE, SensorResponse
 
 # The estimate sides with one sensor when the other's mismatch with it is this many times larger.
 BLAME_RATIO = 2.0
@@ -30,7 +31,11 @@ SENSORS_AGREE_RATIO = 0.3
 
 
 def cross_check(
-    est: EstimateArrays, config: RobotConfig, ctx: DetectionContext, known: list[Finding] | None = None
+    est: EstimateArrays,
+    config: RobotConfig,
+    ctx: DetectionContext,
+    known: list[Finding] | None = None,
+    matching: Matching | None = None,
 ) -> list[Finding]:
     """Findings from the pressure-sum vs F/T-Fz comparison of every foot that has both sensors.
 
@@ -48,7 +53,11 @@ def cross_check(
         fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in ft_present]
         if fts and p.name in p_present:
             # One foot at a time: its arrays are gone before the next foot's are read.
-            out.extend(_cross_check_foot(est, p.name, fts[0].name, p.foot, weight, ctx, known or []))
+            response = NO_RESPONSE if matching is None else matching.response_of(fts[0].name)
+            scale = 1.0 if matching is None else matching.scale
+            out.extend(
+                _cross_check_foot(est, p.name, fts[0].name, p.foot, weight, ctx, known or [], response, scale)
+            )
     return out
 
 
@@ -60,8 +69,11 @@ def _cross_check_foot(
     weight: float,
     ctx: DetectionContext,
     known: list[Finding],
+    response: SensorResponse = NO_RESPONSE,
+    scale: float = 1.0,
 ) -> list[Finding]:
-    p_sum = np.sum(est.measured_pressure[p_name], axis=1)
+    # Like with like: the raw pressure sum through the F/T sensor's response (a robot's low-passed estimate).
+    p_sum = match_series(est.t_ns, np.sum(est.measured_pressure[p_name], axis=1), response, 1.0)
     ft_fz = est.measured_ft_wrench_sole[ft_name][:, 2]
     contact = np.asarray(est.feet[foot].contact, dtype=bool)
     # Swing: both must read zero; contact (any phase): both read the same load.
@@ -89,7 +101,7 @@ def _cross_check_foot(
     out: list[Finding] = []
     if found:
         _, stance = masks(est, foot)
-        est_fz = est.feet[foot].wrench_sole[:, 2]
+        est_fz = match_series(est.t_ns, est.feet[foot].wrench_sole[:, 2], response, scale)
         for f in found:
             out.extend(_blame(f, p_name, ft_name, p_sum, ft_fz, est_fz, stance, est.t_ns, ctx))
     return out

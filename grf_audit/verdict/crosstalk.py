@@ -40,6 +40,10 @@ CROSSTALK_MIN = 0.02
 # the load: 1.5 % of the body weight (floors.py) at a load of half the body weight.
 TYPICAL_LOAD_SHARE = 0.5
 MIN_FRAMES = 200
+# The coefficient's interval also holds what the estimate's own tilt couples into the shear: an orientation
+# off by 1 deg reads sin(1 deg) of the load as horizontal force (the orientation filter's accuracy; the log's
+# orientation is used only within 2 deg, estimate/orientation.py).
+ORIENTATION_COUPLING = float(np.sin(np.radians(1.0)))
 MIN_ONSET_S = 2.0  # an onset leaves at least this much of observable frames on each side to fit
 ONSET_GAIN = 0.05  # a split must lower the squared error by this share to place an onset after the start
 
@@ -80,8 +84,12 @@ def fit_crosstalk(ch: ChannelResidual, load: ChannelResidual) -> CrosstalkFit | 
     e = ch.expected[idx]
     fz = load.measured[idx]
     onset = _onset(t_ns, y, e, fz)
-    after = t_ns >= onset
-    x = np.column_stack([np.ones(idx.size), e, fz * after])
+    after = (t_ns >= onset).astype(np.float64)
+    # The offset may step at the onset too: a bias that starts mid-trial is read in swing as well, which the
+    # step takes and the load-proportional term cannot.
+    x = np.column_stack([np.ones(idx.size), e, after, fz * after])
+    if onset <= t_ns[0]:
+        x = x[:, [0, 1, 3]]
     t_s = (t_ns - t_ns[0]) * 1e-9
     coef, half = _regression95(x, y, t_s)
     if not np.all(np.isfinite(coef)):
@@ -89,8 +97,8 @@ def fit_crosstalk(ch: ChannelResidual, load: ChannelResidual) -> CrosstalkFit | 
     return CrosstalkFit(
         ch.sensor,
         ch.channel,
-        float(coef[2]),
-        float(half[2]),
+        float(coef[-1]),
+        float(half[-1]) + ORIENTATION_COUPLING,
         float(coef[0]),
         float(half[0]),
         1.0 + float(coef[1]),
@@ -100,7 +108,7 @@ def fit_crosstalk(ch: ChannelResidual, load: ChannelResidual) -> CrosstalkFit | 
 
 
 def _onset(t_ns: np.ndarray, y: F64, e: F64, fz: F64) -> int:
-    """The window boundary t0 minimising the squared error of y = o + g e + k fz [t >= t0], with at least
+    """The window boundary t0 minimising the squared error of y = o + g e + (s + k fz) [t >= t0], with at least
     MIN_ONSET_S of observable frames on each side; the first frame unless a split lowers the error by
     ONSET_GAIN (the fault was there from the start, as far as the observable frames tell)."""
     win = windows(t_ns)
@@ -120,12 +128,20 @@ def _onset(t_ns: np.ndarray, y: F64, e: F64, fz: F64) -> int:
     min_frames = MIN_ONSET_S / dt_s
 
     def sse(w0: int) -> float:
-        # Regressors [1, e, fz * after]: the fz column only sums over the windows from w0 on.
-        a, b = cxx[-1].copy(), cxy[-1].copy()
-        if w0 > 0:
-            a[2, :] -= cxx[w0 - 1][2, :]
-            a[:, 2] = a[2, :]
-            b[2] -= cxy[w0 - 1][2]
+        # Regressors [1, e, fz] over all frames (w0 = 0), else [1, e, after, fz * after]: the sums of the
+        # columns with "after" run over the windows from w0 on (after² = after).
+        total_xx, total_xy = cxx[-1], cxy[-1]
+        if w0 == 0:
+            a, b = total_xx, total_xy
+        else:
+            aft_xx, aft_xy = total_xx - cxx[w0 - 1], total_xy - cxy[w0 - 1]
+            a = np.empty((4, 4))
+            a[:2, :2] = total_xx[:2, :2]
+            a[:2, 2], a[:2, 3] = aft_xx[:2, 0], aft_xx[:2, 2]
+            a[2, 2], a[2, 3], a[3, 3] = aft_xx[0, 0], aft_xx[0, 2], aft_xx[2, 2]
+            a[2:, :2] = a[:2, 2:].T
+            a[3, 2] = a[2, 3]
+            b = np.array([total_xy[0], total_xy[1], aft_xy[0], aft_xy[2]])
         try:
             beta = np.linalg.solve(a, b)
         except np.linalg.LinAlgError:

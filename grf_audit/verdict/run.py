@@ -104,7 +104,7 @@ def judge(
     findings = explain_by_crosstalk(findings, crosstalk_findings(channels, ctx))
     findings = drop_estimate_errors(findings, est, config, ctx, matching)
     release_memory()
-    findings = add_cross_check(findings, cross_check(est, config, ctx, findings))
+    findings = add_cross_check(findings, cross_check(est, config, ctx, findings, matching))
     release_memory()
     calibration, mass_check = calibrate_trial(
         log.start_ns, log.end_ns, config, est, channels, findings, model=model

@@ -71,7 +71,8 @@ def test_crosstalk_is_found_with_its_coefficient_and_onset(k, onset_s):
 def test_an_offset_or_a_gain_is_not_crosstalk():
     t_ns, t, stance, swing, fz, fx_e, err = _gait(4)
     ctx = DetectionContext(int(t_ns[0]), int(t_ns[-1]), "centroidal")
-    for fx_m in (fx_e + err + 25.0, fx_e + err + 0.3 * fx_e):  # an offset (read in swing too); a gain
+    late_bias = np.where(t >= 5.0, -40.0, 0.0)  # an offset from 5 s on: read in swing as well
+    for fx_m in (fx_e + err + 25.0, fx_e + err + 0.3 * fx_e, fx_e + err + late_bias):  # offsets; a gain
         fx, load = _channels(t_ns, stance, swing, fz, fx_m, fx_e)
         fit = fit_crosstalk(fx, load)
         assert fit is not None and abs(fit.coefficient) < CROSSTALK_MIN, fit

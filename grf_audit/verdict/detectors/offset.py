@@ -98,7 +98,15 @@ class OffsetDetector(Detector):
             if judged[w1:].any():
                 rows, i1 = _trim_end(ch, win, rows, w1)
                 end_t = int(ch.t_ns[i1])
-            out.append(self._classify(ch, rows, int(ch.t_ns[i0]), end_t, confs, ctx))
+            f = self._classify(ch, rows, int(ch.t_ns[i0]), end_t, confs, ctx)
+            # An offset smaller than what the estimate vouches for even in swing is no finding, whichever
+            # view's windows flagged it (a pressure point's stance projection around a contact change, its
+            # swing frames reading 0 N).
+            if (
+                f.type != FindingType.BIAS
+                or abs(f.magnitude) >= channel_floors(ch, self.floors, ctx.model)[0]
+            ):
+                out.append(f)
         return out
 
     def _views(self, ch: ChannelResidual, ctx: DetectionContext) -> list[_View]:
