@@ -102,10 +102,14 @@ class OffsetDetector(Detector):
             # An offset smaller than what the estimate vouches for even in swing is no finding, whichever
             # view's windows flagged it (a pressure point's stance projection around a contact change, its
             # swing frames reading 0 N).
-            if (
-                f.type != FindingType.BIAS
-                or abs(f.magnitude) >= channel_floors(ch, self.floors, ctx.model)[0]
-            ):
+            small = (
+                f.type == FindingType.BIAS
+                and abs(f.magnitude) < channel_floors(ch, self.floors, ctx.model)[0]
+            )
+            # Nor is a mismatch seen over less than a window once placed frame by frame: an event (a contact
+            # change the estimate misplaces), not a persistent offset; one lasting to the end stays.
+            brief = end_t != last_t and end_t - (ctx.start_ns + int(round(f.start_s * 1e9))) < WINDOW_S * 1e9
+            if not small and not brief:
                 out.append(f)
         return out
 
