@@ -66,10 +66,11 @@ class CrosstalkFit:
 
     @property
     def confidence(self) -> float:
-        """0..1 from the coefficient in units of its interval (1 at four half-widths)."""
+        """0..1 from the coefficient in units of its interval (1 at two half-widths: the interval holds the
+        estimate's own tilt coupling besides the statistics, ORIENTATION_COUPLING)."""
         if not self.significant:
             return 0.0
-        return float(min(1.0, 0.25 * abs(self.coefficient) / self.half_width))
+        return float(min(1.0, 0.5 * abs(self.coefficient) / self.half_width))
 
 
 def fit_crosstalk(ch: ChannelResidual, load: ChannelResidual) -> CrosstalkFit | None:
