@@ -59,6 +59,7 @@ class CrosstalkFit:
     gain: float  # the channel's own gain, 1 when healthy
     onset_ns: int
     frames: int
+    end_ns: int | None = None  # None: lasts to the end of the trial
 
     @property
     def significant(self) -> bool:
@@ -84,12 +85,12 @@ def fit_crosstalk(ch: ChannelResidual, load: ChannelResidual) -> CrosstalkFit | 
     y = ch.residual[idx]
     e = ch.expected[idx]
     fz = load.measured[idx]
-    onset = _onset(t_ns, y, e, fz)
-    after = (t_ns >= onset).astype(np.float64)
-    # The offset may step at the onset too: a bias that starts mid-trial is read in swing as well, which the
-    # step takes and the load-proportional term cannot.
-    x = np.column_stack([np.ones(idx.size), e, after, fz * after])
-    if onset <= t_ns[0]:
+    onset, end = _span(t_ns, y, e, fz)
+    during = ((t_ns >= onset) & (t_ns < (end if end is not None else t_ns[-1] + 1))).astype(np.float64)
+    # The offset may step at the onset (and back at the end) too: a bias over the same span is read in swing
+    # as well, which the step takes and the load-proportional term cannot.
+    x = np.column_stack([np.ones(idx.size), e, during, fz * during])
+    if onset <= t_ns[0] and end is None:
         x = x[:, [0, 1, 3]]
     t_s = (t_ns - t_ns[0]) * 1e-9
     coef, half = _regression95(x, y, t_s)
@@ -105,13 +106,16 @@ def fit_crosstalk(ch: ChannelResidual, load: ChannelResidual) -> CrosstalkFit | 
         1.0 + float(coef[1]),
         int(onset),
         int(idx.size),
+        end,
     )
 
 
-def _onset(t_ns: np.ndarray, y: F64, e: F64, fz: F64) -> int:
-    """The window boundary t0 minimising the squared error of y = o + g e + (s + k fz) [t >= t0], with at least
-    MIN_ONSET_S of observable frames on each side; the first frame unless a split lowers the error by
-    ONSET_GAIN (the fault was there from the start, as far as the observable frames tell)."""
+def _span(t_ns: np.ndarray, y: F64, e: F64, fz: F64) -> tuple[int, int | None]:
+    """The window boundaries [t0, t1) minimising the squared error of y = o + g e + (s + k fz) [t0 <= t < t1],
+    with at least MIN_ONSET_S of observable frames on each side of a boundary: first the onset (t1 the trial's
+    end), then the end given the onset, each kept only where it lowers the error by ONSET_GAIN (else the
+    first frame, and no end: the fault was there from the start, or lasts to the end, as far as the
+    observable frames tell)."""
     win = windows(t_ns)
     n_win = int(win[-1]) + 1
     cols = [np.ones_like(y), e, fz]
@@ -123,43 +127,52 @@ def _onset(t_ns: np.ndarray, y: F64, e: F64, fz: F64) -> int:
         for j in range(i, 3):
             xx[:, i, j] = xx[:, j, i] = np.bincount(win, cols[i] * cols[j], n_win)
     yy = float(y @ y)
-    cxx, cxy = np.cumsum(xx, axis=0), np.cumsum(xy, axis=0)
-    frames_before = np.concatenate([[0], np.cumsum(np.bincount(win, minlength=n_win))])  # before window w
+    cxx = np.concatenate([np.zeros((1, 3, 3)), np.cumsum(xx, axis=0)])  # sums over windows before w
+    cxy = np.concatenate([np.zeros((1, 3)), np.cumsum(xy, axis=0)])
+    frames_before = np.concatenate([[0], np.cumsum(np.bincount(win, minlength=n_win))])
     dt_s = float(np.median(np.diff(t_ns))) * 1e-9 if t_ns.size > 1 else 1e-3
     min_frames = MIN_ONSET_S / dt_s
 
-    def sse(w0: int) -> float:
-        # Regressors [1, e, fz] over all frames (w0 = 0), else [1, e, after, fz * after]: the sums of the
-        # columns with "after" run over the windows from w0 on (after² = after).
+    def sse(w0: int, w1: int) -> float:
+        # Regressors [1, e, fz] over all frames, else [1, e, during, fz * during]: the sums of the columns
+        # with "during" run over windows [w0, w1) (during² = during).
         total_xx, total_xy = cxx[-1], cxy[-1]
-        if w0 == 0:
+        if w0 == 0 and w1 == n_win:
             a, b = total_xx, total_xy
         else:
-            aft_xx, aft_xy = total_xx - cxx[w0 - 1], total_xy - cxy[w0 - 1]
+            in_xx, in_xy = cxx[w1] - cxx[w0], cxy[w1] - cxy[w0]
             a = np.empty((4, 4))
             a[:2, :2] = total_xx[:2, :2]
-            a[:2, 2], a[:2, 3] = aft_xx[:2, 0], aft_xx[:2, 2]
-            a[2, 2], a[2, 3], a[3, 3] = aft_xx[0, 0], aft_xx[0, 2], aft_xx[2, 2]
+            a[:2, 2], a[:2, 3] = in_xx[:2, 0], in_xx[:2, 2]
+            a[2, 2], a[2, 3], a[3, 3] = in_xx[0, 0], in_xx[0, 2], in_xx[2, 2]
             a[2:, :2] = a[:2, 2:].T
             a[3, 2] = a[2, 3]
-            b = np.array([total_xy[0], total_xy[1], aft_xy[0], aft_xy[2]])
+            b = np.array([total_xy[0], total_xy[1], in_xy[0], in_xy[2]])
         try:
             beta = np.linalg.solve(a, b)
         except np.linalg.LinAlgError:
             return np.inf
         return yy - float(beta @ b)
 
-    whole = sse(0)
-    best_sse, best_w = whole, 0
-    for w0 in range(1, n_win):
-        if frames_before[w0] < min_frames or frames_before[-1] - frames_before[w0] < min_frames:
-            continue
-        v = sse(w0)
-        if v < best_sse:
-            best_sse, best_w = v, w0
-    if best_w == 0 or best_sse > (1.0 - ONSET_GAIN) * whole:
-        return int(t_ns[0])
-    return int(t_ns[np.searchsorted(win, best_w)])
+    def enough(w: int) -> bool:  # a boundary before window w leaves MIN_ONSET_S on both sides
+        return frames_before[w] >= min_frames and frames_before[-1] - frames_before[w] >= min_frames
+
+    whole = sse(0, n_win)
+    best, w0 = whole, 0
+    for w in range(1, n_win):
+        if enough(w) and (v := sse(w, n_win)) < best:
+            best, w0 = v, w
+    if best > (1.0 - ONSET_GAIN) * whole:
+        best, w0 = whole, 0
+    to_end, w1 = best, n_win
+    for w in range(w0 + 1, n_win):
+        if enough(w) and frames_before[w] - frames_before[w0] >= min_frames and (v := sse(w0, w)) < to_end:
+            to_end, w1 = v, w
+    if to_end > (1.0 - ONSET_GAIN) * best:
+        w1 = n_win
+    t0 = int(t_ns[0]) if w0 == 0 else int(t_ns[np.searchsorted(win, w0)])
+    t1 = None if w1 == n_win else int(t_ns[np.searchsorted(win, w1)])
+    return t0, t1
 
 
 def _start_s(fit: CrosstalkFit, ctx: DetectionContext, first_ns: int) -> float:
@@ -210,7 +223,7 @@ def _finding(fit: CrosstalkFit, ctx: DetectionContext, first_ns: int) -> Finding
         channel=fit.channel,
         type=FindingType.CROSSTALK,
         start_s=_start_s(fit, ctx, first_ns),
-        end_s=None,
+        end_s=None if fit.end_ns is None else ctx.to_s(fit.end_ns),
         magnitude=round(k, 4),
         unit="N/N",
         confidence=round(fit.confidence, 3),

@@ -48,10 +48,12 @@ def _channels(t_ns, stance, swing, fz, fx_measured, fx_expected):
     return ch("fx", fx_measured, fx_expected), ch("fz", fz, fz)
 
 
-@pytest.mark.parametrize(("k", "onset_s"), [(0.1, None), (-0.06, 6.0), (0.04, 3.0)])
-def test_crosstalk_is_found_with_its_coefficient_and_onset(k, onset_s):
+@pytest.mark.parametrize(
+    ("k", "onset_s", "end_s"), [(0.1, None, None), (-0.06, 6.0, None), (0.04, 3.0, None), (0.08, 4.0, 10.0)]
+)
+def test_crosstalk_is_found_with_its_coefficient_onset_and_end(k, onset_s, end_s):
     t_ns, t, stance, swing, fz, fx_e, err = _gait(3)
-    on = t >= (onset_s or 0.0)
+    on = (t >= (onset_s or 0.0)) & (t < (end_s or DUR + 1))
     fx_m = fx_e + err + np.where(on, k * fz, 0.0)
     fx, load = _channels(t_ns, stance, swing, fz, fx_m, fx_e)
     fit = fit_crosstalk(fx, load)
@@ -66,6 +68,10 @@ def test_crosstalk_is_found_with_its_coefficient_and_onset(k, onset_s):
         assert f.start_s == 0.0  # there from the start
     else:
         assert abs(f.start_s - onset_s) <= 0.6, f
+    if end_s is None:
+        assert f.end_s is None
+    else:
+        assert f.end_s is not None and abs(f.end_s - end_s) <= 0.6, f
 
 
 def test_an_offset_or_a_gain_is_not_crosstalk():
