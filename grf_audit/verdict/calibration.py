@@ -351,11 +351,17 @@ def _drift(ch: ChannelResidual, sw_mask: np.ndarray, g: float) -> tuple[Drift, b
         return None
     oo = np.array(o)
     tt = np.array([float(np.mean(ts)) for ts in times])
+    t_first = np.array([float(ts[0]) for ts in times])  # each block's frames are in time order
+    t_last = np.array([float(ts[-1]) for ts in times])
 
     def ramp_fit(since: float) -> tuple[float, float, float, float]:
         # Each block's mean of max(t - since, 0) over its own frames: a block that straddles the onset
-        # holds part of the ramp, and the onset is found finer than a block.
-        x = np.array([float(np.mean(np.maximum(ts - since, 0.0))) for ts in times])
+        # holds part of the ramp, and the onset is found finer than a block. Only the straddling blocks are
+        # averaged frame by frame (the others are 0, or their mean time less the onset): a long trial has
+        # hundreds of blocks and candidate onsets, and frame by frame everywhere took 30 s for ten minutes.
+        x = np.where(t_last <= since, 0.0, tt - since)
+        for b in np.flatnonzero((t_first < since) & (t_last > since)):
+            x[b] = float(np.mean(np.maximum(times[b] - since, 0.0)))
         (o0, rate), *_ = np.linalg.lstsq(np.column_stack([np.ones(k), x]), oo, rcond=None)
         xc = x - x.mean()
         return float(np.sum((oo - o0 - rate * x) ** 2)), float(o0), float(rate), float(np.dot(xc, xc))
