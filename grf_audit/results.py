@@ -10,9 +10,8 @@ verdict is written once, on arrays, and memory holds only what it touches at a t
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable
 from pathlib import Path
-from typing import overload
 
 import numpy as np
 
@@ -25,11 +24,17 @@ from grf_audit.robot.model import RobotModel
 from grf_audit.stream import WindowPlan, slice_frames
 from grf_audit.types import TrialLog
 from grf_audit.verdict.crosscheck import sensor_feet
-from grf_audit.verdict.residuals import ChannelResidual, ft_residuals, masks, pressure_residuals
-from grf_audit.verdict.standing import quiet_from_log
+from grf_audit.verdict.residuals import (
+    ChannelResidual,
+    ChannelSequence,
+    ft_residuals,
+    masks,
+    pressure_residuals,
+)
+from grf_audit.verdict.standing import quiet_from_log, summed_force_world
 
 
-class StoredChannels(Sequence[ChannelResidual]):
+class StoredChannels(ChannelSequence):
     """The trial's channel residuals, each mapped from the column store when it is reached (a sequence of
     ``ChannelResidual``): the detectors, the calibration and the report visit them one at a time."""
 
@@ -45,19 +50,7 @@ class StoredChannels(Sequence[ChannelResidual]):
     def __len__(self) -> int:
         return len(self.meta)
 
-    def __iter__(self) -> Iterator[ChannelResidual]:
-        for i in range(len(self.meta)):  # one channel at a time: the previous one's map is gone
-            yield self[i]
-
-    @overload
-    def __getitem__(self, i: int) -> ChannelResidual: ...
-
-    @overload
-    def __getitem__(self, i: slice) -> list[ChannelResidual]: ...
-
-    def __getitem__(self, i: int | slice) -> ChannelResidual | list[ChannelResidual]:
-        if isinstance(i, slice):
-            return [self[k] for k in range(len(self))[i]]
+    def channel(self, i: int) -> ChannelResidual:
         m = self.meta[i]
         swing, stance = self.masks[m.foot]
         parts = self.store.array(m.key)  # (n, 3, channels): measured, expected, residual
@@ -213,10 +206,8 @@ class Results:
             self._small("quiet", a, quiet_from_log(est.t_ns, log)[k0:k1])
         if kept.measured_ft_wrench_sole:
             # The F/T sensors' summed ground force in the world: standing still it must be (0, 0, m g).
-            force = np.zeros((kept.n, 3))
-            for s, w in kept.measured_ft_wrench_sole.items():
-                rot = kept.kinematics.sole[kept.measured_ft_foot[s]].rotation_world
-                force += np.einsum("nij,nj->ni", rot, w[:, :3])
+            rotations = {f: p.rotation_world for f, p in kept.kinematics.sole.items()}
+            force = summed_force_world(kept.measured_ft_wrench_sole, kept.measured_ft_foot, rotations)
             store.write("measured_force_world", a, force)
         store.write("total_force_world", a, kept.total_force_world)
         self.parquet.write(estimate_columns(kept, config))

@@ -21,9 +21,9 @@ sequence in memory (``MappedChannels``) or in place in the audit's column store 
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, overload
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,11 +31,11 @@ from numpy.typing import NDArray
 from grf_audit.estimate.contact import PHASE_DOUBLE
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.io.store import ChannelMeta, ColumnStore
-from grf_audit.robot.config import RobotConfig
+from grf_audit.robot.config import FtSensorConfig, RobotConfig
 from grf_audit.types import F64, I64
 from grf_audit.verdict.calibration import MASS_RATIO_TOLERANCE, START_UP_S, mass_consistency
 from grf_audit.verdict.floors import FLOORS
-from grf_audit.verdict.residuals import ChannelResidual, EstimateArrays, masks
+from grf_audit.verdict.residuals import ChannelResidual, ChannelSequence, EstimateArrays, masks
 from grf_audit.verdict.response import (
     NO_RESPONSE,
     SensorResponse,
@@ -161,7 +161,7 @@ def match_series(t_ns: I64, expected: F64, r: SensorResponse, scale: float) -> F
     return lowpass(t_ns, e * scale if scale != 1.0 else e, r.lowpass_hz, r.delay_s)
 
 
-class MappedChannels(Sequence[ChannelResidual]):
+class MappedChannels(ChannelSequence):
     """A channel sequence, each channel passed through ``fn`` when it is reached (``Matching.matched``, the
     trial's floors): one channel's arrays at a time, as the sequence it maps."""
 
@@ -173,19 +173,7 @@ class MappedChannels(Sequence[ChannelResidual]):
     def __len__(self) -> int:
         return len(self.channels)
 
-    def __iter__(self) -> Iterator[ChannelResidual]:
-        for i in range(len(self.channels)):
-            yield self[i]
-
-    @overload
-    def __getitem__(self, i: int) -> ChannelResidual: ...
-
-    @overload
-    def __getitem__(self, i: slice) -> list[ChannelResidual]: ...
-
-    def __getitem__(self, i: int | slice) -> ChannelResidual | list[ChannelResidual]:
-        if isinstance(i, slice):
-            return [self[k] for k in range(len(self))[i]]
+    def channel(self, i: int) -> ChannelResidual:
         return self.fn(self.channels[i])
 
 
@@ -267,9 +255,7 @@ def model_mass(
     if check.weight_ratio is not None and np.isfinite(check.weight_ratio.half_width):
         ratio, source = check.weight_ratio, "standing"
     else:
-        measured = np.zeros(t_ns.shape)
-        for s in present:
-            measured += wrench[s.name][:, 2]
+        measured = _summed_fz(est, present)
         total = match_series(t_ns, np.asarray(est.total_force_world)[:, 2], _common(responses), 1.0)
         settled = t_ns >= t_ns[0] + int(START_UP_S * 1e9)
         mc = mass_consistency(t_ns, measured, total, settled & np.isfinite(measured))
@@ -296,6 +282,14 @@ def model_mass(
     )
     is_model = off and agree and level_in_swing and abs(ratio.value - 1.0) <= MODEL_MAX_ERROR
     return ModelMass(est.total_mass_kg, ratio, source, check.sensor_load_ratio, is_model), check
+
+
+def _summed_fz(est: EstimateArrays, present: Sequence[FtSensorConfig]) -> F64:
+    """(n,) the ``present`` F/T sensors' Fz at their soles, summed (the feet's total vertical load)."""
+    measured = np.zeros(est.t_ns.shape)
+    for s in present:
+        measured += np.asarray(est.measured_ft_wrench_sole[s.name])[:, 2]
+    return measured
 
 
 def _finite_hw(r: Estimate95) -> float:
@@ -326,9 +320,7 @@ def total_fz_rms(est: EstimateArrays, config: RobotConfig, matching: Matching) -
     present = [s for s in config.ft_sensors if s.name in est.measured_ft_wrench_sole]
     if not present or {s.foot for s in present} != set(config.feet):
         return {"raw": None, "matched": None}
-    measured = np.zeros(est.t_ns.shape)
-    for s in present:
-        measured += np.asarray(est.measured_ft_wrench_sole[s.name])[:, 2]
+    measured = _summed_fz(est, present)
     total = np.asarray(est.total_force_world)[:, 2]
     matched = match_series(est.t_ns, total, _common(matching.responses), matching.scale)
     use = (est.t_ns >= est.t_ns[0] + int(START_UP_S * 1e9)) & np.isfinite(measured) & np.isfinite(total)

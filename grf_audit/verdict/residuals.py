@@ -15,9 +15,9 @@ leaks into through the lever arm.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, overload
 
 import numpy as np
 import pinocchio as pin
@@ -59,6 +59,31 @@ class ChannelResidual:
     # (swing, stance) factors >= 1 on the trust floors (floors.py): how much less accurate than on the
     # simulated trials the floors were set on the estimate is on this trial (floors.trial_floor_scale).
     floor_scale: tuple[float, float] = (1.0, 1.0)
+
+
+class ChannelSequence(Sequence[ChannelResidual]):
+    """A trial's channels, each built when it is reached (``channel``), one channel's arrays at a time: the
+    stored ones (``results.StoredChannels``) and those passed through a function (``matched.MappedChannels``)."""
+
+    def channel(self, i: int) -> ChannelResidual:
+        raise NotImplementedError
+
+    def __iter__(self) -> Iterator[ChannelResidual]:
+        for i in range(len(self)):  # one channel at a time: the previous one's arrays are gone
+            yield self.channel(i)
+
+    @overload
+    def __getitem__(self, i: int) -> ChannelResidual: ...
+
+    @overload
+    def __getitem__(self, i: slice) -> list[ChannelResidual]: ...
+
+    def __getitem__(self, i: int | slice) -> ChannelResidual | list[ChannelResidual]:
+        if isinstance(i, slice):
+            return [self.channel(k) for k in range(len(self))[i]]
+        if not -len(self) <= i < len(self):
+            raise IndexError(i)
+        return self.channel(i % len(self))
 
 
 def near_change(contact: NDArray[np.bool_], t_ns: I64) -> NDArray[np.bool_] | None:

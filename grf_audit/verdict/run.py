@@ -27,7 +27,7 @@ from grf_audit.verdict.crosstalk import crosstalk_findings, explain_by_crosstalk
 from grf_audit.verdict.findings import DetectionContext, Finding
 from grf_audit.verdict.matched import MappedChannels, Matching, match_sensors
 from grf_audit.verdict.residuals import ChannelResidual, EstimateArrays, claimed_accuracy
-from grf_audit.verdict.standing import quiet_from_log
+from grf_audit.verdict.standing import quiet_from_log, summed_force_world
 from grf_audit.verdict.trial_floors import floor_scales
 
 
@@ -55,10 +55,8 @@ def matching_of(
     force_world = getattr(est, "measured_force_world", None)
     kin = getattr(est, "kinematics", None)
     if force_world is None and kin is not None and est.measured_ft_wrench_sole:
-        force_world = np.zeros((est.t_ns.shape[0], 3))
-        for s, w in est.measured_ft_wrench_sole.items():
-            rot = kin.sole[est.measured_ft_foot[s]].rotation_world
-            force_world += np.einsum("nij,nj->ni", rot, np.asarray(w)[:, :3])
+        rotations = {f: p.rotation_world for f, p in kin.sole.items()}
+        force_world = summed_force_world(est.measured_ft_wrench_sole, est.measured_ft_foot, rotations)
     return match_sensors(config, est, channels, est.phase, quiet & feet_down, force_world)
 
 

@@ -17,6 +17,7 @@ degrees of freedom.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -206,6 +207,19 @@ def quiet_from_log(t_ns: I64, log: TrialLog) -> NDArray[np.bool_]:
         at(imu.t_ns, imu.specific_force_imu),
         base,
     )
+
+
+def summed_force_world(
+    wrench_sole: Mapping[str, F64], foot_of: Mapping[str, str], sole_rotation_world: Mapping[str, F64]
+) -> F64:
+    """(n, 3) the F/T sensors' ground forces (``wrench_sole``, each sensor's (n, 6) at its sole) summed in the
+    world, through each foot's sole rotation (n, 3, 3): standing still it must be (0, 0, m g)."""
+    total: F64 | None = None
+    for s, w in wrench_sole.items():
+        f = np.einsum("nij,nj->ni", sole_rotation_world[foot_of[s]], np.asarray(w)[:, :3])
+        total = f if total is None else total + f
+    assert total is not None, "no F/T sensor to sum"
+    return total
 
 
 def standing_check(
