@@ -306,6 +306,12 @@ def main() -> None:
     ap.add_argument("--model", default="centroidal")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--verbose", action="store_true", help="list the misses and false findings")
+    ap.add_argument(
+        "--only",
+        metavar="TEXT[,TEXT]",
+        help="run only the cases whose name contains one of these (e.g. 'drift,healthy'); the others keep "
+        "their seeds",
+    )
     add_profile_argument(ap)
     args = ap.parse_args()
     try:
@@ -316,6 +322,9 @@ def main() -> None:
     tasks = [
         (n, s, sp, args.duration, args.model, tmp, p) for p in profiles for n, s, sp in _cases(args.seeds, p)
     ]
+    if args.only:
+        keys = [k.strip() for k in args.only.split(",") if k.strip()]
+        tasks = [t for t in tasks if any(k in t[0] for k in keys)]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.jobs) as pool:
         results = list(pool.map(_run_case, tasks))
