@@ -404,8 +404,8 @@ class _Program:
             self.ops.append((fn, sa, sb, where[dst]))
         self.n_buffers = n_buffers
         # Operations touching the outputs, with their output-row operands (None: bound once).
-        self._patch_args = [
-            (i, op[0], *(x.row if _is_out(x) else None for x in op[1:]))  # type: ignore[union-attr]
+        self._patch_args: list[tuple[int, Any, int | None, int | None, int | None]] = [
+            (i, op[0], *(x.row if _is_out(x) else None for x in op[1:]))  # type: ignore[union-attr,misc]
             for i, op in enumerate(self.ops)
             if any(_is_out(x) for x in op[1:])
         ]
