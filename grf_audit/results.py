@@ -31,6 +31,7 @@ from grf_audit.verdict.residuals import (
     masks,
     pressure_residuals,
 )
+from grf_audit.verdict.sample_spikes import Excursions, merge, scan_window
 from grf_audit.verdict.standing import quiet_from_log, summed_force_world
 
 
@@ -95,8 +96,11 @@ class StoredEstimates:
         pressure: tuple[str, ...],
         orientation_check: OrientationCheck | None = None,
         vibration: VibrationLines | None = None,
+        sample_excursions: Excursions | None = None,
     ) -> None:
         self.orientation_check = orientation_check  # the log's IMU orientation: checked, used or not
+        # The F/T readings' short excursions at their own rate (verdict/sample_spikes.py)
+        self.sample_excursions = {} if sample_excursions is None else sample_excursions
         self.vibration = vibration  # the accelerometer's vibration lines notched out
         self.t_ns = small["t_ns"]
         self.phase = small["phase"]
@@ -141,6 +145,7 @@ class Results:
         self.measured_ft: dict[str, tuple[int, ...]] = {}
         self.orientation_check: OrientationCheck | None = None
         self.vibration: VibrationLines | None = None
+        self.sample_excursions: Excursions = {}  # verdict/sample_spikes.py
 
     def _small(self, name: str, a: int, values: np.ndarray) -> None:
         """Frames [a, a + len(values)) of a per-frame array kept in memory. Each is allocated once for the whole
@@ -204,6 +209,11 @@ class Results:
             store.write(f"ft/{s}", a, w)
         if log is not None:
             self._small("quiet", a, quiet_from_log(est.t_ns, log)[k0:k1])
+            # The F/T readings' own short excursions, on the samples of the kept span (each sample once).
+            n = self.frame_t_ns.size
+            lo = int(self.frame_t_ns[plan.keep[0]]) if plan.keep[0] > 0 else None
+            hi = int(self.frame_t_ns[plan.keep[1]]) if plan.keep[1] < n else None
+            merge(self.sample_excursions, scan_window(log, config, self.mass, lo, hi))
         if kept.measured_ft_wrench_sole:
             # The F/T sensors' summed ground force in the world: standing still it must be (0, 0, m g).
             rotations = {f: p.rotation_world for f, p in kept.kinematics.sole.items()}
@@ -228,5 +238,6 @@ class Results:
             pressure,
             self.orientation_check,
             self.vibration,
+            self.sample_excursions,
         )
         return view, channels

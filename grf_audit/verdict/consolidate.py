@@ -11,7 +11,6 @@ from typing import Protocol
 import numpy as np
 
 from grf_audit.verdict.detectors import Detector, default_detectors
-from grf_audit.verdict.detectors.noise import NoiseDetector
 from grf_audit.verdict.detectors.saturation import SaturationDetector
 from grf_audit.verdict.detectors.windows import grouped_median, windows
 from grf_audit.verdict.findings import (
@@ -36,9 +35,6 @@ LEAK_MAX_SHARE = 0.75
 DELAY_LEAK_RATIO = 1.25
 
 _DETECTORS = default_detectors()
-# The noise detector reads the residual's part above ~50 Hz (a 9-sample running median at 1 kHz): a reading
-# low-passed below this has none of it left to judge.
-FULL_BAND_MIN_HZ = 50.0
 _MERGED_TYPES = OFFSET_TYPES | {FindingType.DELAY}
 _LEAK_RIVALS = OFFSET_TYPES | LEAKING_CAUSES
 
@@ -71,10 +67,6 @@ def channel_findings(
     """Every detector on one channel. Channels are independent here, so they may be run anywhere, in any
     order (``detect_all``'s ``found``)."""
     clip = next((d for d in detectors if isinstance(d, SaturationDetector)), SaturationDetector())
-    # A low-passed reading (its sensor's response, verdict/matched.py) carries no fast content: noise and
-    # spikes there would be judged on what the reference cannot carry.
-    if ch.bandwidth_hz is not None and ch.bandwidth_hz < FULL_BAND_MIN_HZ:
-        detectors = [d for d in detectors if not isinstance(d, NoiseDetector)]
     found0 = _stuck_or_clipped([f for d in detectors for f in d.detect(ch, ctx)], ch, ctx, clip)
     # A stuck or saturated channel also disagrees with the estimate: report the cause, not the symptom.
     causes = [f for f in found0 if f.type in CAUSES]

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import NamedTuple
+
+from grf_audit.types import F64, I64
 
 
 class FindingType(StrEnum):
@@ -56,11 +60,22 @@ class Finding:
         object.__setattr__(self, "type", FindingType(self.type))  # a misspelt type fails here
 
 
+class SampleExcursions(NamedTuple):
+    """One F/T channel's short excursions at its own sampling rate (verdict/sample_spikes.py)."""
+
+    t_ns: I64  # their stamps
+    fast: F64  # each sample less its running median, the channel's unit
+    period_ns: float  # the stream's median sampling period
+
+
 @dataclass(frozen=True)
 class DetectionContext:
     start_ns: int  # the log's first message: origin of start_s / end_s
     end_ns: int
     model: str  # the estimator's model, which sets the stance trust floor (floors.py)
+    # Per F/T channel (sensor, channel), the short excursions of its reading at its own sampling rate: stamps
+    # (int64 ns) and fast parts (verdict/sample_spikes.py); the spike evidence of a low-passed reading.
+    sample_excursions: Mapping[tuple[str, str], SampleExcursions] = field(default_factory=dict)
 
     def to_s(self, t_ns: int) -> float:
         """A stamp as a finding's time: seconds from the log's first message, to the millisecond."""

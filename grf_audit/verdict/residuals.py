@@ -168,6 +168,14 @@ def masks(est: EstimateArrays, foot: str) -> tuple[NDArray[np.bool_], NDArray[np
     return swing, stance
 
 
+def ft_load_scale(config: RobotConfig, sensor: FtSensorConfig, j: int, weight_n: float) -> float:
+    """Channel ``j``'s typical magnitude under load (``ChannelResidual.load_scale``): body weight for a force,
+    body weight x half the foot's length for a torque."""
+    if j < 3:
+        return weight_n
+    return weight_n * float(np.ptp(config.feet[sensor.foot].contact_points_sole[:, 0])) / 2
+
+
 def ft_residuals(est: Estimates, robot: RobotModel, total_mass_kg: float) -> list[ChannelResidual]:
     """Residuals of every F/T sensor, per channel of the sensor's own frame that the sensor measures
     (``FtSensorConfig.channels``): the others are neither read nor judged."""
@@ -177,7 +185,6 @@ def ft_residuals(est: Estimates, robot: RobotModel, total_mass_kg: float) -> lis
     for s in config.ft_sensors:
         if s.name not in est.measured_ft_wrench_sole:
             continue
-        foot = config.feet[s.foot]
         x_sole_sensor = robot.sensor_in_sole[s.name]
         est_sole = np.asarray(est.feet[s.foot].wrench_sole, dtype=np.float64)
         # What a healthy sensor reads: the estimated ground wrench less the foot's own weight and inertia,
@@ -195,11 +202,10 @@ def ft_residuals(est: Estimates, robot: RobotModel, total_mass_kg: float) -> lis
             compensation = ft_foot_compensation_sole(est.kinematics, s)
         healthy = _sole_to_sensor_channels(est_sole - compensation, x_sole_sensor, s)
         swing, stance = masks(est, s.foot)
-        foot_len = float(np.ptp(foot.contact_points_sole[:, 0]))
         for j, ch in enumerate(FT_CHANNELS):
             if ch not in s.channels:
                 continue
-            scale = weight if j < 3 else weight * foot_len / 2
+            scale = ft_load_scale(config, s, j, weight)
             measured = raw[:, j]
             # Where the sensor gave nothing, nothing is expected of it either (the detectors see a gap).
             expected = np.where(np.isnan(measured), np.nan, healthy[:, j])

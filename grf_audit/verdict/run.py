@@ -27,6 +27,7 @@ from grf_audit.verdict.crosstalk import crosstalk_findings, explain_by_crosstalk
 from grf_audit.verdict.findings import DetectionContext, Finding
 from grf_audit.verdict.matched import MappedChannels, Matching, match_sensors
 from grf_audit.verdict.residuals import ChannelResidual, EstimateArrays, claimed_accuracy
+from grf_audit.verdict.sample_spikes import scan_window
 from grf_audit.verdict.standing import quiet_from_log, summed_force_world
 from grf_audit.verdict.trial_floors import floor_scales
 
@@ -73,7 +74,14 @@ def judge(
 
     The channels are compared like with like first (``matched.py``): with ``matching`` given, ``channels``
     already are (the streamed audit rewrote its store with it); without, it is found here and applied."""
-    ctx = DetectionContext(start_ns=log.start_ns, end_ns=log.end_ns, model=model)
+    # The F/T readings' short excursions at their own rate: stored by a streamed audit, else scanned here
+    # from the trial in memory (verdict/sample_spikes.py).
+    excursions = getattr(est, "sample_excursions", None)
+    if excursions is None:
+        excursions = scan_window(log, config, est.total_mass_kg)
+    ctx = DetectionContext(
+        start_ns=log.start_ns, end_ns=log.end_ns, model=model, sample_excursions=excursions
+    )
     if matching is None:
         matching = matching_of(log, config, est, channels)
         channels = MappedChannels(channels, matching.matched)

@@ -13,6 +13,10 @@ from grf_audit.verdict.detectors.windows import WINDOW_S, bridge, grouped_median
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.residuals import ChannelResidual
 
+# A reading low-passed below this (its sensor's response, verdict/matched.py) has no fast content of its own:
+# its spikes are judged on its samples, not on the frames.
+FULL_BAND_MIN_HZ = 50.0
+
 
 @dataclass(frozen=True, kw_only=True)
 class NoiseDetector(Detector):
@@ -38,6 +42,9 @@ class NoiseDetector(Detector):
     max_bridge_s: float = 4.0  # longest stretch without a quiet window bridged inside one noise finding
 
     def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
+        # A low-passed reading's spikes are judged on its own samples (verdict/sample_spikes.py): on the frames
+        # only the few that a frame falls on show, and no load the filter passes makes one.
+        own_samples = ch.bandwidth_hz is not None and ch.bandwidth_hz < FULL_BAND_MIN_HZ
         win = windows(ch.t_ns)
         n_win = int(win[-1]) + 1
         floor = self.noise_floor * ch.load_scale
@@ -84,7 +91,7 @@ class NoiseDetector(Detector):
                 np.abs(np.nan_to_num(reading)) > spike_level
             )
             for i0, i1 in runs(big):
-                if i1 - i0 <= self.max_spike_samples:
+                if i1 - i0 <= self.max_spike_samples and not own_samples:
                     spike_flags[i0:i1] = True
             fast_all[at] = fast_ok
             del idx, fast, reading, ok, at, fast_ok, reading_ok, big
@@ -102,6 +109,9 @@ class NoiseDetector(Detector):
         near_noisy = noisy.copy()
         near_noisy[1:] |= noisy[:-1]
         near_noisy[:-1] |= noisy[1:]
+        if own_samples and typicals:
+            out += self._sample_spikes(ch, ctx, win, near_noisy, max(12.0 * max(typicals), 5 * floor))
+            return out
         spikes = np.flatnonzero(spike_flags & ~near_noisy[win])
         if spikes.size >= self.min_spikes:
             amp = float(np.median(np.abs(fast_all[spikes])))
@@ -112,6 +122,37 @@ class NoiseDetector(Detector):
                 finding(ch, ctx, FindingType.SPIKES, t0, t1, round(amp, 3), ch.unit, 0.7, text, 0.0, stamps)
             )
         return out
+
+    def _sample_spikes(
+        self,
+        ch: ChannelResidual,
+        ctx: DetectionContext,
+        win: np.ndarray,
+        near_noisy: np.ndarray,
+        level: float,
+    ) -> list[Finding]:
+        """Spikes of a low-passed reading from its own samples' excursions above ``level``, outside the noise
+        episodes and within the channel's frames."""
+        ex = ctx.sample_excursions.get((ch.sensor, ch.channel))
+        if ex is None or ch.bandwidth_hz is None:
+            return []
+        t_x, v_x = ex.t_ns, ex.fast
+        # What the low-pass itself can do in one sample with a load step of the channel's load scale
+        # (verdict/sample_spikes.py): an excursion must exceed it.
+        filter_step = 1.0 - np.exp(-2.0 * np.pi * ch.bandwidth_hz * ex.period_ns * 1e-9)
+        level = max(level, float(filter_step) * ch.load_scale)
+        inside = (t_x >= ch.t_ns[0]) & (t_x <= ch.t_ns[-1]) & (np.abs(v_x) > level)
+        t_x, v_x = t_x[inside], v_x[inside]
+        at = np.clip(np.searchsorted(ch.t_ns, t_x, side="right") - 1, 0, ch.t_ns.size - 1)
+        quiet = ~near_noisy[win[at]]
+        t_x, v_x = t_x[quiet], v_x[quiet]
+        if t_x.size < self.min_spikes:
+            return []
+        amp = float(np.median(np.abs(v_x)))
+        text = f"{ch.sensor}.{ch.channel}: {t_x.size} spikes of about {amp:.3g} {ch.unit}"
+        stamps = tuple(int(t) for t in t_x)
+        t0, t1 = int(t_x[0]), int(t_x[-1])
+        return [finding(ch, ctx, FindingType.SPIKES, t0, t1, round(amp, 3), ch.unit, 0.7, text, 0.0, stamps)]
 
 
 def fast_values(x: F64, idx: I64, size: int) -> F64:

@@ -1,0 +1,100 @@
+"""Single-sample excursions of each F/T reading at its own sampling rate: the evidence for spikes on a
+low-passed reading.
+
+The residual channels live on the encoders' timeline (estimate/align.py). A reading sampled faster than the
+encoders (a 1 kHz F/T stream beside 100-200 Hz encoders, as on iCub) is resampled onto it, and a spike one
+sample long then reaches a frame only when a frame falls on it: one in five to ten of them. On a raw reading
+that is all the detectors can use (a fast excursion there may also be an impact the estimate follows, which
+only the residual at a frame tells apart). On a low-passed reading it is not: a first-order low-pass at f_c
+moves by at most 1 - exp(-2π f_c dt) of its input's jump per sample (2 % at 3 Hz and 1 kHz), so a walking
+robot's load cannot make it jump back and forth within a few samples: a one-sample excursion of A needs an
+input step of A / (1 - exp(-2π f_c dt)). An excursion beyond that share of the channel's load scale is the
+sensor's (or its logging chain's) own, whatever the estimate says, and the spike test of a low-passed channel
+is made on the reading's own samples (detectors/noise.py). At 100 Hz the share is 17 % at 3 Hz: a reading
+logged that slowly keeps only the spikes no load could make.
+
+The scan keeps, per F/T channel, the samples whose fast part (the sample minus its ``FAST_MEDIAN_SAMPLES``
+running median, as the noise detector forms it on frames) exceeds ``SCAN_SHARE`` of the channel's load scale
+in runs of at most ``MAX_SPIKE_SAMPLES`` samples: a few stamps and values, not the stream. A streamed audit
+scans each window's own samples (``scan_window``) and keeps those in its kept span, so that every sample is
+scanned once, with its neighbours.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+from scipy.ndimage import median_filter
+
+from grf_audit.estimate.kinematics import GRAVITY_M_S2
+from grf_audit.robot.config import RobotConfig
+from grf_audit.types import TrialLog
+from grf_audit.verdict.detectors.windows import runs
+from grf_audit.verdict.findings import SampleExcursions
+from grf_audit.verdict.residuals import FT_CHANNELS, ft_load_scale
+
+FAST_MEDIAN_SAMPLES = 9  # the noise detector's running median (NoiseDetector.fast_median_size)
+MAX_SPIKE_SAMPLES = 3  # a spike is a short excursion (NoiseDetector.max_spike_samples)
+# Kept above this share of the load scale: the lowest spike level the noise detector applies is 5 x its 1 %
+# noise floor, so nothing it could count is lost.
+SCAN_SHARE = 0.05
+
+Key = tuple[str, str]  # (sensor, channel)
+
+
+Excursions = dict[Key, SampleExcursions]
+
+
+def merge(into: Excursions, more: Mapping[Key, SampleExcursions]) -> None:
+    """Adds ``more`` (a later window's excursions) to ``into``."""
+    for key, x in more.items():
+        if key in into:
+            y = into[key]
+            x = SampleExcursions(
+                np.concatenate([y.t_ns, x.t_ns]), np.concatenate([y.fast, x.fast]), y.period_ns
+            )
+        into[key] = x
+
+
+def scan_window(
+    log: TrialLog, config: RobotConfig, mass_kg: float, lo_ns: int | None = None, hi_ns: int | None = None
+) -> Excursions:
+    """The short excursions of every configured F/T reading of ``log`` stamped in ``[lo_ns, hi_ns)`` (None:
+    unbounded), on the channels the sensor measures."""
+    weight = mass_kg * GRAVITY_M_S2
+    out: Excursions = {}
+    for s in config.ft_sensors:
+        w = log.wrenches.get(s.topic)
+        if w is None or w.t_ns.size == 0:
+            continue
+        order = np.argsort(w.t_ns, kind="stable")
+        t = w.t_ns[order]
+        keep = np.ones(t.shape, dtype=bool)
+        if lo_ns is not None:
+            keep &= t >= lo_ns
+        if hi_ns is not None:
+            keep &= t < hi_ns
+        if not keep.any():
+            continue
+        values = np.hstack([w.force_sensor, w.torque_sensor])[order]
+        steps = np.diff(t)
+        period = float(np.median(steps[steps > 0])) if (steps > 0).any() else 0.0
+        for j, name in enumerate(FT_CHANNELS):
+            if name not in s.channels:
+                continue
+            x = values[:, j]
+            ok = np.isfinite(x)
+            xs, ts, ks = x[ok], t[ok], keep[ok]
+            if xs.size < FAST_MEDIAN_SAMPLES:
+                continue
+            fast = xs - median_filter(xs, size=FAST_MEDIAN_SAMPLES, mode="nearest")
+            big = np.abs(fast) > SCAN_SHARE * ft_load_scale(config, s, j, weight)
+            short = np.zeros(big.shape, dtype=bool)
+            for i0, i1 in runs(big):
+                if i1 - i0 <= MAX_SPIKE_SAMPLES:
+                    short[i0:i1] = True
+            short &= ks
+            if short.any():
+                out[(s.name, name)] = SampleExcursions(ts[short].astype(np.int64), fast[short], period)
+    return out
