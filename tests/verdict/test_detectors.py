@@ -174,3 +174,20 @@ def test_thresholds_are_the_detectors_arguments():
     _, biased = _with_fault("bias")
     assert detector_for("bias").detect(biased, _ctx(t_ns))
     assert detector_for("bias", min_finding_s=DUR).detect(biased, _ctx(t_ns)) == []  # longer than the trial
+
+
+@pytest.mark.parametrize("start_s", [3.75, 4.0, 4.2])
+@pytest.mark.parametrize("duration_s", [0.6, 0.8, 0.95, 1.6])
+def test_an_offset_finding_persists_a_second_once_placed_frame_by_frame(start_s, duration_s):
+    # Two flagged windows can hold an offset of under a second once its frames are placed: an event (as a
+    # stance or two of the estimate's own error on a real robot is), not a persistent offset.
+    t_ns, t, stance, swing, expected, measured = _gait(7)
+    m = measured + np.where((t >= start_s) & (t < start_s + duration_s), 80.0, 0.0)
+    found = detect_all([_channel(t_ns, stance, swing, expected, m)], _ctx(t_ns))
+    bias = [f for f in found if f.type == "bias"]
+    assert all(f.end_s - f.start_s >= 1.0 for f in bias), bias
+    if duration_s > 1.5:
+        (f,) = bias
+        assert f.start_s == pytest.approx(start_s, abs=0.1) and f.end_s == pytest.approx(
+            start_s + duration_s, abs=0.1
+        )

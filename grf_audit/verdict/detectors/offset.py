@@ -106,9 +106,11 @@ class OffsetDetector(Detector):
                 f.type == FindingType.BIAS
                 and abs(f.magnitude) < channel_floors(ch, self.floors, ctx.model)[0]
             )
-            # Nor is a mismatch seen over less than a window once placed frame by frame: an event (a contact
-            # change the estimate misplaces), not a persistent offset; one lasting to the end stays.
-            brief = end_t != last_t and end_t - (ctx.start_ns + int(round(f.start_s * 1e9))) < WINDOW_S * 1e9
+            # Nor is a mismatch that persists less than ``min_finding_s`` once placed frame by frame: an event
+            # (a contact change the estimate misplaces, a stance or two of the estimate's own error on a robot
+            # less ideal than the simulated one), not a persistent offset; one lasting to the end stays.
+            span_ns = end_t - (ctx.start_ns + int(round(f.start_s * 1e9)))
+            brief = end_t != last_t and span_ns < self.min_finding_s * 1e9
             if not small and not brief:
                 out.append(f)
         return out
