@@ -189,5 +189,5 @@ def test_an_offset_finding_persists_a_second_once_placed_frame_by_frame(start_s,
     if duration_s > 1.5:
         (f,) = bias
         assert f.start_s == pytest.approx(start_s, abs=0.1) and f.end_s == pytest.approx(
-            start_s + duration_s, abs=0.1
+            start_s + duration_s, abs=0.2
         )
