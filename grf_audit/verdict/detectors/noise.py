@@ -49,6 +49,7 @@ class NoiseDetector(Detector):
         n_win = int(win[-1]) + 1
         floor = self.noise_floor * ch.load_scale
         noisy = np.zeros(n_win, dtype=bool)
+        levelled = np.zeros(n_win, dtype=bool)  # windows with a noise level in either condition
         spike_flags = np.zeros(ch.t_ns.shape, dtype=bool)
         fast_all = np.full(ch.t_ns.shape, np.nan)
         typicals = []
@@ -70,6 +71,7 @@ class NoiseDetector(Detector):
                 grouped_median(np.abs(reading_ok), win[at], n_win, 10),
             )
             have = np.isfinite(level)
+            levelled |= have
             if have.sum() < 3:
                 continue
             # The typical level: the quietest well-sampled windows (a noise increase may cover most of a short
@@ -110,7 +112,8 @@ class NoiseDetector(Detector):
         near_noisy[1:] |= noisy[:-1]
         near_noisy[:-1] |= noisy[1:]
         if own_samples and typicals:
-            out += self._sample_spikes(ch, ctx, win, near_noisy, max(12.0 * max(typicals), 5 * floor))
+            judged = levelled & ~near_noisy
+            out += self._sample_spikes(ch, ctx, win, judged, max(12.0 * max(typicals), 5 * floor))
             return out
         spikes = np.flatnonzero(spike_flags & ~near_noisy[win])
         if spikes.size >= self.min_spikes:
@@ -128,11 +131,13 @@ class NoiseDetector(Detector):
         ch: ChannelResidual,
         ctx: DetectionContext,
         win: np.ndarray,
-        near_noisy: np.ndarray,
+        judged: np.ndarray,
         level: float,
     ) -> list[Finding]:
-        """Spikes of a low-passed reading from its own samples' excursions above ``level``, outside the noise
-        episodes and within the channel's frames."""
+        """Spikes of a low-passed reading from its own samples' excursions above ``level``, in the ``judged``
+        windows: those with a noise level (observable frames: where the robot stands in double support, the
+        noise detector knows no level, and an excursion there is no more a spike than noise), outside the
+        noise episodes."""
         ex = ctx.sample_excursions.get((ch.sensor, ch.channel))
         if ex is None or ch.bandwidth_hz is None:
             return []
@@ -144,7 +149,7 @@ class NoiseDetector(Detector):
         inside = (t_x >= ch.t_ns[0]) & (t_x <= ch.t_ns[-1]) & (np.abs(v_x) > level)
         t_x, v_x = t_x[inside], v_x[inside]
         at = np.clip(np.searchsorted(ch.t_ns, t_x, side="right") - 1, 0, ch.t_ns.size - 1)
-        quiet = ~near_noisy[win[at]]
+        quiet = judged[win[at]]
         t_x, v_x = t_x[quiet], v_x[quiet]
         if t_x.size < self.min_spikes:
             return []
