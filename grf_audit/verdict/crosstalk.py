@@ -205,9 +205,25 @@ def crosstalk_findings(channels: Sequence[ChannelResidual], ctx: DetectionContex
             swing_floor = channel_floors(shear, FLOORS, ctx.model)[0]
             if abs(fit.coefficient) * TYPICAL_LOAD_SHARE * load.load_scale < swing_floor:
                 continue
+            # And so must the whole load-following error the fit reads, gain term included: a lateral force
+            # follows the load in single support (an inverted pendulum's does), and a fit can split a healthy
+            # channel's nothing into a cross-talk and a gain that cancel.
+            if _load_following_error(fit, shear, load) < swing_floor:
+                continue
             out.append(_finding(fit, ctx, _first_observable_ns(shear)))
             del load, shear
     return out
+
+
+def _load_following_error(fit: CrosstalkFit, shear: ChannelResidual, load: ChannelResidual) -> float:
+    """Median |(gain - 1) e + k fz| of ``fit`` over its span's single-support stance frames (0: none)."""
+    end = fit.end_ns if fit.end_ns is not None else int(shear.t_ns[-1]) + 1
+    on = shear.stance & (shear.t_ns >= fit.onset_ns) & (shear.t_ns < end)
+    on &= np.isfinite(shear.expected) & np.isfinite(load.measured)
+    if not on.any():
+        return 0.0
+    err = (fit.gain - 1.0) * shear.expected[on] + fit.coefficient * load.measured[on]
+    return float(np.median(np.abs(err)))
 
 
 def _first_observable_ns(ch: ChannelResidual) -> int:

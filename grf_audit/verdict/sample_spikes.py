@@ -1,5 +1,5 @@
-"""Single-sample excursions of each F/T reading at its own sampling rate: the evidence for spikes on a
-low-passed reading.
+"""Single-sample excursions of each force reading at its own sampling rate: the evidence for spikes on a
+low-passed reading, and on a reading sampled faster than the encoders.
 
 The residual channels live on the encoders' timeline (estimate/align.py). A reading sampled faster than the
 encoders (a 1 kHz F/T stream beside 100-200 Hz encoders, as on iCub) is resampled onto it, and a spike one
@@ -10,12 +10,16 @@ moves by at most 1 - exp(-2π f_c dt) of its input's jump per sample (2 % at 3 H
 robot's load cannot make it jump back and forth within a few samples: a one-sample excursion of A needs an
 input step of A / (1 - exp(-2π f_c dt)). An excursion beyond that share of the channel's load scale is the
 sensor's (or its logging chain's) own, whatever the estimate says, and the spike test of a low-passed channel
-is made on the reading's own samples (detectors/noise.py). At 100 Hz the share is 17 % at 3 Hz: a reading
+is made on the reading's own samples (detectors/noise.py). So is a raw reading's that is sampled faster than
+the frames (a 1 kHz pressure array beside 100 Hz encoders): a few samples' excursion twelve times its
+neighbourhood's spread is no walking load but an impact, and the one both sensors of a foot see is dropped as
+such (crosscheck.drop_estimate_errors). At 100 Hz the share is 17 % at 3 Hz: a reading
 logged that slowly keeps only the spikes no load could make.
 
 The scan keeps, per F/T channel, the samples whose fast part (the sample minus its ``FAST_MEDIAN_SAMPLES``
 running median, as the noise detector forms it on frames) exceeds ``SCAN_SHARE`` of the channel's load scale
-in runs of at most ``MAX_SPIKE_SAMPLES`` samples: a few stamps and values, not the stream. A streamed audit
+and ``SPIKE_SIGMAS`` of its neighbourhood's, in runs of at most ``MAX_SPIKE_SAMPLES`` samples: a few stamps
+and values, not the stream. A streamed audit
 scans each window's own samples (``scan_window``) and keeps those in its kept span, so that every sample is
 scanned once, with its neighbours.
 """
@@ -29,7 +33,7 @@ from scipy.ndimage import median_filter
 
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import RobotConfig
-from grf_audit.types import TrialLog
+from grf_audit.types import F64, I64, TrialLog
 from grf_audit.verdict.detectors.windows import runs
 from grf_audit.verdict.findings import SampleExcursions
 from grf_audit.verdict.residuals import FT_CHANNELS, ft_load_scale
@@ -39,6 +43,12 @@ MAX_SPIKE_SAMPLES = 3  # a spike is a short excursion (NoiseDetector.max_spike_s
 # Kept above this share of the load scale: the lowest spike level the noise detector applies is 5 x its 1 %
 # noise floor, so nothing it could count is lost.
 SCAN_SHARE = 0.05
+
+# An excursion must also stand out of its own neighbourhood: SPIKE_SIGMAS robust deviations (1.4826 MAD) of
+# the fast part over the LOCAL_SAMPLES around it, the noise detector's 12 typical levels on the frames. Noise
+# of any level crosses a fixed level all the time, a twelve-sigma excursion never.
+SPIKE_SIGMAS = 12.0
+LOCAL_SAMPLES = 101
 
 Key = tuple[str, str]  # (sensor, channel)
 
@@ -60,41 +70,84 @@ def merge(into: Excursions, more: Mapping[Key, SampleExcursions]) -> None:
 def scan_window(
     log: TrialLog, config: RobotConfig, mass_kg: float, lo_ns: int | None = None, hi_ns: int | None = None
 ) -> Excursions:
-    """The short excursions of every configured F/T reading of ``log`` stamped in ``[lo_ns, hi_ns)`` (None:
-    unbounded), on the channels the sensor measures."""
+    """The short excursions of every configured force reading of ``log`` stamped in ``[lo_ns, hi_ns)`` (None:
+    unbounded): the F/T channels the sensor measures, and each pressure point. Every channel read has an
+    entry (its period, even without an excursion)."""
     weight = mass_kg * GRAVITY_M_S2
     out: Excursions = {}
     for s in config.ft_sensors:
         w = log.wrenches.get(s.topic)
-        if w is None or w.t_ns.size == 0:
+        if w is not None:
+            values = np.hstack([w.force_sensor, w.torque_sensor])
+            scales = {
+                n: ft_load_scale(config, s, j, weight) for j, n in enumerate(FT_CHANNELS) if n in s.channels
+            }
+            cols = {n: FT_CHANNELS.index(n) for n in scales}
+            out.update(_scan_stream(s.name, w.t_ns, values, cols, scales, lo_ns, hi_ns))
+    for p in config.pressure_sensors:
+        ps = log.pressures.get(p.topic)
+        if ps is None:
             continue
-        order = np.argsort(w.t_ns, kind="stable")
-        t = w.t_ns[order]
-        keep = np.ones(t.shape, dtype=bool)
-        if lo_ns is not None:
-            keep &= t >= lo_ns
-        if hi_ns is not None:
-            keep &= t < hi_ns
-        if not keep.any():
-            continue
-        values = np.hstack([w.force_sensor, w.torque_sensor])[order]
-        steps = np.diff(t)
-        period = float(np.median(steps[steps > 0])) if (steps > 0).any() else 0.0
-        for j, name in enumerate(FT_CHANNELS):
-            if name not in s.channels:
-                continue
-            x = values[:, j]
-            ok = np.isfinite(x)
-            xs, ts, ks = x[ok], t[ok], keep[ok]
-            if xs.size < FAST_MEDIAN_SAMPLES:
-                continue
+        names = config.feet[p.foot].point_names
+        # The audit's channels: the foot's points, by name where the stream names the same points, else in
+        # the stream's order (estimate/align.py).
+        same = set(ps.point_names) == set(names) and len(ps.point_names) == len(names)
+        cols = {n: (ps.point_names.index(n) if same else j) for j, n in enumerate(names)}
+        if ps.normal_force.shape[1] != len(names):
+            continue  # the audit refuses such a stream (residuals.pressure_residuals)
+        out.update(
+            _scan_stream(p.name, ps.t_ns, ps.normal_force, cols, dict.fromkeys(names, weight), lo_ns, hi_ns)
+        )
+    return out
+
+
+def _scan_stream(
+    sensor: str,
+    t_ns: I64,
+    values: F64,
+    cols: dict[str, int],
+    load_scales: dict[str, float],
+    lo_ns: int | None,
+    hi_ns: int | None,
+) -> Excursions:
+    """``scan_window`` on one stream: (n, c) ``values`` stamped ``t_ns``; ``cols`` channel -> column."""
+    out: Excursions = {}
+    if t_ns.size == 0:
+        return out
+    order = np.argsort(t_ns, kind="stable")
+    t = t_ns[order]
+    keep = np.ones(t.shape, dtype=bool)
+    if lo_ns is not None:
+        keep &= t >= lo_ns
+    if hi_ns is not None:
+        keep &= t < hi_ns
+    if not keep.any():
+        return out
+    values = values[order]
+    steps = np.diff(t)
+    period = float(np.median(steps[steps > 0])) if (steps > 0).any() else 0.0
+    for name, j in cols.items():
+        x = values[:, j]
+        ok = np.isfinite(x)
+        xs, ts, ks = x[ok], t[ok], keep[ok]
+        found = np.zeros(0, dtype=np.int64), np.zeros(0)
+        if xs.size >= FAST_MEDIAN_SAMPLES:
             fast = xs - median_filter(xs, size=FAST_MEDIAN_SAMPLES, mode="nearest")
-            big = np.abs(fast) > SCAN_SHARE * ft_load_scale(config, s, j, weight)
+            big = np.abs(fast) > SCAN_SHARE * load_scales[name]
+            big[big] = np.abs(fast[big]) > SPIKE_SIGMAS * _local_sigma(fast, np.flatnonzero(big))
             short = np.zeros(big.shape, dtype=bool)
             for i0, i1 in runs(big):
                 if i1 - i0 <= MAX_SPIKE_SAMPLES:
                     short[i0:i1] = True
             short &= ks
-            if short.any():
-                out[(s.name, name)] = SampleExcursions(ts[short].astype(np.int64), fast[short], period)
+            found = ts[short].astype(np.int64), fast[short]
+        out[(sensor, name)] = SampleExcursions(found[0], found[1], period)
     return out
+
+
+def _local_sigma(fast: F64, at: I64) -> F64:
+    """Robust deviation (1.4826 MAD about 0) of ``fast`` over the LOCAL_SAMPLES around each index ``at`` (its
+    ends' neighbourhoods cut short)."""
+    half = LOCAL_SAMPLES // 2
+    near = np.clip(at[:, None] + np.arange(-half, half + 1)[None, :], 0, fast.size - 1)
+    return 1.4826 * np.median(np.abs(fast[near]), axis=1)
