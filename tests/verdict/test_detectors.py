@@ -1,6 +1,8 @@
 """Detectors on synthetic residual channels: each fault type is found on its channel by the detector
 registered for it; a healthy channel gives no detector anything."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -174,3 +176,22 @@ def test_thresholds_are_the_detectors_arguments():
     _, biased = _with_fault("bias")
     assert detector_for("bias").detect(biased, _ctx(t_ns))
     assert detector_for("bias", min_finding_s=DUR).detect(biased, _ctx(t_ns)) == []  # longer than the trial
+
+
+def test_a_drift_under_a_noisy_stance_is_typed_drift_from_where_it_began():
+    # A real robot's trial: the stance estimate errs by a payload the model lacks (+3 % BW) and scatters
+    # (8 % BW, per step), its floor scaled to it; swing stays exact. The sensor drifts 8 N/s from 3 s. The run
+    # is flagged only once the ramp crosses the floors, seconds late, and over it the stance scatter outweighs
+    # the ramp: unweighted, a constant fitted the run almost as well as a line did and the drift was a bias.
+    t_ns, t, stance, swing, expected, _ = _gait(11)
+    rng = np.random.default_rng(12)
+    step = np.floor(t / 0.8).astype(int)
+    stance_err = 0.03 * WEIGHT + 0.08 * WEIGHT * rng.normal(0, 1, step.max() + 1)[step]
+    stance_err = stance_err + rng.normal(0, 0.03 * WEIGHT, t.size)
+    measured = expected + np.where(t % 0.8 < 0.5, stance_err, 0.0) + rng.normal(0, 0.5, t.size)
+    measured = measured + np.where(t >= 3.0, 8.0 * (t - 3.0), 0.0)
+    ch = dataclasses.replace(_channel(t_ns, stance, swing, expected, measured), floor_scale=(1.0, 2.0))
+    found = [f for f in detect_all([ch], _ctx(t_ns)) if f.channel == "fz"]
+    assert [f.type for f in found] == ["drift"], [(f.type, f.start_s, f.magnitude) for f in found]
+    assert found[0].magnitude == pytest.approx(8.0, rel=0.2)
+    assert abs(found[0].start_s - 3.0) < 1.0

@@ -192,7 +192,8 @@ class OffsetDetector(Detector):
         as a drift (from its last windows)."""
         r = ch.residual[rows]
         a = float(np.median(r))
-        ss_bias, ss_drift, ss_gain, b_gain, c_drift = _fits(ch, rows, t0, r)
+        floors = channel_floors(ch, self.floors, ctx.model)
+        ss_bias, ss_drift, ss_gain, b_gain, c_drift = _fits(ch, rows, t0, floors, r)
         start_ns = t0
         conf = confs[0]
         if ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift and self._gain_identifiable(ch, rows, ctx):
@@ -367,32 +368,51 @@ def _cumsum_from(carry: np.float64 | None, x: F64) -> F64:
     return np.cumsum(np.concatenate([[carry], x]))[1:]
 
 
+def _phase_weights(ch: ChannelResidual, rows: Rows, floors: tuple[float, float]) -> F64:
+    """Per frame of ``rows``, the weight of its residual in the models' fits: 1 / floor^2 of its phase (swing,
+    stance; ``floors`` in the channel's unit, as scaled to the trial).
+
+    Each residual counts as far as the estimate vouches for it. Swing is exact (the ground wrench is zero
+    there), single-support stance carries the estimate's error, on a real robot's trial several times the
+    simulator's (its floor scaled to it): unweighted, the stance frames' scatter fills the squared errors of
+    every model alike, and a ramp that swing shows plainly looks no better than a constant."""
+    swing = ch.swing[rows]
+    var = np.full(rows.shape, max(floors[1], 1e-12) ** 2)
+    var[swing] = max(floors[0], 1e-12) ** 2
+    w = 1.0 / var
+    return w / float(np.mean(w))
+
+
 def _fits(
-    ch: ChannelResidual, rows: Rows, t0: int, r: F64 | None = None
+    ch: ChannelResidual, rows: Rows, t0: int, floors: tuple[float, float], r: F64 | None = None
 ) -> tuple[float, float, float, float, NDArray[np.floating[Any]]]:
-    """Squared errors of the bias, drift and gain models of the residual r at frames ``rows`` (``r`` if given:
-    ``ch.residual[rows]``; time in s from ``t0``), the gain model's scale error b (r = b e, e the expected
-    value) and the drift model's coefficients.
+    """Weighted squared errors of the bias, drift and gain models of the residual r at frames ``rows`` (``r``
+    if given: ``ch.residual[rows]``; time in s from ``t0``), the gain model's scale error b (r = b e, e the
+    expected value) and the drift model's coefficients. Each frame weighs as its phase's trust floor says
+    (``_phase_weights``; ``floors``: the channel's (swing, stance) floors).
 
     One model at a time, each reading what it needs of the frames and dropping it (an offset over most of a
     long trial has its frames' residual, and the drift's design matrix and solve, held at once; nothing
     more)."""
     if r is None:
         r = ch.residual[rows]
-    tmp = r - np.mean(r)
-    ss_bias = float(np.sum(np.square(tmp, out=tmp))) + 1e-12
+    w = _phase_weights(ch, rows, floors)
+    tmp = r - float(w @ r) / float(np.sum(w))
+    ss_bias = float(w @ np.square(tmp, out=tmp)) + 1e-12
     e = ch.expected[rows]
-    b_gain = float(e @ r / (e @ e)) if e @ e > 0 else 0.0
+    ewe = float(e @ (w * e))
+    b_gain = float(e @ (w * r)) / ewe if ewe > 0 else 0.0
     np.subtract(r, np.multiply(b_gain, e, out=tmp), out=tmp)
-    ss_gain = float(np.sum(np.square(tmp, out=tmp)))
+    ss_gain = float(w @ np.square(tmp, out=tmp))
     del e, tmp
-    x_drift = np.empty((r.shape[0], 2))  # np.column_stack([ones, t]), made in place
-    x_drift[:, 0] = 1.0
-    x_drift[:, 1] = (ch.t_ns[rows] - t0) * 1e-9
-    c_drift, *_ = np.linalg.lstsq(x_drift, r, rcond=None)
+    sw = np.sqrt(w)
+    x_drift = np.empty((r.shape[0], 2))  # np.column_stack([ones, t]) * sqrt(w), made in place
+    x_drift[:, 0] = sw
+    x_drift[:, 1] = (ch.t_ns[rows] - t0) * 1e-9 * sw
+    c_drift, *_ = np.linalg.lstsq(x_drift, r * sw, rcond=None)
     tmp = x_drift @ c_drift
     del x_drift
-    ss_drift = float(np.sum(np.square(np.subtract(r, tmp, out=tmp), out=tmp)))
+    ss_drift = float(np.sum(np.square(np.subtract(r * sw, tmp, out=tmp), out=tmp)))
     return ss_bias, ss_drift, ss_gain, b_gain, c_drift
 
 
@@ -408,7 +428,8 @@ def _gain_explains(
     rows = rows[np.isfinite(ch.expected[rows])]
     if rows.size < 20:
         return False
-    ss_bias, ss_drift, ss_gain, b, _ = _fits(ch, rows, int(ch.t_ns[rows[0]]))
+    floors = (views[0].floor, views[1].floor)
+    ss_bias, ss_drift, ss_gain, b, _ = _fits(ch, rows, int(ch.t_ns[rows[0]]), floors)
     if not (ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift):
         return False
     rest = ch.residual[i0:i1] - b * ch.expected[i0:i1]
