@@ -45,6 +45,23 @@ def channel_spreads(
     return out[0], out[1]
 
 
+def stance_load_share(ch: ChannelResidual) -> float:
+    """The share of its load scale (the body weight for forces) that ``ch`` carries in single-support stance,
+    the share of a model-mass error it can show there.
+
+    An ankle's Fz carries the whole body in single support: 1. A pressure point carries its part of the sole's
+    load (its expected value is not rescaled to the fitted mass, matched.py): a mass error of d of the body
+    weight shows on it as d times its own load, not d times the body weight. Its load here is the 95th
+    percentile of its expected value in stance (its heaviest moments, not one impact)."""
+    if ch.kind != "pressure":
+        return 1.0
+    e = np.abs(ch.expected[ch.stance])
+    e = e[np.isfinite(e)]
+    if e.size == 0 or not ch.load_scale > 0:
+        return 1.0
+    return float(min(1.0, np.percentile(e, 95) / ch.load_scale))
+
+
 def floor_scales(
     channels: Sequence[ChannelResidual],
     findings: Sequence[Finding],
@@ -58,9 +75,11 @@ def floor_scales(
     spreads: dict[Key, tuple[float | None, float | None]] = {}
     group: dict[Key, tuple[str, str]] = {}  # channel -> (kind, channel name): the channels compared
     base: dict[Key, tuple[float, float]] = {}
+    load_share: dict[Key, float] = {}
     for ch in channels:
         key = (ch.sensor, ch.channel)
         spreads[key] = channel_spreads(ch, findings, start_ns)
+        load_share[key] = stance_load_share(ch)
         group[key] = (ch.kind, ch.channel)
         sw, st = floors.of(ch.kind, model)
         base[key] = (sw * ch.load_scale, st * ch.load_scale)
@@ -75,6 +94,7 @@ def floor_scales(
         scale = [trial_floor_scale(best.get(((kind, name), p)), base[key][p]) for p in (0, 1)]
         if mass_correction > 0 and (name in FORCE_CHANNELS or kind == "pressure"):
             stance_frac = floors.of(kind, model)[1]
-            scale[1] = max(scale[1], (stance_frac + mass_correction) / stance_frac)
+            widening = mass_correction * load_share[key]
+            scale[1] = max(scale[1], (stance_frac + widening) / stance_frac)
         out[key] = (round(scale[0], 4), round(scale[1], 4))
     return out

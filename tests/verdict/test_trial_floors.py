@@ -4,6 +4,7 @@ sensor of a channel scatters more than they allow, and kept where only one senso
 import dataclasses
 
 import numpy as np
+import pytest
 
 from grf_audit.verdict.findings import Finding
 from grf_audit.verdict.floors import FLOOR_SPREADS, FLOORS, channel_floors
@@ -59,3 +60,26 @@ def test_frames_under_a_finding_do_not_count_and_a_mass_correction_widens_the_fo
     scales = floor_scales(chans, [], 0, "centroidal", mass_correction=0.03)
     expected = (FLOORS.stance("centroidal") + 0.03) / FLOORS.stance("centroidal")
     assert scales[("ft_left", "fz")] == (1.0, round(expected, 4))
+
+
+def test_a_mass_correction_widens_a_pressure_point_by_its_own_share_of_the_load():
+    # A pressure point's expected value is not rescaled to the fitted mass: a 3 % mass error shows on it as 3 %
+    # of its own load. A point carrying at most a quarter of the body weight widens by a quarter of what the
+    # ankle's Fz (the whole body in single support) widens by.
+    t_ns = np.arange(20_000, dtype=np.int64) * 1_000_000
+    t = t_ns * 1e-9
+    stance, swing = (t % 1.0) < 0.55, (t % 1.0) > 0.7
+    load = np.where(stance, 0.25 * WEIGHT * np.sin(np.pi * (t % 1.0) / 0.55) ** 2, 0.0)
+    residual = np.random.default_rng(10).normal(0, 1.0, t.size)
+    point = [
+        ChannelResidual(
+            s, "pressure", "p1", "N", t_ns, load + residual, load, residual, swing, stance, WEIGHT
+        )
+        for s in ("pressure_left", "pressure_right")
+    ]
+    ankles = [_channel("ft_left", 1.0, 11), _channel("ft_right", 1.0, 12)]
+    scales = floor_scales(ankles + point, [], 0, "centroidal", mass_correction=0.03)
+    stance_frac = FLOORS.stance("centroidal")
+    assert scales[("ft_left", "fz")][1] == round((stance_frac + 0.03) / stance_frac, 4)
+    share = scales[("pressure_left", "p1")][1] - 1.0
+    assert share == pytest.approx(0.25 * (scales[("ft_left", "fz")][1] - 1.0), rel=0.05)
