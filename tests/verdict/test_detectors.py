@@ -195,3 +195,26 @@ def test_a_drift_under_a_noisy_stance_is_typed_drift_from_where_it_began():
     assert [f.type for f in found] == ["drift"], [(f.type, f.start_s, f.magnitude) for f in found]
     assert found[0].magnitude == pytest.approx(8.0, rel=0.2)
     assert abs(found[0].start_s - 3.0) < 1.0
+
+
+def test_a_drift_onset_is_where_a_ramp_from_zero_fits_not_where_its_line_crosses_zero():
+    # Flagged from 5 s, a drift of 8 N/s from 3 s; the stance frames carry a payload the model lacks (+3 % BW)
+    # and scatter. The line through the run extrapolates its onset by its intercept and slope (on the real
+    # profile's trial 2008: 2.0 s and 7.3 N/s, a second early); the ramp from zero fitted with its own
+    # onset, from such a first guess, finds where the drift began (within the stance scatter's pull on it)
+    # and its rate.
+    t_ns, t, stance, swing, expected, _ = _gait(13)
+    rng = np.random.default_rng(14)
+    step = np.floor(t / 0.8).astype(int)
+    stance_err = 0.03 * WEIGHT + 0.05 * WEIGHT * rng.normal(0, 1, step.max() + 1)[step]
+    ramp = np.where(t >= 3.0, 8.0 * (t - 3.0), 0.0)
+    measured = expected + np.where(stance, stance_err, 0.0) + rng.normal(0, 2.0, t.size) + ramp
+    ch = _channel(t_ns, stance, swing, expected, measured)
+    rows = np.flatnonzero((swing | stance) & (t >= 5.0))
+    t0 = int(t_ns[rows[0]])
+    det = detector_for(FindingType.DRIFT)
+    floors = (0.015 * WEIGHT, 0.1 * WEIGHT)
+    start, slope = det._drift_onset(ch, rows, int(t_ns[0]) + 2_000_000_000, t0, floors, 7.3)
+    onset = (start - t_ns[0]) * 1e-9
+    assert abs(onset - 3.0) < 0.3
+    assert slope == pytest.approx(8.0, rel=0.03)

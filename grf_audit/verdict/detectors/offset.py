@@ -24,6 +24,8 @@ from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.floors import CROSS_CHECK_KIND, FLOORS, TrustFloors, channel_floors
 from grf_audit.verdict.residuals import FRAME_BLOCK, ChannelResidual
 
+MAX_ONSET_CANDIDATES = 300  # onsets tried for a drift's ramp, evenly spread over its search
+
 Rows = NDArray[np.intp]
 Mask = NDArray[np.bool_]
 WinIndex = NDArray[np.int32]  # each frame's window
@@ -200,10 +202,12 @@ class OffsetDetector(Detector):
             ftype, mag, unit = FindingType.GAIN, 1.0 + b_gain, "1"
             text = f"{ch.sensor}.{ch.channel} reads {mag:.3f} x the estimate"
         elif ss_drift < 0.5 * ss_bias:
-            ftype, mag, unit = FindingType.DRIFT, float(c_drift[1]), f"{ch.unit}/s"
-            # The drift began where its line crosses zero (it was too small to flag before).
+            # The drift began before it was flagged (too small until then): first where its line crosses zero,
+            # then placed with its slope as a ramp from zero (``_drift_onset``).
             back = -float(c_drift[0]) / float(c_drift[1]) if c_drift[1] != 0 else 0.0
             start_ns = max(int(ch.t_ns[0]), t0 + int(min(back, 0.0) * 1e9))
+            start_ns, slope = self._drift_onset(ch, rows, start_ns, t0, floors, float(c_drift[1]))
+            ftype, mag, unit = FindingType.DRIFT, slope, f"{ch.unit}/s"
             text = f"{ch.sensor}.{ch.channel} drifts {mag:+.3g} {unit}"
             conf = max(conf, confs[1])
         else:
@@ -213,6 +217,51 @@ class OffsetDetector(Detector):
             start_ns = self._refine_onset(ch, t0, a if ftype == FindingType.BIAS else None, b_gain)
         evidence = float(np.median(np.abs(r)))
         return finding(ch, ctx, ftype, start_ns, t1, float(mag), unit, round(conf, 3), text, evidence)
+
+    def _drift_onset(
+        self,
+        ch: ChannelResidual,
+        rows: Rows,
+        line_start: int,
+        t0: int,
+        floors: tuple[float, float],
+        slope: float,
+    ) -> tuple[int, float]:
+        """A drift's onset and slope: the ramp from zero, c (t - t*) after t*, that fits the run's frames and
+        those from ``onset_search_s`` before its line's zero crossing ``line_start`` best (phase-weighted least
+        squares, c fitted for each t*), t* searched up to one window after the first flagged one (``t0``).
+
+        The line through the run alone places the onset by extrapolation: its intercept carries whatever the
+        stance frames add on a real robot's trial (a payload the model lacks), and its slope the run's ends.
+        A ramp from zero is what a drift is; fitted with its own onset, the frames around that onset place it.
+        Returns (``line_start``, ``slope``) unchanged where too few frames precede the search's end or the best
+        ramp's slope has the other sign."""
+        lo = line_start - int(self.onset_search_s * 1e9)
+        a = int(np.searchsorted(ch.t_ns, np.array([lo], dtype=ch.t_ns.dtype), side="left")[0])
+        idx = np.concatenate([_observable(ch, a, int(rows[0])), rows])
+        t = (ch.t_ns[idx] - t0) * 1e-9
+        n_search = int(np.searchsorted(t, WINDOW_S, side="left"))
+        if n_search < 2:
+            return line_start, slope
+        r = ch.residual[idx]
+        w = _phase_weights(ch, idx, floors)
+        # Candidate onsets: frames up to one window after t0, at most MAX_ONSET_CANDIDATES of them (each a pass
+        # over the frames: a long run's search stays linear in its frames).
+        cand = np.unique(np.linspace(0, n_search - 1, min(n_search, MAX_ONSET_CANDIDATES)).astype(np.intp))
+        best_ss, best_c, best_t = np.inf, slope, line_start
+        for k in cand:
+            u = np.maximum(t - t[k], 0.0)
+            uu = float(w @ (u * u))
+            if uu <= 0.0:
+                continue
+            c = float(w @ (r * u)) / uu
+            ss = float(w @ np.square(r - c * u))
+            if ss < best_ss:
+                best_ss, best_c, best_t = ss, c, int(ch.t_ns[idx[k]])
+        # Same sign as the run's line: a ramp of the other sign is no reading of this drift.
+        if not np.isfinite(best_ss) or best_c * slope <= 0.0:
+            return line_start, slope
+        return best_t, best_c
 
     def _gain_identifiable(self, ch: ChannelResidual, rows: Rows, ctx: DetectionContext) -> bool:
         """A scale error can be told from the estimate's own error only where the channel's expected value
