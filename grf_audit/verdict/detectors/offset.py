@@ -24,6 +24,8 @@ from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.floors import CROSS_CHECK_KIND, FLOORS, TrustFloors, channel_floors
 from grf_audit.verdict.residuals import FRAME_BLOCK, ChannelResidual
 
+MAX_ONSET_CANDIDATES = 300  # onsets tried for a drift's ramp, evenly spread over its search
+
 Rows = NDArray[np.intp]
 Mask = NDArray[np.bool_]
 WinIndex = NDArray[np.int32]  # each frame's window
@@ -194,17 +196,20 @@ class OffsetDetector(Detector):
         as a drift (from its last windows)."""
         r = ch.residual[rows]
         a = float(np.median(r))
-        ss_bias, ss_drift, ss_gain, b_gain, c_drift = _fits(ch, rows, t0, r)
+        floors = channel_floors(ch, self.floors, ctx.model)
+        ss_bias, ss_drift, ss_gain, b_gain, c_drift = _fits(ch, rows, t0, floors, r)
         start_ns = t0
         conf = confs[0]
         if ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift and self._gain_identifiable(ch, rows, ctx):
             ftype, mag, unit = FindingType.GAIN, 1.0 + b_gain, "1"
             text = f"{ch.sensor}.{ch.channel} reads {mag:.3f} x the estimate"
         elif ss_drift < 0.5 * ss_bias:
-            ftype, mag, unit = FindingType.DRIFT, float(c_drift[1]), f"{ch.unit}/s"
-            # The drift began where its line crosses zero (it was too small to flag before).
+            # The drift began before it was flagged (too small until then): first where its line crosses zero,
+            # then placed with its slope as a ramp from zero (``_drift_onset``).
             back = -float(c_drift[0]) / float(c_drift[1]) if c_drift[1] != 0 else 0.0
             start_ns = max(int(ch.t_ns[0]), t0 + int(min(back, 0.0) * 1e9))
+            start_ns, slope = self._drift_onset(ch, rows, start_ns, t0, floors, float(c_drift[1]))
+            ftype, mag, unit = FindingType.DRIFT, slope, f"{ch.unit}/s"
             text = f"{ch.sensor}.{ch.channel} drifts {mag:+.3g} {unit}"
             conf = max(conf, confs[1])
         else:
@@ -214,6 +219,51 @@ class OffsetDetector(Detector):
             start_ns = self._refine_onset(ch, t0, a if ftype == FindingType.BIAS else None, b_gain)
         evidence = float(np.median(np.abs(r)))
         return finding(ch, ctx, ftype, start_ns, t1, float(mag), unit, round(conf, 3), text, evidence)
+
+    def _drift_onset(
+        self,
+        ch: ChannelResidual,
+        rows: Rows,
+        line_start: int,
+        t0: int,
+        floors: tuple[float, float],
+        slope: float,
+    ) -> tuple[int, float]:
+        """A drift's onset and slope: the ramp from zero, c (t - t*) after t*, that fits the run's frames and
+        those from ``onset_search_s`` before its line's zero crossing ``line_start`` best (phase-weighted least
+        squares, c fitted for each t*), t* searched up to one window after the first flagged one (``t0``).
+
+        The line through the run alone places the onset by extrapolation: its intercept carries whatever the
+        stance frames add on a real robot's trial (a payload the model lacks), and its slope the run's ends.
+        A ramp from zero is what a drift is; fitted with its own onset, the frames around that onset place it.
+        Returns (``line_start``, ``slope``) unchanged where too few frames precede the search's end or the best
+        ramp's slope has the other sign."""
+        lo = line_start - int(self.onset_search_s * 1e9)
+        a = int(np.searchsorted(ch.t_ns, np.array([lo], dtype=ch.t_ns.dtype), side="left")[0])
+        idx = np.concatenate([_observable(ch, a, int(rows[0])), rows])
+        t = (ch.t_ns[idx] - t0) * 1e-9
+        n_search = int(np.searchsorted(t, WINDOW_S, side="left"))
+        if n_search < 2:
+            return line_start, slope
+        r = ch.residual[idx]
+        w = _phase_weights(ch, idx, floors)
+        # Candidate onsets: frames up to one window after t0, at most MAX_ONSET_CANDIDATES of them (each a pass
+        # over the frames: a long run's search stays linear in its frames).
+        cand = np.unique(np.linspace(0, n_search - 1, min(n_search, MAX_ONSET_CANDIDATES)).astype(np.intp))
+        best_ss, best_c, best_t = np.inf, slope, line_start
+        for k in cand:
+            u = np.maximum(t - t[k], 0.0)
+            uu = float(w @ (u * u))
+            if uu <= 0.0:
+                continue
+            c = float(w @ (r * u)) / uu
+            ss = float(w @ np.square(r - c * u))
+            if ss < best_ss:
+                best_ss, best_c, best_t = ss, c, int(ch.t_ns[idx[k]])
+        # Same sign as the run's line: a ramp of the other sign is no reading of this drift.
+        if not np.isfinite(best_ss) or best_c * slope <= 0.0:
+            return line_start, slope
+        return best_t, best_c
 
     def _gain_identifiable(self, ch: ChannelResidual, rows: Rows, ctx: DetectionContext) -> bool:
         """A scale error can be told from the estimate's own error only where the channel's expected value
@@ -369,32 +419,51 @@ def _cumsum_from(carry: np.float64 | None, x: F64) -> F64:
     return np.cumsum(np.concatenate([[carry], x]))[1:]
 
 
+def _phase_weights(ch: ChannelResidual, rows: Rows, floors: tuple[float, float]) -> F64:
+    """Per frame of ``rows``, the weight of its residual in the models' fits: 1 / floor^2 of its phase (swing,
+    stance; ``floors`` in the channel's unit, as scaled to the trial).
+
+    Each residual counts as far as the estimate vouches for it. Swing is exact (the ground wrench is zero
+    there), single-support stance carries the estimate's error, on a real robot's trial several times the
+    simulator's (its floor scaled to it): unweighted, the stance frames' scatter fills the squared errors of
+    every model alike, and a ramp that swing shows plainly looks no better than a constant."""
+    swing = ch.swing[rows]
+    var = np.full(rows.shape, max(floors[1], 1e-12) ** 2)
+    var[swing] = max(floors[0], 1e-12) ** 2
+    w = 1.0 / var
+    return w / float(np.mean(w))
+
+
 def _fits(
-    ch: ChannelResidual, rows: Rows, t0: int, r: F64 | None = None
+    ch: ChannelResidual, rows: Rows, t0: int, floors: tuple[float, float], r: F64 | None = None
 ) -> tuple[float, float, float, float, NDArray[np.floating[Any]]]:
-    """Squared errors of the bias, drift and gain models of the residual r at frames ``rows`` (``r`` if given:
-    ``ch.residual[rows]``; time in s from ``t0``), the gain model's scale error b (r = b e, e the expected
-    value) and the drift model's coefficients.
+    """Weighted squared errors of the bias, drift and gain models of the residual r at frames ``rows`` (``r``
+    if given: ``ch.residual[rows]``; time in s from ``t0``), the gain model's scale error b (r = b e, e the
+    expected value) and the drift model's coefficients. Each frame weighs as its phase's trust floor says
+    (``_phase_weights``; ``floors``: the channel's (swing, stance) floors).
 
     One model at a time, each reading what it needs of the frames and dropping it (an offset over most of a
     long trial has its frames' residual, and the drift's design matrix and solve, held at once; nothing
     more)."""
     if r is None:
         r = ch.residual[rows]
-    tmp = r - np.mean(r)
-    ss_bias = float(np.sum(np.square(tmp, out=tmp))) + 1e-12
+    w = _phase_weights(ch, rows, floors)
+    tmp = r - float(w @ r) / float(np.sum(w))
+    ss_bias = float(w @ np.square(tmp, out=tmp)) + 1e-12
     e = ch.expected[rows]
-    b_gain = float(e @ r / (e @ e)) if e @ e > 0 else 0.0
+    ewe = float(e @ (w * e))
+    b_gain = float(e @ (w * r)) / ewe if ewe > 0 else 0.0
     np.subtract(r, np.multiply(b_gain, e, out=tmp), out=tmp)
-    ss_gain = float(np.sum(np.square(tmp, out=tmp)))
+    ss_gain = float(w @ np.square(tmp, out=tmp))
     del e, tmp
-    x_drift = np.empty((r.shape[0], 2))  # np.column_stack([ones, t]), made in place
-    x_drift[:, 0] = 1.0
-    x_drift[:, 1] = (ch.t_ns[rows] - t0) * 1e-9
-    c_drift, *_ = np.linalg.lstsq(x_drift, r, rcond=None)
+    sw = np.sqrt(w)
+    x_drift = np.empty((r.shape[0], 2))  # np.column_stack([ones, t]) * sqrt(w), made in place
+    x_drift[:, 0] = sw
+    x_drift[:, 1] = (ch.t_ns[rows] - t0) * 1e-9 * sw
+    c_drift, *_ = np.linalg.lstsq(x_drift, r * sw, rcond=None)
     tmp = x_drift @ c_drift
     del x_drift
-    ss_drift = float(np.sum(np.square(np.subtract(r, tmp, out=tmp), out=tmp)))
+    ss_drift = float(np.sum(np.square(np.subtract(r * sw, tmp, out=tmp), out=tmp)))
     return ss_bias, ss_drift, ss_gain, b_gain, c_drift
 
 
@@ -410,7 +479,8 @@ def _gain_explains(
     rows = rows[np.isfinite(ch.expected[rows])]
     if rows.size < 20:
         return False
-    ss_bias, ss_drift, ss_gain, b, _ = _fits(ch, rows, int(ch.t_ns[rows[0]]))
+    floors = (views[0].floor, views[1].floor)
+    ss_bias, ss_drift, ss_gain, b, _ = _fits(ch, rows, int(ch.t_ns[rows[0]]), floors)
     if not (ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift):
         return False
     rest = ch.residual[i0:i1] - b * ch.expected[i0:i1]
