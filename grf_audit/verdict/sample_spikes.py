@@ -1,27 +1,23 @@
-"""Single-sample excursions of each force reading at its own sampling rate: the evidence for spikes on a
-low-passed reading, and on a reading sampled faster than the encoders.
+"""Single-sample excursions of each F/T reading at its own sampling rate: the evidence for spikes on a
+low-passed reading.
 
 The residual channels live on the encoders' timeline (estimate/align.py). A reading sampled faster than the
-encoders (a 1 kHz F/T stream beside 100-200 Hz encoders, as on iCub) is resampled onto it, and a spike one
-sample long then reaches a frame only when a frame falls on it: one in five to ten of them. On a raw reading
-that is all the detectors can use (a fast excursion there may also be an impact the estimate follows, which
-only the residual at a frame tells apart). On a low-passed reading it is not: a first-order low-pass at f_c
-moves by at most 1 - exp(-2π f_c dt) of its input's jump per sample (2 % at 3 Hz and 1 kHz), so a walking
-robot's load cannot make it jump back and forth within a few samples: a one-sample excursion of A needs an
-input step of A / (1 - exp(-2π f_c dt)). An excursion beyond that share of the channel's load scale is the
+encoders (a 1 kHz F/T stream beside 100-200 Hz encoders) is resampled onto it, and a spike one sample long
+then reaches a frame only when a frame falls on it: one in five to ten of them. On a raw reading that is all
+the detectors can use: a fast excursion there may also be an impact (a touchdown's, a toe-off's on one
+pressure point), which only the estimate at that instant, on a frame, tells apart. On a low-passed reading
+it is not: a first-order low-pass at f_c moves by at most 1 - exp(-2π f_c dt) of its input's jump per sample
+(2 % at 3 Hz and 1 kHz), so a one-sample excursion of A needs an input step of A / (1 - exp(-2π f_c dt)), and
+a walking robot's load makes none beyond that share of the channel's load scale. Such an excursion is the
 sensor's (or its logging chain's) own, whatever the estimate says, and the spike test of a low-passed channel
-is made on the reading's own samples (detectors/noise.py). So is a raw reading's that is sampled faster than
-the frames (a 1 kHz pressure array beside 100 Hz encoders): a few samples' excursion twelve times its
-neighbourhood's spread is no walking load but an impact, and the one both sensors of a foot see is dropped as
-such (crosscheck.drop_estimate_errors). At 100 Hz the share is 17 % at 3 Hz: a reading
+is made on the reading's own samples (detectors/noise.py). At 100 Hz the share is 17 % at 3 Hz: a reading
 logged that slowly keeps only the spikes no load could make.
 
 The scan keeps, per F/T channel, the samples whose fast part (the sample minus its ``FAST_MEDIAN_SAMPLES``
 running median, as the noise detector forms it on frames) exceeds ``SCAN_SHARE`` of the channel's load scale
 and ``SPIKE_SIGMAS`` of its neighbourhood's, in runs of at most ``MAX_SPIKE_SAMPLES`` samples: a few stamps
-and values, not the stream. A streamed audit
-scans each window's own samples (``scan_window``) and keeps those in its kept span, so that every sample is
-scanned once, with its neighbours.
+and values, not the stream. A streamed audit scans each window's own samples (``scan_window``) and keeps
+those in its kept span, so that every sample is scanned once, with its neighbours.
 """
 
 from __future__ import annotations
@@ -70,9 +66,9 @@ def merge(into: Excursions, more: Mapping[Key, SampleExcursions]) -> None:
 def scan_window(
     log: TrialLog, config: RobotConfig, mass_kg: float, lo_ns: int | None = None, hi_ns: int | None = None
 ) -> Excursions:
-    """The short excursions of every configured force reading of ``log`` stamped in ``[lo_ns, hi_ns)`` (None:
-    unbounded): the F/T channels the sensor measures, and each pressure point. Every channel read has an
-    entry (its period, even without an excursion)."""
+    """The short excursions of every configured F/T reading of ``log`` stamped in ``[lo_ns, hi_ns)`` (None:
+    unbounded), on the channels the sensor measures. Every channel read has an entry (its period, even
+    without an excursion)."""
     weight = mass_kg * GRAVITY_M_S2
     out: Excursions = {}
     for s in config.ft_sensors:
@@ -84,20 +80,6 @@ def scan_window(
             }
             cols = {n: FT_CHANNELS.index(n) for n in scales}
             out.update(_scan_stream(s.name, w.t_ns, values, cols, scales, lo_ns, hi_ns))
-    for p in config.pressure_sensors:
-        ps = log.pressures.get(p.topic)
-        if ps is None:
-            continue
-        names = config.feet[p.foot].point_names
-        # The audit's channels: the foot's points, by name where the stream names the same points, else in
-        # the stream's order (estimate/align.py).
-        same = set(ps.point_names) == set(names) and len(ps.point_names) == len(names)
-        cols = {n: (ps.point_names.index(n) if same else j) for j, n in enumerate(names)}
-        if ps.normal_force.shape[1] != len(names):
-            continue  # the audit refuses such a stream (residuals.pressure_residuals)
-        out.update(
-            _scan_stream(p.name, ps.t_ns, ps.normal_force, cols, dict.fromkeys(names, weight), lo_ns, hi_ns)
-        )
     return out
 
 

@@ -13,7 +13,6 @@ from grf_audit.verdict.detectors.windows import (
     WINDOW_S,
     bridge,
     grouped_median,
-    median_step,
     runs,
     window_span,
     windows,
@@ -24,8 +23,6 @@ from grf_audit.verdict.residuals import ChannelResidual
 # A reading low-passed below this (its sensor's response, verdict/matched.py) has no fast content of its own:
 # its spikes are judged on its samples, not on the frames.
 FULL_BAND_MIN_HZ = 50.0
-# A raw reading's spikes are judged on its samples where it has at least this many per frame.
-SAMPLES_PER_FRAME = 1.5
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -52,10 +49,13 @@ class NoiseDetector(Detector):
     max_bridge_s: float = 4.0  # longest stretch without a quiet window bridged inside one noise finding
 
     def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
-        # Spikes are judged on the reading's own samples (verdict/sample_spikes.py) where it is low-passed (no
-        # load the filter passes makes one) or sampled faster than the frames (only the few spikes that a frame
-        # falls on would show there).
-        own_samples = _on_own_samples(ch, ctx)
+        # A low-passed reading's spikes are judged on its own samples (verdict/sample_spikes.py): no load the
+        # filter passes makes one, and on the frames only the few that a frame falls on would show.
+        own_samples = (
+            ch.bandwidth_hz is not None
+            and ch.bandwidth_hz < FULL_BAND_MIN_HZ
+            and (ch.sensor, ch.channel) in ctx.sample_excursions
+        )
         win = windows(ch.t_ns)
         n_win = int(win[-1]) + 1
         floor = self.noise_floor * ch.load_scale
@@ -150,18 +150,17 @@ class NoiseDetector(Detector):
         noise detector knows no level, and an excursion there is no more a spike than noise), outside the
         noise episodes."""
         ex = ctx.sample_excursions.get((ch.sensor, ch.channel))
-        if ex is None:
+        if ex is None or ch.bandwidth_hz is None:
             return []
         t_x, v_x = ex.t_ns, ex.fast
-        if ch.bandwidth_hz is not None:
-            # What the low-pass itself can do in one sample with a load step of the channel's load scale
-            # (verdict/sample_spikes.py): an excursion must exceed it.
-            filter_step = 1.0 - np.exp(-2.0 * np.pi * ch.bandwidth_hz * ex.period_ns * 1e-9)
-            level = max(level, float(filter_step) * ch.load_scale)
+        # What the low-pass itself can do in one sample with a load step of the channel's load scale
+        # (verdict/sample_spikes.py): an excursion must exceed it.
+        filter_step = 1.0 - np.exp(-2.0 * np.pi * ch.bandwidth_hz * ex.period_ns * 1e-9)
+        level = max(level, float(filter_step) * ch.load_scale)
         inside = (t_x >= ch.t_ns[0]) & (t_x <= ch.t_ns[-1]) & (np.abs(v_x) > level)
         t_x, v_x = t_x[inside], v_x[inside]
         # Between two observable frames only (swing or single-support stance, away from a contact change), as
-        # the frames' own spikes are: a touchdown's impact is the foot's load, not a spike, on a raw reading.
+        # the frames' own spikes are.
         at = np.clip(np.searchsorted(ch.t_ns, t_x, side="right") - 1, 0, ch.t_ns.size - 1)
         after = np.minimum(at + 1, ch.t_ns.size - 1)
         observable = ch.swing | ch.stance
@@ -174,16 +173,6 @@ class NoiseDetector(Detector):
         stamps = tuple(int(t) for t in t_x)
         t0, t1 = int(t_x[0]), int(t_x[-1])
         return [finding(ch, ctx, FindingType.SPIKES, t0, t1, round(amp, 3), ch.unit, 0.7, text, 0.0, stamps)]
-
-
-def _on_own_samples(ch: ChannelResidual, ctx: DetectionContext) -> bool:
-    """Whether ``ch``'s spikes are judged on its reading's own samples (``NoiseDetector.detect``)."""
-    ex = ctx.sample_excursions.get((ch.sensor, ch.channel))
-    if ex is None:
-        return False
-    if ch.bandwidth_hz is not None and ch.bandwidth_hz < FULL_BAND_MIN_HZ:
-        return True
-    return ch.t_ns.size > 1 and 0 < SAMPLES_PER_FRAME * ex.period_ns < median_step(ch.t_ns)
 
 
 def fast_values(x: F64, idx: I64, size: int) -> F64:
