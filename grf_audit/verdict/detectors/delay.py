@@ -13,6 +13,7 @@ from grf_audit.verdict.detectors.windows import bins, median_step, runs, window_
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.floors import FLOORS, channel_floors
 from grf_audit.verdict.residuals import ChannelResidual
+from grf_audit.verdict.response import lowpass
 
 Lags = NDArray[np.int64]
 Seg = NDArray[np.integer]
@@ -28,6 +29,18 @@ class DelayDetector(Detector):
     carry little timing information there and so are seldom flagged. ``min_segments`` successive flagged
     segments make a finding, at their median lag; its onset and end are then placed frame by frame
     (``_lag_change_points``).
+
+    A low-passed reading (its sensor's response has a filter: ``ch.bandwidth_hz``) remembers what the foot
+    carried a few time constants before, and the expected value, passed through the same filter, remembers the
+    estimate's split of the load between the feet in double support, which nothing observes. Its stance
+    frames after a touchdown, and its swing frames after a lift-off, are as far off as that split is (on a
+    healthy simulated trial at 5 Hz the stance and swing frames align best 50 ms late). So on such a reading
+    the lag is searched, besides the stance search and its mismatch gate, on the swing frames whose filter
+    memory, over the whole searched lag range before them, holds less than ``memory_share`` of frames where
+    the foot's wrench is not determined (``settled_frames``): there the expected value is the filter's decay
+    of a determined past and an exact zero input, and a lagging sensor's decay is late by its lag, however
+    small the reading is by then (a healthy one's is not: its best lag there is 0-5 ms on the simulator's
+    profiles and on iCub's log).
     """
 
     emits = (FindingType.DELAY,)
@@ -39,6 +52,25 @@ class DelayDetector(Detector):
     max_s: float = 0.1  # lags searched up to this
     min_s: float = 0.015  # the estimate's own timing is good to a few ms (its derivative windows span 31 ms)
     min_improvement: float = 0.3
+    # Frames a segment's stance search needs. A count, not a duration: its gates were set on 1 kHz trials,
+    # and at 100 Hz the dozen or two stance frames of a segment fit a lag to the estimate's own error (iCub's
+    # log: torque mismatches of 1.5-5 N·m, 60-70 ms "lags" that remove 40 % of them), so a slower timeline's
+    # stance is not judged.
+    min_stance_frames: int = 100
+    # Frames a segment's settled swing search needs (low-passed readings): a duration, 0.1 s, so that a 100 Hz
+    # timeline is judged as a 1 kHz one, and never fewer than ``min_frames`` (a variance of a few frames says
+    # nothing).
+    min_frames_s: float = 0.1
+    min_frames: int = 10
+    # Share of a low-passed reading's filter memory that may lie on frames where the foot's wrench is not
+    # determined (double support, transitions): e^-4, four time constants after the last such frame.
+    memory_share: float = 0.02
+    # There, the lag is read from the shape of the filter's decay: that decay (the expected value's spread over
+    # the segment's frames) must stand this many times above the mismatch the best lag leaves. A channel that
+    # carries little in stance (a shear force, a torque) decays from little, to the level of what the
+    # foot's own dynamics leave in swing, which a shift fits as well as any other (1-3 times on the
+    # simulator's healthy profiles; a lagging Fz: 6-55).
+    min_decay_ratio: float = 4.0
     # On a low-passed reading, segments are judged only where the residual's spread exceeds this share of the
     # stance trust floor.
     min_mismatch_floors: float = 0.25
@@ -52,43 +84,32 @@ class DelayDetector(Detector):
             return []
         dt = median_step(ch.t_ns) * 1e-9
         max_lag = max(2, int(round(self.max_s / dt)))
+        min_swing = max(self.min_frames, int(round(self.min_frames_s / dt)))
         seg = bins(ch.t_ns, int(self.segment_s * 1e9))
         n_seg = int(seg[-1]) + 1
-        use = ch.stance & np.isfinite(ch.measured)
-        count = np.bincount(seg[use], minlength=n_seg)
-        idx = np.flatnonzero(use & (count >= 100)[seg])
-        # Coarse search over non-negative lags, then refined around the best one; every segment at once.
-        step = max(1, max_lag // 20)
-        coarse = np.arange(0, max_lag + 1, step)
-        mse = self._lagged_mse(ch, idx, seg, n_seg, coarse[None, :])
-        best_coarse = coarse[np.argmin(mse, axis=1)]
-        lo = np.maximum(0, best_coarse - step)
-        hi = np.minimum(max_lag, best_coarse + step)
-        fine = lo[:, None] + np.arange(2 * step + 1)[None, :]  # per segment; beyond hi masked below
-        fine_mse = self._lagged_mse(ch, idx, seg, n_seg, np.minimum(fine, hi[:, None]))
-        fine_mse = np.where(fine <= hi[:, None], fine_mse, np.inf)
-        k_best = np.argmin(fine_mse, axis=1)
-        lag_n = fine[np.arange(n_seg), k_best]
-        best_sse = fine_mse[np.arange(n_seg), k_best]
-        sse0 = mse[:, 0]
+        finite = np.isfinite(ch.measured)
+        stance = self._segment_lags(ch, ch.stance & finite, seg, n_seg, max_lag, self.min_stance_frames)
         # On a low-passed reading, a segment whose mismatch is already within what the estimate vouches for in
         # stance says nothing of timing: the smooth reading's small residual is lowered by a lag that follows
         # the estimate's own error, not the sensor's clock. (A raw reading's small lag on a slowly varying
         # single-support Fz is still one: 30 ms there leaves a few newtons.)
         stance_floor = channel_floors(ch, FLOORS, ctx.model)[1]
-        judged = np.isfinite(sse0) & (sse0 > 0)
         smooth = ch.bandwidth_hz is not None  # a low-passed reading (its sensor's response, matched.py)
-        mismatched = ~smooth | (sse0 > (self.min_mismatch_floors * stance_floor) ** 2)
-        # A lag at the edge of the searched range is no estimate (the fit would go on improving beyond it: a
-        # scale error on a ramping load, not a shift).
-        flagged = (
-            judged
-            & mismatched
-            & (lag_n >= 2)
-            & (lag_n < max_lag)
-            & (lag_n * dt >= self.min_s)
-            & (best_sse < (1.0 - self.min_improvement) * sse0)
-        )
+        mismatched = np.logical_or(not smooth, stance.sse0 > (self.min_mismatch_floors * stance_floor) ** 2)
+        flagged = stance.judged & mismatched & self._lagging(stance, dt, max_lag)
+        # A stance segment the gate leaves out says nothing either way: it neither flags nor breaks a run.
+        lag_n, judged = stance.lag_n, stance.judged & mismatched
+        usable = ch.swing | ch.stance
+        if smooth:
+            # The swing frames where the filter's memory is of determined frames only (class docstring).
+            settled = settled_frames(ch, max_lag, self.memory_share)
+            swing = self._segment_lags(ch, ch.swing & settled & finite, seg, n_seg, max_lag, min_swing)
+            informative = swing.signal > self.min_decay_ratio**2 * swing.best_sse
+            swing_flagged = swing.judged & informative & self._lagging(swing, dt, max_lag)
+            lag_n = np.where(swing_flagged | ~judged, swing.lag_n, lag_n)
+            flagged |= swing_flagged
+            judged = judged | swing.judged
+            usable = usable & settled
         out = []
         last_t = int(ch.t_ns[-1])
         # Runs of flagged segments among the judged ones: a segment without stance frames says nothing.
@@ -100,7 +121,7 @@ class DelayDetector(Detector):
             lag = int(np.median(lag_n[have[r0:r1]]))
             i0, i1 = window_span(seg, s0, s1)
             i1 += 1
-            t0, t1 = _lag_change_points(ch, i0, i1, lag, int(self.segment_s / dt))
+            t0, t1 = _lag_change_points(ch, i0, i1, lag, int(self.segment_s / dt), usable)
             if not judged[s1:].any():
                 t1 = last_t  # nothing judged after it: not seen to end
             mag = lag * dt
@@ -108,16 +129,107 @@ class DelayDetector(Detector):
             out.append(finding(ch, ctx, FindingType.DELAY, t0, t1, round(mag, 4), "s", 0.8, text))
         return out
 
-    def _lagged_mse(self, ch: ChannelResidual, idx: I64, seg: Seg, n_seg: int, lags: Lags) -> F64:
-        return _segment_lagged_mse(ch.expected, ch.measured, idx, seg, n_seg, lags, self.chunk, self.block)
+    def _segment_lags(
+        self,
+        ch: ChannelResidual,
+        frames: NDArray[np.bool_],
+        seg: Seg,
+        n_seg: int,
+        max_lag: int,
+        min_frames: int,
+    ) -> SegmentLags:
+        """Per segment, the lag (frames) that best aligns the measured value with the expected one on
+        ``frames``: a coarse search over non-negative lags, then refined around the best one; every segment at
+        once."""
+        count = np.bincount(seg[frames], minlength=n_seg)
+        idx = np.flatnonzero(frames & (count >= min_frames)[seg])
+        step = max(1, max_lag // 20)
+        coarse = np.arange(0, max_lag + 1, step)
+        mse = self._lagged_mse(ch, idx, seg, n_seg, coarse[None, :], min_frames)
+        best_coarse = coarse[np.argmin(mse, axis=1)]
+        lo = np.maximum(0, best_coarse - step)
+        hi = np.minimum(max_lag, best_coarse + step)
+        fine = lo[:, None] + np.arange(2 * step + 1)[None, :]  # per segment; beyond hi masked below
+        fine_mse = self._lagged_mse(ch, idx, seg, n_seg, np.minimum(fine, hi[:, None]), min_frames)
+        fine_mse = np.where(fine <= hi[:, None], fine_mse, np.inf)
+        k_best = np.argmin(fine_mse, axis=1)
+        sse0 = mse[:, 0]
+        return SegmentLags(
+            lag_n=fine[np.arange(n_seg), k_best],
+            best_sse=fine_mse[np.arange(n_seg), k_best],
+            sse0=sse0,
+            judged=np.isfinite(sse0) & (sse0 > 0),
+            signal=_segment_variance(ch.expected, idx, seg, n_seg),
+        )
+
+    def _lagging(self, s: SegmentLags, dt: float, max_lag: int) -> NDArray[np.bool_]:
+        """Segments whose best lag is a sensor's: positive, at least ``min_s`` and two samples, and removing
+        ``min_improvement`` of the squared mismatch. A lag at the edge of the searched range is no estimate
+        (the fit would go on improving beyond it: a scale error on a ramping load, not a shift)."""
+        return (
+            (s.lag_n >= 2)
+            & (s.lag_n < max_lag)
+            & (s.lag_n * dt >= self.min_s)
+            & (s.best_sse < (1.0 - self.min_improvement) * s.sse0)
+        )
+
+    def _lagged_mse(
+        self, ch: ChannelResidual, idx: I64, seg: Seg, n_seg: int, lags: Lags, min_frames: int
+    ) -> F64:
+        return _segment_lagged_mse(
+            ch.expected, ch.measured, idx, seg, n_seg, lags, self.chunk, self.block, min_frames
+        )
+
+
+@dataclass(frozen=True)
+class SegmentLags:
+    """Per segment: the best lag (frames), the mismatch's variance at it and at no lag, and whether the
+    segment had enough frames to be judged."""
+
+    lag_n: Lags
+    best_sse: F64
+    sse0: F64
+    judged: NDArray[np.bool_]
+    signal: F64  # the expected value's variance over the segment's frames: what a shift can move
+
+
+def _segment_variance(x: F64, idx: I64, seg: Seg, n_seg: int) -> F64:
+    """Per segment, the variance of ``x`` over its frames among ``idx`` where it is finite (NaN: none)."""
+    v = x[idx]
+    ok = np.isfinite(v)
+    g = seg[idx][ok]
+    n = np.bincount(g, minlength=n_seg).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.bincount(g, v[ok], minlength=n_seg) / n
+        return np.bincount(g, v[ok] ** 2, minlength=n_seg) / n - mean**2
+
+
+def settled_frames(ch: ChannelResidual, reach: int, share: float) -> NDArray[np.bool_]:
+    """Frames of a low-passed channel whose filter memory, at them and at every frame up to ``reach`` frames
+    before, holds less than ``share`` of frames where the foot's wrench is not determined (neither swing nor
+    single-support stance): the undetermined frames' indicator passed through the channel's filter."""
+    undetermined = (~(ch.swing | ch.stance)).astype(np.float64)
+    memory = lowpass(ch.t_ns, undetermined, ch.bandwidth_hz)
+    # A frame is settled when none of the ``reach`` frames before it (itself included) is unsettled.
+    unsettled = np.concatenate([[0], np.cumsum(memory >= share)])
+    j = np.arange(ch.t_ns.size)
+    return (unsettled[j + 1] - unsettled[np.maximum(0, j - reach)]) == 0
 
 
 def _segment_lagged_mse(
-    expected: F64, measured: F64, idx: I64, seg: Seg, n_seg: int, lags: Lags, chunk: int, block: int
+    expected: F64,
+    measured: F64,
+    idx: I64,
+    seg: Seg,
+    n_seg: int,
+    lags: Lags,
+    chunk: int,
+    block: int,
+    min_frames: int = 100,
 ) -> F64:
     """Per segment and lag, the variance of measured - expected(t - lag) over the frames ``idx`` of that
     segment where both are finite; ``lags`` (1, k) for all segments or (n_seg, k) per segment. inf where fewer
-    than 100 frames count, or where the lag reaches before the first frame of the segment's frames.
+    than ``min_frames`` frames count, or where the lag reaches before the first frame of the segment's frames.
 
     The offset is removed: a constant bias must not pass for a lag (a shifted gait-shaped signal can mimic a
     constant over a segment), and a biased sensor's lag is still found. Chunks of whole segments up to about
@@ -145,7 +257,9 @@ def _segment_lagged_mse(
             b1 = min(c1, _whole_segments(ends, b0, block, starts.size))
             f0, f1 = int(starts[b0]), int(ends[b1 - 1])
             rel = starts[b0:b1] - f0  # each segment's first row in the block
-            out[s_of[f0 + rel]] = _block_mse(expected, measured, idx[f0:f1], s_of[f0:f1], rel, lags, shifted)
+            out[s_of[f0 + rel]] = _block_mse(
+                expected, measured, idx[f0:f1], s_of[f0:f1], rel, lags, shifted, min_frames
+            )
             b0 = b1
         c0 = c1
     return out
@@ -158,7 +272,9 @@ def _whole_segments(ends: I64, c0: int, frames: int, n: int) -> int:
     return min(n, max(c1, c0 + 1))
 
 
-def _block_mse(expected: F64, measured: F64, i: I64, g: Seg, rel: I64, lags: Lags, shifted: bool) -> F64:
+def _block_mse(
+    expected: F64, measured: F64, i: I64, g: Seg, rel: I64, lags: Lags, shifted: bool, min_frames: int
+) -> F64:
     """``_segment_lagged_mse`` of the segments of one block: frames ``i``, their segments ``g``, each segment's
     first row ``rel``."""
     segs = g[rel]
@@ -191,14 +307,17 @@ def _block_mse(expected: F64, measured: F64, i: I64, g: Seg, rel: I64, lags: Lag
             mean = np.add.reduceat(np.where(ok, d, 0.0), rel, axis=0) / n
             var = np.add.reduceat(np.where(ok, d - mean[rows], 0.0) ** 2, rel, axis=0) / n
     reach = (i[rel][:, None] - (lags if lags.shape[0] == 1 else lags[segs])) >= 0
-    return np.where((n >= 100) & reach, var, np.inf)
+    return np.where((n >= min_frames) & reach, var, np.inf)
 
 
-def _lag_change_points(ch: ChannelResidual, i0: int, i1: int, lag: int, reach: int) -> tuple[int, int]:
+def _lag_change_points(
+    ch: ChannelResidual, i0: int, i1: int, lag: int, reach: int, usable: NDArray[np.bool_]
+) -> tuple[int, int]:
     """Onset and end (ns) of a lag found on frames [i0, i1), placed where the lagged fit starts and stops
     being the better one.
 
-    The segments only say which of them carried the lag. On the observable frames (swing and stance), the
+    The segments only say which of them carried the lag. On the ``usable`` frames (swing and stance; of a
+    low-passed reading, those whose expected value is determined: ``settled_frames``), the
     improvement of each frame's squared mismatch when the expected value is shifted by ``lag`` is d(t)
     (negative where the sensor does not lag: shifting then hurts); the onset is the frame t* within ``reach``
     frames of i0 that maximises the sum of d over [t*, i0 + reach), the end the one within ``reach`` of i1 that
@@ -206,7 +325,7 @@ def _lag_change_points(ch: ChannelResidual, i0: int, i1: int, lag: int, reach: i
     """
     n = ch.t_ns.size
     lo, hi = max(lag, i0 - reach), min(n, i1 + reach)
-    obs = (ch.swing | ch.stance)[lo:hi] & np.isfinite(ch.measured[lo:hi])
+    obs = usable[lo:hi] & np.isfinite(ch.measured[lo:hi])
     e_now, e_then = ch.expected[lo:hi], ch.expected[lo - lag : hi - lag]
     obs &= np.isfinite(e_now) & np.isfinite(e_then)
     m = ch.measured[lo:hi]
