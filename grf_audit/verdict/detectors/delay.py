@@ -34,13 +34,13 @@ class DelayDetector(Detector):
     carried a few time constants before, and the expected value, passed through the same filter, remembers the
     estimate's split of the load between the feet in double support, which nothing observes. Its stance
     frames after a touchdown, and its swing frames after a lift-off, are as far off as that split is (on a
-    healthy simulated trial at 5 Hz the stance and swing frames align best 50 ms late). So on such a reading
-    the lag is searched, besides the stance search and its mismatch gate, on the swing frames whose filter
-    memory, over the whole searched lag range before them, holds less than ``memory_share`` of frames where
-    the foot's wrench is not determined (``settled_frames``): there the expected value is the filter's decay
-    of a determined past and an exact zero input, and a lagging sensor's decay is late by its lag, however
-    small the reading is by then (a healthy one's is not: its best lag there is 0-5 ms on the simulator's
-    profiles and on iCub's log).
+    healthy simulated trial at 5 Hz they align best 50 ms late; a 30 ms lag then fits 70-80 ms). So on such a
+    reading only the frames whose filter memory, over the whole searched lag range before them, holds less
+    than ``memory_share`` of frames where the foot's wrench is not determined are searched
+    (``settled_frames``), in stance (with the mismatch gate) and in swing. In swing the sensor, above the
+    foot, reads the foot's own weight and inertial force, which the kinematics determine: a lagging reading
+    follows the swing foot's motion late (a healthy one aligns within 0-5 ms on the simulator's profiles and
+    on iCub's log), where the swing foot's force varies enough (``min_swing_signal``).
     """
 
     emits = (FindingType.DELAY,)
@@ -65,12 +65,11 @@ class DelayDetector(Detector):
     # Share of a low-passed reading's filter memory that may lie on frames where the foot's wrench is not
     # determined (double support, transitions): e^-4, four time constants after the last such frame.
     memory_share: float = 0.02
-    # There, the lag is read from the shape of the filter's decay: that decay (the expected value's spread over
-    # the segment's frames) must stand this many times above the mismatch the best lag leaves. A channel that
-    # carries little in stance (a shear force, a torque) decays from little, to the level of what the
-    # foot's own dynamics leave in swing, which a shift fits as well as any other (1-3 times on the
-    # simulator's healthy profiles; a lagging Fz: 6-55).
-    min_decay_ratio: float = 4.0
+    # In settled swing, the foot's inertial force (the expected value's spread over the segment's frames) must
+    # stand this many times above the mismatch the best lag leaves: a shear force or a torque that the swing
+    # foot's motion barely changes is at the level of what the foot's model leaves there, which a shift fits as
+    # well as any other (1-3 times on the simulator's healthy profiles; a lagging Fz: 6-55).
+    min_swing_signal: float = 4.0
     # On a low-passed reading, segments are judged only where the residual's spread exceeds this share of the
     # stance trust floor.
     min_mismatch_floors: float = 0.25
@@ -88,23 +87,25 @@ class DelayDetector(Detector):
         seg = bins(ch.t_ns, int(self.segment_s * 1e9))
         n_seg = int(seg[-1]) + 1
         finite = np.isfinite(ch.measured)
-        stance = self._segment_lags(ch, ch.stance & finite, seg, n_seg, max_lag, self.min_stance_frames)
+        smooth = ch.bandwidth_hz is not None  # a low-passed reading (its sensor's response, matched.py)
+        # Of a low-passed reading, only the frames whose filter memory is of determined frames (class
+        # docstring).
+        settled = settled_frames(ch, max_lag, self.memory_share) if smooth else np.ones_like(finite)
+        stance_frames = ch.stance & finite & settled
+        stance = self._segment_lags(ch, stance_frames, seg, n_seg, max_lag, self.min_stance_frames)
         # On a low-passed reading, a segment whose mismatch is already within what the estimate vouches for in
         # stance says nothing of timing: the smooth reading's small residual is lowered by a lag that follows
         # the estimate's own error, not the sensor's clock. (A raw reading's small lag on a slowly varying
         # single-support Fz is still one: 30 ms there leaves a few newtons.)
         stance_floor = channel_floors(ch, FLOORS, ctx.model)[1]
-        smooth = ch.bandwidth_hz is not None  # a low-passed reading (its sensor's response, matched.py)
         mismatched = np.logical_or(not smooth, stance.sse0 > (self.min_mismatch_floors * stance_floor) ** 2)
         flagged = stance.judged & mismatched & self._lagging(stance, dt, max_lag)
         # A stance segment the gate leaves out says nothing either way: it neither flags nor breaks a run.
         lag_n, judged = stance.lag_n, stance.judged & mismatched
         usable = ch.swing | ch.stance
         if smooth:
-            # The swing frames where the filter's memory is of determined frames only (class docstring).
-            settled = settled_frames(ch, max_lag, self.memory_share)
             swing = self._segment_lags(ch, ch.swing & settled & finite, seg, n_seg, max_lag, min_swing)
-            informative = swing.signal > self.min_decay_ratio**2 * swing.best_sse
+            informative = swing.signal > self.min_swing_signal**2 * swing.best_sse
             swing_flagged = swing.judged & informative & self._lagging(swing, dt, max_lag)
             lag_n = np.where(swing_flagged | ~judged, swing.lag_n, lag_n)
             flagged |= swing_flagged
@@ -331,10 +332,11 @@ def _lag_change_points(
     m = ch.measured[lo:hi]
     if obs.sum() < 20:
         return int(ch.t_ns[i0]), int(ch.t_ns[i1 - 1])
-    r0 = m - e_now
-    r1 = m - e_then
-    r0 = r0 - np.median(r0[obs])
-    r1 = r1 - np.median(r1[obs])
+    # Each stretch's offset on its own: stretches sit at different levels (the estimate's error in stance, a
+    # swing foot's inertia; a lag leaves a level of its own on a stance of a low-passed reading), and one
+    # median over the healthy and the lagging ones would make a healthy stretch prefer the shift.
+    r0 = _without_stretch_offsets(m - e_now, obs)
+    r1 = _without_stretch_offsets(m - e_then, obs)
     d = np.where(obs, r0**2 - r1**2, 0.0)
     # Onset: among frames [lo, i0 + reach), the start of the suffix with the largest sum.
     a_hi = min(hi, i0 + reach) - lo
@@ -347,3 +349,11 @@ def _lag_change_points(
     prefix = np.cumsum(tail)
     end = lo + b_lo + int(np.argmax(np.where(obs[b_lo:], prefix, -np.inf)))
     return int(ch.t_ns[onset]), int(ch.t_ns[max(end, onset)])
+
+
+def _without_stretch_offsets(r: F64, obs: NDArray[np.bool_]) -> F64:
+    """``r`` less, on each run of ``obs`` frames, the median of that run."""
+    out = r.copy()
+    for a, b in runs(obs):
+        out[a:b] -= np.median(r[a:b])
+    return out
