@@ -23,8 +23,9 @@ CASES = [
     # a bias from the first frame: plain in swing, only "suspect" while stance windows set its confidence
     (9710, None, "ft_left.fz:bias:60", "ft_left", "fz", "bias", 0.6),
     # 20 s walks with a turn and a pause: a late point's lag leaked, shorter, onto another point; a pressure
-    # point's noise was split in two around a pause, with "spikes" between
-    (9001, None, "pressure_left.p2:delay:0.03@4.7", "pressure_left", "p2", "delay", 5.0, 20.0),
+    # point's noise was split in two around a pause, with "spikes" between. The lag's onset is placed at 4.62 s
+    # since each stretch of frames has its own offset in the onset search (5.0 s before).
+    (9001, None, "pressure_left.p2:delay:0.03@4.7", "pressure_left", "p2", "delay", 4.7, 20.0),
     (9018, None, "pressure_left.p1:noise:25.0@2.1", "pressure_left", "p1", "noise", 2.5, 20.0),
 ]
 

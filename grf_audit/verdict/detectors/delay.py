@@ -70,6 +70,9 @@ class DelayDetector(Detector):
     # foot's motion barely changes is at the level of what the foot's model leaves there, which a shift fits as
     # well as any other (1-3 times on the simulator's healthy profiles; a lagging Fz: 6-55).
     min_swing_signal: float = 4.0
+    # ... and the lag's mismatch there within this factor (RMS) of what the best offset, gain and drift of
+    # the foot's force leave (a lag of the simulator's profiles: 0.5-1.7; a gain or a drift: 2-5).
+    max_scale_fit: float = 1.5
     # On a low-passed reading, segments are judged only where the residual's spread exceeds this share of the
     # stance trust floor.
     min_mismatch_floors: float = 0.25
@@ -106,7 +109,13 @@ class DelayDetector(Detector):
         if smooth:
             swing = self._segment_lags(ch, ch.swing & settled & finite, seg, n_seg, max_lag, min_swing)
             informative = swing.signal > self.min_swing_signal**2 * swing.best_sse
-            swing_flagged = swing.judged & informative & self._lagging(swing, dt, max_lag)
+            # Over a settled stretch of swing, a shift of the foot's force and a scale or a ramp of it look
+            # alike: a lag must fit about as well as the best offset, gain and drift do (it does, within
+            # ``max_scale_fit`` of their mismatch's RMS), where a gain or a drift fits 2-5 times better.
+            frames = ch.swing & settled & finite
+            scaled = _scaled_ramp_mse(ch, frames, seg, n_seg, min_swing)
+            not_scale = swing.best_sse <= self.max_scale_fit**2 * scaled
+            swing_flagged = swing.judged & informative & not_scale & self._lagging(swing, dt, max_lag)
             lag_n = np.where(swing_flagged | ~judged, swing.lag_n, lag_n)
             flagged |= swing_flagged
             judged = judged | swing.judged
@@ -192,6 +201,29 @@ class SegmentLags:
     sse0: F64
     judged: NDArray[np.bool_]
     signal: F64  # the expected value's variance over the segment's frames: what a shift can move
+
+
+def _scaled_ramp_mse(
+    ch: ChannelResidual, frames: NDArray[np.bool_], seg: Seg, n_seg: int, min_frames: int
+) -> F64:
+    """Per segment, the mean squared mismatch left on ``frames`` by the best ``measured ≈ a + b·expected +
+    c·t`` (an offset, a gain, a drift; no shift): inf where fewer than ``min_frames`` frames count."""
+    out = np.full(n_seg, np.inf)
+    ok = frames & np.isfinite(ch.expected) & np.isfinite(ch.measured)
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
+        return out
+    s_of = seg[idx]
+    bounds = np.flatnonzero(np.diff(s_of)) + 1
+    for a, b in zip(np.concatenate([[0], bounds]), np.concatenate([bounds, [idx.size]]), strict=True):
+        if b - a < min_frames:
+            continue
+        i = idx[a:b]
+        t = (ch.t_ns[i] - ch.t_ns[i[0]]) * 1e-9
+        x = np.column_stack([np.ones(i.size), ch.expected[i], t])
+        coef, *_ = np.linalg.lstsq(x, ch.measured[i], rcond=None)
+        out[s_of[a]] = float(np.mean((ch.measured[i] - x @ coef) ** 2))
+    return out
 
 
 def _segment_variance(x: F64, idx: I64, seg: Seg, n_seg: int) -> F64:
