@@ -57,15 +57,24 @@ def _foot(rate_hz: float):
     return t_ns, t, load, estimate, stance, swing
 
 
-def _channel(rate_hz: float, lag_s: float | None, onset_s: float = 3.0, seed: int = 0) -> ChannelResidual:
+def _channel(
+    rate_hz: float,
+    lag_s: float | None,
+    onset_s: float = 3.0,
+    seed: int = 0,
+    gain: float = 1.0,
+    drift_n_s: float = 0.0,
+) -> ChannelResidual:
     t_ns, t, load, estimate, stance, swing = _foot(rate_hz)
     rng = np.random.default_rng(seed)
     reading = lowpass(t_ns, load, CUTOFF_HZ) + rng.normal(0.0, 0.05, t.size)  # the robot's filtered estimate
+    after = t >= onset_s
+    reading = np.where(after, gain * reading + drift_n_s * (t - onset_s), reading)
     if lag_s is not None:
         # The logged, already low-passed stream lags from the onset: each sample shows the one logged lag_s
         # earlier (as the simulator's fault does).
         src = np.clip(np.searchsorted(t_ns, t_ns - int(round(lag_s * 1e9)), side="right") - 1, 0, None)
-        reading = np.where(t >= onset_s, reading[src], reading)
+        reading = np.where(after, reading[src], reading)
     expected = lowpass(t_ns, estimate, CUTOFF_HZ)  # through the sensor's (identified) response
     return ChannelResidual(
         "ft_left", "force_torque", "fz", "N", t_ns, reading, expected, reading - expected, swing, stance,
@@ -93,6 +102,13 @@ def test_a_lag_from_mid_trial_on_a_lowpassed_fz_is_found_with_its_onset_and_size
 @pytest.mark.parametrize("seed", [0, 1])
 def test_a_healthy_lowpassed_fz_with_a_wrong_double_support_split_has_no_lag(rate_hz, seed):
     assert _delays(_channel(rate_hz, None, seed=seed)) == []
+
+
+@pytest.mark.parametrize("rate_hz", [1000.0, 100.0])
+@pytest.mark.parametrize(("gain", "drift_n_s"), [(0.8, 0.0), (1.15, 0.0), (1.0, 8.0)])
+def test_a_gain_or_a_drift_of_a_lowpassed_fz_is_not_a_lag(rate_hz, gain, drift_n_s):
+    # In swing a scale or a ramp of the foot's force fits a shift too; the lag must fit as well as they do.
+    assert _delays(_channel(rate_hz, None, gain=gain, drift_n_s=drift_n_s)) == []
 
 
 def test_the_split_the_filter_remembers_is_what_a_lag_would_fit():
