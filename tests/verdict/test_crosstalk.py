@@ -106,3 +106,18 @@ def test_the_crosstalk_finding_replaces_its_symptoms_on_that_channel_only():
     found.append(f("fx", FindingType.STUCK, 3.0, 4.0))
     out = explain_by_crosstalk(found, [xt])
     assert [(g.channel, g.type) for g in out] == [("fy", "bias"), ("fx", "stuck"), ("fx", "crosstalk")]
+
+
+def test_a_crosstalk_and_a_gain_that_cancel_are_no_finding():
+    # A lateral force follows the load in single support (an inverted pendulum's does): where a shear
+    # channel's expected value is a share of fz, a fit can read a healthy channel as a cross-talk and a gain
+    # that cancel. What the sensor would carry of the two together is what must exceed the floor.
+    from grf_audit.verdict.crosstalk import CrosstalkFit, _load_following_error
+
+    t_ns, t, stance, swing, fz, _, _ = _gait(3)
+    fy_expected = 0.059 * fz  # the lateral load in stance, a share of the vertical one
+    shear, load = _channels(t_ns, stance, swing, fz, fy_expected, fy_expected)
+    cancelling = CrosstalkFit("ft_left", "fy", 0.036, 0.02, 0.0, 0.1, 0.39, int(t_ns[0]), t.size)
+    assert _load_following_error(cancelling, shear, load) < 0.01 * WEIGHT
+    alone = CrosstalkFit("ft_left", "fy", 0.036, 0.02, 0.0, 0.1, 1.0, int(t_ns[0]), t.size)
+    assert _load_following_error(alone, shear, load) == pytest.approx(0.036 * np.median(fz[stance]), rel=0.02)
