@@ -24,8 +24,6 @@ from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.floors import CROSS_CHECK_KIND, FLOORS, TrustFloors, channel_floors
 from grf_audit.verdict.residuals import FRAME_BLOCK, ChannelResidual
 
-MAX_ONSET_CANDIDATES = 300  # onsets tried for a drift's ramp, evenly spread over its search
-
 Rows = NDArray[np.intp]
 Mask = NDArray[np.bool_]
 WinIndex = NDArray[np.int32]  # each frame's window
@@ -247,23 +245,26 @@ class OffsetDetector(Detector):
             return line_start, slope
         r = ch.residual[idx]
         w = _phase_weights(ch, idx, floors)
-        # Candidate onsets: frames up to one window after t0, at most MAX_ONSET_CANDIDATES of them (each a pass
-        # over the frames: a long run's search stays linear in its frames).
-        cand = np.unique(np.linspace(0, n_search - 1, min(n_search, MAX_ONSET_CANDIDATES)).astype(np.intp))
-        best_ss, best_c, best_t = np.inf, slope, line_start
-        for k in cand:
-            u = np.maximum(t - t[k], 0.0)
-            uu = float(w @ (u * u))
-            if uu <= 0.0:
-                continue
-            c = float(w @ (r * u)) / uu
-            ss = float(w @ np.square(r - c * u))
-            if ss < best_ss:
-                best_ss, best_c, best_t = ss, c, int(ch.t_ns[idx[k]])
+
+        # Every frame up to one window after t0 is a candidate onset t_k, all at once from suffix sums over the
+        # frames from k on (u = t - t_k there, 0 before): sum w u^2 = S2 - 2 t_k S1 + t_k^2 S0 and
+        # sum w r u = R1 - t_k R0; the best c is their ratio, and the weighted squared error
+        # sum w r^2 - (sum w r u)^2 / sum w u^2 (one pass over the frames, however long the run).
+        def suffix(x: F64) -> F64:
+            return np.cumsum(x[::-1])[::-1][:n_search]
+
+        s0, s1, s2 = suffix(w), suffix(w * t), suffix(w * t * t)
+        r0, r1 = suffix(w * r), suffix(w * r * t)
+        tk = t[:n_search]
+        uu = s2 - 2.0 * tk * s1 + tk * tk * s0
+        ru = r1 - tk * r0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            gain = np.where(uu > 0.0, ru * ru / uu, -np.inf)  # what the ramp explains of sum w r^2
+        k = int(np.argmax(gain))
         # Same sign as the run's line: a ramp of the other sign is no reading of this drift.
-        if not np.isfinite(best_ss) or best_c * slope <= 0.0:
+        if not np.isfinite(gain[k]) or uu[k] <= 0.0 or (ru[k] / uu[k]) * slope <= 0.0:
             return line_start, slope
-        return best_t, best_c
+        return int(ch.t_ns[idx[k]]), float(ru[k] / uu[k])
 
     def _gain_identifiable(self, ch: ChannelResidual, rows: Rows, ctx: DetectionContext) -> bool:
         """A scale error can be told from the estimate's own error only where the channel's expected value
