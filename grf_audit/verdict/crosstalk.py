@@ -44,7 +44,10 @@ MIN_FRAMES = 200
 # off by 1 deg reads sin(1 deg) of the load as horizontal force (the orientation filter's accuracy; the log's
 # orientation is used only within 2 deg, estimate/orientation.py).
 ORIENTATION_COUPLING = float(np.sin(np.radians(1.0)))
-MIN_ONSET_S = 2.0  # an onset leaves at least this much of observable frames on each side to fit
+# An onset leaves at least this much of observable frames on each side to fit: a second holds a stance and a
+# swing of the foot, what the contrast between load and no load needs. (2 s kept a fault from 3 s, after a
+# second of standing, from being split off: the fit then read it from 4.6 s, and its gain term took the rest.)
+MIN_ONSET_S = 1.0
 ONSET_GAIN = 0.05  # a split must lower the squared error by this share to place an onset after the start
 
 

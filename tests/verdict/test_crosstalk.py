@@ -121,3 +121,17 @@ def test_a_crosstalk_and_a_gain_that_cancel_are_no_finding():
     assert _load_following_error(cancelling, shear, load) < 0.01 * WEIGHT
     alone = CrosstalkFit("ft_left", "fy", 0.036, 0.02, 0.0, 0.1, 1.0, int(t_ns[0]), t.size)
     assert _load_following_error(alone, shear, load) == pytest.approx(0.036 * np.median(fz[stance]), rel=0.02)
+
+
+def test_an_onset_after_a_standing_start_is_split_off():
+    # The robot stands for 1.5 s (nothing observable per foot), walks, and the cross-talk starts at 3 s: 1.2 s
+    # of observable frames before it, too few for the 2 s the split once needed, enough for a stance and a
+    # swing of each foot.
+    t_ns, t, stance, swing, fz, fx_e, err = _gait(3)
+    walking = t >= 1.5
+    fx_m = fx_e + err + np.where(t >= 3.0, -0.1 * fz, 0.0)
+    fx, load = _channels(t_ns, stance & walking, swing & walking, fz, fx_m, fx_e)
+    fit = fit_crosstalk(fx, load)
+    assert fit is not None and fit.significant
+    assert fit.coefficient == pytest.approx(-0.1, abs=0.01)
+    assert (fit.onset_ns - t_ns[0]) * 1e-9 == pytest.approx(3.0, abs=0.5)
