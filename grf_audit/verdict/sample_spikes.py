@@ -75,11 +75,12 @@ def scan_window(
         w = log.wrenches.get(s.topic)
         if w is not None:
             values = np.hstack([w.force_sensor, w.torque_sensor])
-            scales = {
-                n: ft_load_scale(config, s, j, weight) for j, n in enumerate(FT_CHANNELS) if n in s.channels
-            }
-            cols = {n: FT_CHANNELS.index(n) for n in scales}
-            out.update(_scan_stream(s.name, w.t_ns, values, cols, scales, lo_ns, hi_ns))
+            channels = [
+                (n, j, ft_load_scale(config, s, j, weight))
+                for j, n in enumerate(FT_CHANNELS)
+                if n in s.channels
+            ]
+            out.update(_scan_stream(s.name, w.t_ns, values, channels, lo_ns, hi_ns))
     return out
 
 
@@ -87,12 +88,12 @@ def _scan_stream(
     sensor: str,
     t_ns: I64,
     values: F64,
-    cols: dict[str, int],
-    load_scales: dict[str, float],
+    channels: list[tuple[str, int, float]],
     lo_ns: int | None,
     hi_ns: int | None,
 ) -> Excursions:
-    """``scan_window`` on one stream: (n, c) ``values`` stamped ``t_ns``; ``cols`` channel -> column."""
+    """``scan_window`` on one stream: (n, c) ``values`` stamped ``t_ns``; ``channels`` (name, column, load
+    scale) of the channels scanned."""
     out: Excursions = {}
     if t_ns.size == 0:
         return out
@@ -108,14 +109,14 @@ def _scan_stream(
     values = values[order]
     steps = np.diff(t)
     period = float(np.median(steps[steps > 0])) if (steps > 0).any() else 0.0
-    for name, j in cols.items():
+    for name, j, load_scale in channels:
         x = values[:, j]
         ok = np.isfinite(x)
         xs, ts, ks = x[ok], t[ok], keep[ok]
         found = np.zeros(0, dtype=np.int64), np.zeros(0)
         if xs.size >= FAST_MEDIAN_SAMPLES:
             fast = xs - median_filter(xs, size=FAST_MEDIAN_SAMPLES, mode="nearest")
-            big = np.abs(fast) > SCAN_SHARE * load_scales[name]
+            big = np.abs(fast) > SCAN_SHARE * load_scale
             big[big] = np.abs(fast[big]) > SPIKE_SIGMAS * _local_sigma(fast, np.flatnonzero(big))
             short = np.zeros(big.shape, dtype=bool)
             for i0, i1 in runs(big):

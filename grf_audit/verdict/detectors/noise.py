@@ -9,14 +9,7 @@ from scipy.ndimage import median_filter
 
 from grf_audit.types import F64, I64
 from grf_audit.verdict.detectors.base import Detector, finding
-from grf_audit.verdict.detectors.windows import (
-    WINDOW_S,
-    bridge,
-    grouped_median,
-    runs,
-    window_span,
-    windows,
-)
+from grf_audit.verdict.detectors.windows import WINDOW_S, bridge, grouped_median, runs, window_span, windows
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.residuals import ChannelResidual
 
@@ -128,13 +121,7 @@ class NoiseDetector(Detector):
             return out
         spikes = np.flatnonzero(spike_flags & ~near_noisy[win])
         if spikes.size >= self.min_spikes:
-            amp = float(np.median(np.abs(fast_all[spikes])))
-            t0, t1 = int(ch.t_ns[spikes[0]]), int(ch.t_ns[spikes[-1]])
-            text = f"{ch.sensor}.{ch.channel}: {spikes.size} spikes of about {amp:.3g} {ch.unit}"
-            stamps = tuple(ch.t_ns[spikes].tolist())
-            out.append(
-                finding(ch, ctx, FindingType.SPIKES, t0, t1, round(amp, 3), ch.unit, 0.7, text, 0.0, stamps)
-            )
+            out.append(_spikes_finding(ch, ctx, ch.t_ns[spikes], fast_all[spikes]))
         return out
 
     def _sample_spikes(
@@ -168,11 +155,16 @@ class NoiseDetector(Detector):
         t_x, v_x = t_x[quiet], v_x[quiet]
         if t_x.size < self.min_spikes:
             return []
-        amp = float(np.median(np.abs(v_x)))
-        text = f"{ch.sensor}.{ch.channel}: {t_x.size} spikes of about {amp:.3g} {ch.unit}"
-        stamps = tuple(int(t) for t in t_x)
-        t0, t1 = int(t_x[0]), int(t_x[-1])
-        return [finding(ch, ctx, FindingType.SPIKES, t0, t1, round(amp, 3), ch.unit, 0.7, text, 0.0, stamps)]
+        return [_spikes_finding(ch, ctx, t_x, v_x)]
+
+
+def _spikes_finding(ch: ChannelResidual, ctx: DetectionContext, t_ns: I64, fast: F64) -> Finding:
+    """The spikes finding of ``ch`` from its spikes' stamps (frames' or samples') and fast parts."""
+    amp = float(np.median(np.abs(fast)))
+    text = f"{ch.sensor}.{ch.channel}: {t_ns.size} spikes of about {amp:.3g} {ch.unit}"
+    stamps = tuple(int(t) for t in t_ns)
+    t0, t1 = int(t_ns[0]), int(t_ns[-1])
+    return finding(ch, ctx, FindingType.SPIKES, t0, t1, round(amp, 3), ch.unit, 0.7, text, 0.0, stamps)
 
 
 def fast_values(x: F64, idx: I64, size: int) -> F64:
