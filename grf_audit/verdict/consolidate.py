@@ -31,6 +31,10 @@ MERGE_GAP_S = 2.0  # two pieces of one offset or delay this close, alike in size
 # that point's (a single-point fault leaks a third of itself on four corners; the other point's own estimate
 # error follows the same load and adds to the fitted share, up to a half in simulation).
 LEAK_MAX_SHARE = 0.75
+# Stance frames the leak test fits its share on: one coefficient, so a score of frames (0.2 s of single support
+# beside 100 Hz encoders, where a leak that grows late in a trial may overlap its source's finding for a
+# second or two of mostly double support); fewer, and the larger evidence decides.
+LEAK_MIN_STANCE_FRAMES = 20
 # A leaked lag is a blend of the late point's and the other point's own zero lag: this much shorter at least.
 DELAY_LEAK_RATIO = 1.25
 
@@ -288,7 +292,7 @@ def _is_leak(f: Finding, g: Finding, residual_of: ResidualOf, ctx: DetectionCont
     t = (a.t_ns - ctx.start_ns) * 1e-9
     during = (t >= lo) & (t <= hi) & np.isfinite(a.residual) & np.isfinite(b.residual)
     sel = during & a.stance
-    if sel.sum() < 50:
+    if sel.sum() < LEAK_MIN_STANCE_FRAMES:
         return g.evidence > 2.0 * f.evidence
     x, y = b.residual[sel], a.residual[sel]
     if x @ x <= 0:

@@ -136,3 +136,33 @@ def test_leak_test_reads_the_sequence_again_with_the_same_verdict():
     assert [(f.channel, f.type) for f in held] == [("p2", "gain")]
     assert len(seq.read_at) > len(chans)  # p1's finding was judged a leak on residuals read again
     assert set(seq.read_at[len(chans) :]) == {0, 1}  # read again: only the leak test's channels, p1 and p2
+
+
+def test_a_late_leak_beside_slow_encoders_is_still_a_leak():
+    """A point's drift leaks onto another point in stance, growing until it is flagged there late in the
+    trial, when the robot is mostly in double support: on a 100 Hz timeline the two findings overlap on a few
+    dozen single-support frames (30 here), which the leak share is fitted on, as on a 1 kHz one."""
+    from grf_audit.verdict.consolidate import _keep_dominant
+    from grf_audit.verdict.findings import Finding
+
+    rng = np.random.default_rng(3)
+    t_ns = np.arange(1200, dtype=np.int64) * 10_000_000 + 5_000_000_000  # 12 s at 100 Hz
+    t = (t_ns - t_ns[0]) * 1e-9
+    phase = (t % 0.8) / 0.8
+    walking = t < 10.0
+    stance = np.where(walking, phase < 0.5, (t % 0.5) < 0.1)  # then mostly double support
+    swing = walking & (phase > 0.7) & (phase < 0.95)
+    drift = np.where(t >= 4.2, -30.0 * (t - 4.2), 0.0)  # p3's own residual, N
+    res3 = np.where(stance | swing, drift, np.nan) + rng.normal(0, 5.0, t.size)
+    res2 = np.where(stance, -drift / 3.0 + rng.normal(0, 15.0, t.size), rng.normal(0, 2.0, t.size))
+    zero = np.zeros_like(t)
+    chans = {
+        c: ChannelResidual("pressure_left", "pressure", c, "N", t_ns, r, zero, r, swing, stance, WEIGHT)
+        for c, r in (("p2", res2), ("p3", res3))
+    }
+    on = t >= 10.26
+    assert 20 <= (on & stance).sum() < 50
+    p3 = Finding("pressure_left", "p3", "drift", 4.2, None, -30.0, "N/s", 1.0, "", evidence=120.0)
+    p2 = Finding("pressure_left", "p2", "bias", 10.26, None, 85.0, "N", 0.5, "", evidence=80.0)
+    kept = _keep_dominant([p3, p2], lambda s, c: chans[c], _ctx_centroidal(t_ns))
+    assert kept == [p3]
