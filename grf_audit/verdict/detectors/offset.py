@@ -50,7 +50,8 @@ class OffsetDetector(Detector):
     trial's healthy spread).
     Flagged windows are merged; the interval's residual is then explained by the best of three models: a
     constant (bias), a constant plus a linear trend (drift), or a multiple of the expected value (gain). A
-    non-constant model must halve the squared error to be chosen.
+    non-constant model must halve the squared error to be chosen; a drift, the error left beside the share of
+    the load that the estimate misses (``_trend_explains``).
     """
 
     emits = (FindingType.BIAS, FindingType.DRIFT, FindingType.GAIN)
@@ -201,7 +202,7 @@ class OffsetDetector(Detector):
         if ss_gain < 0.5 * ss_bias and ss_gain <= ss_drift and self._gain_identifiable(ch, rows, ctx):
             ftype, mag, unit = FindingType.GAIN, 1.0 + b_gain, "1"
             text = f"{ch.sensor}.{ch.channel} reads {mag:.3f} x the estimate"
-        elif ss_drift < 0.5 * ss_bias:
+        elif _trend_explains(ch, rows, t0, floors, r):
             # The drift began before it was flagged (too small until then): first where its line crosses zero,
             # then placed with its slope as a ramp from zero (``_drift_onset``).
             back = -float(c_drift[0]) / float(c_drift[1]) if c_drift[1] != 0 else 0.0
@@ -233,7 +234,8 @@ class OffsetDetector(Detector):
 
         The line through the run alone places the onset by extrapolation: its intercept carries whatever the
         stance frames add on a real robot's trial (a payload the model lacks), and its slope the run's ends.
-        A ramp from zero is what a drift is; fitted with its own onset, the frames around that onset place it.
+        A ramp from zero is what a drift is; fitted with its own onset (beside the share of the load the estimate
+        misses, as in ``_trend_explains``), the frames around that onset place it.
         Returns (``line_start``, ``slope``) unchanged where too few frames precede the search's end or the best
         ramp's slope has the other sign."""
         lo = line_start - int(self.onset_search_s * 1e9)
@@ -258,13 +260,23 @@ class OffsetDetector(Detector):
         tk = t[:n_search]
         uu = s2 - 2.0 * tk * s1 + tk * tk * s0
         ru = r1 - tk * r0
+        # Beside the ramp, the share g of the expected load that the estimate misses (``_trend_explains``): a
+        # payload's stance-only residual before the onset would otherwise pull the ramp's start early. With
+        # the load e: sum w u e = E1 - t_k E0 from suffix sums, sum w e^2 and sum w e r over all the frames;
+        # the 2x2 normal equations of (c, g) solved for every t_k at once.
+        e = np.nan_to_num(ch.expected[idx])
+        ue = suffix(w * e * t) - tk * suffix(w * e)
+        ee, er = float(w @ (e * e)), float(w @ (e * r))
+        det = uu * ee - ue * ue
         with np.errstate(divide="ignore", invalid="ignore"):
-            gain = np.where(uu > 0.0, ru * ru / uu, -np.inf)  # what the ramp explains of sum w r^2
-        k = int(np.argmax(gain))
+            ok = (uu > 0.0) & (det > 1e-9 * np.maximum(uu * ee, 1e-300))
+            explained = np.where(ok, (ru * ru * ee - 2.0 * ru * er * ue + er * er * uu) / det, -np.inf)
+            c = np.where(ok, (ru * ee - er * ue) / det, 0.0)
+        k = int(np.argmax(explained))
         # Same sign as the run's line: a ramp of the other sign is no reading of this drift.
-        if not np.isfinite(gain[k]) or uu[k] <= 0.0 or (ru[k] / uu[k]) * slope <= 0.0:
+        if not np.isfinite(explained[k]) or c[k] * slope <= 0.0:
             return line_start, slope
-        return int(ch.t_ns[idx[k]]), float(ru[k] / uu[k])
+        return int(ch.t_ns[idx[k]]), float(c[k])
 
     def _gain_identifiable(self, ch: ChannelResidual, rows: Rows, ctx: DetectionContext) -> bool:
         """A scale error can be told from the estimate's own error only where the channel's expected value
@@ -466,6 +478,42 @@ def _fits(
     del x_drift
     ss_drift = float(np.sum(np.square(np.subtract(r * sw, tmp, out=tmp), out=tmp)))
     return ss_bias, ss_drift, ss_gain, b_gain, c_drift
+
+
+def _trend_explains(ch: ChannelResidual, rows: Rows, t0: int, floors: tuple[float, float], r: F64) -> bool:
+    """Whether a trend halves the weighted squared error that a constant leaves, both beside a share of the
+    expected load: r = b + c t + g e against r = b + g e (``_phase_weights``; t in s from ``t0``).
+
+    On a real robot's trial the estimate misses a share of every force channel's load: a payload the model
+    lacks (the trial's model-mass check widens the floors by it, and does not rescale the expected wrenches
+    unless the walk confirms it) adds some 2-3 % of the body's weight in stance and nothing in swing. Neither
+    a constant nor a trend explains that phase contrast, so beside it a drift that swing shows plainly
+    halves no squared error (a 3.1 kg payload and an 8 N/s Fz drift: 0.58 of the bias model's), and was read
+    as a bias; with the share fitted in both models it is 0.41. Where the estimate carries the load, g is
+    about 0 and the comparison is that of a trend against a constant alone."""
+    w = _phase_weights(ch, rows, floors)
+    e = ch.expected[rows]
+    t = (ch.t_ns[rows] - t0) * 1e-9
+
+    def centred(x: F64) -> F64:
+        return x - float(w @ x) / float(np.sum(w))
+
+    # Weighted least squares on centred columns (the constant is then implicit), by the normal equations: the
+    # run's frames are read as a few (n,) vectors, never an (n, 3) design matrix.
+    rc, ec, tc = centred(r), centred(e), centred(t)
+    ss_total = float(rc @ (w * rc))
+
+    def left(cols: list[F64]) -> float:
+        g = np.array([[float(a @ (w * b)) for b in cols] for a in cols])
+        h = np.array([float(a @ (w * rc)) for a in cols])
+        try:
+            c = np.linalg.solve(g, h)
+        except np.linalg.LinAlgError:
+            return ss_total
+        return max(ss_total - float(h @ c), 0.0)
+
+    ss_bias = left([ec]) + 1e-12
+    return left([ec, tc]) < 0.5 * ss_bias
 
 
 def _gain_explains(
