@@ -493,7 +493,7 @@ def _trend_explains(ch: ChannelResidual, rows: Rows, t0: int, floors: tuple[floa
     about 0 and the comparison is that of a trend against a constant alone."""
     w = _phase_weights(ch, rows, floors)
     e = ch.expected[rows]
-    t = (ch.t_ns[rows] - t0) * 1e-9
+    t = ((ch.t_ns[rows] - t0) * 1e-9).astype(np.float64)
 
     def centred(x: F64) -> F64:
         return x - float(w @ x) / float(np.sum(w))
