@@ -61,11 +61,14 @@ class Finding:
 
 
 class SampleExcursions(NamedTuple):
-    """One F/T channel's short excursions at its own sampling rate (verdict/sample_spikes.py)."""
+    """One force channel's short excursions at its own sampling rate (verdict/sample_spikes.py)."""
 
     t_ns: I64  # their stamps
     fast: F64  # each sample less its running median, the channel's unit
     period_ns: float  # the stream's median sampling period
+    # Each excursion's sample itself, the channel's unit (a pressure point's: whether it read an unloaded
+    # point); None where the scan kept no values (an F/T channel).
+    value: F64 | None = None
 
 
 @dataclass(frozen=True)
@@ -73,8 +76,9 @@ class DetectionContext:
     start_ns: int  # the log's first message: origin of start_s / end_s
     end_ns: int
     model: str  # the estimator's model, which sets the stance trust floor (floors.py)
-    # Per F/T channel (sensor, channel), the short excursions of its reading at its own sampling rate: stamps
-    # (int64 ns) and fast parts (verdict/sample_spikes.py); the spike evidence of a low-passed reading.
+    # Per F/T channel and pressure point (sensor, channel), the short excursions of its reading at its own
+    # sampling rate: stamps (int64 ns) and fast parts (verdict/sample_spikes.py); the spike evidence of a
+    # low-passed reading, and of a pressure point sampled faster than the frames.
     sample_excursions: Mapping[tuple[str, str], SampleExcursions] = field(default_factory=dict)
 
     def to_s(self, t_ns: int) -> float:

@@ -1,5 +1,5 @@
-"""Single-sample excursions of each F/T reading at its own sampling rate: the evidence for spikes on a
-low-passed reading.
+"""Single-sample excursions of each force reading at its own sampling rate: the evidence for spikes on a
+low-passed reading, and on a pressure point sampled faster than the encoders.
 
 The residual channels live on the encoders' timeline (estimate/align.py). A reading sampled faster than the
 encoders (a 1 kHz F/T stream beside 100-200 Hz encoders) is resampled onto it, and a spike one sample long
@@ -12,6 +12,17 @@ a walking robot's load makes none beyond that share of the channel's load scale.
 sensor's (or its logging chain's) own, whatever the estimate says, and the spike test of a low-passed channel
 is made on the reading's own samples (detectors/noise.py). At 100 Hz the share is 17 % at 3 Hz: a reading
 logged that slowly keeps only the spikes no load could make.
+
+A raw pressure point sampled faster than the encoders (1 kHz beside 100-200 Hz) has no low-pass to bound what
+a load can do, but it has neighbours: the foot's other points, read at the same instants. Between observable
+frames (away from every contact change) the fast loads a walking foot makes on one point are of two kinds,
+measured on the simulator's fast long-step gait (the only healthy gait that made any, 60-160 N): the foot
+rocking, whose load moves between points (the others' summed fast part 0.8-1.2 times the point's, opposite),
+and a lightly loaded point losing its contact for 1-3 ms (the point reads its unloaded level). A sensor's
+own spike is neither: the others read nothing of it (under 3 % of it on the simulated spike trains), and it
+lands anywhere. The scan keeps a pressure point's excursion only where the foot's other points take up less
+than ``ALONE_SHARE`` of it, and records its sample so that the detector can leave out a point reading its
+unloaded level (detectors/noise.py).
 
 The scan keeps, per F/T channel, the samples whose fast part (the sample minus its ``FAST_MEDIAN_SAMPLES``
 running median, as the noise detector forms it on frames) exceeds ``SCAN_SHARE`` of the channel's load scale
@@ -45,6 +56,10 @@ SCAN_SHARE = 0.05
 # of any level crosses a fixed level all the time, a twelve-sigma excursion never.
 SPIKE_SIGMAS = 12.0
 LOCAL_SAMPLES = 101
+# A pressure point's excursion is its own where the foot's other points, summed, move by less than this share
+# of it at the same sample, either way: a rocking foot moves its load between points (0.8-1.2 of the
+# excursion, opposite), a sensor's spike does not (under 0.03 on the simulated trains).
+ALONE_SHARE = 0.25
 
 Key = tuple[str, str]  # (sensor, channel)
 
@@ -57,8 +72,9 @@ def merge(into: Excursions, more: Mapping[Key, SampleExcursions]) -> None:
     for key, x in more.items():
         if key in into:
             y = into[key]
+            value = None if y.value is None or x.value is None else np.concatenate([y.value, x.value])
             x = SampleExcursions(
-                np.concatenate([y.t_ns, x.t_ns]), np.concatenate([y.fast, x.fast]), y.period_ns
+                np.concatenate([y.t_ns, x.t_ns]), np.concatenate([y.fast, x.fast]), y.period_ns, value
             )
         into[key] = x
 
@@ -66,9 +82,9 @@ def merge(into: Excursions, more: Mapping[Key, SampleExcursions]) -> None:
 def scan_window(
     log: TrialLog, config: RobotConfig, mass_kg: float, lo_ns: int | None = None, hi_ns: int | None = None
 ) -> Excursions:
-    """The short excursions of every configured F/T reading of ``log`` stamped in ``[lo_ns, hi_ns)`` (None:
-    unbounded), on the channels the sensor measures. Every channel read has an entry (its period, even
-    without an excursion)."""
+    """The short excursions of every configured force reading of ``log`` stamped in ``[lo_ns, hi_ns)`` (None:
+    unbounded): the F/T channels the sensor measures, and each pressure point (those its foot's other points
+    do not share). Every channel read has an entry (its period, even without an excursion)."""
     weight = mass_kg * GRAVITY_M_S2
     out: Excursions = {}
     for s in config.ft_sensors:
@@ -81,6 +97,16 @@ def scan_window(
                 if n in s.channels
             ]
             out.update(_scan_stream(s.name, w.t_ns, values, channels, lo_ns, hi_ns))
+    for p in config.pressure_sensors:
+        ps = log.pressures.get(p.topic)
+        names = config.feet[p.foot].point_names
+        if ps is None or ps.normal_force.shape[1] != len(names):
+            continue  # the audit refuses a stream of another size (residuals.pressure_residuals)
+        # The audit's channels: the foot's points, by name where the stream names the same points, else in the
+        # stream's order (estimate/align.py).
+        same = sorted(ps.point_names) == sorted(names)
+        cols = [(n, ps.point_names.index(n) if same else j, weight) for j, n in enumerate(names)]
+        out.update(_scan_stream(p.name, ps.t_ns, ps.normal_force, cols, lo_ns, hi_ns, alone=True))
     return out
 
 
@@ -91,9 +117,11 @@ def _scan_stream(
     channels: list[tuple[str, int, float]],
     lo_ns: int | None,
     hi_ns: int | None,
+    alone: bool = False,
 ) -> Excursions:
     """``scan_window`` on one stream: (n, c) ``values`` stamped ``t_ns``; ``channels`` (name, column, load
-    scale) of the channels scanned."""
+    scale) of the channels scanned. ``alone`` (a foot's pressure points): an excursion is kept only where the
+    stream's other columns, summed, take up less than ALONE_SHARE of it, and its sample is kept with it."""
     out: Excursions = {}
     if t_ns.size == 0:
         return out
@@ -109,11 +137,20 @@ def _scan_stream(
     values = values[order]
     steps = np.diff(t)
     period = float(np.median(steps[steps > 0])) if (steps > 0).any() else 0.0
+    total_fast = None
+    if alone:
+        # The foot's summed fast part, each point's own where the stream gave it (a missing point adds nothing).
+        total_fast = np.zeros(t.size)
+        for _, j, _ in channels:
+            x = values[:, j]
+            ok = np.isfinite(x)
+            if ok.sum() >= FAST_MEDIAN_SAMPLES:
+                total_fast[ok] += x[ok] - median_filter(x[ok], size=FAST_MEDIAN_SAMPLES, mode="nearest")
     for name, j, load_scale in channels:
         x = values[:, j]
         ok = np.isfinite(x)
         xs, ts, ks = x[ok], t[ok], keep[ok]
-        found = np.zeros(0, dtype=np.int64), np.zeros(0)
+        found = np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0)
         if xs.size >= FAST_MEDIAN_SAMPLES:
             fast = xs - median_filter(xs, size=FAST_MEDIAN_SAMPLES, mode="nearest")
             big = np.abs(fast) > SCAN_SHARE * load_scale
@@ -123,8 +160,11 @@ def _scan_stream(
                 if i1 - i0 <= MAX_SPIKE_SAMPLES:
                     short[i0:i1] = True
             short &= ks
-            found = ts[short].astype(np.int64), fast[short]
-        out[(sensor, name)] = SampleExcursions(found[0], found[1], period)
+            if total_fast is not None:
+                others = total_fast[ok][short] - fast[short]
+                short[short] = np.abs(others) < ALONE_SHARE * np.abs(fast[short])
+            found = ts[short].astype(np.int64), fast[short], xs[short]
+        out[(sensor, name)] = SampleExcursions(found[0], found[1], period, found[2] if alone else None)
     return out
 
 

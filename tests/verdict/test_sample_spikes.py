@@ -112,3 +112,58 @@ def test_a_low_passed_load_at_a_slow_rate_makes_no_spike():
     assert _spikes(NoiseDetector().detect(ch, _ctx(ch, ch.t_ns[big], fast[big], 1e7))) == []
     # The same excursions, were the reading sampled at 1 kHz, are beyond what the filter can do: spikes.
     assert len(_spikes(NoiseDetector().detect(ch, _ctx(ch, ch.t_ns[big], fast[big], 1e6)))) == 1
+
+
+FAST_LONG = {"single_support_s": 0.45, "double_support_s": 0.15, "step_length_m": 0.2}
+
+
+def _icub_trial(tmp_path_factory, name, seed, duration_s, faults=(), gait=None):
+    pytest.importorskip("mujoco")
+    from grf_audit.sim.faults import parse_fault
+    from grf_audit.sim.simulate import simulate_trial
+
+    path = tmp_path_factory.mktemp(name) / f"{name}.mcap"
+    simulate_trial(
+        path,
+        duration_s=duration_s,
+        seed=seed,
+        profile="icub",
+        faults=[parse_fault(f) for f in faults],
+        gait=gait,
+    )
+    return path
+
+
+def _pressure_spikes(path, tmp_path):
+    res = run_audit(path, tmp_path / "out", show_progress=False)
+    return [
+        (s["sensor"], f["channel"], f)
+        for s in res.report["sensors"]
+        if s["sensor"].startswith("pressure")
+        for f in s["findings"]
+        if f["type"] == "spikes"
+    ]
+
+
+def test_a_raw_pressure_spike_train_beside_slow_encoders_is_found(tmp_path_factory, tmp_path):
+    # A 1 kHz pressure point beside 100 Hz encoders: a frame falls on one spike in ten, too few for a train on
+    # the frames (the unseen-faults run on icub missed both such trials); on the point's own samples every
+    # spike shows, and the foot's other points show none of it.
+    path = _icub_trial(tmp_path_factory, "pspikes", 2031, 8.0, [f"pressure_right.p3:spikes:{SPIKE_N}@2.5"])
+    found = _pressure_spikes(path, tmp_path)
+    assert [(s, c) for s, c, _ in found] == [("pressure_right", "p3")]
+    f = found[0][2]
+    assert f["magnitude"] == pytest.approx(SPIKE_N, rel=0.1)
+    assert f["start_s"] >= 2.5
+    count = int(f["text"].split(": ")[1].split(" spikes")[0])  # "<sensor>.<channel>: N spikes of about ..."
+    assert count >= 6  # ~5 a second over 5.5 s, those between observable frames; the frames would hold 2-3
+
+
+def test_a_fast_long_step_walk_loads_its_points_fast_without_spikes(tmp_path_factory, tmp_path, monkeypatch):
+    # The fast long-step gait rocks its feet: between observable frames a lightly loaded point loses its
+    # contact for 1-3 ms (60-85 N down to its unloaded level) and the load moves between points (the others
+    # take it up). Neither is a spike; without the unloaded-level rule the contact losses make a train.
+    path = _icub_trial(tmp_path_factory, "fastlong", 1120, 10.6, gait=FAST_LONG)
+    assert _pressure_spikes(path, tmp_path) == []
+    monkeypatch.setattr(NoiseDetector, "_unloaded", lambda self, ch, fast, value: np.zeros(fast.shape, bool))
+    assert _pressure_spikes(path, tmp_path / "without") != []

@@ -5,17 +5,32 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.ndimage import median_filter
 
 from grf_audit.types import F64, I64
 from grf_audit.verdict.detectors.base import Detector, finding
-from grf_audit.verdict.detectors.windows import WINDOW_S, bridge, grouped_median, runs, window_span, windows
+from grf_audit.verdict.detectors.windows import (
+    WINDOW_S,
+    bridge,
+    grouped_median,
+    median_step,
+    runs,
+    window_span,
+    windows,
+)
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.residuals import ChannelResidual
 
 # A reading low-passed below this (its sensor's response, verdict/matched.py) has no fast content of its own:
 # its spikes are judged on its samples, not on the frames.
 FULL_BAND_MIN_HZ = 50.0
+# A pressure point's spikes are judged on its own samples where it has at least this many per frame: on the
+# frames only one spike in SAMPLES_PER_FRAME would show.
+SAMPLES_PER_FRAME = 1.5
+# A pressure point's excursion down to within this many robust deviations of its swing reading (its unloaded
+# level) is a point losing its contact (a rocking foot's lightly loaded corner, 1-3 ms), not a spike.
+UNLOADED_SIGMAS = 5.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -43,12 +58,9 @@ class NoiseDetector(Detector):
 
     def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
         # A low-passed reading's spikes are judged on its own samples (verdict/sample_spikes.py): no load the
-        # filter passes makes one, and on the frames only the few that a frame falls on would show.
-        own_samples = (
-            ch.bandwidth_hz is not None
-            and ch.bandwidth_hz < FULL_BAND_MIN_HZ
-            and (ch.sensor, ch.channel) in ctx.sample_excursions
-        )
+        # filter passes makes one, and on the frames only the few that a frame falls on would show. So are a
+        # pressure point's sampled faster than the frames, whose foot's other points tell a load from a spike.
+        own_samples = _on_own_samples(ch, ctx)
         win = windows(ch.t_ns)
         n_win = int(win[-1]) + 1
         floor = self.noise_floor * ch.load_scale
@@ -137,14 +149,17 @@ class NoiseDetector(Detector):
         noise detector knows no level, and an excursion there is no more a spike than noise), outside the
         noise episodes."""
         ex = ctx.sample_excursions.get((ch.sensor, ch.channel))
-        if ex is None or ch.bandwidth_hz is None:
+        if ex is None:
             return []
         t_x, v_x = ex.t_ns, ex.fast
-        # What the low-pass itself can do in one sample with a load step of the channel's load scale
-        # (verdict/sample_spikes.py): an excursion must exceed it.
-        filter_step = 1.0 - np.exp(-2.0 * np.pi * ch.bandwidth_hz * ex.period_ns * 1e-9)
-        level = max(level, float(filter_step) * ch.load_scale)
+        if ch.bandwidth_hz is not None:
+            # What the low-pass itself can do in one sample with a load step of the channel's load scale
+            # (verdict/sample_spikes.py): an excursion must exceed it.
+            filter_step = 1.0 - np.exp(-2.0 * np.pi * ch.bandwidth_hz * ex.period_ns * 1e-9)
+            level = max(level, float(filter_step) * ch.load_scale)
         inside = (t_x >= ch.t_ns[0]) & (t_x <= ch.t_ns[-1]) & (np.abs(v_x) > level)
+        if ch.kind == "pressure" and ex.value is not None:
+            inside &= ~self._unloaded(ch, v_x, ex.value)
         t_x, v_x = t_x[inside], v_x[inside]
         # Between two observable frames only (swing or single-support stance, away from a contact change), as
         # the frames' own spikes are.
@@ -155,7 +170,36 @@ class NoiseDetector(Detector):
         t_x, v_x = t_x[quiet], v_x[quiet]
         if t_x.size < self.min_spikes:
             return []
+        if ch.kind == "pressure":
+            # A train, as the frames count one: at the samples' rate one excursion of up to
+            # ``max_spike_samples`` samples is one spike, and a finding needs ``min_spikes`` of them.
+            events = 1 + int(np.count_nonzero(np.diff(t_x) > 1.5 * self.max_spike_samples * ex.period_ns))
+            if events < self.min_spikes:
+                return []
         return [_spikes_finding(ch, ctx, t_x, v_x)]
+
+    def _unloaded(self, ch: ChannelResidual, fast: F64, value: F64) -> NDArray[np.bool_]:
+        """Which of a pressure point's downward excursions (``fast``, their samples ``value``) read the point
+        unloaded: within UNLOADED_SIGMAS robust deviations (at least the noise floor) of its swing reading."""
+        swing = ch.measured[ch.swing & np.isfinite(ch.measured)]
+        if swing.size == 0:
+            return np.zeros(fast.shape, dtype=bool)
+        zero = float(np.median(swing))
+        sigma = 1.4826 * float(np.median(np.abs(swing - zero)))
+        margin = max(UNLOADED_SIGMAS * sigma, self.noise_floor * ch.load_scale)
+        return (fast < 0) & (value <= zero + margin)
+
+
+def _on_own_samples(ch: ChannelResidual, ctx: DetectionContext) -> bool:
+    """Whether ``ch``'s spikes are judged on its reading's own samples (``NoiseDetector.detect``): a
+    low-passed reading's, or a pressure point's sampled faster than the frames."""
+    ex = ctx.sample_excursions.get((ch.sensor, ch.channel))
+    if ex is None:
+        return False
+    if ch.bandwidth_hz is not None and ch.bandwidth_hz < FULL_BAND_MIN_HZ:
+        return True
+    faster = ch.t_ns.size > 1 and 0 < SAMPLES_PER_FRAME * ex.period_ns < median_step(ch.t_ns)
+    return ch.kind == "pressure" and ex.value is not None and faster
 
 
 def _spikes_finding(ch: ChannelResidual, ctx: DetectionContext, t_ns: I64, fast: F64) -> Finding:
