@@ -99,7 +99,7 @@ class StoredEstimates:
         sample_excursions: Excursions | None = None,
     ) -> None:
         self.orientation_check = orientation_check  # the log's IMU orientation: checked, used or not
-        # The F/T readings' short excursions at their own rate (verdict/sample_spikes.py)
+        # The F/T readings' and pressure points' short excursions at their own rate (verdict/sample_spikes.py)
         self.sample_excursions = {} if sample_excursions is None else sample_excursions
         self.vibration = vibration  # the accelerometer's vibration lines notched out
         self.t_ns = small["t_ns"]
@@ -209,7 +209,8 @@ class Results:
             store.write(f"ft/{s}", a, w)
         if log is not None:
             self._small("quiet", a, quiet_from_log(est.t_ns, log)[k0:k1])
-            # The F/T readings' own short excursions, on the samples of the kept span (each sample once).
+            # The F/T readings' and pressure points' own short excursions, on the samples of the kept span
+            # (each sample once).
             n = self.frame_t_ns.size
             lo = int(self.frame_t_ns[plan.keep[0]]) if plan.keep[0] > 0 else None
             hi = int(self.frame_t_ns[plan.keep[1]]) if plan.keep[1] < n else None

@@ -74,8 +74,8 @@ def judge(
 
     The channels are compared like with like first (``matched.py``): with ``matching`` given, ``channels``
     already are (the streamed audit rewrote its store with it); without, it is found here and applied."""
-    # The F/T readings' short excursions at their own rate: stored by a streamed audit, else scanned here
-    # from the trial in memory (verdict/sample_spikes.py).
+    # The F/T readings' and pressure points' short excursions at their own rate: stored by a streamed audit,
+    # else scanned here from the trial in memory (verdict/sample_spikes.py).
     excursions = getattr(est, "sample_excursions", None)
     if excursions is None:
         excursions = scan_window(log, config, est.total_mass_kg)
