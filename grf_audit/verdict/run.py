@@ -23,6 +23,7 @@ from grf_audit.types import TrialLog
 from grf_audit.verdict.calibration import ChannelCalibration, MassConsistency, calibrate_trial
 from grf_audit.verdict.consolidate import detect_all
 from grf_audit.verdict.crosscheck import add_cross_check, cross_check, drop_estimate_errors
+from grf_audit.verdict.crosslag import cross_check_lags
 from grf_audit.verdict.crosstalk import crosstalk_findings, explain_by_crosstalk
 from grf_audit.verdict.findings import DetectionContext, Finding
 from grf_audit.verdict.matched import MappedChannels, Matching, match_sensors
@@ -111,6 +112,9 @@ def judge(
     findings = drop_estimate_errors(findings, est, config, ctx, matching)
     release_memory()
     findings = add_cross_check(findings, cross_check(est, config, ctx, findings, matching))
+    # A pressure point's lag against its foot's F/T sensor, on every frame (crosslag.py): beside 100-200 Hz
+    # encoders the estimate-based search has too few single-support frames to judge it.
+    findings = add_cross_check(findings, cross_check_lags(est, config, ctx, findings, matching))
     release_memory()
     calibration, mass_check = calibrate_trial(
         log.start_ns, log.end_ns, config, est, channels, findings, model=model
