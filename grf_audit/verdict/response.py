@@ -210,19 +210,22 @@ def identify_response(
 
     t_s = (t_ns - t_ns[0]).astype(np.float64) * 1e-9
     taps: dict[
-        float, tuple[NDArray[np.intp], F64]
+        float, tuple[NDArray[np.intp], NDArray[np.intp], F64, F64]
     ] = {}  # per delay: where the rows read, shared by all cut-offs
+    # The grid's ~540 fits are the identification's whole cost: they run channel-major (each channel's rows
+    # contiguous), where the rows' gather and the median's partition are several times faster than across
+    # the channels of each frame.
+    offset_fit = _OffsetFit(m, clip, unit)
 
     def fit(lowpass_hz: float | None, delays: F64) -> list[_Fit]:
-        y = lowpass(t_ns, filled, lowpass_hz)
+        y = np.ascontiguousarray(lowpass(t_ns, filled, lowpass_hz).T)  # (c, n)
         out = []
         for d in delays:
             key = round(float(d), 9)
             if key not in taps:
-                taps[key] = _interpolation(t_s, t_s[rows] - key)
-            lo, w = taps[key]
-            y_rows = y[lo] * (1.0 - w)[:, None] + y[lo + 1] * w[:, None]
-            out.append(_Fit(lowpass_hz, float(d), _offset_fit(y_rows, m, clip, unit)))
+                lo, w = _interpolation(t_s, t_s[rows] - key)
+                taps[key] = (lo, lo + 1, 1.0 - w, w)
+            out.append(_Fit(lowpass_hz, float(d), offset_fit(y, *taps[key])))
         return out
 
     top = min(LOWPASS_RANGE_HZ[1], GRID_TOP_SHARE * fs / 2.0)
@@ -300,11 +303,58 @@ def _clip_level(e: F64, m: F64) -> F64:
 
 def _offset_fit(y: F64, m: F64, clip: F64, unit: F64) -> float:
     """Clipped residual RMS (in ``unit`` per channel, pooled) of ``m ≈ y + b``: b the median per channel,
-    then one Huber step."""
+    then one Huber step. ``y``, ``m`` (rows, c)."""
     r = m - y
     b = np.median(r, axis=0)
     b = b + np.mean(np.clip(r - b, -clip, clip), axis=0)
     return float(np.sqrt(np.mean((np.minimum(np.abs(r - b), clip) / unit) ** 2)))
+
+
+class _OffsetFit:
+    """``_offset_fit`` of the rows ``m`` (rows, c) against a series read at the rows of one delay, channel-major
+    and on buffers kept from one fit to the next: the same median (the same partition's middle values), the
+    same Huber step and cost, its sums pairwise along each channel (numpy sums a frame-major column row after
+    row, four times slower): within 1e-14 relative of ``_offset_fit``."""
+
+    def __init__(self, m: F64, clip: F64, unit: F64) -> None:
+        self.m = np.ascontiguousarray(m.T)  # (c, rows)
+        self.clip = clip[:, None]
+        self.unit_sq = unit**2
+        self.r = np.empty_like(self.m)
+        self.part = np.empty_like(self.m)
+        self.tmp = np.empty_like(self.m)
+        rows = self.m.shape[1]
+        half = rows // 2
+        self.kth = [half - 1, half] if rows % 2 == 0 else [half]
+
+    def __call__(
+        self, y: F64, lo: NDArray[np.intp], hi: NDArray[np.intp], w_left: F64, w_right: F64
+    ) -> float:
+        """``y`` (c, n) the filtered series; the rows read it at ``lo`` and ``hi`` (``lo + 1``, both within
+        it) with these weights."""
+        r, tmp, rows = self.r, self.tmp, self.m.shape[1]
+        # r = m - (y[lo] w_left + y[hi] w_right), as _interpolation's reading and _offset_fit's residual.
+        # mode="clip" only because "raise" buffers ``out`` (a third of the gather's time): no index is out.
+        np.take(y, lo, axis=1, out=r, mode="clip")
+        np.multiply(r, w_left, out=r)
+        np.take(y, hi, axis=1, out=tmp, mode="clip")
+        np.multiply(tmp, w_right, out=tmp)
+        np.add(r, tmp, out=r)
+        np.subtract(self.m, r, out=r)
+        np.copyto(self.part, r)
+        self.part.partition(self.kth, axis=1)
+        mid = self.part[:, self.kth]
+        b = (mid[:, 0] + mid[:, 1]) / 2.0 if len(self.kth) == 2 else mid[:, 0]  # np.median's middle
+        b = b[:, None]
+        np.subtract(r, b, out=tmp)
+        np.clip(tmp, -self.clip, self.clip, out=tmp)
+        b = b + np.sum(tmp, axis=1, keepdims=True) / rows
+        np.subtract(r, b, out=tmp)
+        np.abs(tmp, out=tmp)
+        np.minimum(tmp, self.clip, out=tmp)
+        # Each channel's sum of squares in one pass, then its unit: the cost's last three passes in one.
+        sum_sq = np.einsum("ij,ij->i", tmp, tmp) / self.unit_sq
+        return float(np.sqrt(np.sum(sum_sq) / tmp.size))
 
 
 def _coherence(e: F64, m: F64, fs: float) -> float:

@@ -159,3 +159,28 @@ def test_icub_sole_wrenches_are_lowpassed_near_3_hz(icub_estimate) -> None:
         assert sole.source == "identified" and sole.lowpass_hz is not None, foot
         assert 2.0 <= sole.lowpass_hz <= 4.0, foot  # measured 2.88 Hz (left), 3.58 Hz (right), no delay
         assert sole.delay_s <= 0.02, foot
+
+
+@pytest.mark.parametrize("rows", [1001, 1000])  # np.median's odd and even middles
+def test_the_channel_major_fit_is_the_plain_offset_fit(rows: int) -> None:
+    from grf_audit.verdict.response import _interpolation, _offset_fit, _OffsetFit
+
+    rng = np.random.default_rng(rows)
+    n, c = 3 * rows, 3
+    t_s = np.cumsum(rng.uniform(0.5e-3, 1.5e-3, n))  # jittered stamps: fractional interpolation weights
+    y = rng.normal(0.0, 5.0, (n, c)) + np.array([0.0, 40.0, -300.0])
+    at = np.sort(rng.choice(t_s[20:], rows, replace=False)) - 0.0123
+    lo, w = _interpolation(t_s, at)
+    y_rows = y[lo] * (1.0 - w)[:, None] + y[lo + 1] * w[:, None]
+    m = y_rows + rng.normal(0.0, 1.0, (rows, c)) + 7.0
+    m[rng.choice(rows, rows // 20, replace=False)] += 200.0  # impacts the clip must bound
+    clip = np.array([2.0, 3.0, 4.0])
+    unit = clip / 3.0
+    plain = _offset_fit(y_rows, m, clip, unit)
+    fast = _OffsetFit(m, clip, unit)
+    yc = np.ascontiguousarray(y.T)
+    assert fast(yc, lo, lo + 1, 1.0 - w, w) == pytest.approx(plain, rel=1e-12)
+    # Its buffers carry nothing from one fit to the next.
+    scaled = fast(yc * 1.1, lo, lo + 1, 1.0 - w, w)  # (a shift would be the offset b: the same cost)
+    assert scaled != pytest.approx(plain, rel=1e-6)
+    assert fast(yc, lo, lo + 1, 1.0 - w, w) == pytest.approx(plain, rel=1e-12)
