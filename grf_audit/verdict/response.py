@@ -210,7 +210,7 @@ def identify_response(
 
     t_s = (t_ns - t_ns[0]).astype(np.float64) * 1e-9
     taps: dict[
-        float, tuple[NDArray[np.intp], NDArray[np.intp], F64, F64]
+        float, tuple[NDArray[np.intp], F64]
     ] = {}  # per delay: where the rows read, shared by all cut-offs
     # The grid's ~540 fits are the identification's whole cost: they run channel-major (each channel's rows
     # contiguous), where the rows' gather and the median's partition are several times faster than across
@@ -223,8 +223,7 @@ def identify_response(
         for d in delays:
             key = round(float(d), 9)
             if key not in taps:
-                lo, w = _interpolation(t_s, t_s[rows] - key)
-                taps[key] = (lo, lo + 1, 1.0 - w, w)
+                taps[key] = _interpolation(t_s, t_s[rows] - key)
             out.append(_Fit(lowpass_hz, float(d), offset_fit(y, *taps[key])))
         return out
 
@@ -314,7 +313,7 @@ class _OffsetFit:
     """``_offset_fit`` of the rows ``m`` (rows, c) against a series read at the rows of one delay, channel-major
     and on buffers kept from one fit to the next: the same median (the same partition's middle values), the
     same Huber step and cost, its sums pairwise along each channel (numpy sums a frame-major column row after
-    row, four times slower): within 1e-14 relative of ``_offset_fit``."""
+    row, a far slower pass): within 1e-14 relative of ``_offset_fit``."""
 
     def __init__(self, m: F64, clip: F64, unit: F64) -> None:
         self.m = np.ascontiguousarray(m.T)  # (c, rows)
@@ -324,21 +323,23 @@ class _OffsetFit:
         self.part = np.empty_like(self.m)
         self.tmp = np.empty_like(self.m)
         rows = self.m.shape[1]
+        self.hi = np.empty(rows, dtype=np.intp)  # per fit, not per delay: the taps stay (lo, w) per delay
+        self.w_left = np.empty(rows)
         half = rows // 2
         self.kth = [half - 1, half] if rows % 2 == 0 else [half]
 
-    def __call__(
-        self, y: F64, lo: NDArray[np.intp], hi: NDArray[np.intp], w_left: F64, w_right: F64
-    ) -> float:
-        """``y`` (c, n) the filtered series; the rows read it at ``lo`` and ``hi`` (``lo + 1``, both within
-        it) with these weights."""
+    def __call__(self, y: F64, lo: NDArray[np.intp], w: F64) -> float:
+        """``y`` (c, n) the filtered series; the rows read it at ``lo`` and ``lo + 1`` (both within it), the
+        right one with weight ``w`` (``_interpolation``)."""
         r, tmp, rows = self.r, self.tmp, self.m.shape[1]
-        # r = m - (y[lo] w_left + y[hi] w_right), as _interpolation's reading and _offset_fit's residual.
+        hi = np.add(lo, 1, out=self.hi)
+        w_left = np.subtract(1.0, w, out=self.w_left)
+        # r = m - (y[lo] (1 - w) + y[lo + 1] w), as _offset_fit's caller reads the rows and forms the residual.
         # mode="clip" only because "raise" buffers ``out`` (a third of the gather's time): no index is out.
         np.take(y, lo, axis=1, out=r, mode="clip")
         np.multiply(r, w_left, out=r)
         np.take(y, hi, axis=1, out=tmp, mode="clip")
-        np.multiply(tmp, w_right, out=tmp)
+        np.multiply(tmp, w, out=tmp)
         np.add(r, tmp, out=r)
         np.subtract(self.m, r, out=r)
         np.copyto(self.part, r)

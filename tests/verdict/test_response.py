@@ -179,8 +179,8 @@ def test_the_channel_major_fit_is_the_plain_offset_fit(rows: int) -> None:
     plain = _offset_fit(y_rows, m, clip, unit)
     fast = _OffsetFit(m, clip, unit)
     yc = np.ascontiguousarray(y.T)
-    assert fast(yc, lo, lo + 1, 1.0 - w, w) == pytest.approx(plain, rel=1e-12)
+    assert fast(yc, lo, w) == pytest.approx(plain, rel=1e-12)
     # Its buffers carry nothing from one fit to the next.
-    scaled = fast(yc * 1.1, lo, lo + 1, 1.0 - w, w)  # (a shift would be the offset b: the same cost)
+    scaled = fast(yc * 1.1, lo, w)  # (a shift would be the offset b: the same cost)
     assert scaled != pytest.approx(plain, rel=1e-6)
-    assert fast(yc, lo, lo + 1, 1.0 - w, w) == pytest.approx(plain, rel=1e-12)
+    assert fast(yc, lo, w) == pytest.approx(plain, rel=1e-12)
