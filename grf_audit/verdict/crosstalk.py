@@ -115,10 +115,10 @@ def fit_crosstalk(ch: ChannelResidual, load: ChannelResidual) -> CrosstalkFit | 
 
 def _span(t_ns: np.ndarray, y: F64, e: F64, fz: F64) -> tuple[int, int | None]:
     """The window boundaries [t0, t1) minimising the squared error of y = o + g e + (s + k fz) [t0 <= t < t1],
-    with at least MIN_ONSET_S of observable frames on each side of a boundary: first the onset (t1 the trial's
-    end), then the end given the onset, each kept only where it lowers the error by ONSET_GAIN (else the
-    first frame, and no end: the fault was there from the start, or lasts to the end, as far as the
-    observable frames tell)."""
+    with at least MIN_ONSET_S of observable frames on each side of a boundary and between them: each boundary
+    searched given the other, from the onset and from the end, each kept only where it lowers the error by
+    ONSET_GAIN (else the first frame, and no end: the fault was there from the start, or lasts to the end, as
+    far as the observable frames tell)."""
     win = windows(t_ns)
     n_win = int(win[-1]) + 1
     cols = [np.ones_like(y), e, fz]
@@ -160,19 +160,39 @@ def _span(t_ns: np.ndarray, y: F64, e: F64, fz: F64) -> tuple[int, int | None]:
     def enough(w: int) -> bool:  # a boundary before window w leaves MIN_ONSET_S on both sides
         return frames_before[w] >= min_frames and frames_before[-1] - frames_before[w] >= min_frames
 
-    whole = sse(0, n_win)
-    best, w0 = whole, 0
-    for w in range(1, n_win):
-        if enough(w) and (v := sse(w, n_win)) < best:
-            best, w0 = v, w
-    if best > (1.0 - ONSET_GAIN) * whole:
-        best, w0 = whole, 0
-    to_end, w1 = best, n_win
-    for w in range(w0 + 1, n_win):
-        if enough(w) and frames_before[w] - frames_before[w0] >= min_frames and (v := sse(w0, w)) < to_end:
-            to_end, w1 = v, w
-    if to_end > (1.0 - ONSET_GAIN) * best:
+    def best_onset(w1: int) -> int:  # the onset before the end w1 (0: from the start)
+        cands = [0] + [
+            w for w in range(1, w1) if enough(w) and frames_before[w1] - frames_before[w] >= min_frames
+        ]
+        return min(cands, key=lambda w: sse(w, w1))
+
+    def best_end(w0: int) -> int:  # the end after the onset w0 (n_win: to the end)
+        cands = [n_win] + [
+            w
+            for w in range(w0 + 1, n_win)
+            if enough(w) and frames_before[w] - frames_before[w0] >= min_frames
+        ]
+        return min(cands, key=lambda w: sse(w0, w))
+
+    # Both boundaries by coordinate descent from either side: onset first (then its end), and end first
+    # (then its onset), each refined once. Searching the onset alone first read a fault that ends mid-trial
+    # from its end, as a coupling of the other sign over the healthy rest (an Fy cross-talk of -0.15 x fz
+    # over 2.8-6.8 s of 10.6 s: +0.083 from 7.0 s, and the fault itself a -160 N bias).
+    paths = []
+    w0 = best_onset(n_win)
+    w1 = best_end(w0)
+    w0 = best_onset(w1)
+    paths.append((w0, best_end(w0)))
+    w1 = best_end(0)
+    w0 = best_onset(w1)
+    w1 = best_end(w0)
+    paths.append((best_onset(w1), w1))
+    w0, w1 = min(paths, key=lambda p: sse(*p))
+    # Each boundary is kept only where it lowers the error by ONSET_GAIN.
+    if sse(w0, w1) > (1.0 - ONSET_GAIN) * sse(w0, n_win):
         w1 = n_win
+    if sse(w0, w1) > (1.0 - ONSET_GAIN) * sse(0, w1):
+        w0 = 0
     t0 = int(t_ns[0]) if w0 == 0 else int(t_ns[np.searchsorted(win, w0)])
     t1 = None if w1 == n_win else int(t_ns[np.searchsorted(win, w1)])
     return t0, t1

@@ -49,7 +49,16 @@ def _channels(t_ns, stance, swing, fz, fx_measured, fx_expected):
 
 
 @pytest.mark.parametrize(
-    ("k", "onset_s", "end_s"), [(0.1, None, None), (-0.06, 6.0, None), (0.04, 3.0, None), (0.08, 4.0, 10.0)]
+    ("k", "onset_s", "end_s"),
+    [
+        (0.1, None, None),
+        (-0.06, 6.0, None),
+        (0.04, 3.0, None),
+        (0.08, 4.0, 10.0),
+        # Over the trial's first half: searched onset first, its end read as an onset of the other sign.
+        (-0.15, 3.0, 8.0),
+        (0.12, 2.0, 9.0),
+    ],
 )
 def test_crosstalk_is_found_with_its_coefficient_onset_and_end(k, onset_s, end_s):
     t_ns, t, stance, swing, fz, fx_e, err = _gait(3)
