@@ -35,6 +35,8 @@ LEAK_MAX_SHARE = 0.75
 # beside 100 Hz encoders, where a leak that grows late in a trial may overlap its source's finding for a
 # second or two of mostly double support); fewer, and the larger evidence decides.
 LEAK_MIN_STANCE_FRAMES = 20
+# A lag inside an offset finding of its channel more than this many times as long is the offset's symptom.
+LAG_IN_OFFSET_SHARE = 2.0
 # A leaked lag is a blend of the late point's and the other point's own zero lag: this much shorter at least.
 DELAY_LEAK_RATIO = 1.25
 
@@ -72,12 +74,32 @@ def channel_findings(
     order (``detect_all``'s ``found``)."""
     clip = next((d for d in detectors if isinstance(d, SaturationDetector)), SaturationDetector())
     found0 = _stuck_or_clipped([f for d in detectors for f in d.detect(ch, ctx)], ch, ctx, clip)
+    # A lag found inside an offset of the channel more than LAG_IN_OFFSET_SHARE times as long is that offset's
+    # symptom: on a low-passed reading a drift's ramp fits a shift over a segment or two (a 22 N/s Fx drift of
+    # 6 s, `real`: a 25 ms lag over 1.8 s of it), where a lag's own offset symptoms lie within the lag.
+    offsets = [f for f in found0 if f.type in OFFSET_TYPES]
+    span = ctx.to_s(ctx.end_ns)
+    symptoms = [
+        d
+        for d in found0
+        if d.type == FindingType.DELAY
+        and any(
+            overlaps_any(d, [f]) and _duration_s(f, span) > LAG_IN_OFFSET_SHARE * _duration_s(d, span)
+            for f in offsets
+        )
+    ]
+    found0 = [f for f in found0 if not any(f is d for d in symptoms)]
     # A stuck or saturated channel also disagrees with the estimate: report the cause, not the symptom.
     causes = [f for f in found0 if f.type in CAUSES]
     found = [f for f in found0 if f.type not in OFFSET_TYPES or not overlaps_any(f, causes)]
     # For the leak test between the array's points (_keep_dominant): channels with an offset finding.
     leak = ch.kind == "pressure" and any(f.type in _LEAK_RIVALS for f in found0)
     return ChannelFindings(ch.sensor, ch.channel, ch.kind, found, leak)
+
+
+def _duration_s(f: Finding, end_s: float) -> float:
+    """A finding's duration, s, up to ``end_s`` (the log's end) where it lasts to the end."""
+    return (end_s if f.end_s is None else f.end_s) - f.start_s
 
 
 def detect_all(channels: Channels, ctx: DetectionContext) -> list[Finding]:

@@ -166,3 +166,48 @@ def test_a_late_leak_beside_slow_encoders_is_still_a_leak():
     p2 = Finding("pressure_left", "p2", "bias", 10.26, None, 85.0, "N", 0.5, "", evidence=80.0)
     kept = _keep_dominant([p3, p2], lambda s, c: chans[c], _ctx_centroidal(t_ns))
     assert kept == [p3]
+
+
+class _Fixed:
+    """A stand-in detector that returns the findings it was given (the consolidation rules alone)."""
+
+    def __init__(self, findings):
+        self.findings = findings
+
+    def detect(self, ch, ctx):
+        return list(self.findings)
+
+
+@pytest.mark.parametrize(
+    ("offset", "lag", "kept"),
+    [
+        # A drift over 6 s with a 1.8 s "lag" inside it (a ramp on a low-passed reading fits a shift): the
+        # drift is the fault, the lag its symptom.
+        (("drift", 4.6, None), ("delay", 6.3, 8.2), "drift"),
+        # A lag from 3 s with a bias inside it: the lag is the cause, the bias its symptom.
+        (("bias", 4.0, 7.0), ("delay", 3.0, None), "delay"),
+    ],
+)
+def test_a_lag_and_an_offset_on_one_channel_keep_the_longer_cause(offset, lag, kept):
+    from grf_audit.verdict.consolidate import channel_findings
+    from grf_audit.verdict.findings import Finding
+
+    t_ns, t, stance, swing, expected, measured = _gait(6)
+    ch = ChannelResidual(
+        "ft_left",
+        "force_torque",
+        "fx",
+        "N",
+        t_ns,
+        measured,
+        expected,
+        measured - expected,
+        swing,
+        stance,
+        WEIGHT,
+    )
+    found = [
+        Finding("ft_left", "fx", typ, a, b, 1.0, "N", 1.0, typ, evidence=10.0) for typ, a, b in (offset, lag)
+    ]
+    res = channel_findings(ch, _ctx(t_ns), detectors=[_Fixed(found)])
+    assert [f.type for f in res.findings] == [kept]
