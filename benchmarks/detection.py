@@ -148,10 +148,9 @@ def audit_log(log_path: Path, model: str) -> tuple[list[tuple], list[tuple], lis
 
     log, cfg = load_trial(log_path, None)
     est = estimate(log, cfg, model=model)
-    chans = ft_residuals(est, RobotModel.from_config(cfg), est.total_mass_kg) + pressure_residuals(
-        est, cfg, est.total_mass_kg
-    )
-    findings = judge(log, cfg, model, est, chans).findings
+    robot = RobotModel.from_config(cfg)
+    chans = ft_residuals(est, robot, est.total_mass_kg) + pressure_residuals(est, cfg, est.total_mass_kg)
+    findings = judge(log, cfg, model, est, chans, sensor_in_sole=robot.sensor_in_sole).findings
     found = [(f.sensor, f.channel, str(f.type), f.start_s, f.end_s, f.magnitude) for f in findings]
     return found, _naive(chans, log.start_ns), chans
 

@@ -171,7 +171,7 @@ def run_audit(
             rewrite_store(results.store, channels.meta, est_view.t_ns, matching)
             writer.send("end", channels.masks, est_view.phase)
             # The verdict here while the writer sends the bands: a bar of its own (no rate to show).
-            verdict = judge(log, config, model, est_view, channels, matching)
+            verdict = judge(log, config, model, est_view, channels, matching, robot.sensor_in_sole)
             present = set(est_view.measured_ft_wrench_sole) | set(est_view.measured_pressure)
             report = build_report(
                 log,

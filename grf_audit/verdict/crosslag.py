@@ -10,34 +10,76 @@ Hz encoders never give; this check needs no estimate and reads every frame.
 Per segment of ``segment_s``, each hypothesis is the lag k ≥ 0 (frames) that best aligns the two sides, its
 offsets removed (a bias is not a lag):
 - point j reads k late: the array's side with p_j read k frames ahead;
-- the F/T sensor's fz, tx or ty reads k late: that channel against the array's side k frames before.
+- the F/T sensor's Fz, Mx or My at the sole reads k late: that component against the array's side k frames
+  before.
 The array's side goes through the F/T sensor's response first (``matching.response_of``: a robot's low-passed
 estimate of the sole wrench), and point j's shift is that of its filtered reading (the filter is linear and
-time-invariant on the regularised timeline). A segment is flagged for point j when its hypothesis is the best
-of all, its lag at least ``min_s`` and two frames and inside the searched range, it removes
+time-invariant on the regularised timeline). A segment is flagged for a hypothesis when it is the best of
+all, its lag at least ``min_s`` and two frames and inside the searched range, it removes
 ``min_improvement`` of the mismatch, and what it removes is at least ``min_removed_share`` of the body weight
 (RMS over the three normalised components): on the simulator's healthy trials (every profile) the two sides
 agree within 0.2-4 % of the body weight per segment and the best shift of any point by 15 ms or more raises
 that mismatch in every segment, while a 30 ms lag of one point leaves 6-20 % that the right shift removes
 (49-83 % of it on the 3 Hz icub profile, 94-99 % on the others).
-An F/T channel's lag is left to the delay detector (its Fz is judged there on every profile); here it only
-keeps a point from being blamed for it.
+When the F/T side's shift wins, it is the F/T sensor's lag: a delay finding on the sensor's own channel behind
+that sole component (``lagging_channels``: the sole's Fz, Mx and My are the sensor's fz, tx and ty on a sensor
+mounted along the sole, other channels on one turned about its z axis), unless the delay detector already has
+that channel (it judges Fz on every profile; a low-passed torque beside slow encoders it does not: too few
+single-support frames, and in swing a torque barely varies). Fx, Fy and Mz have no counterpart in the array.
+A finding's confidence is half the median, over its segments, of the weaker of its two margins (the share
+removed against ``min_improvement``, the RMS removed against ``min_removed_share``): 0.5 at the thresholds, as
+the offset detectors' (detectors/offset.py).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from grf_audit.estimate.kinematics import GRAVITY_M_S2
-from grf_audit.robot.config import RobotConfig
+from grf_audit.robot.config import FT_CHANNELS, FtSensorConfig, RobotConfig
 from grf_audit.types import F64, I64
 from grf_audit.verdict.detectors.windows import bins, median_step, runs
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType, overlaps_any
 from grf_audit.verdict.matched import Matching, match_series
 from grf_audit.verdict.residuals import EstimateArrays
 from grf_audit.verdict.response import NO_RESPONSE
+
+# The sole components both sides give, (Fz, Mx, My), as (block, sole axis) of the F/T's reading-to-sole map
+# (``estimator.ft_channel_map``): the force block's z row, the moment block's x and y rows.
+_SOLE_COMPONENTS = ((0, 2, "Fz"), (3, 0, "Mx"), (3, 1, "My"))
+# A sole axis within 18 degrees of one of the sensor's axes (cosine 0.95) is that channel's: the others then
+# carry under a third of it. Otherwise the component mixes channels and a shift of it names none.
+MIN_AXIS_COSINE = 0.95
+
+
+def lagging_channels(x_sole_sensor: Any, sensor: FtSensorConfig) -> tuple[str | None, str | None, str | None]:
+    """The sensor's own channel behind each of its sole-frame Fz, Mx and My (None where the component is not
+    one measured channel's): the rows of the rotation from the sensor's axes to the sole's
+    (``x_sole_sensor.rotation``, as in ``estimator.ft_channel_map``). The lever arm of the sensor's origin adds
+    a share of its forces to the sole's moments; a shift of those is not the moment channel's lag, and the
+    moment block alone names the channel."""
+    r = np.asarray(x_sole_sensor.rotation, dtype=np.float64)  # sensor axes in sole coordinates
+    out: list[str | None] = []
+    for block, row, _ in _SOLE_COMPONENTS:
+        j = int(np.argmax(np.abs(r[row])))
+        name = FT_CHANNELS[block + j]
+        out.append(name if abs(r[row, j]) >= MIN_AXIS_COSINE and name in sensor.channels else None)
+    return out[0], out[1], out[2]
+
+
+@dataclass(frozen=True)
+class _Lag:
+    """A run of segments that one hypothesis explains (``PairLagCheck._lags``)."""
+
+    hypothesis: int  # 0..k-1: that pressure point reads late; k..k+2: the F/T's Fz, Mx, My reads late
+    lag: int  # frames
+    first: int  # first and last frame of the lag
+    last: int
+    confidence: float
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -61,44 +103,66 @@ class PairLagCheck:
         ctx: DetectionContext,
         known: list[Finding] | None = None,
         matching: Matching | None = None,
+        sensor_in_sole: Mapping[str, Any] | None = None,
     ) -> list[Finding]:
-        """Delay findings on pressure points, for every foot with both a pressure array and an F/T sensor. A
-        lag on a point that ``known`` already has a delay finding on (overlapping in time) is not reported
-        again."""
+        """Delay findings on pressure points and on F/T channels, for every foot with both a pressure array
+        and an F/T sensor. An F/T channel is named from the sensor's placement in its sole
+        (``sensor_in_sole``, ``RobotModel.sensor_in_sole``; without it an F/T lag only keeps the points from
+        being blamed). A lag on a channel that ``known`` already has a delay finding on (overlapping in time;
+        for a pressure array, on any of its points) is not reported again."""
         out: list[Finding] = []
         if est.t_ns.size < 200:
             return out
         weight = est.total_mass_kg * GRAVITY_M_S2
         ft_present, p_present = set(est.measured_ft_wrench_sole), set(est.measured_pressure)
+        known_delays = [k for k in known or [] if k.type == "delay"]
         for p in config.pressure_sensors:
             fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in ft_present]
             if not fts or p.name not in p_present:
                 continue
-            foot = config.feet[p.foot]
-            response = NO_RESPONSE if matching is None else matching.response_of(fts[0].name)
+            ft_sensor, foot = fts[0], config.feet[p.foot]
+            response = NO_RESPONSE if matching is None else matching.response_of(ft_sensor.name)
+            placement = None if sensor_in_sole is None else sensor_in_sole.get(ft_sensor.name)
+            ft_channels = (None, None, None) if placement is None else lagging_channels(placement, ft_sensor)
             pts = foot.contact_points_sole
             # Point j's load as (Fz, Mx, My) about the sole origin, each normalised by its load scale.
             to_wrench = np.column_stack([np.ones(pts.shape[0]), pts[:, 1], -pts[:, 0]])
             norm = np.array([weight, weight * np.ptp(pts[:, 1]) / 2, weight * np.ptp(pts[:, 0]) / 2])
             points = match_series(est.t_ns, np.asarray(est.measured_pressure[p.name]), response, 1.0)
-            ft = np.asarray(est.measured_ft_wrench_sole[fts[0].name])[:, 2:5] / norm
-            for j, lag_n, i0, i1 in self._lags(est.t_ns, points, to_wrench / norm, ft):
-                name = foot.point_names[j]
-                t0, t1 = int(est.t_ns[i0]), int(est.t_ns[i1])
-                lag_s = round(lag_n * median_step(est.t_ns) * 1e-9, 4)
-                text = (
-                    f"{p.name}.{name} lags by {lag_s * 1e3:.0f} ms against the other points and "
-                    f"{fts[0].name} (Fz, Mx, My at the sole)"
-                )
+            ft = np.asarray(est.measured_ft_wrench_sole[ft_sensor.name])[:, 2:5] / norm
+            step_s = median_step(est.t_ns) * 1e-9
+            for lag in self._lags(est.t_ns, points, to_wrench / norm, ft):
+                t0, t1 = int(est.t_ns[lag.first]), int(est.t_ns[lag.last])
+                lag_s = round(lag.lag * step_s, 4)
                 end_s = ctx.end_s(t1, int(est.t_ns[-1]))
-                f = Finding(p.name, name, FindingType.DELAY, ctx.to_s(t0), end_s, lag_s, "s", 0.8, text)
-                if not overlaps_any(f, [k for k in known or [] if k.sensor == p.name and k.type == "delay"]):
+                h = lag.hypothesis - pts.shape[0]
+                if h < 0:
+                    sensor, channel = p.name, foot.point_names[lag.hypothesis]
+                    text = (
+                        f"{p.name}.{channel} lags by {lag_s * 1e3:.0f} ms against the other points and "
+                        f"{ft_sensor.name} (Fz, Mx, My at the sole)"
+                    )
+                    same = [k for k in known_delays if k.sensor == sensor]
+                else:
+                    sensor, found = ft_sensor.name, ft_channels[h]
+                    if found is None:
+                        continue  # not one channel's shift: it only kept the points from being blamed
+                    channel = found
+                    text = (
+                        f"{sensor}.{channel} lags by {lag_s * 1e3:.0f} ms against {p.name} "
+                        f"(its {_SOLE_COMPONENTS[h][2]} at the sole)"
+                    )
+                    same = [k for k in known_delays if k.sensor == sensor and k.channel == channel]
+                f = Finding(
+                    sensor, channel, FindingType.DELAY, ctx.to_s(t0), end_s, lag_s, "s", lag.confidence, text
+                )
+                if not overlaps_any(f, same):
                     out.append(f)
         return out
 
-    def _lags(self, t_ns: I64, points: F64, to_wrench: F64, ft: F64) -> list[tuple[int, int, int, int]]:
-        """(point, lag in frames, first frame, last frame) of every lag found; ``points`` (n, k) through the
-        F/T's response, ``to_wrench`` (k, 3) and ``ft`` (n, 3) normalised."""
+    def _lags(self, t_ns: I64, points: F64, to_wrench: F64, ft: F64) -> list[_Lag]:
+        """Every lag found; ``points`` (n, k) through the F/T's response, ``to_wrench`` (k, 3) and ``ft``
+        (n, 3) normalised."""
         n, k_points = points.shape
         dt_ns = median_step(t_ns)
         max_lag = max(2, int(round(self.max_s / (dt_ns * 1e-9))))
@@ -120,31 +184,39 @@ class PairLagCheck:
         starts = np.flatnonzero(np.concatenate([[True], seg[1:] != seg[:-1]]))
         count = np.diff(np.concatenate([starts, [idx.size]])).astype(np.float64)
         seg_ids = seg[starts]
+        # Hypothesis h moves the mismatch e by d_h(lag) · a_h: point j read ahead (d its reading's change over
+        # the lag, a its (Fz, Mx, My) row), or the F/T's component c compared with the array's side lag frames
+        # before (a the unit vector of c).
+        directions = np.vstack([to_wrench, np.eye(3)])
 
-        def seg_var(x: F64) -> F64:
-            """Per segment (those with frames), the summed variance of x's columns over its frames."""
-            x2 = x if x.ndim == 2 else x[:, None]
-            mean = np.add.reduceat(x2, starts, axis=0) / count[:, None]
-            sq = np.add.reduceat(x2 * x2, starts, axis=0) / count[:, None]
-            return np.maximum(sq - mean**2, 0.0).sum(axis=1)
+        def shift(h: int, rows: I64, lag: int) -> F64:
+            if h < k_points:
+                return points[rows + lag, h] - points[rows, h]
+            c = h - k_points
+            return side[rows - lag, c] - side[rows, c]
 
         e = mismatch[idx]
-        sse0 = seg_var(e)
+        # Each segment's mismatch about its own mean (a bias is not a lag), once: a hypothesis's mean square
+        # per segment is then sse0 + 2 a·mean(d e) + |a|² var(d), three sums of one column per lag where
+        # shifting the three columns and taking their variance was six.
+        row_seg = np.repeat(np.arange(starts.size), np.diff(np.concatenate([starts, [idx.size]])))
+        ec = e - (np.add.reduceat(e, starts, axis=0) / count[:, None])[row_seg]
+        sse0 = np.add.reduceat(np.einsum("ij,ij->i", ec, ec), starts) / count
         # Lags on a grid of the evaluation's step (5 ms), a found lag refined frame by frame afterwards: a 1 kHz
         # timeline's 101 lags cost what a 200 Hz one's 21 do.
         lags = np.arange(0, max_lag + 1, stride)
-        # hyp: 0..k-1 a point read late, k..k+2 the F/T's fz, tx, ty read late; (hyp, lag, segment).
-        sse = np.empty((k_points + 3, lags.size, starts.size))
-        for h in range(k_points):
-            a = to_wrench[h]
+        n_hyp = k_points + 3
+        sse = np.empty((n_hyp, lags.size, starts.size))  # (hypothesis, lag, segment)
+        for h in range(n_hyp):
+            a = directions[h]
+            ea = ec @ a
+            aa = float(a @ a)
             for i, k in enumerate(lags):
-                d = points[idx + k, h] - points[idx, h]
-                sse[h, i] = seg_var(e + d[:, None] * a[None, :])
-        for c in range(3):
-            for i, k in enumerate(lags):
-                shifted = e.copy()
-                shifted[:, c] += side[idx - k, c] - side[idx, c]
-                sse[k_points + c, i] = seg_var(shifted)
+                d = shift(h, idx, int(k))
+                mean_d = np.add.reduceat(d, starts) / count
+                cross = np.add.reduceat(d * ea, starts) / count
+                sq = np.add.reduceat(d * d, starts) / count
+                sse[h, i] = sse0 + 2.0 * cross + aa * (sq - mean_d**2)
         best_i = np.argmin(sse, axis=1)  # (hyp, segment)
         best = np.take_along_axis(sse, best_i[:, None, :], axis=1)[:, 0, :]
         winner = np.argmin(best, axis=0)
@@ -153,15 +225,22 @@ class PairLagCheck:
         # A segment whose two sides already agree within what a lag must remove says nothing: it neither flags
         # nor breaks a run.
         judged = sse0 > self.min_removed_share**2
+        removed = sse0 - sse_w
         flagged = (
             judged
-            & (winner < k_points)
             & (lag_w >= 2)
             & (lag_w < lags[-1])
             & (lag_w * dt_ns * 1e-9 >= self.min_s)
             & (sse_w <= (1.0 - self.min_improvement) * sse0)
-            & (sse0 - sse_w >= self.min_removed_share**2)
+            & (removed >= self.min_removed_share**2)
         )
+        # How far the segment clears the weaker of its two gates: the share of the mismatch removed against
+        # ``min_improvement``, and the RMS removed against ``min_removed_share`` (1 at a threshold).
+        with np.errstate(divide="ignore", invalid="ignore"):
+            margin = np.minimum(
+                removed / np.maximum(sse0, 1e-300) / self.min_improvement,
+                np.sqrt(np.maximum(removed, 0.0)) / self.min_removed_share,
+            )
         full_flag = np.zeros(n_seg, dtype=bool)
         full_flag[seg_ids] = flagged
         full_judged = np.zeros(n_seg, dtype=bool)
@@ -170,9 +249,11 @@ class PairLagCheck:
         full_winner[seg_ids] = winner
         full_lag = np.zeros(n_seg, dtype=np.int64)
         full_lag[seg_ids] = lag_w
+        full_margin = np.zeros(n_seg)
+        full_margin[seg_ids] = margin
         have = np.flatnonzero(full_judged)
         out = []
-        for h in range(k_points):
+        for h in range(n_hyp):
             mine = full_flag[have] & (full_winner[have] == h)
             for r0, r1 in runs(mine):
                 if r1 - r0 < self.min_segments:
@@ -182,52 +263,66 @@ class PairLagCheck:
                 if stride > 1:
                     rows = (seg >= s0) & (seg <= s1)
                     fine = np.arange(max(0, lag - stride + 1), min(max_lag, lag + stride - 1) + 1)
-                    cost = [self._run_sse(e[rows], points, idx[rows], h, to_wrench[h], int(x)) for x in fine]
+                    cost = [self._run_sse(e[rows], shift(h, idx[rows], int(x)), directions[h]) for x in fine]
                     lag = int(fine[int(np.argmin(cost))])
-                i0, i1 = self._change_points(idx, seg, e, points, h, to_wrench[h], lag, s0, s1)
+                i0, i1 = self._change_points(idx, seg, e, shift, h, lag, directions[h], s0, s1)
                 if not full_judged[s1 + 1 :].any():
                     i1 = n - 1  # nothing judged after it: not seen to end
-                out.append((h, lag, i0, i1))
+                # As the offset detectors' confidences: half the run's median margin (0.5 at the thresholds).
+                confidence = float(np.clip(np.median(full_margin[have[r0:r1]]) / 2.0, 0.0, 1.0))
+                out.append(_Lag(h, lag, i0, i1, round(confidence, 3)))
         return out
 
     @staticmethod
-    def _run_sse(e: F64, points: F64, rows: I64, h: int, a: F64, lag: int) -> float:
-        """The mismatch ``e`` (rows of a run of segments) left with point h read ``lag`` frames ahead, its
+    def _run_sse(e: F64, d: F64, a: F64) -> float:
+        """The mismatch ``e`` (rows of a run of segments) moved by ``d`` · ``a`` (a hypothesis's shift), its
         offset removed (one over the run: a refinement, not a segment's judgement)."""
-        r = e + (points[rows + lag, h] - points[rows, h])[:, None] * a[None, :]
+        r = e + d[:, None] * a[None, :]
         return float(np.sum((r - r.mean(axis=0)) ** 2))
 
+    @staticmethod
     def _change_points(
-        self,
         idx: I64,
         seg: I64,
         e: F64,
-        points: F64,
+        shift: Callable[[int, I64, int], F64],
         h: int,
-        a: F64,
         lag: int,
+        a: F64,
         s0: int,
         s1: int,
     ) -> tuple[int, int]:
-        """First and last frame of point h's lag flagged on segments s0..s1: where, frame by frame, the shifted
-        point starts and stops fitting better (the improvement of each frame's squared mismatch, offsets
-        removed per segment; the onset starts the largest suffix sum from a segment before s0 to the end of
-        s0, the end closes the largest prefix sum from the start of s1 to a segment after it)."""
-        d = points[idx + lag, h] - points[idx, h]
-        r1 = e + d[:, None] * a[None, :]
-        gain = np.zeros(idx.size)
-        for g in np.unique(seg):
-            m = seg == g
-            r0g = e[m] - e[m].mean(axis=0)
-            r1g = r1[m] - r1[m].mean(axis=0)
-            gain[m] = (r0g**2).sum(axis=1) - (r1g**2).sum(axis=1)
-        head = np.flatnonzero((seg >= s0 - 1) & (seg <= s0))
-        suffix = np.cumsum(gain[head][::-1])[::-1]
+        """First and last frame of hypothesis h's lag flagged on segments s0..s1 (``shift(h, frames, lag)``:
+        its d on those frames, ``a`` its direction): where, frame by frame, the shift starts and stops fitting
+        better (the improvement of each frame's squared mismatch, offsets removed per segment; the onset starts
+        the largest suffix sum from a segment before s0 to the end of s0, the end closes the largest prefix sum
+        from the start of s1 to a segment after it). Only those segments' frames are read."""
+
+        def gain(rows: I64) -> F64:
+            r0 = e[rows]
+            r1 = r0 + shift(h, idx[rows], lag)[:, None] * a[None, :]
+            out = np.zeros(rows.size)
+            for g in np.unique(seg[rows]):
+                m = seg[rows] == g
+                r0g = r0[m] - r0[m].mean(axis=0)
+                r1g = r1[m] - r1[m].mean(axis=0)
+                out[m] = (r0g**2).sum(axis=1) - (r1g**2).sum(axis=1)
+            return out
+
+        head = _rows_between(seg, s0 - 1, s0)
+        suffix = np.cumsum(gain(head)[::-1])[::-1]
         onset = int(head[int(np.argmax(suffix))])
-        tail = np.flatnonzero((seg >= s1) & (seg <= s1 + 1))
-        prefix = np.cumsum(gain[tail])
+        tail = _rows_between(seg, s1, s1 + 1)
+        prefix = np.cumsum(gain(tail))
         end = int(tail[int(np.argmax(prefix))])
         return int(idx[onset]), int(idx[max(end, onset)])
+
+
+def _rows_between(seg: I64, lo: int, hi: int) -> I64:
+    """Indices of ``seg`` (ascending) with lo <= seg <= hi, found by bisection."""
+    a = int(np.searchsorted(seg, lo, side="left"))
+    b = int(np.searchsorted(seg, hi, side="right"))
+    return np.arange(a, b)
 
 
 def cross_check_lags(
@@ -236,6 +331,7 @@ def cross_check_lags(
     ctx: DetectionContext,
     known: list[Finding] | None = None,
     matching: Matching | None = None,
+    sensor_in_sole: Mapping[str, Any] | None = None,
 ) -> list[Finding]:
     """``PairLagCheck().check`` with the default thresholds."""
-    return PairLagCheck().check(est, config, ctx, known, matching)
+    return PairLagCheck().check(est, config, ctx, known, matching, sensor_in_sole)

@@ -11,7 +11,7 @@ of ``ChannelResidual`` read one at a time.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -69,12 +69,15 @@ def judge(
     est: EstimateArrays,
     channels: Sequence[ChannelResidual],
     matching: Matching | None = None,
+    sensor_in_sole: Mapping[str, Any] | None = None,
 ) -> Verdict:
     """Findings (detectors, estimate errors dropped, cross-checks), calibration, mass consistency, and the
     accuracy the estimate claims per channel outside its findings.
 
     The channels are compared like with like first (``matched.py``): with ``matching`` given, ``channels``
-    already are (the streamed audit rewrote its store with it); without, it is found here and applied."""
+    already are (the streamed audit rewrote its store with it); without, it is found here and applied.
+    ``sensor_in_sole`` (``RobotModel.sensor_in_sole``) names the F/T channel behind a sole-frame lag that the
+    pressure cross-check finds; without it such a lag is not reported."""
     # The F/T readings' and pressure points' short excursions at their own rate: stored by a streamed audit,
     # else scanned here from the trial in memory (verdict/sample_spikes.py).
     excursions = getattr(est, "sample_excursions", None)
@@ -112,9 +115,11 @@ def judge(
     findings = drop_estimate_errors(findings, est, config, ctx, matching)
     release_memory()
     findings = add_cross_check(findings, cross_check(est, config, ctx, findings, matching))
-    # A pressure point's lag against its foot's F/T sensor, on every frame (crosslag.py): beside 100-200 Hz
-    # encoders the estimate-based search has too few single-support frames to judge it.
-    findings = add_cross_check(findings, cross_check_lags(est, config, ctx, findings, matching))
+    # A pressure point's or an F/T channel's lag, one of a foot's two sensors against the other, on every frame
+    # (crosslag.py): beside 100-200 Hz encoders the estimate-based search has too few single-support frames to
+    # judge it.
+    lags = cross_check_lags(est, config, ctx, findings, matching, sensor_in_sole)
+    findings = add_cross_check(findings, lags)
     release_memory()
     calibration, mass_check = calibrate_trial(
         log.start_ns, log.end_ns, config, est, channels, findings, model=model
