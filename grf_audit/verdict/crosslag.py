@@ -188,12 +188,15 @@ class PairLagCheck:
         # the lag, a its (Fz, Mx, My) row), or the F/T's component c compared with the array's side lag frames
         # before (a the unit vector of c).
         directions = np.vstack([to_wrench, np.eye(3)])
+        # Each hypothesis's series as one contiguous column (a gather from it costs a sixth of one from a
+        # column of the (n, k) array), and which way its lag reads it: ahead (a point) or behind (the F/T).
+        series = [np.ascontiguousarray(points[:, h]) for h in range(k_points)]
+        series += [np.ascontiguousarray(side[:, c]) for c in range(3)]
+        ahead = np.arange(k_points + 3) < k_points
 
         def shift(h: int, rows: I64, lag: int) -> F64:
-            if h < k_points:
-                return points[rows + lag, h] - points[rows, h]
-            c = h - k_points
-            return side[rows - lag, c] - side[rows, c]
+            x = series[h]
+            return x[rows + lag if ahead[h] else rows - lag] - x[rows]
 
         e = mismatch[idx]
         # Each segment's mismatch about its own mean (a bias is not a lag), once: a hypothesis's mean square
@@ -207,12 +210,15 @@ class PairLagCheck:
         lags = np.arange(0, max_lag + 1, stride)
         n_hyp = k_points + 3
         sse = np.empty((n_hyp, lags.size, starts.size))  # (hypothesis, lag, segment)
+        # Frame idx + k as frame idx - max_lag of the series from max_lag + k on: a view, not an index array.
+        idx_low = idx - max_lag
         for h in range(n_hyp):
             a = directions[h]
             ea = ec @ a
             aa = float(a @ a)
-            for i, k in enumerate(lags):
-                d = shift(h, idx, int(k))
+            x, base = series[h], series[h][idx]
+            for i, k in enumerate(lags.tolist()):
+                d = x[max_lag + k if ahead[h] else max_lag - k :][idx_low] - base
                 mean_d = np.add.reduceat(d, starts) / count
                 cross = np.add.reduceat(d * ea, starts) / count
                 sq = np.add.reduceat(d * d, starts) / count
