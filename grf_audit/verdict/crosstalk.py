@@ -26,7 +26,14 @@ import numpy as np
 
 from grf_audit.types import F64
 from grf_audit.verdict.detectors.windows import windows
-from grf_audit.verdict.findings import OFFSET_TYPES, DetectionContext, Finding, FindingType, overlaps_any
+from grf_audit.verdict.findings import (
+    CAUSES,
+    OFFSET_TYPES,
+    DetectionContext,
+    Finding,
+    FindingType,
+    overlaps_any,
+)
 from grf_audit.verdict.floors import FLOORS, channel_floors
 from grf_audit.verdict.residuals import ChannelResidual
 from grf_audit.verdict.standing import _regression95
@@ -275,9 +282,26 @@ def _finding(fit: CrosstalkFit, ctx: DetectionContext, first_ns: int) -> Finding
     )
 
 
-def explain_by_crosstalk(findings: list[Finding], crosstalk: list[Finding]) -> list[Finding]:
+def explain_by_crosstalk(findings: list[Finding], crosstalk: list[Finding], end_s: float) -> list[Finding]:
     """The findings with each cross-talk finding in place of the offset-family findings (bias, drift, gain)
-    of its channel that overlap it: one root cause, one finding."""
+    of its channel that overlap it: one root cause, one finding. A cross-talk mostly inside a stuck, clipped,
+    missing or late reading of its channel is that fault's symptom and goes instead (a shear channel stuck at
+    -150 N through a stance reads a share of the load it misses: +0.10 x fz over the stuck span). ``end_s``:
+    the log's end, s from its start (a finding's end where it lasts to the end)."""
+
+    def span(f: Finding) -> tuple[float, float]:
+        return f.start_s, end_s if f.end_s is None else f.end_s
+
+    def inside_a_cause(c: Finding) -> bool:
+        a, b = span(c)
+        for f in findings:
+            if f.type in CAUSES and (f.sensor, f.channel) in ((c.sensor, c.channel), (c.sensor, "all")):
+                fa, fb = span(f)
+                if max(0.0, min(b, fb) - max(a, fa)) >= 0.5 * (b - a):
+                    return True
+        return False
+
+    crosstalk = [c for c in crosstalk if not inside_a_cause(c)]
     out = []
     for f in findings:
         same = [c for c in crosstalk if c.sensor == f.sensor and c.channel == f.channel]

@@ -111,7 +111,7 @@ def judge(
     else:
         findings = first
     release_memory()
-    findings = explain_by_crosstalk(findings, crosstalk_findings(channels, ctx))
+    findings = explain_by_crosstalk(findings, crosstalk_findings(channels, ctx), ctx.to_s(ctx.end_ns))
     findings = drop_estimate_errors(findings, est, config, ctx, matching)
     release_memory()
     findings = add_cross_check(findings, cross_check(est, config, ctx, findings, matching))

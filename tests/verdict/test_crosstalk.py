@@ -113,8 +113,22 @@ def test_the_crosstalk_finding_replaces_its_symptoms_on_that_channel_only():
         f("fy", FindingType.BIAS, 5.0),
     ]
     found.append(f("fx", FindingType.STUCK, 3.0, 4.0))
-    out = explain_by_crosstalk(found, [xt])
+    out = explain_by_crosstalk(found, [xt], 16.0)
     assert [(g.channel, g.type) for g in out] == [("fy", "bias"), ("fx", "stuck"), ("fx", "crosstalk")]
+
+
+def test_a_crosstalk_inside_a_stuck_reading_is_its_symptom():
+    """A shear channel stuck through a stance reads a share of the load it misses: a coupling fitted over the
+    stuck span goes, the stuck reading stays; a coupling that outlasts it stays too."""
+
+    def f(ftype, start, end=None):
+        return Finding("ft_left", "fy", ftype, start, end, 1.0, "N", 1.0, "")
+
+    stuck = f(FindingType.STUCK, 4.6, 6.1)
+    inside = f(FindingType.CROSSTALK, 4.2, 6.1)
+    assert explain_by_crosstalk([stuck], [inside], 10.6) == [stuck]
+    longer = f(FindingType.CROSSTALK, 2.0)
+    assert explain_by_crosstalk([stuck], [longer], 10.6) == [stuck, longer]
 
 
 def test_a_crosstalk_and_a_gain_that_cancel_are_no_finding():
