@@ -235,3 +235,23 @@ def test_a_drift_onset_is_where_a_ramp_from_zero_fits_not_where_its_line_crosses
     onset = (start - t_ns[0]) * 1e-9
     assert abs(onset - 3.0) < 0.3
     assert slope == pytest.approx(8.0, rel=0.03)
+
+
+@pytest.mark.parametrize("load_share", [0.0, 0.03])
+def test_a_trend_is_told_from_a_constant_beside_the_share_of_the_load_the_estimate_misses(load_share):
+    """A ramp that swing shows plainly is a drift whatever share of the stance load the estimate misses (a
+    payload the model lacks: 3 % of the body weight in stance, nothing in swing), and a constant beside that
+    share is no drift; a run whose expected value does not vary (no load to fit) is judged on the trend alone."""
+    from grf_audit.verdict.detectors.offset import _trend_explains
+
+    t_ns, t, stance, swing, expected, measured = _gait(21)
+    rows = np.flatnonzero((swing | stance) & (t >= 3.0))
+    floors = (0.015 * WEIGHT, 0.04 * WEIGHT)
+    rng = np.random.default_rng(4)
+    missed = load_share * expected
+    for e in (expected, np.zeros_like(expected)):
+        ch = _channel(t_ns, stance, swing, e, e)
+        ramp = np.where(t >= 3.0, 8.0 * (t - 3.0), 0.0) + missed + rng.normal(0, 3.0, t.size)
+        constant = np.where(t >= 3.0, 40.0, 0.0) + missed + rng.normal(0, 3.0, t.size)
+        assert _trend_explains(ch, rows, int(t_ns[rows[0]]), floors, ramp[rows])
+        assert not _trend_explains(ch, rows, int(t_ns[rows[0]]), floors, constant[rows])

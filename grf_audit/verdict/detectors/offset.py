@@ -506,10 +506,8 @@ def _trend_explains(ch: ChannelResidual, rows: Rows, t0: int, floors: tuple[floa
     def left(cols: list[F64]) -> float:
         g = np.array([[float(a @ (w * b)) for b in cols] for a in cols])
         h = np.array([float(a @ (w * rc)) for a in cols])
-        try:
-            c = np.linalg.solve(g, h)
-        except np.linalg.LinAlgError:
-            return ss_total
+        # The pseudo-inverse where a column is empty (a load that does not vary over the run explains nothing).
+        c = np.linalg.lstsq(g, h, rcond=None)[0]
         return max(ss_total - float(h @ c), 0.0)
 
     ss_bias = left([ec]) + 1e-12
