@@ -133,6 +133,8 @@ class Results:
     def __init__(self, robot: RobotModel, scratch: Path, frame_t_ns: np.ndarray) -> None:
         self.robot, self.config = robot, robot.config
         self.frame_t_ns = frame_t_ns  # the trial's timeline: the kept frames' stamps, window after window
+        # The frames' median period (ns; None with a single frame): which pressure streams the sample scan reads.
+        self.frame_period_ns = float(np.median(np.diff(frame_t_ns))) if frame_t_ns.size > 1 else None
         self.store = ColumnStore(scratch / "record", frame_t_ns.size)
         self.parquet_path = scratch / "estimates.parquet"
         self.parquet = ParquetSink(self.parquet_path)
@@ -214,7 +216,7 @@ class Results:
             n = self.frame_t_ns.size
             lo = int(self.frame_t_ns[plan.keep[0]]) if plan.keep[0] > 0 else None
             hi = int(self.frame_t_ns[plan.keep[1]]) if plan.keep[1] < n else None
-            merge(self.sample_excursions, scan_window(log, config, self.mass, lo, hi))
+            merge(self.sample_excursions, scan_window(log, config, self.mass, lo, hi, self.frame_period_ns))
         if kept.measured_ft_wrench_sole:
             # The F/T sensors' summed ground force in the world: standing still it must be (0, 0, m g).
             rotations = {f: p.rotation_world for f, p in kept.kinematics.sole.items()}

@@ -60,6 +60,12 @@ class Finding:
         object.__setattr__(self, "type", FindingType(self.type))  # a misspelt type fails here
 
 
+# A pressure point's spikes are judged on its own samples where it has at least this many per frame: on the
+# frames only one spike in SAMPLES_PER_FRAME would show (detectors/noise.py; verdict/sample_spikes.py scans
+# no other pressure stream).
+SAMPLES_PER_FRAME = 1.5
+
+
 class SampleExcursions(NamedTuple):
     """One force channel's short excursions at its own sampling rate (verdict/sample_spikes.py)."""
 

@@ -82,7 +82,8 @@ def judge(
     # else scanned here from the trial in memory (verdict/sample_spikes.py).
     excursions = getattr(est, "sample_excursions", None)
     if excursions is None:
-        excursions = scan_window(log, config, est.total_mass_kg)
+        period = float(np.median(np.diff(est.t_ns))) if est.t_ns.size > 1 else None
+        excursions = scan_window(log, config, est.total_mass_kg, frame_period_ns=period)
     ctx = DetectionContext(
         start_ns=log.start_ns, end_ns=log.end_ns, model=model, sample_excursions=excursions
     )

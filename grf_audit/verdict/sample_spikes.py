@@ -42,7 +42,7 @@ from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import RobotConfig
 from grf_audit.types import F64, I64, TrialLog
 from grf_audit.verdict.detectors.windows import runs
-from grf_audit.verdict.findings import SampleExcursions
+from grf_audit.verdict.findings import SAMPLES_PER_FRAME, SampleExcursions
 from grf_audit.verdict.residuals import FT_CHANNELS, ft_load_scale
 
 FAST_MEDIAN_SAMPLES = 9  # the noise detector's running median (NoiseDetector.fast_median_size)
@@ -80,11 +80,18 @@ def merge(into: Excursions, more: Mapping[Key, SampleExcursions]) -> None:
 
 
 def scan_window(
-    log: TrialLog, config: RobotConfig, mass_kg: float, lo_ns: int | None = None, hi_ns: int | None = None
+    log: TrialLog,
+    config: RobotConfig,
+    mass_kg: float,
+    lo_ns: int | None = None,
+    hi_ns: int | None = None,
+    frame_period_ns: float | None = None,
 ) -> Excursions:
     """The short excursions of every configured force reading of ``log`` stamped in ``[lo_ns, hi_ns)`` (None:
     unbounded): the F/T channels the sensor measures, and each pressure point (those its foot's other points
-    do not share). Every channel read has an entry (its period, even without an excursion)."""
+    do not share) of a stream sampled SAMPLES_PER_FRAME times faster than the frames (``frame_period_ns``, the
+    frames' median period; None: every stream), the only ones judged on their own samples. Every channel read
+    has an entry (its period, even without an excursion)."""
     weight = mass_kg * GRAVITY_M_S2
     out: Excursions = {}
     for s in config.ft_sensors:
@@ -102,6 +109,10 @@ def scan_window(
         names = config.feet[p.foot].point_names
         if ps is None or ps.normal_force.shape[1] != len(names):
             continue  # the audit refuses a stream of another size (residuals.pressure_residuals)
+        if frame_period_ns is not None and ps.t_ns.size > 1:
+            steps = np.diff(ps.t_ns[: 1 + min(ps.t_ns.size - 1, 1000)])
+            if not SAMPLES_PER_FRAME * float(np.median(steps)) < frame_period_ns:
+                continue  # no faster than the frames: its spikes are judged on them (detectors/noise.py)
         # The audit's channels: the foot's points, by name where the stream names the same points, else in the
         # stream's order (estimate/align.py).
         same = sorted(ps.point_names) == sorted(names)

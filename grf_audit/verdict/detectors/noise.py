@@ -19,15 +19,12 @@ from grf_audit.verdict.detectors.windows import (
     window_span,
     windows,
 )
-from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
+from grf_audit.verdict.findings import SAMPLES_PER_FRAME, DetectionContext, Finding, FindingType
 from grf_audit.verdict.residuals import ChannelResidual
 
 # A reading low-passed below this (its sensor's response, verdict/matched.py) has no fast content of its own:
 # its spikes are judged on its samples, not on the frames.
 FULL_BAND_MIN_HZ = 50.0
-# A pressure point's spikes are judged on its own samples where it has at least this many per frame: on the
-# frames only one spike in SAMPLES_PER_FRAME would show.
-SAMPLES_PER_FRAME = 1.5
 # A pressure point's excursion down to within this many robust deviations of its swing reading (its unloaded
 # level) is a point losing its contact (a rocking foot's lightly loaded corner, 1-3 ms), not a spike.
 UNLOADED_SIGMAS = 5.0
