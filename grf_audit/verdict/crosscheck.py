@@ -18,7 +18,7 @@ from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import RobotConfig
 from grf_audit.types import F64, I64
 from grf_audit.verdict.detectors.offset import OffsetDetector
-from grf_audit.verdict.findings import DetectionContext, Finding, overlaps_any
+from grf_audit.verdict.findings import DetectionContext, Finding, FindingType, overlaps_any
 from grf_audit.verdict.matched import Matching, match_series
 from grf_audit.verdict.residuals import ChannelResidual, EstimateArrays, masks, near_change
 from grf_audit.verdict.response import NO_RESPONSE, SensorResponse
@@ -55,9 +55,14 @@ def cross_check(
             # One foot at a time: its arrays are gone before the next foot's are read.
             response = NO_RESPONSE if matching is None else matching.response_of(fts[0].name)
             scale = 1.0 if matching is None else matching.scale
-            out.extend(
-                _cross_check_foot(est, p.name, fts[0].name, p.foot, weight, ctx, known or [], response, scale)
+            found = _cross_check_foot(
+                est, p.name, fts[0].name, p.foot, weight, ctx, known or [], response, scale
             )
+            if any(f.sensor == p.name and f.channel == "sum" for f in found):
+                points = match_series(est.t_ns, np.asarray(est.measured_pressure[p.name]), response, 1.0)
+                names = config.feet[p.foot].point_names
+                found = [_one_point_gain(f, points, names, fts[0].name, est, ctx) for f in found]
+            out.extend(found)
     return out
 
 
@@ -146,6 +151,59 @@ def _blame(
         return [finding(p_name, "sum", f.magnitude, f.confidence, text)]
     text = f"{p_name} sum and {ft_name}.fz disagree by {f.magnitude:+.3g} {f.unit}; the estimate cannot tell which"
     return [finding(ft_name, "fz", f.magnitude, 0.5, text), finding(p_name, "sum", f.magnitude, 0.5, text)]
+
+
+# A pressure array's sum that disagrees with its F/T sensor by a share of one point's own reading is that
+# point's gain: the share's model must leave under this fraction of the squared error a constant leaves (as the
+# offset detector's models), and of what the next-best point's share leaves (the point is told apart).
+POINT_GAIN_SHARE = 0.5
+
+
+def _one_point_gain(
+    f: Finding,
+    points: F64,
+    names: tuple[str, ...] | list[str],
+    ft_name: str,
+    est: EstimateArrays,
+    ctx: DetectionContext,
+) -> Finding:
+    """``f`` (the array's ``sum`` found off against its F/T sensor, the estimate siding with the F/T) as a gain
+    of the one point whose reading the mismatch follows, or ``f`` itself.
+
+    A point reading g times its load makes the sum differ from the F/T's Fz by (1 - 1/g) of that point's own
+    reading, in every phase and nothing where it is unloaded, which a point's bias (a constant, in swing too)
+    does not; no estimate is needed. Over the finding's span, the mismatch r is fitted as c p_j for each point
+    j (``points``: the readings through the F/T's response) against a constant; g = 1 / (1 - c)."""
+    if f.channel != "sum" or points.ndim != 2:
+        return f
+    t0 = ctx.start_ns + int(f.start_s * 1e9)
+    t1 = ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
+    a = int(np.searchsorted(est.t_ns, np.array(t0, dtype=est.t_ns.dtype), side="left"))
+    b = int(np.searchsorted(est.t_ns, np.array(t1, dtype=est.t_ns.dtype), side="right"))
+    ft_fz = np.asarray(est.measured_ft_wrench_sole[ft_name][a:b, 2])
+    p = points[a:b]
+    r = np.sum(p, axis=1) - ft_fz
+    ok = np.isfinite(r) & np.all(np.isfinite(p), axis=1)
+    if ok.sum() < 50:
+        return f
+    r, p = r[ok], p[ok]
+    ss_const = float(np.sum((r - r.mean()) ** 2))
+    pp = np.einsum("ij,ij->j", p, p)
+    c = np.where(pp > 0, p.T @ r / np.where(pp > 0, pp, 1.0), 0.0)
+    ss = np.array([float(np.sum((r - c[j] * p[:, j]) ** 2)) for j in range(p.shape[1])])
+    order = np.argsort(ss)
+    j = int(order[0])
+    second = float(ss[order[1]]) if ss.size > 1 else np.inf
+    if not (ss[j] < POINT_GAIN_SHARE * ss_const and ss[j] < POINT_GAIN_SHARE * second and c[j] < 1.0):
+        return f
+    g = 1.0 / (1.0 - float(c[j]))
+    text = (
+        f"{f.sensor}.{names[j]} reads {g:.3f} x its load: the array's sum follows that point's reading against "
+        f"{ft_name}.fz"
+    )
+    return Finding(
+        f.sensor, names[j], FindingType.GAIN, f.start_s, f.end_s, g, "1", f.confidence, text, f.evidence
+    )
 
 
 def _frames_during(mask: np.ndarray, t_ns: np.ndarray, t0: int, t1: int) -> np.ndarray:

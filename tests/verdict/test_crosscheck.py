@@ -93,3 +93,22 @@ def test_spikes_both_sensors_of_a_foot_see_are_an_impact_not_a_fault():
     ]
     kept = _drop_impacts(found, sensor_feet(cfg))
     assert [(f.sensor, f.channel) for f in kept] == [("ft_right", "fx"), ("ft_left", "fx")]
+
+
+def test_a_points_gain_is_named_from_its_foot_s_f_t_sensor(tmp_path):
+    """Beside 100 Hz encoders on a fast gait the estimate cannot tell a pressure point's scale error from its
+    own (the icub profile), but the array's sum against the ankle F/T follows that point's reading alone: the
+    cross-check names the point and its factor, where it had said only "the sum is off"."""
+    pytest.importorskip("mujoco")
+    from grf_audit.audit import run_audit
+    from grf_audit.sim.faults import parse_fault
+    from grf_audit.sim.simulate import simulate_trial
+
+    log = tmp_path / "gain.mcap"
+    gait = {"single_support_s": 0.45, "double_support_s": 0.15}
+    fault = parse_fault("pressure_right.p2:gain:0.7@4.82-8.23")
+    simulate_trial(log, duration_s=10.6, seed=1010, faults=[fault], gait=gait, profile="icub")
+    res = run_audit(log, tmp_path / "out", show_progress=False)
+    mine = [f for s in res.report["sensors"] if s["sensor"] == "pressure_right" for f in s["findings"]]
+    assert [(f["channel"], f["type"]) for f in mine] == [("p2", "gain")], mine
+    assert mine[0]["magnitude"] == pytest.approx(0.7, abs=0.03)
