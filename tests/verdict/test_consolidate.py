@@ -193,21 +193,10 @@ def test_a_lag_and_an_offset_on_one_channel_keep_the_longer_cause(offset, lag, k
     from grf_audit.verdict.findings import Finding
 
     t_ns, t, stance, swing, expected, measured = _gait(6)
-    ch = ChannelResidual(
-        "ft_left",
-        "force_torque",
-        "fx",
-        "N",
-        t_ns,
-        measured,
-        expected,
-        measured - expected,
-        swing,
-        stance,
-        WEIGHT,
-    )
+    ch = _channel(t_ns, stance, swing, expected, measured)
     found = [
-        Finding("ft_left", "fx", typ, a, b, 1.0, "N", 1.0, typ, evidence=10.0) for typ, a, b in (offset, lag)
+        Finding(ch.sensor, ch.channel, typ, a, b, 1.0, "N", 1.0, typ, evidence=10.0)
+        for typ, a, b in (offset, lag)
     ]
     res = channel_findings(ch, _ctx(t_ns), detectors=[_Fixed(found)])
     assert [f.type for f in res.findings] == [kept]
