@@ -123,9 +123,7 @@ def _blame(
     t_ns: I64,
     ctx: DetectionContext,
 ) -> list[Finding]:
-    t0 = ctx.start_ns + int(f.start_s * 1e9)
-    t1 = ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
-    sel = _frames_during(stance, t_ns, t0, t1)
+    sel = _frames_during(stance, t_ns, *_span_ns(f, ctx))
     sel = sel[np.isfinite(p_sum[sel]) & np.isfinite(ft_fz[sel])]
     what = {"bias": "offset", "drift": "drift", "gain": "scale"}.get(f.type, f.type)
     if sel.size >= 50:
@@ -176,10 +174,7 @@ def _one_point_gain(
     j (``points``: the readings through the F/T's response) against a constant; g = 1 / (1 - c)."""
     if f.channel != "sum" or points.ndim != 2:
         return f
-    t0 = ctx.start_ns + int(f.start_s * 1e9)
-    t1 = ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
-    a = int(np.searchsorted(est.t_ns, np.array(t0, dtype=est.t_ns.dtype), side="left"))
-    b = int(np.searchsorted(est.t_ns, np.array(t1, dtype=est.t_ns.dtype), side="right"))
+    a, b = _index_range(est.t_ns, *_span_ns(f, ctx))
     ft_fz = np.asarray(est.measured_ft_wrench_sole[ft_name][a:b, 2])
     p = points[a:b]
     r = np.sum(p, axis=1) - ft_fz
@@ -206,10 +201,21 @@ def _one_point_gain(
     )
 
 
+def _span_ns(f: Finding, ctx: DetectionContext) -> tuple[int, int]:
+    """A finding's interval as stamps of the log's clock (its end the log's where it lasts to the end)."""
+    t0 = ctx.start_ns + int(f.start_s * 1e9)
+    return t0, ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
+
+
+def _index_range(t_ns: np.ndarray, t0: int, t1: int) -> tuple[int, int]:
+    """[a, b): the frames with t0 <= t <= t1 (``t_ns`` ascending), by bisection."""
+    a = int(np.searchsorted(t_ns, np.array(t0, dtype=t_ns.dtype), side="left"))
+    return a, int(np.searchsorted(t_ns, np.array(t1, dtype=t_ns.dtype), side="right"))
+
+
 def _frames_during(mask: np.ndarray, t_ns: np.ndarray, t0: int, t1: int) -> np.ndarray:
     """Frames of ``mask`` with t0 <= t <= t1 (``t_ns`` ascending), found within that span only."""
-    a = int(np.searchsorted(t_ns, np.array(t0, dtype=t_ns.dtype), side="left"))
-    b = int(np.searchsorted(t_ns, np.array(t1, dtype=t_ns.dtype), side="right"))
+    a, b = _index_range(t_ns, t0, t1)
     return a + np.flatnonzero(mask[a:b])
 
 
@@ -366,9 +372,7 @@ def _sensors_agree_estimate_off(
     ``pair``, from ``_matched_pair``) against the F/T sensor's, and the F/T sensor's against the estimate's
     (see ``drop_estimate_errors``), on the components that judge ``f``'s channel only: the estimate's error
     on a moment says nothing of a sensor's Fz."""
-    t0 = ctx.start_ns + int(f.start_s * 1e9)
-    t1 = ctx.end_ns if f.end_s is None else ctx.start_ns + int(f.end_s * 1e9)
-    rows = _frames_during(stance, est.t_ns, t0, t1)
+    rows = _frames_during(stance, est.t_ns, *_span_ns(f, ctx))
     if rows.size < 50:
         return False  # finiteness below only removes frames
     cols = _PAIR_COMPONENT[f.channel] if f.sensor in ft_names else [0, 1, 2]
