@@ -127,3 +127,60 @@ def test_the_split_the_filter_remembers_is_what_a_lag_would_fit():
     assert best_lag(obs) >= 15
     assert best_lag(settled) <= 3
     assert settled.sum() > 0.2 * ch.swing.sum()  # the settled frames are a good share of the swing
+
+
+# A fast gait's shear force beside 200 Hz encoders (the real profile): 0.45 s single supports, whose settled
+# stance frames (four time constants of an 8 Hz filter and the 100 ms lag reach after each touchdown) are
+# 20-40 a segment, and a stance estimate far better than the floor (1 N against 4 % of the body weight).
+FAST_CYCLE_S, FAST_STANCE_S, FAST_DOUBLE_S = 1.2, 0.45, 0.15
+SHEAR_CUTOFF_HZ = 8.0
+
+
+def _fast_shear(lag_s: float | None, seed: int, onset_s: float = 5.0) -> ChannelResidual:
+    rate_hz = 200.0
+    t_ns = np.arange(int(DUR_S * rate_hz), dtype=np.int64) * int(round(1e9 / rate_hz)) + 2_000_000_000
+    t = (t_ns - t_ns[0]) * 1e-9
+    p = t % FAST_CYCLE_S
+    in_stance = p < FAST_STANCE_S
+    swing_start = FAST_STANCE_S + FAST_DOUBLE_S
+    in_swing = (p >= swing_start) & (p < FAST_CYCLE_S - FAST_DOUBLE_S)
+    # Braking then propulsion over the single support, handed over in double support (the estimate's split
+    # there is off by 20 N, which nothing observes).
+    shear = np.where(in_stance, -0.1 * WEIGHT * np.sin(2 * np.pi * p / FAST_STANCE_S), 0.0)
+    double = ~in_stance & ~in_swing
+    rng = np.random.default_rng(seed)
+    estimate = shear + rng.normal(0.0, 1.0, t.size) + np.where(double, 20.0, 0.0)
+    reading = lowpass(t_ns, shear, SHEAR_CUTOFF_HZ) + rng.normal(0.0, 0.2, t.size)
+    if lag_s is not None:
+        src = np.clip(np.searchsorted(t_ns, t_ns - int(round(lag_s * 1e9)), side="right") - 1, 0, None)
+        reading = np.where(t >= onset_s, reading[src], reading)
+    expected = lowpass(t_ns, estimate, SHEAR_CUTOFF_HZ)
+    stance = in_stance & (p >= GUARD_S) & (p < FAST_STANCE_S - GUARD_S) & (t > 0.5)
+    swing = in_swing & (p >= swing_start + GUARD_S) & (p < FAST_CYCLE_S - FAST_DOUBLE_S - GUARD_S)
+    return ChannelResidual(
+        "ft_left", "force_torque", "fx", "N", t_ns, reading, expected, reading - expected, swing, stance,
+        WEIGHT, bandwidth_hz=SHEAR_CUTOFF_HZ,
+    )  # fmt: skip
+
+
+def _settled_stance_per_segment(ch: ChannelResidual) -> np.ndarray:
+    settled = ch.stance & settled_frames(ch, 20, DelayDetector().memory_share)
+    sec = ((ch.t_ns - ch.t_ns[0]) // 1_000_000_000).astype(int)
+    counts = np.bincount(sec[settled])
+    return counts[counts > 0]
+
+
+def test_a_lag_of_a_lowpassed_shear_force_beside_200_hz_encoders_is_found_on_short_single_supports():
+    ch = _fast_shear(0.05, seed=0)
+    # Fewer settled stance frames a segment than a 1 kHz trial's gates ask for (40): judged against this
+    # trial's typical mismatch instead, which the lag's stands far above, where the floor does not.
+    assert _settled_stance_per_segment(ch).max() < DelayDetector().min_stance_frames
+    found = _delays(ch)
+    assert len(found) == 1, [(f.start_s, f.end_s, f.magnitude) for f in found]
+    assert found[0].magnitude == pytest.approx(0.05, abs=0.01)
+    assert abs(found[0].start_s - 5.0) <= 1.0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_healthy_lowpassed_shear_force_beside_200_hz_encoders_has_no_lag(seed):
+    assert _delays(_fast_shear(None, seed=seed)) == []

@@ -52,11 +52,20 @@ class DelayDetector(Detector):
     max_s: float = 0.1  # lags searched up to this
     min_s: float = 0.015  # the estimate's own timing is good to a few ms (its derivative windows span 31 ms)
     min_improvement: float = 0.3
-    # Frames a segment's stance search needs. A count, not a duration: its gates were set on 1 kHz trials,
-    # and at 100 Hz the dozen or two stance frames of a segment fit a lag to the estimate's own error (iCub's
-    # log: torque mismatches of 1.5-5 N·m, 60-70 ms "lags" that remove 40 % of them), so a slower timeline's
-    # stance is not judged.
-    min_stance_frames: int = 100
+    # Frames a segment's stance search needs: 0.1 s of them, and never fewer than ``min_stance_frames``. At
+    # 1 kHz the duration rules (100 frames, as the gates were set); beside slower encoders the count does. At
+    # 100 Hz a segment's dozen or two stance frames fit a lag to the estimate's own error (iCub's log: torque
+    # mismatches of 1.5-5 N·m, 60-70 ms "lags" that remove 40 % of them), so such a timeline's stance is not
+    # judged; at 200 Hz a single support's 40-55 settled frames are: there a healthy low-passed Fx aligns best
+    # within 0-10 ms, removing at most 11 % of the mismatch, and an 80 ms lag of it 80-85 ms, removing 96 %.
+    min_stance_s: float = 0.1
+    min_stance_frames: int = 40
+    # A low-passed reading's segment with fewer settled stance frames than that, down to this count (a fast
+    # gait's single support beside 200 Hz encoders holds 20-30), is judged only by the gate against the
+    # trial's quieter segments (below), its factor raised by the square root of the missing frames' share
+    # (x 1.41 at 20 frames). At 100 Hz beside a 3 Hz filter (the icub profile, iCub's log) a segment holds
+    # 7-11 settled stance frames, and is not judged.
+    min_stance_frames_smooth: int = 20
     # Frames a segment's settled swing search needs (low-passed readings): a duration, 0.1 s, so that a 100 Hz
     # timeline is judged as a 1 kHz one, and never fewer than ``min_frames`` (a variance of a few frames says
     # nothing).
@@ -74,8 +83,19 @@ class DelayDetector(Detector):
     # the foot's force leave (a lag of the simulator's profiles: 0.5-1.7; a gain or a drift: 2-5).
     max_scale_fit: float = 1.5
     # On a low-passed reading, segments are judged only where the residual's spread exceeds this share of the
-    # stance trust floor.
+    # stance trust floor, or this many times the trial's quieter stance segments' spread (the lower quartile
+    # over its judged segments, ``min_typical_segments`` of them at least): a lag that sets in stands out from
+    # the segments before it. The floor is what the estimate vouches for on any trial; where this trial's
+    # stance estimate does much better (a low-passed Fx beside 200 Hz encoders: 3-4 N against a 45 N floor),
+    # a 50 ms lag's 10-11 N stays under the floor's share. On healthy trials of the real profile (200 Hz
+    # encoders, 8 Hz filter; five recordings, four gaits) a segment whose lag passes every other test stands
+    # at most 1.7 times that spread with 40 frames or more, 2.0 with 20-25; a 50 ms lag from mid-trial stands
+    # 2.4-4.3 times it (Fx, Fy) and 6.6 (Mz, 22-27 frames). The estimate's own timing error is the same
+    # throughout a trial (a healthy Fz there aligns 40-60 ms late in every segment) and does not stand out.
     min_mismatch_floors: float = 0.25
+    min_mismatch_typical: float = 2.2
+    typical_quantile: float = 0.25
+    min_typical_segments: int = 4
     # Frames of the lag search that share one way of computing it, and computed at once (its (lags, frames)
     # temporaries fit a cache); see _segment_lagged_mse.
     chunk: int = 1 << 15
@@ -87,21 +107,34 @@ class DelayDetector(Detector):
         dt = median_step(ch.t_ns) * 1e-9
         max_lag = max(2, int(round(self.max_s / dt)))
         min_swing = max(self.min_frames, int(round(self.min_frames_s / dt)))
+        min_stance = max(self.min_stance_frames, int(round(self.min_stance_s / dt)))
+        smooth = ch.bandwidth_hz is not None  # a low-passed reading (its sensor's response, matched.py)
+        min_searched = (
+            max(self.min_stance_frames_smooth, int(round(self.min_stance_s / dt))) if smooth else min_stance
+        )
         seg = bins(ch.t_ns, int(self.segment_s * 1e9))
         n_seg = int(seg[-1]) + 1
         finite = np.isfinite(ch.measured)
-        smooth = ch.bandwidth_hz is not None  # a low-passed reading (its sensor's response, matched.py)
         # Of a low-passed reading, only the frames whose filter memory is of determined frames (class
         # docstring).
         settled = settled_frames(ch, max_lag, self.memory_share) if smooth else np.ones_like(finite)
         stance_frames = ch.stance & finite & settled
-        stance = self._segment_lags(ch, stance_frames, seg, n_seg, max_lag, self.min_stance_frames)
+        stance = self._segment_lags(ch, stance_frames, seg, n_seg, max_lag, min_searched)
+        n_stance = np.bincount(seg[stance_frames], minlength=n_seg)
         # On a low-passed reading, a segment whose mismatch is already within what the estimate vouches for in
         # stance says nothing of timing: the smooth reading's small residual is lowered by a lag that follows
         # the estimate's own error, not the sensor's clock. (A raw reading's small lag on a slowly varying
         # single-support Fz is still one: 30 ms there leaves a few newtons.)
         stance_floor = channel_floors(ch, FLOORS, ctx.model)[1]
-        mismatched = np.logical_or(not smooth, stance.sse0 > (self.min_mismatch_floors * stance_floor) ** 2)
+        typical = np.inf
+        if np.count_nonzero(stance.judged) >= self.min_typical_segments:
+            typical = float(np.quantile(np.sqrt(stance.sse0[stance.judged]), self.typical_quantile))
+        few = np.maximum(1.0, min_stance / np.maximum(n_stance, 1))  # > 1: judged on fewer frames
+        mismatched = (
+            np.logical_not(smooth)
+            | ((few == 1.0) & (stance.sse0 > (self.min_mismatch_floors * stance_floor) ** 2))
+            | (stance.sse0 > few * (self.min_mismatch_typical * typical) ** 2)
+        )
         flagged = stance.judged & mismatched & self._lagging(stance, dt, max_lag)
         # A stance segment the gate leaves out says nothing either way: it neither flags nor breaks a run.
         lag_n, judged = stance.lag_n, stance.judged & mismatched
