@@ -129,58 +129,74 @@ def test_the_split_the_filter_remembers_is_what_a_lag_would_fit():
     assert settled.sum() > 0.2 * ch.swing.sum()  # the settled frames are a good share of the swing
 
 
-# A fast gait's shear force beside 200 Hz encoders (the real profile): 0.45 s single supports, whose settled
-# stance frames (four time constants of an 8 Hz filter and the 100 ms lag reach after each touchdown) are
-# 20-40 a segment, and a stance estimate far better than the floor (1 N against 4 % of the body weight).
-FAST_CYCLE_S, FAST_STANCE_S, FAST_DOUBLE_S = 1.2, 0.45, 0.15
-SHEAR_CUTOFF_HZ = 8.0
+# A shear force beside slow encoders: a fast gait's at 200 Hz through an 8 Hz filter (the real profile), 0.45 s
+# single supports whose settled stance frames (four time constants and the 100 ms lag reach after each
+# touchdown) are 20-40 a segment; the nominal gait's at 100 Hz through a 3 Hz filter (the icub profile), 0.6 s
+# single supports with fewer than 20 settled frames. The stance estimate is far better than the floor (1 N
+# against 4 % of the body weight).
+SHEAR_GAITS = {
+    "fast-200Hz": dict(rate_hz=200.0, cutoff_hz=8.0, cycle_s=1.2, stance_s=0.45, double_s=0.15),
+    "nominal-100Hz": dict(rate_hz=100.0, cutoff_hz=3.0, cycle_s=1.6, stance_s=0.6, double_s=0.2),
+}
 
 
-def _fast_shear(lag_s: float | None, seed: int, onset_s: float = 5.0) -> ChannelResidual:
-    rate_hz = 200.0
+def _shear(gait: str, lag_s: float | None, seed: int, onset_s: float = 5.0) -> ChannelResidual:
+    g = SHEAR_GAITS[gait]
+    rate_hz, stance_s, cycle_s = g["rate_hz"], g["stance_s"], g["cycle_s"]
     t_ns = np.arange(int(DUR_S * rate_hz), dtype=np.int64) * int(round(1e9 / rate_hz)) + 2_000_000_000
     t = (t_ns - t_ns[0]) * 1e-9
-    p = t % FAST_CYCLE_S
-    in_stance = p < FAST_STANCE_S
-    swing_start = FAST_STANCE_S + FAST_DOUBLE_S
-    in_swing = (p >= swing_start) & (p < FAST_CYCLE_S - FAST_DOUBLE_S)
+    p = t % cycle_s
+    in_stance = p < stance_s
+    swing_start = stance_s + g["double_s"]
+    in_swing = (p >= swing_start) & (p < cycle_s - g["double_s"])
     # Braking then propulsion over the single support, handed over in double support (the estimate's split
     # there is off by 20 N, which nothing observes).
-    shear = np.where(in_stance, -0.1 * WEIGHT * np.sin(2 * np.pi * p / FAST_STANCE_S), 0.0)
+    shear = np.where(in_stance, -0.1 * WEIGHT * np.sin(2 * np.pi * p / stance_s), 0.0)
     double = ~in_stance & ~in_swing
     rng = np.random.default_rng(seed)
     estimate = shear + rng.normal(0.0, 1.0, t.size) + np.where(double, 20.0, 0.0)
-    reading = lowpass(t_ns, shear, SHEAR_CUTOFF_HZ) + rng.normal(0.0, 0.2, t.size)
+    reading = lowpass(t_ns, shear, g["cutoff_hz"]) + rng.normal(0.0, 0.2, t.size)
     if lag_s is not None:
         src = np.clip(np.searchsorted(t_ns, t_ns - int(round(lag_s * 1e9)), side="right") - 1, 0, None)
         reading = np.where(t >= onset_s, reading[src], reading)
-    expected = lowpass(t_ns, estimate, SHEAR_CUTOFF_HZ)
-    stance = in_stance & (p >= GUARD_S) & (p < FAST_STANCE_S - GUARD_S) & (t > 0.5)
-    swing = in_swing & (p >= swing_start + GUARD_S) & (p < FAST_CYCLE_S - FAST_DOUBLE_S - GUARD_S)
+    expected = lowpass(t_ns, estimate, g["cutoff_hz"])
+    stance = in_stance & (p >= GUARD_S) & (p < stance_s - GUARD_S) & (t > 0.5)
+    swing = in_swing & (p >= swing_start + GUARD_S) & (p < cycle_s - g["double_s"] - GUARD_S)
     return ChannelResidual(
         "ft_left", "force_torque", "fx", "N", t_ns, reading, expected, reading - expected, swing, stance,
-        WEIGHT, bandwidth_hz=SHEAR_CUTOFF_HZ,
+        WEIGHT, bandwidth_hz=g["cutoff_hz"],
     )  # fmt: skip
 
 
 def _settled_stance_per_segment(ch: ChannelResidual) -> np.ndarray:
-    settled = ch.stance & settled_frames(ch, 20, DelayDetector().memory_share)
+    dt = float(np.median(np.diff(ch.t_ns))) * 1e-9
+    settled = ch.stance & settled_frames(ch, int(round(0.1 / dt)), DelayDetector().memory_share)
     sec = ((ch.t_ns - ch.t_ns[0]) // 1_000_000_000).astype(int)
-    counts = np.bincount(sec[settled])
-    return counts[counts > 0]
+    return np.bincount(sec[ch.stance], minlength=sec[-1] + 1), np.bincount(
+        sec[settled], minlength=sec[-1] + 1
+    )
 
 
-def test_a_lag_of_a_lowpassed_shear_force_beside_200_hz_encoders_is_found_on_short_single_supports():
-    ch = _fast_shear(0.05, seed=0)
-    # Fewer settled stance frames a segment than a 1 kHz trial's gates ask for (40): judged against this
-    # trial's typical mismatch instead, which the lag's stands far above, where the floor does not.
-    assert _settled_stance_per_segment(ch).max() < DelayDetector().min_stance_frames
+@pytest.mark.parametrize("gait", list(SHEAR_GAITS))
+def test_a_lag_of_a_lowpassed_shear_force_beside_slow_encoders_is_found_on_short_single_supports(gait):
+    ch = _shear(gait, 0.05, seed=0)
+    # Fewer settled stance frames a segment than a 1 kHz trial's gates ask for (40; at 100 Hz fewer than the
+    # 20 that a low-passed reading's segment may be judged on): judged against this trial's quieter segments
+    # instead, which the lag's mismatch stands far above, where the floor does not.
+    stance, settled = _settled_stance_per_segment(ch)
+    assert settled[stance > 0].max() < DelayDetector().min_stance_frames
     found = _delays(ch)
     assert len(found) == 1, [(f.start_s, f.end_s, f.magnitude) for f in found]
     assert found[0].magnitude == pytest.approx(0.05, abs=0.01)
     assert abs(found[0].start_s - 5.0) <= 1.0
 
 
+@pytest.mark.parametrize("gait", list(SHEAR_GAITS))
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_a_healthy_lowpassed_shear_force_beside_200_hz_encoders_has_no_lag(seed):
-    assert _delays(_fast_shear(None, seed=seed)) == []
+def test_a_healthy_lowpassed_shear_force_beside_slow_encoders_has_no_lag(gait, seed):
+    assert _delays(_shear(gait, None, seed=seed)) == []
+
+
+def test_the_segments_of_a_3_hz_reading_beside_100_hz_encoders_hold_too_few_settled_frames():
+    stance, settled = _settled_stance_per_segment(_shear("nominal-100Hz", None, seed=0))
+    assert settled[stance > 0].max() < DelayDetector().min_stance_frames_smooth

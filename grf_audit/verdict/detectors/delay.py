@@ -119,6 +119,15 @@ class DelayDetector(Detector):
         # docstring).
         settled = settled_frames(ch, max_lag, self.memory_share) if smooth else np.ones_like(finite)
         stance_frames = ch.stance & finite & settled
+        unsettled_seg = np.zeros(n_seg, dtype=bool)
+        if smooth:
+            # Where a segment's settled frames are too few (a 3 Hz filter beside 100 Hz encoders leaves 7-11 a
+            # single support), its stance frames past the lag search's reach after the touchdown, those of
+            # one stance (each stance carries its own share of the double support's memory, which the
+            # segment's offset takes), judged only against the trial's quieter segments (below).
+            unsettled_seg = np.bincount(seg[stance_frames], minlength=n_seg) < min_searched
+            reach = _one_stance_per_segment(ch.stance & finite & reach_frames(ch, max_lag), ch.stance, seg)
+            stance_frames = np.where(unsettled_seg[seg], reach, stance_frames)
         stance = self._segment_lags(ch, stance_frames, seg, n_seg, max_lag, min_searched)
         n_stance = np.bincount(seg[stance_frames], minlength=n_seg)
         # On a low-passed reading, a segment whose mismatch is already within what the estimate vouches for in
@@ -132,13 +141,14 @@ class DelayDetector(Detector):
         few = np.maximum(1.0, min_stance / np.maximum(n_stance, 1))  # > 1: judged on fewer frames
         mismatched = (
             np.logical_not(smooth)
-            | ((few == 1.0) & (stance.sse0 > (self.min_mismatch_floors * stance_floor) ** 2))
+            | ((few == 1.0) & ~unsettled_seg & (stance.sse0 > (self.min_mismatch_floors * stance_floor) ** 2))
             | (stance.sse0 > few * (self.min_mismatch_typical * typical) ** 2)
         )
         flagged = stance.judged & mismatched & self._lagging(stance, dt, max_lag)
         # A stance segment the gate leaves out says nothing either way: it neither flags nor breaks a run.
         lag_n, judged = stance.lag_n, stance.judged & mismatched
         usable = ch.swing | ch.stance
+        telling = judged.copy()  # the segments that can break a run of flagged ones
         if smooth:
             swing = self._segment_lags(ch, ch.swing & settled & finite, seg, n_seg, max_lag, min_swing)
             informative = swing.signal > self.min_swing_signal**2 * swing.best_sse
@@ -152,11 +162,16 @@ class DelayDetector(Detector):
             lag_n = np.where(swing_flagged | ~judged, swing.lag_n, lag_n)
             flagged |= swing_flagged
             judged = judged | swing.judged
+            # A swing whose foot's force a shift barely moves, or moves as a scale or a ramp does, says
+            # nothing of a lag either way: it does not break a run (a 50 ms My lag beside 100 Hz encoders,
+            # flagged in two stances, had such a swing between them), though it still tells that the
+            # reading was seen after a run.
+            telling |= swing.judged & informative & not_scale
             usable = usable & settled
         out = []
         last_t = int(ch.t_ns[-1])
         # Runs of flagged segments among the judged ones: a segment without stance frames says nothing.
-        have = np.flatnonzero(judged)
+        have = np.flatnonzero(telling)
         for r0, r1 in runs(flagged[have]):
             if r1 - r0 < self.min_segments:
                 continue  # a lag persists; one segment can be a step (a bias's onset) that a shift mimics
@@ -280,6 +295,34 @@ def settled_frames(ch: ChannelResidual, reach: int, share: float) -> NDArray[np.
     unsettled = np.concatenate([[0], np.cumsum(memory >= share)])
     j = np.arange(ch.t_ns.size)
     return (unsettled[j + 1] - unsettled[np.maximum(0, j - reach)]) == 0
+
+
+def reach_frames(ch: ChannelResidual, reach: int) -> NDArray[np.bool_]:
+    """Frames none of whose ``reach`` frames before (itself included) is one where the foot's wrench is not
+    determined (neither swing nor single-support stance): a lag search's shifted expected value stays on
+    determined frames, whatever the filter remembers."""
+    undetermined = np.concatenate([[0], np.cumsum(~(ch.swing | ch.stance))])
+    j = np.arange(ch.t_ns.size)
+    return (undetermined[j + 1] - undetermined[np.maximum(0, j - reach)]) == 0
+
+
+def _one_stance_per_segment(
+    frames: NDArray[np.bool_], stance: NDArray[np.bool_], seg: Seg
+) -> NDArray[np.bool_]:
+    """``frames`` less, in each segment, those outside the stance run that holds most of them."""
+    run = np.cumsum(np.diff(stance.astype(np.int8), prepend=np.int8(0)) == 1)  # each stance run's number
+    idx = np.flatnonzero(frames)
+    out = np.zeros_like(frames)
+    if idx.size == 0:
+        return out
+    key = seg[idx].astype(np.int64) * (int(run[-1]) + 2) + run[idx]
+    keys, first, counts = np.unique(key, return_index=True, return_counts=True)
+    seg_of = seg[idx[first]]
+    # Per segment the key with most frames (np.unique sorts keys, so a segment's keys are contiguous).
+    order = np.lexsort((-counts, seg_of))
+    best = keys[order[np.r_[True, np.diff(seg_of[order]) != 0]]]
+    out[idx[np.isin(key, best)]] = True
+    return out
 
 
 def _segment_lagged_mse(
