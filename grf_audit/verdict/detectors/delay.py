@@ -41,6 +41,12 @@ class DelayDetector(Detector):
     foot, reads the foot's own weight and inertial force, which the kinematics determine: a lagging reading
     follows the swing foot's motion late (a healthy one aligns within 0-5 ms on the simulator's profiles and
     on iCub's log), where the swing foot's force varies enough (``min_swing_signal``).
+
+    Beside slow encoders a segment holds few settled stance frames (a 3 Hz filter at 100 Hz: 7-11). Where
+    they are too few, the segment's one stance is searched on its frames past the lag range after the
+    touchdown (the offset the segment's search removes takes that stance's memory of the split), and such a
+    segment, like one of few frames, counts only where its mismatch stands well above the trial's quieter
+    segments' (a lag sets in; the estimate's own timing error is there throughout).
     """
 
     emits = (FindingType.DELAY,)
@@ -53,18 +59,22 @@ class DelayDetector(Detector):
     min_s: float = 0.015  # the estimate's own timing is good to a few ms (its derivative windows span 31 ms)
     min_improvement: float = 0.3
     # Frames a segment's stance search needs: 0.1 s of them, and never fewer than ``min_stance_frames``. At
-    # 1 kHz the duration rules (100 frames, as the gates were set); beside slower encoders the count does. At
+    # 1 kHz the duration rules (100 frames, as the gates were set); beside slower encoders the count does: at
     # 100 Hz a segment's dozen or two stance frames fit a lag to the estimate's own error (iCub's log: torque
-    # mismatches of 1.5-5 N·m, 60-70 ms "lags" that remove 40 % of them), so such a timeline's stance is not
-    # judged; at 200 Hz a single support's 40-55 settled frames are: there a healthy low-passed Fx aligns best
-    # within 0-10 ms, removing at most 11 % of the mismatch, and an 80 ms lag of it 80-85 ms, removing 96 %.
+    # mismatches of 1.5-5 N·m, 60-70 ms "lags" that remove 40 % of them), so there only the gate against the
+    # trial's quieter segments (below) judges them; at 200 Hz a single support's 40-55 settled frames are
+    # judged as at 1 kHz: there a healthy low-passed Fx aligns best within 0-10 ms, removing at most 11 % of
+    # the mismatch, and an 80 ms lag of it 80-85 ms, removing 96 %.
     min_stance_s: float = 0.1
     min_stance_frames: int = 40
-    # A low-passed reading's segment with fewer settled stance frames than that, down to this count (a fast
-    # gait's single support beside 200 Hz encoders holds 20-30), is judged only by the gate against the
+    # A low-passed reading's segment with fewer stance frames than that, down to this count (a fast gait's
+    # single support beside 200 Hz encoders holds 20-30 settled ones), is judged only by the gate against the
     # trial's quieter segments (below), its factor raised by the square root of the missing frames' share
-    # (x 1.41 at 20 frames). At 100 Hz beside a 3 Hz filter (the icub profile, iCub's log) a segment holds
-    # 7-11 settled stance frames, and is not judged.
+    # (x 1.41 at 20 frames). So is a segment whose settled frames are fewer than this count (a 3 Hz filter
+    # beside 100 Hz encoders leaves 7-11 a single support: the icub profile, iCub's log), searched on its
+    # stance's frames past the lag reach instead: on healthy trials of the icub profile (four gaits) and on
+    # iCub's log such segments' lags stand at most 1.8 times the quieter segments' spread; a 30-50 ms lag of
+    # a low-passed Fy or My 2.8-13 times, of an Fz 2.8-3.1 at 50 ms, of an Mz 1.0-1.7 (not found).
     min_stance_frames_smooth: int = 20
     # Frames a segment's settled swing search needs (low-passed readings): a duration, 0.1 s, so that a 100 Hz
     # timeline is judged as a 1 kHz one, and never fewer than ``min_frames`` (a variance of a few frames says
@@ -121,10 +131,9 @@ class DelayDetector(Detector):
         stance_frames = ch.stance & finite & settled
         unsettled_seg = np.zeros(n_seg, dtype=bool)
         if smooth:
-            # Where a segment's settled frames are too few (a 3 Hz filter beside 100 Hz encoders leaves 7-11 a
-            # single support), its stance frames past the lag search's reach after the touchdown, those of
-            # one stance (each stance carries its own share of the double support's memory, which the
-            # segment's offset takes), judged only against the trial's quieter segments (below).
+            # Where a segment's settled frames are too few, its stance frames past the lag search's reach after
+            # the touchdown, those of one stance (each stance carries its own share of the double support's
+            # memory, which the segment's offset takes), judged only against the trial's quieter segments.
             unsettled_seg = np.bincount(seg[stance_frames], minlength=n_seg) < min_searched
             reach = _one_stance_per_segment(ch.stance & finite & reach_frames(ch, max_lag), ch.stance, seg)
             stance_frames = np.where(unsettled_seg[seg], reach, stance_frames)
