@@ -70,6 +70,49 @@ def test_a_clip_at_both_ends_of_the_range_is_one_finding():
     assert found[0].magnitude == pytest.approx(level) and 4.0 <= found[0].start_s <= 4.3
 
 
+def _tipping_torque(clip_everywhere: bool):
+    """A tipping torque at 100 Hz that peaks at each contact change, where the estimate cannot split the load
+    between the feet: it misses 80 % of the peak on three steps in four, 10 % on the fourth. From 4 s the
+    reading is clipped at half the peak (``clip_everywhere``), or held at that value on the first frames past
+    it while every fourth step still reads its top (a reading that repeats one value but exceeds it)."""
+    rate, scale = 100, 0.1 * WEIGHT  # body weight x half a foot length
+    t_ns = np.arange(int(12.0 * rate), dtype=np.int64) * 10_000_000 + 5_000_000_000
+    t = (t_ns - t_ns[0]) * 1e-9
+    step, phase = np.floor(t / 0.8).astype(int), (t % 0.8) / 0.8
+    stance, swing = phase < 0.55, (phase > 0.7) & (phase < 0.95)
+    peak = 0.4 * scale
+    bump = np.exp(-0.5 * ((phase - 0.62) / 0.04) ** 2)
+    truth = peak * bump + 0.05 * scale * np.sin(2 * np.pi * phase) * stance
+    missed = np.where(step % 4 == 3, 0.1, 0.8)
+    expected = truth - missed * peak * bump
+    m = truth + np.random.default_rng(3).normal(0, 0.002 * scale, t.size)
+    level = 0.5 * peak
+    clipped = (t >= 4.0) & (m > level)
+    if not clip_everywhere:
+        clipped &= (step % 4 != 3) | (np.abs(phase - 0.62) > 0.015)
+    m = np.where(clipped, level, m)
+    ch = ChannelResidual(
+        "ft_left", "force_torque", "tx", "N*m", t_ns, m, expected, m - expected, swing, stance, scale
+    )
+    return ch, level, _ctx(t_ns)
+
+
+def test_a_flat_top_the_estimate_goes_beyond_only_at_some_steps_is_a_clip():
+    # The estimate is beyond the level on fewer than 30 % of the readings at it (the steps it misses most
+    # of): the flat top, reached at every step and never exceeded while clipped, tells the clip.
+    ch, level, ctx = _tipping_torque(clip_everywhere=True)
+    found = detect_all([ch], ctx)
+    assert [f.type for f in found] == ["saturation"], [(f.type, f.start_s, f.magnitude) for f in found]
+    assert found[0].magnitude == pytest.approx(level) and 4.0 <= found[0].start_s <= 4.8
+
+
+def test_a_repeated_value_the_reading_exceeds_is_no_flat_top():
+    # The same repeated value, but every fourth step reads beyond it: no clip's flat top, and the estimate
+    # is beyond it on too few of the readings at it to say more.
+    ch, _, ctx = _tipping_torque(clip_everywhere=False)
+    assert not any(f.type == "saturation" for f in detect_all([ch], ctx))
+
+
 def test_a_points_leak_onto_another_point_is_not_a_finding():
     """A third of a point's fault shows on the others' observable residuals in stance, none in swing."""
     t_ns, t, stance, swing, expected, measured = _points(4)

@@ -17,7 +17,16 @@ from grf_audit.verdict.residuals import ChannelResidual
 class SaturationDetector(Detector):
     """A clipped sensor outputs its extreme code over and over; a live one never repeats a value that often
     while the load it should see keeps rising past it. The candidate level is, per sign, the most repeated
-    value among readings carrying load."""
+    value among readings carrying load.
+
+    The estimate must go beyond the level on ``min_beyond_share`` of the readings at it, unless the level is
+    a flat top: the channel's extreme while it is clipped (from the first reading at the level to the last),
+    never exceeded there, and held in ``min_flat_runs`` separate runs or more. A tipping torque peaks around
+    the contact changes, in double support, where the estimate cannot split the load between the feet: on
+    the clipped frames of simulated 0.5-0.6 x peak clips of Mx and My (icub and real profiles) it is 14-30
+    N*m below the healthy reading (median, 30-35 N*m RMS), where the clip cuts off 6-12 N*m (median). There
+    the estimate going beyond the level on some of the readings at it, more often than it is observed below
+    it, is enough: a live reading, noisy or low-passed, does not return to one exact value step after step."""
 
     emits = (FindingType.SATURATION,)
 
@@ -27,6 +36,9 @@ class SaturationDetector(Detector):
     min_load: float = 0.01  # share of the load scale a reading must carry to count
     margin: float = 0.02  # share of the load scale the estimate must exceed the level by
     min_beyond_share: float = 0.3  # of the readings at the level, those where the estimate is beyond it
+    # Separate runs at the channel's extreme that make a flat top (one run is a stuck reading's, stuck.py; a
+    # clip is reached again at every step that loads the channel past it).
+    min_flat_runs: int = 3
 
     def detect(self, ch: ChannelResidual, ctx: DetectionContext) -> list[Finding]:
         m = ch.measured
@@ -55,7 +67,9 @@ class SaturationDetector(Detector):
                 (ch.swing & (v_e < level - swing_floor)) | (ch.stance & (v_e < level - stance_floor))
             )
             del v_e
-            if beyond.sum() >= self.min_beyond_share * repeats and below.sum() < beyond.sum():
+            flat_top = _runs(at) >= self.min_flat_runs and _never_beyond(sign * m, at, level)
+            enough = flat_top or beyond.sum() >= self.min_beyond_share * repeats
+            if enough and below.sum() < beyond.sum():
                 idx = np.flatnonzero(at)
                 text = f"{ch.sensor}.{ch.channel} clips at {sign * level:.4g} {ch.unit}"
                 t0, t1 = int(ch.t_ns[idx[0]]), int(ch.t_ns[idx[-1]])
@@ -65,6 +79,19 @@ class SaturationDetector(Detector):
     def pile_up(self, n_finite: int) -> float:
         """How many readings at one value make a pile-up, among ``n_finite`` finite ones."""
         return max(self.min_repeats, self.min_repeat_share * n_finite)
+
+
+def _never_beyond(v: F64, at: np.ndarray, level: float) -> bool:
+    """No reading of ``v`` beyond ``level`` from the first reading at it (``at``) to the last: while clipped a
+    channel never exceeds its clip, before and after the fault it may."""
+    idx = np.flatnonzero(at)
+    span = v[idx[0] : idx[-1] + 1]
+    return not (span[np.isfinite(span)] > level).any()
+
+
+def _runs(mask: np.ndarray) -> int:
+    """How many separate runs of consecutive True ``mask`` holds."""
+    return int(np.count_nonzero(mask[1:] & ~mask[:-1]) + bool(mask[:1].any()))
 
 
 def _most_repeated(v: F64) -> tuple[float, int]:
