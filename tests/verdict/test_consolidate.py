@@ -113,6 +113,31 @@ def test_a_repeated_value_the_reading_exceeds_is_no_flat_top():
     assert not any(f.type == "saturation" for f in detect_all([ch], ctx))
 
 
+def test_a_clip_at_both_ends_too_short_for_either_alone_is_one_finding():
+    # A tipping torque that peaks at +P at one contact change and -P at the other, where the estimate misses
+    # most of the peak but on one step in four; clipped at +-P/2 for the last 2.5 s: each end reads its level
+    # fewer times than a pile-up, both ends together more.
+    rate, scale = 100, 0.1 * WEIGHT
+    t_ns = np.arange(int(12.0 * rate), dtype=np.int64) * 10_000_000 + 5_000_000_000
+    t = (t_ns - t_ns[0]) * 1e-9
+    step, phase = np.floor(t / 0.8).astype(int), (t % 0.8) / 0.8
+    stance, swing = (phase > 0.2) & (phase < 0.55), (phase > 0.7) & (phase < 0.95)
+    peak = 0.4 * scale
+    bump = np.exp(-0.5 * ((phase - 0.62) / 0.03) ** 2) - np.exp(-0.5 * ((phase - 0.12) / 0.03) ** 2)
+    truth = peak * bump
+    expected = truth - np.where(step % 4 == 0, 0.1, 0.8) * truth
+    m = truth + np.random.default_rng(4).normal(0, 0.002 * scale, t.size)
+    level = 0.5 * peak
+    m = np.where(t >= 9.5, np.clip(m, -level, level), m)
+    assert 3 <= (m == level).sum() < 20 and 3 <= (m == -level).sum() < 20 <= (np.abs(m) == level).sum()
+    ch = ChannelResidual(
+        "ft_left", "force_torque", "ty", "N*m", t_ns, m, expected, m - expected, swing, stance, scale
+    )
+    found = detect_all([ch], _ctx(t_ns))
+    assert [f.type for f in found] == ["saturation"], [(f.type, f.start_s, f.magnitude) for f in found]
+    assert found[0].magnitude == pytest.approx(level) and 9.5 <= found[0].start_s <= 10.3
+
+
 def test_a_points_leak_onto_another_point_is_not_a_finding():
     """A third of a point's fault shows on the others' observable residuals in stance, none in swing."""
     t_ns, t, stance, swing, expected, measured = _points(4)

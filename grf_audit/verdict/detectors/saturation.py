@@ -45,18 +45,16 @@ class SaturationDetector(Detector):
         ok = np.isfinite(m)
         if ok.sum() < 50:
             return []
-        out = []
         margin = self.margin * ch.load_scale
         swing_floor, stance_floor = channel_floors(ch, self.floors, ctx.model)
         pile_up = self.pile_up(int(ok.sum()))
+        sides: dict[float, _Side] = {}
         for sign in (1.0, -1.0):
             # sign * m and its comparisons, one sign at a time (-x is exact: v == level is m == -level).
             loaded = ok & (sign * m > self.min_load * ch.load_scale)
             if loaded.sum() < 20:
                 continue
             level, repeats = _most_repeated(sign * m[loaded])
-            if repeats < pile_up:
-                continue  # no pile-up, no clip
             at = loaded & (m == sign * level)
             v_e = sign * ch.expected
             beyond = at & (v_e > level + margin)
@@ -67,18 +65,55 @@ class SaturationDetector(Detector):
                 (ch.swing & (v_e < level - swing_floor)) | (ch.stance & (v_e < level - stance_floor))
             )
             del v_e
-            flat_top = _runs(at) >= self.min_flat_runs and _never_beyond(sign * m, at, level)
-            enough = flat_top or beyond.sum() >= self.min_beyond_share * repeats
-            if enough and below.sum() < beyond.sum():
-                idx = np.flatnonzero(at)
-                text = f"{ch.sensor}.{ch.channel} clips at {sign * level:.4g} {ch.unit}"
-                t0, t1 = int(ch.t_ns[idx[0]]), int(ch.t_ns[idx[-1]])
-                out.append(finding(ch, ctx, FindingType.SATURATION, t0, t1, sign * level, ch.unit, 0.9, text))
+            sides[sign] = _Side(sign, level, at, int(beyond.sum()), int(below.sum()))
+        clipped = [sign for sign, side in sides.items() if self._clips(m, [side], pile_up)]
+        both = list(sides.values())
+        # A range symmetric about zero clips a tipping torque at both of its ends, at one |level|: the two ends'
+        # readings are one clip's evidence (one finding, consolidate._one_clip), pooled where one end's alone
+        # is too little.
+        if len(both) == 2 and both[0].level == both[1].level and self._clips(m, both, pile_up):
+            clipped = list(sides)
+        out = []
+        for sign in clipped:
+            side = sides[sign]
+            idx = np.flatnonzero(side.at)
+            text = f"{ch.sensor}.{ch.channel} clips at {sign * side.level:.4g} {ch.unit}"
+            t0, t1 = int(ch.t_ns[idx[0]]), int(ch.t_ns[idx[-1]])
+            out.append(
+                finding(ch, ctx, FindingType.SATURATION, t0, t1, sign * side.level, ch.unit, 0.9, text)
+            )
         return out
+
+    def _clips(self, m: F64, sides: list[_Side], pile_up: float) -> bool:
+        """Whether the readings at the level of ``sides`` (one sign, or both ends of a symmetric range) are a
+        clip: a pile-up, the estimate beyond the level on ``min_beyond_share`` of them or a flat top, and the
+        estimate beyond it more often than it is observed below it."""
+        at = np.logical_or.reduce([s.at for s in sides])
+        repeats = int(at.sum())
+        if repeats < pile_up:
+            return False  # no pile-up, no clip
+        beyond, below = sum(s.beyond for s in sides), sum(s.below for s in sides)
+        # One end: its sign's readings; both ends pooled: |m| (a symmetric range), against the one level.
+        v = sides[0].sign * m if len(sides) == 1 else np.abs(m)
+        flat_top = _runs(at) >= self.min_flat_runs and _never_beyond(v, at, sides[0].level)
+        enough = flat_top or beyond >= self.min_beyond_share * repeats
+        return enough and below < beyond
 
     def pile_up(self, n_finite: int) -> float:
         """How many readings at one value make a pile-up, among ``n_finite`` finite ones."""
         return max(self.min_repeats, self.min_repeat_share * n_finite)
+
+
+@dataclass(frozen=True)
+class _Side:
+    """One sign's candidate clip: its level (positive, in the sign's direction), the readings at it, and of
+    those how many the estimate goes beyond by the margin and how many it observes below by the floor."""
+
+    sign: float  # +1 or -1
+    level: float
+    at: np.ndarray
+    beyond: int
+    below: int
 
 
 def _never_beyond(v: F64, at: np.ndarray, level: float) -> bool:
