@@ -23,6 +23,7 @@ from grf_audit.types import TrialLog
 from grf_audit.verdict.calibration import ChannelCalibration, MassConsistency, calibrate_trial
 from grf_audit.verdict.consolidate import detect_all
 from grf_audit.verdict.crosscheck import add_cross_check, cross_check, drop_estimate_errors
+from grf_audit.verdict.crossgain import cross_check_gains
 from grf_audit.verdict.crosslag import cross_check_lags
 from grf_audit.verdict.crosstalk import crosstalk_findings, explain_by_crosstalk
 from grf_audit.verdict.findings import DetectionContext, Finding
@@ -116,6 +117,9 @@ def judge(
     findings = drop_estimate_errors(findings, est, config, ctx, matching)
     release_memory()
     findings = add_cross_check(findings, cross_check(est, config, ctx, findings, matching))
+    # A pressure point's gain, the array against its foot's F/T sensor on every frame (crossgain.py): beside a
+    # low-passed F/T sensor and slow encoders neither the estimate nor the array's sum tells it.
+    findings = add_cross_check(findings, cross_check_gains(est, config, ctx, findings, matching))
     # A pressure point's or an F/T channel's lag, one of a foot's two sensors against the other, on every frame
     # (crosslag.py): beside 100-200 Hz encoders the estimate-based search has too few single-support frames to
     # judge it.
