@@ -175,23 +175,18 @@ class PairGainCheck:
         n_seg = len(segs)
         winner = np.full(n_seg, -1)
         flagged = np.zeros(n_seg, dtype=bool)
-        judged = np.zeros(n_seg, dtype=bool)
         margin = np.zeros(n_seg)
         floor = self.min_removed_share**2
         for s, sg in enumerate(segs):
             if sg is None:
                 continue
-            # A segment whose two sides agree within what a gain must remove says nothing: it neither flags nor
-            # breaks a run.
-            judged[s] = sg.sse0 > floor
             order = np.argsort(sg.removed)[::-1]
             h, second = int(order[0]), float(sg.removed[order[1]])
             best = float(sg.removed[h])
             winner[s] = h
             left, left_second = max(sg.sse0 - best, 0.0), max(sg.sse0 - second, 0.0)
             flagged[s] = (
-                judged[s]
-                and h < k
+                h < k
                 and best >= self.min_share * sg.sse0
                 and left <= self.max_left_ratio * left_second
                 and best >= floor
@@ -202,25 +197,20 @@ class PairGainCheck:
                 self.max_left_ratio * left_second / max(left, 1e-300),
                 np.sqrt(max(best, 0.0)) / self.min_removed_share,
             )
-        have = np.flatnonzero(judged)
         out = []
         for j in range(k):
             mine = flagged & (winner == j)
-            # Runs of flagged segments among the judged ones, as segment ranges, joined where the segments
-            # between them are improved by the gain the joined run fits.
-            spans = [(int(have[r0]), int(have[r1 - 1])) for r0, r1 in runs(mine[have])]
+            # Runs of flagged segments, as segment ranges, joined across the segments between them that the
+            # joined run's gain improves or cannot show on (``_says``).
             joined: list[tuple[int, int]] = []
-            for a, b in spans:
+            for r0, r1 in runs(mine):
                 if joined:
-                    pa, _ = joined[-1]
-                    c = self._fit(segs, pa, b, j, mine)
-                    if all(
-                        sg is None or not judged[s] or float(np.sum(self._improvement(sg, j, c))) > 0.0
-                        for s, sg in enumerate(segs[joined[-1][1] + 1 : a], start=joined[-1][1] + 1)
-                    ):
-                        joined[-1] = (pa, b)
+                    pa, pb = joined[-1]
+                    c = self._fit(segs, pa, r1 - 1, j, mine)
+                    if all(self._says(sg, j, c) != -1 for sg in segs[pb + 1 : r0]):
+                        joined[-1] = (pa, r1 - 1)
                         continue
-                joined.append((a, b))
+                joined.append((r0, r1 - 1))
             for s0, s1 in joined:
                 if int(mine[s0 : s1 + 1].sum()) < self.min_segments:
                     continue
@@ -233,11 +223,19 @@ class PairGainCheck:
                 e0, e1 = max(0, s0 - self.edge_segments), min(n_seg - 1, s1 + self.edge_segments)
                 i0 = self._place(segs, e0, s0, j, c, data, onset=True)
                 i1 = self._place(segs, s1, e1, j, c, data, onset=False)
-                if not judged[s1 + 1 :].any():
-                    i1 = t_ns.size - 1  # nothing judged after it: not seen to end
+                if all(self._says(sg, j, c) == 0 for sg in segs[s1 + 1 :]):
+                    i1 = t_ns.size - 1  # nothing after it could show the gain: not seen to end
                 confidence = float(np.clip(np.median(margin[s0 : s1 + 1][mine[s0 : s1 + 1]]) / 2.0, 0.0, 1.0))
                 out.append((j, c, i0, max(i1, i0), round(confidence, 3)))
         return out
+
+    def _says(self, sg: _Segment | None, j: int, c: float) -> int:
+        """What segment ``sg`` says of point j's gain c: 0 nothing (no frames, or the gain would move its
+        mismatch by less than what a flagged segment must remove: the point is barely loaded there), 1 that
+        it is there (the gain lowers the segment's mismatch), -1 that it is not."""
+        if sg is None or c * c * float(np.sum(sg.x[j] * sg.x[j])) / sg.rows.size < self.min_removed_share**2:
+            return 0
+        return 1 if float(np.sum(self._improvement(sg, j, c))) > 0.0 else -1
 
     @staticmethod
     def _fit(segs: list[_Segment | None], s0: int, s1: int, j: int, mine: np.ndarray) -> float:
