@@ -116,10 +116,12 @@ def judge(
     findings = explain_by_crosstalk(findings, crosstalk_findings(channels, ctx), ctx.to_s(ctx.end_ns))
     findings = drop_estimate_errors(findings, est, config, ctx, matching)
     release_memory()
-    findings = add_cross_check(findings, cross_check(est, config, ctx, findings, matching))
     # A pressure point's gain, the array against its foot's F/T sensor on every frame (crossgain.py): beside a
-    # low-passed F/T sensor and slow encoders neither the estimate nor the array's sum tells it.
+    # low-passed F/T sensor and slow encoders neither the estimate nor the array's sum tells it. Before the
+    # sum's cross-check, which it explains: the sum alone cannot say which point, and where the estimate does
+    # not side with either sensor it blames both.
     findings = add_cross_check(findings, cross_check_gains(est, config, ctx, findings, matching))
+    findings = add_cross_check(findings, cross_check(est, config, ctx, findings, matching))
     # A pressure point's or an F/T channel's lag, one of a foot's two sensors against the other, on every frame
     # (crosslag.py): beside 100-200 Hz encoders the estimate-based search has too few single-support frames to
     # judge it.
