@@ -22,8 +22,12 @@ most ``max_left_ratio`` of what the next-best hypothesis leaves (the point is to
 is at least ``min_removed_share`` of the body weight (RMS over the three normalised components). Runs of one
 point's flagged segments are joined across segments that the run's own gain still improves (a step where the
 point carries little load, or where another point's share passes for it), and a run of ``min_segments``
-flagged segments is one finding, its factor g = 1 / (1 − c) with c fitted over
-the run, its ends placed frame by frame where the fit starts and stops removing mismatch.
+flagged segments is one finding, its factor g = 1 / (1 − c) with c fitted over the run's flagged segments,
+each end placed frame by frame (``_best_split``) within ``edge_segments`` of the run; a run after which no
+segment could show the gain lasts to the end of the trial.
+On the simulator's 14 healthy recordings of each profile (308 foot-segments each) the best point removes at
+most 0.13 (ideal), 0.58 (real) and 0.51 (icub) of the mismatch and at most 0.1, 0.9 and 1.4 % of the body
+weight, no segment passing all three gates; a ×1.3 or ×0.7 point removes 0.6-0.97 of it and 2.4-8 %.
 """
 
 from __future__ import annotations
