@@ -255,3 +255,75 @@ def test_a_trend_is_told_from_a_constant_beside_the_share_of_the_load_the_estima
         constant = np.where(t >= 3.0, 40.0, 0.0) + missed + rng.normal(0, 3.0, t.size)
         assert _trend_explains(ch, rows, int(t_ns[rows[0]]), floors, ramp[rows])
         assert not _trend_explains(ch, rows, int(t_ns[rows[0]]), floors, constant[rows])
+
+
+def _lowpassed_gait(seed: int, lag_s: float = 0.02, payload: float = 0.03):
+    """A 3 Hz low-passed Fz (a real robot's sole estimate): the sensor unloads ``lag_s`` after the estimate
+    says so (its contact instants are not observed) and carries a payload the model lacks in stance
+    (``payload`` of the body weight); swing is judged from 0.14 s after the estimate's lift-off, where the
+    filter still carries some 30 N of the unloading it saw late. Returns the gait and the filtered series."""
+    from grf_audit.verdict.response import lowpass
+
+    t_ns, t, stance, _, expected, _ = _gait(seed)
+    phase = (t % 0.8) / 0.8
+    late = ((t - lag_s) % 0.8) / 0.8
+    load = np.where(late < 0.625, WEIGHT * (1 + 0.15 * np.sin(2 * np.pi * late / 0.625)), 0.0)
+    load = load + np.where(phase < 0.625, payload * WEIGHT, 0.0)
+    swing = (phase > 0.8) & (phase < 0.95)
+    return t_ns, t, stance, swing, lowpass(t_ns, expected, 3.0), load, lambda x: lowpass(t_ns, x, 3.0)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_a_drift_that_ends_on_a_lowpassed_reading_is_a_ramp_from_its_onset(seed):
+    # A 22 N/s drift from 3 s to 6.5 s (then back to zero, as the simulator injects one that ends). Each
+    # swing's first frames carry the unloading the filter saw late; weighed as settled swing frames they
+    # pulled the ramp's line (18.9 N/s from 2.0 s), on the iCub profile to a bias.
+    t_ns, t, stance, swing, expected, load, filt = _lowpassed_gait(seed)
+    rng = np.random.default_rng(seed)
+    ramp = np.where((t >= 3.0) & (t < 6.5), 22.0 * (t - 3.0), 0.0)
+    measured = filt(load + ramp) + rng.normal(0, 0.5, t.size)
+    ch = dataclasses.replace(
+        _channel(t_ns, stance, swing, expected, measured), bandwidth_hz=3.0, floor_scale=(1.0, 2.0)
+    )
+    found = [f for f in detect_all([ch], _ctx(t_ns)) if f.channel == "fz"]
+    assert [f.type for f in found] == ["drift"], [(f.type, f.start_s, f.magnitude) for f in found]
+    (f,) = found
+    assert f.magnitude == pytest.approx(22.0, rel=0.05)
+    assert abs(f.start_s - 3.0) < 0.5 and f.end_s is not None and abs(f.end_s - 6.5) < 0.3
+
+
+def test_what_a_lowpassed_reading_carries_from_undetermined_frames_is_its_free_response():
+    # The residual a first-order filter leaves after a mismatch seen only on undetermined frames is the free
+    # response from its value at the last of them: what _carried_mismatch gives (a raw reading carries none),
+    # within the response's own tail at the end of each stretch, which it takes for a fault's level (3 %).
+    from grf_audit.verdict.detectors.offset import _carried_mismatch
+    from grf_audit.verdict.response import lowpass
+
+    t_ns, t, stance, swing, expected, _ = _gait(3)
+    undetermined = ~(stance | swing)
+    mismatch = np.where(undetermined, 200.0, 0.0)
+    ch = dataclasses.replace(
+        _channel(t_ns, stance, swing, expected, expected + lowpass(t_ns, mismatch, 3.0)), bandwidth_hz=3.0
+    )
+    rows = np.flatnonzero((swing | stance) & (t >= 2.0))
+    carried = _carried_mismatch(ch, rows)
+    np.testing.assert_allclose(carried, ch.residual[rows], rtol=0.05, atol=0.5)
+    assert not _carried_mismatch(dataclasses.replace(ch, bandwidth_hz=None), rows).any()
+
+
+def test_a_growing_offset_is_flagged_from_the_windows_beyond_the_floor_that_lead_to_its_threshold():
+    # Hysteresis: a drift stands out of a trial's window-to-window spread only in its last windows; the
+    # successive windows of its view beyond the trust floor and of its sign before them are its beginning (a
+    # 3 Hz My drift beside 100 Hz encoders: swing windows -2.7 and -6.7 N*m, floor 1.9, threshold 4.3). A
+    # window beyond the floor alone, or one of the other sign, is not carried.
+    from grf_audit.verdict.detectors.offset import OffsetDetector, _View
+
+    rng = np.random.default_rng(5)
+    stat = rng.normal(0.0, 0.7, 22)
+    stat[[4, 5]] = [-2.4, 0.1]  # beyond the floor alone: healthy spread
+    stat[[12, 14, 15]] = [2.5, -2.7, -6.7]  # a window of the other sign, then the drift's two
+    stat[[13]] = np.nan  # a window the view does not judge
+    view = _View(np.ones(1, dtype=bool), 1.9)
+    flagged, thrs, _ = OffsetDetector()._flag([stat], [view], stat.size)
+    assert thrs[0] > 2.7  # the spread alone leaves the drift's first window below the threshold
+    assert sorted(np.flatnonzero(flagged)) == [14, 15]

@@ -25,6 +25,9 @@ from grf_audit.verdict.floors import CROSS_CHECK_KIND, FLOORS, TrustFloors, chan
 from grf_audit.verdict.residuals import FRAME_BLOCK, ChannelResidual
 
 Rows = NDArray[np.intp]
+# Time constants of a low-passed reading's filter read before a run's first frame to follow what its memory
+# carries into the run (exp(-10): under 1e-4 of it is left out; 0.53 s at 3 Hz).
+MEMORY_TIME_CONSTANTS = 10.0
 Mask = NDArray[np.bool_]
 WinIndex = NDArray[np.int32]  # each frame's window
 
@@ -47,7 +50,8 @@ class OffsetDetector(Detector):
     (the onset of a bias) does not inflate it, and only between windows outside runs beyond the trust floor and
     not flagged: the spread is re-estimated without the flagged windows until the set stops growing (a fault
     that changes from window to window, a scale error under a changing load, would otherwise pass for the
-    trial's healthy spread).
+    trial's healthy spread). A window beyond its threshold also flags the successive windows of its view
+    beyond the trust floor and of its sign around it (hysteresis: a drift is beyond the spread only at its end).
     Flagged windows are merged; the interval's residual is then explained by the best of three models: a
     constant (bias), a constant plus a linear trend (drift), or a multiple of the expected value (gain). A
     non-constant model must halve the squared error to be chosen; a drift, the error left beside the share of
@@ -149,6 +153,15 @@ class OffsetDetector(Detector):
             if (grown == flagged).all():
                 break
             flagged = grown
+        # Hysteresis: a view's window beyond its threshold carries the same view's successive windows beyond
+        # the trust floor, of its sign, around it (``_excursions``). A fault that grows (a drift) stands out of
+        # the trial's spread only in its last windows; those before it, beyond the floor and of the same sign,
+        # are its beginning, not the healthy spread (a -2.6 N*m/s My drift on a 3 Hz sensor beside 100 Hz
+        # encoders: swing windows -2.7 and -6.7 N*m, floor 1.9, threshold 4.3: one window, no finding).
+        for v, st, thr in zip(views, stats, thrs, strict=True):
+            for run in _excursion_runs(st, v.floor):
+                if (np.abs(st[run]) > thr).any():
+                    flagged[run] = True
         return flagged, thrs, ratio
 
     def _spread(self, stat: F64, use: Mask) -> float:
@@ -338,6 +351,14 @@ def _window_stat(view: _View, r: F64, e: F64, win: WinIndex, n_win: int) -> F64:
     return grouped_median(r[valid], win[valid], n_win, 10)
 
 
+def _excursion_runs(stat: F64, floor: float) -> list[Rows]:
+    """The windows of each run of at least two successive judged windows beyond the trust floor, all of one
+    sign (``_excursions``), one array per run."""
+    have = np.flatnonzero(np.isfinite(stat))
+    side = np.sign(stat[have]) * (np.abs(stat[have]) > floor)
+    return [have[i0:i1] for sgn in (1.0, -1.0) for i0, i1 in runs(side == sgn) if i1 - i0 >= 2]
+
+
 def _excursions(stat: F64, floor: float) -> Mask:
     """WinIndex in a run of at least two successive judged windows beyond the trust floor, all of one sign.
 
@@ -345,13 +366,9 @@ def _excursions(stat: F64, floor: float) -> Mask:
     steps from window to window and would otherwise inflate the spread that is to reveal it. An isolated
     window beyond the floor (an estimate's bad moment) stays in the spread.
     """
-    have = np.flatnonzero(np.isfinite(stat))
-    side = np.sign(stat[have]) * (np.abs(stat[have]) > floor)
     out = np.zeros(stat.shape, dtype=bool)
-    for sgn in (1.0, -1.0):
-        for i0, i1 in runs(side == sgn):
-            if i1 - i0 >= 2:
-                out[have[i0:i1]] = True
+    for run in _excursion_runs(stat, floor):
+        out[run] = True
     return out
 
 
@@ -439,12 +456,52 @@ def _phase_weights(ch: ChannelResidual, rows: Rows, floors: tuple[float, float])
     Each residual counts as far as the estimate vouches for it. Swing is exact (the ground wrench is zero
     there), single-support stance carries the estimate's error, on a real robot's trial several times the
     simulator's (its floor scaled to it): unweighted, the stance frames' scatter fills the squared errors of
-    every model alike, and a ramp that swing shows plainly looks no better than a constant."""
+    every model alike, and a ramp that swing shows plainly looks no better than a constant. A low-passed
+    reading's frames also carry what its filter remembers of the undetermined frames before them (double
+    support, contact changes; ``_carried_mismatch``), which adds to their variance: unweighted, the first
+    frames of each swing after a stance, tens of N beside a 17 N floor on a 3 Hz Fz, weigh as much as the
+    settled ones, and a 22 N/s Fz drift whose settled swing frames follow its ramp was read as a bias
+    (`icub`, 3.3 s of it on a fast gait)."""
     swing = ch.swing[rows]
     var = np.full(rows.shape, max(floors[1], 1e-12) ** 2)
     var[swing] = max(floors[0], 1e-12) ** 2
+    var += np.square(_carried_mismatch(ch, rows))
     w = 1.0 / var
     return w / float(np.mean(w))
+
+
+def _carried_mismatch(ch: ChannelResidual, rows: Rows) -> F64:
+    """Per frame of ``rows`` (ascending), the part of a low-passed reading's residual that its filter carries
+    over from the frames before it where the foot's wrench is not determined (neither swing nor single-support
+    stance), in the channel's unit; 0 for a reading without a low-pass.
+
+    There the estimate's split of the load between the feet and its contact instants are not observed, and the
+    mismatch they leave decays through the sensor's filter into the first frames of the next swing or stance:
+    on a 3 Hz Fz beside 100 Hz encoders, 65 N, 6 % of the body weight, at the first swing frame, still 10 N
+    0.1 s later. A first-order filter's state is its output: what it carries is the free response from the
+    last undetermined frame j, d exp(-2 pi f_c (t - t_j)), d the residual there less the residual at the end
+    of the stretch of determined frames that follows (where that response has decayed most; a fault's own
+    level, in both, is no carried mismatch). Frames from ``MEMORY_TIME_CONSTANTS`` time constants before the
+    first one are read, and none after the last."""
+    if ch.bandwidth_hz is None or rows.size == 0:
+        return np.zeros(rows.shape)
+    rate = 2.0 * np.pi * ch.bandwidth_hz  # 1 / the time constant, 1/s
+    a = int(np.searchsorted(ch.t_ns, ch.t_ns[rows[0]] - int(MEMORY_TIME_CONSTANTS / rate * 1e9), side="left"))
+    b = int(rows[-1]) + 1
+    r = ch.residual[a:b]
+    undetermined = ~(ch.swing[a:b] | ch.stance[a:b]) | ~np.isfinite(r)
+    k = np.arange(b - a)
+    # Each frame's last undetermined frame at or before it (-1: none in the span), and the last frame of its
+    # stretch of determined frames (the one before the next undetermined frame, or the span's last).
+    last = np.maximum.accumulate(np.where(undetermined, k, -1))
+    nxt = np.minimum.accumulate(np.where(undetermined, k, b - a)[::-1])[::-1]
+    at = rows - a
+    j, end = last[at], nxt[at] - 1
+    seen = j >= 0
+    out = np.zeros(rows.shape)
+    d = np.nan_to_num(r[j[seen]]) - r[end[seen]]
+    out[seen] = np.abs(d) * np.exp(-rate * (ch.t_ns[rows[seen]] - ch.t_ns[a + j[seen]]) * 1e-9)
+    return out
 
 
 def _fits(
