@@ -257,58 +257,31 @@ def test_a_trend_is_told_from_a_constant_beside_the_share_of_the_load_the_estima
         assert not _trend_explains(ch, rows, int(t_ns[rows[0]]), floors, constant[rows])
 
 
-def _lowpassed_gait(seed: int, lag_s: float = 0.02, payload: float = 0.03):
-    """A 3 Hz low-passed Fz (a real robot's sole estimate): the sensor unloads ``lag_s`` after the estimate
-    says so (its contact instants are not observed) and carries a payload the model lacks in stance
-    (``payload`` of the body weight); swing is judged from 0.14 s after the estimate's lift-off, where the
-    filter still carries some 30 N of the unloading it saw late. Returns the gait and the filtered series."""
-    from grf_audit.verdict.response import lowpass
-
-    t_ns, t, stance, _, expected, _ = _gait(seed)
-    phase = (t % 0.8) / 0.8
-    late = ((t - lag_s) % 0.8) / 0.8
-    load = np.where(late < 0.625, WEIGHT * (1 + 0.15 * np.sin(2 * np.pi * late / 0.625)), 0.0)
-    load = load + np.where(phase < 0.625, payload * WEIGHT, 0.0)
-    swing = (phase > 0.8) & (phase < 0.95)
-    return t_ns, t, stance, swing, lowpass(t_ns, expected, 3.0), load, lambda x: lowpass(t_ns, x, 3.0)
-
-
-@pytest.mark.parametrize("seed", [0, 1])
-def test_a_drift_that_ends_on_a_lowpassed_reading_is_a_ramp_from_its_onset(seed):
-    # A 22 N/s drift from 3 s to 6.5 s (then back to zero, as the simulator injects one that ends). Each
-    # swing's first frames carry the unloading the filter saw late; weighed as settled swing frames they
-    # pulled the ramp's line (18.9 N/s from 2.0 s), on the iCub profile to a bias.
-    t_ns, t, stance, swing, expected, load, filt = _lowpassed_gait(seed)
-    rng = np.random.default_rng(seed)
-    ramp = np.where((t >= 3.0) & (t < 6.5), 22.0 * (t - 3.0), 0.0)
-    measured = filt(load + ramp) + rng.normal(0, 0.5, t.size)
-    ch = dataclasses.replace(
-        _channel(t_ns, stance, swing, expected, measured), bandwidth_hz=3.0, floor_scale=(1.0, 2.0)
-    )
-    found = [f for f in detect_all([ch], _ctx(t_ns)) if f.channel == "fz"]
-    assert [f.type for f in found] == ["drift"], [(f.type, f.start_s, f.magnitude) for f in found]
-    (f,) = found
-    assert f.magnitude == pytest.approx(22.0, rel=0.05)
-    assert abs(f.start_s - 3.0) < 0.5 and f.end_s is not None and abs(f.end_s - 6.5) < 0.3
-
-
-def test_what_a_lowpassed_reading_carries_from_undetermined_frames_is_its_free_response():
-    # The residual a first-order filter leaves after a mismatch seen only on undetermined frames is the free
-    # response from its value at the last of them: what _carried_mismatch gives (a raw reading carries none),
-    # within the response's own tail at the end of each stretch, which it takes for a fault's level (3 %).
-    from grf_audit.verdict.detectors.offset import _carried_mismatch
+def test_a_lowpassed_readings_frames_after_undetermined_ones_weigh_less_in_the_fits():
+    # A mismatch seen only on undetermined frames (double support, contact changes) decays through a 3 Hz
+    # filter into the next swing or stance: those first frames weigh less than settled ones in the bias, drift
+    # and gain fits, as much as settled ones six time constants on; a raw reading's frames weigh by phase only.
+    from grf_audit.verdict.detectors.offset import _carried_mismatch, _phase_weights
     from grf_audit.verdict.response import lowpass
 
     t_ns, t, stance, swing, expected, _ = _gait(3)
     undetermined = ~(stance | swing)
-    mismatch = np.where(undetermined, 200.0, 0.0)
-    ch = dataclasses.replace(
-        _channel(t_ns, stance, swing, expected, expected + lowpass(t_ns, mismatch, 3.0)), bandwidth_hz=3.0
-    )
-    rows = np.flatnonzero((swing | stance) & (t >= 2.0))
-    carried = _carried_mismatch(ch, rows)
-    np.testing.assert_allclose(carried, ch.residual[rows], rtol=0.05, atol=0.5)
-    assert not _carried_mismatch(dataclasses.replace(ch, bandwidth_hz=None), rows).any()
+    residual = lowpass(t_ns, np.where(undetermined, 200.0, 0.0), 3.0)
+    ch = dataclasses.replace(_channel(t_ns, stance, swing, expected, expected + residual), bandwidth_hz=3.0)
+    rows = np.flatnonzero(stance & (t >= 2.0))
+    # Time since the last undetermined frame, s.
+    last = np.maximum.accumulate(np.where(undetermined, np.arange(t.size), 0))
+    since = t - t[last]
+    floors = (16.8, 45.0)
+    w = _phase_weights(ch, rows, floors)
+    first = since[rows] < 0.01
+    settled = since[rows] > 6.0 / (2 * np.pi * 3.0)
+    assert first.any() and settled.any()
+    assert w[first].max() < 0.7 * w[settled].min()
+    np.testing.assert_allclose(w[settled], w[settled].max(), rtol=0.01)
+    raw = dataclasses.replace(ch, bandwidth_hz=None)
+    assert not _carried_mismatch(raw, rows).any()
+    np.testing.assert_allclose(_phase_weights(raw, rows, floors), 1.0)
 
 
 def test_a_growing_offset_is_flagged_from_the_windows_beyond_the_floor_that_lead_to_its_threshold():

@@ -23,6 +23,7 @@ from grf_audit.verdict.detectors.windows import WINDOW_S, bridge, grouped_median
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.floors import CROSS_CHECK_KIND, FLOORS, TrustFloors, channel_floors
 from grf_audit.verdict.residuals import FRAME_BLOCK, ChannelResidual
+from grf_audit.verdict.response import lowpass
 
 Rows = NDArray[np.intp]
 # Time constants of a low-passed reading's filter read before a run's first frame to follow what its memory
@@ -471,37 +472,26 @@ def _phase_weights(ch: ChannelResidual, rows: Rows, floors: tuple[float, float])
 
 
 def _carried_mismatch(ch: ChannelResidual, rows: Rows) -> F64:
-    """Per frame of ``rows`` (ascending), the part of a low-passed reading's residual that its filter carries
-    over from the frames before it where the foot's wrench is not determined (neither swing nor single-support
-    stance), in the channel's unit; 0 for a reading without a low-pass.
+    """Per frame of ``rows`` (ascending), the size of what a low-passed reading's filter carries into it from
+    the frames where the foot's wrench is not determined (neither swing nor single-support stance), in the
+    channel's unit; 0 for a reading without a low-pass.
 
     There the estimate's split of the load between the feet and its contact instants are not observed, and the
     mismatch they leave decays through the sensor's filter into the first frames of the next swing or stance:
     on a 3 Hz Fz beside 100 Hz encoders, 65 N, 6 % of the body weight, at the first swing frame, still 10 N
-    0.1 s later. A first-order filter's state is its output: what it carries is the free response from the
-    last undetermined frame j, d exp(-2 pi f_c (t - t_j)), d the residual there less the residual at the end
-    of the stretch of determined frames that follows (where that response has decayed most; a fault's own
-    level, in both, is no carried mismatch). Frames from ``MEMORY_TIME_CONSTANTS`` time constants before the
-    first one are read, and none after the last."""
+    0.1 s later. Its size is the residual's magnitude on those frames passed through the same filter, read
+    from ``MEMORY_TIME_CONSTANTS`` time constants before the first frame: of the order of what is carried, not
+    a bound (the residual there is already filtered: this rises and decays later than the free response from
+    the last undetermined frame, a third of it just after a short double support, more some time constants
+    on), and it counts a fault's own level on those frames as carried too."""
     if ch.bandwidth_hz is None or rows.size == 0:
         return np.zeros(rows.shape)
-    rate = 2.0 * np.pi * ch.bandwidth_hz  # 1 / the time constant, 1/s
-    a = int(np.searchsorted(ch.t_ns, ch.t_ns[rows[0]] - int(MEMORY_TIME_CONSTANTS / rate * 1e9), side="left"))
+    lead = int(MEMORY_TIME_CONSTANTS / (2.0 * np.pi * ch.bandwidth_hz) * 1e9)
+    a = int(np.searchsorted(ch.t_ns, ch.t_ns[rows[0]] - lead, side="left"))
     b = int(rows[-1]) + 1
-    r = ch.residual[a:b]
-    undetermined = ~(ch.swing[a:b] | ch.stance[a:b]) | ~np.isfinite(r)
-    k = np.arange(b - a)
-    # Each frame's last undetermined frame at or before it (-1: none in the span), and the last frame of its
-    # stretch of determined frames (the one before the next undetermined frame, or the span's last).
-    last = np.maximum.accumulate(np.where(undetermined, k, -1))
-    nxt = np.minimum.accumulate(np.where(undetermined, k, b - a)[::-1])[::-1]
-    at = rows - a
-    j, end = last[at], nxt[at] - 1
-    seen = j >= 0
-    out = np.zeros(rows.shape)
-    d = np.nan_to_num(r[j[seen]]) - r[end[seen]]
-    out[seen] = np.abs(d) * np.exp(-rate * (ch.t_ns[rows[seen]] - ch.t_ns[a + j[seen]]) * 1e-9)
-    return out
+    undetermined = ~(ch.swing[a:b] | ch.stance[a:b])
+    size = np.where(undetermined, np.abs(np.nan_to_num(ch.residual[a:b])), 0.0)
+    return lowpass(ch.t_ns[a:b], size, ch.bandwidth_hz)[rows - a]
 
 
 def _fits(
