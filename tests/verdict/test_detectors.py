@@ -255,3 +255,48 @@ def test_a_trend_is_told_from_a_constant_beside_the_share_of_the_load_the_estima
         constant = np.where(t >= 3.0, 40.0, 0.0) + missed + rng.normal(0, 3.0, t.size)
         assert _trend_explains(ch, rows, int(t_ns[rows[0]]), floors, ramp[rows])
         assert not _trend_explains(ch, rows, int(t_ns[rows[0]]), floors, constant[rows])
+
+
+def test_a_lowpassed_readings_frames_after_undetermined_ones_weigh_less_in_the_fits():
+    # A mismatch seen only on undetermined frames (double support, contact changes) decays through a 3 Hz
+    # filter into the next swing or stance: those first frames weigh less than settled ones in the bias, drift
+    # and gain fits, as much as settled ones six time constants on; a raw reading's frames weigh by phase only.
+    from grf_audit.verdict.detectors.offset import _carried_mismatch, _phase_weights
+    from grf_audit.verdict.response import lowpass
+
+    t_ns, t, stance, swing, expected, _ = _gait(3)
+    undetermined = ~(stance | swing)
+    residual = lowpass(t_ns, np.where(undetermined, 200.0, 0.0), 3.0)
+    ch = dataclasses.replace(_channel(t_ns, stance, swing, expected, expected + residual), bandwidth_hz=3.0)
+    rows = np.flatnonzero(stance & (t >= 2.0))
+    # Time since the last undetermined frame, s.
+    last = np.maximum.accumulate(np.where(undetermined, np.arange(t.size), 0))
+    since = t - t[last]
+    floors = (16.8, 45.0)
+    w = _phase_weights(ch, rows, floors)
+    first = since[rows] < 0.01
+    settled = since[rows] > 6.0 / (2 * np.pi * 3.0)
+    assert first.any() and settled.any()
+    assert w[first].max() < 0.7 * w[settled].min()
+    np.testing.assert_allclose(w[settled], w[settled].max(), rtol=0.01)
+    raw = dataclasses.replace(ch, bandwidth_hz=None)
+    assert not _carried_mismatch(raw, rows).any()
+    np.testing.assert_allclose(_phase_weights(raw, rows, floors), 1.0)
+
+
+def test_a_growing_offset_is_flagged_from_the_windows_beyond_the_floor_that_lead_to_its_threshold():
+    # Hysteresis: a drift stands out of a trial's window-to-window spread only in its last windows; the
+    # successive windows of its view beyond the trust floor and of its sign before them are its beginning (a
+    # 3 Hz My drift beside 100 Hz encoders: swing windows -2.7 and -6.7 N*m, floor 1.9, threshold 4.3). A
+    # window beyond the floor alone, or one of the other sign, is not carried.
+    from grf_audit.verdict.detectors.offset import OffsetDetector, _View
+
+    rng = np.random.default_rng(5)
+    stat = rng.normal(0.0, 0.7, 22)
+    stat[[4, 5]] = [-2.4, 0.1]  # beyond the floor alone: healthy spread
+    stat[[12, 14, 15]] = [2.5, -2.7, -6.7]  # a window of the other sign, then the drift's two
+    stat[[13]] = np.nan  # a window the view does not judge
+    view = _View(np.ones(1, dtype=bool), 1.9)
+    flagged, thrs, _ = OffsetDetector()._flag([stat], [view], stat.size)
+    assert thrs[0] > 2.7  # the spread alone leaves the drift's first window below the threshold
+    assert sorted(np.flatnonzero(flagged)) == [14, 15]
