@@ -19,6 +19,7 @@ findings the offset detector raised on that channel over the same span are its s
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -243,6 +244,95 @@ def crosstalk_findings(channels: Sequence[ChannelResidual], ctx: DetectionContex
             out.append(_finding(fit, ctx, _first_observable_ns(shear)))
             del load, shear
     return out
+
+
+# A bias found on a shear channel is a cross-talk over its span where, on the span's observable frames, the
+# residual following the sensor's fz leaves under this share of what a constant leaves (a coupling's bias
+# reads its stance level: 0.02 of it on a simulated Fy cross-talk of 0.1 x fz, 0.52 on iCub's right Fy,
+# whose +5 N is there in swing too)...
+BIAS_AS_CROSSTALK_SSE = 0.25
+# ... and the fit of both leaves an offset within the swing floor (a coupling reads nothing in swing).
+
+
+def biases_as_crosstalk(
+    findings: Sequence[Finding],
+    crosstalk: Sequence[Finding],
+    channels: Sequence[ChannelResidual],
+    ctx: DetectionContext,
+) -> list[Finding]:
+    """Cross-talk findings for the F/T shear channels' bias findings that are one (module docstring), over
+    the bias's span: a coupling whose span the trial-wide search cannot place (an end with less than
+    MIN_ONSET_S of observable frames after it: a fast gait's Fy coupling that ends 2.7 s before the trial
+    does, beside 100 Hz encoders) reads as a bias of its stance level, where the swing frames read nothing.
+    The coefficient and its interval come from the regression of the module docstring over the whole trial
+    with that span. Biases that one of the ``crosstalk`` findings already overlaps are left to
+    ``explain_by_crosstalk``."""
+    biases = [
+        f
+        for f in findings
+        if f.type == FindingType.BIAS
+        and f.channel in SHEAR_CHANNELS
+        and not overlaps_any(f, [c for c in crosstalk if (c.sensor, c.channel) == (f.sensor, f.channel)])
+    ]
+    if not biases:
+        return []
+    where = {(ch.sensor, ch.channel): i for i, ch in enumerate(channels) if ch.kind == "force_torque"}
+    out = []
+    for f in biases:
+        if (f.sensor, f.channel) not in where or (f.sensor, LOAD_CHANNEL) not in where:
+            continue
+        shear, load = channels[where[(f.sensor, f.channel)]], channels[where[(f.sensor, LOAD_CHANNEL)]]
+        onset_ns = ctx.start_ns + int(round(f.start_s * 1e9))
+        end_ns = None if f.end_s is None else ctx.start_ns + int(round(f.end_s * 1e9))
+        if not _follows_load(shear, load, onset_ns, end_ns, channel_floors(shear, FLOORS, ctx.model)[0]):
+            continue
+        fit = _fit_over(shear, load, onset_ns, end_ns)
+        if fit is None or not fit.significant or abs(fit.coefficient) < CROSSTALK_MIN:
+            continue
+        c = _finding(fit, ctx, _first_observable_ns(shear))
+        out.append(dataclasses.replace(c, start_s=f.start_s, end_s=f.end_s))
+    return out
+
+
+def _follows_load(
+    shear: ChannelResidual, load: ChannelResidual, onset_ns: int, end_ns: int | None, swing_floor: float
+) -> bool:
+    """Whether over [onset_ns, end_ns) the shear residual follows fz (BIAS_AS_CROSSTALK_SSE) with no offset
+    beyond ``swing_floor``."""
+    end = end_ns if end_ns is not None else int(shear.t_ns[-1]) + 1
+    use = (shear.swing | shear.stance) & (shear.t_ns >= onset_ns) & (shear.t_ns < end)
+    use &= np.isfinite(shear.residual) & np.isfinite(load.measured)
+    if np.count_nonzero(use & shear.swing) < 10 or np.count_nonzero(use & shear.stance) < 10:
+        return False  # the contrast needs both
+    y, fz = shear.residual[use], load.measured[use]
+    sse_bias = float(np.sum((y - y.mean()) ** 2))
+    sse_load = float(np.sum((y - fz * (fz @ y) / (fz @ fz)) ** 2))
+    both, *_ = np.linalg.lstsq(np.column_stack([np.ones(y.size), fz]), y, rcond=None)
+    return sse_load < BIAS_AS_CROSSTALK_SSE * sse_bias and abs(float(both[0])) < swing_floor
+
+
+def _fit_over(
+    ch: ChannelResidual, load: ChannelResidual, onset_ns: int, end_ns: int | None
+) -> CrosstalkFit | None:
+    """``fit_crosstalk``'s regression with its span given."""
+    use = (ch.swing | ch.stance) & np.isfinite(ch.residual) & np.isfinite(load.measured)
+    use &= np.isfinite(ch.expected)
+    idx = np.flatnonzero(use)
+    if idx.size < MIN_FRAMES:
+        return None
+    t_ns = ch.t_ns[idx]
+    y, e, fz = ch.residual[idx], ch.expected[idx], load.measured[idx]
+    during = ((t_ns >= onset_ns) & (t_ns < (end_ns if end_ns is not None else t_ns[-1] + 1))).astype(
+        np.float64
+    )
+    x = np.column_stack([np.ones(idx.size), e, during, fz * during])
+    coef, half = _regression95(x, y, (t_ns - t_ns[0]) * 1e-9)
+    if not np.all(np.isfinite(coef)):
+        return None
+    return CrosstalkFit(
+        ch.sensor, ch.channel, float(coef[-1]), float(half[-1]) + ORIENTATION_COUPLING, float(coef[0]),
+        float(half[0]), 1.0 + float(coef[1]), int(onset_ns), int(idx.size), end_ns,
+    )  # fmt: skip
 
 
 def _load_following_error(fit: CrosstalkFit, shear: ChannelResidual, load: ChannelResidual) -> float:

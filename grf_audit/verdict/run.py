@@ -25,7 +25,7 @@ from grf_audit.verdict.consolidate import detect_all
 from grf_audit.verdict.crosscheck import add_cross_check, cross_check, drop_estimate_errors
 from grf_audit.verdict.crossgain import cross_check_gains
 from grf_audit.verdict.crosslag import cross_check_lags
-from grf_audit.verdict.crosstalk import crosstalk_findings, explain_by_crosstalk
+from grf_audit.verdict.crosstalk import biases_as_crosstalk, crosstalk_findings, explain_by_crosstalk
 from grf_audit.verdict.findings import DetectionContext, Finding
 from grf_audit.verdict.matched import MappedChannels, Matching, match_sensors
 from grf_audit.verdict.residuals import ChannelResidual, EstimateArrays, claimed_accuracy
@@ -113,7 +113,9 @@ def judge(
     else:
         findings = first
     release_memory()
-    findings = explain_by_crosstalk(findings, crosstalk_findings(channels, ctx), ctx.to_s(ctx.end_ns))
+    crosstalk = crosstalk_findings(channels, ctx)
+    crosstalk += biases_as_crosstalk(findings, crosstalk, channels, ctx)
+    findings = explain_by_crosstalk(findings, crosstalk, ctx.to_s(ctx.end_ns))
     findings = drop_estimate_errors(findings, est, config, ctx, matching)
     release_memory()
     # A pressure point's gain, the array against its foot's F/T sensor on every frame (crossgain.py): beside a

@@ -5,7 +5,13 @@ channel's own load) by the swing/stance contrast."""
 import numpy as np
 import pytest
 
-from grf_audit.verdict.crosstalk import CROSSTALK_MIN, crosstalk_findings, explain_by_crosstalk, fit_crosstalk
+from grf_audit.verdict.crosstalk import (
+    CROSSTALK_MIN,
+    biases_as_crosstalk,
+    crosstalk_findings,
+    explain_by_crosstalk,
+    fit_crosstalk,
+)
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.residuals import ChannelResidual
 
@@ -158,3 +164,38 @@ def test_an_onset_after_a_standing_start_is_split_off():
     assert fit is not None and fit.significant
     assert fit.coefficient == pytest.approx(-0.1, abs=0.01)
     assert (fit.onset_ns - t_ns[0]) * 1e-9 == pytest.approx(3.0, abs=0.5)
+
+
+def _late_coupling(kind: str):
+    """A shear channel whose error over 12.6-14.9 s of 16 s is a coupling to fz (kind "crosstalk") or a
+    constant (kind "bias"), and the bias finding the offset detector reads there."""
+    t_ns, t, stance, swing, fz, fx_e, err = _gait(5)
+    on = (t >= 12.6) & (t < 14.9)
+    fault = 0.1 * fz if kind == "crosstalk" else np.full(t.size, 0.1 * WEIGHT)
+    fx, load = _channels(t_ns, stance, swing, fz, fx_e + err + np.where(on, fault, 0.0), fx_e)
+    ctx = DetectionContext(int(t_ns[0]), int(t_ns[-1]), "centroidal")
+    bias = Finding("ft_left", "fx", FindingType.BIAS, 12.9, 14.7, 0.1 * WEIGHT, "N", 0.9, "")
+    return fx, load, ctx, bias
+
+
+def test_a_bias_that_follows_the_load_over_its_span_is_a_crosstalk():
+    # A coupling that ends too near the trial's end for the trial-wide search reads as a bias of its stance
+    # level: over the bias's span the residual follows fz and the swing frames read nothing.
+    fx, load, ctx, bias = _late_coupling("crosstalk")
+    (c,) = biases_as_crosstalk([bias], [], [fx, load], ctx)
+    assert c.type == FindingType.CROSSTALK and (c.sensor, c.channel) == ("ft_left", "fx")
+    assert c.magnitude == pytest.approx(0.1, abs=0.01)
+    assert abs(c.magnitude - 0.1) <= c.ci95 + 0.005
+    assert (c.start_s, c.end_s) == (bias.start_s, bias.end_s)
+    assert explain_by_crosstalk([bias], [c], 16.0) == [c]
+
+
+def test_a_bias_present_in_swing_stays_a_bias():
+    fx, load, ctx, bias = _late_coupling("bias")
+    assert biases_as_crosstalk([bias], [], [fx, load], ctx) == []
+
+
+def test_a_bias_under_a_crosstalk_finding_is_left_to_it():
+    fx, load, ctx, bias = _late_coupling("crosstalk")
+    xt = Finding("ft_left", "fx", FindingType.CROSSTALK, 12.0, None, 0.1, "N/N", 1.0, "")
+    assert biases_as_crosstalk([bias], [xt], [fx, load], ctx) == []
