@@ -92,6 +92,10 @@ def channel_findings(
     # A stuck or saturated channel also disagrees with the estimate: report the cause, not the symptom.
     causes = [f for f in found0 if f.type in CAUSES]
     found = [f for f in found0 if f.type not in OFFSET_TYPES or not overlaps_any(f, causes)]
+    # So is a lag over a stuck, clipped or missing stretch: a flat top fits a shifted gait signal (a low-passed
+    # Mx clipped at 10 N·m, `filtered`: a 23 ms "lag" from half a second into the clip).
+    held = [f for f in causes if f.type != FindingType.DELAY]
+    found = [f for f in found if f.type != FindingType.DELAY or not overlaps_any(f, held)]
     # For the leak test between the array's points (_keep_dominant): channels with an offset finding.
     leak = ch.kind == "pressure" and any(f.type in _LEAK_RIVALS for f in found0)
     return ChannelFindings(ch.sensor, ch.channel, ch.kind, found, leak)

@@ -268,3 +268,20 @@ def test_a_lag_and_an_offset_on_one_channel_keep_the_longer_cause(offset, lag, k
     ]
     res = channel_findings(ch, _ctx(t_ns), detectors=[_Fixed(found)])
     assert [f.type for f in res.findings] == [kept]
+
+
+@pytest.mark.parametrize("cause", ["saturation", "stuck", "dropout"])
+def test_a_lag_over_a_held_or_missing_stretch_is_its_symptom(cause):
+    # A flat top fits a shifted gait signal: a low-passed Mx clipped at 10 N*m read a 23 ms lag from half a
+    # second into the clip.
+    from grf_audit.verdict.consolidate import channel_findings
+    from grf_audit.verdict.findings import Finding
+
+    t_ns, t, stance, swing, expected, measured = _gait(6)
+    ch = _channel(t_ns, stance, swing, expected, measured)
+    found = [
+        Finding(ch.sensor, ch.channel, cause, 5.9, 8.0, 1.0, "N", 0.9, cause, evidence=10.0),
+        Finding(ch.sensor, ch.channel, "delay", 6.45, None, 0.023, "s", 0.8, "delay", evidence=10.0),
+    ]
+    res = channel_findings(ch, _ctx(t_ns), detectors=[_Fixed(found)])
+    assert [f.type for f in res.findings] == [cause]

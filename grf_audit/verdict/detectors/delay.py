@@ -58,24 +58,25 @@ class DelayDetector(Detector):
     max_s: float = 0.1  # lags searched up to this
     min_s: float = 0.015  # the estimate's own timing is good to a few ms (its derivative windows span 31 ms)
     min_improvement: float = 0.3
-    # Frames a segment's stance search needs: 0.1 s of them, and never fewer than ``min_stance_frames``. At
-    # 1 kHz the duration rules (100 frames, as the gates were set); beside slower encoders the count does: at
-    # 100 Hz a segment's dozen or two stance frames fit a lag to the estimate's own error (iCub's log: torque
-    # mismatches of 1.5-5 N·m, 60-70 ms "lags" that remove 40 % of them), so there only the gate against the
-    # trial's quieter segments (below) judges them; at 200 Hz a single support's 40-55 settled frames are
-    # judged as at 1 kHz: there a healthy low-passed Fx aligns best within 0-10 ms, removing at most 11 % of
-    # the mismatch, and an 80 ms lag of it 80-85 ms, removing 96 %.
+    # Frames a segment's stance search needs. A count, not a duration: its gates were set on 1 kHz trials,
+    # and beside slower encoders a segment's fewer stance frames fit a lag to the estimate's own error (iCub's
+    # log at 100 Hz: torque mismatches of 1.5-5 N·m, 60-70 ms "lags" that remove 40 % of them; a healthy Fz of
+    # the real profile at 200 Hz aligns 55-60 ms late in every segment of 53-68 frames, 12-15 N of mismatch,
+    # above a quarter of the floor), so a raw reading's slower timeline is not judged in stance...
+    min_stance_frames: int = 100
+    # ... and a low-passed reading's segment of fewer frames, down to ``min_stance_s`` of them and
+    # ``min_stance_frames_smooth`` at least (a fast gait's single support beside 200 Hz encoders holds 20-30
+    # settled ones, a nominal one 40-55), only by the gate against the trial's quieter segments (below), its
+    # factor raised by the square root of the missing share of ``few_frames`` (x 1.41 at 20 frames). So is a
+    # segment whose settled frames are fewer than that (a 3 Hz filter beside 100 Hz encoders leaves 7-11 a
+    # single support: the icub profile, iCub's log), searched on its stance's frames past the lag reach
+    # instead: on healthy trials of the icub profile (four gaits) and on iCub's log such segments' lags stand
+    # at most 1.8 times the quieter segments' spread; a 30-50 ms lag of a low-passed Fy or My 2.8-13 times, of
+    # an Fz 2.8-3.1 at 50 ms, of an Mz 1.0-1.7 (not found). At 200 Hz a healthy low-passed Fx aligns best
+    # within 0-10 ms, removing at most 11 % of the mismatch, an 80 ms lag of it 80-85 ms, removing 96 %.
     min_stance_s: float = 0.1
-    min_stance_frames: int = 40
-    # A low-passed reading's segment with fewer stance frames than that, down to this count (a fast gait's
-    # single support beside 200 Hz encoders holds 20-30 settled ones), is judged only by the gate against the
-    # trial's quieter segments (below), its factor raised by the square root of the missing frames' share
-    # (x 1.41 at 20 frames). So is a segment whose settled frames are fewer than this count (a 3 Hz filter
-    # beside 100 Hz encoders leaves 7-11 a single support: the icub profile, iCub's log), searched on its
-    # stance's frames past the lag reach instead: on healthy trials of the icub profile (four gaits) and on
-    # iCub's log such segments' lags stand at most 1.8 times the quieter segments' spread; a 30-50 ms lag of
-    # a low-passed Fy or My 2.8-13 times, of an Fz 2.8-3.1 at 50 ms, of an Mz 1.0-1.7 (not found).
     min_stance_frames_smooth: int = 20
+    few_frames: int = 40
     # Frames a segment's settled swing search needs (low-passed readings): a duration, 0.1 s, so that a 100 Hz
     # timeline is judged as a 1 kHz one, and never fewer than ``min_frames`` (a variance of a few frames says
     # nothing).
@@ -117,8 +118,8 @@ class DelayDetector(Detector):
         dt = median_step(ch.t_ns) * 1e-9
         max_lag = max(2, int(round(self.max_s / dt)))
         min_swing = max(self.min_frames, int(round(self.min_frames_s / dt)))
-        min_stance = max(self.min_stance_frames, int(round(self.min_stance_s / dt)))
         smooth = ch.bandwidth_hz is not None  # a low-passed reading (its sensor's response, matched.py)
+        min_stance = self.min_stance_frames
         min_searched = (
             max(self.min_stance_frames_smooth, int(round(self.min_stance_s / dt))) if smooth else min_stance
         )
@@ -147,10 +148,11 @@ class DelayDetector(Detector):
         typical = np.inf
         if np.count_nonzero(stance.judged) >= self.min_typical_segments:
             typical = float(np.quantile(np.sqrt(stance.sse0[stance.judged]), self.typical_quantile))
-        few = np.maximum(1.0, min_stance / np.maximum(n_stance, 1))  # > 1: judged on fewer frames
+        few = np.maximum(1.0, self.few_frames / np.maximum(n_stance, 1))  # > 1: judged on fewer frames
+        floor_judged = (n_stance >= min_stance) & ~unsettled_seg
         mismatched = (
             np.logical_not(smooth)
-            | ((few == 1.0) & ~unsettled_seg & (stance.sse0 > (self.min_mismatch_floors * stance_floor) ** 2))
+            | (floor_judged & (stance.sse0 > (self.min_mismatch_floors * stance_floor) ** 2))
             | (stance.sse0 > few * (self.min_mismatch_typical * typical) ** 2)
         )
         flagged = stance.judged & mismatched & self._lagging(stance, dt, max_lag)
