@@ -14,7 +14,9 @@ cross-talk (least squares over window sums).
 
 A channel with significant cross-talk gets one finding that names the cause; the bias, drift or gain
 findings the offset detector raised on that channel over the same span are its symptoms and go
-(``explain_by_crosstalk``).
+(``explain_by_crosstalk``). A coupling whose span the search cannot place (an end too near the trial's end)
+reads as a bias of its stance level; such a bias is typed cross-talk from its own span where the residual
+there follows fz and shows no offset in swing (``biases_as_crosstalk``).
 """
 
 from __future__ import annotations

@@ -113,6 +113,8 @@ def judge(
     else:
         findings = first
     release_memory()
+    # Cross-talk in place of its symptoms; a shear bias that follows the load over its span is one too (a
+    # coupling whose end the trial-wide search cannot place).
     crosstalk = crosstalk_findings(channels, ctx)
     crosstalk += biases_as_crosstalk(findings, crosstalk, channels, ctx)
     findings = explain_by_crosstalk(findings, crosstalk, ctx.to_s(ctx.end_ns))
