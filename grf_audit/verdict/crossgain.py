@@ -54,11 +54,14 @@ class _Segment:
     """One segment's fit: the frames it read, its mismatch and hypotheses freed of the nuisances."""
 
     rows: I64  # frames
-    e: F64  # (n, 3) the mismatch left by the nuisance model
-    x: F64  # (h, n, 3) each hypothesis's column left by it
-    sse0: float  # mean over frames of |e|²
+    sse0: float  # mean over frames of |e|², e the mismatch left by the nuisance model
     removed: F64  # (h,) mean over frames of what each hypothesis's best c removes
     c: F64  # (h,)
+    # (h,) sums over frames of x_h · e and x_h · x_h, x_h each hypothesis's column left by the nuisance model:
+    # all that a run's fit and a segment's verdict on a given c need (not the columns themselves, which on
+    # an hour at 1 kHz would hold 0.7 GB a foot).
+    xe: F64
+    xx: F64
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -166,7 +169,7 @@ class PairGainCheck:
             xe = np.einsum("hij,ij->h", x_f, e_f)
             c_h = np.where(xx > 0, xe / np.where(xx > 0, xx, 1.0), 0.0)
             removed = c_h * xe / n
-            out.append(_Segment(rows, e_f, x_f, float(np.sum(e_f * e_f)) / n, removed, c_h))
+            out.append(_Segment(rows, float(np.sum(e_f * e_f)) / n, removed, c_h, xe, xx))
         return out
 
     def _gains(
@@ -237,24 +240,23 @@ class PairGainCheck:
         """What segment ``sg`` says of point j's gain c: 0 nothing (no frames, or the gain would move its
         mismatch by less than what a flagged segment must remove: the point is barely loaded there), 1 that
         it is there (the gain lowers the segment's mismatch), -1 that it is not."""
-        if sg is None or c * c * float(np.sum(sg.x[j] * sg.x[j])) / sg.rows.size < self.min_removed_share**2:
+        if sg is None or c * c * float(sg.xx[j]) / sg.rows.size < self.min_removed_share**2:
             return 0
-        return 1 if float(np.sum(self._improvement(sg, j, c))) > 0.0 else -1
+        return 1 if self._improvement(sg, j, c) > 0.0 else -1
 
     @staticmethod
     def _fit(segs: list[_Segment | None], s0: int, s1: int, j: int, mine: np.ndarray) -> float:
         """Point j's c fitted over the flagged segments of s0..s1 (``mine``)."""
         run = [sg for s, sg in enumerate(segs[s0 : s1 + 1], start=s0) if sg is not None and mine[s]]
-        xe = sum(float(np.sum(sg.x[j] * sg.e)) for sg in run)
-        xx = sum(float(np.sum(sg.x[j] * sg.x[j])) for sg in run)
+        xe = sum(float(sg.xe[j]) for sg in run)
+        xx = sum(float(sg.xx[j]) for sg in run)
         return xe / xx if xx > 0 else 0.0
 
     @staticmethod
-    def _improvement(sg: _Segment, j: int, c: float) -> F64:
-        """Per frame of ``sg``, how much point j's gain c lowers the squared mismatch (the segment's nuisances
-        fitted without it)."""
-        r1 = sg.e - c * sg.x[j]
-        return np.sum(sg.e * sg.e, axis=1) - np.sum(r1 * r1, axis=1)
+    def _improvement(sg: _Segment, j: int, c: float) -> float:
+        """How much point j's gain c lowers the segment's squared mismatch (its nuisances fitted without it):
+        |e|² − |e − c x_j|² = 2 c x_j·e − c² x_j·x_j, summed over its frames."""
+        return 2.0 * c * float(sg.xe[j]) - c * c * float(sg.xx[j])
 
     @staticmethod
     def _place(
