@@ -21,7 +21,6 @@ there follows fz and shows no offset in swing (``biases_as_crosstalk``).
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -288,12 +287,58 @@ def biases_as_crosstalk(
         end_ns = None if f.end_s is None else ctx.start_ns + int(round(f.end_s * 1e9))
         if not _follows_load(shear, load, onset_ns, end_ns, channel_floors(shear, FLOORS, ctx.model)[0]):
             continue
+        onset_ns, end_ns = _refine_span(shear, load, onset_ns, end_ns)
         fit = _fit_over(shear, load, onset_ns, end_ns)
         if fit is None or not fit.significant or abs(fit.coefficient) < CROSSTALK_MIN:
             continue
-        c = _finding(fit, ctx, _first_observable_ns(shear))
-        out.append(dataclasses.replace(c, start_s=f.start_s, end_s=f.end_s))
+        out.append(_finding(fit, ctx, _first_observable_ns(shear)))
     return out
+
+
+# The bias's span is the offset detector's, whose windows judge the stance level only where it exceeds the
+# floor: the coupling's onset and end are searched up to this far outside it (and a little inside), on this
+# grid.
+REFINE_OUT_S = 2.0
+REFINE_IN_S = 0.5
+REFINE_STEP_S = 0.1
+
+
+def _refine_span(
+    shear: ChannelResidual, load: ChannelResidual, onset_ns: int, end_ns: int | None
+) -> tuple[int, int | None]:
+    """The coupling's onset and end near a bias's [onset_ns, end_ns): each boundary in turn, given the other,
+    where the regression of the module docstring leaves the least squared error over the frames from
+    REFINE_OUT_S before the onset on (a boundary only within REFINE_OUT_S outside the bias's and REFINE_IN_S
+    inside it; an end past the last frame: none)."""
+    use = (shear.swing | shear.stance) & np.isfinite(shear.residual) & np.isfinite(load.measured)
+    use &= np.isfinite(shear.expected) & (shear.t_ns >= onset_ns - int((REFINE_OUT_S + 1.0) * 1e9))
+    idx = np.flatnonzero(use)
+    if idx.size < MIN_FRAMES:
+        return onset_ns, end_ns
+    t_ns = shear.t_ns[idx]
+    y, e, fz = shear.residual[idx], shear.expected[idx], load.measured[idx]
+    last = int(t_ns[-1])
+
+    def sse(t0: int, t1: int | None) -> float:
+        during = ((t_ns >= t0) & (t_ns < (t1 if t1 is not None else last + 1))).astype(np.float64)
+        x = np.column_stack([np.ones(idx.size), e, during, fz * during])
+        coef, *_ = np.linalg.lstsq(x, y, rcond=None)
+        return float(np.sum((y - x @ coef) ** 2))
+
+    def grid(t: int, before_s: float, after_s: float) -> list[int]:
+        steps = np.arange(-before_s, after_s + 1e-9, REFINE_STEP_S)
+        return [int(t + k * 1e9) for k in steps]
+
+    onsets = [t for t in grid(onset_ns, REFINE_OUT_S, REFINE_IN_S) if t >= int(t_ns[0])]
+    ends: list[int | None] = [None]
+    if end_ns is not None:
+        ends += [t for t in grid(end_ns, REFINE_IN_S, REFINE_OUT_S) if t <= last]
+    t0, t1 = onset_ns, end_ns
+    for _ in range(2):
+        t0 = min(onsets, key=lambda t: sse(t, t1))
+        valid = [t for t in ends if t is None or t > t0]
+        t1 = min(valid, key=lambda t: sse(t0, t))
+    return t0, t1
 
 
 def _follows_load(

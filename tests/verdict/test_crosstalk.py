@@ -186,7 +186,10 @@ def test_a_bias_that_follows_the_load_over_its_span_is_a_crosstalk():
     assert c.type == FindingType.CROSSTALK and (c.sensor, c.channel) == ("ft_left", "fx")
     assert c.magnitude == pytest.approx(0.1, abs=0.01)
     assert abs(c.magnitude - 0.1) <= c.ci95 + 0.005
-    assert (c.start_s, c.end_s) == (bias.start_s, bias.end_s)
+    # Its span is the coupling's, not the bias's windows' (12.9-14.7 s): from 12.6 s, and ending between the
+    # last loaded frame of the coupling (a stance ends at 14.55 s) and the next stance (15.0 s).
+    assert abs(c.start_s - 12.6) <= 0.15, c
+    assert c.end_s is not None and 14.5 <= c.end_s <= 15.05, c
     assert explain_by_crosstalk([bias], [c], 16.0) == [c]
 
 
