@@ -180,11 +180,11 @@ def _settled_stance_per_segment(ch: ChannelResidual) -> np.ndarray:
 @pytest.mark.parametrize("gait", list(SHEAR_GAITS))
 def test_a_lag_of_a_lowpassed_shear_force_beside_slow_encoders_is_found_on_short_single_supports(gait):
     ch = _shear(gait, 0.05, seed=0)
-    # Fewer settled stance frames a segment than a 1 kHz trial's gates ask for (40; at 100 Hz fewer than the
-    # 20 that a low-passed reading's segment may be judged on): judged against this trial's quieter segments
-    # instead, which the lag's mismatch stands far above, where the floor does not.
+    # Fewer settled stance frames a segment than the floor's test asks for (100; at 200 Hz under 40 too, at
+    # 100 Hz under the 20 that a low-passed reading's segment may be judged on): judged against this trial's
+    # quieter segments instead, which the lag's mismatch stands far above, where the floor does not.
     stance, settled = _settled_stance_per_segment(ch)
-    assert settled[stance > 0].max() < DelayDetector().min_stance_frames
+    assert settled[stance > 0].max() < DelayDetector().few_frames
     found = _delays(ch)
     assert len(found) == 1, [(f.start_s, f.end_s, f.magnitude) for f in found]
     assert found[0].magnitude == pytest.approx(0.05, abs=0.01)
