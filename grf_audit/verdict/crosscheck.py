@@ -19,6 +19,7 @@ from grf_audit.robot.config import RobotConfig
 from grf_audit.types import F64, I64
 from grf_audit.verdict.detectors.offset import OffsetDetector
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType, overlaps_any
+from grf_audit.verdict.footpair import sensor_pairs
 from grf_audit.verdict.matched import Matching, match_series
 from grf_audit.verdict.residuals import ChannelResidual, EstimateArrays, masks, near_change
 from grf_audit.verdict.response import NO_RESPONSE, SensorResponse
@@ -47,22 +48,16 @@ def cross_check(
     """
     out: list[Finding] = []
     weight = est.total_mass_kg * GRAVITY_M_S2
-    # Names only: a stored view's membership test would read the array.
-    ft_present, p_present = set(est.measured_ft_wrench_sole), set(est.measured_pressure)
-    for p in config.pressure_sensors:
-        fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in ft_present]
-        if fts and p.name in p_present:
-            # One foot at a time: its arrays are gone before the next foot's are read.
-            response = NO_RESPONSE if matching is None else matching.response_of(fts[0].name)
-            scale = 1.0 if matching is None else matching.scale
-            found = _cross_check_foot(
-                est, p.name, fts[0].name, p.foot, weight, ctx, known or [], response, scale
-            )
-            if any(f.sensor == p.name and f.channel == "sum" for f in found):
-                points = match_series(est.t_ns, np.asarray(est.measured_pressure[p.name]), response, 1.0)
-                names = config.feet[p.foot].point_names
-                found = [_one_point_gain(f, points, names, fts[0].name, est, ctx) for f in found]
-            out.extend(found)
+    for p, ft in sensor_pairs(est, config):
+        # One foot at a time: its arrays are gone before the next foot's are read.
+        response = NO_RESPONSE if matching is None else matching.response_of(ft.name)
+        scale = 1.0 if matching is None else matching.scale
+        found = _cross_check_foot(est, p.name, ft.name, p.foot, weight, ctx, known or [], response, scale)
+        if any(f.sensor == p.name and f.channel == "sum" for f in found):
+            points = match_series(est.t_ns, np.asarray(est.measured_pressure[p.name]), response, 1.0)
+            names = config.feet[p.foot].point_names
+            found = [_one_point_gain(f, points, names, ft.name, est, ctx) for f in found]
+        out.extend(found)
     return out
 
 
@@ -261,13 +256,7 @@ def drop_estimate_errors(
     """
     findings = _drop_impacts(findings, sensor_feet(config))
     weight = est.total_mass_kg * GRAVITY_M_S2
-    pairs = {}
-    # Names only: a stored view's membership test would read the array.
-    ft_present, p_present = set(est.measured_ft_wrench_sole), set(est.measured_pressure)
-    for p in config.pressure_sensors:
-        fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in ft_present]
-        if fts and p.name in p_present:
-            pairs[p.foot] = (p.name, fts[0].name)
+    pairs = {p.foot: (p.name, ft.name) for p, ft in sensor_pairs(est, config)}
     if not pairs:
         return findings
     ft_names = {s.name for s in config.ft_sensors}

@@ -36,14 +36,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import RobotConfig
 from grf_audit.types import F64, I64
 from grf_audit.verdict.detectors.windows import bins, runs
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType, overlaps_any
-from grf_audit.verdict.matched import Matching, match_series
+from grf_audit.verdict.footpair import foot_pairs
+from grf_audit.verdict.matched import Matching
 from grf_audit.verdict.residuals import EstimateArrays
-from grf_audit.verdict.response import NO_RESPONSE
 
 # The F/T channels a pressure array also measures (at the sole): a finding there explains the pair's mismatch.
 _PAIR_CHANNELS = ("fz", "tx", "ty", "all")
@@ -92,25 +91,14 @@ class PairGainCheck:
         out: list[Finding] = []
         if est.t_ns.size < 100:
             return out
-        weight = est.total_mass_kg * GRAVITY_M_S2
-        ft_present, p_present = set(est.measured_ft_wrench_sole), set(est.measured_pressure)
-        for p in config.pressure_sensors:
-            fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in ft_present]
-            if not fts or p.name not in p_present:
-                continue
-            ft_name, foot = fts[0].name, config.feet[p.foot]
-            response = NO_RESPONSE if matching is None else matching.response_of(ft_name)
-            pts = foot.contact_points_sole
-            to_wrench = np.column_stack([np.ones(pts.shape[0]), pts[:, 1], -pts[:, 0]])
-            norm = np.array([weight, weight * np.ptp(pts[:, 1]) / 2, weight * np.ptp(pts[:, 0]) / 2])
-            points = match_series(est.t_ns, np.asarray(est.measured_pressure[p.name]), response, 1.0)
-            ft = np.asarray(est.measured_ft_wrench_sole[ft_name])[:, 2:5] / norm
+        for pair in foot_pairs(est, config, matching):
+            p, ft_name, foot = pair.pressure, pair.ft.name, pair.foot
             explains = [
                 k
                 for k in known or []
                 if k.sensor == p.name or (k.sensor == ft_name and k.channel in _PAIR_CHANNELS)
             ]
-            for j, c, i0, i1, conf in self._gains(est.t_ns, points, to_wrench / norm, ft):
+            for j, c, i0, i1, conf in self._gains(est.t_ns, pair.points, pair.to_wrench, pair.ft_wrench):
                 g = 1.0 / (1.0 - c)
                 t0, t1 = int(est.t_ns[i0]), int(est.t_ns[i1])
                 name = foot.point_names[j]

@@ -39,14 +39,13 @@ from typing import Any
 
 import numpy as np
 
-from grf_audit.estimate.kinematics import GRAVITY_M_S2
 from grf_audit.robot.config import FT_CHANNELS, FtSensorConfig, RobotConfig
 from grf_audit.types import F64, I64
 from grf_audit.verdict.detectors.windows import bins, median_step, runs
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType, overlaps_any
-from grf_audit.verdict.matched import Matching, match_series
+from grf_audit.verdict.footpair import foot_pairs
+from grf_audit.verdict.matched import Matching
 from grf_audit.verdict.residuals import EstimateArrays
-from grf_audit.verdict.response import NO_RESPONSE
 
 # The sole components both sides give, (Fz, Mx, My), as (block, sole axis) of the F/T's reading-to-sole map
 # (``estimator.ft_channel_map``): the force block's z row, the moment block's x and y rows.
@@ -113,29 +112,17 @@ class PairLagCheck:
         out: list[Finding] = []
         if est.t_ns.size < 200:
             return out
-        weight = est.total_mass_kg * GRAVITY_M_S2
-        ft_present, p_present = set(est.measured_ft_wrench_sole), set(est.measured_pressure)
         known_delays = [k for k in known or [] if k.type == "delay"]
-        for p in config.pressure_sensors:
-            fts = [s for s in config.ft_sensors if s.foot == p.foot and s.name in ft_present]
-            if not fts or p.name not in p_present:
-                continue
-            ft_sensor, foot = fts[0], config.feet[p.foot]
-            response = NO_RESPONSE if matching is None else matching.response_of(ft_sensor.name)
+        for pair in foot_pairs(est, config, matching):
+            p, ft_sensor, foot = pair.pressure, pair.ft, pair.foot
             placement = None if sensor_in_sole is None else sensor_in_sole.get(ft_sensor.name)
             ft_channels = (None, None, None) if placement is None else lagging_channels(placement, ft_sensor)
-            pts = foot.contact_points_sole
-            # Point j's load as (Fz, Mx, My) about the sole origin, each normalised by its load scale.
-            to_wrench = np.column_stack([np.ones(pts.shape[0]), pts[:, 1], -pts[:, 0]])
-            norm = np.array([weight, weight * np.ptp(pts[:, 1]) / 2, weight * np.ptp(pts[:, 0]) / 2])
-            points = match_series(est.t_ns, np.asarray(est.measured_pressure[p.name]), response, 1.0)
-            ft = np.asarray(est.measured_ft_wrench_sole[ft_sensor.name])[:, 2:5] / norm
             step_s = median_step(est.t_ns) * 1e-9
-            for lag in self._lags(est.t_ns, points, to_wrench / norm, ft):
+            for lag in self._lags(est.t_ns, pair.points, pair.to_wrench, pair.ft_wrench):
                 t0, t1 = int(est.t_ns[lag.first]), int(est.t_ns[lag.last])
                 lag_s = round(lag.lag * step_s, 4)
                 end_s = ctx.end_s(t1, int(est.t_ns[-1]))
-                h = lag.hypothesis - pts.shape[0]
+                h = lag.hypothesis - pair.to_wrench.shape[0]
                 if h < 0:
                     sensor, channel = p.name, foot.point_names[lag.hypothesis]
                     text = (
