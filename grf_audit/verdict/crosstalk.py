@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from grf_audit.types import F64
+from grf_audit.types import F64, I64
 from grf_audit.verdict.detectors.windows import windows
 from grf_audit.verdict.findings import (
     CAUSES,
@@ -88,24 +88,49 @@ class CrosstalkFit:
 
 def fit_crosstalk(ch: ChannelResidual, load: ChannelResidual) -> CrosstalkFit | None:
     """The regression of the module docstring for shear channel ``ch`` on its sensor's ``load`` (fz)."""
+    fr = _observable(ch, load)
+    if fr is None:
+        return None
+    onset, end = _span(fr.t_ns, fr.y, fr.e, fr.fz)
+    return _fit(ch, fr, onset, end)
+
+
+@dataclass(frozen=True)
+class _Frames:
+    """The regression's frames (swing and single-support stance, where the residual, the expected value and
+    fz are finite): their stamps, the shear residual, its expected value and the sensor's fz."""
+
+    t_ns: I64
+    y: F64
+    e: F64
+    fz: F64
+
+
+def _observable(ch: ChannelResidual, load: ChannelResidual) -> _Frames | None:
+    """``ch``'s regression frames (None: fewer than MIN_FRAMES)."""
     use = (ch.swing | ch.stance) & np.isfinite(ch.residual) & np.isfinite(load.measured)
     use &= np.isfinite(ch.expected)
     idx = np.flatnonzero(use)
     if idx.size < MIN_FRAMES:
         return None
-    t_ns = ch.t_ns[idx]
-    y = ch.residual[idx]
-    e = ch.expected[idx]
-    fz = load.measured[idx]
-    onset, end = _span(t_ns, y, e, fz)
-    during = ((t_ns >= onset) & (t_ns < (end if end is not None else t_ns[-1] + 1))).astype(np.float64)
-    # The offset may step at the onset (and back at the end) too: a bias over the same span is read in swing
-    # as well, which the step takes and the load-proportional term cannot.
-    x = np.column_stack([np.ones(idx.size), e, during, fz * during])
-    if onset <= t_ns[0] and end is None:
-        x = x[:, [0, 1, 3]]
-    t_s = (t_ns - t_ns[0]) * 1e-9
-    coef, half = _regression95(x, y, t_s)
+    return _Frames(ch.t_ns[idx], ch.residual[idx], ch.expected[idx], load.measured[idx])
+
+
+def _design(fr: _Frames, onset_ns: int, end_ns: int | None) -> F64:
+    """The regressors [1, e, during, fz * during] of the frames, "during" the span [onset_ns, end_ns). The offset
+    may step at the onset (and back at the end) too: a bias over the same span is read in swing as well, which
+    the step takes and the load-proportional term cannot."""
+    last = fr.t_ns[-1] + 1
+    during = ((fr.t_ns >= onset_ns) & (fr.t_ns < (end_ns if end_ns is not None else last))).astype(np.float64)
+    return np.column_stack([np.ones(fr.t_ns.size), fr.e, during, fr.fz * during])
+
+
+def _fit(ch: ChannelResidual, fr: _Frames, onset_ns: int, end_ns: int | None) -> CrosstalkFit | None:
+    """The regression over frames ``fr`` of ``ch`` with its span given, and its 95 % intervals."""
+    x = _design(fr, onset_ns, end_ns)
+    if onset_ns <= fr.t_ns[0] and end_ns is None:
+        x = x[:, [0, 1, 3]]  # the whole trial: the step is the offset
+    coef, half = _regression95(x, fr.y, (fr.t_ns - fr.t_ns[0]) * 1e-9)
     if not np.all(np.isfinite(coef)):
         return None
     return CrosstalkFit(
@@ -116,9 +141,9 @@ def fit_crosstalk(ch: ChannelResidual, load: ChannelResidual) -> CrosstalkFit | 
         float(coef[0]),
         float(half[0]),
         1.0 + float(coef[1]),
-        int(onset),
-        int(idx.size),
-        end,
+        int(onset_ns),
+        int(fr.t_ns.size),
+        end_ns,
     )
 
 
@@ -287,8 +312,11 @@ def biases_as_crosstalk(
         end_ns = None if f.end_s is None else ctx.start_ns + int(round(f.end_s * 1e9))
         if not _follows_load(shear, load, onset_ns, end_ns, channel_floors(shear, FLOORS, ctx.model)[0]):
             continue
-        onset_ns, end_ns = _refine_span(shear, load, onset_ns, end_ns)
-        fit = _fit_over(shear, load, onset_ns, end_ns)
+        fr = _observable(shear, load)
+        if fr is None:
+            continue
+        onset_ns, end_ns = _refine_span(fr, onset_ns, end_ns)
+        fit = _fit(shear, fr, onset_ns, end_ns)
         if fit is None or not fit.significant or abs(fit.coefficient) < CROSSTALK_MIN:
             continue
         out.append(_finding(fit, ctx, _first_observable_ns(shear)))
@@ -303,27 +331,21 @@ REFINE_IN_S = 0.5
 REFINE_STEP_S = 0.1
 
 
-def _refine_span(
-    shear: ChannelResidual, load: ChannelResidual, onset_ns: int, end_ns: int | None
-) -> tuple[int, int | None]:
+def _refine_span(fr: _Frames, onset_ns: int, end_ns: int | None) -> tuple[int, int | None]:
     """The coupling's onset and end near a bias's [onset_ns, end_ns): each boundary in turn, given the other,
-    where the regression of the module docstring leaves the least squared error over the frames from
+    where the regression of the module docstring leaves the least squared error over the frames ``fr`` from
     REFINE_OUT_S before the onset on (a boundary only within REFINE_OUT_S outside the bias's and REFINE_IN_S
     inside it; an end past the last frame: none)."""
-    use = (shear.swing | shear.stance) & np.isfinite(shear.residual) & np.isfinite(load.measured)
-    use &= np.isfinite(shear.expected) & (shear.t_ns >= onset_ns - int((REFINE_OUT_S + 1.0) * 1e9))
-    idx = np.flatnonzero(use)
-    if idx.size < MIN_FRAMES:
+    near = fr.t_ns >= onset_ns - int((REFINE_OUT_S + 1.0) * 1e9)
+    if np.count_nonzero(near) < MIN_FRAMES:
         return onset_ns, end_ns
-    t_ns = shear.t_ns[idx]
-    y, e, fz = shear.residual[idx], shear.expected[idx], load.measured[idx]
-    last = int(t_ns[-1])
+    local = _Frames(fr.t_ns[near], fr.y[near], fr.e[near], fr.fz[near])
+    t_ns, last = local.t_ns, int(local.t_ns[-1])
 
     def sse(t0: int, t1: int | None) -> float:
-        during = ((t_ns >= t0) & (t_ns < (t1 if t1 is not None else last + 1))).astype(np.float64)
-        x = np.column_stack([np.ones(idx.size), e, during, fz * during])
-        coef, *_ = np.linalg.lstsq(x, y, rcond=None)
-        return float(np.sum((y - x @ coef) ** 2))
+        x = _design(local, t0, t1)
+        coef, *_ = np.linalg.lstsq(x, local.y, rcond=None)
+        return float(np.sum((local.y - x @ coef) ** 2))
 
     def grid(t: int, before_s: float, after_s: float) -> list[int]:
         steps = np.arange(-before_s, after_s + 1e-9, REFINE_STEP_S)
@@ -356,30 +378,6 @@ def _follows_load(
     sse_load = float(np.sum((y - fz * (fz @ y) / (fz @ fz)) ** 2))
     both, *_ = np.linalg.lstsq(np.column_stack([np.ones(y.size), fz]), y, rcond=None)
     return sse_load < BIAS_AS_CROSSTALK_SSE * sse_bias and abs(float(both[0])) < swing_floor
-
-
-def _fit_over(
-    ch: ChannelResidual, load: ChannelResidual, onset_ns: int, end_ns: int | None
-) -> CrosstalkFit | None:
-    """``fit_crosstalk``'s regression with its span given."""
-    use = (ch.swing | ch.stance) & np.isfinite(ch.residual) & np.isfinite(load.measured)
-    use &= np.isfinite(ch.expected)
-    idx = np.flatnonzero(use)
-    if idx.size < MIN_FRAMES:
-        return None
-    t_ns = ch.t_ns[idx]
-    y, e, fz = ch.residual[idx], ch.expected[idx], load.measured[idx]
-    during = ((t_ns >= onset_ns) & (t_ns < (end_ns if end_ns is not None else t_ns[-1] + 1))).astype(
-        np.float64
-    )
-    x = np.column_stack([np.ones(idx.size), e, during, fz * during])
-    coef, half = _regression95(x, y, (t_ns - t_ns[0]) * 1e-9)
-    if not np.all(np.isfinite(coef)):
-        return None
-    return CrosstalkFit(
-        ch.sensor, ch.channel, float(coef[-1]), float(half[-1]) + ORIENTATION_COUPLING, float(coef[0]),
-        float(half[0]), 1.0 + float(coef[1]), int(onset_ns), int(idx.size), end_ns,
-    )  # fmt: skip
 
 
 def _load_following_error(fit: CrosstalkFit, shear: ChannelResidual, load: ChannelResidual) -> float:
