@@ -302,19 +302,21 @@ def settled_frames(ch: ChannelResidual, reach: int, share: float) -> NDArray[np.
     single-support stance): the undetermined frames' indicator passed through the channel's filter."""
     undetermined = (~(ch.swing | ch.stance)).astype(np.float64)
     memory = lowpass(ch.t_ns, undetermined, ch.bandwidth_hz)
-    # A frame is settled when none of the ``reach`` frames before it (itself included) is unsettled.
-    unsettled = np.concatenate([[0], np.cumsum(memory >= share)])
-    j = np.arange(ch.t_ns.size)
-    return (unsettled[j + 1] - unsettled[np.maximum(0, j - reach)]) == 0
+    return _none_within(memory >= share, reach)
 
 
 def reach_frames(ch: ChannelResidual, reach: int) -> NDArray[np.bool_]:
     """Frames none of whose ``reach`` frames before (itself included) is one where the foot's wrench is not
     determined (neither swing nor single-support stance): a lag search's shifted expected value stays on
     determined frames, whatever the filter remembers."""
-    undetermined = np.concatenate([[0], np.cumsum(~(ch.swing | ch.stance))])
-    j = np.arange(ch.t_ns.size)
-    return (undetermined[j + 1] - undetermined[np.maximum(0, j - reach)]) == 0
+    return _none_within(~(ch.swing | ch.stance), reach)
+
+
+def _none_within(bad: NDArray[np.bool_], reach: int) -> NDArray[np.bool_]:
+    """Frames none of whose ``reach`` frames before (itself included) is ``bad``."""
+    count = np.concatenate([[0], np.cumsum(bad)])
+    j = np.arange(bad.size)
+    return (count[j + 1] - count[np.maximum(0, j - reach)]) == 0
 
 
 def _one_stance_per_segment(
