@@ -8,6 +8,7 @@ import numpy as np
 
 from grf_audit.types import F64
 from grf_audit.verdict.detectors.base import Detector, finding
+from grf_audit.verdict.detectors.windows import runs
 from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
 from grf_audit.verdict.floors import FLOORS, TrustFloors, channel_floors
 from grf_audit.verdict.residuals import ChannelResidual
@@ -95,7 +96,7 @@ class SaturationDetector(Detector):
         beyond, below = sum(s.beyond for s in sides), sum(s.below for s in sides)
         # One end: its sign's readings; both ends pooled: |m| (a symmetric range), against the one level.
         v = sides[0].sign * m if len(sides) == 1 else np.abs(m)
-        flat_top = _runs(at) >= self.min_flat_runs and _never_beyond(v, at, sides[0].level)
+        flat_top = len(runs(at)) >= self.min_flat_runs and _never_beyond(v, at, sides[0].level)
         enough = flat_top or beyond >= self.min_beyond_share * repeats
         return enough and below < beyond
 
@@ -122,11 +123,6 @@ def _never_beyond(v: F64, at: np.ndarray, level: float) -> bool:
     idx = np.flatnonzero(at)
     span = v[idx[0] : idx[-1] + 1]
     return not (span[np.isfinite(span)] > level).any()
-
-
-def _runs(mask: np.ndarray) -> int:
-    """How many separate runs of consecutive True ``mask`` holds."""
-    return int(np.count_nonzero(mask[1:] & ~mask[:-1]) + bool(mask[:1].any()))
 
 
 def _most_repeated(v: F64) -> tuple[float, int]:
