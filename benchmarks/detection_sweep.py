@@ -104,7 +104,7 @@ LADDERS: dict[str, Ladder] = {
         "saturation", (0.5, 0.6, 0.7, 0.8), "clip level x peak", tuple(FT_PEAKED + PRESSURE), 0
     ),
     "spikes": Ladder("spikes", (0.2, 0.12, 0.08, 0.05), "x load scale", tuple(FT_ALL + PRESSURE), 2),
-    "delay": Ladder("delay", (0.05, 0.03, 0.02, 0.015), "s", tuple(FT_ALL + PRESSURE), 2),
+    "delay": Ladder("delay", (0.2, 0.1, 0.05, 0.03, 0.02, 0.015), "s", tuple(FT_ALL + PRESSURE), 4),
     # Last: each row's events are drawn by its index in LADDERS, so the rows above keep theirs.
     "crosstalk": Ladder("crosstalk", (0.15, 0.1, 0.07, 0.05, 0.03), "x fz", tuple(FT_SHEAR), 3),
 }

@@ -11,6 +11,7 @@ from typing import Protocol
 import numpy as np
 
 from grf_audit.verdict.detectors import Detector, default_detectors
+from grf_audit.verdict.detectors.delay import DelayDetector
 from grf_audit.verdict.detectors.saturation import SaturationDetector
 from grf_audit.verdict.detectors.windows import grouped_median, windows
 from grf_audit.verdict.findings import (
@@ -37,6 +38,11 @@ LEAK_MAX_SHARE = 0.75
 LEAK_MIN_STANCE_FRAMES = 20
 # A lag inside an offset finding of its channel more than this many times as long is the offset's symptom.
 LAG_IN_OFFSET_SHARE = 2.0
+# A lag this long (the delay detector's gross search: DelayDetector.gross_max_s) leaves errors of the load's own
+# size at every contact change, which read as a clip, spikes, noise or an offset: those are its symptoms (a
+# 0.2 s Fz lag from the start had read as a clip at 539 N and spikes), and it is no symptom of theirs.
+GROSS_LAG_S = DelayDetector.gross_min_share * DelayDetector.max_s
+_GROSS_SYMPTOMS = OFFSET_TYPES | {FindingType.SATURATION, FindingType.SPIKES, FindingType.NOISE}
 # A leaked lag is a blend of the late point's and the other point's own zero lag: this much shorter at least.
 DELAY_LEAK_RATIO = 1.25
 
@@ -74,6 +80,8 @@ def channel_findings(
     order (``detect_all``'s ``found``)."""
     clip = next((d for d in detectors if isinstance(d, SaturationDetector)), SaturationDetector())
     found0 = _stuck_or_clipped([f for d in detectors for f in d.detect(ch, ctx)], ch, ctx, clip)
+    gross = [f for f in found0 if f.type == FindingType.DELAY and f.magnitude >= GROSS_LAG_S]
+    found0 = [f for f in found0 if f.type not in _GROSS_SYMPTOMS or not overlaps_any(f, gross)]
     # A lag found inside an offset of the channel more than LAG_IN_OFFSET_SHARE times as long is that offset's
     # symptom: on a low-passed reading a drift's ramp fits a shift over a segment or two (a 22 N/s Fx drift of
     # 6 s, `real`: a 25 ms lag over 1.8 s of it), where a lag's own offset symptoms lie within the lag.
@@ -83,6 +91,7 @@ def channel_findings(
         d
         for d in found0
         if d.type == FindingType.DELAY
+        and d.magnitude < GROSS_LAG_S
         and any(
             overlaps_any(d, [f]) and _duration_s(f, span) > LAG_IN_OFFSET_SHARE * _duration_s(d, span)
             for f in offsets
@@ -95,7 +104,11 @@ def channel_findings(
     # So is a lag over a stuck, clipped or missing stretch: a flat top fits a shifted gait signal (a low-passed
     # Mx clipped at 10 N·m, `filtered`: a 23 ms "lag" from half a second into the clip).
     held = [f for f in causes if f.type != FindingType.DELAY]
-    found = [f for f in found if f.type != FindingType.DELAY or not overlaps_any(f, held)]
+    found = [
+        f
+        for f in found
+        if f.type != FindingType.DELAY or f.magnitude >= GROSS_LAG_S or not overlaps_any(f, held)
+    ]
     # For the leak test between the array's points (_keep_dominant): channels with an offset finding.
     leak = ch.kind == "pressure" and any(f.type in _LEAK_RIVALS for f in found0)
     return ChannelFindings(ch.sensor, ch.channel, ch.kind, found, leak)

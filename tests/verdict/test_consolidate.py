@@ -263,11 +263,33 @@ def test_a_lag_and_an_offset_on_one_channel_keep_the_longer_cause(offset, lag, k
     t_ns, t, stance, swing, expected, measured = _gait(6)
     ch = _channel(t_ns, stance, swing, expected, measured)
     found = [
-        Finding(ch.sensor, ch.channel, typ, a, b, 1.0, "N", 1.0, typ, evidence=10.0)
+        Finding(ch.sensor, ch.channel, typ, a, b, 0.025 if typ == "delay" else 1.0, "N", 1.0, typ, evidence=10.0)
         for typ, a, b in (offset, lag)
     ]
     res = channel_findings(ch, _ctx(t_ns), detectors=[_Fixed(found)])
     assert [f.type for f in res.findings] == [kept]
+
+
+def test_a_gross_lag_is_the_cause_of_the_clip_spikes_and_offsets_it_leaves():
+    # A 0.2 s Fz lag from the start (seed 5, ideal profile) had read as a clip at 539 N and spikes: a lag this
+    # long leaves errors of the load's own size at every contact change. A stuck stretch is no symptom of it.
+    from grf_audit.verdict.consolidate import GROSS_LAG_S, channel_findings
+    from grf_audit.verdict.findings import Finding
+
+    t_ns, t, stance, swing, expected, measured = _gait(6)
+    ch = _channel(t_ns, stance, swing, expected, measured)
+    lag = Finding(ch.sensor, ch.channel, "delay", 0.6, None, 0.2, "s", 0.8, "delay", evidence=300.0)
+    others = [
+        Finding(ch.sensor, ch.channel, typ, a, b, 50.0, "N", 0.9, typ, evidence=100.0)
+        for typ, a, b in (("saturation", 0.0, None), ("spikes", 2.3, 10.0), ("bias", 4.0, 7.0))
+    ]
+    stuck = Finding(ch.sensor, ch.channel, "stuck", 3.0, 4.5, 50.0, "N", 0.9, "stuck", evidence=100.0)
+    res = channel_findings(ch, _ctx(t_ns), detectors=[_Fixed([lag, *others, stuck])])
+    assert sorted(f.type for f in res.findings) == ["delay", "stuck"]
+    # A lag within the fine search's range keeps the old precedence: over a stuck stretch it is its symptom.
+    short = Finding(ch.sensor, ch.channel, "delay", 3.2, None, GROSS_LAG_S / 2, "s", 0.8, "delay", evidence=9.0)
+    res = channel_findings(ch, _ctx(t_ns), detectors=[_Fixed([short, stuck])])
+    assert [f.type for f in res.findings] == ["stuck"]
 
 
 @pytest.mark.parametrize("cause", ["saturation", "stuck", "dropout"])

@@ -98,6 +98,21 @@ def test_a_lag_from_mid_trial_on_a_lowpassed_fz_is_found_with_its_onset_and_size
     assert f.end_s is None or f.end_s >= DUR_S - 1.5, f
 
 
+@pytest.mark.parametrize("rate_hz", [1000.0, 100.0])
+@pytest.mark.parametrize("lag_s", [0.12, 0.2, 0.25])
+def test_a_gross_lag_beyond_the_fine_search_is_found_with_its_onset_and_size(rate_hz, lag_s):
+    # A reading buffered or stamped on receipt lags by a tenth of a second or more: every contact change then
+    # mismatches by the load's own size, and the fine search (to 0.1 s) sees its best lag at its edge.
+    found = _delays(_channel(rate_hz, lag_s, 3.0))
+    assert len(found) == 1, [(f.start_s, f.end_s, f.magnitude) for f in found]
+    f = found[0]
+    # The estimate hands the double support over SPLIT_LEAD_S early: the contact changes align a little
+    # later than the lag.
+    assert lag_s <= f.magnitude <= lag_s + SPLIT_LEAD_S, f
+    assert abs(f.start_s - 3.0) <= 0.6, f
+    assert f.end_s is None, f
+
+
 @pytest.mark.parametrize("rate_hz", [1000.0, 200.0, 100.0])
 @pytest.mark.parametrize("seed", [0, 1])
 def test_a_healthy_lowpassed_fz_with_a_wrong_double_support_split_has_no_lag(rate_hz, seed):

@@ -27,6 +27,8 @@ CASES = [
     # since each stretch of frames has its own offset in the onset search (5.0 s before).
     (9001, None, "pressure_left.p2:delay:0.03@4.7", "pressure_left", "p2", "delay", 4.7, 20.0),
     (9018, None, "pressure_left.p1:noise:25.0@2.1", "pressure_left", "p1", "noise", 2.5, 20.0),
+    # a 0.2 s lag from the first frame, beyond the fine lag search: it had read as a clip at 539 N and spikes
+    (5, None, "ft_right.fz:delay:0.2", "ft_right", "fz", "delay", 0.2),
 ]
 
 

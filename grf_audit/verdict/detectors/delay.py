@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 from grf_audit.types import F64, I64
 from grf_audit.verdict.detectors.base import Detector, finding
 from grf_audit.verdict.detectors.windows import bins, median_step, runs, window_span
-from grf_audit.verdict.findings import DetectionContext, Finding, FindingType
+from grf_audit.verdict.findings import DetectionContext, Finding, FindingType, overlaps_any
 from grf_audit.verdict.floors import FLOORS, channel_floors
 from grf_audit.verdict.residuals import ChannelResidual
 from grf_audit.verdict.response import lowpass
@@ -107,6 +107,20 @@ class DelayDetector(Detector):
     min_mismatch_typical: float = 2.2
     typical_quantile: float = 0.25
     min_typical_segments: int = 4
+    # A gross lag, beyond the fine search's reach (a reading buffered or stamped on receipt: 0.1-0.4 s), is
+    # searched on its own (``_gross_lags``), on every determined frame, stance and swing, of the segments whose
+    # mismatch exceeds the stance trust floor: shifted by up to ``gross_max_s`` (under half a stride, so that
+    # a shift does not align one step with the next), the reading must lose ``gross_improvement`` of its
+    # squared mismatch at a lag of ``gross_min_share`` of ``max_s`` or more. Such a lag leaves errors of the
+    # load's own size at every contact change (a 0.2 s Fz lag: 350 N RMS), which the fine search, its best
+    # lag at its edge, and the other detectors (a clip, spikes, or nothing) had misread.
+    gross_max_s: float = 0.3
+    gross_step_s: float = 0.01
+    gross_min_share: float = 0.75
+    gross_improvement: float = 0.75
+    gross_min_frames_s: float = 0.2
+    gross_min_mismatch_floors: float = 0.5
+    gross_weak_improvement: float = 0.5
     # Frames of the lag search that share one way of computing it, and computed at once (its (lags, frames)
     # temporaries fit a cache); see _segment_lagged_mse.
     chunk: int = 1 << 15
@@ -196,6 +210,70 @@ class DelayDetector(Detector):
             mag = lag * dt
             text = f"{ch.sensor}.{ch.channel} lags the estimate by {mag * 1e3:.0f} ms"
             out.append(finding(ch, ctx, FindingType.DELAY, t0, t1, round(mag, 4), "s", 0.8, text))
+        # Gross lags: on every frame first (a contact change's mismatch, the load's own size, is what a shift
+        # removes; the estimate's split of the double support is within a share of it), then on the
+        # determined frames alone (where the double support's split is as large as the mismatch: Mz).
+        every = finite & np.isfinite(ch.expected)
+        for frames in (every, every & (ch.stance | ch.swing)):
+            gross = self._gross_lags(ch, ctx, dt, seg, n_seg, frames, stance_floor)
+            out += [g for g in gross if not overlaps_any(g, out)]
+        return out
+
+    def _gross_lags(
+        self,
+        ch: ChannelResidual,
+        ctx: DetectionContext,
+        dt: float,
+        seg: Seg,
+        n_seg: int,
+        frames: NDArray[np.bool_],
+        stance_floor: float,
+    ) -> list[Finding]:
+        """Lags from ``gross_min_share`` x ``max_s`` to ``gross_max_s`` (class docstring: ``gross_max_s``),
+        searched per segment on ``frames``, only in segments whose unshifted mismatch there exceeds
+        ``gross_min_mismatch_floors`` stance trust floors; ``min_segments`` successive flagged segments make a
+        finding, placed as the fine search's are."""
+        min_frames = max(self.min_frames, int(round(self.gross_min_frames_s / dt)))
+        zero = np.zeros((1, 1), dtype=np.int64)
+        sse0 = self._lagged_mse(ch, np.flatnonzero(frames), seg, n_seg, zero, min_frames)[:, 0]
+        judged = np.isfinite(sse0)
+        candidate = judged & (sse0 > (self.gross_min_mismatch_floors * stance_floor) ** 2)
+        if np.count_nonzero(candidate) < self.min_segments:
+            return []
+        top = int(round(self.gross_max_s / dt))
+        low = int(np.ceil(self.gross_min_share * self.max_s / dt))
+        step = max(1, int(round(self.gross_step_s / dt)))
+        idx = np.flatnonzero(frames & candidate[seg])
+        coarse = np.arange(0, top + 1, step)
+        ratio = _gross_lag_ratios(ch, idx, frames, seg, n_seg, coarse[None, :], min_frames)
+        best = coarse[np.argmin(ratio, axis=1)]
+        fine = np.clip(best[:, None] + np.arange(-step, step + 1)[None, :], 0, top)
+        ratio = _gross_lag_ratios(ch, idx, frames, seg, n_seg, fine, min_frames)
+        k = np.argmin(ratio, axis=1)
+        lag_n, ratio = fine[np.arange(n_seg), k], ratio[np.arange(n_seg), k]
+        shifted = candidate & (lag_n >= max(2, low)) & (lag_n < top)
+        flagged = shifted & (ratio < 1.0 - self.gross_improvement)
+        # A segment the shift helps less (a low-passed reading's stance remembers the double support, which
+        # no shift aligns) neither flags nor breaks a run.
+        weak = shifted & ~flagged & (ratio < 1.0 - self.gross_weak_improvement)
+        have = np.flatnonzero(judged & ~weak)
+        out = []
+        last_t = int(ch.t_ns[-1])
+        for r0, r1 in runs(flagged[have]):
+            if r1 - r0 < self.min_segments:
+                continue
+            s0, s1 = int(have[r0]), int(have[r1 - 1]) + 1
+            lag = int(np.median(lag_n[have[r0:r1]]))
+            i0, i1 = window_span(seg, s0, s1)
+            t0, t1 = _lag_change_points(ch, i0, i1 + 1, lag, int(self.segment_s / dt), frames)
+            if not judged[s1:].any():
+                t1 = last_t
+            elif t1 - t0 < self.segment_s * 1e9:
+                # Placed frame by frame, the shift helps over less than a segment: no lag of the sensor's clock.
+                continue
+            mag = lag * dt
+            text = f"{ch.sensor}.{ch.channel} lags the estimate by {mag * 1e3:.0f} ms"
+            out.append(finding(ch, ctx, FindingType.DELAY, t0, t1, round(mag, 4), "s", 0.8, text))
         return out
 
     def _segment_lags(
@@ -260,6 +338,36 @@ class SegmentLags:
     sse0: F64
     judged: NDArray[np.bool_]
     signal: F64  # the expected value's variance over the segment's frames: what a shift can move
+
+
+def _gross_lag_ratios(
+    ch: ChannelResidual,
+    idx: I64,
+    frames: NDArray[np.bool_],
+    seg: Seg,
+    n_seg: int,
+    lags: Lags,
+    min_frames: int,
+) -> F64:
+    """Per segment and lag L ((1, k) for all segments or (n_seg, k) per segment), var(measured - expected(t -
+    L)) / var(measured - expected(t)), both over the frames among ``idx`` whose frame L earlier is among
+    ``frames`` too, each about its own mean (an offset is no lag); inf where fewer than ``min_frames`` count.
+    The frames differ from lag to lag, so each lag's ratio is taken on its own frames."""
+    out = np.full((n_seg, lags.shape[1]), np.inf)
+    g_all = seg[idx]
+    for k in range(lags.shape[1]):
+        lag = lags[g_all, k] if lags.shape[0] > 1 else np.full(idx.size, lags[0, k])
+        j = idx - lag
+        ok = (j >= 0) & frames[np.maximum(j, 0)]
+        i, jj, g = idx[ok], j[ok], g_all[ok]
+        n = np.bincount(g, minlength=n_seg).astype(np.float64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            var = []
+            for d in (ch.measured[i] - ch.expected[jj], ch.measured[i] - ch.expected[i]):
+                mean = np.bincount(g, d, minlength=n_seg) / n
+                var.append(np.bincount(g, d * d, minlength=n_seg) / n - mean**2)
+            out[:, k] = np.where((n >= min_frames) & (var[1] > 0), var[0] / var[1], np.inf)
+    return out
 
 
 def _scaled_ramp_mse(
