@@ -66,6 +66,8 @@ SUITE: list[tuple[str, list[float | None]]] = [
     # Last, so that the cases above keep their seeds. Fx and Fy read a share of the sensor's Fz.
     ("ft_left.fx:crosstalk:{m}@{t0}", [-0.1]),
     ("ft_right.fy:crosstalk:{m}@{t0}", [0.08]),
+    # A gross lag, beyond the fine lag search (a reading buffered or stamped on receipt).
+    ("ft_right.ty:delay:{m}@{t0}", [0.2]),
 ]
 ONSETS = [3.0, 5.0]
 # Healthy trials with harder gaits (no fault): the detectors must stay quiet on them too.

@@ -107,13 +107,18 @@ class DelayDetector(Detector):
     min_mismatch_typical: float = 2.2
     typical_quantile: float = 0.25
     min_typical_segments: int = 4
-    # A gross lag, beyond the fine search's reach (a reading buffered or stamped on receipt: 0.1-0.4 s), is
-    # searched on its own (``_gross_lags``), on every determined frame, stance and swing, of the segments whose
-    # mismatch exceeds the stance trust floor: shifted by up to ``gross_max_s`` (under half a stride, so that
-    # a shift does not align one step with the next), the reading must lose ``gross_improvement`` of its
-    # squared mismatch at a lag of ``gross_min_share`` of ``max_s`` or more. Such a lag leaves errors of the
-    # load's own size at every contact change (a 0.2 s Fz lag: 350 N RMS), which the fine search, its best
-    # lag at its edge, and the other detectors (a clip, spikes, or nothing) had misread.
+    # A gross lag, beyond the fine search's reach (a reading buffered, or stamped on receipt), leaves errors of
+    # the load's own size at every contact change (a 0.2 s Fz lag: 350 N RMS), which the fine search, its best
+    # lag at its edge, and the other detectors (a clip, spikes, or nothing) had misread. It is searched on its
+    # own (``_gross_lags``), up to ``gross_max_s``, first on every frame and then on the determined ones alone,
+    # in the segments whose unshifted mismatch exceeds ``gross_min_mismatch_floors`` stance trust floors: a
+    # segment is flagged where a lag of ``gross_min_share`` x ``max_s`` or more removes ``gross_improvement``
+    # of its squared mismatch, and ``min_segments`` successive flagged ones make a finding (a segment between
+    # them that the lag helps by ``gross_weak_improvement``, or that cannot judge it, neither flags nor breaks
+    # the run). Searched to 0.4 s, healthy icub-profile Fx readings, which carry their own cross-talk, aligned
+    # 0.27-0.31 s late in a few segments (half a step: one foot's load pattern onto the other's); to 0.3 s, no
+    # healthy trial of the four profiles' gaits nor iCub's log has a gross lag, and 0.12-0.25 s lags are
+    # found with their onsets within 0.35 s (synthetic low-passed Fz; simulated Fz, Mx, Mz at 100-200 Hz).
     gross_max_s: float = 0.3
     gross_step_s: float = 0.01
     gross_min_share: float = 0.75
@@ -244,11 +249,12 @@ class DelayDetector(Detector):
         low = int(np.ceil(self.gross_min_share * self.max_s / dt))
         step = max(1, int(round(self.gross_step_s / dt)))
         idx = np.flatnonzero(frames & candidate[seg])
+        gate = (self.gross_min_mismatch_floors * stance_floor) ** 2
         coarse = np.arange(0, top + 1, step)
-        ratio = _gross_lag_ratios(ch, idx, frames, seg, n_seg, coarse[None, :], min_frames)
-        best = coarse[np.argmin(ratio, axis=1)]
+        coarse_ratio = _gross_lag_ratios(ch, idx, frames, seg, n_seg, coarse[None, :], min_frames, gate)
+        best = coarse[np.argmin(coarse_ratio, axis=1)]
         fine = np.clip(best[:, None] + np.arange(-step, step + 1)[None, :], 0, top)
-        ratio = _gross_lag_ratios(ch, idx, frames, seg, n_seg, fine, min_frames)
+        ratio = _gross_lag_ratios(ch, idx, frames, seg, n_seg, fine, min_frames, gate)
         k = np.argmin(ratio, axis=1)
         lag_n, ratio = fine[np.arange(n_seg), k], ratio[np.arange(n_seg), k]
         shifted = candidate & (lag_n >= max(2, low)) & (lag_n < top)
@@ -256,7 +262,16 @@ class DelayDetector(Detector):
         # A segment the shift helps less (a low-passed reading's stance remembers the double support, which
         # no shift aligns) neither flags nor breaks a run.
         weak = shifted & ~flagged & (ratio < 1.0 - self.gross_weak_improvement)
-        have = np.flatnonzero(judged & ~weak)
+        # Nor does one that cannot judge the lag the flagged segments found: shifted by it, too few of its
+        # frames meet others of ``frames``, or those do not mismatch unshifted (a swing whose contact changes,
+        # where a lag shows, are compared with undetermined frames: a 0.2 s Mx lag's middle segment).
+        blind = candidate & ~flagged
+        if flagged.any():
+            at = int(np.argmin(np.abs(coarse - np.median(lag_n[flagged]))))
+            blind &= ~np.isfinite(coarse_ratio[:, at])
+        else:
+            blind &= ~np.isfinite(coarse_ratio).any(axis=1)
+        have = np.flatnonzero(judged & ~weak & ~blind)
         out = []
         last_t = int(ch.t_ns[-1])
         for r0, r1 in runs(flagged[have]):
@@ -348,11 +363,13 @@ def _gross_lag_ratios(
     n_seg: int,
     lags: Lags,
     min_frames: int,
+    gate: float,
 ) -> F64:
     """Per segment and lag L ((1, k) for all segments or (n_seg, k) per segment), var(measured - expected(t -
     L)) / var(measured - expected(t)), both over the frames among ``idx`` whose frame L earlier is among
-    ``frames`` too, each about its own mean (an offset is no lag); inf where fewer than ``min_frames`` count.
-    The frames differ from lag to lag, so each lag's ratio is taken on its own frames."""
+    ``frames`` too, each about its own mean (an offset is no lag): the frames differ from lag to lag, so each
+    lag's ratio is taken on its own frames. inf where fewer than ``min_frames`` count or where their unshifted
+    variance is within ``gate`` (nothing there for a shift to remove)."""
     out = np.full((n_seg, lags.shape[1]), np.inf)
     g_all = seg[idx]
     for k in range(lags.shape[1]):
@@ -366,7 +383,7 @@ def _gross_lag_ratios(
             for d in (ch.measured[i] - ch.expected[jj], ch.measured[i] - ch.expected[i]):
                 mean = np.bincount(g, d, minlength=n_seg) / n
                 var.append(np.bincount(g, d * d, minlength=n_seg) / n - mean**2)
-            out[:, k] = np.where((n >= min_frames) & (var[1] > 0), var[0] / var[1], np.inf)
+            out[:, k] = np.where((n >= min_frames) & (var[1] > gate), var[0] / var[1], np.inf)
     return out
 
 
