@@ -117,10 +117,12 @@ class DelayDetector(Detector):
     # them that the lag helps by ``gross_weak_improvement``, or that cannot judge it, neither flags nor breaks
     # the run). Searched to 0.4 s, healthy icub-profile Fx readings, which carry their own cross-talk, aligned
     # 0.27-0.31 s late in a few segments (half a step: one foot's load pattern onto the other's); to 0.3 s, no
-    # healthy trial of the four profiles' gaits nor iCub's log has a gross lag, and 0.12-0.25 s lags are
-    # found with their onsets within 0.35 s (synthetic low-passed Fz; simulated Fz, Mx, Mz at 100-200 Hz).
+    # healthy trial of four gaits on the real-robot profiles nor iCub's log has a gross lag, and 0.12-0.25 s
+    # lags are found (synthetic low-passed Fz; simulated Fz, Mx, Mz beside 100-200 Hz encoders).
     gross_max_s: float = 0.3
-    gross_step_s: float = 0.01
+    # The coarse search's lag step, and the spacing of the frames it compares (a segment's variance over 20 ms
+    # samples is as telling: a lag's dip is 40-60 ms wide), refined frame by frame where it found one.
+    gross_step_s: float = 0.02
     gross_min_share: float = 0.75
     gross_improvement: float = 0.75
     gross_min_frames_s: float = 0.2
@@ -250,13 +252,23 @@ class DelayDetector(Detector):
         step = max(1, int(round(self.gross_step_s / dt)))
         idx = np.flatnonzero(frames & candidate[seg])
         gate = (self.gross_min_mismatch_floors * stance_floor) ** 2
+        # The coarse search on one frame in ``step`` (``gross_step_s``: at 1 kHz a twentieth of the cost, and
+        # on a healthy channel all there is), the fine one frame by frame where the coarse one found a lag.
         coarse = np.arange(0, top + 1, step)
-        coarse_ratio = _gross_lag_ratios(ch, idx, frames, seg, n_seg, coarse[None, :], min_frames, gate)
+        coarse_ratio = _gross_lag_ratios(
+            ch, idx[::step], frames, seg, n_seg, coarse[None, :], max(self.min_frames, min_frames // step), gate
+        )
         best = coarse[np.argmin(coarse_ratio, axis=1)]
-        fine = np.clip(best[:, None] + np.arange(-step, step + 1)[None, :], 0, top)
-        ratio = _gross_lag_ratios(ch, idx, frames, seg, n_seg, fine, min_frames, gate)
-        k = np.argmin(ratio, axis=1)
-        lag_n, ratio = fine[np.arange(n_seg), k], ratio[np.arange(n_seg), k]
+        lag_n, ratio = best, coarse_ratio.min(axis=1)
+        promising = ratio < 1.0 - self.gross_weak_improvement
+        if promising.any():
+            fine = np.clip(best[:, None] + np.arange(-step, step + 1)[None, :], 0, top)
+            fine_ratio = _gross_lag_ratios(
+                ch, idx[promising[seg[idx]]], frames, seg, n_seg, fine, min_frames, gate
+            )
+            k = np.argmin(fine_ratio, axis=1)
+            lag_n = np.where(promising, fine[np.arange(n_seg), k], lag_n)
+            ratio = np.where(promising, fine_ratio[np.arange(n_seg), k], ratio)
         shifted = candidate & (lag_n >= max(2, low)) & (lag_n < top)
         flagged = shifted & (ratio < 1.0 - self.gross_improvement)
         # A segment the shift helps less (a low-passed reading's stance remembers the double support, which
