@@ -29,6 +29,9 @@ CASES = [
     (9018, None, "pressure_left.p1:noise:25.0@2.1", "pressure_left", "p1", "noise", 2.5, 20.0),
     # a 0.2 s lag from the first frame, beyond the fine lag search: it had read as a clip at 539 N and spikes
     (5, None, "ft_right.fz:delay:0.2", "ft_right", "fz", "delay", 0.2),
+    # a 0.2 s My lag from 5 s: found on the determined frames from 5.4 s and on every frame from 7.9 s, where a
+    # segment with few determined frames broke the run; the two are one finding
+    (2037, None, "ft_right.ty:delay:0.2@5.0", "ft_right", "ty", "delay", 5.41, 10.6),
 ]
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -220,11 +220,19 @@ class DelayDetector(Detector):
         # Gross lags: on every frame first (a contact change's mismatch, the load's own size, is what a shift
         # removes; the estimate's split of the double support is within a share of it), then on the
         # determined frames alone (where the double support's split is as large as the mismatch: Mz).
+        # A lag the fine search found stands; one that both gross searches found is one finding over both
+        # spans (a 0.2 s My lag from 5 s: 5-10 s on the determined frames, 7.9 s on every frame, where a
+        # segment with few determined frames broke the run).
         every = finite & np.isfinite(ch.expected)
+        fine = list(out)
+        gross: list[Finding] = []
         for frames in (every, every & (ch.stance | ch.swing)):
-            gross = self._gross_lags(ch, ctx, dt, seg, n_seg, frames, stance_floor)
-            out += [g for g in gross if not overlaps_any(g, out)]
-        return out
+            for g in self._gross_lags(ch, ctx, dt, seg, n_seg, frames, stance_floor):
+                if overlaps_any(g, fine):
+                    continue
+                same = [f for f in gross if overlaps_any(g, [f])]
+                gross = [f for f in gross if not any(f is o for o in same)] + [_joined([g, *same])]
+        return fine + gross
 
     def _gross_lags(
         self,
@@ -365,6 +373,13 @@ class SegmentLags:
     sse0: F64
     judged: NDArray[np.bool_]
     signal: F64  # the expected value's variance over the segment's frames: what a shift can move
+
+
+def _joined(found: list[Finding]) -> Finding:
+    """One lag finding over the spans of ``found`` (a channel's overlapping ones), sized as the longest."""
+    end = None if any(f.end_s is None for f in found) else max(f.end_s for f in found if f.end_s is not None)
+    longest = max(found, key=lambda f: (np.inf if f.end_s is None else f.end_s) - f.start_s)
+    return replace(longest, start_s=min(f.start_s for f in found), end_s=end)
 
 
 def _gross_lag_ratios(
