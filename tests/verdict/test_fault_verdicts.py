@@ -32,6 +32,8 @@ CASES = [
     # a 0.2 s My lag from 5 s: found on the determined frames from 5.4 s and on every frame from 7.9 s, where a
     # segment with few determined frames broke the run; the two are one finding
     (2037, None, "ft_right.ty:delay:0.2@5.0", "ft_right", "ty", "delay", 5.41, 10.6),
+    # a stuck My, which a gross lag had also been fitted to (the shifted estimate's spread over other frames)
+    (9002, None, "ft_right.ty:stuck@5.58", "ft_right", "ty", "stuck", 5.58),
 ]
 
 

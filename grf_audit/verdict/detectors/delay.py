@@ -16,6 +16,9 @@ from grf_audit.verdict.residuals import ChannelResidual
 from grf_audit.verdict.response import lowpass
 
 Lags = NDArray[np.int64]
+# A lagging reading varies as the shifted estimate does; one that varies less than this share of it (in
+# variance) is judged by no gross lag.
+VARYING_SHARE = 0.25
 Seg = NDArray[np.integer]
 
 
@@ -395,8 +398,11 @@ def _gross_lag_ratios(
     """Per segment and lag L ((1, k) for all segments or (n_seg, k) per segment), var(measured - expected(t -
     L)) / var(measured - expected(t)), both over the frames among ``idx`` whose frame L earlier is among
     ``frames`` too, each about its own mean (an offset is no lag): the frames differ from lag to lag, so each
-    lag's ratio is taken on its own frames. inf where fewer than ``min_frames`` count or where their unshifted
-    variance is within ``gate`` (nothing there for a shift to remove)."""
+    lag's ratio is taken on its own frames. inf where fewer than ``min_frames`` count, or where the unshifted
+    mismatch's variance there is within ``gate`` (nothing for a shift to remove), or the reading's own is
+    under ``VARYING_SHARE`` of the shifted estimate's (a reading that does not vary has nothing to shift: a
+    stuck one's mismatch with the shifted estimate is the estimate's spread over other frames, which can be a
+    quarter of its spread over these)."""
     out = np.full((n_seg, lags.shape[1]), np.inf)
     g_all = seg[idx]
     for k in range(lags.shape[1]):
@@ -407,10 +413,12 @@ def _gross_lag_ratios(
         n = np.bincount(g, minlength=n_seg).astype(np.float64)
         with np.errstate(invalid="ignore", divide="ignore"):
             var = []
-            for d in (ch.measured[i] - ch.expected[jj], ch.measured[i] - ch.expected[i]):
+            m = ch.measured[i]
+            for d in (m - ch.expected[jj], m - ch.expected[i], m, ch.expected[jj]):
                 mean = np.bincount(g, d, minlength=n_seg) / n
                 var.append(np.bincount(g, d * d, minlength=n_seg) / n - mean**2)
-            out[:, k] = np.where((n >= min_frames) & (var[1] > gate), var[0] / var[1], np.inf)
+            judged = (n >= min_frames) & (var[1] > gate) & (var[2] > VARYING_SHARE * var[3])
+            out[:, k] = np.where(judged, var[0] / var[1], np.inf)
     return out
 
 
