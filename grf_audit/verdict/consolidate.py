@@ -38,9 +38,10 @@ LEAK_MAX_SHARE = 0.75
 LEAK_MIN_STANCE_FRAMES = 20
 # A lag inside an offset finding of its channel more than this many times as long is the offset's symptom.
 LAG_IN_OFFSET_SHARE = 2.0
-# A lag this long (the delay detector's gross search: DelayDetector.gross_max_s) leaves errors of the load's own
-# size at every contact change, which read as a clip, spikes, noise or an offset: those are its symptoms (a
-# 0.2 s Fz lag from the start had read as a clip at 539 N and spikes), and it is no symptom of theirs.
+# A lag this long (75 ms: the delay detector's gross search, DelayDetector._gross_lags) leaves errors of the
+# load's own size at every contact change, which read as a clip, spikes, noise or an offset: those are its
+# symptoms (a 0.2 s Fz lag from the start had read as a clip at 539 N and spikes), and it is no symptom of
+# theirs (the gross search judges no frames where the reading does not vary: a stuck stretch is its own).
 GROSS_LAG_S = DelayDetector.gross_min_share * DelayDetector.max_s
 _GROSS_SYMPTOMS = OFFSET_TYPES | {FindingType.SATURATION, FindingType.SPIKES, FindingType.NOISE}
 # A leaked lag is a blend of the late point's and the other point's own zero lag: this much shorter at least.

@@ -16,10 +16,10 @@ from grf_audit.verdict.residuals import ChannelResidual
 from grf_audit.verdict.response import lowpass
 
 Lags = NDArray[np.int64]
-# A lagging reading varies as the shifted estimate does; one that varies less than this share of it (in
-# variance) is judged by no gross lag.
-VARYING_SHARE = 0.25
 Seg = NDArray[np.integer]
+# A lagging reading varies as the shifted estimate does; where it varies less than this share of it (in
+# variance), no gross lag is judged.
+VARYING_SHARE = 0.25
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -288,12 +288,10 @@ class DelayDetector(Detector):
         # Nor does one that cannot judge the lag the flagged segments found: shifted by it, too few of its
         # frames meet others of ``frames``, or those do not mismatch unshifted (a swing whose contact changes,
         # where a lag shows, are compared with undetermined frames: a 0.2 s Mx lag's middle segment).
-        blind = candidate & ~flagged
-        if flagged.any():
-            at = int(np.argmin(np.abs(coarse - np.median(lag_n[flagged]))))
-            blind &= ~np.isfinite(coarse_ratio[:, at])
-        else:
-            blind &= ~np.isfinite(coarse_ratio).any(axis=1)
+        if not flagged.any():
+            return []
+        at = int(np.argmin(np.abs(coarse - np.median(lag_n[flagged]))))
+        blind = candidate & ~flagged & ~np.isfinite(coarse_ratio[:, at])
         have = np.flatnonzero(judged & ~weak & ~blind)
         out = []
         last_t = int(ch.t_ns[-1])
