@@ -263,7 +263,9 @@ def test_a_lag_and_an_offset_on_one_channel_keep_the_longer_cause(offset, lag, k
     t_ns, t, stance, swing, expected, measured = _gait(6)
     ch = _channel(t_ns, stance, swing, expected, measured)
     found = [
-        Finding(ch.sensor, ch.channel, typ, a, b, 0.025 if typ == "delay" else 1.0, "N", 1.0, typ, evidence=10.0)
+        Finding(
+            ch.sensor, ch.channel, typ, a, b, 0.025 if typ == "delay" else 1.0, "N", 1.0, typ, evidence=10.0
+        )
         for typ, a, b in (offset, lag)
     ]
     res = channel_findings(ch, _ctx(t_ns), detectors=[_Fixed(found)])
@@ -287,7 +289,9 @@ def test_a_gross_lag_is_the_cause_of_the_clip_spikes_and_offsets_it_leaves():
     res = channel_findings(ch, _ctx(t_ns), detectors=[_Fixed([lag, *others, stuck])])
     assert sorted(f.type for f in res.findings) == ["delay", "stuck"]
     # A lag within the fine search's range keeps the old precedence: over a stuck stretch it is its symptom.
-    short = Finding(ch.sensor, ch.channel, "delay", 3.2, None, GROSS_LAG_S / 2, "s", 0.8, "delay", evidence=9.0)
+    short = Finding(
+        ch.sensor, ch.channel, "delay", 3.2, None, GROSS_LAG_S / 2, "s", 0.8, "delay", evidence=9.0
+    )
     res = channel_findings(ch, _ctx(t_ns), detectors=[_Fixed([short, stuck])])
     assert [f.type for f in res.findings] == ["stuck"]
 

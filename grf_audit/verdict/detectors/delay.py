@@ -242,7 +242,7 @@ class DelayDetector(Detector):
         ch: ChannelResidual,
         ctx: DetectionContext,
         dt: float,
-        seg: Seg,
+        seg: NDArray[np.int32],
         n_seg: int,
         frames: NDArray[np.bool_],
         stance_floor: float,
@@ -267,7 +267,14 @@ class DelayDetector(Detector):
         # on a healthy channel all there is), the fine one frame by frame where the coarse one found a lag.
         coarse = np.arange(0, top + 1, step)
         coarse_ratio = _gross_lag_ratios(
-            ch, idx[::step], frames, seg, n_seg, coarse[None, :], max(self.min_frames, min_frames // step), gate
+            ch,
+            idx[::step],
+            frames,
+            seg,
+            n_seg,
+            coarse[None, :],
+            max(self.min_frames, min_frames // step),
+            gate,
         )
         best = coarse[np.argmin(coarse_ratio, axis=1)]
         lag_n, ratio = best, coarse_ratio.min(axis=1)
