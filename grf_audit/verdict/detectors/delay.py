@@ -203,23 +203,8 @@ class DelayDetector(Detector):
             # reading was seen after a run.
             telling |= swing.judged & informative & not_scale
             usable = usable & settled
-        out = []
-        last_t = int(ch.t_ns[-1])
         # Runs of flagged segments among the judged ones: a segment without stance frames says nothing.
-        have = np.flatnonzero(telling)
-        for r0, r1 in runs(flagged[have]):
-            if r1 - r0 < self.min_segments:
-                continue  # a lag persists; one segment can be a step (a bias's onset) that a shift mimics
-            s0, s1 = int(have[r0]), int(have[r1 - 1]) + 1
-            lag = int(np.median(lag_n[have[r0:r1]]))
-            i0, i1 = window_span(seg, s0, s1)
-            i1 += 1
-            t0, t1 = _lag_change_points(ch, i0, i1, lag, int(self.segment_s / dt), usable)
-            if not judged[s1:].any():
-                t1 = last_t  # nothing judged after it: not seen to end
-            mag = lag * dt
-            text = f"{ch.sensor}.{ch.channel} lags the estimate by {mag * 1e3:.0f} ms"
-            out.append(finding(ch, ctx, FindingType.DELAY, t0, t1, round(mag, 4), "s", 0.8, text))
+        out = self._run_findings(ch, ctx, dt, seg, flagged, telling, judged, lag_n, usable, 0)
         # Gross lags: on every frame first (a contact change's mismatch, the load's own size, is what a shift
         # removes; the estimate's split of the double support is within a share of it), then on the
         # determined frames alone (where the double support's split is as large as the mismatch: Mz).
@@ -255,14 +240,14 @@ class DelayDetector(Detector):
         zero = np.zeros((1, 1), dtype=np.int64)
         sse0 = self._lagged_mse(ch, np.flatnonzero(frames), seg, n_seg, zero, min_frames)[:, 0]
         judged = np.isfinite(sse0)
-        candidate = judged & (sse0 > (self.gross_min_mismatch_floors * stance_floor) ** 2)
+        gate = (self.gross_min_mismatch_floors * stance_floor) ** 2
+        candidate = judged & (sse0 > gate)
         if np.count_nonzero(candidate) < self.min_segments:
             return []
         top = int(round(self.gross_max_s / dt))
         low = int(np.ceil(self.gross_min_share * self.max_s / dt))
         step = max(1, int(round(self.gross_step_s / dt)))
         idx = np.flatnonzero(frames & candidate[seg])
-        gate = (self.gross_min_mismatch_floors * stance_floor) ** 2
         # The coarse search on one frame in ``step`` (``gross_step_s``: at 1 kHz a twentieth of the cost, and
         # on a healthy channel all there is), the fine one frame by frame where the coarse one found a lag.
         coarse = np.arange(0, top + 1, step)
@@ -299,20 +284,40 @@ class DelayDetector(Detector):
             return []
         at = int(np.argmin(np.abs(coarse - np.median(lag_n[flagged]))))
         blind = candidate & ~flagged & ~np.isfinite(coarse_ratio[:, at])
-        have = np.flatnonzero(judged & ~weak & ~blind)
+        # Placed frame by frame, a shift that helps over less than a segment is no lag of the sensor's clock.
+        telling = judged & ~weak & ~blind
+        min_span_ns = int(self.segment_s * 1e9)
+        return self._run_findings(ch, ctx, dt, seg, flagged, telling, judged, lag_n, frames, min_span_ns)
+
+    def _run_findings(
+        self,
+        ch: ChannelResidual,
+        ctx: DetectionContext,
+        dt: float,
+        seg: NDArray[np.int32],
+        flagged: NDArray[np.bool_],
+        telling: NDArray[np.bool_],
+        judged: NDArray[np.bool_],
+        lag_n: Lags,
+        usable: NDArray[np.bool_],
+        min_span_ns: int,
+    ) -> list[Finding]:
+        """A lag finding per run of ``min_segments`` or more flagged segments among the ``telling`` ones, at
+        the run's median lag, placed frame by frame on the ``usable`` frames (``_lag_change_points``); one
+        that nothing judged follows lasts to the end, and one placed shorter than ``min_span_ns`` is none."""
         out = []
         last_t = int(ch.t_ns[-1])
+        have = np.flatnonzero(telling)
         for r0, r1 in runs(flagged[have]):
             if r1 - r0 < self.min_segments:
-                continue
+                continue  # a lag persists; one segment can be a step (a bias's onset) that a shift mimics
             s0, s1 = int(have[r0]), int(have[r1 - 1]) + 1
             lag = int(np.median(lag_n[have[r0:r1]]))
             i0, i1 = window_span(seg, s0, s1)
-            t0, t1 = _lag_change_points(ch, i0, i1 + 1, lag, int(self.segment_s / dt), frames)
+            t0, t1 = _lag_change_points(ch, i0, i1 + 1, lag, int(self.segment_s / dt), usable)
             if not judged[s1:].any():
-                t1 = last_t
-            elif t1 - t0 < self.segment_s * 1e9:
-                # Placed frame by frame, the shift helps over less than a segment: no lag of the sensor's clock.
+                t1 = last_t  # nothing judged after it: not seen to end
+            elif t1 - t0 < min_span_ns:
                 continue
             mag = lag * dt
             text = f"{ch.sensor}.{ch.channel} lags the estimate by {mag * 1e3:.0f} ms"
